@@ -1,0 +1,145 @@
+"""Recursive least squares of the wire lines (eqs. (10)-(15))."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from usrobot import geometry as geo
+from usrobot.servo import LineEstimator, points_to_base
+
+
+def line_points(theta: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Points of the line x = a z + c, y = b z + d at the given z (N, 3)."""
+    a, b, c, d = theta
+    return np.c_[a * z + c, b * z + d, z]
+
+
+def batch_solution(theta0, f0, points, mu=1.0) -> tuple[np.ndarray, np.ndarray]:
+    """argmin of mu^k |theta - theta0|^2 / f0 + sum_i mu^(k-i) |Y_i - Phi_i^T theta|^2 (eq. (12) with the
+    F0 = f0 I prior; mu = 1 is the paper's) by stacked linear least squares; and the inverse normal matrix."""
+    k = len(points)
+    rows = [np.sqrt(mu**k / f0) * np.eye(4)]
+    rhs = [np.sqrt(mu**k / f0) * np.asarray(theta0, dtype=float)]
+    for i, (x, y, z) in enumerate(points, start=1):
+        w = np.sqrt(mu ** (k - i))
+        rows.append(w * np.array([[z, 0, 1, 0], [0, z, 0, 1]]))
+        rhs.append(w * np.array([x, y]))
+    A = np.vstack(rows)
+    theta, *_ = np.linalg.lstsq(A, np.concatenate(rhs), rcond=None)
+    return theta, np.linalg.inv(A.T @ A)
+
+
+@pytest.mark.parametrize("mu", [1.0, 0.95])
+def test_recursive_equals_batch_least_squares(mu: float) -> None:
+    rng = np.random.default_rng(3)
+    theta_true = np.array([0.4, -0.3, 0.05, -0.02])
+    pts = line_points(theta_true, rng.uniform(0.1, 0.2, 40)) + rng.normal(0, 1e-3, (40, 3))
+    theta0, f0 = np.array([0.2, 0.2, 0.0, 0.0]), 0.5
+    est = LineEstimator(theta0, f0, forgetting=mu)
+    for k, p in enumerate(pts, start=1):
+        est.update(p)
+        if k in (1, 2, 5, 40):
+            theta_b, F_b = batch_solution(theta0, f0, pts[:k], mu)
+            np.testing.assert_allclose(est.theta, theta_b, rtol=1e-8, atol=1e-10)
+            np.testing.assert_allclose(est.F, F_b, rtol=1e-7, atol=1e-12)
+    assert est.n_updates == 40
+
+
+def test_covariance_stays_symmetric_positive_definite() -> None:
+    rng = np.random.default_rng(4)
+    est = LineEstimator(np.zeros(4), 1e6)
+    for p in line_points(np.array([1.5, -0.7, 0.1, 0.3]), rng.uniform(-0.5, 0.5, 2000)):
+        est.update(p + rng.normal(0, 1e-4, 3))
+    F = est.F
+    np.testing.assert_array_equal(F, F.T)
+    assert np.all(np.linalg.eigvalsh(F) > 0)
+
+
+def unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return v / np.linalg.norm(v)
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    a=st.floats(-1.5, 1.5),
+    b=st.floats(-1.5, 1.5),
+    c=st.floats(-0.3, 0.3),
+    d=st.floats(-0.3, 0.3),
+    z0=st.floats(-0.3, 0.3),
+    seed=st.integers(0, 2**31),
+)
+def test_recovers_random_line_from_noisy_points(a, b, c, d, z0, seed) -> None:
+    rng = np.random.default_rng(seed)
+    theta_true = np.array([a, b, c, d])
+    pts = line_points(theta_true, z0 + rng.uniform(0.0, 0.05, 300)) + rng.normal(0, 1e-4, (300, 3))
+    est = LineEstimator(np.array([0.2, 0.2, 0.0, 0.0]), f0=1e4)
+    for p in pts:
+        est.update(p)
+    u_true = unit([a, b, 1.0])
+    angle = np.arccos(np.clip(est.direction_base() @ u_true, -1, 1))
+    assert angle < np.deg2rad(0.5)
+    # the line passes through the measured region: compare positions at the middle z
+    zm = z0 + 0.025
+    np.testing.assert_allclose(
+        line_points(est.theta, np.array([zm])), line_points(theta_true, np.array([zm])), atol=2e-4
+    )
+
+
+def test_direction_formula_eq15() -> None:
+    est = LineEstimator(np.array([0.2, -0.4, 0.1, 0.0]), 1.0)
+    u0 = est.direction_base()
+    np.testing.assert_allclose(u0, np.array([0.2, -0.4, 1.0]) / np.sqrt(1.2))
+    assert np.linalg.norm(u0) == pytest.approx(1.0)
+    R = geo.euler_xyz_to_matrix(np.deg2rad([10.0, 70.0, -40.0]))  # base_R_probe
+    us = est.direction_probe(R)
+    np.testing.assert_allclose(R @ us, u0, atol=1e-15)
+    np.testing.assert_allclose(us, np.linalg.inv(R) @ u0, atol=1e-15)
+
+
+def test_reset_restores_initial_state() -> None:
+    theta0 = np.array([0.2, 0.2, 0.0, 0.0])
+    est = LineEstimator(theta0, 3.0)
+    est.update([0.1, 0.2, 0.3])
+    assert not np.allclose(est.theta, theta0)
+    est.reset()
+    np.testing.assert_array_equal(est.theta, theta0)
+    np.testing.assert_array_equal(est.F, 3.0 * np.eye(4))
+    assert est.n_updates == 0
+
+
+def test_properties_are_copies() -> None:
+    est = LineEstimator(np.zeros(4), 1.0)
+    est.theta[0] = 5.0
+    est.F[0, 0] = 5.0
+    assert est.theta[0] == 0.0
+    assert est.F[0, 0] == 1.0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"theta0": np.zeros(3), "f0": 1.0}, "theta0"),
+        ({"theta0": [0, 0, np.nan, 0], "f0": 1.0}, "theta0"),
+        ({"theta0": np.zeros(4), "f0": 0.0}, "f0"),
+        ({"theta0": np.zeros(4), "f0": np.inf}, "f0"),
+        ({"theta0": np.zeros(4), "f0": 1.0, "forgetting": 0.0}, "forgetting"),
+        ({"theta0": np.zeros(4), "f0": 1.0, "forgetting": 1.1}, "forgetting"),
+    ],
+)
+def test_invalid_construction(kwargs, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        LineEstimator(**kwargs)
+
+
+def test_points_to_base_matches_transform_points() -> None:
+    base_T_ee = geo.make_T(geo.euler_xyz_to_matrix(np.deg2rad([180.0, 10.0, 30.0])), [0.5, 0.1, 0.4])
+    ee_T_probe = geo.make_T(geo.euler_xyz_to_matrix(np.deg2rad([1.7, -2.5, -3.7])), [0.206, -0.007, 0.001])
+    base_T_probe = base_T_ee @ ee_T_probe
+    xy = np.array([[0.01, -0.02], [0.03, 0.04], [0.0, 0.0]])
+    expected = geo.transform_points(base_T_probe, np.c_[xy, np.zeros(3)])
+    np.testing.assert_allclose(points_to_base(xy, base_T_probe), expected, atol=1e-15)
+    np.testing.assert_allclose(points_to_base(xy[1], base_T_probe), expected[1], atol=1e-15)

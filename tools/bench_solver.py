@@ -1,0 +1,97 @@
+"""Time the Detmer point-phantom solver on synthetic data for 20, 200 and 2000 samples.
+
+Usage: ``python tools/bench_solver.py [--sizes 20 200 2000] [--repeats 7] [--json out.json]``.
+Data: random true calibration, random probe tilts up to 30 deg, 0.5 px pixel noise, 0.1 mm pose noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from usrobot import geometry as geo
+from usrobot.calibration import solve_point_phantom
+from usrobot.spatial import PAPER_ROUGH, SpatialCalibration
+
+CENTER = np.array([240.0, 320.0])
+
+
+def synthetic(rng: np.random.Generator, n: int) -> tuple[SpatialCalibration, np.ndarray, np.ndarray]:
+    """(truth, noisy base_T_ee, noisy pixels) for n random well-spread poses seeing one fixed point."""
+    cal = SpatialCalibration(
+        sx_m_per_px=rng.uniform(8e-5, 2e-4),
+        sy_m_per_px=rng.uniform(8e-5, 2e-4),
+        translation_m=tuple(rng.uniform(-0.2, 0.2, 3)),
+        euler_xyz_deg=tuple(Rotation.random(random_state=rng).as_euler("XYZ", degrees=True)),
+    )
+    point = np.array([0.6, 0.0, 0.2])
+    rv = Rotation.random(n, random_state=rng).as_rotvec()
+    rv *= (np.deg2rad(rng.uniform(0, 30, n)) / np.linalg.norm(rv, axis=1))[:, None]
+    R = (Rotation.random(random_state=rng) * Rotation.from_rotvec(rv)).as_matrix()
+    pixels = np.column_stack([rng.uniform(0, 480, n), rng.uniform(0, 640, n)])
+    xy = cal.pixels_to_probe(pixels, CENTER)
+    base_T_probe = np.zeros((n, 4, 4))
+    base_T_probe[:, :3, :3] = R
+    base_T_probe[:, :3, 3] = point - np.einsum("nij,nj->ni", R, np.column_stack([xy, np.zeros(n)]))
+    base_T_probe[:, 3, 3] = 1.0
+    base_T_ee = base_T_probe @ geo.inv(cal.ee_T_probe())
+    base_T_ee[:, :3, 3] += rng.normal(0, 1e-4, (n, 3))
+    return cal, base_T_ee, pixels + rng.normal(0, 0.5, pixels.shape)
+
+
+def bench(n: int, repeats: int, seed: int) -> dict[str, float]:
+    """Median/min wall time of ``repeats`` solves of one n-sample data set, and the fit quality."""
+    cal, T, px = synthetic(np.random.default_rng(seed + n), n)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        result = solve_point_phantom(T, px, CENTER, PAPER_ROUGH)
+        times.append(time.perf_counter() - t0)
+    err_t = float(np.max(np.abs(np.subtract(result.calibration.translation_m, cal.translation_m))))
+    err_r = float(
+        np.rad2deg(Rotation.from_matrix(result.ee_T_probe[:3, :3].T @ cal.ee_T_probe()[:3, :3]).magnitude())
+    )
+    return {
+        "n_samples": n,
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "nfev": result.nfev,
+        "rms_residual_mm": result.rms_residual_m * 1e3,
+        "translation_error_mm": err_t * 1e3,
+        "rotation_error_deg": err_r,
+        "condition_number": result.condition_number,
+    }
+
+
+def main() -> None:
+    """Run the benchmark, print a table, optionally write JSON."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[20, 200, 2000])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, help="write the results here")
+    args = ap.parse_args()
+    rows = [bench(n, args.repeats, args.seed) for n in args.sizes]
+    header = ("N", "median ms", "min ms", "nfev", "rms mm", "dt mm", "dR deg", "cond")
+    widths = (6, 10, 8, 5, 7, 7, 7, 6)
+    print(" ".join(f"{h:>{w}}" for h, w in zip(header, widths, strict=True)))
+    for r in rows:
+        print(
+            f"{r['n_samples']:>6} {r['median_s'] * 1e3:>10.2f} {r['min_s'] * 1e3:>8.2f} {r['nfev']:>5} "
+            f"{r['rms_residual_mm']:>7.3f} {r['translation_error_mm']:>7.3f} {r['rotation_error_deg']:>7.3f} "
+            f"{r['condition_number']:>6.1f}"
+        )
+    if args.json:
+        meta = {"python": platform.python_version(), "machine": platform.machine(), "repeats": args.repeats}
+        args.json.write_text(json.dumps({"meta": meta, "results": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,395 @@
+"""Run configuration: YAML (``yaml.safe_load``) into pydantic models, every error as one clear line.
+
+Errors are ``ConfigError`` -> ``config error: FILE: key.path: reason`` (exit code 2). Nothing is opened here.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from usrobot import registry
+from usrobot.interfaces import ConfigError, DriverOptions
+from usrobot.sim.world import SimWorldConfig
+from usrobot.spatial import PAPER_ROUGH, PixelRC, SpatialCalibration
+
+MAX_CONFIG_BYTES = 1 << 20
+_STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class ImageSize(BaseModel):
+    """Image size in pixels."""
+
+    model_config = _STRICT
+    rows: int = Field(default=576, ge=16, le=8192)
+    cols: int = Field(default=768, ge=16, le=8192)
+
+
+class ProbeConfig(BaseModel):
+    """The probe's image geometry and the controller's (initial) spatial calibration."""
+
+    model_config = _STRICT
+    image_size_px: ImageSize = Field(default_factory=ImageSize)
+    image_center_px: PixelRC | None = Field(
+        default=None, description="(u0, v0); default: middle of the image"
+    )
+    initial_calibration: SpatialCalibration = PAPER_ROUGH
+
+    def center_rc(self) -> tuple[float, float]:
+        if self.image_center_px is not None:
+            return (self.image_center_px.row, self.image_center_px.col)
+        return (self.image_size_px.rows / 2.0, self.image_size_px.cols / 2.0)
+
+    @model_validator(mode="after")
+    def _center_inside(self) -> ProbeConfig:
+        c = self.image_center_px
+        s = self.image_size_px
+        if c is not None and not (0 <= c.row < s.rows and 0 <= c.col < s.cols):
+            raise ValueError(f"image_center_px ({c.row}, {c.col}) lies outside the {s.rows}x{s.cols} image")
+        return self
+
+
+class GainConfig(BaseModel):
+    """Control gain: constant lambda (paper) or adaptive (ViSP vpAdaptiveGain)."""
+
+    model_config = _STRICT
+    kind: Literal["constant", "adaptive"] = "constant"
+    lambda_: float = Field(default=0.2, gt=0, le=50, alias="lambda")
+    gain_at_zero: float = Field(default=2.0, gt=0, le=50)
+    gain_at_infinity: float = Field(default=0.4, gt=0, le=50)
+    slope_at_zero: float = Field(default=30.0, gt=0, le=1e4)
+
+    @model_validator(mode="after")
+    def _order(self) -> GainConfig:
+        if self.kind == "adaptive" and self.gain_at_infinity > self.gain_at_zero:
+            raise ValueError("adaptive gain: gain_at_infinity must not exceed gain_at_zero")
+        return self
+
+
+class ConvergenceConfig(BaseModel):
+    """When a servo task counts as converged."""
+
+    model_config = _STRICT
+    tolerance_px: float = Field(default=1.0, gt=0, le=100)
+    theta_u_tolerance_deg: float = Field(default=0.5, gt=0, le=45)
+    hold_frames: int = Field(default=5, ge=1, le=10000)
+
+
+class EstimatorConfig(BaseModel):
+    """Initial values of the on-line wire estimation (sec. III-C)."""
+
+    model_config = _STRICT
+    f0: float = Field(default=1000.0, gt=0, le=1e12)
+    theta0_wire1: tuple[float, float, float, float] = (0.2, 0.2, 0.0, 0.0)
+    theta0_wire2: tuple[float, float, float, float] = (-0.2, -0.2, 0.0, 0.0)
+    forgetting: float = Field(default=1.0, gt=0.5, le=1.0)
+
+
+class ServoConfig(BaseModel):
+    """The ``servo:`` block: one visual-servo task (sec. III, V.B)."""
+
+    model_config = _STRICT
+    target_px: PixelRC = PixelRC(row=144, col=384)
+    theta_u_deg: tuple[float, float, float] = (0.0, 5.0, 15.0)
+    gain: GainConfig = Field(default_factory=GainConfig)
+    rank3_threshold_px: float = Field(default=5.0, ge=0, le=1000)
+    convergence: ConvergenceConfig = Field(default_factory=ConvergenceConfig)
+    timeout_s: float = Field(default=60.0, gt=0, le=3600)
+    max_lost_frames: int = Field(default=5, ge=0, le=1000)
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
+
+    @field_validator("theta_u_deg")
+    @classmethod
+    def _angle(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if math.sqrt(sum(x * x for x in v)) >= 90.0:
+            raise ValueError("rotation of more than 90 deg requested")
+        return v
+
+
+class WorkspaceBox(BaseModel):
+    """Axis-aligned box in the base frame the probe origin must stay in."""
+
+    model_config = _STRICT
+    min_m: tuple[float, float, float]
+    max_m: tuple[float, float, float]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> WorkspaceBox:
+        if any(a >= b for a, b in zip(self.min_m, self.max_m, strict=True)):
+            raise ValueError("workspace box: every min_m must be below its max_m")
+        return self
+
+
+class SafetyConfig(BaseModel):
+    """The ``safety:`` block: limits enforced by the controller whatever the driver."""
+
+    model_config = _STRICT
+    max_linear_m_s: float = Field(default=0.02, gt=0, le=0.5)
+    max_angular_deg_s: float = Field(default=10.0, gt=0, le=180)
+    max_linear_acc_m_s2: float = Field(default=0.5, gt=0, le=10)
+    max_angular_acc_deg_s2: float = Field(default=200.0, gt=0, le=3600)
+    workspace: WorkspaceBox | None = None
+    max_workspace_radius_m: float | None = Field(
+        default=0.08, gt=0, description="sphere around the start probe origin; null disables"
+    )
+    max_tilt_deg: float = Field(default=45.0, gt=0, le=180)
+
+
+class PoseTarget(BaseModel):
+    """One campaign pose: target pixel and orientation relative to the campaign's start orientation."""
+
+    model_config = _STRICT
+    target_px: PixelRC
+    theta_u_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+class PixelRegion(BaseModel):
+    """Rectangle of target pixels."""
+
+    model_config = _STRICT
+    row_min: float
+    row_max: float
+    col_min: float
+    col_max: float
+
+    @model_validator(mode="after")
+    def _ordered(self) -> PixelRegion:
+        if self.row_min >= self.row_max or self.col_min >= self.col_max:
+            raise ValueError("region: row_min < row_max and col_min < col_max are required")
+        return self
+
+
+class GeneratedPoses(BaseModel):
+    """Poses drawn at random, spread so that every calibration parameter is observable."""
+
+    model_config = _STRICT
+    count: int = Field(default=20, ge=6, le=1000)
+    seed: int = 1
+    region_px: PixelRegion = PixelRegion(row_min=120, row_max=460, col_min=160, col_max=610)
+    max_tilt_deg: float = Field(default=20.0, gt=1, le=60)
+
+
+class VerificationConfig(BaseModel):
+    """Re-run the servo task with the new calibration and compare (paper's second experiment)."""
+
+    model_config = _STRICT
+    enabled: bool = True
+
+
+class ValidationSweepConfig(BaseModel):
+    """Sweep over a straight string and measure its reconstructed straightness (sec. V.C)."""
+
+    model_config = _STRICT
+    enabled: bool = True
+    duration_s: float = Field(default=16.0, gt=0, le=600)
+    forward_speed_m_s: float = Field(default=0.002, gt=0, le=0.05)
+    lateral_amplitude_m: float = Field(default=0.003, ge=0, le=0.05)
+    rotation_amplitude_deg: float = Field(default=4.0, ge=0, le=30)
+    period_s: float = Field(default=8.0, gt=0, le=600)
+    string_index: int = Field(default=2, ge=0, description="index of the phantom line swept (sim)")
+
+
+class CampaignConfig(BaseModel):
+    """The ``campaign:`` block: the poses and what to do with each."""
+
+    model_config = _STRICT
+    poses: list[PoseTarget] | None = None
+    generate: GeneratedPoses | None = None
+    hold_frames: int = Field(default=10, ge=1, le=1000)
+    on_failure: Literal["continue", "abort"] = "continue"
+    max_failures: int = Field(default=5, ge=0)
+    verification: VerificationConfig = Field(default_factory=VerificationConfig)
+    validation: ValidationSweepConfig = Field(default_factory=ValidationSweepConfig)
+    robust_loss: Literal["linear", "soft_l1", "huber", "cauchy"] = "linear"
+
+    @model_validator(mode="after")
+    def _one_source(self) -> CampaignConfig:
+        if self.poses is not None and self.generate is not None:
+            raise ValueError("give either 'poses' or 'generate', not both")
+        if self.poses is not None and len(self.poses) < 6:
+            raise ValueError(f"at least 6 poses are needed to calibrate, {len(self.poses)} given")
+        return self
+
+    def pose_list(self, n_default: int = 20) -> GeneratedPoses | list[PoseTarget]:
+        """The listed poses, or the generator spec (default generator when neither is given)."""
+        if self.poses is not None:
+            return self.poses
+        return self.generate or GeneratedPoses(count=n_default)
+
+
+class DriverBlock(BaseModel):
+    """A driver block: ``driver: NAME`` plus that driver's own options."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+    driver: str
+
+
+class RawConfig(BaseModel):
+    """Top level of a run config, before the driver options are validated by each driver."""
+
+    model_config = _STRICT
+    robot: DriverBlock
+    image_source: DriverBlock
+    enable_switch: DriverBlock | None = None
+    probe: ProbeConfig = Field(default_factory=ProbeConfig)
+    sim: SimWorldConfig | None = None
+    vision: dict[str, Any] = Field(default_factory=dict)
+    servo: ServoConfig = Field(default_factory=ServoConfig)
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    campaign: CampaignConfig = Field(default_factory=CampaignConfig)
+    recording_dir: str | None = None
+
+
+class DriverSpec:
+    """A validated driver choice: class, options, and where it came from in the config."""
+
+    def __init__(self, kind: str, name: str, cls: type, options: DriverOptions, key: str) -> None:
+        self.kind, self.name, self.cls, self.options, self.key = kind, name, cls, options, key
+
+    def __repr__(self) -> str:
+        return f"{self.key}: {self.name} ({self.cls.__module__}.{self.cls.__qualname__})"
+
+
+class RunConfig:
+    """A fully validated run configuration."""
+
+    def __init__(
+        self, raw: RawConfig, data: dict[str, Any], path: str, drivers: dict[str, DriverSpec], vision: Any
+    ) -> None:
+        self.raw = raw
+        self.data = data
+        self.path = path
+        self.drivers = drivers
+        self.vision = vision
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.raw, name)
+
+
+def _loc(err: dict[str, Any], prefix: str = "") -> str:
+    parts = [str(p) for p in err.get("loc", ()) if not (isinstance(p, str) and p.startswith("function-"))]
+    if parts and parts[-1] in ("[key]",):
+        parts.pop()
+    out = ".".join(parts)
+    return f"{prefix}.{out}" if prefix and out else (prefix or out)
+
+
+def _reason(err: dict[str, Any]) -> str:
+    msg = str(err.get("msg", "invalid value"))
+    msg = msg.removeprefix("Value error, ")
+    if err.get("type") == "extra_forbidden":
+        msg = "unknown key"
+    elif err.get("type") == "missing":
+        msg = "missing required key"
+    inp = err.get("input")
+    if err.get("type") not in ("missing", "extra_forbidden") and isinstance(inp, (int, float, str, bool)):
+        s = repr(inp)
+        msg += f" (got {s[:40]})"
+    return msg.replace("\n", " ")
+
+
+def validation_to_config_error(exc: ValidationError, file: str, prefix: str = "") -> ConfigError:
+    """First pydantic error as a ConfigError with its dotted key path."""
+    err = exc.errors()[0]
+    return ConfigError(_loc(err, prefix), _reason(err), file)
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML mapping with ``yaml.safe_load``; every problem is a ConfigError naming the file."""
+    p = Path(path)
+    f = str(path)
+    try:
+        size = p.stat().st_size
+    except OSError as exc:
+        raise ConfigError("", f"cannot read file: {exc.strerror or exc}", f) from None
+    if p.is_dir():
+        raise ConfigError("", "is a folder, not a YAML file", f)
+    if size > MAX_CONFIG_BYTES:
+        raise ConfigError("", f"file too large ({size} bytes, limit {MAX_CONFIG_BYTES})", f)
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError("", f"not UTF-8 text (byte {exc.start})", f) from None
+    except OSError as exc:
+        raise ConfigError("", f"cannot read file: {exc.strerror or exc}", f) from None
+    if "\x00" in text:
+        raise ConfigError("", "binary data (NUL byte) in a YAML file", f)
+    try:
+        data = yaml.safe_load(text)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark
+        where = f"line {mark.line + 1} col {mark.column + 1}" if mark else "yaml"
+        problem = (exc.problem or str(exc)).replace("\n", " ")
+        raise ConfigError(where, f"YAML syntax error: {problem}", f) from None
+    except yaml.YAMLError as exc:
+        raise ConfigError("", f"YAML error: {str(exc).splitlines()[0]}", f) from None
+    except RecursionError:
+        raise ConfigError("", "YAML nested too deeply", f) from None
+    if data is None:
+        raise ConfigError("", "empty config", f)
+    if not isinstance(data, dict):
+        raise ConfigError("", f"top level must be a mapping of sections, not a {type(data).__name__}", f)
+    return data
+
+
+def _driver_spec(kind: str, key: str, block: DriverBlock, file: str) -> DriverSpec:
+    try:
+        cls = registry.resolve(kind, block.driver, f"{key}.driver")
+    except ConfigError as exc:
+        exc.file = file
+        raise ConfigError(exc.key_path, exc.reason, file) from None
+    opts = {k: v for k, v in (block.model_extra or {}).items()}
+    try:
+        options = cls.Options(**opts)
+    except ValidationError as exc:
+        raise validation_to_config_error(exc, file, key) from None
+    return DriverSpec(kind, block.driver, cls, options, key)
+
+
+def _check_target(target: PixelRC, size: ImageSize, key: str, file: str) -> None:
+    if not (0 <= target.row < size.rows and 0 <= target.col < size.cols):
+        raise ConfigError(
+            key, f"target ({target.row}, {target.col}) lies outside the {size.rows}x{size.cols} image", file
+        )
+
+
+def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
+    """Validate a config mapping: sections, driver names, driver options, cross-field checks."""
+    try:
+        raw = RawConfig.model_validate(data)
+    except ValidationError as exc:
+        raise validation_to_config_error(exc, file) from None
+    drivers = {
+        "robot": _driver_spec("robot", "robot", raw.robot, file),
+        "image_source": _driver_spec("image_source", "image_source", raw.image_source, file),
+    }
+    if raw.enable_switch is not None:
+        drivers["enable_switch"] = _driver_spec("enable_switch", "enable_switch", raw.enable_switch, file)
+    from usrobot.vision.params import VisionParams
+
+    try:
+        vision = VisionParams.model_validate(raw.vision)
+    except ValidationError as exc:
+        raise validation_to_config_error(exc, file, "vision") from None
+    size = raw.probe.image_size_px
+    _check_target(raw.servo.target_px, size, "servo.target_px", file)
+    for i, pose in enumerate(raw.campaign.poses or []):
+        _check_target(pose.target_px, size, f"campaign.poses.{i}.target_px", file)
+    gen = raw.campaign.generate
+    if gen is not None:
+        r = gen.region_px
+        if r.row_min < 0 or r.col_min < 0 or r.row_max >= size.rows or r.col_max >= size.cols:
+            raise ConfigError("campaign.generate.region_px", "region extends outside the image", file)
+    uses_sim = any(spec.cls.__module__.startswith("usrobot.sim") for spec in drivers.values())
+    if uses_sim and raw.sim is None:
+        raise ConfigError("sim", "a simulated driver is selected but the config has no 'sim:' block", file)
+    return RunConfig(raw, data, file, drivers, vision)
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Read and validate a YAML run config."""
+    return parse_config(read_yaml(path), str(path))

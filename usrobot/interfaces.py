@@ -1,0 +1,243 @@
+"""Hardware-abstraction interfaces: image sources, robots, enable switches and clocks.
+
+Drivers implement these ABCs and are registered by entry point (see ``usrobot.registry``). The
+lifecycle follows ros2_control: construct (configure) -> ``open()`` (activate) -> read/write calls ->
+``close()`` (deactivate). Every driver is a context manager, and ``close()`` is idempotent.
+"""
+
+from __future__ import annotations
+
+import abc
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+
+class UsrobotError(Exception):
+    """Base of every error usrobot raises on purpose."""
+
+
+class ConfigError(UsrobotError):
+    """A configuration problem: reported as ``config error: FILE: key.path: reason``, exit code 2."""
+
+    def __init__(self, key_path: str, reason: str, file: str | None = None) -> None:
+        self.key_path = key_path
+        self.reason = reason
+        self.file = file
+        super().__init__(self.one_line())
+
+    def one_line(self) -> str:
+        """The single-line message a user sees."""
+        return f"config error: {self.file or '<config>'}: {self.key_path or '<root>'}: {self.reason}"
+
+
+class DriverError(UsrobotError):
+    """A device could not be opened or answered something unusable."""
+
+
+class RobotFault(DriverError):
+    """The robot is (or went) in a state where it must not move: protective stop, lost link, drive fault."""
+
+
+class ImageSourceError(DriverError):
+    """The image source died or returned something that is not a frame."""
+
+
+class FrameTimeout(ImageSourceError):
+    """No frame arrived within the timeout."""
+
+
+class SwitchReleased(DriverError):
+    """The operator's enable (dead-man) switch is not held, or its line was lost."""
+
+
+class Clock(abc.ABC):
+    """Time base of a run: wall-clock on hardware, simulated (faster than real time) in tests."""
+
+    simulated: ClassVar[bool] = False
+
+    @abc.abstractmethod
+    def now(self) -> float:
+        """Current time in seconds (monotonic)."""
+
+    @abc.abstractmethod
+    def sleep_until(self, t_s: float) -> None:
+        """Block (or advance simulated time) until ``now() >= t_s``."""
+
+    def sleep(self, dt_s: float) -> None:
+        """Wait ``dt_s`` seconds of this clock's time."""
+        self.sleep_until(self.now() + max(0.0, dt_s))
+
+
+class WallClock(Clock):
+    """``time.monotonic`` based clock for hardware runs."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep_until(self, t_s: float) -> None:
+        dt = t_s - time.monotonic()
+        if dt > 0:
+            time.sleep(dt)
+
+
+class SimClock(Clock):
+    """Simulated time: ``sleep_until`` jumps forward at once, so loops run as fast as the CPU allows."""
+
+    simulated: ClassVar[bool] = True
+
+    def __init__(self, start_s: float = 0.0) -> None:
+        self._t = float(start_s)
+        self._lock = threading.Lock()
+
+    def now(self) -> float:
+        return self._t
+
+    def sleep_until(self, t_s: float) -> None:
+        with self._lock:
+            if t_s > self._t:
+                self._t = float(t_s)
+
+    def advance(self, dt_s: float) -> None:
+        """Move simulated time forward by ``dt_s``."""
+        self.sleep_until(self._t + dt_s)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One grabbed image: 2-D uint8 array, capture time on the run's clock, running index."""
+
+    image: np.ndarray
+    timestamp_s: float
+    index: int
+
+
+class DriverOptions(BaseModel):
+    """Base of every driver's options model: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+@dataclass
+class DriverContext:
+    """What a run gives its drivers: the clock, the config's folder, and shared state such as the sim world."""
+
+    clock: Clock
+    config_dir: str = "."
+    shared: dict[str, Any] = field(default_factory=dict)
+
+
+class Driver(abc.ABC):
+    """Common lifecycle of every device driver (configure in ``__init__``, then open/close)."""
+
+    #: One-line description shown by ``usrobot drivers``.
+    description: ClassVar[str] = ""
+    #: Pydantic model validating this driver's keys in the YAML block.
+    Options: ClassVar[type[DriverOptions]] = DriverOptions
+
+    def __init__(self, options: DriverOptions, context: DriverContext) -> None:
+        self.options = options
+        self.context = context
+        self._is_open = False
+
+    @property
+    def is_open(self) -> bool:
+        return self._is_open
+
+    def open(self) -> None:
+        """Connect to the device and make it ready (ros2_control: activate)."""
+        if not self._is_open:
+            self._open()
+            self._is_open = True
+
+    def close(self) -> None:
+        """Release the device; safe to call twice and after a failure."""
+        if self._is_open:
+            self._is_open = False
+            self._close()
+
+    @abc.abstractmethod
+    def _open(self) -> None: ...
+
+    @abc.abstractmethod
+    def _close(self) -> None: ...
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class ImageSource(Driver):
+    """A stream of 2-D uint8 ultrasound frames."""
+
+    @abc.abstractmethod
+    def grab(self, timeout_s: float = 1.0) -> Frame:
+        """Next frame; raises ``FrameTimeout`` when none came in time, ``ImageSourceError`` when dead."""
+
+    @property
+    @abc.abstractmethod
+    def frame_period_s(self) -> float:
+        """Nominal time between frames (1 / fps)."""
+
+    @property
+    def dropped_frames(self) -> int:
+        """Frames the source knows it skipped (index gaps, driver drops)."""
+        return 0
+
+
+TwistFrame = Literal["ee", "base"]
+
+
+class Robot(Driver):
+    """A 6-DOF arm commanded by Cartesian velocity of its end-effector (flange)."""
+
+    @abc.abstractmethod
+    def pose(self) -> np.ndarray:
+        """Measured ``base_T_ee`` (4x4). Raises ``RobotFault`` when the robot is faulted."""
+
+    @abc.abstractmethod
+    def send_velocity(self, twist: np.ndarray, frame: TwistFrame = "ee") -> None:
+        """Command the end-effector twist ``(vx, vy, vz, wx, wy, wz)`` in m/s, rad/s.
+
+        ``frame="ee"``: expressed in the end-effector frame; ``"base"``: velocity of the end-effector
+        origin and angular velocity, both expressed in the base frame. Raises ``RobotFault``.
+        """
+
+    @abc.abstractmethod
+    def stop(self) -> None:
+        """Command zero velocity now. Must never raise: it is called on every exit path."""
+
+    @abc.abstractmethod
+    def fault(self) -> str | None:
+        """Current fault message, or None when the robot may move."""
+
+    @property
+    @abc.abstractmethod
+    def control_period_s(self) -> float:
+        """Period of the robot's own command cycle (e.g. 0.002 s for a UR e-Series)."""
+
+    def check(self) -> None:
+        """Raise ``RobotFault`` if the robot reports a fault."""
+        msg = self.fault()
+        if msg:
+            raise RobotFault(msg)
+
+
+class EnableSwitch(Driver):
+    """Operator's enable / dead-man input: motion is allowed only while it is held."""
+
+    @abc.abstractmethod
+    def held(self) -> bool:
+        """True while the operator holds the switch and its line is alive."""
+
+    def check(self) -> None:
+        """Raise ``SwitchReleased`` unless the switch is held."""
+        if not self.held():
+            raise SwitchReleased(f"enable switch {type(self).__name__}: released or line lost")

@@ -1,0 +1,66 @@
+"""Driver registry: drivers are found by name through entry points, as python-can finds its interfaces.
+
+Groups: ``usrobot.robots``, ``usrobot.image_sources``, ``usrobot.enable_switches``. A lab registers its own
+driver from its own package's ``pyproject.toml`` without touching usrobot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib.metadata import EntryPoint, entry_points
+
+from usrobot.interfaces import ConfigError, Driver
+
+GROUPS: dict[str, str] = {
+    "robot": "usrobot.robots",
+    "image_source": "usrobot.image_sources",
+    "enable_switch": "usrobot.enable_switches",
+}
+
+
+@dataclass(frozen=True)
+class DriverInfo:
+    """One registered driver: its kind, name, entry point and (once loaded) class or load error."""
+
+    kind: str
+    name: str
+    entry_point: EntryPoint
+
+    def load(self) -> type[Driver]:
+        """Import the driver class; an ImportError means an optional extra is missing."""
+        cls = self.entry_point.load()
+        if not (isinstance(cls, type) and issubclass(cls, Driver)):
+            raise TypeError(f"entry point {self.entry_point.value} is not a usrobot Driver class")
+        return cls
+
+
+def available(kind: str) -> dict[str, DriverInfo]:
+    """Registered drivers of one kind (``robot``, ``image_source``, ``enable_switch``), by name."""
+    group = GROUPS[kind]
+    return {ep.name: DriverInfo(kind, ep.name, ep) for ep in entry_points(group=group)}
+
+
+def resolve(kind: str, name: str, key_path: str) -> type[Driver]:
+    """Driver class for ``name``; unknown names and missing extras are config errors at ``key_path``."""
+    drivers = available(kind)
+    if name not in drivers:
+        known = ", ".join(sorted(drivers)) or "none"
+        raise ConfigError(key_path, f"unknown {kind.replace('_', ' ')} driver {name!r} (known: {known})")
+    try:
+        return drivers[name].load()
+    except ImportError as exc:
+        raise ConfigError(
+            key_path, f"driver {name!r} needs a missing package ({exc.name or exc}); install its extra"
+        ) from None
+
+
+def describe(kind: str) -> list[tuple[str, str]]:
+    """``(name, one-line description)`` of every registered driver of a kind, loading each to read it."""
+    rows = []
+    for name, info in sorted(available(kind).items()):
+        try:
+            desc = info.load().description or "(no description)"
+        except Exception as exc:  # a broken or uninstallable third-party driver must not hide the others
+            desc = f"(unavailable: {type(exc).__name__}: {exc})"
+        rows.append((name, desc))
+    return rows

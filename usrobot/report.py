@@ -1,0 +1,170 @@
+"""``report.html``: one self-contained page (plots embedded as base64 PNG) summarising a campaign."""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from usrobot.servo.telemetry import read_csv
+
+
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png", dpi=80)
+    plt.close(fig)
+    return "<img src='data:image/png;base64," + base64.b64encode(buf.getvalue()).decode() + "'/>"
+
+
+def _table(rows: list[tuple[str, ...]], head: tuple[str, ...]) -> str:
+    h = "".join(f"<th>{html.escape(c)}</th>" for c in head)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><tr>{h}</tr>{body}</table>"
+
+
+def write_report(
+    out: Path,
+    cfg,
+    result,
+    samples: list[dict[str, Any]],
+    verification: dict | None,
+    validation: dict | None,
+    extras: dict[str, Any],
+) -> Path:
+    """Write ``out/report.html`` and return its path."""
+    c = result.calibration
+    std = result.std
+    truth = extras.get("truth")
+    rows = []
+    for key, val, unit, s in (
+        ("Sx", c.sx_m_per_px, "m/px", std.get("sx_m_per_px")),
+        ("Sy", c.sy_m_per_px, "m/px", std.get("sy_m_per_px")),
+        ("tx", c.translation_m[0], "m", std.get("tx_m")),
+        ("ty", c.translation_m[1], "m", std.get("ty_m")),
+        ("tz", c.translation_m[2], "m", std.get("tz_m")),
+        ("Euler a", c.euler_xyz_deg[0], "deg", std.get("euler_a_deg")),
+        ("Euler b", c.euler_xyz_deg[1], "deg", std.get("euler_b_deg")),
+        ("Euler c", c.euler_xyz_deg[2], "deg", std.get("euler_c_deg")),
+    ):
+        tv = ""
+        if truth is not None:
+            tmap = {
+                "Sx": truth["sx_m_per_px"],
+                "Sy": truth["sy_m_per_px"],
+                "tx": truth["translation_m"][0],
+                "ty": truth["translation_m"][1],
+                "tz": truth["translation_m"][2],
+                "Euler a": truth["euler_xyz_deg"][0],
+                "Euler b": truth["euler_xyz_deg"][1],
+                "Euler c": truth["euler_xyz_deg"][2],
+            }
+            tv = f"{tmap[key]:.6g}"
+        rows.append((key, f"{val:.6g}", f"{s:.2g}" if s is not None else "", tv, unit))
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'><title>usrobot calibration report</title>",
+        "<style>body{font-family:sans-serif;max-width:1000px;margin:auto}table{border-collapse:collapse}"
+        "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}img{max-width:100%}</style></head><body>",
+        f"<h1>usrobot calibration report</h1><p>config: {html.escape(str(cfg.path))}; samples: "
+        f"{result.n_samples}; RMS residual {result.rms_residual_m * 1e3:.4f} mm; condition number "
+        f"{result.condition_number:.3g}</p>",
+        "<h2>Result</h2>",
+        _table(rows, ("parameter", "estimate", "1-sigma", "truth (sim)", "unit")),
+    ]
+    if "error_vs_truth" in extras:
+        e = extras["error_vs_truth"]
+        parts.append(
+            f"<p>Error against the simulator's truth: translation {e['translation_mm']:.3f} mm, "
+            f"rotation {e['rotation_deg']:.3f} deg, Sx {e['sx_percent']:.3f} %, "
+            f"Sy {e['sy_percent']:.3f} %</p>"
+        )
+    for w in result.warnings:
+        parts.append(f"<p><b>warning:</b> {html.escape(w)}</p>")
+    # per-pose convergence
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.5))
+    for p in sorted(out.glob("poses/*_telemetry.csv")):
+        d = read_csv(p)
+        ok = np.isfinite(d["err_max_px"])
+        ax[0].semilogy(d["t_s"][ok], d["err_max_px"][ok] + 1e-3, lw=0.8)
+    ax[0].set_xlabel("time in pose (s)")
+    ax[0].set_ylabel("max point error (px)")
+    ax[0].set_title("per-pose convergence")
+    idx = [s["pose_index"] for s in samples]
+    ax[1].bar(idx, [s.get("time_to_converge_s") or 0 for s in samples])
+    ax[1].set_xlabel("pose")
+    ax[1].set_ylabel("time to converge (s)")
+    parts += ["<h2>Per-pose convergence</h2>", _png(fig)]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.5))
+    ax[0].bar(idx, result.distances_m * 1e3)
+    ax[0].set_xlabel("pose")
+    ax[0].set_ylabel("residual distance (mm)")
+    ax[0].set_title("residual per sample")
+    names = [k for k in std if not k.startswith("p")]
+    vals = [std[k] * (1e3 if k.endswith("_m") else 1e6 if "per_px" in k else 1) for k in names]
+    ax[1].barh(names, vals)
+    ax[1].set_xlabel("1-sigma (mm, deg, um/px)")
+    ax[1].set_title("parameter uncertainty")
+    parts += ["<h2>Residuals and uncertainty</h2>", _png(fig)]
+    if verification:
+        rows = [
+            (
+                k,
+                v["converged"],
+                f"{v['time_to_converge_s'] or float('nan'):.2f}",
+                v["iterations"],
+                f"{v['path_ratio'] or float('nan'):.3f}",
+            )
+            for k, v in verification.items()
+        ]
+        parts += [
+            "<h2>Verification (sec. V.B task, rough vs calibrated parameters)</h2>",
+            _table(rows, ("parameters", "converged", "time (s)", "frames", "path / straight")),
+        ]
+        fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+        for k in verification:
+            p = out / f"verification_{k}_telemetry.csv"
+            if p.exists():
+                d = read_csv(p)
+                ok = np.isfinite(d["u1"])
+                ax[0].semilogy(d["t_s"][ok], d["err_max_px"][ok] + 1e-3, label=k)
+                for w in (1, 2):
+                    ax[1].plot(d[f"v{w}"][ok], d[f"u{w}"][ok], label=f"{k} P{w}")
+        ax[0].set_xlabel("time (s)")
+        ax[0].set_ylabel("max point error (px)")
+        ax[0].legend()
+        ax[1].invert_yaxis()
+        ax[1].set_xlabel("col (px)")
+        ax[1].set_ylabel("row (px)")
+        ax[1].legend(fontsize=7)
+        ax[1].set_title("image trajectories (Fig. 6 style)")
+        parts.append(_png(fig))
+    if validation:
+        parts.append(
+            f"<h2>Validation sweep (sec. V.C)</h2><p>{validation['n_frames']} frames; straightness "
+            f"RMS initial {validation['rms_initial_mm']:.3f} mm, calibrated "
+            f"{validation['rms_calibrated_mm']:.3f} mm ({validation['improvement']:.1f}x better)</p>"
+        )
+        fig = plt.figure(figsize=(10, 4.5))
+        for k, label in enumerate(("initial", "calibrated")):
+            ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+            P = validation[f"_points_{label}"] * 1e3
+            ax.plot(P[:, 0], P[:, 1], P[:, 2], ".", ms=2)
+            ax.set_title(f"string, {label} parameters (mm)")
+        parts.append(_png(fig))
+    if "campaign_simulated_time_s" in extras:
+        parts.append(
+            f"<p>robot time {extras.get('campaign_simulated_time_s')}, wall "
+            f"{extras.get('campaign_wall_time_s')}</p>"
+        )
+    parts.append("</body></html>")
+    path = out / "report.html"
+    path.write_text("\n".join(parts), encoding="utf-8")
+    return path

@@ -1,0 +1,179 @@
+"""Control law of the adaptive ultrasound visual servo: redundancy task (eqs. (5)-(7)), velocity (eq. (8)),
+gains, saturation and the probe-to-end-effector twist (eq. (9)).
+
+Twists are ``(vx, vy, vz, wx, wy, wz)`` (m/s, rad/s). The probe twist is the probe's body twist (velocity of
+the probe frame w.r.t. the base, expressed in the probe frame, at its origin): the convention of eq. (3).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from usrobot.geometry import twist_transform
+from usrobot.servo.interaction import interaction_matrix, pseudo_inverse
+
+#: A gain schedule: lambda as a function of the task norm ``||e||``.
+Gain = Callable[[float], float]
+
+
+def secondary_task_gradient(thetau: np.ndarray) -> np.ndarray:
+    """Eq. (7): ``g = (0, 0, 0, theta-u)`` (6,), gradient of ``h = |theta-u|^2 / 2`` (eq. 6).
+
+    ``thetau`` (rad) is the theta-u of ``desired_R_current = base_R_desired^T @ base_R_probe``, so that
+    ``w = -lambda * thetau`` (probe frame) reduces it.
+    """
+    g = np.zeros(6)
+    g[3:] = thetau
+    return g
+
+
+def task_function(L_pinv: np.ndarray, L: np.ndarray, e1: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Eq. (5): ``e = L+ e1 + (I6 - L+ L) g`` (6,), computed without forming the 6x6 projector."""
+    return L_pinv @ e1 + g - L_pinv @ (L @ g)
+
+
+def velocity(e: np.ndarray, lam: float) -> np.ndarray:
+    """Eq. (8) for a static target (``dg/dt = 0``, eq. 7): probe twist ``v = -lambda e``."""
+    return -lam * e
+
+
+class ConstantGain:
+    """Constant lambda, whatever the task norm."""
+
+    def __init__(self, value: float) -> None:
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"gain must be a finite number > 0, got {value!r}")
+        self.value = float(value)
+
+    def __call__(self, norm: float) -> float:
+        return self.value
+
+    def __repr__(self) -> str:
+        return f"ConstantGain({self.value:g})"
+
+
+class AdaptiveGain:
+    """ViSP's ``vpAdaptiveGain``: ``lambda(x) = (l0 - linf) exp(-l0' x / (l0 - linf)) + linf``, ``x = ||e||``.
+
+    High gain ``l0`` near zero error, ``linf`` far from it; ``dlambda/dx(0) = -slope_at_zero``.
+    (ViSP evaluates it at the infinity norm of its task; here the caller chooses the norm.)
+    """
+
+    def __init__(self, gain_at_zero: float, gain_at_infinity: float, slope_at_zero: float) -> None:
+        vals = (gain_at_zero, gain_at_infinity, slope_at_zero)
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError(f"adaptive gain parameters must be finite, got {vals!r}")
+        if not (0 < gain_at_infinity < gain_at_zero):
+            raise ValueError(
+                f"need 0 < gain_at_infinity < gain_at_zero, got {gain_at_infinity!r}, {gain_at_zero!r}"
+                " (use ConstantGain for a constant lambda)"
+            )
+        if not slope_at_zero > 0:
+            raise ValueError(f"slope_at_zero must be > 0, got {slope_at_zero!r}")
+        self.gain_at_zero = float(gain_at_zero)
+        self.gain_at_infinity = float(gain_at_infinity)
+        self.slope_at_zero = float(slope_at_zero)
+        self._a = self.gain_at_zero - self.gain_at_infinity
+        self._b = self.slope_at_zero / self._a
+
+    def __call__(self, norm: float) -> float:
+        return self._a * math.exp(-self._b * norm) + self.gain_at_infinity
+
+    def __repr__(self) -> str:
+        return f"AdaptiveGain({self.gain_at_zero:g}, {self.gain_at_infinity:g}, {self.slope_at_zero:g})"
+
+
+def saturate(twist: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float) -> np.ndarray:
+    """Copy of ``twist`` with its linear (resp. angular) part scaled down uniformly to norm <= its limit,
+    keeping each part's direction."""
+    if not (max_linear_m_s > 0 and max_angular_rad_s > 0):
+        raise ValueError(f"saturation limits must be > 0, got {max_linear_m_s!r}, {max_angular_rad_s!r}")
+    out = np.array(twist, dtype=float)
+    for sl, lim in ((slice(0, 3), max_linear_m_s), (slice(3, 6), max_angular_rad_s)):
+        part = out[sl]
+        n = math.sqrt(float(part @ part))
+        if n > lim:
+            part *= lim / n
+    return out
+
+
+def probe_twist_to_ee(twist_probe: np.ndarray, ee_T_probe: np.ndarray) -> np.ndarray:
+    """Eq. (9): the probe body twist as the end-effector body twist (ee frame, at the ee origin)."""
+    return twist_transform(ee_T_probe) @ np.asarray(twist_probe, dtype=float)
+
+
+@dataclass(frozen=True, slots=True)
+class ServoOutput:
+    """Result of one ``ServoLaw.step``."""
+
+    twist_probe: np.ndarray  #: eq. (8), probe body twist, before saturation
+    twist_ee: np.ndarray  #: eq. (9), end-effector body twist (ee frame), saturated: the command to send
+    saturated: bool  #: whether the saturation changed ``twist_ee``
+    rank: int  #: rank used for ``L+``
+    task_norm: float  #: ``||e||`` of eq. (5), the gain's input
+    gain: float  #: lambda used
+    e1: np.ndarray  #: visual error ``s - s*`` (4,), m
+
+
+class ServoLaw:
+    """One iteration of the adaptive law: eq. (3) -> L+ (rank 3/4) -> eqs. (5)-(8) -> eq. (9) -> saturation.
+
+    ``ee_T_probe``: the current spatial calibration (settable); limits (m/s, rad/s) apply to the ee twist.
+    """
+
+    def __init__(
+        self, gain: Gain, ee_T_probe: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float
+    ) -> None:
+        if not (max_linear_m_s > 0 and max_angular_rad_s > 0):
+            raise ValueError(f"saturation limits must be > 0, got {max_linear_m_s!r}, {max_angular_rad_s!r}")
+        self.gain = gain
+        self.max_linear_m_s = float(max_linear_m_s)
+        self.max_angular_rad_s = float(max_angular_rad_s)
+        self.ee_T_probe = ee_T_probe
+
+    @property
+    def ee_T_probe(self) -> np.ndarray:
+        """Spatial transform used by eq. (9) (a copy)."""
+        return self._ee_T_probe.copy()
+
+    @ee_T_probe.setter
+    def ee_T_probe(self, value: np.ndarray) -> None:
+        self._ee_T_probe = np.array(value, dtype=float)
+        self._W = twist_transform(self._ee_T_probe)
+
+    def step(
+        self,
+        points_m: np.ndarray,
+        desired_m: np.ndarray,
+        u_probe: np.ndarray,
+        thetau: np.ndarray,
+        rank: int,
+    ) -> ServoOutput:
+        """Control for one frame.
+
+        ``points_m``, ``desired_m``: (2, 2) measured and desired ``(x, y)`` of P1, P2 in the probe frame (m);
+        ``u_probe``: (2, 3) estimated wire directions in the probe frame; ``thetau``: (3,) rad, theta-u of
+        ``desired_R_current`` (see ``secondary_task_gradient``); ``rank``: 3 or 4 (``choose_rank``).
+        """
+        p = np.asarray(points_m, dtype=float)
+        e1 = p.reshape(4) - np.asarray(desired_m, dtype=float).reshape(4)
+        L = interaction_matrix(p[0], p[1], u_probe[0], u_probe[1])
+        e = task_function(pseudo_inverse(L, rank), L, e1, secondary_task_gradient(thetau))
+        norm = math.sqrt(float(e @ e))
+        lam = float(self.gain(norm))
+        v = velocity(e, lam)
+        v_ee_raw = self._W @ v
+        v_ee = saturate(v_ee_raw, self.max_linear_m_s, self.max_angular_rad_s)
+        return ServoOutput(
+            twist_probe=v,
+            twist_ee=v_ee,
+            saturated=not np.array_equal(v_ee, v_ee_raw),
+            rank=rank,
+            task_norm=norm,
+            gain=lam,
+            e1=e1,
+        )

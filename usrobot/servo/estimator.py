@@ -1,0 +1,90 @@
+"""On-line estimation of a wire's direction by recursive least squares in the robot base frame (eqs. 10-15).
+
+The wire is ``x = a z + c``, ``y = b z + d`` in base coordinates, ``theta = (a, b, c, d)``; each measured
+intersection point ``(x, y, z)`` gives ``Y = (x, y) = Phi^T theta``, ``Phi^T = [[z, 0, 1, 0], [0, z, 0, 1]]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def points_to_base(xy_probe_m: np.ndarray, base_T_probe: np.ndarray) -> np.ndarray:
+    """Probe-frame image points ``(x, y)`` (m), shape (N, 2) or (2,), to base-frame 3-D points (N, 3) or (3,)
+    (eq. (1) with ``z = 0``). ``base_T_probe = base_T_ee @ ee_T_probe`` from the measured pose and the current
+    spatial parameters."""
+    xy = np.asarray(xy_probe_m, dtype=float)
+    return xy @ base_T_probe[:3, :2].T + base_T_probe[:3, 3]
+
+
+class LineEstimator:
+    """Recursive least squares of eqs. (13)-(14) for one wire, ``F[0] = f0 I4``, ``theta[0] = theta0``.
+
+    ``forgetting`` (mu in (0, 1]) generalises eq. (14) to ``F[k]^-1 = mu F[k-1]^-1 + Phi Phi^T``; the paper's
+    estimator is ``mu = 1`` (the default). ``F`` is updated in covariance form (matrix inversion lemma, 2x2).
+    """
+
+    def __init__(self, theta0: np.ndarray, f0: float, forgetting: float = 1.0) -> None:
+        theta0 = np.asarray(theta0, dtype=float)
+        if theta0.shape != (4,) or not np.all(np.isfinite(theta0)):
+            raise ValueError(f"theta0 must be 4 finite numbers (a, b, c, d), got {theta0!r}")
+        if not (np.isfinite(f0) and f0 > 0):
+            raise ValueError(f"f0 must be a finite number > 0, got {f0!r}")
+        if not (0.0 < forgetting <= 1.0):
+            raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        self._theta0 = theta0.copy()
+        self._f0 = float(f0)
+        self._mu = float(forgetting)
+        self._phi = np.zeros((4, 2))
+        self._phi[2, 0] = self._phi[3, 1] = 1.0
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to ``theta0`` and ``F = f0 I4``; the number of updates to 0."""
+        self._theta = self._theta0.copy()
+        self._F = self._f0 * np.eye(4)
+        self.n_updates = 0
+
+    @property
+    def theta(self) -> np.ndarray:
+        """Current estimate ``(a, b, c, d)`` (a copy)."""
+        return self._theta.copy()
+
+    @property
+    def F(self) -> np.ndarray:
+        """Current covariance matrix ``F[k]`` (4x4, symmetric positive definite; a copy)."""
+        return self._F.copy()
+
+    def update(self, point_base_m: np.ndarray) -> None:
+        """One step of eqs. (13)-(14) with a measured point ``(x, y, z)`` of the wire, base frame (m)."""
+        x, y, z = float(point_base_m[0]), float(point_base_m[1]), float(point_base_m[2])
+        phi = self._phi
+        phi[0, 0] = phi[1, 1] = z
+        F = self._F
+        Fphi = F @ phi  # (4, 2)
+        S = phi.T @ Fphi  # (2, 2) = Phi^T F Phi
+        s00 = S[0, 0] + self._mu
+        s11 = S[1, 1] + self._mu
+        s01 = 0.5 * (S[0, 1] + S[1, 0])
+        det = s00 * s11 - s01 * s01
+        Sinv = np.array([[s11, -s01], [-s01, s00]]) / det
+        K = Fphi @ Sinv  # = F[k] Phi (eq. 13 gain)
+        t = self._theta
+        r0 = x - (z * t[0] + t[2])
+        r1 = y - (z * t[1] + t[3])
+        t += K[:, 0] * r0 + K[:, 1] * r1
+        F -= K @ Fphi.T
+        if self._mu != 1.0:
+            F /= self._mu
+        F += F.T
+        F *= 0.5
+        self.n_updates += 1
+
+    def direction_base(self) -> np.ndarray:
+        """Eq. (15): unit direction ``(a, b, 1) / ||(a, b, 1)||`` of the wire in the base frame (+z sense)."""
+        d = np.array([self._theta[0], self._theta[1], 1.0])
+        return d / np.sqrt(d @ d)
+
+    def direction_probe(self, base_R_probe: np.ndarray) -> np.ndarray:
+        """Eq. (15): the unit direction in the probe frame, ``probe_R_base @ u0``."""
+        return base_R_probe.T @ self.direction_base()

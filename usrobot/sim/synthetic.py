@@ -1,0 +1,97 @@
+"""``synthetic`` image source: B-mode-like frames of the simulated phantom seen through the true calibration."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from usrobot.interfaces import DriverContext, DriverOptions, Frame, ImageSource, ImageSourceError
+from usrobot.sim.faults import IMAGE_FAULTS, FaultSpec, active_faults, check_kinds
+from usrobot.sim.render import Renderer, RenderParams
+from usrobot.sim.world import World
+
+
+class SyntheticOptions(DriverOptions):
+    """Options of the synthetic source: frame rate, look of the image, injected faults."""
+
+    fps_hz: float = Field(default=25.0, gt=0, le=1000)
+    render: RenderParams = Field(default_factory=RenderParams)
+    faults: list[FaultSpec] = Field(default_factory=list)
+
+    @field_validator("faults")
+    @classmethod
+    def _kinds(cls, v: list[FaultSpec]) -> list[FaultSpec]:
+        return check_kinds(v, IMAGE_FAULTS, "the synthetic source")
+
+
+class SyntheticImageSource(ImageSource):
+    """Renders each wire crossing the beam as a bright section at its true pixel, over speckle."""
+
+    description = "simulated B-mode frames of the sim world's phantom (speckle, blur, gain, faults)"
+    Options = SyntheticOptions
+
+    def __init__(self, options: SyntheticOptions, context: DriverContext) -> None:
+        super().__init__(options, context)
+        world = context.shared.get("world")
+        if not isinstance(world, World):
+            raise ImageSourceError("synthetic source: the config has no simulated world (add a 'sim:' block)")
+        self.world: World = world
+        self.clock = context.clock
+        self._period = 1.0 / options.fps_hz
+        self._renderer = Renderer(world.image_size_rc, options.render)
+        self._index = -1
+        self._t0 = 0.0
+        self._dropped = 0
+        self._rng = np.random.default_rng(options.render.seed + 1)
+
+    @property
+    def frame_period_s(self) -> float:
+        return self._period
+
+    @property
+    def dropped_frames(self) -> int:
+        return self._dropped
+
+    def _open(self) -> None:
+        self._t0 = self.clock.now()
+        self._index = -1
+
+    def _close(self) -> None:
+        pass
+
+    def grab(self, timeout_s: float = 1.0) -> Frame:
+        if not self.is_open:
+            raise ImageSourceError("synthetic source: grab() before open()")
+        self._index += 1
+        t = self._t0 + self._index * self._period
+        rel = t - self._t0
+        faults = active_faults(self.options.faults, rel)
+        if "source_dies" in faults:
+            raise ImageSourceError("synthetic source: image source died (injected)")
+        if "exception" in faults:
+            raise RuntimeError("synthetic source: injected exception in grab()")
+        while "drop_frames" in faults:
+            self._dropped += 1
+            self._index += 1
+            t = self._t0 + self._index * self._period
+            faults = active_faults(self.options.faults, t - self._t0)
+        delay = 0.0
+        for f in self.options.faults:
+            if f.kind == "late_frames" and f.active(t - self._t0):
+                delay = f.magnitude or 2 * self._period
+        if delay > timeout_s:
+            self.clock.sleep_until(max(self.clock.now(), t) + timeout_s)
+            raise ImageSourceError(f"synthetic source: no frame within {timeout_s:.3f} s (late frame)")
+        self.clock.sleep_until(max(self.clock.now(), t + delay))
+        if "blank_frames" in faults:
+            image = self._renderer.render(np.empty((0, 2)))
+        else:
+            centers = self.world.visible_pixels()
+            if "third_blob" in faults:
+                centers = np.vstack([centers, np.nanmean(centers[:2], axis=0) + np.array([40.0, 60.0])])
+            image = self._renderer.render(centers)
+        if "noise_burst" in faults:
+            mask = self._rng.random(image.shape) < 0.02
+            image = image.copy()
+            image[mask] = 255
+        return Frame(image=image, timestamp_s=t + delay, index=self._index)

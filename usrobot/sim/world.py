@@ -1,0 +1,154 @@
+"""The simulated world: true spatial calibration, cross-wire phantom and the true probe pose.
+
+The ``sim`` robot writes the true pose, the ``synthetic`` source reads it, so the image follows the robot.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from usrobot import geometry as geo
+from usrobot.spatial import PAPER_TRUE, SpatialCalibration
+
+_STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class StringModel(BaseModel):
+    """A straight string of the phantom: a point on it and its direction, in the base frame."""
+
+    model_config = _STRICT
+
+    point_m: tuple[float, float, float]
+    direction: tuple[float, float, float]
+
+    @field_validator("direction")
+    @classmethod
+    def _nonzero(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if float(np.linalg.norm(v)) < 1e-9:
+            raise ValueError("direction must be a non-zero vector")
+        return v
+
+
+class PoseModel(BaseModel):
+    """A pose given as translation (m) and X-Y-Z Euler angles (deg)."""
+
+    model_config = _STRICT
+
+    translation_m: tuple[float, float, float]
+    euler_xyz_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def matrix(self) -> np.ndarray:
+        return geo.make_T(geo.euler_xyz_to_matrix(np.deg2rad(self.euler_xyz_deg)), self.translation_m)
+
+
+#: Start pose of the flange in the default scenario (base frame z roughly along the probe's z axis).
+DEFAULT_START = PoseModel(translation_m=(0.30, 0.0, 0.20), euler_xyz_deg=(0.0, 0.0, 0.0))
+#: Where the wires cross, in the probe frame at the start pose: pixel ~ (300, 420), 8 mm in front of the plane.
+_CROSSING_IN_START_PROBE = np.array([0.00146, 0.00457, 0.008])
+
+
+def _default_crossing() -> tuple[float, float, float]:
+    base_T_probe = DEFAULT_START.matrix() @ PAPER_TRUE.ee_T_probe()
+    return tuple(round(float(x), 6) for x in geo.transform_points(base_T_probe, _CROSSING_IN_START_PROBE))
+
+
+class PhantomModel(BaseModel):
+    """Two wires crossing at ``crossing_m`` (base frame), plus optional extra straight strings."""
+
+    model_config = _STRICT
+
+    crossing_m: tuple[float, float, float] = Field(default_factory=_default_crossing)
+    wire1_direction: tuple[float, float, float] = (0.35, 0.15, 1.0)
+    wire2_direction: tuple[float, float, float] = (-0.30, -0.25, 1.0)
+    strings: list[StringModel] = Field(default_factory=list)
+
+    @field_validator("wire1_direction", "wire2_direction")
+    @classmethod
+    def _nonzero(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if float(np.linalg.norm(v)) < 1e-9:
+            raise ValueError("direction must be a non-zero vector")
+        return v
+
+
+class SimWorldConfig(BaseModel):
+    """The ``sim:`` block: truth of the simulated world."""
+
+    model_config = _STRICT
+
+    seed: int = 1
+    truth: SpatialCalibration = PAPER_TRUE
+    phantom: PhantomModel = Field(default_factory=PhantomModel)
+    start_pose: PoseModel = DEFAULT_START
+
+
+class World:
+    """Truth shared by the simulated drivers: calibration, image geometry, lines of the phantom, probe pose."""
+
+    def __init__(
+        self,
+        config: SimWorldConfig,
+        image_size_rc: tuple[int, int] = (576, 768),
+        image_center_rc: tuple[float, float] = (288.0, 384.0),
+    ) -> None:
+        self.config = config
+        self.truth = config.truth
+        self.ee_T_probe = config.truth.ee_T_probe()
+        self.image_size_rc = (int(image_size_rc[0]), int(image_size_rc[1]))
+        self.image_center_rc = np.asarray(image_center_rc, dtype=float)
+        ph = config.phantom
+        crossing = np.asarray(ph.crossing_m, dtype=float)
+        lines = [(crossing, np.asarray(ph.wire1_direction)), (crossing, np.asarray(ph.wire2_direction))]
+        lines += [(np.asarray(s.point_m, float), np.asarray(s.direction, float)) for s in ph.strings]
+        self.line_points = np.array([p for p, _ in lines], dtype=float)
+        d = np.array([u for _, u in lines], dtype=float)
+        self.line_dirs = d / np.linalg.norm(d, axis=1, keepdims=True)
+        self.crossing_base_m = crossing
+        self._base_T_ee = config.start_pose.matrix()
+        self._sync: Callable[[], None] | None = None
+        #: indices of the lines the synthetic source draws (None: all); the validation sweep shows one string
+        self.visible_lines: list[int] | None = None
+
+    def attach_robot(self, sync: Callable[[], None]) -> None:
+        """Called by the simulated robot: ``sync()`` brings the true pose up to the clock's time."""
+        self._sync = sync
+
+    def set_true_pose(self, base_T_ee: np.ndarray) -> None:
+        """Set the true flange pose (written by the simulated robot)."""
+        self._base_T_ee = base_T_ee
+
+    def true_base_T_ee(self) -> np.ndarray:
+        """True flange pose now (after letting the robot integrate up to the current time)."""
+        if self._sync is not None:
+            self._sync()
+        return self._base_T_ee
+
+    def true_base_T_probe(self) -> np.ndarray:
+        return self.true_base_T_ee() @ self.ee_T_probe
+
+    def line_intersections_probe(self, base_T_probe: np.ndarray | None = None) -> np.ndarray:
+        """(K, 3) intersection of each line with the image plane z=0, in the probe frame (NaN if parallel)."""
+        T = self.true_base_T_probe() if base_T_probe is None else base_T_probe
+        probe_T_base = geo.inv(T)
+        p = self.line_points @ probe_T_base[:3, :3].T + probe_T_base[:3, 3]
+        u = self.line_dirs @ probe_T_base[:3, :3].T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = np.where(np.abs(u[:, 2]) > 1e-9, -p[:, 2] / u[:, 2], np.nan)
+        return p + lam[:, None] * u
+
+    def line_pixels(self, base_T_probe: np.ndarray | None = None) -> np.ndarray:
+        """(K, 2) true pixel ``(row, col)`` where each line cuts the image plane (NaN if it does not)."""
+        q = self.line_intersections_probe(base_T_probe)
+        return self.truth.probe_to_pixels(q[:, :2], self.image_center_rc)
+
+    def visible_pixels(self) -> np.ndarray:
+        """Pixels of the lines currently shown in the image (all of them unless ``visible_lines`` is set)."""
+        px = self.line_pixels()
+        return px if self.visible_lines is None else px[self.visible_lines]
+
+    def wire_directions_probe(self, base_T_probe: np.ndarray | None = None) -> np.ndarray:
+        """(K, 3) true unit directions of the lines in the probe frame."""
+        T = self.true_base_T_probe() if base_T_probe is None else base_T_probe
+        return self.line_dirs @ T[:3, :3]
