@@ -38,14 +38,14 @@ sim:
     wire1_direction: [0.35, 0.15, 1.0]
     wire2_direction: [-0.30, -0.25, 1.0]
     strings:                                    # straight string for the validation sweep (sec. V.C)
-      - {point_m: [0.4954, -0.0178, 0.2092], direction: [0.15, -0.10, 1.0]}
+      - {point_m: [0.4954, 0.1022, 0.2092], direction: [0.15, -0.10, 1.0]}   # 12 cm beside the wires
 
 vision: {}                    # extractor parameters (defaults suit synthetic and real B-mode frames)
 
 servo:                        # the paper's first experiment (sec. V.B)
   target_px: {row: 144, col: 384}
   theta_u_deg: [0, 5, 15]
-  gain: {kind: adaptive, lambda: 0.2, gain_at_zero: 1.2, gain_at_infinity: 0.4, slope_at_zero: 20}
+  gain: {kind: adaptive, lambda: 0.2, gain_at_zero: 0.8, gain_at_infinity: 0.3, slope_at_zero: 20}
   rank3_threshold_px: 5
   convergence: {tolerance_px: 1.0, theta_u_tolerance_deg: 0.5, hold_frames: 5}
   timeout_s: 60
@@ -70,4 +70,4 @@ campaign:
   on_failure: continue
   max_failures: 5
   verification: {enabled: true}
-  validation: {enabled: true, duration_s: 16, string_index: 2}
+  validation: {enabled: true, duration_s: 16, start_offset_m: [0.0, 0.12, 0.0]}   # sweep over the string

@@ -153,9 +153,7 @@ class URRobot(Robot):
         if actual.shape != (6,) or not np.all(np.isfinite(actual)):
             raise DriverError(f"ur_rtde: getTCPOffset returned {actual.tolist()}, not a pose")
         dpos = float(np.linalg.norm(actual[:3] - want[:3]))
-        drot = np.rad2deg(
-            (Rotation.from_rotvec(actual[3:]).inv() * Rotation.from_rotvec(want[3:])).magnitude()
-        )
+        drot = np.rad2deg((Rotation.from_rotvec(actual[3:]).inv() * Rotation.from_rotvec(want[3:])).magnitude())
         o = self.options
         if dpos > o.tcp_tolerance_m or drot > o.tcp_tolerance_deg:
             raise DriverError(

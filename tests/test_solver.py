@@ -204,6 +204,21 @@ def test_negative_scale_mirror_is_canonicalised() -> None:
     assert rotation_error_deg(result.ee_T_probe[:3, :3], R_expected) < 1e-8
 
 
+def test_canonical_form_flips_negative_scales_without_changing_residuals() -> None:
+    rng = np.random.default_rng(18)
+    cal = random_calibration(rng)
+    T, px, _ = make_poses(rng, cal, 10)
+    args = (T[:, :3, :3], T[:, :3, 3], px - np.array(CENTER))
+    R0 = Rotation.random(random_state=rng).as_matrix()
+    for signs in ((-1, 1), (1, -1), (-1, -1)):
+        x = np.r_[signs[0] * 1.5e-4, signs[1] * 2e-4, rng.normal(0, 0.1, 3), rng.normal(0, 0.3, 3), np.ones(3)]
+        sx, sy, t, R, p = solver_mod._canonical(x, R0)
+        assert sx == pytest.approx(1.5e-4) and sy == pytest.approx(2e-4)
+        assert geo.rigidity_error(R) < 1e-12
+        x_canon = np.r_[sx, sy, t, np.zeros(3), p]
+        assert np.allclose(solver_mod._fun(x_canon, R, *args), solver_mod._fun(x, R0, *args), atol=1e-14)
+
+
 def test_json_dict_round_trips_through_json() -> None:
     rng = np.random.default_rng(16)
     cal = random_calibration(rng)
@@ -436,9 +451,7 @@ def test_property_recovers_random_calibrations(
     seed: int,
 ) -> None:
     euler = Rotation.from_rotvec(rotvec).as_euler("XYZ", degrees=True)
-    cal = SpatialCalibration(
-        sx_m_per_px=sx, sy_m_per_px=sy, translation_m=translation, euler_xyz_deg=tuple(euler)
-    )
+    cal = SpatialCalibration(sx_m_per_px=sx, sy_m_per_px=sy, translation_m=translation, euler_xyz_deg=tuple(euler))
     rng = np.random.default_rng(seed)
     T, px, point = make_poses(rng, cal, n, tilt_deg=tilt_deg)
     result = solve_point_phantom(T, px, CENTER, PAPER_ROUGH)

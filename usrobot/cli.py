@@ -1,4 +1,4 @@
-"""``usrobot`` command line: drivers, check, servo, run, resume, solve, bench.
+"""``usrobot`` command line: drivers, check, servo, run, resume, solve.
 
 Exit codes: 0 success; 1 task or campaign not achieved; 2 usage or config error; 3 robot fault or enable
 switch released; 4 image source lost or features lost; 5 safety envelope; 6 journal (disk) error;
@@ -82,12 +82,6 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     return solve_offline(Path(args.dir))
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from usrobot.bench import main as bench_main
-
-    return bench_main(args.bench_args)
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (``--help`` on every subcommand)."""
     p = argparse.ArgumentParser(
@@ -122,9 +116,6 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="re-solve the calibration offline from DIR/samples.jsonl")
     s.add_argument("dir")
     s.set_defaults(func=_cmd_solve)
-    s = sub.add_parser("bench", help="performance benchmark (see tools/bench.py --help)", add_help=False)
-    s.add_argument("bench_args", nargs=argparse.REMAINDER)
-    s.set_defaults(func=_cmd_bench)
     return p
 
 

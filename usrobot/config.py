@@ -44,13 +44,6 @@ class ProbeConfig(BaseModel):
             return (self.image_center_px.row, self.image_center_px.col)
         return (self.image_size_px.rows / 2.0, self.image_size_px.cols / 2.0)
 
-    @model_validator(mode="after")
-    def _center_inside(self) -> ProbeConfig:
-        c = self.image_center_px
-        s = self.image_size_px
-        if c is not None and not (0 <= c.row < s.rows and 0 <= c.col < s.cols):
-            raise ValueError(f"image_center_px ({c.row}, {c.col}) lies outside the {s.rows}x{s.cols} image")
-        return self
 
 
 class GainConfig(BaseModel):
@@ -190,7 +183,9 @@ class ValidationSweepConfig(BaseModel):
     lateral_amplitude_m: float = Field(default=0.003, ge=0, le=0.05)
     rotation_amplitude_deg: float = Field(default=4.0, ge=0, le=30)
     period_s: float = Field(default=8.0, gt=0, le=600)
-    string_index: int = Field(default=2, ge=0, description="index of the phantom line swept (sim)")
+    start_offset_m: tuple[float, float, float] = Field(
+        default=(0.0, 0.12, 0.0), description="base-frame offset of the sweep's start from the campaign start pose"
+    )
 
 
 class CampaignConfig(BaseModel):
@@ -206,12 +201,17 @@ class CampaignConfig(BaseModel):
     validation: ValidationSweepConfig = Field(default_factory=ValidationSweepConfig)
     robust_loss: Literal["linear", "soft_l1", "huber", "cauchy"] = "linear"
 
+    @field_validator("poses")
+    @classmethod
+    def _enough(cls, v: list[PoseTarget] | None) -> list[PoseTarget] | None:
+        if v is not None and len(v) < 6:
+            raise ValueError(f"at least 6 poses are needed to calibrate, {len(v)} given")
+        return v
+
     @model_validator(mode="after")
     def _one_source(self) -> CampaignConfig:
         if self.poses is not None and self.generate is not None:
             raise ValueError("give either 'poses' or 'generate', not both")
-        if self.poses is not None and len(self.poses) < 6:
-            raise ValueError(f"at least 6 poses are needed to calibrate, {len(self.poses)} given")
         return self
 
     def pose_list(self, n_default: int = 20) -> GeneratedPoses | list[PoseTarget]:
@@ -319,7 +319,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     if "\x00" in text:
         raise ConfigError("", "binary data (NUL byte) in a YAML file", f)
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_StrictLoader)  # SafeLoader subclass: same tags as yaml.safe_load
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f"line {mark.line + 1} col {mark.column + 1}" if mark else "yaml"
@@ -353,12 +353,64 @@ def _driver_spec(kind: str, key: str, block: DriverBlock, file: str) -> DriverSp
 def _check_target(target: PixelRC, size: ImageSize, key: str, file: str) -> None:
     if not (0 <= target.row < size.rows and 0 <= target.col < size.cols):
         raise ConfigError(
-            key, f"target ({target.row}, {target.col}) lies outside the {size.rows}x{size.cols} image", file
+            key, f"pixel ({target.row}, {target.col}) lies outside the {size.rows}x{size.cols} image", file
         )
+
+
+def _non_finite(node: Any, path: str, seen: set[int]) -> str | None:
+    """Dotted path of the first NaN/inf number in a YAML tree (aliases visited once)."""
+    if isinstance(node, float):
+        return None if math.isfinite(node) else path
+    if id(node) in seen or not isinstance(node, (dict, list)):
+        return None
+    seen.add(id(node))
+    items = node.items() if isinstance(node, dict) else enumerate(node)
+    for k, v in items:
+        found = _non_finite(v, f"{path}.{k}" if path else str(k), seen)
+        if found:
+            return found
+    return None
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """SafeLoader that refuses duplicate keys and reports absurd integers at their line."""
+
+    def construct_mapping(self, node, deep=False):  # type: ignore[override]
+        keys = set()
+        for k_node, _ in node.value:
+            if k_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(k_node, deep=True)
+            try:
+                dup = key in keys
+            except TypeError:
+                dup = False
+            if dup:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r}", k_node.start_mark
+                )
+            try:
+                keys.add(key)
+            except TypeError:
+                pass
+        return super().construct_mapping(node, deep=deep)
+
+    def construct_yaml_int(self, node):  # type: ignore[override]
+        try:
+            return super().construct_yaml_int(node)
+        except ValueError as exc:
+            raise yaml.constructor.ConstructorError(None, None, f"bad integer ({exc})", node.start_mark) from None
+
+
+_StrictLoader.add_constructor("tag:yaml.org,2002:int", _StrictLoader.construct_yaml_int)
+_StrictLoader.add_constructor("tag:yaml.org,2002:map", _StrictLoader.construct_mapping)
 
 
 def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
     """Validate a config mapping: sections, driver names, driver options, cross-field checks."""
+    bad = _non_finite(data, "", set())
+    if bad:
+        raise ConfigError(bad, "must be a finite number (got NaN or inf)", file)
     try:
         raw = RawConfig.model_validate(data)
     except ValidationError as exc:
@@ -376,6 +428,8 @@ def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
     except ValidationError as exc:
         raise validation_to_config_error(exc, file, "vision") from None
     size = raw.probe.image_size_px
+    if raw.probe.image_center_px is not None:
+        _check_target(raw.probe.image_center_px, size, "probe.image_center_px", file)
     _check_target(raw.servo.target_px, size, "servo.target_px", file)
     for i, pose in enumerate(raw.campaign.poses or []):
         _check_target(pose.target_px, size, f"campaign.poses.{i}.target_px", file)

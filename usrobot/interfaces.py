@@ -117,9 +117,9 @@ class Frame:
 
 
 class DriverOptions(BaseModel):
-    """Base of every driver's options model: unknown keys are errors."""
+    """Base of every driver's options model: unknown keys and non-finite numbers are errors."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 @dataclass

@@ -176,7 +176,7 @@ def twist_to_joint_velocities(
     n = kin.n_joints
     free = np.ones(n, dtype=bool)
     qd = np.zeros(n)
-    for _ in range(n):
+    for _ in range(n + 1):  # each pass blocks at least one more joint or ends
         qd = np.zeros(n)
         qd[free] = dls_solve(J[:, free], x, damping, damping_threshold)
         nxt = q + qd * dt_s
@@ -184,7 +184,6 @@ def twist_to_joint_velocities(
         if not out.any():
             break
         free &= ~out
-        qd[~free] = 0.0
     speed = np.abs(qd)
     with np.errstate(divide="ignore"):
         ratio = np.where(speed > 0, limits.max_velocity_rad_s / np.maximum(speed, 1e-300), np.inf)

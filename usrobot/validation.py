@@ -16,7 +16,7 @@ from usrobot.servo.control import saturate
 from usrobot.servo.loop import ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
 from usrobot.spatial import SpatialCalibration
-from usrobot.vision import extract_points
+from usrobot.vision.extract import extract_points
 
 
 def move_to(dev: Devices, target_base_T_ee: np.ndarray, cfg: RunConfig, timeout_s: float = 30.0) -> None:
@@ -107,12 +107,9 @@ def run_validation_sweep(
     the RMS distance to a fitted 3-D line (straightness) for both."""
     v = cfg.campaign.validation
     robot, clock, source = dev.robot, dev.clock, dev.source
-    world = dev.world
-    move_to(dev, start, cfg)
-    if world is not None:
-        if v.string_index >= len(world.line_dirs):
-            raise RobotFault(f"validation: the sim phantom has no line {v.string_index} (add a string)")
-        world.visible_lines = [v.string_index]
+    sweep_start = start.copy()
+    sweep_start[:3, 3] += np.asarray(v.start_offset_m)
+    move_to(dev, sweep_start, cfg)
     ee_T_probe = calibrated.ee_T_probe()
     W = geo.twist_transform(ee_T_probe)
     w = 2 * math.pi / v.period_s
@@ -145,8 +142,6 @@ def run_validation_sweep(
             robot.send_velocity(twist_ee, "ee")
     finally:
         robot.stop()
-        if world is not None:
-            world.visible_lines = None
     if len(pixels) < 10:
         raise RobotFault(f"validation sweep saw the string in only {len(pixels)} frames")
     px = np.asarray(pixels)

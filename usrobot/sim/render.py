@@ -38,7 +38,7 @@ class RenderParams(BaseModel):
     section_level: float = Field(220.0, ge=0.0, le=255.0, description="Peak gray level added by a section.")
     tail_level: float = Field(0.15, ge=0.0, le=1.0, description="bmode: echo tail level / section level.")
     tail_count: int = Field(2, ge=0, le=5, description="bmode: number of echo tails below a section.")
-    speckle_mean: float = Field(25.0, ge=0.0, le=255.0, description="Mean gray level of the Rayleigh speckle.")
+    speckle_mean: float = Field(12.0, ge=0.0, le=255.0, description="Mean gray level of the Rayleigh speckle.")
     speckle_grain_px: float = Field(1.2, ge=0.0, description="Correlation length (Gaussian sigma) of speckle.")
     blur_sigma_px: float = Field(0.8, ge=0.0, description="Gaussian PSF sigma of the sections.")
     gain: float = Field(1.0, gt=0.0, description="Overall gain applied to the whole frame (clipped at 255).")

@@ -86,7 +86,7 @@ class SyntheticImageSource(ImageSource):
         if "blank_frames" in faults:
             image = self._renderer.render(np.empty((0, 2)))
         else:
-            centers = self.world.visible_pixels()
+            centers = self.world.line_pixels()
             if "third_blob" in faults:
                 centers = np.vstack([centers, np.nanmean(centers[:2], axis=0) + np.array([40.0, 60.0])])
             image = self._renderer.render(centers)

@@ -108,8 +108,6 @@ class World:
         self.crossing_base_m = crossing
         self._base_T_ee = config.start_pose.matrix()
         self._sync: Callable[[], None] | None = None
-        #: indices of the lines the synthetic source draws (None: all); the validation sweep shows one string
-        self.visible_lines: list[int] | None = None
 
     def attach_robot(self, sync: Callable[[], None]) -> None:
         """Called by the simulated robot: ``sync()`` brings the true pose up to the clock's time."""
@@ -142,11 +140,6 @@ class World:
         """(K, 2) true pixel ``(row, col)`` where each line cuts the image plane (NaN if it does not)."""
         q = self.line_intersections_probe(base_T_probe)
         return self.truth.probe_to_pixels(q[:, :2], self.image_center_rc)
-
-    def visible_pixels(self) -> np.ndarray:
-        """Pixels of the lines currently shown in the image (all of them unless ``visible_lines`` is set)."""
-        px = self.line_pixels()
-        return px if self.visible_lines is None else px[self.visible_lines]
 
     def wire_directions_probe(self, base_T_probe: np.ndarray | None = None) -> np.ndarray:
         """(K, 3) true unit directions of the lines in the probe frame."""

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq, newton
 
-_T_TABLE = np.linspace(0.0, 1.0, 257)
+_T_TABLE = np.linspace(0.0, 1.0, 1025)
 
 
 def _a(t: float | np.ndarray) -> float | np.ndarray:
@@ -30,10 +30,17 @@ def _h(t: float | np.ndarray) -> float | np.ndarray:
     return (t + (2.0 / 3.0) * s2**1.5 / a) / np.sqrt(a)
 
 
+def _h1(t: float) -> float:
+    """Scalar ``_h`` with ``math`` (the Newton iterations' hot path)."""
+    s = math.sqrt(max(1.0 - t * t, 0.0))
+    a = math.pi / 2 + t * s + math.asin(min(max(t, -1.0), 1.0))
+    return (t + (2.0 / 3.0) * s**3 / a) / math.sqrt(a)
+
+
 def _dh(t: float) -> float:
     """Derivative of ``_h``, using a'(t) = 2 sqrt(1 - t^2) (finite on the whole of [0, 1])."""
     s = math.sqrt(max(1.0 - t * t, 0.0))
-    a = float(_a(t))
+    a = math.pi / 2 + t * s + math.asin(min(max(t, -1.0), 1.0))
     m = t + (2.0 / 3.0) * s**3 / a
     dm = 1.0 - 2.0 * t * s / a - (4.0 / 3.0) * s**4 / (a * a)
     return dm / math.sqrt(a) - m * s / a**1.5
@@ -82,13 +89,12 @@ def solve_fused(area_px: float, d_m_px: float, tol: float = 1e-10) -> FusedSolut
         return FusedSolution(math.sqrt(area_px / (math.pi / 2)), 0.0, "overlapped")
     if rho >= H_TOUCHING:
         return FusedSolution(math.sqrt(area_px / math.pi), d_m, "touching")
-    t0 = float(np.interp(rho, _H_TABLE, _T_TABLE))
-    t, info = newton(
-        lambda t: float(_h(t)) - rho, t0, fprime=_dh, tol=tol, maxiter=20, full_output=True, disp=False
-    )
+    t0 = float(np.interp(rho, _H_TABLE, _T_TABLE))  # within ~1e-6 of the root: Newton needs 1-2 steps
+    t, info = newton(lambda t: float(_h(t)) - rho, t0, fprime=_dh, tol=tol, maxiter=20, full_output=True, disp=False)
     status = "newton"
     if not (info.converged and 0.0 <= t <= 1.0):
-        t = brentq(lambda t: float(_h(t)) - rho, 0.0, 1.0, xtol=tol)
+        t = brentq(lambda t: _h1(t) - rho, 0.0, 1.0, xtol=tol)
         status = "bracketed"
+    t = float(t)
     r = math.sqrt(area_px / float(_a(t)))
     return FusedSolution(r, t * r, status)

@@ -37,6 +37,12 @@ class VisionParams(BaseModel):
     fused_model: Literal["kmeans_dc", "kmeans", "centroid"] = Field(
         "kmeans_dc", description="One blob: k-means + d_c (paper), k-means centroids only, or blob centroid."
     )
+    subpixel_edge: float = Field(
+        0.25,
+        ge=0.0,
+        le=1.0,
+        description="Sub-pixel edge: pixels count by a ramp of this share of (blob peak - threshold); 0 = binary.",
+    )
     section_aspect: float | Literal["auto"] = Field(
         "auto",
         description="Section width/height used to make fused sections round; auto = learnt while separated.",

@@ -1,0 +1,288 @@
+"""``files`` image source: a folder of images, a video file, or a recorded session, replayed on the run's clock.
+
+Frames are served at their own pace (the session's timestamps, or the folder's / video's frame rate) with
+``realtime: true``, or as fast as they are asked for with ``realtime: false``; ``loop`` starts over at the
+end, else the end is an ``ImageSourceError("end of recording")``. A recorded session also gives the pose
+recorded with each frame (``pose_at``), for offline work.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+from pydantic import ConfigDict, Field
+from usrobot.drivers.v4l2 import Crop, to_gray
+
+from usrobot.interfaces import (
+    DriverContext,
+    DriverError,
+    DriverOptions,
+    Frame,
+    FrameTimeout,
+    ImageSource,
+    ImageSourceError,
+)
+from usrobot.recording import Session, is_session, read_session
+
+IMAGE_EXTENSIONS = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"})
+DEFAULT_FPS_HZ = 25.0
+
+
+def _natural_key(path: Path) -> list[object]:
+    """Sort key putting ``img2`` before ``img10``."""
+    return [int(s) if s.isdigit() else s.lower() for s in re.split(r"(\d+)", path.name)]
+
+
+def _read_image(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise ImageSourceError(f"files: {path} is not a readable image")
+    return img
+
+
+class _Folder:
+    """Image files of a folder in natural order, at a fixed rate."""
+
+    def __init__(self, directory: Path, period_s: float) -> None:
+        self.paths = sorted(
+            (p for p in directory.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")),
+            key=_natural_key,
+        )
+        if not self.paths:
+            raise DriverError(f"files: no image files ({', '.join(sorted(IMAGE_EXTENSIONS))}) in {directory}")
+        self.period_s = period_s
+        self.k = 0
+
+    def next(self) -> tuple[np.ndarray, float, int] | None:
+        if self.k >= len(self.paths):
+            return None
+        k, self.k = self.k, self.k + 1
+        return _read_image(self.paths[k]), k * self.period_s, k
+
+    def rewind(self) -> None:
+        self.k = 0
+
+    def close(self) -> None:
+        pass
+
+
+class _Video:
+    """Frames of a video file read by OpenCV, at the file's (or the configured) rate."""
+
+    def __init__(self, path: Path, fps_hz: float | None) -> None:
+        self.path = path
+        self.cap = self._capture()
+        fps = self.cap.get(cv2.CAP_PROP_FPS)
+        self.period_s = 1.0 / (fps_hz or (fps if 0 < fps < 1e4 else DEFAULT_FPS_HZ))
+        self.k = 0
+
+    def _capture(self) -> cv2.VideoCapture:
+        cap = cv2.VideoCapture(str(self.path), cv2.CAP_ANY)
+        if not cap.isOpened():
+            cap.release()
+            raise DriverError(f"files: {self.path} is not a video file OpenCV can read")
+        return cap
+
+    def next(self) -> tuple[np.ndarray, float, int] | None:
+        ok, raw = self.cap.read()
+        if not ok or raw is None:
+            return None
+        k, self.k = self.k, self.k + 1
+        return to_gray(raw, None, None), k * self.period_s, k
+
+    def rewind(self) -> None:
+        self.cap.release()
+        self.cap = self._capture()
+        self.k = 0
+
+    def close(self) -> None:
+        self.cap.release()
+
+
+class _Recorded:
+    """Frames of a recorded session at their recorded timestamps."""
+
+    def __init__(self, session: Session, fps_hz: float | None) -> None:
+        if not len(session):
+            raise DriverError(f"files: the recorded session {session.directory} holds no frame")
+        self.session = session
+        ts = np.array([f.timestamp_s for f in session.frames])
+        diffs = np.diff(ts)
+        measured = float(np.median(diffs)) if diffs.size and np.median(diffs) > 0 else None
+        self.period_s = 1.0 / fps_hz if fps_hz else (session.frame_period_s or measured or 1.0 / DEFAULT_FPS_HZ)
+        self.t0 = float(ts[0])
+        self.k = 0
+
+    def next(self) -> tuple[np.ndarray, float, int] | None:
+        if self.k >= len(self.session):
+            return None
+        k, self.k = self.k, self.k + 1
+        try:
+            image = self.session.load_image(k)
+        except DriverError as exc:
+            raise ImageSourceError(str(exc)) from None
+        rec = self.session.frames[k]
+        return image, rec.timestamp_s - self.t0, rec.index
+
+    def rewind(self) -> None:
+        self.k = 0
+
+    def close(self) -> None:
+        pass
+
+
+class FilesOptions(DriverOptions):
+    """Options of the files source (keys of the ``image_source:`` block)."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+
+    path: str = Field(min_length=1)
+    kind: Literal["auto", "folder", "video", "session"] = "auto"
+    realtime: bool = True
+    loop: bool = False
+    fps_hz: float | None = Field(default=None, gt=0, le=1000)
+    crop: Crop | None = None
+
+
+class FilesImageSource(ImageSource):
+    """Replays a folder of images, a video file or a recorded session (with its poses) on the run's clock."""
+
+    description = "replays a folder of images, a video file or a recorded session (realtime or fast, loop)"
+    Options = FilesOptions
+
+    def __init__(self, options: FilesOptions, context: DriverContext) -> None:
+        super().__init__(options, context)
+        self.options: FilesOptions = options
+        self.path = Path(context.config_dir, os.path.expanduser(options.path))
+        self._reader: _Folder | _Video | _Recorded | None = None
+        self._pending: tuple[np.ndarray, float, int] | None = None
+        self._shape: tuple[int, int] | None = None
+        self._served = 0
+        self._dropped = 0
+        self._last_rec_index: int | None = None
+        self._t_start: float | None = None
+        self._t_base = 0.0
+        self._last_t_rel = 0.0
+        self._kind_name = ""
+
+    def _kind(self) -> str:
+        kind = self.options.kind
+        if not self.path.exists():
+            raise DriverError(f"files: {self.path} does not exist")
+        if kind == "auto":
+            if self.path.is_dir():
+                return "session" if is_session(self.path) else "folder"
+            return "video"
+        if (kind == "video") == self.path.is_dir():
+            raise DriverError(f"files: {self.path} is {'a folder' if self.path.is_dir() else 'a file'}, not a {kind}")
+        return kind
+
+    def _open(self) -> None:
+        o = self.options
+        kind = self._kind()
+        if kind == "folder":
+            self._reader = _Folder(self.path, 1.0 / (o.fps_hz or DEFAULT_FPS_HZ))
+        elif kind == "video":
+            self._reader = _Video(self.path, o.fps_hz)
+        else:
+            self._reader = _Recorded(read_session(self.path), o.fps_hz)
+        self._served = self._dropped = 0
+        self._last_rec_index = self._t_start = None
+        self._t_base = self._last_t_rel = 0.0
+        self._kind_name = kind
+        try:  # errors in the first frame (unreadable file, crop outside) are errors at open
+            self._pending = self._next_item()
+        except DriverError as exc:
+            self._reader.close()
+            self._reader = None
+            if "end of recording" in str(exc):
+                raise DriverError(f"files: {self.path} holds no frame") from None
+            raise
+
+    def _close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+        self._pending = None
+
+    @property
+    def kind(self) -> str:
+        """``"folder"``, ``"video"`` or ``"session"`` once opened, ``""`` before."""
+        return self._kind_name
+
+    @property
+    def frame_period_s(self) -> float:
+        if self._reader is None:
+            return 1.0 / (self.options.fps_hz or DEFAULT_FPS_HZ)
+        return self._reader.period_s
+
+    @property
+    def dropped_frames(self) -> int:
+        return self._dropped
+
+    @property
+    def session(self) -> Session:
+        """The recorded session being replayed (for offline work); ``DriverError`` for other kinds."""
+        if not isinstance(self._reader, _Recorded):
+            raise DriverError(f"files: {self.path} is not a recorded session")
+        return self._reader.session
+
+    def pose_at(self, index: int) -> np.ndarray | None:
+        """Pose recorded with the frame this source served as ``Frame.index == index`` (None if none)."""
+        session = self.session
+        if index < 0:
+            raise IndexError(f"frame index {index} < 0")
+        T = session.frames[index % len(session)].base_T_ee
+        return None if T is None else T.copy()
+
+    def _next_item(self) -> tuple[np.ndarray, float, int]:
+        """Next (image, time from the start of the data, recorded index), looping or ending as configured."""
+        assert self._reader is not None
+        item = self._reader.next()
+        if item is None:
+            if not self.options.loop:
+                raise ImageSourceError(f"files: end of recording {self.path}")
+            self._t_base += self._last_t_rel + self._reader.period_s
+            self._reader.rewind()
+            item = self._reader.next()
+            if item is None:
+                raise ImageSourceError(f"files: end of recording {self.path} (empty on replay)")
+        image = to_gray(item[0], None, self.options.crop)
+        if self._shape is None:
+            self._shape = image.shape
+        elif image.shape != self._shape:
+            raise ImageSourceError(f"files: frame {item[2]} of {self.path} is {image.shape}, not {self._shape}")
+        self._last_t_rel = item[1]
+        return image, self._t_base + item[1], item[2]
+
+    def grab(self, timeout_s: float = 1.0) -> Frame:
+        if self._reader is None:
+            raise ImageSourceError("files: grab() on a closed source")
+        clock = self.context.clock
+        item = self._pending if self._pending is not None else self._next_item()
+        self._pending = None
+        image, t_rel, rec_index = item
+        now = clock.now()
+        if self.options.realtime:
+            if self._t_start is None:
+                self._t_start = now - t_rel
+            due = self._t_start + t_rel
+            if due > now + timeout_s:
+                clock.sleep_until(now + timeout_s)
+                self._pending = item
+                raise FrameTimeout(f"files: next frame of {self.path} is {due - now:.3f} s away")
+            clock.sleep_until(due)
+            ts = due
+        else:
+            ts = now
+        if self._last_rec_index is not None and rec_index > self._last_rec_index + 1:
+            self._dropped += rec_index - self._last_rec_index - 1
+        self._last_rec_index = rec_index
+        frame = Frame(image=image, timestamp_s=ts, index=self._served)
+        self._served += 1
+        return frame

@@ -1,0 +1,3 @@
+# bad: no image_source section
+robot: {driver: sim}
+sim: {}

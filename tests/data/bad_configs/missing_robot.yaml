@@ -1,0 +1,3 @@
+# bad: no robot section
+image_source: {driver: synthetic}
+sim: {}

@@ -1,0 +1,4 @@
+# bad: robot section left empty (null)
+robot:
+image_source: {driver: synthetic}
+sim: {}

@@ -1,0 +1,2 @@
+# a config with nothing but comments
+#robot: {driver: sim}

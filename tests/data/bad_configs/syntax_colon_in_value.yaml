@@ -1,0 +1,4 @@
+# bad: a second ': ' on one line
+robot: driver: sim
+image_source: {driver: synthetic}
+sim: {}

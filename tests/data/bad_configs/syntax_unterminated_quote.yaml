@@ -1,0 +1,5 @@
+# bad: quoted string never closed
+robot: {driver: sim}
+image_source: {driver: synthetic}
+sim: {}
+recording_dir: 'runs/today

@@ -1,0 +1,5 @@
+# bad: indented with a tab
+robot:
+	driver: sim
+image_source: {driver: synthetic}
+sim: {}

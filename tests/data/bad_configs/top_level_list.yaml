@@ -1,0 +1,3 @@
+# bad: a list, not a mapping of sections
+- robot: {driver: sim}
+- image_source: {driver: synthetic}

@@ -1,0 +1,2 @@
+# bad: a lone string
+usrobot

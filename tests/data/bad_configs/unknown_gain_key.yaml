@@ -1,0 +1,6 @@
+# bad: misspelt gain key
+robot: {driver: sim}
+image_source: {driver: synthetic}
+sim: {}
+servo:
+  gain: {kind: constant, lamda: 0.2}

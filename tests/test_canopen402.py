@@ -1,0 +1,442 @@
+"""The ``canopen402`` driver against the simulated CiA 402 drives, over python-can's virtual bus.
+
+A bus monitor (a second ``can.Bus`` on the same virtual channel) records every frame; the frame checks
+below decode CiA 301 / 402 by hand, independently of canopen and of the driver.
+"""
+
+from __future__ import annotations
+
+import itertools
+import struct
+import time
+import uuid
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+from pydantic import ValidationError
+from usrobot.drivers.canopen402 import CANopen402Options, CANopen402Robot, decode_statusword, next_controlword
+
+from usrobot import geometry as geo
+from usrobot.interfaces import DriverContext, DriverError, RobotFault, SimClock, WallClock
+from usrobot.kinematics import UR5E_DH
+from usrobot.sim.can_drives import SimDriveSpec, SimulatedCiA402Drives
+from usrobot.sim.world import SimWorldConfig, World
+
+Q0_DEG = [26.38, -131.17, -125.76, 166.93, 90.0, 63.62]
+CPR = 131072
+GEAR = 100.0
+DH = [{"a_m": lk.a_m, "d_m": lk.d_m, "alpha_deg": float(np.rad2deg(lk.alpha_rad))} for lk in UR5E_DH]
+FRAME_S = 0.04
+
+
+def _joints(**over: Any) -> list[dict[str, Any]]:
+    return [
+        {
+            "node_id": i + 1,
+            "counts_per_rev": CPR,
+            "gear_ratio": GEAR,
+            "direction": 1 if i % 2 == 0 else -1,
+            "min_position_deg": Q0_DEG[i] - 90.0,
+            "max_position_deg": Q0_DEG[i] + 90.0,
+            "max_velocity_deg_s": 60.0,
+        }
+        | over.get(i, {})
+        for i in range(6)
+    ]
+
+
+def _options(channel: str, **over: Any) -> CANopen402Options:
+    raw: dict[str, Any] = {
+        "interface": "virtual",
+        "channel": channel,
+        "simulate_drives": True,
+        "joints": _joints(),
+        "dh": DH,
+        "sim_initial_joints_deg": Q0_DEG,
+        "heartbeat_period_ms": 20,
+        "heartbeat_timeout_s": 0.15,
+    }
+    raw.update(over)
+    return CANopen402Options.model_validate(raw)
+
+
+def _channel() -> str:
+    return f"usrobot-test-{uuid.uuid4().hex[:10]}"
+
+
+class Rig:
+    """Robot + simulated drives + world + bus monitor on one fresh virtual channel."""
+
+    def __init__(self, clock: Any = None, **over: Any) -> None:
+        self.channel = _channel()
+        self.clock = clock or SimClock()
+        self.world = World(SimWorldConfig())
+        self.monitor = can.Bus(interface="virtual", channel=self.channel)
+        self.robot = CANopen402Robot(
+            _options(self.channel, **over), DriverContext(clock=self.clock, shared={"world": self.world})
+        )
+        self.frames: list[can.Message] = []
+
+    def drain(self) -> list[can.Message]:
+        """Every frame seen so far, in bus order."""
+        while (m := self.monitor.recv(0)) is not None:
+            self.frames.append(m)
+        return self.frames
+
+    def close(self) -> None:
+        self.robot.close()
+        self.drain()
+        self.monitor.shutdown()
+
+
+@pytest.fixture
+def rig():
+    rigs: list[Rig] = []
+
+    def make(**over: Any) -> Rig:
+        r = Rig(**over)
+        rigs.append(r)
+        return r
+
+    yield make
+    for r in rigs:
+        r.close()
+
+
+# -- independent decoding of the frames --------------------------------------------------------------------
+def _rpdo(frames: list[can.Message], nid: int) -> list[tuple[int, int]]:
+    """(controlword, target velocity) of every RPDO1 to a node."""
+    return [struct.unpack("<Hi", bytes(m.data)) for m in frames if m.arbitration_id == 0x200 + nid]
+
+
+def _tpdo(frames: list[can.Message], nid: int) -> list[tuple[int, int]]:
+    """(statusword, position actual) of every TPDO1 from a node."""
+    return [struct.unpack("<Hi", bytes(m.data)) for m in frames if m.arbitration_id == 0x180 + nid]
+
+
+def _sdo_downloads(frames: list[can.Message], nid: int) -> list[tuple[int, int, int, int]]:
+    """(frame position, index, subindex, value) of every expedited SDO download to a node."""
+    out = []
+    for k, m in enumerate(frames):
+        if m.arbitration_id == 0x600 + nid and m.data[0] & 0xE3 == 0x23:  # ccs=1, expedited, size given
+            size = 4 - ((m.data[0] >> 2) & 3)
+            index = m.data[1] | m.data[2] << 8
+            value = int.from_bytes(bytes(m.data[4 : 4 + size]), "little", signed=True)
+            out.append((k, index, m.data[3], value))
+    return out
+
+
+def _dedupe(seq: list[int]) -> list[int]:
+    return [k for k, _ in itertools.groupby(seq)]
+
+
+def _positions(frames: list[can.Message], cond: Any) -> list[int]:
+    return [k for k, m in enumerate(frames) if cond(m)]
+
+
+# -- tests -------------------------------------------------------------------------------------------------
+def test_statusword_decoding_and_enable_steps() -> None:
+    assert decode_statusword(0x0250) == "SWITCH ON DISABLED"
+    assert decode_statusword(0x0231) == "READY TO SWITCH ON"
+    assert decode_statusword(0x0233) == "SWITCHED ON"
+    assert decode_statusword(0x0237) == "OPERATION ENABLED"
+    assert decode_statusword(0x0217) == "QUICK STOP ACTIVE"
+    assert decode_statusword(0x0218) == "FAULT"
+    assert decode_statusword(0x021F) == "FAULT REACTION ACTIVE"
+    assert decode_statusword(0x0200) == "NOT READY TO SWITCH ON"
+    assert next_controlword("SWITCH ON DISABLED", 0) == 0x06
+    assert next_controlword("READY TO SWITCH ON", 0x06) == 0x07
+    assert next_controlword("SWITCHED ON", 0x07) == 0x0F
+    assert next_controlword("OPERATION ENABLED", 0x0F) is None
+    assert next_controlword("FAULT", 0x00) == 0x80
+    assert next_controlword("FAULT", 0x80) == 0x00  # a new rising edge next time
+
+
+def test_frames_follow_cia402(rig) -> None:
+    r = rig()
+    r.robot.open()
+    for _ in range(3):
+        r.robot.send_velocity(np.array([0.01, 0, 0, 0, 0, 0.05]), "ee")
+        r.clock.advance(FRAME_S)
+    sim = r.robot.sim
+    r.robot.close()
+    f = r.drain()
+    ids = [j.node_id for j in r.robot.options.joints]
+    for nid in ids:
+        nmt = _positions(f, lambda m, n=nid: m.arbitration_id == 0 and bytes(m.data) == bytes([0x80, n]))
+        start = _positions(f, lambda m, n=nid: m.arbitration_id == 0 and bytes(m.data) == bytes([0x01, n]))
+        stop = _positions(f, lambda m, n=nid: m.arbitration_id == 0 and bytes(m.data) == bytes([0x02, n]))
+        assert len(nmt) == len(start) == len(stop) == 1
+        sdo = _sdo_downloads(f, nid)
+        writes = {(i, s): v for _, i, s, v in sdo}
+        assert writes[(0x6060, 0)] == 9  # cyclic synchronous velocity
+        assert writes[(0x1017, 0)] == 20  # heartbeat producer time, ms
+        # PDO mapping (CiA 301 procedure): RPDO1 = 0x6040 (16 bit) + 0x60FF (32), TPDO1 = 0x6041 + 0x6064
+        assert writes[(0x1600, 1)] == 0x60400010 and writes[(0x1600, 2)] == 0x60FF0020 and writes[(0x1600, 0)] == 2
+        assert writes[(0x1A00, 1)] == 0x60410010 and writes[(0x1A00, 2)] == 0x60640020 and writes[(0x1A00, 0)] == 2
+        assert writes[(0x1400, 1)] == 0x200 + nid and writes[(0x1800, 1)] == 0x180 + nid
+        assert writes[(0x1400, 2)] == 1 and writes[(0x1800, 2)] == 1  # synchronous, every SYNC
+        # mode confirmed by reading 0x6061 (upload request 0x40) and its answer 9
+        reads = [m for m in f if m.arbitration_id == 0x600 + nid and m.data[0] == 0x40]
+        assert any(m.data[1:4] == bytearray([0x61, 0x60, 0]) for m in reads)
+        answers = [m for m in f if m.arbitration_id == 0x580 + nid and m.data[1:4] == bytearray([0x61, 0x60, 0])]
+        assert answers and answers[-1].data[4] == 9
+        # everything configured by SDO in pre-operational, before the NMT start
+        assert nmt[0] < min(k for k, *_ in sdo) and max(k for k, *_ in sdo) < start[0]
+        # controlwords on RPDO 0x200+id: shutdown -> switch on -> enable operation ... shutdown at close
+        rpdo_pos = _positions(f, lambda m, n=nid: m.arbitration_id == 0x200 + n)
+        assert start[0] < rpdo_pos[0] and rpdo_pos[-1] < stop[0]
+        cws = _dedupe([cw for cw, _ in _rpdo(f, nid)])
+        assert cws == [0x06, 0x07, 0x0F, 0x06]
+        # statusword on TPDO 0x180+id follows: ready to switch on -> switched on -> operation enabled
+        states = _dedupe([decode_statusword(sw) for sw, _ in _tpdo(f, nid)])
+        assert states[:3] == ["READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED"]
+        assert states[-1] == "READY TO SWITCH ON"
+        # heartbeat 0x700+id: boot-up (0), pre-operational (0x7F), operational (5); then NMT stopped
+        hb = _dedupe([m.data[0] for m in f if m.arbitration_id == 0x700 + nid])
+        assert hb == [0, 0x7F, 5]
+        assert sim.drives[nid - 1].node.nmt.state == "STOPPED"
+    # each cycle: one RPDO per node, then one SYNC (0x80, no data), then the TPDOs
+    syncs = _positions(f, lambda m: m.arbitration_id == 0x80)
+    assert syncs and all(len(f[k].data) == 0 for k in syncs)
+    for a, b in itertools.pairwise(syncs):
+        between = [f[k].arbitration_id for k in range(a + 1, b)]
+        assert sorted(c for c in between if 0x200 < c < 0x280) == [0x200 + n for n in ids]
+        assert sorted(c for c in between if 0x180 < c < 0x200) == [0x180 + n for n in ids]
+        assert max(k for k in range(a + 1, b) if 0x180 < f[k].arbitration_id < 0x200) < min(
+            k for k in range(a + 1, b) if 0x200 < f[k].arbitration_id < 0x280
+        )
+
+
+def test_ee_twist_moves_the_pose_as_the_jacobian_predicts(rig) -> None:
+    r = rig()
+    robot = r.robot
+    robot.open()
+    T0 = robot.pose()
+    np.testing.assert_allclose(T0, robot.kin.forward(np.deg2rad(Q0_DEG)), atol=1e-5)
+    np.testing.assert_allclose(r.world.true_base_T_ee(), T0, atol=1e-5)
+    twist = np.array([0.01, -0.005, 0.008, 0.03, -0.02, 0.05])
+    q0 = robot.joint_positions()
+    robot.send_velocity(twist, "ee")
+    qd = robot.last_command.qd_rad_s
+    np.testing.assert_allclose(robot.kin.jacobian(q0, "ee") @ qd, twist, atol=1e-12)
+    # the target velocities on the bus are these joint velocities in counts/s
+    sent = [_rpdo(r.drain(), n)[-1] for n in robot.node_ids]
+    assert all(cw == 0x0F for cw, _ in sent)
+    np.testing.assert_allclose([v for _, v in sent], qd * robot._cpr, atol=0.5)
+    n = 10
+    for _ in range(n):
+        r.clock.advance(FRAME_S)
+        robot.send_velocity(twist, "ee")
+    T1 = robot.pose()
+    expect = geo.integrate_body_twist(T0, twist, n * FRAME_S)
+    np.testing.assert_allclose(T1[:3, 3], expect[:3, 3], atol=2e-5)
+    assert np.linalg.norm(geo.theta_u(expect[:3, :3].T @ T1[:3, :3])) < 2e-5
+    assert np.linalg.norm(T1[:3, 3] - T0[:3, 3]) > 0.004  # it did move
+    # the world (synthetic images) sees the same arm
+    np.testing.assert_allclose(r.world.true_base_T_ee(), T1, atol=1e-5)
+    # a base-frame twist moves the flange origin along base axes
+    robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+    r.clock.advance(0.2)
+    T2 = robot.pose()
+    np.testing.assert_allclose(T2[:3, 3] - T1[:3, 3], [0.0, 0.0, 0.002], atol=2e-5)
+    robot.stop()
+    r.clock.advance(0.2)
+    np.testing.assert_allclose(robot.pose(), T2, atol=1e-6)
+    assert robot.fault() is None
+
+
+def test_profile_velocity_mode_ramps(rig) -> None:
+    r = rig(mode=3, profile_acceleration_deg_s2=100.0)
+    r.robot.open()
+    writes = {(i, s): v for _, i, s, v in _sdo_downloads(r.drain(), 1)}
+    assert writes[(0x6060, 0)] == 3 and (0x6083, 0) in writes
+    assert r.robot.sim.drive_state(1) == "OPERATION ENABLED"
+    T0 = r.robot.pose()
+    r.robot.send_velocity(np.array([0, 0, 0.02, 0, 0, 0]), "base")
+    r.clock.advance(0.01)
+    dz_early = r.robot.pose()[2, 3] - T0[2, 3]
+    assert 0 < dz_early < 0.02 * 0.01 * 0.9  # still accelerating on the ramp
+
+
+def test_joint_limit_holds_the_joint(rig) -> None:
+    q_hi = Q0_DEG[0] + 0.5
+    r = rig(joints=_joints(**{0: {"max_position_deg": q_hi}}))
+    robot = r.robot
+    robot.open()
+    twist = robot.kin.jacobian(robot.joint_positions(), "base")[:, 0] * 0.2  # joint 1 alone
+    for _ in range(10):
+        robot.send_velocity(twist, "base")
+        r.clock.advance(FRAME_S)
+    q = np.rad2deg(robot.joint_positions())
+    assert Q0_DEG[0] + 0.3 < q[0] <= q_hi
+    assert robot.last_command.blocked[0] and robot.last_command.qd_rad_s[0] == 0.0
+    # the drive got the same limit as software position limit 0x607D (counts)
+    writes = {(i, s): v for _, i, s, v in _sdo_downloads(r.drain(), 1)}
+    assert writes[(0x607D, 2)] == pytest.approx(np.deg2rad(q_hi) * CPR * GEAR / (2 * np.pi), abs=1)
+
+
+def _halt_frames_after(frames: list[can.Message], k0: int, ids: list[int]) -> int:
+    """Position of the first SYNC after ``k0`` that follows a quick stop + zero velocity to every node."""
+    seen: set[int] = set()
+    for k in range(k0, len(frames)):
+        m = frames[k]
+        if 0x200 < m.arbitration_id < 0x280 and struct.unpack("<Hi", bytes(m.data)) == (0x02, 0):
+            seen.add(m.arbitration_id - 0x200)
+        if m.arbitration_id == 0x80 and seen >= set(ids):
+            return k
+    raise AssertionError("no quick stop + zero velocity to every drive followed by SYNC")
+
+
+@pytest.mark.parametrize(
+    ("fault", "expect"),
+    [
+        ({"kind": "emcy", "at_s": 0.2, "node_id": 4}, "node 4: EMCY 0x4210"),
+        ({"kind": "drive_fault", "at_s": 0.2, "node_id": 2}, "node 2: EMCY 0x2310"),
+        ({"kind": "heartbeat_loss", "at_s": 0.2, "node_id": 3}, "node 3: heartbeat lost"),
+        ({"kind": "bus_error", "at_s": 0.2, "duration_s": 0.1}, "bus error"),
+        ({"kind": "exception", "at_s": 0.2}, "RuntimeError in send_velocity()"),
+    ],
+)
+def test_injected_fault_stops_every_drive(rig, fault: dict[str, Any], expect: str) -> None:
+    r = rig(faults=[fault])
+    robot = r.robot
+    robot.open()
+    twist = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.05])
+    raised: Exception | None = None
+    deadline = time.monotonic() + 5.0
+    while robot.fault() is None and time.monotonic() < deadline:
+        try:
+            robot.send_velocity(twist, "ee")
+        except (RobotFault, RuntimeError) as exc:
+            raised = exc
+            break
+        if r.clock.now() < 0.3:
+            r.clock.advance(FRAME_S)
+        else:
+            time.sleep(0.01)  # the heartbeat timeout runs on wall time
+    msg = robot.fault()
+    assert msg is not None and expect in msg, msg
+    assert r.clock.now() <= fault["at_s"] + FRAME_S + 1e-9 or fault["kind"] == "heartbeat_loss"
+    if fault["kind"] == "exception":
+        assert isinstance(raised, RuntimeError)
+    with pytest.raises(RobotFault, match="canopen402"):
+        robot.send_velocity(twist, "ee")
+    with pytest.raises(RobotFault):
+        robot.pose()
+    r.clock.advance(0.2)  # past the bus error; stop() repeats the quick stop and never raises
+    robot.stop()
+    f = r.drain()
+    ids = robot.node_ids
+    sync_k = _halt_frames_after(f, 0, ids)
+    # after the halt, no drive is ever commanded a non-zero velocity or enable operation again
+    for m in f[sync_k:]:
+        if 0x200 < m.arbitration_id < 0x280:
+            cw, v = struct.unpack("<Hi", bytes(m.data))
+            assert v == 0 and cw != 0x0F
+    # the drives stopped (after the quick-stop ramp): no motion of the simulated arm from here on
+    r.clock.advance(0.1)
+    r.robot.sim.sync()
+    before = r.robot.sim.positions_counts().copy()
+    r.clock.advance(0.5)
+    r.robot.sim.sync()
+    np.testing.assert_allclose(r.robot.sim.positions_counts(), before, atol=1e-6)
+    if fault["kind"] == "drive_fault":
+        assert r.robot.sim.drive_state(2) == "FAULT"
+        assert any("node 2: drive fault (statusword 0x" in m and "error code 0x2310" in m for _, m in robot.fault_log)
+    if fault["kind"] == "emcy":
+        emcy = _positions(f, lambda m: m.arbitration_id == 0x84)
+        assert emcy and _halt_frames_after(f, emcy[0], ids) > emcy[0]
+    if fault["kind"] == "bus_error":
+        assert any(m.is_error_frame for m in f)
+    assert r.robot.sim.drive_state(1) in ("QUICK STOP ACTIVE", "SWITCH ON DISABLED")
+    robot.close()  # never raises, even faulted
+
+
+def test_fault_reset_is_confirmed_and_motion_resumes(rig) -> None:
+    r = rig(faults=[{"kind": "drive_fault", "at_s": 0.1, "duration_s": 0.2, "node_id": 5}], state_timeout_s=0.2)
+    robot = r.robot
+    robot.open()
+    for _ in range(5):
+        r.clock.advance(FRAME_S)
+        robot.stop()
+    assert "node 5" in (robot.fault() or "")
+    with pytest.raises(DriverError, match=r"node 5 stuck in FAULT.*fault reset not confirmed.*0x2310"):
+        robot.reset_faults()  # the fault condition is still there
+    assert "node 5" in (robot.fault() or "")
+    r.clock.advance(0.3)  # the fault condition is gone now
+    robot.reset_faults()
+    assert robot.fault() is None
+    assert all(robot.sim.drive_state(n) == "OPERATION ENABLED" for n in robot.node_ids)
+    cws = _dedupe([cw for cw, _ in _rpdo(r.drain(), 5)])
+    assert 0x80 in cws and cws[-3:] == [0x06, 0x07, 0x0F]
+    T0 = robot.pose()
+    robot.send_velocity(np.array([0, 0, 0.01, 0, 0, 0]), "base")
+    r.clock.advance(0.1)
+    assert robot.pose()[2, 3] - T0[2, 3] == pytest.approx(0.001, abs=2e-5)
+
+
+def test_refused_mode_is_an_error_at_open() -> None:
+    """A drive that stores 0x6060 but does not take the mode (0x6061 unchanged) is caught by the read-back."""
+    channel = _channel()
+    clock = SimClock()
+    opts = _options(channel, simulate_drives=False, sim_initial_joints_deg=None, state_timeout_s=0.1)
+    specs = [SimDriveSpec(j.node_id, 0.0) for j in opts.joints]
+    sim = SimulatedCiA402Drives(channel, specs, clock, supported_modes=(3,))
+    sim.start()
+    try:
+        robot = CANopen402Robot(opts, DriverContext(clock=clock))
+        with pytest.raises(DriverError, match=r"node 1 did not take mode of operation 9 \(0x6061 shows 0\)"):
+            robot.open()
+        assert not robot.is_open
+    finally:
+        sim.stop()
+
+
+def test_no_drives_is_a_clear_error() -> None:
+    opts = _options(_channel(), simulate_drives=False, sim_initial_joints_deg=None, sdo_timeout_s=0.05)
+    robot = CANopen402Robot(opts, DriverContext(clock=SimClock()))
+    with pytest.raises(DriverError, match="node 1: no SDO answer reading 0x1000"):
+        robot.open()
+    assert not robot.is_open
+    robot.stop()
+    robot.close()
+
+
+def test_wall_clock_cycle_thread_and_command_watchdog(rig) -> None:
+    r = rig(clock=WallClock(), command_timeout_s=0.1, control_rate_hz=200.0)
+    robot = r.robot
+    robot.open()
+    T0 = robot.pose()
+    robot.send_velocity(np.array([0, 0, 0.01, 0, 0, 0]), "base")  # then nothing: the watchdog must stop it
+    deadline = time.monotonic() + 3.0
+    stopped = False
+    while time.monotonic() < deadline and not stopped:
+        time.sleep(0.05)
+        vels = [v for _, v in _rpdo(r.drain(), 1)]
+        stopped = any(v != 0 for v in vels) and vels[-1] == 0
+    assert stopped
+    assert robot.pose()[2, 3] > T0[2, 3]
+    assert robot.fault() is None
+
+
+def test_options_are_validated() -> None:
+    ch = _channel()
+    with pytest.raises(ValidationError, match="simulate_drives needs interface: virtual"):
+        _options(ch, interface="socketcan")
+    with pytest.raises(ValidationError, match="cannot inject 'disconnect'"):
+        _options(ch, faults=[{"kind": "disconnect", "at_s": 1.0}])
+    with pytest.raises(ValidationError, match="dh has 5 rows"):
+        _options(ch, dh=DH[:5])
+    with pytest.raises(ValidationError):
+        _options(ch, damping=float("nan"))
+    with pytest.raises(ValidationError, match="node ids must be distinct"):
+        _options(ch, joints=_joints(**{1: {"node_id": 1}}))
+    with pytest.raises(ValidationError, match="outside the limits"):
+        _options(ch, sim_initial_joints_deg=[0.0] * 6)
+    with pytest.raises(ValidationError, match="need simulate_drives"):
+        _options(ch, simulate_drives=False)
+    ok = _options(ch, faults=[{"kind": "emcy", "at_s": 1.0, "node_id": 2}, {"kind": "exception", "at_s": 2.0}])
+    assert [f.kind for f in ok.faults] == ["emcy", "exception"]

@@ -1,0 +1,278 @@
+"""Config loader: the default config loads; every kind of error is one ConfigError line with its key path."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from usrobot import registry
+from usrobot.config import MAX_CONFIG_BYTES, load_config, parse_config, read_yaml
+from usrobot.interfaces import ConfigError
+from usrobot.sim.robot import SimRobot
+from usrobot.sim.synthetic import SyntheticImageSource
+from usrobot.spatial import PAPER_ROUGH, PAPER_TRUE
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: The smallest valid config: simulated drivers, every other section from its defaults.
+MINIMAL = "robot: {driver: sim}\nimage_source: {driver: synthetic}\nsim: {}\n"
+
+
+def minimal() -> dict[str, Any]:
+    return yaml.safe_load(MINIMAL)
+
+
+def write(tmp_path: Path, text: str | bytes, name: str = "cfg.yaml") -> Path:
+    p = tmp_path / name
+    p.write_bytes(text if isinstance(text, bytes) else text.encode("utf-8"))
+    return p
+
+
+def refused(path: Path) -> ConfigError:
+    """The ConfigError of loading ``path``, checked to be one line naming the file."""
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    err = info.value
+    assert err.file == str(path)
+    line = err.one_line()
+    assert "\n" not in line and "\r" not in line
+    assert line == f"config error: {path}: {err.key_path or '<root>'}: {err.reason}"
+    return err
+
+
+def test_default_config_loads_with_the_papers_values() -> None:
+    cfg = load_config(REPO / "configs" / "sim.yaml")
+    assert {k: s.name for k, s in cfg.drivers.items()} == {"robot": "sim", "image_source": "synthetic"}
+    assert cfg.drivers["robot"].cls is SimRobot
+    assert cfg.drivers["image_source"].cls is SyntheticImageSource
+    assert cfg.probe.initial_calibration == PAPER_ROUGH
+    assert cfg.sim is not None and cfg.sim.truth == PAPER_TRUE
+    assert (cfg.servo.target_px.row, cfg.servo.target_px.col) == (144, 384)
+    assert cfg.servo.theta_u_deg == (0.0, 5.0, 15.0)
+    assert cfg.servo.gain.lambda_ == pytest.approx(0.2)
+    assert cfg.servo.estimator.theta0_wire1 == (0.2, 0.2, 0.0, 0.0)
+    assert cfg.servo.estimator.theta0_wire2 == (-0.2, -0.2, 0.0, 0.0)
+    assert cfg.path.endswith("sim.yaml")
+
+
+def test_minimal_config_takes_defaults(tmp_path: Path) -> None:
+    cfg = load_config(write(tmp_path, MINIMAL))
+    assert (cfg.probe.image_size_px.rows, cfg.probe.image_size_px.cols) == (576, 768)
+    assert cfg.probe.center_rc() == (288.0, 384.0)
+    assert cfg.drivers["robot"].options == SimRobot.Options()
+
+
+def test_valid_file_just_under_the_size_limit_loads(tmp_path: Path) -> None:
+    pad = MAX_CONFIG_BYTES - len(MINIMAL) - 64
+    text = MINIMAL + "recording_dir: " + "r" * pad + "\n"
+    p = write(tmp_path, text)
+    assert p.stat().st_size <= MAX_CONFIG_BYTES
+    assert load_config(p).recording_dir == "r" * pad
+
+
+def _set(data: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node = data
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+    node[keys[-1]] = value
+
+
+# (what, key to set, value, expected key path, words expected in the reason)
+MUTATIONS: list[tuple[str, str, Any, str, tuple[str, ...]]] = [
+    ("unknown top-level key", "servos", {}, "servos", ("unknown key",)),
+    ("unknown driver option", "robot.max_speed_m_s", 0.1, "robot.max_speed_m_s", ("unknown key",)),
+    ("unknown nested driver option", "image_source.render.radius", 5, "image_source.render.radius", ()),
+    ("unknown gain key", "servo.gain.lamda", 0.2, "servo.gain.lamda", ("unknown key",)),
+    ("unknown generate key", "campaign.generate.cnt", 20, "campaign.generate.cnt", ("unknown key",)),
+    ("missing key", "servo.target_px", {"row": 144}, "servo.target_px.col", ("missing",)),
+    ("wrong type: word for a number", "servo.timeout_s", "sixty", "servo.timeout_s", ("sixty",)),
+    ("wrong type: list for a section", "servo", [1, 2], "servo", ()),
+    ("wrong type: fraction for an int", "servo.convergence.hold_frames", 2.5, "servo.convergence.hold_frames", ()),
+    ("wrong type: driver name", "robot.driver", 5, "robot.driver", ()),
+    ("out of range: negative gain", "servo.gain.lambda", -0.2, "servo.gain.lambda", ("greater than 0",)),
+    ("out of range: zero gain", "servo.gain.lambda", 0, "servo.gain.lambda", ("greater than 0",)),
+    ("out of range: negative f0", "servo.estimator.f0", -1.0, "servo.estimator.f0", ()),
+    ("out of range: 0 rows", "probe.image_size_px.rows", 0, "probe.image_size_px.rows", ()),
+    ("out of range: 100000 cols", "probe.image_size_px.cols", 100000, "probe.image_size_px.cols", ()),
+    ("out of range: driver option", "robot.latency_s", 5.0, "robot.latency_s", ()),
+    ("too few generated poses", "campaign.generate.count", 3, "campaign.generate.count", ()),
+    ("target outside the image", "servo.target_px", {"row": 600, "col": 10}, "servo.target_px", ("outside",)),
+    ("fault the driver cannot inject", "robot.faults", [{"kind": "blank_frames", "at_s": 1}], "robot.faults", ()),
+]
+
+
+@pytest.mark.parametrize(("what", "key", "value", "key_path", "words"), MUTATIONS, ids=[m[0] for m in MUTATIONS])
+def test_parse_config_error_names_the_key(
+    what: str, key: str, value: Any, key_path: str, words: tuple[str, ...]
+) -> None:
+    data = minimal()
+    _set(data, key, value)
+    with pytest.raises(ConfigError) as info:
+        parse_config(data, "lab.yaml")
+    err = info.value
+    assert (err.file, err.key_path) == ("lab.yaml", key_path), err.one_line()
+    assert "\n" not in err.one_line()
+    for w in words:
+        assert w in err.reason
+
+
+@pytest.mark.parametrize(
+    ("section", "key_path"),
+    [("robot", "robot"), ("image_source", "image_source"), ("sim", "sim")],
+    ids=["no robot", "no image_source", "sim drivers without sim block"],
+)
+def test_missing_section(section: str, key_path: str) -> None:
+    data = minimal()
+    del data[section]
+    with pytest.raises(ConfigError) as info:
+        parse_config(data, "lab.yaml")
+    assert info.value.key_path == key_path
+
+
+@pytest.mark.parametrize("kind", ["robot", "image_source", "enable_switch"])
+def test_unknown_driver_lists_every_known_one(kind: str) -> None:
+    data = minimal()
+    data[kind] = {"driver": "no_such_driver"}
+    with pytest.raises(ConfigError) as info:
+        parse_config(data, "lab.yaml")
+    err = info.value
+    assert err.key_path == f"{kind}.driver"
+    assert "no_such_driver" in err.reason
+    known = registry.available(kind)
+    assert known, f"no {kind} driver registered"
+    for name in known:
+        assert name in err.reason
+
+
+def test_campaign_with_both_poses_and_generate() -> None:
+    data = minimal()
+    data["campaign"] = {"generate": {"count": 6}, "poses": [{"target_px": {"row": 100, "col": 100}}] * 6}
+    with pytest.raises(ConfigError) as info:
+        parse_config(data, "lab.yaml")
+    assert info.value.key_path.startswith("campaign")
+    assert "poses" in info.value.reason and "generate" in info.value.reason
+
+
+@pytest.mark.parametrize(
+    ("yaml_text", "key_path"),
+    [
+        ("servo: {gain: {lambda: .nan}}", "servo.gain.lambda"),
+        ("servo: {timeout_s: .inf}", "servo.timeout_s"),
+        ("servo: {timeout_s: -.Inf}", "servo.timeout_s"),
+        ("servo: {target_px: {row: .NaN, col: 3}}", "servo.target_px.row"),
+        ("servo: {estimator: {theta0_wire1: [.nan, 0, 0, 0]}}", "servo.estimator.theta0_wire1"),
+        ("sim: {phantom: {crossing_m: [.inf, 0, 0]}}", "sim.phantom.crossing_m"),
+        ("robot: {driver: sim, latency_s: .nan}", "robot.latency_s"),
+        ("robot: {driver: sim, max_linear_m_s: .inf}", "robot.max_linear_m_s"),
+    ],
+)
+def test_nan_and_inf_are_refused(tmp_path: Path, yaml_text: str, key_path: str) -> None:
+    data = minimal()
+    data.update(yaml.safe_load(yaml_text))
+    err = refused(write(tmp_path, yaml.safe_dump(data)))
+    assert err.key_path.startswith(key_path), err.one_line()
+
+
+@pytest.mark.parametrize(
+    ("text", "line"),
+    [
+        ("robot: {driver: sim\nimage_source: {driver: synthetic}\n", 2),
+        ("robot:\n  driver: sim\n   latency_s: 0.1\n", 3),
+        ("robot:\n\tdriver: sim\n", 2),
+        (MINIMAL + "servo:\n  gain:\n  \tlambda: 0.2\n", 6),
+        (MINIMAL + "recording_dir: 'unterminated\n", 5),
+    ],
+    ids=["unclosed flow", "bad indent", "tab indent", "tab in nested block", "unterminated quote"],
+)
+def test_bad_yaml_gives_its_line(tmp_path: Path, text: str, line: int) -> None:
+    err = refused(write(tmp_path, text))
+    assert err.key_path.startswith(f"line {line} "), err.one_line()
+    assert "YAML" in err.reason
+    if "\t" in text:
+        assert "\\t" in err.reason
+
+
+@pytest.mark.parametrize(
+    "tag",
+    [
+        "!!python/object/apply:os.system ['touch {marker}']",
+        "!!python/object/apply:subprocess.call [['touch', '{marker}']]",
+        "!!python/object/new:subprocess.Popen [['touch', '{marker}']]",
+        "!!python/name:os.system",
+        "!!python/module:os",
+    ],
+)
+def test_python_tags_are_refused_and_nothing_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, tag: str) -> None:
+    marker = tmp_path / "executed"
+    calls: list[object] = []
+    monkeypatch.setattr(os, "system", lambda *a, **k: calls.append(a))
+    monkeypatch.setattr(subprocess, "Popen", lambda *a, **k: calls.append(a))
+    monkeypatch.setattr(subprocess, "call", lambda *a, **k: calls.append(a))
+    p = write(tmp_path, MINIMAL + "servo: " + tag.format(marker=marker) + "\n")
+    err = refused(p)
+    assert err.key_path.startswith("line 4 ")
+    assert "python/" in err.reason
+    assert calls == [] and not marker.exists()
+
+
+@pytest.mark.parametrize(
+    ("content", "words"),
+    [
+        (b"", ("empty",)),
+        (b"# only a comment\n", ("empty",)),
+        (b"~\n", ("empty",)),
+        (bytes((i * 151 + 89) % 256 for i in range(700)), ("UTF-8",)),
+        (MINIMAL.encode() + b"# \x00\x01\x02\n", ("NUL",)),
+        (MINIMAL.encode("utf-16"), ("UTF-8",)),
+        (b"- robot\n- image_source\n", ("mapping", "list")),
+        (b"42\n", ("mapping", "int")),
+    ],
+    ids=["empty", "comments only", "null", "binary garbage", "NUL bytes", "UTF-16", "top-level list", "scalar"],
+)
+def test_whole_file_problems(tmp_path: Path, content: bytes, words: tuple[str, ...]) -> None:
+    err = refused(write(tmp_path, content))
+    assert err.key_path == ""
+    for w in words:
+        assert w in err.reason
+
+
+def test_huge_file_is_refused_before_parsing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    p = tmp_path / "huge.yaml"
+    with p.open("w") as f:
+        f.write(MINIMAL)
+        f.write("# padding\n" * (MAX_CONFIG_BYTES // 10 + 10))
+    assert p.stat().st_size > 1 << 20
+    monkeypatch.setattr(yaml, "safe_load", lambda *a, **k: pytest.fail("a huge file was parsed"))
+    err = refused(p)
+    assert err.key_path == "" and "too large" in err.reason and str(MAX_CONFIG_BYTES) in err.reason
+
+
+def test_folder_instead_of_a_file(tmp_path: Path) -> None:
+    err = refused(tmp_path)
+    assert err.key_path == "" and "folder" in err.reason
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    err = refused(tmp_path / "nope.yaml")
+    assert err.key_path == "" and "cannot read" in err.reason
+
+
+def test_read_yaml_returns_the_mapping(tmp_path: Path) -> None:
+    assert read_yaml(write(tmp_path, MINIMAL)) == minimal()
+
+
+def test_huge_integer_is_a_config_error(tmp_path: Path) -> None:
+    """PyYAML raises a bare ValueError on integers above Python's 4300-digit limit; that is still bad input."""
+    refused(write(tmp_path, MINIMAL + "probe: {image_size_px: {rows: 1" + "0" * 5000 + "}}\n"))
+
+
+def test_duplicate_keys_are_refused(tmp_path: Path) -> None:
+    """A second ``robot:`` block would silently replace the first one (safe_load keeps the last)."""
+    err = refused(write(tmp_path, MINIMAL + "robot: {driver: sim, latency_s: 0.5}\n"))
+    assert "duplicate" in err.reason.lower() and "robot" in err.one_line()

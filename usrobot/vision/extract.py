@@ -1,0 +1,503 @@
+"""Cross-wire feature extraction of paper section IV: the two wire-section points P1, P2 of a B-mode frame.
+
+Threshold -> binary closing -> connected components -> two blobs give their centers of mass; one blob
+(the sections have fused) is split by k-means and corrected with the truncated-disk model (``fusion``).
+Points are ``(row, col)`` pixels, pixel centers on integer coordinates. Identity is kept across frames by
+chaining results: ``res = extract_points(img, previous=res)``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+from dataclasses import replace as _replace
+
+import cv2
+import numpy as np
+
+from usrobot.vision.fusion import solve_fused
+from usrobot.vision.params import VisionParams
+
+_NAN2 = np.full((2, 2), np.nan)
+_ZERO2 = np.zeros((2, 2))
+_DEGENERATE_SEP_PX = 0.25  # below this the two points are one: the velocity memory is carried over
+_ASPECT_EMA = 0.3  # weight of a new separated-frame observation in the learnt section aspect
+_RING = np.ones((3, 3), np.uint8)
+
+
+@dataclass(frozen=True, slots=True)
+class Diagnostics:
+    """What the extractor saw and did; fused-model lengths are in row pixels with columns divided by aspect."""
+
+    threshold: float = math.nan
+    roi: tuple[int, int, int, int] = (0, 0, 0, 0)  # searched region (row0, row1, col0, col1), end exclusive
+    n_blobs: int = 0  # blobs within [min_area_px, max_area_px]
+    dropped: int = 0  # blobs seen but not used as sections
+    areas_px: tuple[float, ...] = ()  # areas of the kept blobs, or of the two k-means halves when fused
+    r_px: float = math.nan
+    d_c_px: float = math.nan
+    d_m_px: float = math.nan
+    aspect: float = 1.0  # section width / height used for the fused model
+    solver: str = ""
+    full_frame_retry: bool = False
+    note: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class PointsResult:
+    """Extracted P1, P2 (rows of ``points_px``, each ``(row, col)``; NaN when not found) and diagnostics.
+
+    ``velocity_px`` (per frame) and ``learnt_aspect`` are tracking state for the next call: pass the whole
+    result as ``previous``.
+    """
+
+    points_px: np.ndarray
+    n_found: int
+    fused: bool
+    method: str  # "components", "kmeans_dc" / "kmeans" / "centroid" (fused), "single", "none", "rejected"
+    diagnostics: Diagnostics
+    velocity_px: np.ndarray
+    learnt_aspect: float = math.nan
+
+    @property
+    def distance_px(self) -> float:
+        """Distance between P1 and P2 in pixels (NaN unless both are found)."""
+        return float(np.hypot(*(self.points_px[1] - self.points_px[0]))) if self.n_found == 2 else math.nan
+
+
+@dataclass(slots=True)
+class _Blob:
+    label: int
+    area: int
+    center: np.ndarray  # binary center of mass (row, col), full-image coordinates
+    box: tuple[int, int, int, int]  # (row0, row1, col0, col1) in region coordinates, end exclusive
+
+
+@dataclass(slots=True)
+class _Previous:
+    points: np.ndarray  # (2, 2), NaN rows for unknown
+    predicted: np.ndarray
+    velocity: np.ndarray
+    learnt_aspect: float
+
+    @property
+    def valid(self) -> np.ndarray:
+        return np.isfinite(self.points).all(axis=1)
+
+    @property
+    def both(self) -> bool:
+        return bool(self.valid.all())
+
+
+@dataclass(slots=True)
+class _Region:
+    """The searched part of the frame with its labels and threshold."""
+
+    image: np.ndarray
+    labels: np.ndarray
+    origin: tuple[int, int]
+    frame_shape: tuple[int, int]
+    level: float
+
+    def touches_cut_edge(self, blob: _Blob) -> bool:
+        """The blob reaches an ROI edge that is not also an image edge (so it may be cut)."""
+        r0, r1, c0, c1 = blob.box
+        h, w = self.labels.shape
+        o_r, o_c = self.origin
+        return (
+            (r0 == 0 and o_r > 0)
+            or (c0 == 0 and o_c > 0)
+            or (r1 == h and o_r + h < self.frame_shape[0])
+            or (c1 == w and o_c + w < self.frame_shape[1])
+        )
+
+
+def _check_image(image: object) -> np.ndarray:
+    """Reject what OpenCV would choke on, with a message that says what to pass instead."""
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
+    if image.ndim != 2:
+        hint = " (convert color frames with cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))" if image.ndim == 3 else ""
+        raise ValueError(f"image must be 2-D grayscale, got shape {image.shape}{hint}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {image.dtype}")
+    if image.size == 0:
+        raise ValueError(f"image is empty, shape {image.shape}")
+    return image
+
+
+def _unpack_previous(previous: PointsResult | np.ndarray | None, predict: bool) -> _Previous | None:
+    """Normalize ``previous`` (a result, a (2, 2) array or None) and predict this frame's points."""
+    if previous is None:
+        return None
+    if isinstance(previous, PointsResult):
+        pts, vel, aspect = previous.points_px, previous.velocity_px, previous.learnt_aspect
+    else:
+        pts = np.asarray(previous, dtype=np.float64)
+        if pts.shape != (2, 2):
+            raise ValueError(f"previous must be a PointsResult or a (2, 2) array of (row, col), got {pts.shape}")
+        vel, aspect = _ZERO2, math.nan
+    if not np.isfinite(pts).any():
+        return None
+    pts = np.where(np.isfinite(pts).all(axis=1, keepdims=True), pts, np.nan)
+    vel = np.nan_to_num(vel) if predict else _ZERO2
+    return _Previous(pts, pts + vel, vel, aspect)
+
+
+class PointExtractor:
+    """Reusable extractor holding its work buffers, for the per-frame hot path of the servo loop."""
+
+    def __init__(self, params: VisionParams | None = None) -> None:
+        self.params = params or VisionParams()
+        p = self.params
+        k = p.close_kernel_px
+        self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k > 1 else None
+        self._criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, p.kmeans_max_iter, p.kmeans_eps_px)
+        self._capacity = 0
+        self._ensure(576 * 768)
+
+    def _ensure(self, n: int) -> None:
+        if n > self._capacity:
+            self._bin = np.empty(n, np.uint8)
+            self._closed = np.empty(n, np.uint8)
+            self._labels = np.empty(n, np.int32)
+            self._capacity = n
+
+    def __call__(self, image: np.ndarray, previous: PointsResult | np.ndarray | None = None) -> PointsResult:
+        """Extract P1, P2 from ``image`` (2-D uint8); ``previous`` keeps identity and places the ROI."""
+        image = _check_image(image)
+        prev = _unpack_previous(previous, self.params.identity_predict)
+        roi = self._roi(image.shape, prev)
+        res = self._extract(image, roi, prev)
+        if roi is not None and (res.n_found < max(int(prev.valid.sum()), 1) or res.diagnostics.note.startswith("edge")):
+            res = self._extract(image, None, prev, retry=True)  # lost in the ROI: search the whole frame
+        return res
+
+    def _roi(self, shape: tuple[int, ...], prev: _Previous | None) -> tuple[int, int, int, int] | None:
+        """Box around the previous and predicted points plus the margin, or None for the full frame."""
+        m = self.params.roi_margin_px
+        if prev is None or m == 0:
+            return None
+        pts = np.concatenate([prev.points, prev.predicted])
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        r0 = max(math.floor(pts[:, 0].min()) - m, 0)
+        r1 = min(math.ceil(pts[:, 0].max()) + m + 1, shape[0])
+        c0 = max(math.floor(pts[:, 1].min()) - m, 0)
+        c1 = min(math.ceil(pts[:, 1].max()) + m + 1, shape[1])
+        if r1 - r0 < 2 or c1 - c0 < 2 or (r1 - r0) * (c1 - c0) >= shape[0] * shape[1]:
+            return None
+        return r0, r1, c0, c1
+
+    def _threshold(self, region: np.ndarray, bin_img: np.ndarray) -> float:
+        """Binarize ``region`` into ``bin_img`` (0/1) and return the level used (pixels above it are on)."""
+        p = self.params
+        if p.threshold_mode == "otsu":
+            level, _ = cv2.threshold(region, 0, 1, cv2.THRESH_BINARY | cv2.THRESH_OTSU, dst=bin_img)
+            return float(level)
+        if p.threshold_mode == "fixed":
+            level = float(p.threshold_level)
+        else:
+            hist = cv2.calcHist([region], [0], None, [256], [0, 256]).ravel()
+            cum = np.cumsum(hist)
+            n = cum[-1]
+            p50, p90 = np.searchsorted(cum, (0.5 * n, 0.9 * n))
+            peak = 255 - int(np.searchsorted(np.cumsum(hist[::-1]), min(p.peak_rank_px, n)))
+            level = max(
+                p50 + p.threshold_peak_fraction * (peak - p50),
+                p50 + p.threshold_noise_k * (p90 - p50),
+                float(p.threshold_min_level),
+            )
+            level = float(min(math.floor(level), 255))
+        cv2.threshold(region, level, 1, cv2.THRESH_BINARY, dst=bin_img)
+        return level
+
+    def _extract(
+        self,
+        image: np.ndarray,
+        roi: tuple[int, int, int, int] | None,
+        prev: _Previous | None,
+        retry: bool = False,
+    ) -> PointsResult:
+        p = self.params
+        r0, r1, c0, c1 = roi if roi is not None else (0, image.shape[0], 0, image.shape[1])
+        sub = image[r0:r1, c0:c1]
+        h, w = sub.shape
+        self._ensure(h * w)
+        bin_img = self._bin[: h * w].reshape(h, w)
+        level = self._threshold(sub, bin_img)
+        work = bin_img
+        if self._kernel is not None:
+            work = self._closed[: h * w].reshape(h, w)
+            cv2.morphologyEx(bin_img, cv2.MORPH_CLOSE, self._kernel, dst=work)
+        diag = Diagnostics(threshold=level, roi=(r0, r1, c0, c1), full_frame_retry=retry)
+        if cv2.countNonZero(work) > p.max_foreground_fraction * h * w:
+            return self._empty(prev, diag, "rejected", "too many pixels above threshold (noise or saturation)")
+        labels = self._labels[: h * w].reshape(h, w)
+        blobs, n_blobs, n_big = self._components(work, labels, (r0, c0))
+        diag = _replace(diag, n_blobs=n_blobs)
+        if not blobs:
+            note = f"{n_big} blob(s) above max_area_px" if n_big else "no blob of min_area_px"
+            return self._empty(prev, diag, "none", note)
+        region = _Region(sub, labels, (r0, c0), (image.shape[0], image.shape[1]), level)
+        return self._interpret(blobs, n_blobs, region, prev, diag)
+
+    def _components(
+        self, work: np.ndarray, labels: np.ndarray, origin: tuple[int, int]
+    ) -> tuple[list[_Blob], int, int]:
+        """Label ``work`` and return the two largest blobs within the area limits, their count, and the
+        number of too-large blobs.
+
+        Same labels and statistics as ``cv2.connectedComponentsWithStats``, but the statistics are
+        gathered from the (few) foreground pixels only, which is several times faster on full frames.
+        """
+        p = self.params
+        n, _ = cv2.connectedComponents(work, labels=labels, connectivity=p.connectivity, ltype=cv2.CV_32S)
+        nz = cv2.findNonZero(work)
+        if n < 2 or nz is None:
+            return [], 0, 0
+        nz = nz.reshape(-1, 2)  # (x=col, y=row); OpenCV 4 adds a middle axis of 1
+        cols, rows = nz[:, 0], nz[:, 1]
+        lab = labels[rows, cols]
+        areas = np.bincount(lab, minlength=n)
+        areas[0] = 0
+        ok = (areas >= p.min_area_px) & (areas <= p.max_area_px)
+        n_blobs, n_big = int(np.count_nonzero(ok)), int(np.count_nonzero(areas > p.max_area_px))
+        top = np.flatnonzero(ok)
+        top = top[np.argsort(-areas[top], kind="stable")[:2]]
+        blobs = []
+        for i in top:
+            sel = lab == i
+            br, bc = rows[sel], cols[sel]
+            center = np.array([br.mean() + origin[0], bc.mean() + origin[1]])
+            box = (int(br.min()), int(br.max()) + 1, int(bc.min()), int(bc.max()) + 1)
+            blobs.append(_Blob(int(i), int(areas[i]), center, box))
+        return blobs, n_blobs, n_big
+
+    @staticmethod
+    def _empty(prev: _Previous | None, diag: Diagnostics, method: str, note: str) -> PointsResult:
+        aspect = prev.learnt_aspect if prev is not None else math.nan
+        return PointsResult(_NAN2.copy(), 0, False, method, _replace(diag, note=note), _ZERO2.copy(), aspect)
+
+    def _interpret(
+        self, blobs: list[_Blob], n_blobs: int, region: _Region, prev: _Previous | None, diag: Diagnostics
+    ) -> PointsResult:
+        """Decide between two separated sections, two fused ones and a single section."""
+        p = self.params
+        largest = blobs[0]
+        fused_by_prev = prev is not None and prev.both and self._covers(largest, region, prev.predicted)
+        learnt = prev.learnt_aspect if prev is not None else math.nan
+        if len(blobs) > 1 and blobs[1].area >= p.min_area_ratio * largest.area and not fused_by_prev:
+            kept = blobs[:2]
+            pts = np.stack([self._center(b, region) for b in kept])
+            learnt = self._learn_aspect(kept, region, learnt)
+            n_found, fused, method = 2, False, "components"
+            diag = _replace(diag, areas_px=tuple(float(b.area) for b in kept))
+        elif prev is not None and not fused_by_prev and not (prev.both and self._near_both(largest, region, prev)):
+            kept = [largest]  # the other section left the plane or the frame: not a fusion
+            pts = np.stack([self._center(largest, region)] * 2)
+            n_found, fused, method = 1, False, "single"
+            diag = _replace(diag, areas_px=(float(largest.area),))
+        else:
+            kept = [largest]
+            aspect = p.section_aspect if p.section_aspect != "auto" else (learnt if math.isfinite(learnt) else 1.0)
+            pts, diag = self._split_fused(largest, region, prev, aspect, diag)
+            n_found, fused, method = 2, True, p.fused_model
+        dropped = n_blobs - len(kept)
+        note = f"kept {len(kept)} largest of {n_blobs} blobs" if dropped else ""
+        if any(region.touches_cut_edge(b) for b in kept):
+            note = "edge: a kept blob touches the ROI edge" + (f"; {note}" if note else "")
+        diag = _replace(diag, dropped=dropped, note=note)
+        return self._identify(pts, n_found, fused, method, diag, prev, learnt)
+
+    @staticmethod
+    def _covers(blob: _Blob, region: _Region, pts: np.ndarray) -> bool:
+        """Both predicted points fall on this blob's pixels: the sections are (still) fused."""
+        h, w = region.labels.shape
+        for row, col in pts:
+            r, c = round(row) - region.origin[0], round(col) - region.origin[1]
+            if not (0 <= r < h and 0 <= c < w) or region.labels[r, c] != blob.label:
+                return False
+        return True
+
+    def _near_both(self, blob: _Blob, region: _Region, prev: _Previous) -> bool:
+        """Both predicted points lie within ``max_jump_px`` of the blob's box (fusion, not a lost section)."""
+        r0, r1, c0, c1 = blob.box
+        lo = np.array([r0 + region.origin[0], c0 + region.origin[1]], float)
+        hi = np.array([r1 - 1 + region.origin[0], c1 - 1 + region.origin[1]], float)
+        gap = np.maximum(np.maximum(lo - prev.predicted, prev.predicted - hi), 0.0)
+        return bool((np.hypot(gap[:, 0], gap[:, 1]) <= self.params.max_jump_px).all())
+
+    def _pixels(self, blob: _Blob, region: _Region) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Blob pixel coordinates (N, 2) in the frame, their weights, and the binary-mask flag per pixel.
+
+        With ``subpixel_edge`` > 0 the pixels of the blob grown by one pixel count by a linear ramp of
+        their gray level around the threshold, which makes area and centroids sub-pixel; else 1 each.
+        """
+        h, w = region.labels.shape
+        grow = 1 if self.params.subpixel_edge > 0.0 else 0
+        r0, r1 = max(blob.box[0] - grow, 0), min(blob.box[1] + grow, h)
+        c0, c1 = max(blob.box[2] - grow, 0), min(blob.box[3] + grow, w)
+        mask = region.labels[r0:r1, c0:c1] == blob.label
+        if grow:
+            vals = region.image[r0:r1, c0:c1].astype(np.float32)
+            ramp = self.params.subpixel_edge * max(float(vals[mask].max()) - region.level, 1.0)
+            wts = np.clip(0.5 + (vals - region.level) / ramp, 0.0, 1.0)
+            wts *= cv2.dilate(mask.view(np.uint8), _RING)
+        else:
+            wts = mask.astype(np.float32)
+        rows, cols = np.nonzero(wts)
+        xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1).astype(np.float64)
+        return xy, wts[rows, cols].astype(np.float64), mask[rows, cols]
+
+    def _center(self, blob: _Blob, region: _Region) -> np.ndarray:
+        """Center of mass of one separated section."""
+        if self.params.subpixel_edge == 0.0:
+            return blob.center
+        xy, wts, _ = self._pixels(blob, region)
+        return (wts @ xy) / wts.sum()
+
+    def _learn_aspect(self, kept: list[_Blob], region: _Region, learnt: float) -> float:
+        """Update the section width/height estimate from the second moments of separated sections."""
+        if self.params.section_aspect != "auto":
+            return learnt
+        obs = []
+        for b in kept:
+            r0, r1, c0, c1 = b.box
+            m = cv2.moments((region.labels[r0:r1, c0:c1] == b.label).view(np.uint8), binaryImage=True)
+            if m["mu02"] > 0 and m["mu20"] > 0:
+                obs.append(math.sqrt(m["mu20"] / m["mu02"]))
+        if not obs:
+            return learnt
+        value = float(np.mean(obs))
+        return value if not math.isfinite(learnt) else (1 - _ASPECT_EMA) * learnt + _ASPECT_EMA * value
+
+    def _split_fused(
+        self, blob: _Blob, region: _Region, prev: _Previous | None, aspect: float, diag: Diagnostics
+    ) -> tuple[np.ndarray, Diagnostics]:
+        """k-means split of a fused blob (columns scaled by 1/aspect) and the d_c correction of section IV.
+
+        k-means runs on the binary pixel list; area A and the half centroids M1, M2 are then measured on
+        both sides of the k-means bisector with the (sub-pixel) weights of ``_pixels``.
+        """
+        p = self.params
+        scale = np.array([1.0, 1.0 / aspect])
+        xy, wts, on = self._pixels(blob, region)
+        xy *= scale
+        mid = (wts @ xy) / wts.sum()
+        diag = _replace(diag, aspect=aspect)
+        samples = xy[on].astype(np.float32)
+        init = self._initial_labels(samples, prev, scale) if p.fused_model != "centroid" else None
+        if init is None:
+            return self._both_at(mid, scale), _replace(diag, areas_px=(float(wts.sum()),), solver="centroid")
+        _, _, centers = cv2.kmeans(samples, 2, init, self._criteria, 1, cv2.KMEANS_USE_INITIAL_LABELS)
+        sep = centers[1].astype(np.float64) - centers[0]
+        norm = float(np.hypot(*sep))
+        u = sep / norm if norm > 0.0 else np.array([0.0, 1.0])
+        proj = (xy - 0.5 * (centers[0] + centers[1])) @ u
+        side = proj > 0.0
+        halves = (float(wts[~side].sum()), float(wts[side].sum()))
+        if min(halves) == 0.0 or norm == 0.0:
+            return self._both_at(mid, scale), _replace(diag, areas_px=halves, d_c_px=0.0, solver="degenerate")
+        m_neg = (wts[~side] @ xy[~side]) / halves[0]
+        m_pos = (wts[side] @ xy[side]) / halves[1]
+        d_m = max(0.5 * float((m_pos - m_neg) @ u), 0.0)
+        if p.fused_model == "kmeans":
+            r, d_c, solver = math.nan, d_m, "kmeans"
+        else:
+            sol = solve_fused(0.5 * sum(halves) / aspect, d_m)
+            r, d_c, solver = sol.r_px, sol.d_c_px, sol.status
+        pts = np.stack([mid - d_c * u, mid + d_c * u]) / scale
+        return pts, _replace(diag, areas_px=halves, r_px=r, d_c_px=d_c, d_m_px=d_m, solver=solver)
+
+    @staticmethod
+    def _both_at(mid: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        """Both points at ``mid`` (given in aspect-scaled coordinates)."""
+        return np.stack([mid, mid]) / scale
+
+    @staticmethod
+    def _initial_labels(xy: np.ndarray, prev: _Previous | None, scale: np.ndarray) -> np.ndarray | None:
+        """Deterministic k-means seed: nearest predicted point, else the sign along the blob's major axis."""
+        if xy.shape[0] < 2:
+            return None
+        if prev is not None and prev.both:
+            seeds = (prev.predicted * scale).astype(np.float32)
+            d = xy[:, None, :] - seeds[None, :, :]
+            lab = np.einsum("nkj,nkj->nk", d, d).argmin(axis=1).astype(np.int32)
+            if 0 < lab.sum() < lab.size:
+                return lab.reshape(-1, 1)
+        centered = xy - xy.mean(axis=0)
+        _, vecs = np.linalg.eigh(centered.T @ centered)
+        axis = vecs[:, -1] if (vecs[1, -1], vecs[0, -1]) > (0.0, 0.0) else -vecs[:, -1]  # toward +col, then +row
+        lab = (centered @ axis > 0).astype(np.int32)
+        if not 0 < lab.sum() < lab.size:
+            lab = (np.arange(lab.size) >= lab.size // 2).astype(np.int32)
+        return lab.reshape(-1, 1)
+
+    @staticmethod
+    def _identify(
+        pts: np.ndarray,
+        n_found: int,
+        fused: bool,
+        method: str,
+        diag: Diagnostics,
+        prev: _Previous | None,
+        learnt: float,
+    ) -> PointsResult:
+        """Order the points so P1 stays wire 1 (nearest its predicted position) and update tracking state.
+
+        For two points only the sign of (P2 - P1) . (predicted P2 - predicted P1) matters, so a constant
+        velocity prediction carries the identity through a crossing where both points coincide.
+        """
+        vel = _ZERO2.copy()
+        if n_found == 1:
+            out = _NAN2.copy()
+            k = 0
+            if prev is not None:
+                d = np.hypot(*(prev.predicted - pts[0]).T)
+                k = int(np.nanargmin(d)) if np.isfinite(d).any() else 0
+            out[k] = pts[0]
+            if prev is not None and prev.valid[k]:
+                vel[k] = out[k] - prev.points[k]
+            return PointsResult(out, 1, fused, method, diag, vel, learnt)
+        a, b = pts
+        if prev is not None and prev.both:
+            swap = float(np.dot(b - a, prev.predicted[1] - prev.predicted[0])) < 0.0
+        elif prev is not None:
+            k = int(np.flatnonzero(prev.valid)[0])
+            b_closer = np.hypot(*(b - prev.points[k])) < np.hypot(*(a - prev.points[k]))
+            swap = b_closer if k == 0 else not b_closer
+        else:
+            swap = (b[1], b[0]) < (a[1], a[0])  # no history: P1 is the left-most (then upper) section
+        out = np.stack([b, a]) if swap else np.stack([a, b])
+        if prev is not None and prev.both:
+            s_old = np.hypot(*(prev.points[1] - prev.points[0]))
+            s_new = np.hypot(*(out[1] - out[0]))
+            if s_old < _DEGENERATE_SEP_PX and s_new < _DEGENERATE_SEP_PX:
+                vel = prev.velocity.copy()  # both frames fully overlapped: keep the motion memory
+            else:
+                vel = out - prev.points
+        return PointsResult(out, 2, fused, method, diag, vel, learnt)
+
+
+_local = threading.local()
+
+
+def extract_points(
+    image: np.ndarray, previous: PointsResult | np.ndarray | None = None, params: VisionParams | None = None
+) -> PointsResult:
+    """Extract P1, P2 of the cross-wire phantom from one 2-D uint8 frame (paper section IV).
+
+    ``previous`` (the last result, or a (2, 2) array of (row, col) points) keeps P1/P2 identity, seeds the
+    k-means split of fused sections and places the ROI. Work buffers are cached per thread and params.
+    """
+    params = params or VisionParams()
+    cache = getattr(_local, "extractors", None)
+    if cache is None:
+        cache = _local.extractors = {}
+    extractor = cache.get(params)
+    if extractor is None:
+        if len(cache) >= 8:
+            cache.clear()
+        extractor = cache[params] = PointExtractor(params)
+    return extractor(image, previous)
