@@ -268,9 +268,10 @@ class CANopen402Robot(Robot):
         self._tpdo_event = threading.Event()
         self._tpdo_lock = threading.Lock()
         self._tx_lock = threading.RLock()
-        self._cycle_lock = threading.Lock()
+        self._cycle_lock = threading.RLock()
         self._fault_lock = threading.Lock()
         self._fault: str | None = None
+        self._halt_unconfirmed = False
         self._armed = False
         self._cmd: tuple[np.ndarray, TwistFrame] = (np.zeros(6), "base")
         self._cmd_wall = time.monotonic()
@@ -332,7 +333,7 @@ class CANopen402Robot(Robot):
             bus = self.sim.wrap_master_bus(bus)
         net = canopen.Network(bus)
         net.NOTIFIER_CYCLE = 0.05  # quick close: the notifier thread polls the bus at this period
-        net.listeners.append(_ErrorFrames(self._set_fault))
+        net.listeners.append(_ErrorFrames(lambda msg: self._set_fault(msg, from_bus=True)))
         net.connect()
         self.network = net
         od_source = None
@@ -535,18 +536,24 @@ class CANopen402Robot(Robot):
         self._hb_state[i] = state
         if self._armed and state != 5:
             name = canopen.nmt.NMT_STATES.get(state, f"0x{state:02X}")
-            self._set_fault(f"canopen402: node {self.node_ids[i]} left NMT OPERATIONAL (heartbeat reports {name})")
+            self._set_fault(
+                f"canopen402: node {self.node_ids[i]} left NMT OPERATIONAL (heartbeat reports {name})", from_bus=True
+            )
 
     def _on_emcy(self, i: int, e: canopen.emcy.EmcyError) -> None:
         if self._armed and e.code & 0xFF00:
             self._set_fault(
                 f"canopen402: node {self.node_ids[i]}: EMCY 0x{e.code:04X} ({e.get_desc()}), "
-                f"error register 0x{e.register:02X}"
+                f"error register 0x{e.register:02X}",
+                from_bus=True,
             )
 
     # -- faults ----------------------------------------------------------------------------------------
-    def _set_fault(self, msg: str) -> None:
-        """Latch a fault (the first message is kept) and command zero velocity + quick stop at once."""
+    def _set_fault(self, msg: str, from_bus: bool = False) -> None:
+        """Latch a fault (the first message is kept) and command zero velocity + quick stop at once.
+
+        From a bus callback (``from_bus``) the halt is sent without waiting; the next call from the run
+        (``fault()``, hence every public call) repeats it and waits for the drives' answers."""
         with self._fault_lock:
             self.fault_log.append((self.clock.now(), msg))
             first = self._fault is None
@@ -554,11 +561,17 @@ class CANopen402Robot(Robot):
                 self._fault = msg
         if first:
             log.error("%s", msg)
-            self._halt()
+            self._halt_unconfirmed = from_bus
+            self._halt(wait=not from_bus)
 
-    def _halt(self) -> None:
-        """Zero target velocity and quick stop to every drive, then SYNC; no waiting, never raises."""
+    def _halt(self, wait: bool) -> None:
+        """Zero target velocity and quick stop to every drive, then SYNC (and, with ``wait``, the TPDOs);
+        never raises."""
         try:
+            if wait:
+                with self._cycle_lock:
+                    self._exchange([(QUICK_STOP, 0)] * len(self._rpdo), self._tpdo_wait_s(), allow_faulted=True)
+                return
             with self._tx_lock:
                 for m in self._rpdo:
                     m[0x6040].raw = QUICK_STOP
@@ -566,9 +579,12 @@ class CANopen402Robot(Robot):
                     m.transmit()
                 if self.network is not None:
                     self.network.sync.transmit()
-            self._last_cw = [QUICK_STOP] * len(self._rpdo)
         except Exception as exc:
             log.warning("canopen402: sending quick stop failed: %s", exc)
+
+    def _tpdo_wait_s(self) -> float:
+        """How long a cycle waits for the TPDOs: to the answer on a simulated clock, a period on hardware."""
+        return self.options.pdo_timeout_s if self._simulated else self._period
 
     def _check_links(self) -> None:
         """Heartbeat and TPDO ages (wall time: bus traffic is real even on a simulated clock)."""
@@ -601,6 +617,9 @@ class CANopen402Robot(Robot):
 
     def fault(self) -> str | None:
         self._check_links()
+        if self._halt_unconfirmed:
+            self._halt_unconfirmed = False
+            self._halt(wait=True)
         return self._fault
 
     def reset_faults(self) -> None:
@@ -614,7 +633,7 @@ class CANopen402Robot(Robot):
                 self._exchange([(DISABLE_VOLTAGE, 0)] * len(self._nodes), self.options.pdo_timeout_s, True)
                 self._enable()
             except Exception:
-                self._halt()  # drives already re-enabled must not stay so while another is faulted
+                self._halt(wait=True)  # drives already re-enabled must not stay so while another is faulted
                 raise
             finally:
                 self._armed = True
@@ -663,15 +682,15 @@ class CANopen402Robot(Robot):
         with self._cycle_lock:
             self._check_links()
             if self._fault is not None:
-                self._halt()
+                self._halt(wait=True)
                 return
             now = self.clock.now()
             if self._last_cycle_t is not None and self._simulated:
                 self._dt_pred = max(self._period, now - self._last_cycle_t)
             self._last_cycle_t = now
             vel = self._joint_counts_per_s(self.joint_positions())
-            wait = self.options.pdo_timeout_s if self._simulated else self._period
-            if not self._exchange([(ENABLE_OPERATION, int(v)) for v in vel], wait) and self._fault is None:
+            cmds = [(ENABLE_OPERATION, int(v)) for v in vel]
+            if not self._exchange(cmds, self._tpdo_wait_s()) and self._fault is None:
                 late = time.monotonic() - self._tpdo_time > self.options.pdo_timeout_s
                 if late.any():
                     nodes = [self.node_ids[i] for i in np.flatnonzero(late)]
@@ -755,7 +774,7 @@ class CANopen402Robot(Robot):
             if not self.is_open:
                 return
             if self._fault is not None:
-                self._halt()
+                self._halt(wait=True)
             else:
                 self._cycle()
         except Exception as exc:

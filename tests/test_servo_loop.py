@@ -68,7 +68,7 @@ def test_every_stop_cause_stops_the_robot(repo, edits, reason):
     assert robot.stop_times, "robot.stop() never called"
     # the robot is commanded to zero within the same simulated instant the fault was seen
     assert res.fault_seen_time_s is None or res.stop_time_s - res.fault_seen_time_s <= robot.control_period_s
-    last_t, last_twist, _ = robot.command_log[-1]
+    _, last_twist, _ = robot.command_log[-1]
     assert np.all(last_twist == 0)
 
 
