@@ -276,6 +276,8 @@ class CANopen402Robot(Robot):
         self._cmd: tuple[np.ndarray, TwistFrame] = (np.zeros(6), "base")
         self._cmd_wall = time.monotonic()
         self._last_cycle_t: float | None = None
+        self._sample_t = -np.inf
+        self._last_cmds: list[tuple[int, int]] = [(ENABLE_OPERATION, 0)] * n
         self._dt_pred = self._period
         self._t_open = self.clock.now()
         self._thread: threading.Thread | None = None
@@ -657,6 +659,7 @@ class CANopen402Robot(Robot):
                 assert self.network is not None
                 self.network.sync.transmit()
                 self._last_cw = [cw for cw, _ in cmds]
+                self._last_cmds = list(cmds)
         except can.CanError as exc:
             self._set_fault(f"canopen402: bus error: {type(exc).__name__}: {exc}")
             return False
@@ -677,27 +680,38 @@ class CANopen402Robot(Robot):
         counts = np.rint(cmd.qd_rad_s * self._cpr * self._vel_factor)
         return np.clip(counts, *_INT32).astype(np.int64)
 
-    def _cycle(self) -> None:
-        """One control cycle: held twist -> joint velocities -> RPDO + SYNC -> TPDO -> checks."""
+    def _cycle(self, command: bool = True) -> None:
+        """One control cycle: held twist -> joint velocities -> RPDO + SYNC -> TPDO -> checks.
+
+        ``command=False`` only samples: the drives keep the velocities they have. On a simulated clock,
+        when time moved since the last sample, the positions are sampled first so that the twist is
+        solved at the current joint angles."""
         with self._cycle_lock:
             self._check_links()
             if self._fault is not None:
                 self._halt(wait=True)
                 return
             now = self.clock.now()
+            if not command or (self._simulated and now > self._sample_t):
+                self._transfer(self._last_cmds)
+                if not command or self._fault is not None:
+                    return
             if self._last_cycle_t is not None and self._simulated:
                 self._dt_pred = max(self._period, now - self._last_cycle_t)
             self._last_cycle_t = now
             vel = self._joint_counts_per_s(self.joint_positions())
-            cmds = [(ENABLE_OPERATION, int(v)) for v in vel]
-            if not self._exchange(cmds, self._tpdo_wait_s()) and self._fault is None:
-                late = time.monotonic() - self._tpdo_time > self.options.pdo_timeout_s
-                if late.any():
-                    nodes = [self.node_ids[i] for i in np.flatnonzero(late)]
-                    self._set_fault(
-                        f"canopen402: node(s) {nodes}: no TPDO within {self.options.pdo_timeout_s} s of SYNC"
-                    )
-            self._check_states()
+            self._transfer([(ENABLE_OPERATION, int(v)) for v in vel])
+
+    def _transfer(self, cmds: list[tuple[int, int]]) -> None:
+        """Exchange + the checks of the answer: TPDO ages, drive states."""
+        if self._exchange(cmds, self._tpdo_wait_s()):
+            self._sample_t = self.clock.now()
+        elif self._fault is None:
+            late = time.monotonic() - self._tpdo_time > self.options.pdo_timeout_s
+            if late.any():
+                nodes = [self.node_ids[i] for i in np.flatnonzero(late)]
+                self._set_fault(f"canopen402: node(s) {nodes}: no TPDO within {self.options.pdo_timeout_s} s of SYNC")
+        self._check_states()
 
     def _run(self) -> None:
         """Wall-clock cycle thread (hardware): one cycle per control period."""
@@ -717,6 +731,7 @@ class CANopen402Robot(Robot):
     def _guarded(self, call: str, fn: Any) -> Any:
         """Run a public call; an unexpected exception latches a fault (quick stop) before propagating."""
         try:
+            self.check()
             self._raise_injected(call)
             return fn()
         except RobotFault:
@@ -739,9 +754,8 @@ class CANopen402Robot(Robot):
             raise RobotFault("canopen402: not open")
 
         def _pose() -> np.ndarray:
-            self.check()
             if self._simulated:
-                self._cycle()
+                self._cycle(command=False)
                 self.check()
             return self.kin.forward(self.joint_positions())
 
@@ -757,7 +771,6 @@ class CANopen402Robot(Robot):
             raise RobotFault("canopen402: not open")
 
         def _send() -> None:
-            self.check()
             self._cmd = (tw.copy(), frame)
             self._cmd_wall = time.monotonic()
             if self._simulated:

@@ -19,6 +19,7 @@ from pydantic import ValidationError
 from usrobot.drivers.canopen402 import CANopen402Options, CANopen402Robot, decode_statusword, next_controlword
 
 from usrobot import geometry as geo
+from usrobot import kinematics as km
 from usrobot.interfaces import DriverContext, DriverError, RobotFault, SimClock, WallClock
 from usrobot.kinematics import UR5E_DH
 from usrobot.sim.can_drives import SimDriveSpec, SimulatedCiA402Drives
@@ -31,7 +32,8 @@ DH = [{"a_m": lk.a_m, "d_m": lk.d_m, "alpha_deg": float(np.rad2deg(lk.alpha_rad)
 FRAME_S = 0.04
 
 
-def _joints(**over: Any) -> list[dict[str, Any]]:
+def _joints(over: dict[int, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    over = over or {}
     return [
         {
             "node_id": i + 1,
@@ -196,7 +198,7 @@ def test_frames_follow_cia402(rig) -> None:
         assert states[-1] == "READY TO SWITCH ON"
         # heartbeat 0x700+id: boot-up (0), pre-operational (0x7F), operational (5); then NMT stopped
         hb = _dedupe([m.data[0] for m in f if m.arbitration_id == 0x700 + nid])
-        assert hb == [0, 0x7F, 5]
+        assert hb in ([0, 0x7F, 5], [0, 0x7F, 5, 4])  # a last heartbeat (4) if it came before the bus closed
         assert sim.drives[nid - 1].node.nmt.state == "STOPPED"
     # each cycle: one RPDO per node, then one SYNC (0x80, no data), then the TPDOs
     syncs = _positions(f, lambda m: m.arbitration_id == 0x80)
@@ -231,9 +233,16 @@ def test_ee_twist_moves_the_pose_as_the_jacobian_predicts(rig) -> None:
         r.clock.advance(FRAME_S)
         robot.send_velocity(twist, "ee")
     T1 = robot.pose()
+    # the joints moved as the DLS velocities re-solved at each command, held for each frame
+    q = q0.copy()
+    for _ in range(n):
+        q = q + km.twist_to_joint_velocities(robot.kin, q, twist, "ee", robot.limits, FRAME_S).qd_rad_s * FRAME_S
+    np.testing.assert_allclose(robot.joint_positions(), q, atol=1e-6)
+    np.testing.assert_allclose(T1, robot.kin.forward(q), atol=1e-6)
+    # which is the commanded constant body twist, to first order in the frame period
     expect = geo.integrate_body_twist(T0, twist, n * FRAME_S)
-    np.testing.assert_allclose(T1[:3, 3], expect[:3, 3], atol=2e-5)
-    assert np.linalg.norm(geo.theta_u(expect[:3, :3].T @ T1[:3, :3])) < 2e-5
+    np.testing.assert_allclose(T1[:3, 3], expect[:3, 3], atol=1e-4)
+    assert np.linalg.norm(geo.theta_u(expect[:3, :3].T @ T1[:3, :3])) < 1e-4
     assert np.linalg.norm(T1[:3, 3] - T0[:3, 3]) > 0.004  # it did move
     # the world (synthetic images) sees the same arm
     np.testing.assert_allclose(r.world.true_base_T_ee(), T1, atol=1e-5)
@@ -263,7 +272,7 @@ def test_profile_velocity_mode_ramps(rig) -> None:
 
 def test_joint_limit_holds_the_joint(rig) -> None:
     q_hi = Q0_DEG[0] + 0.5
-    r = rig(joints=_joints(**{0: {"max_position_deg": q_hi}}))
+    r = rig(joints=_joints({0: {"max_position_deg": q_hi}}))
     robot = r.robot
     robot.open()
     twist = robot.kin.jacobian(robot.joint_positions(), "base")[:, 0] * 0.2  # joint 1 alone
@@ -433,7 +442,7 @@ def test_options_are_validated() -> None:
     with pytest.raises(ValidationError):
         _options(ch, damping=float("nan"))
     with pytest.raises(ValidationError, match="node ids must be distinct"):
-        _options(ch, joints=_joints(**{1: {"node_id": 1}}))
+        _options(ch, joints=_joints({1: {"node_id": 1}}))
     with pytest.raises(ValidationError, match="outside the limits"):
         _options(ch, sim_initial_joints_deg=[0.0] * 6)
     with pytest.raises(ValidationError, match="need simulate_drives"):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
-from dataclasses import replace as _replace
 
 import cv2
 import numpy as np
@@ -81,13 +80,8 @@ class _Previous:
     velocity: np.ndarray
     learnt_aspect: float
 
-    @property
-    def valid(self) -> np.ndarray:
-        return np.isfinite(self.points).all(axis=1)
-
-    @property
-    def both(self) -> bool:
-        return bool(self.valid.all())
+    valid: np.ndarray  # (2,) bool: which previous points are known
+    both: bool
 
 
 @dataclass(slots=True)
@@ -141,8 +135,9 @@ def _unpack_previous(previous: PointsResult | np.ndarray | None, predict: bool) 
     if not np.isfinite(pts).any():
         return None
     pts = np.where(np.isfinite(pts).all(axis=1, keepdims=True), pts, np.nan)
-    vel = np.nan_to_num(vel) if predict else _ZERO2
-    return _Previous(pts, pts + vel, vel, aspect)
+    vel = vel if predict and np.isfinite(vel).all() else _ZERO2
+    valid = np.isfinite(pts).all(axis=1)
+    return _Previous(pts, pts + vel, vel, aspect, valid, bool(valid.all()))
 
 
 class PointExtractor:
@@ -230,17 +225,17 @@ class PointExtractor:
         if self._kernel is not None:
             work = self._closed[: h * w].reshape(h, w)
             cv2.morphologyEx(bin_img, cv2.MORPH_CLOSE, self._kernel, dst=work)
-        diag = Diagnostics(threshold=level, roi=(r0, r1, c0, c1), full_frame_retry=retry)
+        info: dict = {"threshold": level, "roi": (r0, r1, c0, c1), "full_frame_retry": retry}
         if cv2.countNonZero(work) > p.max_foreground_fraction * h * w:
-            return self._empty(prev, diag, "rejected", "too many pixels above threshold (noise or saturation)")
+            return self._empty(prev, info, "rejected", "too many pixels above threshold (noise or saturation)")
         labels = self._labels[: h * w].reshape(h, w)
         blobs, n_blobs, n_big = self._components(work, labels, (r0, c0))
-        diag = _replace(diag, n_blobs=n_blobs)
+        info["n_blobs"] = n_blobs
         if not blobs:
             note = f"{n_big} blob(s) above max_area_px" if n_big else "no blob of min_area_px"
-            return self._empty(prev, diag, "none", note)
+            return self._empty(prev, info, "none", note)
         region = _Region(sub, labels, (r0, c0), (image.shape[0], image.shape[1]), level)
-        return self._interpret(blobs, n_blobs, region, prev, diag)
+        return self._interpret(blobs, n_blobs, region, prev, info)
 
     def _components(
         self, work: np.ndarray, labels: np.ndarray, origin: tuple[int, int]
@@ -275,12 +270,12 @@ class PointExtractor:
         return blobs, n_blobs, n_big
 
     @staticmethod
-    def _empty(prev: _Previous | None, diag: Diagnostics, method: str, note: str) -> PointsResult:
+    def _empty(prev: _Previous | None, info: dict, method: str, note: str) -> PointsResult:
         aspect = prev.learnt_aspect if prev is not None else math.nan
-        return PointsResult(_NAN2.copy(), 0, False, method, _replace(diag, note=note), _ZERO2.copy(), aspect)
+        return PointsResult(_NAN2.copy(), 0, False, method, Diagnostics(**info, note=note), _ZERO2.copy(), aspect)
 
     def _interpret(
-        self, blobs: list[_Blob], n_blobs: int, region: _Region, prev: _Previous | None, diag: Diagnostics
+        self, blobs: list[_Blob], n_blobs: int, region: _Region, prev: _Previous | None, info: dict
     ) -> PointsResult:
         """Decide between two separated sections, two fused ones and a single section."""
         p = self.params
@@ -289,25 +284,24 @@ class PointExtractor:
         learnt = prev.learnt_aspect if prev is not None else math.nan
         if len(blobs) > 1 and blobs[1].area >= p.min_area_ratio * largest.area and not fused_by_prev:
             kept = blobs[:2]
-            pts = np.stack([self._center(b, region) for b in kept])
-            learnt = self._learn_aspect(kept, region, learnt)
+            pts, learnt = self._centers(kept, region, learnt)
             n_found, fused, method = 2, False, "components"
-            diag = _replace(diag, areas_px=tuple(float(b.area) for b in kept))
+            info["areas_px"] = tuple(float(b.area) for b in kept)
         elif prev is not None and not fused_by_prev and not (prev.both and self._near_both(largest, region, prev)):
             kept = [largest]  # the other section left the plane or the frame: not a fusion
-            pts = np.stack([self._center(largest, region)] * 2)
+            pts = np.repeat(self._centers(kept, region, learnt)[0], 2, axis=0)
             n_found, fused, method = 1, False, "single"
-            diag = _replace(diag, areas_px=(float(largest.area),))
+            info["areas_px"] = (float(largest.area),)
         else:
             kept = [largest]
             aspect = p.section_aspect if p.section_aspect != "auto" else (learnt if math.isfinite(learnt) else 1.0)
-            pts, diag = self._split_fused(largest, region, prev, aspect, diag)
+            pts = self._split_fused(largest, region, prev, aspect, info)
             n_found, fused, method = 2, True, p.fused_model
         dropped = n_blobs - len(kept)
         note = f"kept {len(kept)} largest of {n_blobs} blobs" if dropped else ""
         if any(region.touches_cut_edge(b) for b in kept):
             note = "edge: a kept blob touches the ROI edge" + (f"; {note}" if note else "")
-        diag = _replace(diag, dropped=dropped, note=note)
+        diag = Diagnostics(**info, dropped=dropped, note=note)
         return self._identify(pts, n_found, fused, method, diag, prev, learnt)
 
     @staticmethod
@@ -350,31 +344,25 @@ class PointExtractor:
         xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1).astype(np.float64)
         return xy, wts[rows, cols].astype(np.float64), mask[rows, cols]
 
-    def _center(self, blob: _Blob, region: _Region) -> np.ndarray:
-        """Center of mass of one separated section."""
-        if self.params.subpixel_edge == 0.0:
-            return blob.center
-        xy, wts, _ = self._pixels(blob, region)
-        return (wts @ xy) / wts.sum()
-
-    def _learn_aspect(self, kept: list[_Blob], region: _Region, learnt: float) -> float:
-        """Update the section width/height estimate from the second moments of separated sections."""
-        if self.params.section_aspect != "auto":
-            return learnt
-        obs = []
+    def _centers(self, kept: list[_Blob], region: _Region, learnt: float) -> tuple[np.ndarray, float]:
+        """Centers of mass of separated sections, and the learnt section aspect updated from their shape."""
+        centers, obs = [], []
         for b in kept:
-            r0, r1, c0, c1 = b.box
-            m = cv2.moments((region.labels[r0:r1, c0:c1] == b.label).view(np.uint8), binaryImage=True)
-            if m["mu02"] > 0 and m["mu20"] > 0:
-                obs.append(math.sqrt(m["mu20"] / m["mu02"]))
-        if not obs:
-            return learnt
-        value = float(np.mean(obs))
-        return value if not math.isfinite(learnt) else (1 - _ASPECT_EMA) * learnt + _ASPECT_EMA * value
+            xy, wts, _ = self._pixels(b, region)
+            total = wts.sum()
+            center = (wts @ xy) / total if self.params.subpixel_edge > 0.0 else b.center
+            var_r, var_c = (wts @ (xy - center) ** 2) / total
+            centers.append(center)
+            if var_r > 0.0 and var_c > 0.0:
+                obs.append(math.sqrt(var_c / var_r))
+        if self.params.section_aspect == "auto" and obs:
+            value = sum(obs) / len(obs)
+            learnt = value if not math.isfinite(learnt) else (1 - _ASPECT_EMA) * learnt + _ASPECT_EMA * value
+        return np.stack(centers), learnt
 
     def _split_fused(
-        self, blob: _Blob, region: _Region, prev: _Previous | None, aspect: float, diag: Diagnostics
-    ) -> tuple[np.ndarray, Diagnostics]:
+        self, blob: _Blob, region: _Region, prev: _Previous | None, aspect: float, info: dict
+    ) -> np.ndarray:
         """k-means split of a fused blob (columns scaled by 1/aspect) and the d_c correction of section IV.
 
         k-means runs on the binary pixel list; area A and the half centroids M1, M2 are then measured on
@@ -385,11 +373,12 @@ class PointExtractor:
         xy, wts, on = self._pixels(blob, region)
         xy *= scale
         mid = (wts @ xy) / wts.sum()
-        diag = _replace(diag, aspect=aspect)
+        info["aspect"] = aspect
         samples = xy[on].astype(np.float32)
         init = self._initial_labels(samples, prev, scale) if p.fused_model != "centroid" else None
         if init is None:
-            return self._both_at(mid, scale), _replace(diag, areas_px=(float(wts.sum()),), solver="centroid")
+            info.update(areas_px=(float(wts.sum()),), solver="centroid")
+            return self._both_at(mid, scale)
         _, _, centers = cv2.kmeans(samples, 2, init, self._criteria, 1, cv2.KMEANS_USE_INITIAL_LABELS)
         sep = centers[1].astype(np.float64) - centers[0]
         norm = float(np.hypot(*sep))
@@ -398,7 +387,8 @@ class PointExtractor:
         side = proj > 0.0
         halves = (float(wts[~side].sum()), float(wts[side].sum()))
         if min(halves) == 0.0 or norm == 0.0:
-            return self._both_at(mid, scale), _replace(diag, areas_px=halves, d_c_px=0.0, solver="degenerate")
+            info.update(areas_px=halves, d_c_px=0.0, solver="degenerate")
+            return self._both_at(mid, scale)
         m_neg = (wts[~side] @ xy[~side]) / halves[0]
         m_pos = (wts[side] @ xy[side]) / halves[1]
         d_m = max(0.5 * float((m_pos - m_neg) @ u), 0.0)
@@ -408,7 +398,8 @@ class PointExtractor:
             sol = solve_fused(0.5 * sum(halves) / aspect, d_m)
             r, d_c, solver = sol.r_px, sol.d_c_px, sol.status
         pts = np.stack([mid - d_c * u, mid + d_c * u]) / scale
-        return pts, _replace(diag, areas_px=halves, r_px=r, d_c_px=d_c, d_m_px=d_m, solver=solver)
+        info.update(areas_px=halves, r_px=r, d_c_px=d_c, d_m_px=d_m, solver=solver)
+        return pts
 
     @staticmethod
     def _both_at(mid: np.ndarray, scale: np.ndarray) -> np.ndarray:
