@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -214,7 +215,7 @@ class CANopen402Options(DriverOptions):
 class _ErrorFrames(can.Listener):
     """Reports CAN error frames (bus errors seen by the controller) to the driver."""
 
-    def __init__(self, on_error: Any) -> None:
+    def __init__(self, on_error: Callable[[str], None]) -> None:
         self._on_error = on_error
 
     def on_message_received(self, msg: can.Message) -> None:
@@ -284,6 +285,8 @@ class CANopen402Robot(Robot):
         self._stop_thread = threading.Event()
         #: every fault seen, in order: (run clock s, message); the first one is ``fault()``
         self.fault_log: list[tuple[float, str]] = []
+        #: run-clock times at which zero velocity went on the bus (``stop()``, and quick stops on faults)
+        self.stop_times: list[float] = []
         #: last joint velocity command (rad/s), its speed-limit scale and the joints held at a limit
         self.last_command: km.JointVelocityCommand | None = None
 
@@ -295,6 +298,10 @@ class CANopen402Robot(Robot):
     def _open(self) -> None:
         o = self.options
         self._t_open = self.clock.now()
+        self._fault = None
+        self._halt_unconfirmed = False
+        self._sample_t = -np.inf
+        self._last_cycle_t = None
         try:
             self._connect()
             for i, node in enumerate(self._nodes):
@@ -321,7 +328,7 @@ class CANopen402Robot(Robot):
                 for j, q, c in zip(o.joints, o.sim_initial_joints_deg or [], self._cpr, strict=True)
             ]
             self.sim = SimulatedCiA402Drives(
-                str(o.channel), specs, self.clock, self._can_faults, self._pose_of_counts, self._world
+                o.channel, specs, self.clock, self._can_faults, self._pose_of_counts, self._world
             )
             self.sim.start()
         kwargs: dict[str, Any] = {"interface": o.interface, "channel": o.channel}
@@ -335,7 +342,7 @@ class CANopen402Robot(Robot):
             bus = self.sim.wrap_master_bus(bus)
         net = canopen.Network(bus)
         net.NOTIFIER_CYCLE = 0.05  # quick close: the notifier thread polls the bus at this period
-        net.listeners.append(_ErrorFrames(lambda msg: self._set_fault(msg, from_bus=True)))
+        net.listeners.append(_ErrorFrames(self._on_error_frame))
         net.connect()
         self.network = net
         od_source = None
@@ -376,11 +383,9 @@ class CANopen402Robot(Robot):
         if o.mode == 9:
             self._interpolation_period(node)
         lo, hi = sorted((self.limits.min_rad[i] * self._cpr[i], self.limits.max_rad[i] * self._cpr[i]))
-        try:
-            self._sdo_write(node, 0x607D, int(np.clip(np.floor(lo), *_INT32)), 1)
-            self._sdo_write(node, 0x607D, int(np.clip(np.ceil(hi), *_INT32)), 2)
-        except SdoAbortedError as exc:  # 0x607D is optional in CiA 402: the driver's own limits remain
-            log.warning("canopen402: node %d has no software position limits (0x607D): %s", nid, exc)
+        # software position limits: optional in CiA 402 (the driver's own limits remain without them)
+        self._sdo_write(node, 0x607D, int(np.clip(np.floor(lo), *_INT32)), 1, optional=True)
+        self._sdo_write(node, 0x607D, int(np.clip(np.ceil(hi), *_INT32)), 2, optional=True)
         self._map_pdos(i, node)
         self._counts[i] = self._sdo_read(node, 0x6064)
         self._statusword[i] = self._sdo_read(node, 0x6041)
@@ -392,8 +397,8 @@ class CANopen402Robot(Robot):
         for index in (-3, -4, -5):
             value = self._period * 10.0 ** (-index)
             if abs(value - round(value)) < 1e-6 and round(value) <= 255:
-                self._sdo_write(node, 0x60C2, round(value), 1)
-                self._sdo_write(node, 0x60C2, index, 2)
+                self._sdo_write(node, 0x60C2, round(value), 1, optional=True)
+                self._sdo_write(node, 0x60C2, index, 2, optional=True)
                 return
         log.warning("canopen402: node %d: control period %.6f s does not fit 0x60C2", node.id, self._period)
 
@@ -468,7 +473,7 @@ class CANopen402Robot(Robot):
         n = len(self._nodes)
         try:
             if self._fault is None:
-                self._exchange([(ENABLE_OPERATION, 0)] * n, self.options.pdo_timeout_s)
+                self._wait_standstill()
             deadline = time.monotonic() + self.options.state_timeout_s
             while time.monotonic() < deadline:
                 if not self._exchange([(SHUTDOWN, 0)] * n, self.options.pdo_timeout_s, allow_faulted=True):
@@ -477,12 +482,32 @@ class CANopen402Robot(Robot):
                     break
         except Exception as exc:
             log.warning("canopen402: close: disabling the drives failed: %s", exc)
+        self._hb_state = [0] * len(self._nodes)
         for node in self._nodes:
             try:
                 node.nmt.state = "STOPPED"
             except Exception as exc:
                 log.warning("canopen402: close: NMT stop of node %d failed: %s", node.id, exc)
+        deadline = time.monotonic() + self.options.heartbeat_timeout_s
+        while any(s != 4 for s in self._hb_state) and time.monotonic() < deadline:
+            time.sleep(0.002)  # confirmation: a heartbeat reporting STOPPED from each node
+        if any(s != 4 for s in self._hb_state):
+            log.warning("canopen402: close: not every node confirmed NMT STOPPED by heartbeat")
         self._teardown()
+
+    def _wait_standstill(self) -> None:
+        """Zero velocity until two position samples agree (the drives ramped down) or ``state_timeout_s``."""
+        n = len(self._nodes)
+        deadline = time.monotonic() + self.options.state_timeout_s
+        before = None
+        while time.monotonic() < deadline:
+            if not self._exchange([(ENABLE_OPERATION, 0)] * n, self.options.pdo_timeout_s):
+                return
+            now = self.joint_positions()
+            if before is not None and np.array_equal(now, before):
+                return
+            before = now
+            time.sleep(self._period)
 
     def _teardown(self) -> None:
         if self.network is not None:
@@ -502,18 +527,32 @@ class CANopen402Robot(Robot):
 
     # -- SDO helpers -----------------------------------------------------------------------------------
     def _sdo_read(self, node: canopen.RemoteNode, index: int, subindex: int | None = None) -> int:
+        where = f"0x{index:04X}" + ("" if subindex is None else f":{subindex}")
         try:
             var = node.sdo[index] if subindex is None else node.sdo[index][subindex]
             return int(var.raw)
         except SdoCommunicationError as exc:
-            raise DriverError(f"canopen402: node {node.id}: no SDO answer reading 0x{index:04X}: {exc}") from exc
+            raise DriverError(f"canopen402: node {node.id}: no SDO answer reading {where}: {exc}") from exc
+        except SdoAbortedError as exc:
+            raise DriverError(f"canopen402: node {node.id} refused reading {where}: {exc}") from exc
 
-    def _sdo_write(self, node: canopen.RemoteNode, index: int, value: int, subindex: int | None = None) -> None:
+    def _sdo_write(
+        self, node: canopen.RemoteNode, index: int, value: int, subindex: int | None = None, optional: bool = False
+    ) -> None:
+        """SDO download; a refusal of an ``optional`` object (one a CiA 402 drive may lack) is only logged."""
+        where = f"0x{index:04X}" + ("" if subindex is None else f":{subindex}")
         try:
             var = node.sdo[index] if subindex is None else node.sdo[index][subindex]
             var.raw = value
         except SdoCommunicationError as exc:
-            raise DriverError(f"canopen402: node {node.id}: no SDO answer writing 0x{index:04X}: {exc}") from exc
+            raise DriverError(f"canopen402: node {node.id}: no SDO answer writing {where}: {exc}") from exc
+        except SdoAbortedError as exc:
+            if optional:
+                log.warning(
+                    "canopen402: node %d refused writing %s = %d (optional, skipped): %s", node.id, where, value, exc
+                )
+                return
+            raise DriverError(f"canopen402: node {node.id} refused writing {where} = {value}: {exc}") from exc
 
     def _error_code(self, i: int) -> int:
         try:
@@ -542,6 +581,10 @@ class CANopen402Robot(Robot):
                 f"canopen402: node {self.node_ids[i]} left NMT OPERATIONAL (heartbeat reports {name})", from_bus=True
             )
 
+    def _on_error_frame(self, msg: str) -> None:
+        if self._armed:
+            self._set_fault(msg, from_bus=True)
+
     def _on_emcy(self, i: int, e: canopen.emcy.EmcyError) -> None:
         if self._armed and e.code & 0xFF00:
             self._set_fault(
@@ -569,6 +612,7 @@ class CANopen402Robot(Robot):
     def _halt(self, wait: bool) -> None:
         """Zero target velocity and quick stop to every drive, then SYNC (and, with ``wait``, the TPDOs);
         never raises."""
+        self.stop_times.append(self.clock.now())
         try:
             if wait:
                 with self._cycle_lock:
@@ -728,7 +772,7 @@ class CANopen402Robot(Robot):
             else:
                 self._stop_thread.wait(delay)
 
-    def _guarded(self, call: str, fn: Any) -> Any:
+    def _guarded(self, call: str, fn: Callable[[], Any]) -> Any:
         """Run a public call; an unexpected exception latches a fault (quick stop) before propagating."""
         try:
             self.check()
@@ -789,6 +833,7 @@ class CANopen402Robot(Robot):
             if self._fault is not None:
                 self._halt(wait=True)
             else:
+                self.stop_times.append(self.clock.now())
                 self._cycle()
         except Exception as exc:
             log.warning("canopen402: stop: %s", exc)

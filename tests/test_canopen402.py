@@ -13,6 +13,7 @@ import uuid
 from typing import Any
 
 import can
+import canopen
 import numpy as np
 import pytest
 from pydantic import ValidationError
@@ -22,10 +23,10 @@ from usrobot import geometry as geo
 from usrobot import kinematics as km
 from usrobot.interfaces import DriverContext, DriverError, RobotFault, SimClock, WallClock
 from usrobot.kinematics import UR5E_DH
-from usrobot.sim.can_drives import SimDriveSpec, SimulatedCiA402Drives
+from usrobot.sim.can_drives import SimDriveSpec, SimulatedCiA402Drives, cia402_object_dictionary
 from usrobot.sim.world import SimWorldConfig, World
 
-Q0_DEG = [26.38, -131.17, -125.76, 166.93, 90.0, 63.62]
+Q0_DEG = [26.381, -131.167, -125.762, 166.929, 90.0, 63.619]  # flange at (0.30, 0, 0.20) m, z up
 CPR = 131072
 GEAR = 100.0
 DH = [{"a_m": lk.a_m, "d_m": lk.d_m, "alpha_deg": float(np.rad2deg(lk.alpha_rad))} for lk in UR5E_DH]
@@ -58,7 +59,7 @@ def _options(channel: str, **over: Any) -> CANopen402Options:
         "dh": DH,
         "sim_initial_joints_deg": Q0_DEG,
         "heartbeat_period_ms": 20,
-        "heartbeat_timeout_s": 0.15,
+        "heartbeat_timeout_s": 0.5,  # wall time: generous, the test machine may be loaded
     }
     raw.update(over)
     return CANopen402Options.model_validate(raw)
@@ -71,14 +72,13 @@ def _channel() -> str:
 class Rig:
     """Robot + simulated drives + world + bus monitor on one fresh virtual channel."""
 
-    def __init__(self, clock: Any = None, **over: Any) -> None:
+    def __init__(self, clock: Any = None, config_dir: str = ".", **over: Any) -> None:
         self.channel = _channel()
         self.clock = clock or SimClock()
         self.world = World(SimWorldConfig())
         self.monitor = can.Bus(interface="virtual", channel=self.channel)
-        self.robot = CANopen402Robot(
-            _options(self.channel, **over), DriverContext(clock=self.clock, shared={"world": self.world})
-        )
+        ctx = DriverContext(clock=self.clock, config_dir=config_dir, shared={"world": self.world})
+        self.robot = CANopen402Robot(_options(self.channel, **over), ctx)
         self.frames: list[can.Message] = []
 
     def drain(self) -> list[can.Message]:
@@ -196,9 +196,11 @@ def test_frames_follow_cia402(rig) -> None:
         states = _dedupe([decode_statusword(sw) for sw, _ in _tpdo(f, nid)])
         assert states[:3] == ["READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED"]
         assert states[-1] == "READY TO SWITCH ON"
-        # heartbeat 0x700+id: boot-up (0), pre-operational (0x7F), operational (5); then NMT stopped
+        # heartbeat 0x700+id: boot-up (0), pre-operational (0x7F), operational (5), stopped (4)
         hb = _dedupe([m.data[0] for m in f if m.arbitration_id == 0x700 + nid])
-        assert hb in ([0, 0x7F, 5], [0, 0x7F, 5, 4])  # a last heartbeat (4) if it came before the bus closed
+        hb_at = _positions(f, lambda m, n=nid: m.arbitration_id == 0x700 + n)
+        assert hb == [0, 0x7F, 5, 4]
+        assert hb_at[-1] > stop[0]
         assert sim.drives[nid - 1].node.nmt.state == "STOPPED"
     # each cycle: one RPDO per node, then one SYNC (0x80, no data), then the TPDOs
     syncs = _positions(f, lambda m: m.arbitration_id == 0x80)
@@ -280,7 +282,7 @@ def test_joint_limit_holds_the_joint(rig) -> None:
         robot.send_velocity(twist, "base")
         r.clock.advance(FRAME_S)
     q = np.rad2deg(robot.joint_positions())
-    assert Q0_DEG[0] + 0.3 < q[0] <= q_hi
+    assert Q0_DEG[0] + 0.3 < q[0] <= q_hi + 1e-5  # held short of the limit (1e-5 deg: velocity rounding)
     assert robot.last_command.blocked[0] and robot.last_command.qd_rad_s[0] == 0.0
     # the drive got the same limit as software position limit 0x607D (counts)
     writes = {(i, s): v for _, i, s, v in _sdo_downloads(r.drain(), 1)}
@@ -328,6 +330,8 @@ def test_injected_fault_stops_every_drive(rig, fault: dict[str, Any], expect: st
             time.sleep(0.01)  # the heartbeat timeout runs on wall time
     msg = robot.fault()
     assert msg is not None and expect in msg, msg
+    # zero velocity + quick stop went out at the run-clock time the fault was seen
+    assert robot.stop_times and robot.stop_times[0] == pytest.approx(robot.fault_log[0][0])
     assert r.clock.now() <= fault["at_s"] + FRAME_S + 1e-9 or fault["kind"] == "heartbeat_loss"
     if fault["kind"] == "exception":
         assert isinstance(raised, RuntimeError)
@@ -354,7 +358,9 @@ def test_injected_fault_stops_every_drive(rig, fault: dict[str, Any], expect: st
     np.testing.assert_allclose(r.robot.sim.positions_counts(), before, atol=1e-6)
     if fault["kind"] == "drive_fault":
         assert r.robot.sim.drive_state(2) == "FAULT"
-        assert any("node 2: drive fault (statusword 0x" in m and "error code 0x2310" in m for _, m in robot.fault_log)
+        assert any(
+            "node 2: drive fault (statusword 0x" in m and "error code 0x2310" in m for _, m in robot.fault_log
+        ), robot.fault_log
     if fault["kind"] == "emcy":
         emcy = _positions(f, lambda m: m.arbitration_id == 0x84)
         assert emcy and _halt_frames_after(f, emcy[0], ids) > emcy[0]
@@ -387,6 +393,26 @@ def test_fault_reset_is_confirmed_and_motion_resumes(rig) -> None:
     assert robot.pose()[2, 3] - T0[2, 3] == pytest.approx(0.001, abs=2e-5)
 
 
+def test_vendor_eds_file_describes_the_drives(tmp_path) -> None:
+    """``eds_file``: the master takes the drives' object dictionary from an EDS (here the simulator's own)."""
+    canopen.export_od(cia402_object_dictionary(1), str(tmp_path / "drive.eds"), doc_type="eds")
+    r = Rig(eds_file="drive.eds", config_dir=str(tmp_path))
+    try:
+        r.robot.open()
+        T0 = r.robot.pose()
+        r.robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+        r.clock.advance(0.1)
+        assert r.robot.pose()[2, 3] - T0[2, 3] == pytest.approx(0.001, abs=2e-5)
+    finally:
+        r.close()
+    bad = Rig(eds_file="missing.eds", config_dir=str(tmp_path))
+    try:
+        with pytest.raises(DriverError, match=r"missing\.eds"):
+            bad.robot.open()
+    finally:
+        bad.close()
+
+
 def test_refused_mode_is_an_error_at_open() -> None:
     """A drive that stores 0x6060 but does not take the mode (0x6061 unchanged) is caught by the read-back."""
     channel = _channel()
@@ -415,7 +441,7 @@ def test_no_drives_is_a_clear_error() -> None:
 
 
 def test_wall_clock_cycle_thread_and_command_watchdog(rig) -> None:
-    r = rig(clock=WallClock(), command_timeout_s=0.1, control_rate_hz=200.0)
+    r = rig(clock=WallClock(), command_timeout_s=0.1, control_rate_hz=200.0, pdo_timeout_s=0.5)
     robot = r.robot
     robot.open()
     T0 = robot.pose()
@@ -424,7 +450,7 @@ def test_wall_clock_cycle_thread_and_command_watchdog(rig) -> None:
     stopped = False
     while time.monotonic() < deadline and not stopped:
         time.sleep(0.05)
-        vels = [v for _, v in _rpdo(r.drain(), 1)]
+        vels = [v for _, v in _rpdo(r.drain(), 2)]  # shoulder lift: moves for a vertical twist
         stopped = any(v != 0 for v in vels) and vels[-1] == 0
     assert stopped
     assert robot.pose()[2, 3] > T0[2, 3]

@@ -12,7 +12,7 @@ from usrobot import kinematics as km
 
 UR = km.ArmKinematics(km.UR5E_DH)
 #: a well-conditioned UR5e configuration, flange z along base +z (the canopen402 sim start, see docs)
-Q_GOOD = np.deg2rad([26.38, -131.17, -125.76, 166.93, 90.0, 63.62])
+Q_GOOD = np.deg2rad([26.381, -131.167, -125.762, 166.929, 90.0, 63.619])
 
 
 def _poe_ur5e(q: np.ndarray) -> np.ndarray:

@@ -55,9 +55,7 @@ def bench(n: int, repeats: int, seed: int) -> dict[str, float]:
         result = solve_point_phantom(T, px, CENTER, PAPER_ROUGH)
         times.append(time.perf_counter() - t0)
     err_t = float(np.max(np.abs(np.subtract(result.calibration.translation_m, cal.translation_m))))
-    err_r = float(
-        np.rad2deg(Rotation.from_matrix(result.ee_T_probe[:3, :3].T @ cal.ee_T_probe()[:3, :3]).magnitude())
-    )
+    err_r = float(np.rad2deg(Rotation.from_matrix(result.ee_T_probe[:3, :3].T @ cal.ee_T_probe()[:3, :3]).magnitude()))
     return {
         "n_samples": n,
         "median_s": statistics.median(times),

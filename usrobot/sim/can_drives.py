@@ -175,17 +175,21 @@ class _Drive:
         self.error_register = 0
         self.fault_condition = False
         self.internal_limit = False
-        self.heartbeat_blocked = False
         self._pending: dict[int, bytes] = {}
         self._sync_counts = [0, 0, 0, 0]
         self._rx_cobs: dict[int, int] = {}
+        self._config: dict[tuple[int, int], int] = {}
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
 
     # -- object dictionary -----------------------------------------------------------------------------
     def _raw(self, index: int, subindex: int = 0) -> int:
-        obj = self.node._find_object(index, subindex)
-        return obj.decode_raw(self.node.get_data(index, subindex))
+        """A configuration value (communication, mapping, ramps, limits), cached until written."""
+        key = (index, subindex)
+        if key not in self._config:
+            obj = self.node._find_object(index, subindex)
+            self._config[key] = obj.decode_raw(self.node.get_data(index, subindex))
+        return self._config[key]
 
     def statusword(self) -> int:
         sw = _STATUS_BITS[self.state] | _SW_REMOTE
@@ -232,6 +236,7 @@ class _Drive:
                     self.mode = value  # an unsupported mode is stored but not taken: 0x6061 tells
             elif index == 0x605A and not -1 <= value <= 8:
                 raise SdoAbortedError(_ABORT_RANGE)
+            self._config[(index, subindex)] = value
 
     def _pdo_valid(self, com_index: int) -> bool:
         return not self._raw(com_index, 1) & _PDO_INVALID
@@ -332,7 +337,6 @@ class _Drive:
 
     def block_heartbeat(self, on: bool) -> None:
         """Injected heartbeat loss: stop (or resume) the heartbeat producer."""
-        self.heartbeat_blocked = on
         if on:
             self.node.nmt.stop_heartbeat()
         else:
@@ -444,7 +448,7 @@ class SimulatedCiA402Drives:
 
     def __init__(
         self,
-        channel: str,
+        channel: str | int,
         drives: Sequence[SimDriveSpec],
         clock: Clock,
         faults: Sequence[CanFaultSpec] = (),
@@ -465,6 +469,7 @@ class SimulatedCiA402Drives:
         if len(self._by_id) != len(self.drives):
             raise ValueError("simulated drives need distinct node ids")
         self._fault_on = [False] * len(self.faults)
+        self._signalled: set[int] = set()
         self._t0 = clock.now()
         self._t = self._t0
         self._running = False
@@ -519,12 +524,21 @@ class SimulatedCiA402Drives:
                 elif f.kind == "emcy" and on:
                     d.send_emcy(code)
             if f.kind == "bus_error" and on:
-                self.network.bus.send(can.Message(is_error_frame=True, arbitration_id=0x20000004, data=[0] * 8))
+                self._signal_bus_error(i)
+
+    def _signal_bus_error(self, i: int) -> None:
+        """One error frame per injected bus error (controller error: bus-off), as the master would see."""
+        if i not in self._signalled:
+            self._signalled.add(i)
+            self.network.bus.send(can.Message(is_error_frame=True, arbitration_id=0x20000040, data=[0] * 8))
 
     def bus_error_active(self) -> bool:
         """True while an injected bus error is in effect (on the run's clock)."""
         t_rel = self.clock.now() - self._t0
-        return any(f.kind == "bus_error" and f.active(t_rel) for f in self.faults)
+        active = [i for i, f in enumerate(self.faults) if f.kind == "bus_error" and f.active(t_rel)]
+        for i in active:
+            self._signal_bus_error(i)
+        return bool(active)
 
     def sync(self) -> None:
         """Integrate the drives up to the clock's time and publish the true pose (``World.attach_robot``)."""

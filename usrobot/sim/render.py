@@ -36,7 +36,7 @@ class RenderParams(BaseModel):
     style: Literal["disk", "bmode"] = "disk"
     bmode_aspect: float = Field(2.0, gt=0.0, description="bmode: section width / height.")
     section_level: float = Field(220.0, ge=0.0, le=255.0, description="Peak gray level added by a section.")
-    tail_level: float = Field(0.15, ge=0.0, le=1.0, description="bmode: echo tail level / section level.")
+    tail_level: float = Field(0.1, ge=0.0, le=1.0, description="bmode: echo tail level / section level.")
     tail_count: int = Field(2, ge=0, le=5, description="bmode: number of echo tails below a section.")
     speckle_mean: float = Field(12.0, ge=0.0, le=255.0, description="Mean gray level of the Rayleigh speckle.")
     speckle_grain_px: float = Field(1.2, ge=0.0, description="Correlation length (Gaussian sigma) of speckle.")

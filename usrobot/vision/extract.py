@@ -22,6 +22,7 @@ _NAN2 = np.full((2, 2), np.nan)
 _ZERO2 = np.zeros((2, 2))
 _DEGENERATE_SEP_PX = 0.25  # below this the two points are one: the velocity memory is carried over
 _ASPECT_EMA = 0.3  # weight of a new separated-frame observation in the learnt section aspect
+_VELOCITY_EMA = 0.3  # weight of the newest displacement in the velocity: a noisy fused frame must not fake a crossing
 _RING = np.ones((3, 3), np.uint8)
 
 
@@ -165,15 +166,15 @@ class PointExtractor:
         prev = _unpack_previous(previous, self.params.identity_predict)
         roi = self._roi(image.shape, prev)
         res = self._extract(image, roi, prev)
-        if roi is not None and (res.n_found < max(int(prev.valid.sum()), 1) or res.diagnostics.note.startswith("edge")):
+        if roi is not None and (res.n_found < 2 or res.diagnostics.note.startswith("edge")):
             res = self._extract(image, None, prev, retry=True)  # lost in the ROI: search the whole frame
         return res
 
     def _roi(self, shape: tuple[int, ...], prev: _Previous | None) -> tuple[int, int, int, int] | None:
         """Box around the previous and predicted points plus the margin, or None for the full frame."""
         m = self.params.roi_margin_px
-        if prev is None or m == 0:
-            return None
+        if prev is None or m == 0 or not prev.both:
+            return None  # nothing to follow, or a section is missing: search the whole frame
         pts = np.concatenate([prev.points, prev.predicted])
         pts = pts[np.isfinite(pts).all(axis=1)]
         r0 = max(math.floor(pts[:, 0].min()) - m, 0)
@@ -449,7 +450,7 @@ class PointExtractor:
                 k = int(np.nanargmin(d)) if np.isfinite(d).any() else 0
             out[k] = pts[0]
             if prev is not None and prev.valid[k]:
-                vel[k] = out[k] - prev.points[k]
+                vel[k] = _VELOCITY_EMA * (out[k] - prev.points[k]) + (1 - _VELOCITY_EMA) * prev.velocity[k]
             return PointsResult(out, 1, fused, method, diag, vel, learnt)
         a, b = pts
         if prev is not None and prev.both:
@@ -467,7 +468,7 @@ class PointExtractor:
             if s_old < _DEGENERATE_SEP_PX and s_new < _DEGENERATE_SEP_PX:
                 vel = prev.velocity.copy()  # both frames fully overlapped: keep the motion memory
             else:
-                vel = out - prev.points
+                vel = _VELOCITY_EMA * (out - prev.points) + (1 - _VELOCITY_EMA) * prev.velocity
         return PointsResult(out, 2, fused, method, diag, vel, learnt)
 
 
