@@ -80,7 +80,6 @@ class _Previous:
     predicted: np.ndarray
     velocity: np.ndarray
     learnt_aspect: float
-
     valid: np.ndarray  # (2,) bool: which previous points are known
     both: bool
 
