@@ -272,6 +272,7 @@ class CANopen402Robot(Robot):
         self._cycle_lock = threading.RLock()
         self._fault_lock = threading.Lock()
         self._fault: str | None = None
+        self._seen: set[str] = set()
         self._halt_unconfirmed = False
         self._armed = False
         self._cmd: tuple[np.ndarray, TwistFrame] = (np.zeros(6), "base")
@@ -299,6 +300,7 @@ class CANopen402Robot(Robot):
         o = self.options
         self._t_open = self.clock.now()
         self._fault = None
+        self._seen.clear()
         self._halt_unconfirmed = False
         self._sample_t = -np.inf
         self._last_cycle_t = None
@@ -314,6 +316,9 @@ class CANopen402Robot(Robot):
                 raise
             raise DriverError(f"canopen402 on {o.interface}:{o.channel}: {type(exc).__name__}: {exc}") from exc
         self._armed = True
+        for i, node in enumerate(self._nodes):  # an EMCY that came while opening and was not reset since
+            if node.emcy.active:
+                self._on_emcy(i, node.emcy.active[-1])
         self._cmd_wall = time.monotonic()
         if not self._simulated:
             self._stop_thread.clear()
@@ -600,19 +605,21 @@ class CANopen402Robot(Robot):
         From a bus callback (``from_bus``) the halt is sent without waiting; the next call from the run
         (``fault()``, hence every public call) repeats it and waits for the drives' answers."""
         with self._fault_lock:
-            self.fault_log.append((self.clock.now(), msg))
+            if msg not in self._seen:  # a condition that persists is logged once
+                self._seen.add(msg)
+                self.fault_log.append((self.clock.now(), msg))
             first = self._fault is None
             if first:
                 self._fault = msg
         if first:
             log.error("%s", msg)
+            self.stop_times.append(self.clock.now())
             self._halt_unconfirmed = from_bus
             self._halt(wait=not from_bus)
 
     def _halt(self, wait: bool) -> None:
         """Zero target velocity and quick stop to every drive, then SYNC (and, with ``wait``, the TPDOs);
         never raises."""
-        self.stop_times.append(self.clock.now())
         try:
             if wait:
                 with self._cycle_lock:
@@ -633,17 +640,12 @@ class CANopen402Robot(Robot):
         return self.options.pdo_timeout_s if self._simulated else self._period
 
     def _check_links(self) -> None:
-        """Heartbeat and TPDO ages (wall time: bus traffic is real even on a simulated clock)."""
+        """Heartbeat ages (wall time: bus traffic is real even on a simulated clock)."""
         if not self._armed:
             return
-        now = time.monotonic()
-        o = self.options
-        for i, nid in enumerate(self.node_ids):
-            age = now - self._hb_time[i]
-            if age > o.heartbeat_timeout_s:
-                self._set_fault(
-                    f"canopen402: node {nid}: heartbeat lost (none for {age:.3f} s, timeout {o.heartbeat_timeout_s} s)"
-                )
+        timeout = self.options.heartbeat_timeout_s
+        for i in np.flatnonzero(time.monotonic() - self._hb_time > timeout):
+            self._set_fault(f"canopen402: node {self.node_ids[i]}: heartbeat lost (none within {timeout} s)")
 
     def _check_states(self) -> None:
         """Drive faults are always logged; any other state than OPERATION ENABLED is a fault when first."""
@@ -685,6 +687,7 @@ class CANopen402Robot(Robot):
                 self._armed = True
             with self._fault_lock:
                 self._fault = None
+                self._seen.clear()
 
     # -- control cycle ---------------------------------------------------------------------------------
     def _exchange(self, cmds: list[tuple[int, int]], wait_s: float, allow_faulted: bool = False) -> bool:
@@ -830,10 +833,10 @@ class CANopen402Robot(Robot):
             self._cmd_wall = time.monotonic()
             if not self.is_open:
                 return
+            self.stop_times.append(self.clock.now())
             if self._fault is not None:
                 self._halt(wait=True)
             else:
-                self.stop_times.append(self.clock.now())
                 self._cycle()
         except Exception as exc:
             log.warning("canopen402: stop: %s", exc)

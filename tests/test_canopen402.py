@@ -413,6 +413,15 @@ def test_vendor_eds_file_describes_the_drives(tmp_path) -> None:
         bad.close()
 
 
+def test_emcy_while_opening_is_a_fault_once_armed(rig) -> None:
+    """An EMCY sent during open (never reset) latches the fault as soon as the driver is armed."""
+    r = rig(faults=[{"kind": "emcy", "at_s": 0.0, "node_id": 3}])
+    r.robot.open()
+    assert "node 3: EMCY 0x4210" in (r.robot.fault() or "")
+    with pytest.raises(RobotFault):
+        r.robot.send_velocity(np.zeros(6), "ee")
+
+
 def test_refused_mode_is_an_error_at_open() -> None:
     """A drive that stores 0x6060 but does not take the mode (0x6061 unchanged) is caught by the read-back."""
     channel = _channel()
@@ -455,6 +464,25 @@ def test_wall_clock_cycle_thread_and_command_watchdog(rig) -> None:
     assert stopped
     assert robot.pose()[2, 3] > T0[2, 3]
     assert robot.fault() is None
+
+
+def test_wall_clock_fault_keeps_the_drives_stopped(rig) -> None:
+    r = rig(clock=WallClock(), pdo_timeout_s=0.5, faults=[{"kind": "emcy", "at_s": 0.3, "node_id": 6}])
+    robot = r.robot
+    robot.open()
+    deadline = time.monotonic() + 3.0
+    with pytest.raises(RobotFault):  # the loop commands until the fault stops it
+        while time.monotonic() < deadline:
+            robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+            time.sleep(0.01)
+    assert "node 6: EMCY 0x4210" in (robot.fault() or "")
+    time.sleep(0.1)  # the cycle thread goes on, repeating the quick stop each period
+    f = r.drain()
+    k = _halt_frames_after(f, 0, robot.node_ids)
+    halts = [m for m in f[k:] if m.arbitration_id == 0x202 and struct.unpack("<Hi", bytes(m.data)) == (0x02, 0)]
+    assert len(halts) >= 3
+    assert all(struct.unpack("<Hi", bytes(m.data))[1] == 0 for m in f[k:] if 0x200 < m.arbitration_id < 0x280)
+    assert len(robot.fault_log) <= 3 and len(robot.stop_times) == 1  # a lasting condition is logged once
 
 
 def test_options_are_validated() -> None:

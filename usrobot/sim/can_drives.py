@@ -192,6 +192,7 @@ class _Drive:
         return self._config[key]
 
     def statusword(self) -> int:
+        """The CiA 402 statusword of the present state and flags."""
         sw = _STATUS_BITS[self.state] | _SW_REMOTE
         if self.state != "NOT READY TO SWITCH ON":
             sw |= _SW_VOLTAGE_ENABLED
