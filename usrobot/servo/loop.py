@@ -27,7 +27,8 @@ from usrobot.interfaces import (
 )
 from usrobot.servo.control import AdaptiveGain, ConstantGain, ServoLaw
 from usrobot.servo.estimator import LineEstimator, points_to_base
-from usrobot.servo.interaction import choose_rank
+from usrobot.servo.identity import SectionIdentity
+from usrobot.servo.interaction import choose_rank, interaction_matrix
 from usrobot.servo.telemetry import INDEX, Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.vision.extract import extract_points
@@ -146,6 +147,7 @@ class ServoTask:
         reference_base_R_ee: np.ndarray | None = None,
         safety_origin_base_T_ee: np.ndarray | None = None,
         estimators: list[LineEstimator] | None = None,
+        identity: SectionIdentity | None = None,
         telemetry: Telemetry | None = None,
         hold_frames: int = 0,
         world=None,
@@ -161,13 +163,14 @@ class ServoTask:
         self.reference_R = reference_base_R_ee
         self.safety_origin = safety_origin_base_T_ee
         self.estimators = estimators if estimators is not None else make_estimators(servo)
+        self.identity = identity if identity is not None else SectionIdentity()
         self.telemetry = telemetry if telemetry is not None else Telemetry()
         self.hold_frames = hold_frames
         self.world = world
         self.ee_T_probe = calibration.ee_T_probe()
-        #: below this distance between the sections, P1/P2 identity comes from the estimated wires
-        self.association_radius_px = 40.0
-        self.swap_margin_px = 2.5
+        self._W_inv = np.linalg.inv(geo.twist_transform(self.ee_T_probe))
+        #: the wire estimators learn only from frames whose sections are at least this far apart
+        self.estimate_min_sep_px = 8.0
         self.law = ServoLaw(
             make_gain(servo), self.ee_T_probe, safety.max_linear_m_s, math.radians(safety.max_angular_deg_s)
         )
@@ -186,7 +189,7 @@ class ServoTask:
         compute: list[float] = []
         late = skipped = 0
         lost = 0
-        swaps = 0
+        swaps0 = self.identity.swaps
         last_pts: np.ndarray | None = None
         in_tol = 0
         converged_at: float | None = None
@@ -249,6 +252,7 @@ class ServoTask:
                 if joined:  # one section where two were about to join: full overlap, P1 = P2
                     pts_px = np.tile(np.nanmean(pts_px, axis=0), (2, 1))
                 elif res.n_found < 2 and not res.fused:
+                    self.identity.reset()
                     lost += 1
                     robot.stop()
                     prev_cmd = np.zeros(6)
@@ -261,17 +265,16 @@ class ServoTask:
                 lost = 0
                 base_T_ee = robot.pose()
                 base_T_probe = base_T_ee @ self.ee_T_probe
-                if self._should_swap(pts_px, base_T_probe):
-                    pts_px = pts_px[::-1].copy()
-                    previous = pts_px
-                    swaps += 1
-                else:
-                    previous = pts_px if joined else res
+                ordered = self.identity.order(pts_px)
+                previous = ordered  # nearest-previous matching (a bounce); crossings are caught by identity
+                pts_px = ordered
                 last_pts = pts_px
                 pts_m = self.calibration.pixels_to_probe(pts_px, self.center)
                 pb = points_to_base(pts_m, base_T_probe)
-                for est, p in zip(self.estimators, pb, strict=True):
-                    est.update(p)
+                if float(np.hypot(*(pts_px[0] - pts_px[1]))) >= self.estimate_min_sep_px:
+                    # closer than this, which section is which is uncertain: keep such points out of the lines
+                    for est, p in zip(self.estimators, pb, strict=True):
+                        est.update(p)
                 u_probe = np.stack([est.direction_probe(base_T_probe[:3, :3]) for est in self.estimators])
                 tu = geo.theta_u(desired_R.T @ base_T_probe[:3, :3])
                 rank = choose_rank(pts_px, cfg.rank3_threshold_px)
@@ -280,6 +283,12 @@ class ServoTask:
                 self._check_envelope(base_T_ee, base_T_probe, origin_probe, ref_R, max_tilt)
                 robot.send_velocity(cmd, "ee")
                 prev_cmd = cmd
+                self.identity.predict(
+                    interaction_matrix(pts_m[0], pts_m[1], u_probe[0], u_probe[1]),
+                    self._W_inv @ cmd,
+                    period,
+                    self.calibration.scales,
+                )
                 ms = (time.perf_counter() - t0) * 1e3
                 compute.append(ms)
                 if ms > 1e3 * period:
@@ -346,7 +355,7 @@ class ServoTask:
             stop_time_s=stop_time,
             fault_seen_time_s=fault_seen,
             path_ratio=_path_ratio(path_pts),
-            extras={"identity_swaps_by_model": swaps},
+            extras={"identity_swaps": self.identity.swaps - swaps0},
         )
         if held_px:
             res_.held_pixel_rc = np.mean(held_px, axis=0)
@@ -357,34 +366,6 @@ class ServoTask:
         return res_
 
     # ------------------------------------------------------------------------------------------------
-    def _should_swap(self, pts_px: np.ndarray, base_T_probe: np.ndarray) -> bool:
-        """Identity of the sections near fusion, from the estimated wires.
-
-        When the image plane passes at distance ``delta`` (along its normal) from the wires' crossing, the
-        sections sit at ``P1 - P2 = -delta * D``, ``D`` the difference of the wires' in-plane slopes. Near
-        fusion the image alone cannot tell a crossing from a bounce; the estimated wires and the measured pose
-        give ``delta`` and ``D``. The extractor's order is overruled only when this prediction is clear
-        (``|P1 - P2|`` predicted above ``swap_margin_px``) and says the opposite.
-        """
-        sep = pts_px[0] - pts_px[1]
-        if float(np.hypot(*sep)) > self.association_radius_px:
-            return False
-        if min(e.n_updates for e in self.estimators) < 25:
-            return False
-        R = base_T_probe[:3, :3]
-        u = np.stack([e.direction_probe(R) for e in self.estimators])
-        if np.any(np.abs(u[:, 2]) < 1e-6):
-            return False
-        D = (u[0, :2] / u[0, 2] - u[1, :2] / u[1, 2]) / self.calibration.scales  # px per m of delta
-        c = _closest_point(self.estimators)
-        if c is None:
-            return False
-        delta = float(base_T_probe[:3, 2] @ (c - base_T_probe[:3, 3]))
-        pred = -delta * D
-        if float(np.hypot(*pred)) < self.swap_margin_px:
-            return False
-        return bool(sep @ pred < 0.0)
-
     @staticmethod
     def _limit_acceleration(
         cmd: np.ndarray, prev: np.ndarray, dt: float, lin_acc: float, ang_acc: float
@@ -440,42 +421,6 @@ class ServoTask:
         row[INDEX["u2_base_x"] : INDEX["u2_base_z"] + 1] = self.estimators[1].direction_base()
         if self.world is not None:
             row[INDEX["true_u1"] : INDEX["true_v2"] + 1] = self.world.line_pixels()[:2].reshape(4)
-
-
-def predict_pixels(
-    estimators: list[LineEstimator], base_T_probe: np.ndarray, calib: SpatialCalibration, center: np.ndarray
-) -> np.ndarray:
-    """(2, 2) pixels where the estimated wires (eq. 10) cut the image plane of ``base_T_probe``."""
-    n = base_T_probe[:3, 2]
-    o = base_T_probe[:3, 3]
-    out = np.full((2, 2), np.nan)
-    for k, est in enumerate(estimators):
-        a, b, c, d = est.theta
-        p0 = np.array([c, d, 0.0])
-        u = np.array([a, b, 1.0])
-        den = float(n @ u)
-        if abs(den) < 1e-9:
-            continue
-        p = p0 + u * (float(n @ (o - p0)) / den)
-        q = base_T_probe[:3, :3].T @ (p - o)
-        out[k] = calib.probe_to_pixels(q[:2], center)
-    return out
-
-
-def _closest_point(estimators: list[LineEstimator]) -> np.ndarray | None:
-    """Midpoint of the common perpendicular of the two estimated wires (their estimated crossing)."""
-    (a1, b1, c1, d1), (a2, b2, c2, d2) = (e.theta for e in estimators)
-    p1, u1 = np.array([c1, d1, 0.0]), np.array([a1, b1, 1.0])
-    p2, u2 = np.array([c2, d2, 0.0]), np.array([a2, b2, 1.0])
-    w = p1 - p2
-    a, b, cc = u1 @ u1, u1 @ u2, u2 @ u2
-    den = a * cc - b * b
-    if abs(den) < 1e-12:
-        return None
-    d, e = u1 @ w, u2 @ w
-    s1 = (b * e - cc * d) / den
-    s2 = (a * e - b * d) / den
-    return 0.5 * (p1 + s1 * u1 + p2 + s2 * u2)
 
 
 def _average_pose(Ts: list[np.ndarray]) -> np.ndarray:

@@ -1,0 +1,63 @@
+"""Which section is which wire, through fusion: a label-swap detector driven by the interaction matrix.
+
+Near fusion the image alone cannot tell a crossing from a bounce, so the extractor's frame-to-frame tracking
+may swap P1 and P2. A swap is not harmless: with the labels exchanged, the part of eq. (3) that couples the
+separation ``P1 - P2`` to the plane's normal motion changes sign, and the servo pushes the plane away from
+the crossing. That is also what makes a swap visible: the measured change of ``P1 - P2`` then runs against
+the change predicted by ``L_s`` for the twist actually commanded. The detector accumulates the agreement of
+measured and predicted changes (an exponentially weighted correlation) and swaps the labels back when they
+clearly disagree. It relies on the same model accuracy as the servo's own convergence, and nothing here
+depends on the calibration being right.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class SectionIdentity:
+    """Keeps P1 = wire 1 by undoing swaps that make ``d(P1 - P2)`` oppose its prediction ``(L1 - L2) v dt``."""
+
+    def __init__(self, decay: float = 0.9, threshold: float = -0.3, min_pred_px: float = 0.05,
+                 max_sep_px: float = 40.0) -> None:
+        self.decay = decay
+        self.threshold = threshold
+        self.min_pred_px = min_pred_px
+        self.max_sep_px = max_sep_px
+        self._corr = 0.0
+        self._energy = 0.0
+        self._prev_sep: np.ndarray | None = None
+        self._pred: np.ndarray | None = None
+        self.swaps = 0
+
+    def reset(self) -> None:
+        """Forget the motion history (after lost frames, or when the robot was moved otherwise)."""
+        self._prev_sep = None
+        self._pred = None
+        self._corr = self._energy = 0.0
+
+    def order(self, pts_px: np.ndarray) -> np.ndarray:
+        """The frame's points (2, 2), swapped back if the last frames show a label swap."""
+        pts = np.asarray(pts_px, dtype=float)
+        sep = pts[0] - pts[1]
+        if self._prev_sep is not None and self._pred is not None:
+            # the extractor keeps its own frame-to-frame order: compare with the previous (ordered) frame
+            d = sep - self._prev_sep
+            self._corr = self.decay * self._corr + float(d @ self._pred)
+            self._energy = self.decay * self._energy + float(self._pred @ self._pred)
+            near = math.hypot(sep[0], sep[1]) < self.max_sep_px
+            if near and self._energy > self.min_pred_px**2 and self._corr < self.threshold * self._energy:
+                pts = pts[::-1].copy()
+                sep = -sep
+                self.swaps += 1
+                self._corr = self._energy = 0.0
+        self._prev_sep = sep
+        self._pred = None
+        return pts
+
+    def predict(self, L: np.ndarray, twist_probe: np.ndarray, dt_s: float, scales: np.ndarray) -> None:
+        """Record the change of ``P1 - P2`` (px) expected over the next frame from the commanded probe twist."""
+        ds = (L[0:2] - L[2:4]) @ twist_probe * dt_s
+        self._pred = ds / scales
