@@ -65,7 +65,7 @@ safety:
 
 campaign:
   generate: {count: 20, seed: 1, region_px: {row_min: 120, row_max: 460, col_min: 160, col_max: 610},
-             max_tilt_deg: 20}
+             max_tilt_deg: 15}
   hold_frames: 10
   on_failure: continue
   max_failures: 5
