@@ -47,13 +47,15 @@ servo:                        # the paper's first experiment (sec. V.B)
   theta_u_deg: [0, 5, 15]
   gain: {kind: adaptive, lambda: 0.2, gain_at_zero: 0.8, gain_at_infinity: 0.3, slope_at_zero: 20}
   rank3_threshold_px: 5
+  secondary_task_gate_px: 10     # above 10 px of visual error the orientation task is scaled down
   convergence: {tolerance_px: 1.0, theta_u_tolerance_deg: 0.5, hold_frames: 5}
   timeout_s: 60
   max_lost_frames: 5
   estimator:
-    f0: 1000
+    f0: 1.0e+6                # weak prior: the slopes come from the data (F0 = f0 I4)
     theta0_wire1: [0.2, 0.2, 0, 0]
     theta0_wire2: [-0.2, -0.2, 0, 0]
+    forgetting: 0.99          # per frame: about 4 s of memory, the rough calibration distorts older points
 
 safety:
   max_linear_m_s: 0.02

@@ -20,8 +20,9 @@ import numpy as np
 import yaml
 
 from usrobot import geometry as geo
+from usrobot.calibration.solver import CalibrationError
 from usrobot.config import GeneratedPoses, PoseTarget, RunConfig, parse_config, read_yaml
-from usrobot.interfaces import ConfigError
+from usrobot.interfaces import ConfigError, DriverError, ImageSourceError, SwitchReleased
 from usrobot.journal import Journal, JournalError, cut_torn_tail, read_journal
 from usrobot.runtime import Devices, open_devices
 from usrobot.servo.loop import EXIT_CODES, Interrupted, ServoResult, ServoTask, make_estimators
@@ -32,6 +33,9 @@ log = logging.getLogger(__name__)
 
 #: Servo outcomes after which a campaign may go on with the next pose; anything else aborts it.
 RECOVERABLE = ("timeout", "features_lost", "not_converged")
+#: Largest rigidity error (``geometry.rigidity_error``) of a recorded rotation that ``solve`` accepts: real
+#: trackers are orthonormal to about 1e-3 (error up to ~2.5e-3); a matrix beyond this is refused.
+RIGIDITY_TOL = 5e-3
 
 
 @dataclass
@@ -186,6 +190,7 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
         open_devices(cfg) as dev,
         Journal(out / "samples.jsonl") as jr,
         Journal(out / "failures.jsonl") as jf,
+        _StopOnInterrupt(dev) as interrupt,
     ):
         clock = dev.clock
         start = _start_pose(dev, out)
@@ -255,20 +260,64 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
         if exit_reason == "completed":
             try:
                 extras = _finish(cfg, dev, out, samples, start)
-            except Interrupted as exc:
-                exit_reason, message = "interrupted", str(exc)
+            except (KeyboardInterrupt, Interrupted, CalibrationError, DriverError) as exc:
+                dev.robot.stop()
+                exit_reason, message = _finish_failure(exc, len(samples))
             else:
                 extras["campaign_simulated_time_s"] = sim_time if clock.simulated else None
                 extras["campaign_wall_time_s"] = time.monotonic() - wall0
                 (out / "campaign_summary.json").write_text(json.dumps(extras, indent=2, default=float) + "\n")
+    if interrupt.by is not None:
+        exit_reason, message = "interrupted", f"interrupted by {interrupt.by}"
     if exit_reason != "completed":
         print(
-            f"campaign stopped: {exit_reason}: {message} (samples kept: {len(samples)} in "
-            f"{out / 'samples.jsonl'})",
+            f"campaign stopped: {exit_reason}: {message}; robot stopped (samples kept: "
+            f"{_records_on_disk(out / 'samples.jsonl', len(samples))} in {out / 'samples.jsonl'})",
             file=sys.stderr,
         )
         return EXIT_CODES.get(exit_reason, 7)
     return 0
+
+
+def _records_on_disk(path: Path, default: int) -> int:
+    """Whole records in a journal as it is on disk (a signal may land between a write and its bookkeeping)."""
+    try:
+        return len(read_journal(path)[0])
+    except (OSError, ValueError):
+        return default
+
+
+class _StopOnInterrupt:
+    """SIGINT / SIGTERM outside a servo task (between poses, while journaling): stop the robot, end the run as
+    interrupted (the journals and drivers then close normally)."""
+
+    def __init__(self, dev: Devices) -> None:
+        self.dev = dev
+        self.by: str | None = None
+
+    def __enter__(self) -> _StopOnInterrupt:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None, tb: object) -> bool:
+        if not isinstance(exc, KeyboardInterrupt | Interrupted):
+            return False
+        self.dev.robot.stop()
+        self.by = exc.signal_name if isinstance(exc, Interrupted) else "SIGINT"
+        return True
+
+
+def _finish_failure(exc: BaseException, n_samples: int) -> tuple[str, str]:
+    """Exit reason and message when solving, verification or the validation sweep could not finish."""
+    if isinstance(exc, KeyboardInterrupt | Interrupted):
+        name = exc.signal_name if isinstance(exc, Interrupted) else "SIGINT"
+        return "interrupted", f"interrupted by {name}"
+    if isinstance(exc, CalibrationError):
+        return "campaign_failed", f"no calibration from {n_samples} samples: {exc}"
+    if isinstance(exc, SwitchReleased):
+        return "switch_released", str(exc)
+    if isinstance(exc, ImageSourceError):
+        return "image_source", f"image source: {exc}"
+    return "robot_fault", f"robot fault: {exc}"
 
 
 def _start_pose(dev: Devices, out: Path) -> np.ndarray:
@@ -290,7 +339,12 @@ def solve_samples(samples: list[dict[str, Any]], cfg: RunConfig, where: str = "s
     T = np.array([s["base_T_ee"] for s in samples], dtype=float)
     px = np.array([[s["pixel"]["row"], s["pixel"]["col"]] for s in samples], dtype=float)
     return solve_point_phantom(
-        T, px, np.asarray(cfg.probe.center_rc()), cfg.probe.initial_calibration, loss=cfg.campaign.robust_loss
+        T,
+        px,
+        np.asarray(cfg.probe.center_rc()),
+        cfg.probe.initial_calibration,
+        loss=cfg.campaign.robust_loss,
+        rigidity_tol=RIGIDITY_TOL,
     )
 
 
@@ -402,5 +456,17 @@ def _read_samples_strict(path: Path) -> list[dict[str, Any]]:
             raise ConfigError(f"line {i}.base_T_ee", f"must be 4x4, got {T.shape}", str(path))
         if not (np.all(np.isfinite(T)) and all(math.isfinite(x) for x in px)):
             raise ConfigError(f"line {i}", "NaN or infinite value in pose or pixel", str(path))
+        if np.max(np.abs(T[3] - [0.0, 0.0, 0.0, 1.0])) > 1e-9:
+            raise ConfigError(
+                f"line {i}.base_T_ee", f"bottom row is {T[3].tolist()}, expected [0, 0, 0, 1]", str(path)
+            )
+        rigid = geo.rigidity_error(T[:3, :3])
+        if rigid > RIGIDITY_TOL:
+            raise ConfigError(
+                f"line {i}.base_T_ee",
+                f"rotation is not rigid: error {rigid:.3g} > tolerance {RIGIDITY_TOL:g} "
+                "(max |R^T R - I| + |det R - 1|)",
+                str(path),
+            )
         out.append(rec)
     return out

@@ -1,4 +1,4 @@
-"""``usrobot`` command line: drivers, check, servo, run, resume, solve.
+"""``usrobot`` command line: drivers, check, servo, run, resume, solve, bench.
 
 Exit codes: 0 success; 1 task or campaign not achieved; 2 usage or config error; 3 robot fault or enable
 switch released; 4 image source lost or features lost; 5 safety envelope; 6 journal (disk) error;
@@ -82,6 +82,12 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     return solve_offline(Path(args.dir))
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from usrobot.bench import main as bench_main
+
+    return bench_main(args.bench_args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (``--help`` on every subcommand)."""
     p = argparse.ArgumentParser(
@@ -116,6 +122,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="re-solve the calibration offline from DIR/samples.jsonl")
     s.add_argument("dir")
     s.set_defaults(func=_cmd_solve)
+    s = sub.add_parser("bench", help="performance benchmark (same as tools/bench.py; see usrobot bench --help)",
+                       add_help=False)
+    s.set_defaults(func=_cmd_bench, bench_args=[])
     return p
 
 
@@ -128,7 +137,11 @@ def _on_sigterm(signum: int, frame: object) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``usrobot`` console script."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    if args.command == "bench":
+        args.bench_args = extra
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     signal.signal(signal.SIGTERM, _on_sigterm)
     try:

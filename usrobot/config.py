@@ -90,6 +90,10 @@ class ServoConfig(BaseModel):
     theta_u_deg: tuple[float, float, float] = (0.0, 5.0, 15.0)
     gain: GainConfig = Field(default_factory=GainConfig)
     rank3_threshold_px: float = Field(default=5.0, ge=0, le=1000)
+    secondary_task_gate_px: float = Field(
+        default=0.0, ge=0, le=10000,
+        description="above this visual error (px) the secondary task is scaled down by gate/error; 0 = off",
+    )
     convergence: ConvergenceConfig = Field(default_factory=ConvergenceConfig)
     timeout_s: float = Field(default=60.0, gt=0, le=3600)
     max_lost_frames: int = Field(default=5, ge=0, le=1000)
@@ -241,7 +245,11 @@ class RawConfig(BaseModel):
     servo: ServoConfig = Field(default_factory=ServoConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     campaign: CampaignConfig = Field(default_factory=CampaignConfig)
-    recording_dir: str | None = None
+    recording_dir: str | None = Field(
+        default=None,
+        min_length=1,
+        description="record every grabbed frame with its robot pose into this new folder (relative to the config)",
+    )
 
 
 class DriverSpec:

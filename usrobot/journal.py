@@ -27,14 +27,26 @@ class Journal:
         if self._fd is None:
             self.open()
         line = (json.dumps(record, separators=(",", ":"), allow_nan=False) + "\n").encode()
+        start: int | None = None
         try:
+            start = os.lseek(self._fd, 0, os.SEEK_END)
             view = memoryview(line)
             while view:
                 n = os.write(self._fd, view)
                 view = view[n:]
             os.fsync(self._fd)
         except OSError as exc:
+            self._cut(start)
             raise JournalError(f"cannot write {self.path}: {exc.strerror or exc}") from exc
+
+    def _cut(self, size: int | None) -> None:
+        """Undo a partial write (e.g. half a line before ENOSPC) so the journal keeps only whole records."""
+        if size is None or self._fd is None:
+            return
+        try:
+            os.ftruncate(self._fd, size)
+        except OSError:
+            pass  # the torn tail is then detected (and set aside) by ``resume``
 
     def close(self) -> None:
         if self._fd is not None:

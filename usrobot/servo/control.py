@@ -152,17 +152,24 @@ class ServoLaw:
         u_probe: np.ndarray,
         thetau: np.ndarray,
         rank: int,
+        translation_only: bool = False,
     ) -> ServoOutput:
         """Control for one frame.
 
         ``points_m``, ``desired_m``: (2, 2) measured and desired ``(x, y)`` of P1, P2 in the probe frame (m);
         ``u_probe``: (2, 3) estimated wire directions in the probe frame; ``thetau``: (3,) rad, theta-u of
-        ``desired_R_current`` (see ``secondary_task_gradient``); ``rank``: 3 or 4 (``choose_rank``).
+        ``desired_R_current`` (see ``secondary_task_gradient``); ``rank``: 3 or 4 (``choose_rank``);
+        ``translation_only``: solve the visual task with the three translations alone (no rotation).
         """
         p = np.asarray(points_m, dtype=float)
         e1 = p.reshape(4) - np.asarray(desired_m, dtype=float).reshape(4)
         L = interaction_matrix(p[0], p[1], u_probe[0], u_probe[1])
-        e = task_function(pseudo_inverse(L, rank), L, e1, secondary_task_gradient(thetau))
+        if translation_only:
+            # the visual task on the three translations only (least squares of the 4x3 block), no rotation
+            e = np.zeros(6)
+            e[:3] = np.linalg.pinv(L[:, :3]) @ e1
+        else:
+            e = task_function(pseudo_inverse(L, rank), L, e1, secondary_task_gradient(thetau))
         norm = math.sqrt(float(e @ e))
         lam = float(self.gain(norm))
         v = velocity(e, lam)

@@ -278,7 +278,16 @@ class ServoTask:
                 u_probe = np.stack([est.direction_probe(base_T_probe[:3, :3]) for est in self.estimators])
                 tu = geo.theta_u(desired_R.T @ base_T_probe[:3, :3])
                 rank = choose_rank(pts_px, cfg.rank3_threshold_px)
-                out = self.law.step(pts_m, desired_m, u_probe, tu, rank)
+                d = pts_px - self.target_px
+                err_px = float(np.max(np.hypot(d[:, 0], d[:, 1])))
+                gate = cfg.secondary_task_gate_px
+                row[INDEX["translation_only"]] = float(gate > 0 and err_px > gate)
+                if gate > 0 and err_px > gate:
+                    # far from the target: translations alone can join the sections on it (3 constraints);
+                    # rotating with an uncertain L_s there only couples the tasks and tilts the probe
+                    out = self.law.step(pts_m, desired_m, u_probe, np.zeros(3), rank, translation_only=True)
+                else:
+                    out = self.law.step(pts_m, desired_m, u_probe, tu, rank)
                 cmd = self._limit_acceleration(out.twist_ee, prev_cmd, period, lin_acc, ang_acc)
                 self._check_envelope(base_T_ee, base_T_probe, origin_probe, ref_R, max_tilt)
                 robot.send_velocity(cmd, "ee")
@@ -293,8 +302,6 @@ class ServoTask:
                 compute.append(ms)
                 if ms > 1e3 * period:
                     late += 1
-                d = pts_px - self.target_px
-                err_px = float(np.max(np.hypot(d[:, 0], d[:, 1])))
                 tu_deg = math.degrees(float(np.linalg.norm(tu)))
                 path_pts.append(pts_px.copy())
                 self._fill_row(row, pts_px, res, d, err_px, tu_deg, out, cmd, ms, base_T_probe)

@@ -11,7 +11,7 @@ COLUMNS = (
     "t_s", "frame", "u1", "v1", "u2", "v2", "n_found", "fused", "err_norm_px", "err_max_px",
     "theta_u_deg", "rank", "gain", "task_norm", "vx", "vy", "vz", "wx", "wy", "wz", "saturated",
     "compute_ms", "u1_base_x", "u1_base_y", "u1_base_z", "u2_base_x", "u2_base_y", "u2_base_z",
-    "true_u1", "true_v1", "true_u2", "true_v2",
+    "true_u1", "true_v1", "true_u2", "true_v2", "translation_only",
 )  # fmt: skip
 INDEX = {name: i for i, name in enumerate(COLUMNS)}
 

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from typing import NoReturn
+
 import numpy as np
 from pydantic import Field, field_validator
 
-from usrobot.interfaces import DriverContext, DriverOptions, Frame, ImageSource, ImageSourceError
+from usrobot.interfaces import DriverContext, DriverOptions, Frame, FrameTimeout, ImageSource, ImageSourceError
 from usrobot.sim.faults import IMAGE_FAULTS, FaultSpec, active_faults, check_kinds
 from usrobot.sim.render import Renderer, RenderParams
 from usrobot.sim.world import World
@@ -70,7 +72,10 @@ class SyntheticImageSource(ImageSource):
             raise ImageSourceError("synthetic source: image source died (injected)")
         if "exception" in faults:
             raise RuntimeError("synthetic source: injected exception in grab()")
+        deadline = self.clock.now() + timeout_s
         while "drop_frames" in faults:
+            if t > deadline:
+                self._timeout(deadline, timeout_s, "dropped frames")
             self._dropped += 1
             self._index += 1
             t = self._t0 + self._index * self._period
@@ -79,9 +84,8 @@ class SyntheticImageSource(ImageSource):
         for f in self.options.faults:
             if f.kind == "late_frames" and f.active(t - self._t0):
                 delay = f.magnitude or 2 * self._period
-        if delay > timeout_s:
-            self.clock.sleep_until(max(self.clock.now(), t) + timeout_s)
-            raise ImageSourceError(f"synthetic source: no frame within {timeout_s:.3f} s (late frame)")
+        if t + delay > deadline:
+            self._timeout(deadline, timeout_s, "late frame" if delay else "no frame")
         self.clock.sleep_until(max(self.clock.now(), t + delay))
         if "blank_frames" in faults:
             image = self._renderer.render(np.empty((0, 2)))
@@ -95,3 +99,9 @@ class SyntheticImageSource(ImageSource):
             image = image.copy()
             image[mask] = 255
         return Frame(image=image, timestamp_s=t + delay, index=self._index)
+
+    def _timeout(self, deadline: float, timeout_s: float, why: str) -> NoReturn:
+        """Wait out the grab's timeout like a real grabber; the pending frame stays the next one."""
+        self.clock.sleep_until(max(self.clock.now(), deadline))
+        self._index -= 1
+        raise FrameTimeout(f"synthetic source: no frame within {timeout_s:.3f} s ({why})")

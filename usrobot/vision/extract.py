@@ -132,12 +132,15 @@ def _unpack_previous(previous: PointsResult | np.ndarray | None, predict: bool) 
         if pts.shape != (2, 2):
             raise ValueError(f"previous must be a PointsResult or a (2, 2) array of (row, col), got {pts.shape}")
         vel, aspect = _ZERO2, math.nan
-    if not np.isfinite(pts).any():
-        return None
-    pts = np.where(np.isfinite(pts).all(axis=1, keepdims=True), pts, np.nan)
+    finite = np.isfinite(pts)
+    valid = finite.all(axis=1)
+    both = bool(valid.all())
+    if not both:
+        if not finite.any():
+            return None
+        pts = np.where(valid[:, None], pts, np.nan)
     vel = vel if predict and np.isfinite(vel).all() else _ZERO2
-    valid = np.isfinite(pts).all(axis=1)
-    return _Previous(pts, pts + vel, vel, aspect, valid, bool(valid.all()))
+    return _Previous(pts, pts + vel, vel, aspect, valid, both)
 
 
 class PointExtractor:
@@ -174,12 +177,12 @@ class PointExtractor:
         m = self.params.roi_margin_px
         if prev is None or m == 0 or not prev.both:
             return None  # nothing to follow, or a section is missing: search the whole frame
-        pts = np.concatenate([prev.points, prev.predicted])
-        pts = pts[np.isfinite(pts).all(axis=1)]
-        r0 = max(math.floor(pts[:, 0].min()) - m, 0)
-        r1 = min(math.ceil(pts[:, 0].max()) + m + 1, shape[0])
-        c0 = max(math.floor(pts[:, 1].min()) - m, 0)
-        c1 = min(math.ceil(pts[:, 1].max()) + m + 1, shape[1])
+        (a, b), (c, d) = prev.points.tolist()  # both known, so the prediction is finite too
+        (e, f), (g, h) = prev.predicted.tolist()
+        r0 = max(math.floor(min(a, c, e, g)) - m, 0)
+        r1 = min(math.ceil(max(a, c, e, g)) + m + 1, shape[0])
+        c0 = max(math.floor(min(b, d, f, h)) - m, 0)
+        c1 = min(math.ceil(max(b, d, f, h)) + m + 1, shape[1])
         if r1 - r0 < 2 or c1 - c0 < 2 or (r1 - r0) * (c1 - c0) >= shape[0] * shape[1]:
             return None
         return r0, r1, c0, c1
@@ -195,9 +198,10 @@ class PointExtractor:
         else:
             hist = cv2.calcHist([region], [0], None, [256], [0, 256]).ravel()
             cum = np.cumsum(hist)
-            n = cum[-1]
-            p50, p90 = np.searchsorted(cum, (0.5 * n, 0.9 * n))
-            peak = 255 - int(np.searchsorted(np.cumsum(hist[::-1]), min(p.peak_rank_px, n)))
+            n = float(cum[-1])
+            # median, 90th percentile, and the peak: the highest level with peak_rank_px pixels at or above it
+            # (cum[peak - 1] <= n - rank < cum[peak]; counts are integers, hence the + 0.5)
+            p50, p90, peak = np.searchsorted(cum, (0.5 * n, 0.9 * n, n - min(p.peak_rank_px, n) + 0.5)).tolist()
             level = max(
                 p50 + p.threshold_peak_fraction * (peak - p50),
                 p50 + p.threshold_noise_k * (p90 - p50),
@@ -252,8 +256,7 @@ class PointExtractor:
         if n < 2 or nz is None:
             return [], 0, 0
         nz = nz.reshape(-1, 2)  # (x=col, y=row); OpenCV 4 adds a middle axis of 1
-        cols, rows = nz[:, 0], nz[:, 1]
-        lab = labels[rows, cols]
+        lab = labels[nz[:, 1], nz[:, 0]]
         areas = np.bincount(lab, minlength=n)
         areas[0] = 0
         ok = (areas >= p.min_area_px) & (areas <= p.max_area_px)
@@ -261,12 +264,12 @@ class PointExtractor:
         top = np.flatnonzero(ok)
         top = top[np.argsort(-areas[top], kind="stable")[:2]]
         blobs = []
-        for i in top:
-            sel = lab == i
-            br, bc = rows[sel], cols[sel]
-            center = np.array([br.mean() + origin[0], bc.mean() + origin[1]])
-            box = (int(br.min()), int(br.max()) + 1, int(bc.min()), int(bc.max()) + 1)
-            blobs.append(_Blob(int(i), int(areas[i]), center, box))
+        for i in top.tolist():
+            xy = nz[lab == i]
+            x, y, w, h = cv2.boundingRect(xy)
+            mean_c, mean_r = xy.mean(axis=0).tolist()
+            center = np.array([mean_r + origin[0], mean_c + origin[1]])
+            blobs.append(_Blob(i, int(areas[i]), center, (y, y + h, x, x + w)))
         return blobs, n_blobs, n_big
 
     @staticmethod
@@ -334,14 +337,20 @@ class PointExtractor:
         c0, c1 = max(blob.box[2] - grow, 0), min(blob.box[3] + grow, w)
         mask = region.labels[r0:r1, c0:c1] == blob.label
         if grow:
-            vals = region.image[r0:r1, c0:c1].astype(np.float32)
-            ramp = self.params.subpixel_edge * max(float(vals[mask].max()) - region.level, 1.0)
-            wts = np.clip(0.5 + (vals - region.level) / ramp, 0.0, 1.0)
-            wts *= cv2.dilate(mask.view(np.uint8), _RING)
+            vals = region.image[r0:r1, c0:c1]
+            mask8 = mask.view(np.uint8)
+            peak = cv2.minMaxLoc(vals, mask8)[1]
+            ramp = self.params.subpixel_edge * max(peak - region.level, 1.0)
+            wts = vals.astype(np.float32)  # in place from here: 0.5 + (vals - level) / ramp, clipped to [0, 1]
+            wts -= region.level
+            wts /= ramp
+            wts += 0.5
+            np.clip(wts, 0.0, 1.0, out=wts)
+            wts *= cv2.dilate(mask8, _RING)
         else:
             wts = mask.astype(np.float32)
         rows, cols = np.nonzero(wts)
-        xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1).astype(np.float64)
+        xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1, dtype=np.float64)
         return xy, wts[rows, cols].astype(np.float64), mask[rows, cols]
 
     def _centers(self, kept: list[_Blob], region: _Region, learnt: float) -> tuple[np.ndarray, float]:
@@ -372,25 +381,28 @@ class PointExtractor:
         scale = np.array([1.0, 1.0 / aspect])
         xy, wts, on = self._pixels(blob, region)
         xy *= scale
-        mid = (wts @ xy) / wts.sum()
+        total = float(wts.sum())
+        moment = wts @ xy
+        mid = moment / total
         info["aspect"] = aspect
         samples = xy[on].astype(np.float32)
         init = self._initial_labels(samples, prev, scale) if p.fused_model != "centroid" else None
         if init is None:
-            info.update(areas_px=(float(wts.sum()),), solver="centroid")
+            info.update(areas_px=(total,), solver="centroid")
             return self._both_at(mid, scale)
         _, _, centers = cv2.kmeans(samples, 2, init, self._criteria, 1, cv2.KMEANS_USE_INITIAL_LABELS)
         sep = centers[1].astype(np.float64) - centers[0]
         norm = float(np.hypot(*sep))
         u = sep / norm if norm > 0.0 else np.array([0.0, 1.0])
-        proj = (xy - 0.5 * (centers[0] + centers[1])) @ u
-        side = proj > 0.0
-        halves = (float(wts[~side].sum()), float(wts[side].sum()))
+        w_pos = wts * (xy @ u > float((0.5 * (centers[0] + centers[1])) @ u))  # weights on the + side of the bisector
+        pos = float(w_pos.sum())
+        halves = (total - pos, pos)
         if min(halves) == 0.0 or norm == 0.0:
             info.update(areas_px=halves, d_c_px=0.0, solver="degenerate")
             return self._both_at(mid, scale)
-        m_neg = (wts[~side] @ xy[~side]) / halves[0]
-        m_pos = (wts[side] @ xy[side]) / halves[1]
+        moment_pos = w_pos @ xy
+        m_neg = (moment - moment_pos) / halves[0]
+        m_pos = moment_pos / halves[1]
         d_m = max(0.5 * float((m_pos - m_neg) @ u), 0.0)
         if p.fused_model == "kmeans":
             r, d_c, solver = math.nan, d_m, "kmeans"
@@ -412,9 +424,8 @@ class PointExtractor:
         if xy.shape[0] < 2:
             return None
         if prev is not None and prev.both:
-            seeds = (prev.predicted * scale).astype(np.float32)
-            d = xy[:, None, :] - seeds[None, :, :]
-            lab = np.einsum("nkj,nkj->nk", d, d).argmin(axis=1).astype(np.int32)
+            s0, s1 = (prev.predicted * scale).astype(np.float32)
+            lab = ((xy - 0.5 * (s0 + s1)) @ (s1 - s0) > 0.0).astype(np.int32)  # nearer s1 than s0
             if 0 < lab.sum() < lab.size:
                 return lab.reshape(-1, 1)
         centered = xy - xy.mean(axis=0)
@@ -462,8 +473,8 @@ class PointExtractor:
             swap = (b[1], b[0]) < (a[1], a[0])  # no history: P1 is the left-most (then upper) section
         out = np.stack([b, a]) if swap else np.stack([a, b])
         if prev is not None and prev.both:
-            s_old = np.hypot(*(prev.points[1] - prev.points[0]))
-            s_new = np.hypot(*(out[1] - out[0]))
+            s_old = math.hypot(*(prev.points[1] - prev.points[0]).tolist())
+            s_new = math.hypot(*(out[1] - out[0]).tolist())
             if s_old < _DEGENERATE_SEP_PX and s_new < _DEGENERATE_SEP_PX:
                 vel = prev.velocity.copy()  # both frames fully overlapped: keep the motion memory
             else:

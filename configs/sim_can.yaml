@@ -1,0 +1,104 @@
+# configs/sim.yaml with the arm replaced by six CiA 402 joint drives on python-can's virtual CAN bus: every
+# motion goes through NMT, SDO set-up, RPDO / SYNC / TPDO frames and the drives' state machine, and the
+# simulated drives move the simulated world's arm. Everything below the robot block is configs/sim.yaml's.
+# For a real CAN arm start from configs/can_arm_v4l2.yaml instead.
+# Units are in the key names: _m metres, _deg degrees, _px pixels, _s seconds, _hz hertz.
+
+robot:
+  driver: canopen402          # an arm of CiA 402 joint drives over CANopen (extra `can`), see docs/drivers_can.md
+  interface: virtual          # python-can's in-process bus (a real arm: socketcan, pcan, kvaser, slcan, ...)
+  channel: usrobot-sim-can    # virtual channel name: one per running process
+  simulate_drives: true       # CiA 402 drive simulators (usrobot.sim.can_drives) answer on the same channel
+  control_rate_hz: 250        # SYNC / RPDO rate
+  mode: 9                     # 9 cyclic synchronous velocity, 3 profile velocity
+  heartbeat_period_ms: 50     # producer time written to each drive (0x1017)
+  heartbeat_timeout_s: 1.0    # wall time, like pdo_timeout_s: generous for a loaded machine running the
+  pdo_timeout_s: 0.5          # simulation (on a real bus the defaults 0.25 s and 0.1 s are right)
+  joints:                     # base -> flange; 17-bit encoders behind 101:1 gears
+    - {node_id: 1, counts_per_rev: 131072, gear_ratio: 101, direction: 1,  min_position_deg: -93.6,
+       max_position_deg: 146.4, max_velocity_deg_s: 60}
+    - {node_id: 2, counts_per_rev: 131072, gear_ratio: 101, direction: -1, min_position_deg: -225.0,
+       max_position_deg: -45.0, max_velocity_deg_s: 60}
+    - {node_id: 3, counts_per_rev: 131072, gear_ratio: 101, direction: 1,  min_position_deg: -170.0,
+       max_position_deg: -15.0, max_velocity_deg_s: 60}
+    - {node_id: 4, counts_per_rev: 131072, gear_ratio: 101, direction: -1, min_position_deg: 46.9,
+       max_position_deg: 286.9, max_velocity_deg_s: 90}
+    - {node_id: 5, counts_per_rev: 131072, gear_ratio: 101, direction: 1,  min_position_deg: 15.0,
+       max_position_deg: 165.0, max_velocity_deg_s: 90}
+    - {node_id: 6, counts_per_rev: 131072, gear_ratio: 101, direction: -1, min_position_deg: -56.4,
+       max_position_deg: 183.6, max_velocity_deg_s: 90}
+  dh:                         # Universal Robots UR5e, standard DH (base -> flange)
+    - {a_m: 0.0,     d_m: 0.1625, alpha_deg: 90.0}
+    - {a_m: -0.425,  d_m: 0.0,    alpha_deg: 0.0}
+    - {a_m: -0.3922, d_m: 0.0,    alpha_deg: 0.0}
+    - {a_m: 0.0,     d_m: 0.1333, alpha_deg: 90.0}
+    - {a_m: 0.0,     d_m: 0.0997, alpha_deg: -90.0}
+    - {a_m: 0.0,     d_m: 0.0996, alpha_deg: 0.0}
+  # joint angles at power-up: the flange is then at sim.start_pose, (0.30, 0, 0.20) m with the base's
+  # orientation, to 2 um; elbow up, wrist 2 at 90 deg (far from the singularities; docs/drivers_can.md)
+  sim_initial_joints_deg: [26.381, -131.167, -125.762, 166.929, 90.0, 63.619]
+  faults: []                  # injected faults, e.g. [{kind: emcy, at_s: 30, node_id: 3}]
+
+image_source:
+  driver: synthetic           # B-mode-like frames of the simulated phantom
+  fps_hz: 25                  # the paper's frame grabber
+  render:
+    radius_px: 5              # wire section radius
+    seed: 3
+
+probe:
+  image_size_px: {rows: 576, cols: 768}
+  image_center_px: {row: 288, col: 384}       # (u0, v0) of eq. (2)
+  initial_calibration:                         # the controller's rough guess (paper V.B)
+    sx_m_per_px: 2.0e-4
+    sy_m_per_px: 2.0e-4
+    translation_m: [0.17, 0.0, 0.0]
+    euler_xyz_deg: [0.0, 0.0, 0.0]
+
+sim:
+  seed: 1
+  truth:                                       # what the campaign must recover (the paper's result)
+    sx_m_per_px: 1.22e-4
+    sy_m_per_px: 1.27e-4
+    translation_m: [0.206, -0.007, 0.001]
+    euler_xyz_deg: [1.7, -2.5, -3.7]
+  start_pose: {translation_m: [0.30, 0.0, 0.20], euler_xyz_deg: [0, 0, 0]}
+  phantom:
+    crossing_m: [0.507401, -0.002775, 0.209198]   # base frame: 8 mm in front of the image at start
+    wire1_direction: [0.35, 0.15, 1.0]
+    wire2_direction: [-0.30, -0.25, 1.0]
+    strings:                                    # straight string for the validation sweep (sec. V.C)
+      - {point_m: [0.4954, 0.1022, 0.2092], direction: [0.15, -0.10, 1.0]}   # 12 cm beside the wires
+
+vision: {}                    # extractor parameters (defaults suit synthetic and real B-mode frames)
+
+servo:                        # the paper's first experiment (sec. V.B)
+  target_px: {row: 144, col: 384}
+  theta_u_deg: [0, 5, 15]
+  gain: {kind: adaptive, lambda: 0.2, gain_at_zero: 0.8, gain_at_infinity: 0.3, slope_at_zero: 20}
+  rank3_threshold_px: 5
+  secondary_task_gate_px: 10     # above 10 px of visual error the orientation task is scaled down
+  convergence: {tolerance_px: 1.0, theta_u_tolerance_deg: 0.5, hold_frames: 5}
+  timeout_s: 60
+  max_lost_frames: 5
+  estimator:
+    f0: 1000
+    theta0_wire1: [0.2, 0.2, 0, 0]
+    theta0_wire2: [-0.2, -0.2, 0, 0]
+
+safety:
+  max_linear_m_s: 0.02
+  max_angular_deg_s: 10
+  max_linear_acc_m_s2: 0.5
+  max_angular_acc_deg_s2: 200
+  max_workspace_radius_m: 0.08   # sphere around the probe's start position
+  max_tilt_deg: 45
+
+campaign:
+  generate: {count: 20, seed: 1, region_px: {row_min: 120, row_max: 460, col_min: 160, col_max: 610},
+             max_tilt_deg: 15}
+  hold_frames: 10
+  on_failure: continue
+  max_failures: 5
+  verification: {enabled: true}
+  validation: {enabled: true, duration_s: 16, start_offset_m: [0.0, 0.12, 0.0]}   # sweep over the string

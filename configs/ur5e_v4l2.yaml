@@ -1,0 +1,71 @@
+# A Universal Robots e-Series arm (ur_rtde) holding the probe, the scanner's video output on a V4L2 frame
+# grabber, and a dead-man switch on a serial adapter. Copy it and set every value marked SET for your lab.
+# `usrobot check` validates it without any device; `usrobot servo` / `usrobot run` open them.
+# Needs the extras: pip install '.[ur,serial]'. No `sim:` block: the run is on the wall clock, paced by the
+# frames. Options of each driver: docs/drivers_io.md. Units: _m metres, _deg degrees, _px pixels, _s, _hz.
+
+robot:
+  driver: ur_rtde
+  host: 192.168.1.10          # SET: your controller's address (or URSim's); USROBOT_UR_HOST for live tests
+  frequency_hz: 500           # RTDE rate: 500 for e-Series, 125 for CB3
+  tcp_xyz_m: [0.0, 0.0, 0.0]  # TCP = the `ee` frame the calibration is expressed in; the flange here,
+  tcp_rotvec_rad: [0.0, 0.0, 0.0]   # so the campaign finds flange -> image (ee_T_probe)
+  tcp_mode: set               # set it at open and read it back; `check` only compares with the pendant's
+  acceleration_m_s2: 1.0      # speedL acceleration (the library's 0.25 lags ~0.2 s at 5 cm/s)
+  watchdog_min_hz: 10         # the controller stops the arm if no command comes for 0.1 s
+  max_linear_m_s: 0.05        # driver-side speed clamp (the safety: block below clamps first)
+  max_angular_deg_s: 20
+
+image_source:
+  driver: v4l2
+  device: /dev/video0         # SET: the grabber (`v4l2-ctl --list-devices`)
+  width_px: 1920              # SET: what the grabber delivers of the scanner's video output
+  height_px: 1080
+  fps_hz: 30
+  fourcc: YUYV                # raw luma is used as is (GREY, UYVY too; MJPG is decoded)
+  buffer_size: 1              # always the newest frame
+  crop: {row: 252, col: 576, rows: 576, cols: 768}   # SET: the ultrasound picture inside the screen;
+                                                     # rows x cols must equal probe.image_size_px
+enable_switch:
+  driver: serial
+  port: /dev/ttyUSB0          # SET: the adapter the switch is wired to (normally-open contact RTS -> CTS)
+  mode: cts                   # motion only while CTS is asserted; release or a pulled cable stops the arm
+  latch: true                 # a release stays latched until the next run
+
+probe:
+  image_size_px: {rows: 576, cols: 768}        # the cropped picture
+  image_center_px: {row: 288, col: 384}        # (u0, v0) of eq. (2): the picture's middle, as in the paper
+  initial_calibration:                         # SET: a rough guess, refined by the campaign
+    sx_m_per_px: 1.2e-4                        # depth / rows, from the scanner's depth setting
+    sy_m_per_px: 1.2e-4                        # width / cols
+    translation_m: [0.17, 0.0, 0.0]            # flange -> image origin, with a ruler
+    euler_xyz_deg: [0.0, 0.0, 0.0]
+
+vision: {}                    # extractor defaults suit B-mode frames of two wires in water
+
+servo:
+  target_px: {row: 144, col: 384}
+  theta_u_deg: [0, 5, 15]
+  gain: {kind: adaptive, lambda: 0.2, gain_at_zero: 0.8, gain_at_infinity: 0.3, slope_at_zero: 20}
+  convergence: {tolerance_px: 1.0, theta_u_tolerance_deg: 0.5, hold_frames: 5}
+  timeout_s: 60
+  max_lost_frames: 5
+
+safety:
+  max_linear_m_s: 0.02
+  max_angular_deg_s: 10
+  max_linear_acc_m_s2: 0.5
+  max_angular_acc_deg_s2: 200
+  workspace: {min_m: [0.2, -0.3, 0.05], max_m: [0.7, 0.3, 0.5]}   # SET: probe origin box over the water tank
+  max_workspace_radius_m: 0.08   # sphere around the probe's start position
+  max_tilt_deg: 30
+
+campaign:
+  generate: {count: 20, seed: 1, max_tilt_deg: 15}
+  hold_frames: 10
+  on_failure: continue
+  max_failures: 5
+  verification: {enabled: true}
+  validation: {enabled: true, duration_s: 16, start_offset_m: [0.0, 0.12, 0.0]}   # SET: where your straight
+                                                                                     # string is from the start
+# recording_dir: ../recordings/ur5e_session1   # record every frame with its pose, for configs/replay.yaml

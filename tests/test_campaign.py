@@ -1,0 +1,108 @@
+"""The campaign end to end on the simulated world (shortened), resume after a torn journal, offline solve."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+from usrobot.cli import main
+from usrobot.config import read_yaml
+
+SHORT = {
+    "campaign.generate": {"count": 8, "seed": 3, "max_tilt_deg": 15,
+                          "region_px": {"row_min": 120, "row_max": 460, "col_min": 160, "col_max": 610}},
+    "campaign.hold_frames": 5,
+    "campaign.validation": {"enabled": True, "duration_s": 6, "period_s": 3, "start_offset_m": [0.0, 0.12, 0.0]},
+}
+
+
+def _write(repo, tmp_path, edits, name="short.yaml"):
+    import yaml
+
+    data = read_yaml(repo / "configs" / "sim.yaml")
+    for dotted, value in edits.items():
+        node = data
+        keys = dotted.split(".")
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+        node[keys[-1]] = value
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.fixture(scope="module")
+def campaign_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("campaign")
+    cfg = _write(REPO, tmp, SHORT)
+    out = tmp / "out"
+    assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_campaign_recovers_the_true_calibration(campaign_dir):
+    calib = json.loads((campaign_dir / "calibration.json").read_text())
+    err = calib["error_vs_truth"]
+    assert err["translation_mm"] < 0.5
+    assert err["rotation_deg"] < 0.3
+    assert err["sx_percent"] < 0.5 and err["sy_percent"] < 0.5
+    assert calib["n_samples"] == 8
+    for key in ("sx_m_per_px", "sy_m_per_px", "translation_m", "euler_xyz_deg", "ee_T_probe", "point_base_m",
+                "rms_residual_mm", "std", "condition_number"):
+        assert key in calib
+
+
+def test_campaign_outputs(campaign_dir):
+    lines = (campaign_dir / "samples.jsonl").read_text().splitlines()
+    recs = [json.loads(line) for line in lines]
+    assert sorted(r["pose_index"] for r in recs) == list(range(8))
+    for r in recs:
+        assert np.asarray(r["base_T_ee"]).shape == (4, 4)
+        assert set(r["pixel"]) == {"row", "col"}
+    assert len(list((campaign_dir / "poses").glob("*_telemetry.csv"))) == 8
+    html = (campaign_dir / "report.html").read_text()
+    assert "data:image/png;base64," in html and "Validation sweep" in html and "Verification" in html
+    summary = json.loads((campaign_dir / "campaign_summary.json").read_text())
+    v = summary["validation"]
+    assert v["rms_calibrated_mm"] * 5 <= v["rms_initial_mm"]  # straightness at least 5x better
+    assert summary["verification"]["calibrated"]["converged"]
+
+
+def test_run_refuses_an_existing_campaign(campaign_dir, capsys):
+    assert main(["run", str(campaign_dir / "campaign.yaml"), "--out", str(campaign_dir)]) == 2
+    assert "already holds a campaign" in capsys.readouterr().err
+
+
+def test_solve_offline_reproduces_the_result(campaign_dir, tmp_path):
+    import shutil
+
+    d = tmp_path / "copy"
+    shutil.copytree(campaign_dir, d)
+    before = json.loads((d / "calibration.json").read_text())
+    assert main(["solve", str(d)]) == 0
+    after = json.loads((d / "calibration.json").read_text())
+    assert np.allclose(before["translation_m"], after["translation_m"], atol=1e-9)
+
+
+def test_resume_skips_recorded_poses_and_drops_a_torn_line(repo, tmp_path, capsys):
+    edits = dict(SHORT)
+    edits["campaign.verification"] = {"enabled": False}
+    edits["campaign.validation"] = {"enabled": False}
+    cfg = _write(repo, tmp_path, edits)
+    out = tmp_path / "out"
+    assert main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
+    lines = (out / "samples.jsonl").read_text().splitlines()
+    # simulate a crash after pose 4: keep 5 samples and a half-written sixth
+    (out / "samples.jsonl").write_text("\n".join(lines[:5]) + "\n" + lines[5][: len(lines[5]) // 2])
+    (out / "calibration.json").unlink()
+    capsys.readouterr()
+    assert main(["resume", str(out), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "torn last line" in err
+    recs = [json.loads(x) for x in (out / "samples.jsonl").read_text().splitlines()]
+    idx = [r["pose_index"] for r in recs]
+    assert sorted(idx) == list(range(8)) and len(idx) == len(set(idx))
+    assert (out / "calibration.json").exists()

@@ -1,0 +1,185 @@
+"""``configs/sim_can.yaml``: the default simulated task run through the ``canopen402`` arm over CAN frames.
+
+The config is loaded as a lab would use it (only the virtual channel name is made unique per test), then run
+by the same code paths as ``usrobot servo`` / ``usrobot run``. A bus monitor (a second ``can.Bus`` on that
+channel) records every frame of the servo run; the frames are decoded by hand, independently of canopen.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import struct
+import uuid
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+import yaml
+from usrobot.drivers.canopen402 import CANopen402Robot, decode_statusword
+
+from usrobot import cli
+from usrobot.config import RunConfig, parse_config
+from usrobot.interfaces import DriverContext, SimClock
+from usrobot.servo.loop import ServoResult
+from usrobot.servo.task import run_servo_command
+from usrobot.sim.world import SimWorldConfig
+
+REPO = Path(__file__).resolve().parents[1]
+SIM_YAML = REPO / "configs" / "sim.yaml"
+SIM_CAN_YAML = REPO / "configs" / "sim_can.yaml"
+
+#: A short campaign: targets around the start image, 6-8 deg rotations about one axis each (x, y, beam
+#: axis), which condition the solve far better than mixed tilts of the same size (condition number ~45).
+CAMPAIGN_POSES = [
+    ((290, 420), (0, 0, 0)),
+    ((260, 380), (6, 0, 0)),
+    ((260, 460), (0, 6, 0)),
+    ((330, 460), (-6, 0, 0)),
+    ((330, 380), (0, -6, 0)),
+    ((290, 420), (0, 0, 8)),
+]
+
+
+def _yaml(path: Path) -> dict[str, Any]:
+    return yaml.safe_load(path.read_text())
+
+
+def _can_data(**top: Any) -> dict[str, Any]:
+    """configs/sim_can.yaml as a mapping, on a fresh virtual channel, with top-level blocks replaced."""
+    data = _yaml(SIM_CAN_YAML)
+    data["robot"]["channel"] = f"usrobot-sim-can-test-{uuid.uuid4().hex[:10]}"
+    data.update(top)
+    return data
+
+
+def _config(data: dict[str, Any], path: Path) -> RunConfig:
+    return parse_config(data, str(path))
+
+
+def test_sim_can_is_sim_yaml_with_the_can_arm_at_the_same_start() -> None:
+    can_data, sim_data = _yaml(SIM_CAN_YAML), _yaml(SIM_YAML)
+    assert can_data["robot"]["driver"] == "canopen402" and sim_data["robot"]["driver"] == "sim"
+    assert {k: v for k, v in can_data.items() if k != "robot"} == {k: v for k, v in sim_data.items() if k != "robot"}
+    cfg = _config(_can_data(), SIM_CAN_YAML)
+    spec = cfg.drivers["robot"]
+    assert spec.options.interface == "virtual" and spec.options.simulate_drives
+    robot = CANopen402Robot(spec.options, DriverContext(clock=SimClock(), config_dir=str(REPO / "configs")))
+    T0 = robot.kin.forward(np.deg2rad(spec.options.sim_initial_joints_deg))
+    for start in (cfg.sim.start_pose.matrix(), SimWorldConfig().start_pose.matrix()):
+        np.testing.assert_allclose(T0[:3, 3], start[:3, 3], atol=5e-6)
+        np.testing.assert_allclose(T0[:3, :3], start[:3, :3], atol=1e-9)
+
+
+def _drain(bus: can.BusABC) -> list[can.Message]:
+    out = []
+    while (m := bus.recv(0)) is not None:
+        out.append(m)
+    return out
+
+
+@pytest.fixture(scope="module")
+def servo_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The ``servo:`` task of configs/sim.yaml and of configs/sim_can.yaml (bus monitored), as ``usrobot servo``."""
+    out = tmp_path_factory.mktemp("servo")
+    sim = run_servo_command(_config(_yaml(SIM_YAML), SIM_YAML), out / "sim", plots=False)
+    cfg = _config(_can_data(), SIM_CAN_YAML)
+    monitor = can.Bus(interface="virtual", channel=cfg.drivers["robot"].options.channel)
+    try:
+        res = run_servo_command(cfg, out / "can", plots=False)
+        frames = _drain(monitor)
+    finally:
+        monitor.shutdown()
+    return {"sim": sim, "can": res, "cfg": cfg, "frames": frames, "out": out}
+
+
+def test_servo_over_can_converges_like_the_sim_robot(servo_runs: dict[str, Any]) -> None:
+    sim: ServoResult = servo_runs["sim"]
+    res: ServoResult = servo_runs["can"]
+    assert sim.converged, sim.message
+    assert res.converged, res.message
+    tol = servo_runs["cfg"].servo.convergence
+    assert res.final_error_px <= tol.tolerance_px and res.final_theta_u_deg <= tol.theta_u_tolerance_deg
+    assert abs(res.final_error_px - sim.final_error_px) < 1.0
+    assert abs(res.time_to_converge_s - sim.time_to_converge_s) < 3.0
+    assert abs(res.iterations - sim.iterations) < 75  # 3 s of frames at 25 Hz
+    summary = json.loads((servo_runs["out"] / "can" / "summary.json").read_text())
+    assert summary["converged"] and summary["simulated_time_s"] == pytest.approx(res.stop_time_s, abs=0.1)
+
+
+def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[str, Any]) -> None:
+    opts = servo_runs["cfg"].drivers["robot"].options
+    ids = [j.node_id for j in opts.joints]
+    rpdo_ids, tpdo_ids = [0x200 + n for n in ids], [0x180 + n for n in ids]
+    frames: list[can.Message] = servo_runs["frames"]
+    assert not any(m.is_error_frame for m in frames)
+    assert not any(0x81 <= m.arbitration_id <= 0xFF for m in frames)  # no EMCY
+    # NMT start of every node (0x01, id), each once, and the NMT stop at close (0x02, id)
+    nmt = [bytes(m.data) for m in frames if m.arbitration_id == 0]
+    assert sorted(d for d in nmt if d[0] == 0x01) == [bytes([0x01, n]) for n in ids]
+    assert sorted(d for d in nmt if d[0] == 0x02) == [bytes([0x02, n]) for n in ids]
+    # the process data, heartbeats (0x700+id) and SDO set-up left aside: RPDO to every node, SYNC, TPDO of every
+    # node, cycle after cycle, from the first SYNC to the last
+    pdo = [m for m in frames if m.arbitration_id in (0x80, *rpdo_ids, *tpdo_ids)]
+    syncs = [k for k, m in enumerate(pdo) if m.arbitration_id == 0x80]
+    assert all(len(pdo[k].data) == 0 for k in syncs)
+    n = len(ids)
+    assert syncs[0] == n and len(pdo) == len(syncs) * (2 * n + 1)
+    cycles = [pdo[k : k + 2 * n + 1] for k in range(0, len(pdo), 2 * n + 1)]
+    for cycle in cycles:
+        assert [m.arbitration_id for m in cycle[:n]] == rpdo_ids
+        assert cycle[n].arbitration_id == 0x80
+        assert sorted(m.arbitration_id for m in cycle[n + 1 :]) == tpdo_ids
+    # one control cycle per servo frame at least (sample + command)
+    res: ServoResult = servo_runs["can"]
+    assert len(cycles) >= res.iterations
+    rpdo = {i: [struct.unpack("<Hi", bytes(m.data)) for m in pdo if m.arbitration_id == 0x200 + i] for i in ids}
+    tpdo = {i: [struct.unpack("<Hi", bytes(m.data)) for m in pdo if m.arbitration_id == 0x180 + i] for i in ids}
+    for joint, q0_deg in zip(opts.joints, opts.sim_initial_joints_deg, strict=True):
+        nid = joint.node_id
+        # controlwords: shutdown -> switch on -> enable operation, held through the run, shutdown at close
+        assert [cw for cw, _ in itertools.groupby(cw for cw, _ in rpdo[nid])] == [0x06, 0x07, 0x0F, 0x06]
+        states = [s for s, _ in itertools.groupby(decode_statusword(sw) for sw, _ in tpdo[nid])]
+        assert states == ["READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED", "READY TO SWITCH ON"]
+        # the run moved the joint by target velocities, and ended at zero velocity before the shutdown
+        velocities = [v for cw, v in rpdo[nid] if cw == 0x0F]
+        assert any(v != 0 for v in velocities) and velocities[-1] == 0
+        # position actual in counts, through the config's encoder, gear and direction: the power-up angle
+        counts_per_deg = joint.direction * joint.counts_per_rev * joint.gear_ratio / 360.0
+        assert tpdo[nid][0][1] / counts_per_deg == pytest.approx(q0_deg, abs=1e-3)
+        positions = {p for _, p in tpdo[nid]}
+        assert len(positions) > 10
+    # heartbeats of every node: boot-up, pre-operational, operational, stopped (after the NMT stop)
+    for nid in ids:
+        hb = [m.data[0] for m in frames if m.arbitration_id == 0x700 + nid]
+        assert [s for s, _ in itertools.groupby(hb)] == [0x00, 0x7F, 0x05, 0x04]
+
+
+def test_campaign_over_can(tmp_path: Path) -> None:
+    """``usrobot run`` on configs/sim_can.yaml with a short campaign: every pose converges over CAN and the
+    calibration is recovered from the paper's rough guess."""
+    campaign = {
+        "poses": [{"target_px": {"row": r, "col": c}, "theta_u_deg": list(tu)} for (r, c), tu in CAMPAIGN_POSES],
+        "hold_frames": 5,
+        "verification": {"enabled": False},
+        "validation": {"enabled": False},
+    }
+    cfg_file = tmp_path / "sim_can_short.yaml"
+    cfg_file.write_text(yaml.safe_dump(_can_data(campaign=campaign)))
+    out = tmp_path / "out"
+    assert cli.main(["run", str(cfg_file), "--out", str(out), "--quiet"]) == 0
+    samples = [json.loads(line) for line in (out / "samples.jsonl").read_text().splitlines()]
+    assert [s["pose_index"] for s in samples] == list(range(len(CAMPAIGN_POSES)))
+    assert not (out / "failures.jsonl").exists() or not (out / "failures.jsonl").read_text().strip()
+    summary = json.loads((out / "campaign_summary.json").read_text())
+    assert summary["n_samples"] == len(CAMPAIGN_POSES)
+    err = summary["error_vs_truth"]
+    # the rough guess is 37 mm, 5 deg and 64 % (Sx) off; the sim robot recovers these poses to 0.07 mm,
+    # 0.8 deg, 0.05 %: the arm over CAN must do as well (small rotations leave the orientation the weakest)
+    assert err["translation_mm"] < 1.0
+    assert err["rotation_deg"] < 2.0
+    assert err["sx_percent"] < 1.0 and err["sy_percent"] < 1.0
+    assert math.isfinite(summary["campaign_simulated_time_s"])

@@ -1,0 +1,573 @@
+"""``usrobot bench``: the performance figures of the project, measured side by side in one run.
+
+- latency of the whole servo iteration (extract + estimate + control law + command, ``ServoResult.compute_ms``)
+  on 576x768 synthetic frames, against the bare OpenCV floor timed on the same frames in the same run;
+- servo convergence (simulated seconds) for the constant and adaptive gains, rough and true parameters;
+- the default campaign of ``configs/sim.yaml``: robot (simulated) time, wall time, peak RSS (a subprocess);
+- the point-phantom solver for 20, 200 and 2000 samples;
+- RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time).
+
+    usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import scipy
+from scipy.spatial.transform import Rotation
+
+from usrobot import geometry as geo
+from usrobot.calibration import solve_point_phantom
+from usrobot.campaign import plan_poses, run_campaign
+from usrobot.config import RunConfig, load_config, parse_config, read_yaml
+from usrobot.interfaces import Frame, ImageSource, ImageSourceError
+from usrobot.runtime import open_devices
+from usrobot.servo.loop import ServoResult, ServoTask
+from usrobot.servo.telemetry import Telemetry
+from usrobot.spatial import PAPER_ROUGH, SpatialCalibration
+from usrobot.vision.params import VisionParams
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+#: Fixed level of the floor's threshold: about the extractor's own (auto) level on these frames (55-57).
+FLOOR_LEVEL = 60
+#: Frame periods the headroom is given for (s).
+PERIODS = {"25fps": 1 / 25, "60fps": 1 / 60}
+#: Targets of issue 7 (2-core machine).
+TARGET_P99_MS = 2.0
+TARGET_P99_RATIO = 1.5
+TARGET_CONVERGE_S = 5.0
+TARGET_CAMPAIGN_S = 120.0
+TARGET_REALTIME_FACTOR = 20.0
+TARGET_SOLVER_2000_S = 1.0
+SOLVER_CENTER = np.array([240.0, 320.0])
+_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+
+
+# ---------------------------------------------------------------------------------------------------------
+# helpers
+
+
+def stats_ms(ms: np.ndarray) -> dict[str, float]:
+    """Median, p99 and max of durations in milliseconds."""
+    a = np.asarray(ms, dtype=float)
+    if a.size == 0:
+        return {"median_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
+    return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+
+
+def rss_mb() -> float:
+    """Resident set size of this process now (MB, from /proc/self/statm; NaN where there is no /proc)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * _PAGE / 2**20
+    except OSError:
+        return math.nan
+
+
+def loadavg() -> str:
+    """``/proc/loadavg`` (1, 5, 15 min load averages), or "" where there is none."""
+    try:
+        with open("/proc/loadavg") as fh:
+            return " ".join(fh.read().split()[:3])
+    except OSError:
+        return ""
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on."""
+    model = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            model = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), model)
+    except OSError:
+        pass
+    return {
+        "nproc": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "cpu_model": model,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "opencv": cv2.__version__,
+        "opencv_threads": cv2.getNumThreads(),
+        "platform": platform.platform(),
+    }
+
+
+def load(path: Path, edit: Callable[[dict[str, Any]], None] | None = None) -> RunConfig:
+    """Read a YAML config, let ``edit`` change the mapping, then validate it as ``usrobot`` would."""
+    data = read_yaml(path)
+    if edit is not None:
+        edit(data)
+    return parse_config(data, str(path))
+
+
+def _servo_block(data: dict[str, Any]) -> dict[str, Any]:
+    servo = data.get("servo")
+    if servo is None:
+        servo = data["servo"] = {}
+    return servo
+
+
+class OpenCvFloor:
+    """The bare OpenCV work of one frame: fixed threshold, binary closing, ``connectedComponentsWithStats``,
+    on the full frame into preallocated buffers (what no extractor can go below)."""
+
+    def __init__(self, shape: tuple[int, int], vision: VisionParams) -> None:
+        k = max(vision.close_kernel_px, 1)
+        self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+        self.connectivity = vision.connectivity
+        self.bin = np.empty(shape, np.uint8)
+        self.closed = np.empty(shape, np.uint8)
+        self.labels = np.empty(shape, np.int32)
+
+    def __call__(self, image: np.ndarray) -> None:
+        cv2.threshold(image, FLOOR_LEVEL, 1, cv2.THRESH_BINARY, dst=self.bin)
+        cv2.morphologyEx(self.bin, cv2.MORPH_CLOSE, self.kernel, dst=self.closed)
+        cv2.connectedComponentsWithStats(
+            self.closed, labels=self.labels, connectivity=self.connectivity, ltype=cv2.CV_32S
+        )
+
+
+class InstrumentedSource:
+    """An image source as the servo loop sees it, plus: the OpenCV floor timed on every frame handed out,
+    RSS samples at given frame counts, and an end (``ImageSourceError``) after ``max_frames`` frames."""
+
+    def __init__(
+        self,
+        inner: ImageSource,
+        floor: OpenCvFloor | None = None,
+        max_frames: int | None = None,
+        rss_at: tuple[int, ...] = (),
+    ) -> None:
+        self._inner = inner
+        self._floor = floor
+        self.max_frames = max_frames
+        self._rss_at = set(rss_at)
+        self.frames = 0
+        self.floor_ms: list[float] = []
+        self.rss_mb: dict[int, float] = {}
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def grab(self, timeout_s: float = 1.0) -> Frame:
+        """The inner source's next frame (the floor's time is spent here, outside the loop's timing)."""
+        if self.max_frames is not None and self.frames >= self.max_frames:
+            raise ImageSourceError(f"benchmark: {self.frames} frames done")
+        frame = self._inner.grab(timeout_s)
+        self.frames += 1
+        if self._floor is not None:
+            t0 = time.perf_counter()
+            self._floor(frame.image)
+            self.floor_ms.append((time.perf_counter() - t0) * 1e3)
+        if self.frames in self._rss_at:
+            self.rss_mb[self.frames] = rss_mb()
+        return frame
+
+
+def make_task(cfg: RunConfig, dev, source: ImageSource, **kw: Any) -> ServoTask:
+    """A ``ServoTask`` of ``cfg`` on the opened devices, reading frames from ``source``."""
+    kw.setdefault("world", dev.world)
+    return ServoTask(
+        dev.robot,
+        source,
+        kw.pop("servo", cfg.servo),
+        kw.pop("safety", cfg.safety),
+        cfg.vision,
+        cfg.probe.initial_calibration,
+        cfg.probe.center_rc(),
+        switch=dev.switch,
+        **kw,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# sections
+
+
+def bench_latency(cfg_path: Path, n_frames: int, hold_frames: int = 100, episode_s: float = 20.0) -> dict[str, Any]:
+    """Servo iterations timed by the loop itself, and the OpenCV floor on the same frames.
+
+    Episodes start from the sim's start pose and servo to the campaign's planned poses in turn (sections
+    approaching, fusing, held fused at the target for ``hold_frames``), until ``n_frames`` are timed.
+    """
+    cfg = load(cfg_path)
+    servo = cfg.servo.model_copy(update={"timeout_s": min(cfg.servo.timeout_s, episode_s)})
+    poses = plan_poses(cfg.campaign.pose_list())
+    size = cfg.probe.image_size_px
+    floor = OpenCvFloor((size.rows, size.cols), cfg.vision)
+    compute: list[np.ndarray] = []
+    floor_ms: list[float] = []
+    fused: list[np.ndarray] = []
+    outcomes: dict[str, int] = {}
+    done = k = 0
+    wall0 = time.perf_counter()
+    while done < n_frames and k < 10 * len(poses):
+        pose = poses[k % len(poses)]
+        k += 1
+        tel = Telemetry()
+        with open_devices(cfg) as dev:
+            src = InstrumentedSource(dev.source, floor, max_frames=n_frames - done + servo.max_lost_frames + 1)
+            task = make_task(
+                cfg,
+                dev,
+                src,
+                servo=servo,
+                target_px=pose.target_px,
+                theta_u_deg=pose.theta_u_deg,
+                hold_frames=hold_frames,
+                telemetry=tel,
+            )
+            res = task.run()
+        tel.close()
+        cm = res.compute_ms[: n_frames - done]
+        compute.append(cm)
+        floor_ms.extend(src.floor_ms)
+        timed = np.isfinite(tel.column("compute_ms"))
+        fused.append(tel.column("fused")[timed][: cm.size])
+        done += cm.size
+        outcomes[res.reason] = outcomes.get(res.reason, 0) + 1
+    loop = np.concatenate(compute) if compute else np.empty(0)
+    lo, fl = stats_ms(loop), stats_ms(np.asarray(floor_ms))
+    out: dict[str, Any] = {
+        "frames": int(loop.size),
+        "floor_frames": len(floor_ms),
+        "image_px": [size.rows, size.cols],
+        "episodes": k,
+        "episode_outcomes": outcomes,
+        "fused_share": float(np.mean(np.concatenate(fused))) if fused and loop.size else math.nan,
+        "loop": lo,
+        "floor": fl,
+        "ratio_p99": lo["p99_ms"] / fl["p99_ms"],
+        "ratio_median": lo["median_ms"] / fl["median_ms"],
+        "headroom": {name: 1e3 * period / lo["p99_ms"] for name, period in PERIODS.items()},
+        "wall_s": time.perf_counter() - wall0,
+    }
+    return out
+
+
+def bench_convergence(paths: dict[str, Path], timeout_s: float | None = None) -> list[dict[str, Any]]:
+    """Simulated seconds from the paper's start pose to converged, per gain law and parameter set."""
+    rows = []
+    for params, path in paths.items():
+        for kind in ("constant", "adaptive"):
+
+            def edit(data: dict[str, Any], kind: str = kind) -> None:
+                servo = _servo_block(data)
+                servo["gain"] = {**(servo.get("gain") or {}), "kind": kind}
+                if timeout_s is not None:
+                    servo["timeout_s"] = timeout_s
+
+            cfg = load(path, edit)
+            with open_devices(cfg) as dev:
+                task = make_task(cfg, dev, dev.source)
+                t0 = time.perf_counter()
+                res: ServoResult = task.run()
+                wall = time.perf_counter() - t0
+            rows.append(
+                {
+                    "gain": kind,
+                    "parameters": params,
+                    "converged": res.converged,
+                    "reason": res.reason,
+                    "time_to_converge_s": res.time_to_converge_s,
+                    "iterations": res.iterations,
+                    "final_error_px": res.final_error_px,
+                    "path_ratio": res.path_ratio,
+                    "wall_s": wall,
+                }
+            )
+    return rows
+
+
+def campaign_child(cfg_path: str, out_dir: str, result_path: str) -> int:
+    """Subprocess body of ``bench_campaign``: run the campaign, write wall time and own peak RSS as JSON."""
+    rss0 = rss_mb()
+    cfg = load_config(cfg_path)
+    t0 = time.perf_counter()
+    code = run_campaign(cfg, Path(out_dir), progress=False)
+    wall = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
+    info = {"exit_code": code, "wall_s": wall, "rss_after_imports_mb": rss0, "peak_rss_mb": peak}
+    Path(result_path).write_text(json.dumps(info) + "\n")
+    return code
+
+
+def _journal(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue
+    return out
+
+
+def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict[str, Any]:
+    """The config's campaign in a subprocess: robot time, wall time, their ratio, peak RSS; failures as such."""
+    out, res_path = tmp / "campaign", tmp / "campaign_child.json"
+    code = (
+        "import sys\nfrom usrobot.bench import campaign_child\n"
+        "sys.exit(campaign_child(sys.argv[1], sys.argv[2], sys.argv[3]))"
+    )
+    cmd = [sys.executable, "-c", code, str(cfg_path), str(out), str(res_path)]
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+    except subprocess.TimeoutExpired:
+        return {"status": f"did not finish within {timeout_s:g} s", "completed": False}
+    process_wall = time.perf_counter() - t0
+    child = json.loads(res_path.read_text()) if res_path.exists() else {}
+    samples, failures = _journal(out / "samples.jsonl"), _journal(out / "failures.jsonl")
+    summary_path = out / "campaign_summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    stderr_tail = [ln for ln in proc.stderr.splitlines() if ln.strip()][-3:]
+    last_t = max((float(r.get("t_s", 0.0)) for r in samples + failures), default=math.nan)
+    sim_s = summary.get("campaign_simulated_time_s", last_t)
+    wall_s = summary.get("campaign_wall_time_s", child.get("wall_s", process_wall))
+    converge = [r["time_to_converge_s"] for r in samples if r.get("time_to_converge_s") is not None]
+    return {
+        "status": "completed" if proc.returncode == 0 and summary else f"failed (exit {proc.returncode})",
+        "completed": proc.returncode == 0 and bool(summary),
+        "exit_code": proc.returncode,
+        "poses_converged": len(samples),
+        "poses_failed": len(failures),
+        "failure_reasons": sorted({str(f.get("reason")) for f in failures}),
+        "simulated_s": sim_s,
+        "wall_s": wall_s,
+        "process_wall_s": process_wall,
+        "faster_than_real_time": sim_s / wall_s if wall_s else math.nan,
+        "pose_converge_s_median": statistics.median(converge) if converge else None,
+        "pose_converge_s_max": max(converge) if converge else None,
+        "error_vs_truth": summary.get("error_vs_truth"),
+        "peak_rss_mb": child.get("peak_rss_mb", resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024),
+        "rss_after_imports_mb": child.get("rss_after_imports_mb"),
+        "stderr_tail": stderr_tail if proc.returncode else [],
+    }
+
+
+def solver_data(rng: np.random.Generator, n: int) -> tuple[SpatialCalibration, np.ndarray, np.ndarray]:
+    """(truth, noisy base_T_ee, noisy pixels) for n random poses seeing one fixed point (tools/bench_solver.py):
+    random true calibration, tilts up to 30 deg, 0.5 px pixel noise, 0.1 mm pose noise."""
+    cal = SpatialCalibration(
+        sx_m_per_px=rng.uniform(8e-5, 2e-4),
+        sy_m_per_px=rng.uniform(8e-5, 2e-4),
+        translation_m=tuple(rng.uniform(-0.2, 0.2, 3)),
+        euler_xyz_deg=tuple(Rotation.random(random_state=rng).as_euler("XYZ", degrees=True)),
+    )
+    point = np.array([0.6, 0.0, 0.2])
+    rv = Rotation.random(n, random_state=rng).as_rotvec()
+    rv *= (np.deg2rad(rng.uniform(0, 30, n)) / np.linalg.norm(rv, axis=1))[:, None]
+    R = (Rotation.random(random_state=rng) * Rotation.from_rotvec(rv)).as_matrix()
+    pixels = np.column_stack([rng.uniform(0, 480, n), rng.uniform(0, 640, n)])
+    xy = cal.pixels_to_probe(pixels, SOLVER_CENTER)
+    base_T_probe = np.zeros((n, 4, 4))
+    base_T_probe[:, :3, :3] = R
+    base_T_probe[:, :3, 3] = point - np.einsum("nij,nj->ni", R, np.column_stack([xy, np.zeros(n)]))
+    base_T_probe[:, 3, 3] = 1.0
+    base_T_ee = base_T_probe @ geo.inv(cal.ee_T_probe())
+    base_T_ee[:, :3, 3] += rng.normal(0, 1e-4, (n, 3))
+    return cal, base_T_ee, pixels + rng.normal(0, 0.5, pixels.shape)
+
+
+def bench_solver(sizes: tuple[int, ...], repeats: int, seed: int = 0) -> list[dict[str, Any]]:
+    """Wall time of ``solve_point_phantom`` per sample count (median and min of ``repeats``) and fit quality."""
+    rows = []
+    for n in sizes:
+        cal, T, px = solver_data(np.random.default_rng(seed + n), n)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            result = solve_point_phantom(T, px, SOLVER_CENTER, PAPER_ROUGH)
+            times.append(time.perf_counter() - t0)
+        err = np.subtract(result.calibration.translation_m, cal.translation_m)
+        rows.append(
+            {
+                "n_samples": n,
+                "median_s": statistics.median(times),
+                "min_s": min(times),
+                "nfev": result.nfev,
+                "translation_error_mm": float(np.max(np.abs(err))) * 1e3,
+            }
+        )
+    return rows
+
+
+def bench_soak(cfg_path: Path, n_frames: int, tmp: Path) -> dict[str, Any]:
+    """A servo task that never converges (the robot held by a tiny velocity limit) for ``n_frames`` frames,
+    telemetry streamed to a file; RSS sampled at 1/9, 1/2 and all of the frames (10k, 45k, 90k for 90k)."""
+    cfg = load(cfg_path)
+    marks = tuple(sorted({max(n_frames // 9, 1), max(n_frames // 2, 1), n_frames}))
+    servo = cfg.servo.model_copy(update={"timeout_s": 2.0 * n_frames + 60.0})  # beyond any frame period
+    safety = cfg.safety.model_copy(update={"max_linear_m_s": 1e-9, "max_angular_deg_s": 1e-7})
+    tel = Telemetry(tmp / "soak_telemetry.csv")
+    t0 = time.perf_counter()
+    try:
+        with open_devices(cfg) as dev:
+            src = InstrumentedSource(dev.source, max_frames=n_frames, rss_at=marks)
+            res = make_task(cfg, dev, src, servo=servo, safety=safety, telemetry=tel).run()
+            sim_s = dev.clock.now()
+    finally:
+        tel.close()
+    first, last = src.rss_mb.get(marks[0], math.nan), src.rss_mb.get(marks[-1], math.nan)
+    return {
+        "frames": src.frames,
+        "iterations": res.iterations,
+        "simulated_s": sim_s,
+        "wall_s": time.perf_counter() - t0,
+        "end": f"{res.reason}: {res.message}",
+        "rss_mb": {str(k): v for k, v in sorted(src.rss_mb.items())},
+        "growth_mb": last - first,
+        "growth_from_frame": marks[0],
+        "loop": stats_ms(res.compute_ms),
+    }
+
+
+# ---------------------------------------------------------------------------------------------------------
+# report
+
+
+def _f(x: Any, fmt: str = ".3f") -> str:
+    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
+
+
+def _verdict(ok: bool) -> str:
+    return "ok" if ok else "MISSED"
+
+
+def report(res: dict[str, Any]) -> str:
+    """The printed table of every figure, with the issue's targets."""
+    m = res["machine"]
+    lines = [
+        f"usrobot bench{' --quick' if res['quick'] else ''}: {m['nproc']} CPU(s) {m['cpu_model']}, "
+        f"Python {m['python']}, numpy {m['numpy']}, OpenCV {m['opencv']} ({m['opencv_threads']} threads), "
+        f"load {res['load_start']} -> {res['load_end']}",
+    ]
+    lat = res.get("latency")
+    if lat:
+        lo, fl = lat["loop"], lat["floor"]
+        lines += [
+            "",
+            f"per-frame latency, {lat['frames']} frames {lat['image_px'][0]}x{lat['image_px'][1]} "
+            f"({lat['episodes']} episodes, {100 * lat['fused_share']:.0f}% fused)     median ms   p99 ms   max ms",
+            f"  servo iteration (extract+estimate+law+command)          {lo['median_ms']:9.3f} {lo['p99_ms']:8.3f} "
+            f"{lo['max_ms']:8.2f}",
+            f"  OpenCV floor (threshold+close+CCwithStats, full frame)  {fl['median_ms']:9.3f} {fl['p99_ms']:8.3f} "
+            f"{fl['max_ms']:8.2f}",
+            f"  ratio to floor: median {lat['ratio_median']:.2f}, p99 {lat['ratio_p99']:.2f} "
+            f"(target <= {TARGET_P99_RATIO}: {_verdict(lat['ratio_p99'] <= TARGET_P99_RATIO)}); "
+            f"p99 target <= {TARGET_P99_MS} ms: {_verdict(lo['p99_ms'] <= TARGET_P99_MS)}",
+            f"  headroom frame period / p99: {lat['headroom']['25fps']:.1f}x at 25 fps, "
+            f"{lat['headroom']['60fps']:.1f}x at 60 fps",
+        ]
+    conv = res.get("convergence")
+    if conv:
+        lines += ["", "servo convergence from the start pose   simulated s  frames  final px  path ratio  wall s"]
+        for r in conv:
+            t = _f(r["time_to_converge_s"], ".2f") if r["converged"] else r["reason"]
+            lines.append(
+                f"  {r['gain']:8s} gain, {r['parameters']:5s} parameters   {t:>11s} {r['iterations']:7d} "
+                f"{_f(r['final_error_px'], '9.2f')} {_f(r['path_ratio'], '11.2f')} {r['wall_s']:7.2f}"
+            )
+    camp = res.get("campaign")
+    if camp:
+        lines += ["", f"campaign ({res['config']}): {camp['status']}"]
+        if "simulated_s" in camp:
+            lines += [
+                f"  poses converged {camp['poses_converged']}, failed {camp['poses_failed']} "
+                f"{camp['failure_reasons'] or ''}; per pose median {_f(camp['pose_converge_s_median'], '.1f')} s, "
+                f"max {_f(camp['pose_converge_s_max'], '.1f')} s robot time (target <= {TARGET_CONVERGE_S:g} s)",
+                f"  robot time {_f(camp['simulated_s'], '.1f')} s (target <= {TARGET_CAMPAIGN_S:g} s: "
+                f"{_verdict(camp['simulated_s'] <= TARGET_CAMPAIGN_S)}), wall {_f(camp['wall_s'], '.1f')} s, "
+                f"{_f(camp['faster_than_real_time'], '.1f')}x faster than real time (target >= "
+                f"{TARGET_REALTIME_FACTOR:g}x: {_verdict(camp['faster_than_real_time'] >= TARGET_REALTIME_FACTOR)})",
+                f"  peak RSS {_f(camp['peak_rss_mb'], '.0f')} MB (after imports {_f(camp['rss_after_imports_mb'], '.0f')}"
+                " MB)",
+            ]
+            lines += [f"  stderr: {ln}" for ln in camp["stderr_tail"]]
+    sol = res.get("solver")
+    if sol:
+        lines += ["", "solver solve_point_phantom      median ms    min ms  nfev  translation error mm"]
+        for r in sol:
+            lines.append(
+                f"  {r['n_samples']:6d} samples {r['median_s'] * 1e3:19.1f} {r['min_s'] * 1e3:9.1f} {r['nfev']:5d} "
+                f"{r['translation_error_mm']:21.3f}"
+            )
+        big = [r for r in sol if r["n_samples"] >= 2000]
+        if big:
+            lines.append(f"  2000 samples < {TARGET_SOLVER_2000_S:g} s: {_verdict(big[0]['median_s'] < 1.0)}")
+    soak = res.get("soak")
+    if soak:
+        marks = ", ".join(f"{k}: {v:.1f}" for k, v in soak["rss_mb"].items())
+        lines += [
+            "",
+            f"servo soak {soak['frames']} frames ({soak['simulated_s']:.0f} s simulated, {soak['wall_s']:.0f} s wall), "
+            f"ended by {soak['end']}",
+            f"  RSS MB at frame {marks}; growth from frame {soak['growth_from_frame']}: {soak['growth_mb']:+.1f} MB",
+            f"  iteration median {soak['loop']['median_ms']:.3f} ms, p99 {soak['loop']['p99_ms']:.3f} ms, "
+            f"max {soak['loop']['max_ms']:.1f} ms",
+        ]
+    return "\n".join(lines)
+
+
+SECTIONS = ("latency", "convergence", "campaign", "solver", "soak")
+
+
+def main(argv: list[str]) -> int:
+    """Run the benchmark sections, print the table, write JSON if asked."""
+    ap = argparse.ArgumentParser(prog="usrobot bench", description=__doc__.split("\n\n", 1)[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes for a smoke test; campaign skipped")
+    ap.add_argument("--json", dest="json_path", type=Path, help="write every figure to this JSON file")
+    ap.add_argument("--frames", type=int, help="servo iterations timed for the latency (default 5000, quick 300)")
+    ap.add_argument("--soak-frames", type=int, help="frames of the memory soak (default 90000, quick 2000)")
+    ap.add_argument("--config", type=Path, default=CONFIGS / "sim.yaml", help="sim config (rough parameters)")
+    ap.add_argument("--true-config", type=Path, default=CONFIGS / "sim_true.yaml", help="sim config, true parameters")
+    ap.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="run only these sections")
+    args = ap.parse_args(argv)
+    frames = args.frames or (300 if args.quick else 5000)
+    soak_frames = args.soak_frames or (2000 if args.quick else 90000)
+    if frames < 10 or soak_frames < 10:
+        ap.error("--frames and --soak-frames must be >= 10")
+    for p in (args.config, args.true_config):
+        if not p.is_file():
+            ap.error(f"config not found: {p} (pass --config / --true-config)")
+
+    res: dict[str, Any] = {"machine": machine(), "quick": args.quick, "config": str(args.config)}
+    res["load_start"] = loadavg()
+    with tempfile.TemporaryDirectory(prefix="usrobot-bench-") as tmp_dir:
+        tmp = Path(tmp_dir)
+        if "latency" in args.only:
+            res["latency"] = bench_latency(args.config, frames)
+        if "convergence" in args.only:
+            paths = {"rough": args.config, "true": args.true_config}
+            res["convergence"] = bench_convergence(paths, timeout_s=1.0 if args.quick else None)
+        if "campaign" in args.only:
+            res["campaign"] = {"status": "skipped (--quick)"} if args.quick else bench_campaign(args.config, tmp)
+        if "solver" in args.only:
+            res["solver"] = bench_solver((20, 200, 2000), repeats=1 if args.quick else 7)
+        if "soak" in args.only:
+            res["soak"] = bench_soak(args.config, soak_frames, tmp)
+    res["load_end"] = loadavg()
+    print(report(res))
+    if args.json_path is not None:
+        args.json_path.write_text(json.dumps(res, indent=2, default=float) + "\n")
+        print(f"wrote {args.json_path}")
+    return 0
