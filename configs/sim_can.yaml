@@ -82,9 +82,10 @@ servo:                        # the paper's first experiment (sec. V.B)
   timeout_s: 60
   max_lost_frames: 5
   estimator:
-    f0: 1000
+    f0: 1.0e+6                # weak prior: the slopes come from the data (F0 = f0 I4)
     theta0_wire1: [0.2, 0.2, 0, 0]
     theta0_wire2: [-0.2, -0.2, 0, 0]
+    forgetting: 0.99          # per frame: about 4 s of memory, the rough calibration distorts older points
 
 safety:
   max_linear_m_s: 0.02

@@ -6,8 +6,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import REPO
+
 from usrobot.cli import main
 from usrobot.config import read_yaml
 

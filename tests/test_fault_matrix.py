@@ -24,11 +24,20 @@ from usrobot import geometry as geo
 from usrobot.servo.loop import EXIT_CODES, ServoTask
 from usrobot.spatial import SpatialCalibration
 
-_TOOL = Path(__file__).resolve().parents[1] / "tools" / "fault_matrix.py"
-_spec = importlib.util.spec_from_file_location("fault_matrix", _TOOL)
-fm = importlib.util.module_from_spec(_spec)
-sys.modules["fault_matrix"] = fm  # dataclasses look their module up
-_spec.loader.exec_module(fm)
+
+def _tool() -> Any:
+    """``tools/fault_matrix.py`` (the runs and measurements of the matrix), loaded once."""
+    if "fault_matrix" not in sys.modules:
+        spec = importlib.util.spec_from_file_location(
+            "fault_matrix", Path(__file__).resolve().parents[1] / "tools" / "fault_matrix.py"
+        )
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["fault_matrix"] = module  # before exec: its dataclasses look their module up
+        spec.loader.exec_module(module)
+    return sys.modules["fault_matrix"]
+
+
+fm = _tool()
 
 TERMINAL = [f for f in fm.FAULTS if not f.recovers]
 SAFETY = fm.base_config()["safety"]
@@ -105,6 +114,39 @@ def test_campaign_rides_through_transient_faults(tmp_path) -> None:
     assert (tmp_path / "out" / "calibration.json").exists()
     for name, row in rows.items():
         _check(row, fm.BY_NAME[name], 0)
+
+
+def _with_verification_and_sweep() -> dict:
+    d = fm.base_config()
+    d["campaign"]["verification"] = {"enabled": True}
+    d["campaign"]["validation"] = {"enabled": True, "duration_s": 4.0, "start_offset_m": [0.0, 0.12, 0.0]}
+    return d
+
+
+@pytest.fixture(scope="module")
+def after_the_poses(tmp_path_factory) -> tuple[float, float]:
+    """Simulated times of the last sample and of the start of the sweep, from a fault-free run."""
+    row = fm.run_campaign(None, tmp_path_factory.mktemp("verified") / "out", d=_with_verification_and_sweep())
+    assert row.exit_code == 0, row.message
+    moves = [e.t for e in row.extra["run"].events if e.method == "send_velocity"]
+    return row.extra["records"][-1]["t_s"], moves[-1] - 2.0
+
+
+def test_robot_fault_during_verification_ends_the_campaign(tmp_path, after_the_poses) -> None:
+    d = _with_verification_and_sweep()
+    d["campaign"]["validation"]["enabled"] = False
+    row = fm.run_campaign(fm.BY_NAME["protective stop"], tmp_path / "out", after_the_poses[0] + 4.0, d=d)
+    _check(row, fm.BY_NAME["protective stop"], 3)
+    assert row.samples_kept == len(fm.CAMPAIGN_POSES) and row.samples_intact
+
+
+@pytest.mark.parametrize("during", ["verification", "sweep"])
+def test_enable_switch_is_honoured_after_the_poses(tmp_path, after_the_poses, during) -> None:
+    last, sweep = after_the_poses
+    fault = fm.BY_NAME["enable switch released (sim)"]
+    at = last + 4.0 if during == "verification" else sweep
+    row = fm.run_campaign(fault, tmp_path / "out", at, d=_with_verification_and_sweep())
+    _check(row, fault, 3)
 
 
 # -- safety envelope ---------------------------------------------------------------------------------------
@@ -235,11 +277,6 @@ def test_acceleration_limit(tmp_path) -> None:
     assert 0.99 * step_ang <= row.max_angular_step_deg_s <= step_ang * (1 + 1e-9)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="loop.py: after robot.stop() on a FrameTimeout, prev_cmd keeps the last twist, so the next command "
-    "jumps from zero back to it (5x the acceleration limit); fix: prev_cmd = np.zeros(6) in that branch",
-)
 def test_acceleration_limit_holds_after_a_lost_frame_stop(tmp_path) -> None:
     fault = fm.BY_NAME["dropped frames (0.1 s)"]
     d = fm.base_config()

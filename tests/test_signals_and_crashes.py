@@ -24,11 +24,20 @@ import usrobot.journal as journal
 from usrobot.cli import main
 from usrobot.servo.loop import Interrupted
 
-_TOOL = Path(__file__).resolve().parents[1] / "tools" / "fault_matrix.py"
-_spec = importlib.util.spec_from_file_location("fault_matrix", _TOOL)
-fm = importlib.util.module_from_spec(_spec)
-sys.modules.setdefault("fault_matrix", fm)
-_spec.loader.exec_module(fm)
+
+def _tool() -> Any:
+    """``tools/fault_matrix.py`` (the runs and measurements of the matrix), loaded once."""
+    if "fault_matrix" not in sys.modules:
+        spec = importlib.util.spec_from_file_location(
+            "fault_matrix", Path(__file__).resolve().parents[1] / "tools" / "fault_matrix.py"
+        )
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["fault_matrix"] = module  # before exec: its dataclasses look their module up
+        spec.loader.exec_module(module)
+    return sys.modules["fault_matrix"]
+
+
+fm = _tool()
 
 N_POSES = len(fm.CAMPAIGN_POSES)
 

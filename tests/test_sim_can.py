@@ -32,15 +32,15 @@ REPO = Path(__file__).resolve().parents[1]
 SIM_YAML = REPO / "configs" / "sim.yaml"
 SIM_CAN_YAML = REPO / "configs" / "sim_can.yaml"
 
-#: A short campaign: targets around the start image, 6-8 deg rotations about one axis each (x, y, beam
-#: axis), which condition the solve far better than mixed tilts of the same size (condition number ~45).
+#: A short campaign: targets around the start image, 8-10 deg rotations about one axis each (x, y, beam
+#: axis), which condition the solve far better than mixed tilts of the same size (condition number ~36).
 CAMPAIGN_POSES = [
     ((290, 420), (0, 0, 0)),
-    ((260, 380), (6, 0, 0)),
-    ((260, 460), (0, 6, 0)),
-    ((330, 460), (-6, 0, 0)),
-    ((330, 380), (0, -6, 0)),
-    ((290, 420), (0, 0, 8)),
+    ((260, 380), (8, 0, 0)),
+    ((260, 460), (0, 8, 0)),
+    ((330, 460), (-8, 0, 0)),
+    ((330, 380), (0, -8, 0)),
+    ((290, 420), (0, 0, 10)),
 ]
 
 
@@ -177,8 +177,8 @@ def test_campaign_over_can(tmp_path: Path) -> None:
     summary = json.loads((out / "campaign_summary.json").read_text())
     assert summary["n_samples"] == len(CAMPAIGN_POSES)
     err = summary["error_vs_truth"]
-    # the rough guess is 37 mm, 5 deg and 64 % (Sx) off; the sim robot recovers these poses to 0.07 mm,
-    # 0.8 deg, 0.05 %: the arm over CAN must do as well (small rotations leave the orientation the weakest)
+    # the rough guess is 37 mm, 5 deg and 64 % (Sx) off; the sim robot recovers these poses to about 0.15 mm,
+    # 1 deg, 0.3 %: the arm over CAN must do as well (small rotations leave the orientation the weakest)
     assert err["translation_mm"] < 1.0
     assert err["rotation_deg"] < 2.0
     assert err["sx_percent"] < 1.0 and err["sy_percent"] < 1.0

@@ -659,9 +659,9 @@ def _latency(row: Row | None, fault: Fault) -> str:
 def markdown(servo: list[Row], campaign: dict[str, Row]) -> str:
     """The matrix as a markdown table, one line per fault, servo and campaign columns side by side."""
     lines = [
-        "| fault | exposed at (sim s) | servo: stop latency | servo: outcome (exit) | campaign: stop latency "
-        "| campaign: outcome (exit) | samples kept / recorded before, intact | message (campaign) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| fault | servo: exposed at (s) | servo: stop latency | servo: outcome (exit) | campaign: exposed at (s) "
+        "| campaign: stop latency | campaign: outcome (exit) | samples kept / recorded, intact | message |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in servo:
         f = BY_NAME[r.fault]
@@ -669,12 +669,14 @@ def markdown(servo: list[Row], campaign: dict[str, Row]) -> str:
         kept = "-"
         if c is not None and c.samples_kept is not None:
             kept = f"{c.samples_kept} / {c.samples_recorded}, {'intact' if c.samples_intact else 'NOT INTACT'}"
-        msg = (c.message if c is not None and c.message else r.message).replace("|", "/")
-        msg = msg if len(msg) <= 120 else msg[:117] + "..."
-        exposed = "-" if r.exposed_s is None else f"{r.exposed_s:.2f}"
-        ce = "-" if c is None else f"{c.outcome} ({c.exit_code})"
+        msg = (c.message if c is not None and c.message and not f.recovers else r.message).replace("|", "/")
+        msg = msg.removeprefix("campaign stopped: ").split("; robot stopped")[0]
+        msg = msg if len(msg) <= 110 else msg[:107] + "..."
+        se = "-" if r.exposed_s is None else f"{r.exposed_s:.2f}"
+        ce = "-" if c is None or c.exposed_s is None else f"{c.exposed_s:.2f}"
+        co = "-" if c is None else f"{c.outcome} ({c.exit_code})"
         lines.append(
-            f"| {f.name} | {exposed} | {_latency(r, f)} | {r.outcome} ({r.exit_code}) | {_latency(c, f)} | {ce} "
+            f"| {f.name} | {se} | {_latency(r, f)} | {r.outcome} ({r.exit_code}) | {ce} | {_latency(c, f)} | {co} "
             f"| {kept} | {msg} |"
         )
     return "\n".join(lines) + "\n"

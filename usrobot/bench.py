@@ -36,7 +36,7 @@ from usrobot import geometry as geo
 from usrobot.calibration import solve_point_phantom
 from usrobot.campaign import plan_poses, run_campaign
 from usrobot.config import RunConfig, load_config, parse_config, read_yaml
-from usrobot.interfaces import Frame, ImageSource, ImageSourceError
+from usrobot.interfaces import Frame, ImageSource, ImageSourceError, Robot, TwistFrame
 from usrobot.runtime import open_devices
 from usrobot.servo.loop import ServoResult, ServoTask
 from usrobot.servo.telemetry import Telemetry
@@ -125,13 +125,14 @@ def _servo_block(data: dict[str, Any]) -> dict[str, Any]:
 
 
 class OpenCvFloor:
-    """The bare OpenCV work of one frame: fixed threshold, binary closing, ``connectedComponentsWithStats``,
-    on the full frame into preallocated buffers (what no extractor can go below)."""
+    """The bare OpenCV work of one frame: fixed threshold, binary closing, ``connectedComponentsWithStats``
+    (or, ``stats=False``, ``connectedComponents``: labels only), on the full frame into preallocated buffers."""
 
-    def __init__(self, shape: tuple[int, int], vision: VisionParams) -> None:
+    def __init__(self, shape: tuple[int, int], vision: VisionParams, stats: bool = True) -> None:
         k = max(vision.close_kernel_px, 1)
         self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
         self.connectivity = vision.connectivity
+        self.components = cv2.connectedComponentsWithStats if stats else cv2.connectedComponents
         self.bin = np.empty(shape, np.uint8)
         self.closed = np.empty(shape, np.uint8)
         self.labels = np.empty(shape, np.int32)
@@ -139,53 +140,82 @@ class OpenCvFloor:
     def __call__(self, image: np.ndarray) -> None:
         cv2.threshold(image, FLOOR_LEVEL, 1, cv2.THRESH_BINARY, dst=self.bin)
         cv2.morphologyEx(self.bin, cv2.MORPH_CLOSE, self.kernel, dst=self.closed)
-        cv2.connectedComponentsWithStats(
-            self.closed, labels=self.labels, connectivity=self.connectivity, ltype=cv2.CV_32S
-        )
+        self.components(self.closed, labels=self.labels, connectivity=self.connectivity, ltype=cv2.CV_32S)
 
 
 class InstrumentedSource:
-    """An image source as the servo loop sees it, plus: the OpenCV floor timed on every frame handed out,
-    RSS samples at given frame counts, and an end (``ImageSourceError``) after ``max_frames`` frames."""
+    """An image source as the servo loop sees it, plus: OpenCV floors timed (wall and CPU) on every frame
+    handed out, RSS samples at given frame counts, and an end (``ImageSourceError``) after ``max_frames``.
+
+    With ``InstrumentedRobot`` it also gives the CPU time of each iteration, frame handed out -> command sent
+    (``cpu_ms``): the code's own cost, apart from the time other processes take on a loaded machine.
+    """
 
     def __init__(
         self,
         inner: ImageSource,
-        floor: OpenCvFloor | None = None,
+        floors: dict[str, OpenCvFloor] | None = None,
         max_frames: int | None = None,
         rss_at: tuple[int, ...] = (),
     ) -> None:
         self._inner = inner
-        self._floor = floor
+        self._floors = floors or {}
         self.max_frames = max_frames
         self._rss_at = set(rss_at)
         self.frames = 0
-        self.floor_ms: list[float] = []
+        self.floor_ms: dict[str, list[float]] = {name: [] for name in self._floors}
+        self.floor_cpu_ms: dict[str, list[float]] = {name: [] for name in self._floors}
+        self.cpu_ms: list[float] = []
+        self._cpu_mark: float | None = None
         self.rss_mb: dict[int, float] = {}
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._inner, name)
 
     def grab(self, timeout_s: float = 1.0) -> Frame:
-        """The inner source's next frame (the floor's time is spent here, outside the loop's timing)."""
+        """The inner source's next frame (the floors' time is spent here, outside the loop's timing)."""
         if self.max_frames is not None and self.frames >= self.max_frames:
             raise ImageSourceError(f"benchmark: {self.frames} frames done")
         frame = self._inner.grab(timeout_s)
         self.frames += 1
-        if self._floor is not None:
-            t0 = time.perf_counter()
-            self._floor(frame.image)
-            self.floor_ms.append((time.perf_counter() - t0) * 1e3)
+        for name, floor in self._floors.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            floor(frame.image)
+            self.floor_ms[name].append((time.perf_counter() - t0) * 1e3)
+            self.floor_cpu_ms[name].append((time.process_time() - c0) * 1e3)
         if self.frames in self._rss_at:
             self.rss_mb[self.frames] = rss_mb()
+        self._cpu_mark = time.process_time()
         return frame
 
+    def command_sent(self) -> None:
+        """Called by ``InstrumentedRobot``: close the CPU timing of the iteration of the last frame."""
+        if self._cpu_mark is not None:
+            self.cpu_ms.append((time.process_time() - self._cpu_mark) * 1e3)
+            self._cpu_mark = None
 
-def make_task(cfg: RunConfig, dev, source: ImageSource, **kw: Any) -> ServoTask:
+
+class InstrumentedRobot:
+    """The robot as the servo loop sees it; tells ``source`` when a command has gone out."""
+
+    def __init__(self, inner: Robot, source: InstrumentedSource) -> None:
+        self._inner = inner
+        self._source = source
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def send_velocity(self, twist: np.ndarray, frame: TwistFrame = "ee") -> None:
+        """Forward the command, then mark the end of the iteration's CPU timing."""
+        self._inner.send_velocity(twist, frame)
+        self._source.command_sent()
+
+
+def make_task(cfg: RunConfig, dev, source: ImageSource, robot: Robot | None = None, **kw: Any) -> ServoTask:
     """A ``ServoTask`` of ``cfg`` on the opened devices, reading frames from ``source``."""
     kw.setdefault("world", dev.world)
     return ServoTask(
-        dev.robot,
+        robot if robot is not None else dev.robot,
         source,
         kw.pop("servo", cfg.servo),
         kw.pop("safety", cfg.safety),
@@ -211,9 +241,12 @@ def bench_latency(cfg_path: Path, n_frames: int, hold_frames: int = 100, episode
     servo = cfg.servo.model_copy(update={"timeout_s": min(cfg.servo.timeout_s, episode_s)})
     poses = plan_poses(cfg.campaign.pose_list())
     size = cfg.probe.image_size_px
-    floor = OpenCvFloor((size.rows, size.cols), cfg.vision)
+    shape = (size.rows, size.cols)
+    floors = {"floor": OpenCvFloor(shape, cfg.vision), "floor_labels_only": OpenCvFloor(shape, cfg.vision, False)}
     compute: list[np.ndarray] = []
-    floor_ms: list[float] = []
+    cpu: list[float] = []
+    floor_ms: dict[str, list[float]] = {name: [] for name in floors}
+    floor_cpu: dict[str, list[float]] = {name: [] for name in floors}
     fused: list[np.ndarray] = []
     outcomes: dict[str, int] = {}
     done = k = 0
@@ -223,11 +256,12 @@ def bench_latency(cfg_path: Path, n_frames: int, hold_frames: int = 100, episode
         k += 1
         tel = Telemetry()
         with open_devices(cfg) as dev:
-            src = InstrumentedSource(dev.source, floor, max_frames=n_frames - done + servo.max_lost_frames + 1)
+            src = InstrumentedSource(dev.source, floors, max_frames=n_frames - done + servo.max_lost_frames + 1)
             task = make_task(
                 cfg,
                 dev,
                 src,
+                robot=InstrumentedRobot(dev.robot, src),
                 servo=servo,
                 target_px=pose.target_px,
                 theta_u_deg=pose.theta_u_deg,
@@ -238,16 +272,19 @@ def bench_latency(cfg_path: Path, n_frames: int, hold_frames: int = 100, episode
         tel.close()
         cm = res.compute_ms[: n_frames - done]
         compute.append(cm)
-        floor_ms.extend(src.floor_ms)
+        cpu.extend(src.cpu_ms[: cm.size])
+        for name in floors:
+            floor_ms[name].extend(src.floor_ms[name])
+            floor_cpu[name].extend(src.floor_cpu_ms[name])
         timed = np.isfinite(tel.column("compute_ms"))
         fused.append(tel.column("fused")[timed][: cm.size])
         done += cm.size
         outcomes[res.reason] = outcomes.get(res.reason, 0) + 1
     loop = np.concatenate(compute) if compute else np.empty(0)
-    lo, fl = stats_ms(loop), stats_ms(np.asarray(floor_ms))
+    lo, fl = stats_ms(loop), stats_ms(np.asarray(floor_ms["floor"]))
     out: dict[str, Any] = {
         "frames": int(loop.size),
-        "floor_frames": len(floor_ms),
+        "floor_frames": len(floor_ms["floor"]),
         "image_px": [size.rows, size.cols],
         "episodes": k,
         "episode_outcomes": outcomes,
@@ -257,6 +294,12 @@ def bench_latency(cfg_path: Path, n_frames: int, hold_frames: int = 100, episode
         "ratio_p99": lo["p99_ms"] / fl["p99_ms"],
         "ratio_median": lo["median_ms"] / fl["median_ms"],
         "headroom": {name: 1e3 * period / lo["p99_ms"] for name, period in PERIODS.items()},
+        "cpu": {
+            "loop": stats_ms(np.asarray(cpu)),
+            "floor": stats_ms(np.asarray(floor_cpu["floor"])),
+            "floor_labels_only": stats_ms(np.asarray(floor_cpu["floor_labels_only"])),
+        },
+        "floor_labels_only": stats_ms(np.asarray(floor_ms["floor_labels_only"])),
         "wall_s": time.perf_counter() - wall0,
     }
     return out
@@ -449,6 +492,10 @@ def _f(x: Any, fmt: str = ".3f") -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
 
 
+def _row(label: str, st: dict[str, float]) -> str:
+    return f"{label:57s} {st['median_ms']:9.3f} {st['p99_ms']:8.3f} {st['max_ms']:8.2f}"
+
+
 def _verdict(ok: bool) -> str:
     return "ok" if ok else "MISSED"
 
@@ -463,19 +510,23 @@ def report(res: dict[str, Any]) -> str:
     ]
     lat = res.get("latency")
     if lat:
-        lo, fl = lat["loop"], lat["floor"]
+        lo, fl, bare = lat["loop"], lat["floor"], lat["floor_labels_only"]
         lines += [
             "",
             f"per-frame latency, {lat['frames']} frames {lat['image_px'][0]}x{lat['image_px'][1]} "
-            f"({lat['episodes']} episodes, {100 * lat['fused_share']:.0f}% fused)     median ms   p99 ms   max ms",
-            f"  servo iteration (extract+estimate+law+command)          {lo['median_ms']:9.3f} {lo['p99_ms']:8.3f} "
-            f"{lo['max_ms']:8.2f}",
-            f"  OpenCV floor (threshold+close+CCwithStats, full frame)  {fl['median_ms']:9.3f} {fl['p99_ms']:8.3f} "
-            f"{fl['max_ms']:8.2f}",
-            f"  ratio to floor: median {lat['ratio_median']:.2f}, p99 {lat['ratio_p99']:.2f} "
-            f"(target <= {TARGET_P99_RATIO}: {_verdict(lat['ratio_p99'] <= TARGET_P99_RATIO)}); "
-            f"p99 target <= {TARGET_P99_MS} ms: {_verdict(lo['p99_ms'] <= TARGET_P99_MS)}",
-            f"  headroom frame period / p99: {lat['headroom']['25fps']:.1f}x at 25 fps, "
+            f"({lat['episodes']} episodes, {100 * lat['fused_share']:.0f}% fused)".ljust(57)
+            + "  median ms   p99 ms   max ms",
+            _row("  servo iteration (extract+estimate+law+command)", lo),
+            _row("  OpenCV floor (threshold+close+CCwithStats, full frame)", fl),
+            _row("  OpenCV floor, labels only (connectedComponents)", bare),
+            _row("  CPU time: servo iteration", lat["cpu"]["loop"]),
+            _row("  CPU time: OpenCV floor", lat["cpu"]["floor"]),
+            _row("  CPU time: OpenCV floor, labels only", lat["cpu"]["floor_labels_only"]),
+            f"  ratio to the floor: median {lat['ratio_median']:.2f}, p99 {lat['ratio_p99']:.2f} "
+            f"(target <= {TARGET_P99_RATIO}: {_verdict(lat['ratio_p99'] <= TARGET_P99_RATIO)}); to the labels-only "
+            f"floor: median {lo['median_ms'] / bare['median_ms']:.2f}, p99 {lo['p99_ms'] / bare['p99_ms']:.2f}",
+            f"  p99 {lo['p99_ms']:.3f} ms (target <= {TARGET_P99_MS} ms: {_verdict(lo['p99_ms'] <= TARGET_P99_MS)}); "
+            f"headroom frame period / p99: {lat['headroom']['25fps']:.1f}x at 25 fps, "
             f"{lat['headroom']['60fps']:.1f}x at 60 fps",
         ]
     conv = res.get("convergence")
@@ -499,8 +550,8 @@ def report(res: dict[str, Any]) -> str:
                 f"{_verdict(camp['simulated_s'] <= TARGET_CAMPAIGN_S)}), wall {_f(camp['wall_s'], '.1f')} s, "
                 f"{_f(camp['faster_than_real_time'], '.1f')}x faster than real time (target >= "
                 f"{TARGET_REALTIME_FACTOR:g}x: {_verdict(camp['faster_than_real_time'] >= TARGET_REALTIME_FACTOR)})",
-                f"  peak RSS {_f(camp['peak_rss_mb'], '.0f')} MB (after imports {_f(camp['rss_after_imports_mb'], '.0f')}"
-                " MB)",
+                f"  peak RSS {_f(camp['peak_rss_mb'], '.0f')} MB "
+                f"(after imports {_f(camp['rss_after_imports_mb'], '.0f')} MB)",
             ]
             lines += [f"  stderr: {ln}" for ln in camp["stderr_tail"]]
     sol = res.get("solver")

@@ -28,6 +28,7 @@ from usrobot.runtime import Devices, open_devices
 from usrobot.servo.loop import EXIT_CODES, Interrupted, ServoResult, ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
 from usrobot.spatial import SpatialCalibration
+from usrobot.validation import TaskAborted
 
 log = logging.getLogger(__name__)
 
@@ -260,7 +261,7 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
         if exit_reason == "completed":
             try:
                 extras = _finish(cfg, dev, out, samples, start)
-            except (KeyboardInterrupt, Interrupted, CalibrationError, DriverError) as exc:
+            except (KeyboardInterrupt, Interrupted, CalibrationError, DriverError, TaskAborted) as exc:
                 dev.robot.stop()
                 exit_reason, message = _finish_failure(exc, len(samples))
             else:
@@ -311,6 +312,8 @@ def _finish_failure(exc: BaseException, n_samples: int) -> tuple[str, str]:
     if isinstance(exc, KeyboardInterrupt | Interrupted):
         name = exc.signal_name if isinstance(exc, Interrupted) else "SIGINT"
         return "interrupted", f"interrupted by {name}"
+    if isinstance(exc, TaskAborted):
+        return exc.reason, str(exc)
     if isinstance(exc, CalibrationError):
         return "campaign_failed", f"no calibration from {n_samples} samples: {exc}"
     if isinstance(exc, SwitchReleased):

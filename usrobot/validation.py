@@ -10,13 +10,21 @@ import numpy as np
 
 from usrobot import geometry as geo
 from usrobot.config import RunConfig
-from usrobot.interfaces import RobotFault
+from usrobot.interfaces import RobotFault, UsrobotError
 from usrobot.runtime import Devices
 from usrobot.servo.control import saturate
 from usrobot.servo.loop import ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.vision.extract import extract_points
+
+
+class TaskAborted(UsrobotError):
+    """A servo task after the poses (verification) ended by a stop cause that must end the campaign."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        self.reason = reason
+        super().__init__(message)
 
 
 def move_to(dev: Devices, target_base_T_ee: np.ndarray, cfg: RunConfig, timeout_s: float = 30.0) -> None:
@@ -28,6 +36,8 @@ def move_to(dev: Devices, target_base_T_ee: np.ndarray, cfg: RunConfig, timeout_
     t_end = clock.now() + timeout_s
     try:
         while clock.now() < t_end:
+            if dev.switch is not None:
+                dev.switch.check()
             T = robot.pose()
             dp = target_base_T_ee[:3, 3] - T[:3, 3]
             dw = geo.theta_u(target_base_T_ee[:3, :3] @ T[:3, :3].T)
@@ -68,6 +78,8 @@ def run_verification(
             res = task.run()
         finally:
             tel.close()
+        if not res.converged and res.reason not in ("timeout", "features_lost", "not_converged"):
+            raise TaskAborted(res.reason, f"verification ({label} parameters): {res.message}")
         results[label] = {
             "converged": res.converged,
             "reason": res.reason,
@@ -118,6 +130,8 @@ def run_validation_sweep(
     t0 = clock.now()
     try:
         while clock.now() - t0 < v.duration_s:
+            if dev.switch is not None:
+                dev.switch.check()
             frame = source.grab(timeout_s=2.5 * source.frame_period_s)
             T = robot.pose()
             res = extract_points(frame.image, None, cfg.vision)

@@ -230,6 +230,7 @@ class ServoTask:
                 except FrameTimeout as exc:
                     lost += 1
                     robot.stop()
+                    prev_cmd = np.zeros(6)
                     if lost > cfg.max_lost_frames:
                         raise ImageSourceError(f"image lost for {lost} frames: {exc}") from exc
                     continue

@@ -14,10 +14,14 @@ COLUMNS = (
     "true_u1", "true_v1", "true_u2", "true_v2", "translation_only",
 )  # fmt: skip
 INDEX = {name: i for i, name in enumerate(COLUMNS)}
+_ROW_FORMAT = ",".join(["%.9g"] * len(COLUMNS)) + "\n"  # what np.savetxt(fmt="%.9g", delimiter=",") writes
 
 
 class Telemetry:
-    """Growable table of iterations; optionally streamed to a CSV file every ``flush_every`` rows."""
+    """Growable table of iterations; optionally streamed to a CSV file every ``flush_every`` rows.
+
+    When streaming, memory stays bounded: a full buffer is written out and reused instead of growing.
+    """
 
     def __init__(self, path: str | Path | None = None, flush_every: int = 500, capacity: int = 4096) -> None:
         self._data = np.full((capacity, len(COLUMNS)), np.nan)
@@ -32,7 +36,8 @@ class Telemetry:
     def new_row(self) -> np.ndarray:
         """A fresh NaN row (a view into the table) for the caller to fill."""
         if self._n == self._data.shape[0]:
-            if self._fh is not None and self._flushed == self._n:
+            if self._fh is not None:  # every row so far is complete: write them all, then reuse the buffer
+                self._write(self._n)
                 self._data[:] = np.nan
                 self._n = self._flushed = 0
             else:
@@ -47,20 +52,21 @@ class Telemetry:
 
     def flush(self) -> None:
         """Write the rows not yet written (all but the row being filled)."""
-        if self._fh is None:
-            return
-        end = self._n - 1 if self._n > self._flushed else self._n
+        if self._fh is not None:
+            self._write(self._n - 1 if self._n > self._flushed else self._n)
+
+    def _write(self, end: int) -> None:
+        """Append rows ``[flushed, end)`` to the file as CSV lines, one ``write`` for the whole block."""
         if end > self._flushed:
-            np.savetxt(self._fh, self._data[self._flushed : end], delimiter=",", fmt="%.9g")
+            rows = self._data[self._flushed : end].tolist()
+            self._fh.write("".join([_ROW_FORMAT % tuple(r) for r in rows]))
             self._flushed = end
             self._fh.flush()
 
     def close(self) -> None:
         """Write everything and close the file."""
         if self._fh is not None:
-            if self._n > self._flushed:
-                np.savetxt(self._fh, self._data[self._flushed : self._n], delimiter=",", fmt="%.9g")
-                self._flushed = self._n
+            self._write(self._n)
             self._fh.close()
             self._fh = None
 

@@ -6,12 +6,18 @@ measured pose may be noisy. It writes the true pose into the shared world so the
 
 from __future__ import annotations
 
+import math
+from collections import deque
+
 import numpy as np
 from pydantic import Field, field_validator
 
 from usrobot.interfaces import DriverContext, DriverOptions, Robot, RobotFault, TwistFrame
 from usrobot.sim.faults import ROBOT_FAULTS, FaultSpec, active_faults, check_kinds
 from usrobot.sim.world import World
+
+#: How many of the latest commands ``SimRobot.command_log`` keeps (bounded: a soak must not grow memory).
+COMMAND_LOG_LEN = 10_000
 
 
 class SimRobotOptions(DriverOptions):
@@ -34,14 +40,34 @@ class SimRobotOptions(DriverOptions):
         return check_kinds(v, ROBOT_FAULTS, "the sim robot")
 
 
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a small rotation vector, cheap closed form (no scipy call in the inner loop)."""
-    th = float(np.sqrt(w @ w))
+def _rodrigues(w: np.ndarray | list[float]) -> np.ndarray:
+    """Rotation matrix of a small rotation vector, cheap closed form in scalar math (the inner loop's)."""
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    th = math.sqrt(x * x + y * y + z * z)
     if th < 1e-12:
         return np.eye(3)
-    k = w / th
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * (K @ K)
+    x, y, z = x / th, y / th, z / th
+    s, c = math.sin(th), 1.0 - math.cos(th)  # R = I + s K + c K^2, K = [k]x
+    return np.array(
+        [
+            [1.0 - c * (y * y + z * z), c * x * y - s * z, c * x * z + s * y],
+            [c * x * y + s * z, 1.0 - c * (x * x + z * z), c * y * z - s * x],
+            [c * x * z - s * y, c * y * z + s * x, 1.0 - c * (x * x + y * y)],
+        ]
+    )
+
+
+def _limit(target: list[float], v: list[float], vmax: float, step: float) -> list[float]:
+    """One control period of a 3-vector: ``target`` clipped to norm ``vmax``, reached from ``v`` by at most
+    ``step`` (the acceleration limit times the period)."""
+    n = math.sqrt(target[0] * target[0] + target[1] * target[1] + target[2] * target[2])
+    if n > vmax:
+        target = [t * (vmax / n) for t in target]
+    d = [t - u for t, u in zip(target, v, strict=True)]
+    nd = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    if nd <= step:
+        return target
+    return [u + e * (step / nd) for u, e in zip(v, d, strict=True)]
 
 
 class SimRobot(Robot):
@@ -70,8 +96,8 @@ class SimRobot(Robot):
         self._t_open = self._t
         self._fault: str | None = None
         self._last_pose: np.ndarray | None = None
-        #: every command the arm received: (time sent, twist, frame) — for tests and telemetry
-        self.command_log: list[tuple[float, np.ndarray, str]] = []
+        #: the latest commands the arm received: (time sent, twist, frame) — for tests and telemetry
+        self.command_log: deque[tuple[float, np.ndarray, str]] = deque(maxlen=COMMAND_LOG_LEN)
         self.stop_times: list[float] = []
 
     def _open(self) -> None:
@@ -146,46 +172,53 @@ class SimRobot(Robot):
             self.stop_times.append(now)
 
     # -- physics --------------------------------------------------------------------------------------
-    def _target_base(self) -> np.ndarray:
+    def _target_base(self) -> list[float]:
+        """The current command as a base-frame twist (6 floats); zero while faulted."""
+        if self._fault is not None:
+            return [0.0] * 6
         tw, frame = self._cmd
         if frame == "base":
-            return tw
-        R = self._T[:3, :3]
-        return np.concatenate([R @ tw[:3], R @ tw[3:]])
+            return tw.tolist()
+        return (self._T[:3, :3] @ tw.reshape(2, 3).T).T.ravel().tolist()
 
     def _sync(self) -> None:
-        """Integrate the motion up to the clock's current time at the control period."""
+        """Integrate the motion up to the clock's current time at the control period (scalar math per step)."""
         t_end = self.clock.now()
         if self._fault is not None and not np.any(self._v_base):
             self._t = t_end
             return
+        if self._t < t_end - 1e-12:
+            self._integrate(t_end)
+        self.world.set_true_pose(self._T)
+
+    def _integrate(self, t_end: float) -> None:
+        T = self._T
+        v = self._v_base.tolist()
+        (vmax_lin, vmax_ang), (amax_lin, amax_ang) = self._vmax.tolist(), self._amax.tolist()
         while self._t < t_end - 1e-12:
             while self._queue and self._queue[0][0] <= self._t + 1e-12:
                 _, tw, fr = self._queue.pop(0)
                 self._cmd = (tw, fr)
             dt = min(self._dt, t_end - self._t)
-            target = self._target_base() if self._fault is None else np.zeros(6)
-            v = self._v_base
-            for k, sl in enumerate((slice(0, 3), slice(3, 6))):
-                tgt = target[sl]
-                n = float(np.sqrt(tgt @ tgt))
-                if n > self._vmax[k]:
-                    tgt = tgt * (self._vmax[k] / n)
-                dv = tgt - v[sl]
-                nd = float(np.sqrt(dv @ dv))
-                step = self._amax[k] * dt
-                v[sl] = tgt if nd <= step else v[sl] + dv * (step / nd)
-            if np.any(v):
-                self._T[:3, 3] += v[:3] * dt
-                self._T[:3, :3] = _rodrigues(v[3:] * dt) @ self._T[:3, :3]
+            target = self._target_base()
+            v = _limit(target[:3], v[:3], vmax_lin, amax_lin * dt) + _limit(target[3:], v[3:], vmax_ang, amax_ang * dt)
+            if any(v):
+                T[0, 3] += v[0] * dt
+                T[1, 3] += v[1] * dt
+                T[2, 3] += v[2] * dt
+                T[:3, :3] = _rodrigues([v[3] * dt, v[4] * dt, v[5] * dt]) @ T[:3, :3]
             self._t += dt
             # once the velocity has reached a constant command and nothing is queued, jump to the end
+            # (np.allclose(v, target, atol=1e-15): |v - t| <= 1e-15 + 1e-5 |t|)
             if (
                 not self._queue
-                and np.allclose(v, target, atol=1e-15)
-                and not np.any(v[3:])
+                and not any(v[3:])
+                and all(abs(a - b) <= 1e-15 + 1e-5 * abs(b) for a, b in zip(v, target, strict=True))
                 and self._t < t_end
             ):
-                self._T[:3, 3] += v[:3] * (t_end - self._t)
+                rest = t_end - self._t
+                T[0, 3] += v[0] * rest
+                T[1, 3] += v[1] * rest
+                T[2, 3] += v[2] * rest
                 self._t = t_end
-        self.world.set_true_pose(self._T)
+        self._v_base[:] = v
