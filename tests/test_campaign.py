@@ -103,6 +103,12 @@ def test_resume_skips_recorded_poses_and_drops_a_torn_line(repo, tmp_path, capsy
     err = capsys.readouterr().err
     assert "torn last line" in err
     recs = [json.loads(x) for x in (out / "samples.jsonl").read_text().splitlines()]
-    idx = [r["pose_index"] for r in recs]
+    assert recs[:5] == [json.loads(x) for x in lines[:5]]  # what was recorded before the crash is kept as is
+    failed = []
+    if (out / "failures.jsonl").exists():
+        failed = [json.loads(x)["pose_index"] for x in (out / "failures.jsonl").read_text().splitlines()]
+    idx = [r["pose_index"] for r in recs] + failed
+    # every pose recorded exactly once (as a sample, or as a failure with its reason), none twice
     assert sorted(idx) == list(range(8)) and len(idx) == len(set(idx))
+    assert 5 in idx and len(recs) >= 6
     assert (out / "calibration.json").exists()

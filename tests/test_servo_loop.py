@@ -24,21 +24,57 @@ def _cfg(repo, name="sim.yaml", **edits):
     return parse_config(data, str(repo / "configs" / name))
 
 
+@pytest.fixture(scope="module")
+def vb_runs(tmp_path_factory):
+    """The sec. V.B task run once with the rough and once with the true spatial parameters."""
+    from conftest import REPO
+
+    out = {}
+    for name in ("sim.yaml", "sim_true.yaml"):
+        d = tmp_path_factory.mktemp(name.replace(".", "_"))
+        res = run_servo_command(load_config(REPO / "configs" / name), d, plots=True)
+        header = (d / "telemetry.csv").read_text().splitlines()[0].split(",")
+        data = np.loadtxt(d / "telemetry.csv", delimiter=",", skiprows=1, ndmin=2)
+        out[name] = (res, d, {h: data[:, i] for i, h in enumerate(header)})
+    return out
+
+
 @pytest.mark.parametrize("name", ["sim.yaml", "sim_true.yaml"])
-def test_section_vb_task_converges(repo, tmp_path, name):
-    cfg = load_config(repo / "configs" / name)
-    res = run_servo_command(cfg, tmp_path, plots=False)
+def test_section_vb_task_converges(vb_runs, name):
+    res, d, tel = vb_runs[name]
     assert res.converged, res.message
     assert res.final_error_px <= 1.0 and res.final_theta_u_deg <= 0.5
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    summary = json.loads((d / "summary.json").read_text())
     assert summary["converged"] and summary["iterations"] == res.iterations
-    header = (tmp_path / "telemetry.csv").read_text().splitlines()[0].split(",")
+    for key in ("time_to_converge_s", "final_error_px", "final_theta_u_deg"):
+        assert summary[key] is not None
     for col in ("t_s", "u1", "v1", "u2", "v2", "err_norm_px", "theta_u_deg", "rank", "compute_ms"):
-        assert col in header
-    data = np.loadtxt(tmp_path / "telemetry.csv", delimiter=",", skiprows=1, ndmin=2)
-    rank = data[:, header.index("rank")]
-    rank = rank[np.isfinite(rank)]
+        assert col in tel
+    rank = tel["rank"][np.isfinite(tel["rank"])]
     assert rank[0] == 4 and rank[-1] == 3  # the rank switches 4 -> 3 as the points join
+    for png in ("fig4_errors.png", "fig5_unit_vectors.png", "fig6_trajectories.png"):
+        assert (d / png).stat().st_size > 10_000
+
+
+def _log_linearity(tel) -> float:
+    """R^2 of a straight-line fit of log(error) against time: 1 for a pure exponential decrease."""
+    ok = np.isfinite(tel["err_norm_px"]) & (tel["err_norm_px"] > 1.0)
+    r = np.corrcoef(tel["t_s"][ok], np.log(tel["err_norm_px"][ok]))[0, 1]
+    return float(r * r)
+
+
+def test_true_parameters_give_straighter_paths_and_a_closer_to_exponential_decrease(vb_runs):
+    rough, _, tel_rough = vb_runs["sim.yaml"]
+    true, _, tel_true = vb_runs["sim_true.yaml"]
+    assert true.path_ratio < rough.path_ratio  # image path length / straight distance
+    assert true.path_ratio < 1.3
+    assert _log_linearity(tel_true) > _log_linearity(tel_rough)
+    assert _log_linearity(tel_true) > 0.9
+
+
+def test_wire_directions_converge_with_the_true_parameters(vb_runs):
+    res, _, _ = vb_runs["sim_true.yaml"]
+    assert max(res.extras["wire_direction_error_deg"]) < 1.0
 
 
 def _run_task(cfg, **task_kw):

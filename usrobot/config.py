@@ -54,7 +54,11 @@ class GainConfig(BaseModel):
     lambda_: float = Field(default=0.2, gt=0, le=50, alias="lambda")
     gain_at_zero: float = Field(default=2.0, gt=0, le=50)
     gain_at_infinity: float = Field(default=0.4, gt=0, le=50)
-    slope_at_zero: float = Field(default=30.0, gt=0, le=1e4)
+    slope_at_zero: float = Field(default=30.0, gt=0, le=1e6)
+    secondary: float | None = Field(
+        default=None, gt=0, le=50,
+        description="own gain of the secondary (orientation) task; null = the same lambda as eq. (8)",
+    )
 
     @model_validator(mode="after")
     def _order(self) -> GainConfig:

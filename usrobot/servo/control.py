@@ -126,11 +126,21 @@ class ServoLaw:
     """
 
     def __init__(
-        self, gain: Gain, ee_T_probe: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float
+        self,
+        gain: Gain,
+        ee_T_probe: np.ndarray,
+        max_linear_m_s: float,
+        max_angular_rad_s: float,
+        secondary_gain: float | None = None,
     ) -> None:
         if not (max_linear_m_s > 0 and max_angular_rad_s > 0):
             raise ValueError(f"saturation limits must be > 0, got {max_linear_m_s!r}, {max_angular_rad_s!r}")
+        if secondary_gain is not None and not secondary_gain > 0:
+            raise ValueError(f"secondary_gain must be > 0, got {secondary_gain!r}")
         self.gain = gain
+        #: None: one lambda for the whole task, as eq. (8); else the secondary task's own (constant) gain,
+        #: and the gain schedule then sees the visual part ``L+ e1`` only
+        self.secondary_gain = secondary_gain
         self.max_linear_m_s = float(max_linear_m_s)
         self.max_angular_rad_s = float(max_angular_rad_s)
         self.ee_T_probe = ee_T_probe
@@ -168,11 +178,26 @@ class ServoLaw:
             # the visual task on the three translations only (least squares of the 4x3 block), no rotation
             e = np.zeros(6)
             e[:3] = np.linalg.pinv(L[:, :3]) @ e1
+            if self.secondary_gain is not None:
+                primary, secondary, e = e, np.zeros(6), None
         else:
-            e = task_function(pseudo_inverse(L, rank), L, e1, secondary_task_gradient(thetau))
-        norm = math.sqrt(float(e @ e))
-        lam = float(self.gain(norm))
-        v = velocity(e, lam)
+            e = None
+            if self.secondary_gain is None:
+                e = task_function(pseudo_inverse(L, rank), L, e1, secondary_task_gradient(thetau))
+            else:
+                Lp = pseudo_inverse(L, rank)
+                primary = Lp @ e1
+                g = secondary_task_gradient(thetau)
+                secondary = g - Lp @ (L @ g)
+        if e is not None:
+            norm = math.sqrt(float(e @ e))
+            lam = float(self.gain(norm))
+            v = velocity(e, lam)
+        else:
+            e = primary + secondary
+            norm = math.sqrt(float(e @ e))
+            lam = float(self.gain(math.sqrt(float(primary @ primary))))
+            v = -lam * primary - self.secondary_gain * secondary
         v_ee_raw = self._W @ v
         v_ee = saturate(v_ee_raw, self.max_linear_m_s, self.max_angular_rad_s)
         return ServoOutput(

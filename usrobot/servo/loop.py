@@ -172,7 +172,11 @@ class ServoTask:
         #: the wire estimators learn only from frames whose sections are at least this far apart
         self.estimate_min_sep_px = 8.0
         self.law = ServoLaw(
-            make_gain(servo), self.ee_T_probe, safety.max_linear_m_s, math.radians(safety.max_angular_deg_s)
+            make_gain(servo),
+            self.ee_T_probe,
+            safety.max_linear_m_s,
+            math.radians(safety.max_angular_deg_s),
+            secondary_gain=servo.gain.secondary,
         )
 
     # ------------------------------------------------------------------------------------------------
@@ -191,6 +195,7 @@ class ServoTask:
         lost = 0
         swaps0 = self.identity.swaps
         last_pts: np.ndarray | None = None
+        translation_only = cfg.secondary_task_gate_px > 0
         in_tol = 0
         converged_at: float | None = None
         previous = None
@@ -282,8 +287,14 @@ class ServoTask:
                 d = pts_px - self.target_px
                 err_px = float(np.max(np.hypot(d[:, 0], d[:, 1])))
                 gate = cfg.secondary_task_gate_px
-                row[INDEX["translation_only"]] = float(gate > 0 and err_px > gate)
-                if gate > 0 and err_px > gate:
+                if gate > 0:
+                    # hysteresis: translations alone from 3 gates away, the full law again below one gate
+                    if err_px > 3 * gate:
+                        translation_only = True
+                    elif err_px < gate:
+                        translation_only = False
+                row[INDEX["translation_only"]] = float(translation_only)
+                if translation_only:
                     # far from the target: translations alone can join the sections on it (3 constraints);
                     # rotating with an uncertain L_s there only couples the tasks and tilts the probe
                     out = self.law.step(pts_m, desired_m, u_probe, np.zeros(3), rank, translation_only=True)

@@ -40,21 +40,36 @@ class SimRobotOptions(DriverOptions):
         return check_kinds(v, ROBOT_FAULTS, "the sim robot")
 
 
-def _rodrigues(w: np.ndarray | list[float]) -> np.ndarray:
-    """Rotation matrix of a small rotation vector, cheap closed form in scalar math (the inner loop's)."""
-    x, y, z = float(w[0]), float(w[1]), float(w[2])
+_IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+
+
+def _rotation(x: float, y: float, z: float) -> tuple[float, ...]:
+    """Rotation matrix (9 floats, row-major) of the rotation vector ``(x, y, z)``: Rodrigues in scalar math."""
     th = math.sqrt(x * x + y * y + z * z)
     if th < 1e-12:
-        return np.eye(3)
+        return _IDENTITY
     x, y, z = x / th, y / th, z / th
     s, c = math.sin(th), 1.0 - math.cos(th)  # R = I + s K + c K^2, K = [k]x
-    return np.array(
-        [
-            [1.0 - c * (y * y + z * z), c * x * y - s * z, c * x * z + s * y],
-            [c * x * y + s * z, 1.0 - c * (x * x + z * z), c * y * z - s * x],
-            [c * x * z - s * y, c * y * z + s * x, 1.0 - c * (x * x + y * y)],
-        ]
-    )
+    return (
+        1.0 - c * (y * y + z * z), c * x * y - s * z, c * x * z + s * y,
+        c * x * y + s * z, 1.0 - c * (x * x + z * z), c * y * z - s * x,
+        c * x * z - s * y, c * y * z + s * x, 1.0 - c * (x * x + y * y),
+    )  # fmt: skip
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a small rotation vector, cheap closed form (no scipy call)."""
+    return np.array(_rotation(float(w[0]), float(w[1]), float(w[2]))).reshape(3, 3)
+
+
+def _mat_mul(a: tuple[float, ...] | list[float], b: tuple[float, ...] | list[float]) -> list[float]:
+    """``a @ b`` for 3x3 matrices held as 9 row-major floats."""
+    return [a[i] * b[j] + a[i + 1] * b[j + 3] + a[i + 2] * b[j + 6] for i in (0, 3, 6) for j in (0, 1, 2)]
+
+
+def _mat_vec(a: list[float], x: list[float]) -> list[float]:
+    """``a @ x`` for a 3x3 matrix held as 9 row-major floats."""
+    return [a[i] * x[0] + a[i + 1] * x[1] + a[i + 2] * x[2] for i in (0, 3, 6)]
 
 
 def _limit(target: list[float], v: list[float], vmax: float, step: float) -> list[float]:
@@ -172,15 +187,6 @@ class SimRobot(Robot):
             self.stop_times.append(now)
 
     # -- physics --------------------------------------------------------------------------------------
-    def _target_base(self) -> list[float]:
-        """The current command as a base-frame twist (6 floats); zero while faulted."""
-        if self._fault is not None:
-            return [0.0] * 6
-        tw, frame = self._cmd
-        if frame == "base":
-            return tw.tolist()
-        return (self._T[:3, :3] @ tw.reshape(2, 3).T).T.ravel().tolist()
-
     def _sync(self) -> None:
         """Integrate the motion up to the clock's current time at the control period (scalar math per step)."""
         t_end = self.clock.now()
@@ -192,21 +198,28 @@ class SimRobot(Robot):
         self.world.set_true_pose(self._T)
 
     def _integrate(self, t_end: float) -> None:
-        T = self._T
+        """Step the arm at the control period up to ``t_end``: commanded twist (base frame), velocity and
+        acceleration limits, then the pose; in plain floats, written back to the arrays at the end."""
+        R = self._T[:3, :3].ravel().tolist()
+        p = self._T[:3, 3].tolist()
         v = self._v_base.tolist()
         (vmax_lin, vmax_ang), (amax_lin, amax_ang) = self._vmax.tolist(), self._amax.tolist()
+        tw, in_ee = self._cmd[0].tolist(), self._cmd[1] == "ee"
         while self._t < t_end - 1e-12:
             while self._queue and self._queue[0][0] <= self._t + 1e-12:
-                _, tw, fr = self._queue.pop(0)
-                self._cmd = (tw, fr)
+                self._cmd = self._queue.pop(0)[1:]
+                tw, in_ee = self._cmd[0].tolist(), self._cmd[1] == "ee"
             dt = min(self._dt, t_end - self._t)
-            target = self._target_base()
+            if self._fault is not None:
+                target = [0.0] * 6
+            elif in_ee:
+                target = _mat_vec(R, tw[:3]) + _mat_vec(R, tw[3:])
+            else:
+                target = tw
             v = _limit(target[:3], v[:3], vmax_lin, amax_lin * dt) + _limit(target[3:], v[3:], vmax_ang, amax_ang * dt)
             if any(v):
-                T[0, 3] += v[0] * dt
-                T[1, 3] += v[1] * dt
-                T[2, 3] += v[2] * dt
-                T[:3, :3] = _rodrigues([v[3] * dt, v[4] * dt, v[5] * dt]) @ T[:3, :3]
+                p = [p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt]
+                R = _mat_mul(_rotation(v[3] * dt, v[4] * dt, v[5] * dt), R)
             self._t += dt
             # once the velocity has reached a constant command and nothing is queued, jump to the end
             # (np.allclose(v, target, atol=1e-15): |v - t| <= 1e-15 + 1e-5 |t|)
@@ -217,8 +230,8 @@ class SimRobot(Robot):
                 and self._t < t_end
             ):
                 rest = t_end - self._t
-                T[0, 3] += v[0] * rest
-                T[1, 3] += v[1] * rest
-                T[2, 3] += v[2] * rest
+                p = [p[0] + v[0] * rest, p[1] + v[1] * rest, p[2] + v[2] * rest]
                 self._t = t_end
+        self._T[:3, :3] = np.reshape(R, (3, 3))
+        self._T[:3, 3] = p
         self._v_base[:] = v
