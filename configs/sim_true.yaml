@@ -68,6 +68,10 @@ campaign:
   generate: {count: 20, seed: 1, region_px: {row_min: 120, row_max: 460, col_min: 160, col_max: 610},
              max_tilt_deg: 20}
   hold_frames: 10
+  # the campaign poses use the decoupled law (rotation from the orientation task alone, translations hold
+  # the sections on the target), with a faster gain; the verification run keeps the servo: block (the paper's)
+  law: decoupled
+  gain: {kind: adaptive, gain_at_zero: 5, gain_at_infinity: 2, slope_at_zero: 2000, secondary: 2.0}
   on_failure: continue
   max_failures: 5
   verification: {enabled: true}

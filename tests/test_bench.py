@@ -17,9 +17,9 @@ def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
         assert key in res, key
     lat = res["latency"]
     assert lat["frames"] == 60 and lat["floor_frames"] >= 60
-    for part in ("loop", "floor"):
-        assert set(lat[part]) == {"median_ms", "p99_ms", "max_ms"}
-        assert 0 < lat[part]["median_ms"] <= lat[part]["p99_ms"] <= lat[part]["max_ms"]
+    for part in (lat["loop"], lat["floor"], lat["floor_labels_only"], *lat["cpu"].values()):
+        assert set(part) == {"median_ms", "p99_ms", "max_ms"}
+        assert 0 < part["median_ms"] <= part["p99_ms"] <= part["max_ms"]
     assert math.isclose(lat["ratio_p99"], lat["loop"]["p99_ms"] / lat["floor"]["p99_ms"])
     assert set(lat["headroom"]) == {"25fps", "60fps"}
     assert {(r["gain"], r["parameters"]) for r in res["convergence"]} == {
@@ -29,6 +29,6 @@ def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
     assert [r["n_samples"] for r in res["solver"]] == [20, 200, 2000]
     assert all(r["translation_error_mm"] < 5.0 for r in res["solver"])
     soak = res["soak"]
-    assert soak["frames"] == 200 and soak["iterations"] > 150
+    assert soak["completed"] and soak["frames"] == 200 and soak["iterations"] > 150
     assert list(soak["rss_mb"]) == ["22", "100", "200"]
     assert "per-frame latency" in capsys.readouterr().out

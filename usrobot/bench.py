@@ -456,8 +456,17 @@ def bench_solver(sizes: tuple[int, ...], repeats: int, seed: int = 0) -> list[di
 
 def bench_soak(cfg_path: Path, n_frames: int, tmp: Path) -> dict[str, Any]:
     """A servo task that never converges (the robot held by a tiny velocity limit) for ``n_frames`` frames,
-    telemetry streamed to a file; RSS sampled at 1/9, 1/2 and all of the frames (10k, 45k, 90k for 90k)."""
-    cfg = load(cfg_path)
+    telemetry streamed to a file; RSS sampled at 1/9, 1/2 and all of the frames (10k, 45k, 90k for 90k), and
+    where the task ended if it ended early (the growth is then given up to there).
+
+    The sim robot's ``command_log`` (a test aid of the simulator, not part of the servo) is bounded here.
+    """
+
+    def edit(data: dict[str, Any]) -> None:
+        if isinstance(data.get("robot"), dict) and data["robot"].get("driver") == "sim":
+            data["robot"]["command_log_len"] = 1000
+
+    cfg = load(cfg_path, edit)
     marks = tuple(sorted({max(n_frames // 9, 1), max(n_frames // 2, 1), n_frames}))
     servo = cfg.servo.model_copy(update={"timeout_s": 2.0 * n_frames + 60.0})  # beyond any frame period
     safety = cfg.safety.model_copy(update={"max_linear_m_s": 1e-9, "max_angular_deg_s": 1e-7})
@@ -470,8 +479,11 @@ def bench_soak(cfg_path: Path, n_frames: int, tmp: Path) -> dict[str, Any]:
             sim_s = dev.clock.now()
     finally:
         tel.close()
-    first, last = src.rss_mb.get(marks[0], math.nan), src.rss_mb.get(marks[-1], math.nan)
+    src.rss_mb.setdefault(src.frames, rss_mb())
+    first, last = src.rss_mb.get(marks[0], math.nan), src.rss_mb[max(src.rss_mb)]
     return {
+        "completed": src.frames >= n_frames and res.reason == "image_source",
+        "frames_asked": n_frames,
         "frames": src.frames,
         "iterations": res.iterations,
         "simulated_s": sim_s,
@@ -480,6 +492,7 @@ def bench_soak(cfg_path: Path, n_frames: int, tmp: Path) -> dict[str, Any]:
         "rss_mb": {str(k): v for k, v in sorted(src.rss_mb.items())},
         "growth_mb": last - first,
         "growth_from_frame": marks[0],
+        "growth_to_frame": max(src.rss_mb),
         "loop": stats_ms(res.compute_ms),
     }
 
@@ -572,7 +585,9 @@ def report(res: dict[str, Any]) -> str:
             "",
             f"servo soak {soak['frames']} frames ({soak['simulated_s']:.0f} s simulated, {soak['wall_s']:.0f} s wall), "
             f"ended by {soak['end']}",
-            f"  RSS MB at frame {marks}; growth from frame {soak['growth_from_frame']}: {soak['growth_mb']:+.1f} MB",
+            f"  RSS MB at frame {marks}; growth from frame {soak['growth_from_frame']} to "
+            f"{soak['growth_to_frame']}: {soak['growth_mb']:+.1f} MB"
+            + ("" if soak["completed"] else f" (ENDED EARLY: {soak['frames']} of {soak['frames_asked']} frames)"),
             f"  iteration median {soak['loop']['median_ms']:.3f} ms, p99 {soak['loop']['p99_ms']:.3f} ms, "
             f"max {soak['loop']['max_ms']:.1f} ms",
         ]
@@ -586,11 +601,23 @@ def main(argv: list[str]) -> int:
     """Run the benchmark sections, print the table, write JSON if asked."""
     ap = argparse.ArgumentParser(prog="usrobot bench", description=__doc__.split("\n\n", 1)[0])
     ap.add_argument("--quick", action="store_true", help="small sizes for a smoke test; campaign skipped")
-    ap.add_argument("--json", dest="json_path", type=Path, help="write every figure to this JSON file")
-    ap.add_argument("--frames", type=int, help="servo iterations timed for the latency (default 5000, quick 300)")
-    ap.add_argument("--soak-frames", type=int, help="frames of the memory soak (default 90000, quick 2000)")
-    ap.add_argument("--config", type=Path, default=CONFIGS / "sim.yaml", help="sim config (rough parameters)")
-    ap.add_argument("--true-config", type=Path, default=CONFIGS / "sim_true.yaml", help="sim config, true parameters")
+    ap.add_argument("--json", dest="json_path", type=Path, metavar="PATH", help="write every figure to this JSON file")
+    ap.add_argument(
+        "--frames", type=int, metavar="N", help="servo iterations timed for the latency (default 5000, quick 300)"
+    )
+    ap.add_argument(
+        "--soak-frames", type=int, metavar="N", help="frames of the memory soak (default 90000, quick 2000)"
+    )
+    ap.add_argument(
+        "--config", type=Path, metavar="YAML", default=CONFIGS / "sim.yaml", help="sim config (rough parameters)"
+    )
+    ap.add_argument(
+        "--true-config",
+        type=Path,
+        metavar="YAML",
+        default=CONFIGS / "sim_true.yaml",
+        help="sim config, true parameters",
+    )
     ap.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="run only these sections")
     args = ap.parse_args(argv)
     frames = args.frames or (300 if args.quick else 5000)

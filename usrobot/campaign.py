@@ -195,7 +195,8 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
     ):
         clock = dev.clock
         start = _start_pose(dev, out)
-        estimators = make_estimators(cfg.servo)
+        pose_servo = cfg.campaign.servo_for_poses(cfg.servo)
+        estimators = make_estimators(pose_servo)
         calib = cfg.probe.initial_calibration
         for pose in todo:
             bar.show(
@@ -207,7 +208,7 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
                 task = ServoTask(
                     dev.robot,
                     dev.source,
-                    cfg.servo,
+                    pose_servo,
                     cfg.safety,
                     cfg.vision,
                     calib,

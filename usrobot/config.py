@@ -94,6 +94,11 @@ class ServoConfig(BaseModel):
     theta_u_deg: tuple[float, float, float] = (0.0, 5.0, 15.0)
     gain: GainConfig = Field(default_factory=GainConfig)
     rank3_threshold_px: float = Field(default=5.0, ge=0, le=1000)
+    law: Literal["paper", "decoupled"] = Field(
+        default="paper",
+        description="paper: eqs. (5)-(8); decoupled: rotation from the secondary task only (needs gain.secondary), "
+        "translations regulate e1 and cancel the rotation's predicted image motion",
+    )
     secondary_task_gate_px: float = Field(
         default=0.0, ge=0, le=10000,
         description="above this visual error (px) the secondary task is scaled down by gate/error; 0 = off",
@@ -102,6 +107,12 @@ class ServoConfig(BaseModel):
     timeout_s: float = Field(default=60.0, gt=0, le=3600)
     max_lost_frames: int = Field(default=5, ge=0, le=1000)
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig)
+
+    @model_validator(mode="after")
+    def _decoupled_needs_secondary(self) -> ServoConfig:
+        if self.law == "decoupled" and self.gain.secondary is None:
+            raise ValueError("law 'decoupled' needs gain.secondary (the orientation task's own gain)")
+        return self
 
     @field_validator("theta_u_deg")
     @classmethod
@@ -208,6 +219,22 @@ class CampaignConfig(BaseModel):
     verification: VerificationConfig = Field(default_factory=VerificationConfig)
     validation: ValidationSweepConfig = Field(default_factory=ValidationSweepConfig)
     robust_loss: Literal["linear", "soft_l1", "huber", "cauchy"] = "linear"
+    law: Literal["paper", "decoupled"] | None = Field(
+        default=None, description="servo law for the campaign poses (default: servo.law)"
+    )
+    gain: GainConfig | None = Field(default=None, description="gain for the campaign poses (default: servo.gain)")
+
+    def servo_for_poses(self, servo: ServoConfig) -> ServoConfig:
+        """The ``servo:`` block with this campaign's law and gain overrides applied."""
+        update: dict[str, Any] = {}
+        if self.law is not None:
+            update["law"] = self.law
+        if self.gain is not None:
+            update["gain"] = self.gain
+        out = servo.model_copy(update=update) if update else servo
+        if out.law == "decoupled" and out.gain.secondary is None:
+            raise ValueError("campaign law 'decoupled' needs gain.secondary")
+        return out
 
     @field_validator("poses")
     @classmethod
@@ -220,6 +247,8 @@ class CampaignConfig(BaseModel):
     def _one_source(self) -> CampaignConfig:
         if self.poses is not None and self.generate is not None:
             raise ValueError("give either 'poses' or 'generate', not both")
+        if self.law == "decoupled" and self.gain is not None and self.gain.secondary is None:
+            raise ValueError("law 'decoupled' needs gain.secondary (the orientation task's own gain)")
         return self
 
     def pose_list(self, n_default: int = 20) -> GeneratedPoses | list[PoseTarget]:
@@ -450,6 +479,10 @@ def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
         r = gen.region_px
         if r.row_min < 0 or r.col_min < 0 or r.row_max >= size.rows or r.col_max >= size.cols:
             raise ConfigError("campaign.generate.region_px", "region extends outside the image", file)
+    try:
+        raw.campaign.servo_for_poses(raw.servo)
+    except ValueError as exc:
+        raise ConfigError("campaign.gain", str(exc), file) from None
     uses_sim = any(spec.cls.__module__.startswith("usrobot.sim") for spec in drivers.values())
     if uses_sim and raw.sim is None:
         raise ConfigError("sim", "a simulated driver is selected but the config has no 'sim:' block", file)

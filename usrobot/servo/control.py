@@ -163,6 +163,7 @@ class ServoLaw:
         thetau: np.ndarray,
         rank: int,
         translation_only: bool = False,
+        decoupled: bool = False,
     ) -> ServoOutput:
         """Control for one frame.
 
@@ -174,6 +175,23 @@ class ServoLaw:
         p = np.asarray(points_m, dtype=float)
         e1 = p.reshape(4) - np.asarray(desired_m, dtype=float).reshape(4)
         L = interaction_matrix(p[0], p[1], u_probe[0], u_probe[1])
+        if decoupled and not translation_only and self.secondary_gain is not None:
+            # rotation from the secondary task alone; translations regulate e1 and cancel the image motion
+            # the rotation is predicted to cause: v_t = -L_t+ (lambda e1 + L_w w), w = -lambda_s thetau
+            Lt_pinv = np.linalg.pinv(L[:, :3])
+            w = -self.secondary_gain * np.asarray(thetau, dtype=float)
+            primary = np.zeros(6)
+            primary[:3] = Lt_pinv @ e1
+            lam = float(self.gain(math.sqrt(float(primary @ primary))))
+            v = np.zeros(6)
+            v[:3] = -lam * primary[:3] - Lt_pinv @ (L[:, 3:] @ w)
+            v[3:] = w
+            e = primary
+            norm = math.sqrt(float(e @ e))
+            v_ee_raw = self._W @ v
+            v_ee = saturate(v_ee_raw, self.max_linear_m_s, self.max_angular_rad_s)
+            return ServoOutput(twist_probe=v, twist_ee=v_ee, saturated=not np.array_equal(v_ee, v_ee_raw),
+                               rank=rank, task_norm=norm, gain=lam, e1=e1)
         if translation_only:
             # the visual task on the three translations only (least squares of the 4x3 block), no rotation
             e = np.zeros(6)

@@ -299,7 +299,7 @@ class ServoTask:
                     # rotating with an uncertain L_s there only couples the tasks and tilts the probe
                     out = self.law.step(pts_m, desired_m, u_probe, np.zeros(3), rank, translation_only=True)
                 else:
-                    out = self.law.step(pts_m, desired_m, u_probe, tu, rank)
+                    out = self.law.step(pts_m, desired_m, u_probe, tu, rank, decoupled=cfg.law == "decoupled")
                 cmd = self._limit_acceleration(out.twist_ee, prev_cmd, period, lin_acc, ang_acc)
                 self._check_envelope(base_T_ee, base_T_probe, origin_probe, ref_R, max_tilt)
                 robot.send_velocity(cmd, "ee")

@@ -16,9 +16,6 @@ from usrobot.interfaces import DriverContext, DriverOptions, Robot, RobotFault, 
 from usrobot.sim.faults import ROBOT_FAULTS, FaultSpec, active_faults, check_kinds
 from usrobot.sim.world import World
 
-#: How many of the latest commands ``SimRobot.command_log`` keeps (bounded: a soak must not grow memory).
-COMMAND_LOG_LEN = 10_000
-
 
 class SimRobotOptions(DriverOptions):
     """Options of the simulated arm."""
@@ -33,6 +30,9 @@ class SimRobotOptions(DriverOptions):
     pose_noise_deg: float = Field(default=0.0, ge=0)
     seed: int = 7
     faults: list[FaultSpec] = Field(default_factory=list)
+    command_log_len: int | None = Field(
+        default=None, ge=1, description="keep only the latest N commands in command_log (null: all of them)"
+    )
 
     @field_validator("faults")
     @classmethod
@@ -111,8 +111,8 @@ class SimRobot(Robot):
         self._t_open = self._t
         self._fault: str | None = None
         self._last_pose: np.ndarray | None = None
-        #: the latest commands the arm received: (time sent, twist, frame) — for tests and telemetry
-        self.command_log: deque[tuple[float, np.ndarray, str]] = deque(maxlen=COMMAND_LOG_LEN)
+        #: every command the arm received (the latest ``command_log_len``): (time sent, twist, frame), for tests
+        self.command_log: deque[tuple[float, np.ndarray, str]] = deque(maxlen=o.command_log_len)
         self.stop_times: list[float] = []
 
     def _open(self) -> None:
