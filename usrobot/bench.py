@@ -43,7 +43,11 @@ from usrobot.servo.telemetry import Telemetry
 from usrobot.spatial import PAPER_ROUGH, SpatialCalibration
 from usrobot.vision.params import VisionParams
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+#: the checkout's configs/ (editable install), else ./configs (run from the checkout after a regular install)
+CONFIGS = next(
+    (p for p in (Path(__file__).resolve().parents[1] / "configs", Path.cwd() / "configs") if p.is_dir()),
+    Path("configs"),
+)
 #: Fixed level of the floor's threshold: about the extractor's own (auto) level on these frames (55-57).
 FLOOR_LEVEL = 60
 #: Frame periods the headroom is given for (s).
