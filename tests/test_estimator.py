@@ -143,3 +143,13 @@ def test_points_to_base_matches_transform_points() -> None:
     expected = geo.transform_points(base_T_probe, np.c_[xy, np.zeros(3)])
     np.testing.assert_allclose(points_to_base(xy, base_T_probe), expected, atol=1e-15)
     np.testing.assert_allclose(points_to_base(xy[1], base_T_probe), expected[1], atol=1e-15)
+
+
+def test_forgetting_does_not_wind_up_when_the_probe_is_held_still():
+    """Under forgetting, a point seen again and again must not blow F (and u) up: bounded over a long hold."""
+    est = LineEstimator(np.array([0.2, 0.2, 0.0, 0.0]), 1e6, forgetting=0.99)
+    p = np.array([0.3, 0.1, 0.2])
+    for _ in range(80_000):
+        est.update(p)
+    assert np.all(np.isfinite(est.F)) and np.trace(est.F) <= 4e3 * 1e6 * (1 + 1e-9)
+    assert np.all(np.isfinite(est.direction_base()))

@@ -37,7 +37,7 @@ from usrobot.calibration import solve_point_phantom
 from usrobot.campaign import plan_poses, run_campaign
 from usrobot.config import RunConfig, load_config, parse_config, read_yaml
 from usrobot.interfaces import Frame, ImageSource, ImageSourceError, Robot, TwistFrame
-from usrobot.runtime import open_devices
+from usrobot.runtime import Devices, open_devices
 from usrobot.servo.loop import ServoResult, ServoTask
 from usrobot.servo.telemetry import Telemetry
 from usrobot.spatial import PAPER_ROUGH, SpatialCalibration
@@ -215,7 +215,7 @@ class InstrumentedRobot:
         self._source.command_sent()
 
 
-def make_task(cfg: RunConfig, dev, source: ImageSource, robot: Robot | None = None, **kw: Any) -> ServoTask:
+def make_task(cfg: RunConfig, dev: Devices, source: ImageSource, robot: Robot | None = None, **kw: Any) -> ServoTask:
     """A ``ServoTask`` of ``cfg`` on the opened devices, reading frames from ``source``."""
     kw.setdefault("world", dev.world)
     return ServoTask(
@@ -286,7 +286,7 @@ def bench_latency(cfg_path: Path, n_frames: int, hold_frames: int = 100, episode
         outcomes[res.reason] = outcomes.get(res.reason, 0) + 1
     loop = np.concatenate(compute) if compute else np.empty(0)
     lo, fl = stats_ms(loop), stats_ms(np.asarray(floor_ms["floor"]))
-    out: dict[str, Any] = {
+    return {
         "frames": int(loop.size),
         "floor_frames": len(floor_ms["floor"]),
         "image_px": [size.rows, size.cols],
@@ -306,7 +306,6 @@ def bench_latency(cfg_path: Path, n_frames: int, hold_frames: int = 100, episode
         "floor_labels_only": stats_ms(np.asarray(floor_ms["floor_labels_only"])),
         "wall_s": time.perf_counter() - wall0,
     }
-    return out
 
 
 def bench_convergence(paths: dict[str, Path], timeout_s: float | None = None) -> list[dict[str, Any]]:

@@ -76,6 +76,11 @@ class LineEstimator:
         F -= K @ Fphi.T
         if self._mu != 1.0:
             F /= self._mu
+            # with forgetting and no excitation (probe held still) F grows by 1/mu per update and would
+            # overflow within the hour; bound its trace at 1000 times the prior's
+            tr = F[0, 0] + F[1, 1] + F[2, 2] + F[3, 3]
+            if tr > 4e3 * self._f0:
+                F *= 4e3 * self._f0 / tr
         F += F.T
         F *= 0.5
         self.n_updates += 1

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -169,6 +170,7 @@ class ServoTask:
         self.world = world
         self.ee_T_probe = calibration.ee_T_probe()
         self._W_inv = np.linalg.inv(geo.twist_transform(self.ee_T_probe))
+        self._scales = calibration.scales
         #: the wire estimators learn only from frames whose sections are at least this far apart
         self.estimate_min_sep_px = 8.0
         self.law = ServoLaw(
@@ -190,7 +192,7 @@ class ServoTask:
         reason, message = "timeout", f"not converged within {cfg.timeout_s:g} s"
         fault_seen: float | None = None
         stop_time: float | None = None
-        compute: list[float] = []
+        compute = array("d")  # 8 bytes per iteration
         late = skipped = 0
         lost = 0
         swaps0 = self.identity.swaps
@@ -204,7 +206,9 @@ class ServoTask:
         tu_deg = math.inf
         held_px: list[np.ndarray] = []
         held_T: list[np.ndarray] = []
-        path_pts: list[np.ndarray] = []
+        path_first: np.ndarray | None = None  # image path of P1, P2: first and last points, length so far
+        path_last = np.zeros((2, 2))
+        path_len = np.zeros(2)
         prev_cmd = np.zeros(6)
         tol = cfg.convergence.tolerance_px
         tu_tol = cfg.convergence.theta_u_tolerance_deg
@@ -282,7 +286,7 @@ class ServoTask:
                     for est, p in zip(self.estimators, pb, strict=True):
                         est.update(p)
                 u_probe = np.stack([est.direction_probe(base_T_probe[:3, :3]) for est in self.estimators])
-                tu = geo.theta_u(desired_R.T @ base_T_probe[:3, :3])
+                tu = _theta_u(desired_R.T @ base_T_probe[:3, :3])
                 rank = choose_rank(pts_px, cfg.rank3_threshold_px)
                 d = pts_px - self.target_px
                 err_px = float(np.max(np.hypot(d[:, 0], d[:, 1])))
@@ -308,14 +312,19 @@ class ServoTask:
                     interaction_matrix(pts_m[0], pts_m[1], u_probe[0], u_probe[1]),
                     self._W_inv @ cmd,
                     period,
-                    self.calibration.scales,
+                    self._scales,
                 )
                 ms = (time.perf_counter() - t0) * 1e3
                 compute.append(ms)
                 if ms > 1e3 * period:
                     late += 1
                 tu_deg = math.degrees(float(np.linalg.norm(tu)))
-                path_pts.append(pts_px.copy())
+                if path_first is None:
+                    path_first = pts_px.copy()
+                else:
+                    step = pts_px - path_last
+                    path_len += np.hypot(step[:, 0], step[:, 1])
+                path_last = pts_px.copy()
                 self._fill_row(row, pts_px, res, d, err_px, tu_deg, out, cmd, ms, base_T_probe)
                 if err_px <= tol and tu_deg <= tu_tol:
                     in_tol += 1
@@ -373,7 +382,7 @@ class ServoTask:
             compute_ms=np.asarray(compute),
             stop_time_s=stop_time,
             fault_seen_time_s=fault_seen,
-            path_ratio=_path_ratio(path_pts),
+            path_ratio=_path_ratio(path_first, path_last, path_len),
             extras={"identity_swaps": self.identity.swaps - swaps0},
         )
         if held_px:
@@ -418,7 +427,7 @@ class ServoTask:
                 raise SafetyViolation(
                     f"probe origin {r * 1e3:.1f} mm from its start, limit {s.max_workspace_radius_m * 1e3:.1f} mm"
                 )
-        tilt = float(np.linalg.norm(geo.theta_u(ref_R.T @ base_T_ee[:3, :3])))
+        tilt = float(np.linalg.norm(_theta_u(ref_R.T @ base_T_ee[:3, :3])))
         if tilt > max_tilt:
             raise SafetyViolation(
                 f"tilt {math.degrees(tilt):.1f} deg from the start, limit {s.max_tilt_deg:g} deg"
@@ -451,15 +460,22 @@ def _average_pose(Ts: list[np.ndarray]) -> np.ndarray:
     return geo.make_T(R, arr[:, :3, 3].mean(axis=0))
 
 
-def _path_ratio(path: list[np.ndarray]) -> float | None:
+def _path_ratio(first: np.ndarray | None, last: np.ndarray, length: np.ndarray) -> float | None:
     """Image path length over straight-line distance, mean over both points (1 = straight)."""
-    if len(path) < 2:
+    if first is None:
         return None
-    P = np.asarray(path)
-    ratios = []
-    for k in range(2):
-        seg = np.linalg.norm(np.diff(P[:, k], axis=0), axis=1).sum()
-        straight = float(np.linalg.norm(P[-1, k] - P[0, k]))
-        if straight > 1e-6:
-            ratios.append(seg / straight)
+    straight = np.hypot(*(last - first).T)
+    ratios = [float(length[k] / straight[k]) for k in range(2) if straight[k] > 1e-6]
     return float(np.mean(ratios)) if ratios else None
+
+
+def _theta_u(R: np.ndarray) -> np.ndarray:
+    """``geo.theta_u`` in closed form for the per-frame path (scipy's general conversion only near 180 deg)."""
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    cos = 0.5 * (a + e + i - 1.0)
+    if cos < -0.9:  # within 26 deg of a half turn the antisymmetric part loses precision
+        return geo.theta_u(R)
+    x, y, z = h - f, c - g, d - b  # 2 sin(theta) u
+    s = 0.5 * math.sqrt(x * x + y * y + z * z)
+    k = 0.5 * math.atan2(s, cos) / s if s > 1e-12 else 0.5
+    return np.array([k * x, k * y, k * z])

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import brentq, newton
+from scipy.optimize import brentq
 
 _T_TABLE = np.linspace(0.0, 1.0, 1025)
 
@@ -89,12 +89,18 @@ def solve_fused(area_px: float, d_m_px: float, tol: float = 1e-10) -> FusedSolut
         return FusedSolution(math.sqrt(area_px / (math.pi / 2)), 0.0, "overlapped")
     if rho >= H_TOUCHING:
         return FusedSolution(math.sqrt(area_px / math.pi), d_m, "touching")
-    t0 = float(np.interp(rho, _H_TABLE, _T_TABLE))  # within ~1e-6 of the root: Newton needs 1-2 steps
-    t, info = newton(lambda t: float(_h(t)) - rho, t0, fprime=_dh, tol=tol, maxiter=20, full_output=True, disp=False)
+    t = float(np.interp(rho, _H_TABLE, _T_TABLE))  # within ~1e-6 of the root: Newton needs 1-2 steps
     status = "newton"
-    if not (info.converged and 0.0 <= t <= 1.0):
+    for _ in range(20):  # Newton-Raphson on the scalar (math) h and h': no numpy call per step
+        step = (_h1(t) - rho) / _dh(t)
+        t -= step
+        if abs(step) < tol:
+            break
+    else:
+        t = math.nan
+    if not 0.0 <= t <= 1.0:
         t = brentq(lambda t: _h1(t) - rho, 0.0, 1.0, xtol=tol)
         status = "bracketed"
-    t = float(t)
-    r = math.sqrt(area_px / float(_a(t)))
+    s = math.sqrt(max(1.0 - t * t, 0.0))
+    r = math.sqrt(area_px / (math.pi / 2 + t * s + math.asin(min(t, 1.0))))
     return FusedSolution(r, t * r, status)
