@@ -16,34 +16,13 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from usrobot import geometry as geo
+from usrobot.bench import SOLVER_CENTER, solver_data
 from usrobot.calibration import solve_point_phantom
-from usrobot.spatial import PAPER_ROUGH, SpatialCalibration
+from usrobot.spatial import PAPER_ROUGH
 
-CENTER = np.array([240.0, 320.0])
-
-
-def synthetic(rng: np.random.Generator, n: int) -> tuple[SpatialCalibration, np.ndarray, np.ndarray]:
-    """(truth, noisy base_T_ee, noisy pixels) for n random well-spread poses seeing one fixed point."""
-    cal = SpatialCalibration(
-        sx_m_per_px=rng.uniform(8e-5, 2e-4),
-        sy_m_per_px=rng.uniform(8e-5, 2e-4),
-        translation_m=tuple(rng.uniform(-0.2, 0.2, 3)),
-        euler_xyz_deg=tuple(Rotation.random(random_state=rng).as_euler("XYZ", degrees=True)),
-    )
-    point = np.array([0.6, 0.0, 0.2])
-    rv = Rotation.random(n, random_state=rng).as_rotvec()
-    rv *= (np.deg2rad(rng.uniform(0, 30, n)) / np.linalg.norm(rv, axis=1))[:, None]
-    R = (Rotation.random(random_state=rng) * Rotation.from_rotvec(rv)).as_matrix()
-    pixels = np.column_stack([rng.uniform(0, 480, n), rng.uniform(0, 640, n)])
-    xy = cal.pixels_to_probe(pixels, CENTER)
-    base_T_probe = np.zeros((n, 4, 4))
-    base_T_probe[:, :3, :3] = R
-    base_T_probe[:, :3, 3] = point - np.einsum("nij,nj->ni", R, np.column_stack([xy, np.zeros(n)]))
-    base_T_probe[:, 3, 3] = 1.0
-    base_T_ee = base_T_probe @ geo.inv(cal.ee_T_probe())
-    base_T_ee[:, :3, 3] += rng.normal(0, 1e-4, (n, 3))
-    return cal, base_T_ee, pixels + rng.normal(0, 0.5, pixels.shape)
+#: the data generator is shared with ``usrobot bench`` (one copy)
+CENTER = SOLVER_CENTER
+synthetic = solver_data
 
 
 def bench(n: int, repeats: int, seed: int) -> dict[str, float]:
