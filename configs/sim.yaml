@@ -47,7 +47,8 @@ servo:                        # the paper's first experiment (sec. V.B)
   theta_u_deg: [0, 5, 15]
   gain: {kind: adaptive, lambda: 0.2, gain_at_zero: 0.8, gain_at_infinity: 0.3, slope_at_zero: 20}
   rank3_threshold_px: 5
-  secondary_task_gate_px: 10     # above 10 px of visual error the orientation task is scaled down
+  secondary_task_gate_px: 10     # translations only from 30 px of visual error until back under 10 px
+  fusion_deadband_px: 0.5        # closer than this, steer the sections' midpoint (their labels are unreliable)
   convergence: {tolerance_px: 1.0, theta_u_tolerance_deg: 0.5, hold_frames: 5}
   timeout_s: 60
   max_lost_frames: 5

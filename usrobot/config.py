@@ -94,6 +94,10 @@ class ServoConfig(BaseModel):
     theta_u_deg: tuple[float, float, float] = (0.0, 5.0, 15.0)
     gain: GainConfig = Field(default_factory=GainConfig)
     rank3_threshold_px: float = Field(default=5.0, ge=0, le=1000)
+    fusion_deadband_px: float = Field(
+        default=0.0, ge=0, le=100,
+        description="below this P1-P2 distance the control steers their midpoint only (labels unreliable); 0 = off",
+    )
     law: Literal["paper", "decoupled"] = Field(
         default="paper",
         description="paper: eqs. (5)-(8); decoupled: rotation from the secondary task only (needs gain.secondary), "

@@ -281,7 +281,8 @@ class ServoTask:
                 last_pts = pts_px
                 pts_m = self.calibration.pixels_to_probe(pts_px, self.center)
                 pb = points_to_base(pts_m, base_T_probe)
-                if float(np.hypot(*(pts_px[0] - pts_px[1]))) >= self.estimate_min_sep_px:
+                sep_px = float(np.hypot(*(pts_px[0] - pts_px[1])))
+                if sep_px >= self.estimate_min_sep_px:
                     # closer than this, which section is which is uncertain: keep such points out of the lines
                     for est, p in zip(self.estimators, pb, strict=True):
                         est.update(p)
@@ -298,12 +299,17 @@ class ServoTask:
                     elif err_px < gate:
                         translation_only = False
                 row[INDEX["translation_only"]] = float(translation_only)
+                ctrl_m = pts_m
+                if sep_px < cfg.fusion_deadband_px:
+                    # sections this close: which is which is a coin toss and the depth is within tolerance;
+                    # steer their midpoint only, so a wrong label cannot drive the plane off the crossing
+                    ctrl_m = np.tile(pts_m.mean(axis=0), (2, 1))
                 if translation_only:
                     # far from the target: translations alone can join the sections on it (3 constraints);
                     # rotating with an uncertain L_s there only couples the tasks and tilts the probe
-                    out = self.law.step(pts_m, desired_m, u_probe, np.zeros(3), rank, translation_only=True)
+                    out = self.law.step(ctrl_m, desired_m, u_probe, np.zeros(3), rank, translation_only=True)
                 else:
-                    out = self.law.step(pts_m, desired_m, u_probe, tu, rank, decoupled=cfg.law == "decoupled")
+                    out = self.law.step(ctrl_m, desired_m, u_probe, tu, rank, decoupled=cfg.law == "decoupled")
                 cmd = self._limit_acceleration(out.twist_ee, prev_cmd, period, lin_acc, ang_acc)
                 self._check_envelope(base_T_ee, base_T_probe, origin_probe, ref_R, max_tilt)
                 robot.send_velocity(cmd, "ee")
