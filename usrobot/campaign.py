@@ -258,16 +258,22 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
                     exit_reason, message = "campaign_failed", f"pose {pose.index}: {res.message}; aborting"
                     break
         sim_time = clock.now()
+        wall_poses = time.monotonic() - wall0
         bar.done()
         if exit_reason == "completed":
             try:
-                extras = _finish(cfg, dev, out, samples, start)
+                timing = {
+                    "campaign_simulated_time_s": sim_time if clock.simulated else None,
+                    "campaign_wall_time_s": wall_poses,
+                }
+                extras = _finish(cfg, dev, out, samples, start, timing)
             except (KeyboardInterrupt, Interrupted, CalibrationError, DriverError, TaskAborted) as exc:
                 dev.robot.stop()
                 exit_reason, message = _finish_failure(exc, len(samples))
             else:
-                extras["campaign_simulated_time_s"] = sim_time if clock.simulated else None
-                extras["campaign_wall_time_s"] = time.monotonic() - wall0
+                # after the poses' figures (in timing): the whole run with verification, sweep, solve, report
+                extras["total_simulated_time_s"] = clock.now() if clock.simulated else None
+                extras["total_wall_time_s"] = time.monotonic() - wall0
                 (out / "campaign_summary.json").write_text(json.dumps(extras, indent=2, default=float) + "\n")
     if interrupt.by is not None:
         exit_reason, message = "interrupted", f"interrupted by {interrupt.by}"
@@ -353,7 +359,8 @@ def solve_samples(samples: list[dict[str, Any]], cfg: RunConfig, where: str = "s
 
 
 def _finish(
-    cfg: RunConfig, dev: Devices, out: Path, samples: list[dict[str, Any]], start: np.ndarray
+    cfg: RunConfig, dev: Devices, out: Path, samples: list[dict[str, Any]], start: np.ndarray,
+    timing: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Solve, verify, validate, report."""
     from usrobot.report import write_report
@@ -362,7 +369,7 @@ def _finish(
     result = solve_samples(samples, cfg)
     calib_json = result.to_json_dict()
     world = dev.world
-    extras: dict[str, Any] = {"n_samples": len(samples)}
+    extras: dict[str, Any] = {"n_samples": len(samples), **(timing or {})}
     if world is not None:
         extras["truth"] = world.truth.model_dump()
         extras["error_vs_truth"] = calibration_error(result.calibration, world.truth)

@@ -159,11 +159,10 @@ def write_report(
             ax.plot(P[:, 0], P[:, 1], P[:, 2], ".", ms=2)
             ax.set_title(f"string, {label} parameters (mm)")
         parts.append(_png(fig))
-    if "campaign_simulated_time_s" in extras:
-        parts.append(
-            f"<p>robot time {extras.get('campaign_simulated_time_s')}, wall "
-            f"{extras.get('campaign_wall_time_s')}</p>"
-        )
+    if extras.get("campaign_wall_time_s") is not None:
+        robot = extras.get("campaign_simulated_time_s")
+        robot_txt = f"{robot:.1f} s of simulated robot time, " if robot is not None else ""
+        parts.append(f"<p>Poses: {robot_txt}{extras['campaign_wall_time_s']:.1f} s of wall time.</p>")
     parts.append("</body></html>")
     path = out / "report.html"
     path.write_text("\n".join(parts), encoding="utf-8")
