@@ -49,7 +49,7 @@ class PlannedPose:
 
 
 def plan_poses(spec: GeneratedPoses | list[PoseTarget]) -> list[PlannedPose]:
-    """The campaign's poses: as listed, or generated (deterministic from the seed).
+    """The campaign's poses: as listed, or generated (deterministic from the seed, visited nearest-first).
 
     Generated orientations spread the tilt axis over a full turn (golden angle) with magnitudes from a
     fraction of ``max_tilt_deg`` up to it, plus a rotation about the beam axis, so rotations about at least
@@ -80,7 +80,27 @@ def plan_poses(spec: GeneratedPoses | list[PoseTarget]) -> list[PlannedPose]:
         if norm > limit:
             tu *= limit / norm
         poses.append(PlannedPose(i, np.array([row, col]), tu))
-    return poses
+    return _short_tour(poses, r)
+
+
+def _short_tour(poses: list[PlannedPose], region) -> list[PlannedPose]:
+    """Visit generated poses nearest-first (image distance over the region's size plus rotation over 15 deg),
+    starting from the unrotated pose nearest the region's middle: less robot travel between poses."""
+    size = max(region.row_max - region.row_min, region.col_max - region.col_min)
+
+    def cost(a_px: np.ndarray, a_tu: np.ndarray, b: PlannedPose) -> float:
+        return float(np.linalg.norm(b.target_px - a_px) / size + np.linalg.norm(b.theta_u_deg - a_tu) / 15.0)
+
+    here_px = np.array([(region.row_min + region.row_max) / 2, (region.col_min + region.col_max) / 2])
+    here_tu = np.zeros(3)
+    left = list(poses)
+    tour = []
+    while left:
+        nxt = min(left, key=lambda p: cost(here_px, here_tu, p))
+        left.remove(nxt)
+        tour.append(PlannedPose(len(tour), nxt.target_px, nxt.theta_u_deg))
+        here_px, here_tu = nxt.target_px, nxt.theta_u_deg
+    return tour
 
 
 @dataclass
