@@ -112,3 +112,21 @@ def test_resume_skips_recorded_poses_and_drops_a_torn_line(repo, tmp_path, capsy
     assert sorted(idx) == list(range(8)) and len(idx) == len(set(idx))
     assert 5 in idx and len(recs) >= 6
     assert (out / "calibration.json").exists()
+
+
+def test_generated_poses_are_a_short_tour_of_the_same_set():
+    """Nearest-first order: same poses as the plain draw, and less image travel than the drawn order."""
+    from usrobot.campaign import plan_poses
+    from usrobot.config import GeneratedPoses
+
+    spec = GeneratedPoses(count=20, seed=1, max_tilt_deg=15)
+    tour = plan_poses(spec)
+    assert [p.index for p in tour] == list(range(20))
+    assert plan_poses(spec)[5].target_px.tolist() == tour[5].target_px.tolist()  # deterministic
+    drawn = sorted(tour, key=lambda p: (p.target_px[0] * 7919 + p.target_px[1]) % 1.0)  # an arbitrary order
+
+    def travel(seq):
+        return sum(np.linalg.norm(b.target_px - a.target_px) for a, b in zip(seq, seq[1:], strict=False))
+
+    assert travel(tour) < travel(drawn)
+    assert len({tuple(p.target_px) for p in tour}) == 20
