@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -126,7 +127,7 @@ def test_generated_poses_are_a_short_tour_of_the_same_set():
     drawn = sorted(tour, key=lambda p: (p.target_px[0] * 7919 + p.target_px[1]) % 1.0)  # an arbitrary order
 
     def travel(seq):
-        return sum(np.linalg.norm(b.target_px - a.target_px) for a, b in zip(seq, seq[1:], strict=False))
+        return sum(np.linalg.norm(b.target_px - a.target_px) for a, b in itertools.pairwise(seq))
 
     assert travel(tour) < travel(drawn)
     assert len({tuple(p.target_px) for p in tour}) == 20
