@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import REPO, apply_edits
 
 from usrobot.cli import main
 from usrobot.config import read_yaml
@@ -23,13 +23,7 @@ SHORT = {
 def _write(repo, tmp_path, edits, name="short.yaml"):
     import yaml
 
-    data = read_yaml(repo / "configs" / "sim.yaml")
-    for dotted, value in edits.items():
-        node = data
-        keys = dotted.split(".")
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-        node[keys[-1]] = value
+    data = apply_edits(read_yaml(repo / "configs" / "sim.yaml"), edits)
     path = tmp_path / name
     path.write_text(yaml.safe_dump(data))
     return path

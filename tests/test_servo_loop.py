@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import apply_edits
 
 from usrobot.config import load_config, parse_config, read_yaml
 from usrobot.runtime import open_devices
@@ -14,13 +15,7 @@ from usrobot.servo.task import run_servo_command
 
 
 def _cfg(repo, name="sim.yaml", **edits):
-    data = read_yaml(repo / "configs" / name)
-    for dotted, value in edits.items():
-        node = data
-        keys = dotted.split(".")
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-        node[keys[-1]] = value
+    data = apply_edits(read_yaml(repo / "configs" / name), edits)
     return parse_config(data, str(repo / "configs" / name))
 
 

@@ -9,42 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
-import time
 from pathlib import Path
 
-import numpy as np
-from scipy.spatial.transform import Rotation
-
-from usrobot.bench import SOLVER_CENTER, solver_data
-from usrobot.calibration import solve_point_phantom
-from usrobot.spatial import PAPER_ROUGH
-
-#: the data generator is shared with ``usrobot bench`` (one copy)
-CENTER = SOLVER_CENTER
-synthetic = solver_data
-
-
-def bench(n: int, repeats: int, seed: int) -> dict[str, float]:
-    """Median/min wall time of ``repeats`` solves of one n-sample data set, and the fit quality."""
-    cal, T, px = synthetic(np.random.default_rng(seed + n), n)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        result = solve_point_phantom(T, px, CENTER, PAPER_ROUGH)
-        times.append(time.perf_counter() - t0)
-    err_t = float(np.max(np.abs(np.subtract(result.calibration.translation_m, cal.translation_m))))
-    err_r = float(np.rad2deg(Rotation.from_matrix(result.ee_T_probe[:3, :3].T @ cal.ee_T_probe()[:3, :3]).magnitude()))
-    return {
-        "n_samples": n,
-        "median_s": statistics.median(times),
-        "min_s": min(times),
-        "nfev": result.nfev,
-        "rms_residual_mm": result.rms_residual_m * 1e3,
-        "translation_error_mm": err_t * 1e3,
-        "rotation_error_deg": err_r,
-        "condition_number": result.condition_number,
-    }
+from usrobot.bench import bench_solver
 
 
 def main() -> None:
@@ -55,7 +22,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args()
-    rows = [bench(n, args.repeats, args.seed) for n in args.sizes]
+    rows = bench_solver(tuple(args.sizes), args.repeats, args.seed)  # one implementation, shared with usrobot bench
     header = ("N", "median ms", "min ms", "nfev", "rms mm", "dt mm", "dR deg", "cond")
     widths = (6, 10, 8, 5, 7, 7, 7, 6)
     print(" ".join(f"{h:>{w}}" for h, w in zip(header, widths, strict=True)))

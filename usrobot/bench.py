@@ -445,13 +445,17 @@ def bench_solver(sizes: tuple[int, ...], repeats: int, seed: int = 0) -> list[di
             result = solve_point_phantom(T, px, SOLVER_CENTER, PAPER_ROUGH)
             times.append(time.perf_counter() - t0)
         err = np.subtract(result.calibration.translation_m, cal.translation_m)
+        dR = Rotation.from_matrix(result.ee_T_probe[:3, :3].T @ cal.ee_T_probe()[:3, :3]).magnitude()
         rows.append(
             {
                 "n_samples": n,
                 "median_s": statistics.median(times),
                 "min_s": min(times),
                 "nfev": result.nfev,
+                "rms_residual_mm": result.rms_residual_m * 1e3,
                 "translation_error_mm": float(np.max(np.abs(err))) * 1e3,
+                "rotation_error_deg": float(np.rad2deg(dR)),
+                "condition_number": result.condition_number,
             }
         )
     return rows

@@ -25,15 +25,13 @@ from usrobot.config import GeneratedPoses, PoseTarget, RunConfig, parse_config, 
 from usrobot.interfaces import ConfigError, DriverError, ImageSourceError, SwitchReleased
 from usrobot.journal import Journal, JournalError, cut_torn_tail, read_journal
 from usrobot.runtime import Devices, open_devices
-from usrobot.servo.loop import EXIT_CODES, Interrupted, ServoResult, ServoTask, make_estimators
+from usrobot.servo.loop import EXIT_CODES, RECOVERABLE, Interrupted, ServoResult, ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.validation import TaskAborted
 
 log = logging.getLogger(__name__)
 
-#: Servo outcomes after which a campaign may go on with the next pose; anything else aborts it.
-RECOVERABLE = ("timeout", "features_lost", "not_converged")
 #: Largest rigidity error (``geometry.rigidity_error``) of a recorded rotation that ``solve`` accepts: real
 #: trackers are orthonormal to about 1e-3 (error up to ~2.5e-3); a matrix beyond this is refused.
 RIGIDITY_TOL = 5e-3

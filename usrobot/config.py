@@ -251,8 +251,6 @@ class CampaignConfig(BaseModel):
     def _one_source(self) -> CampaignConfig:
         if self.poses is not None and self.generate is not None:
             raise ValueError("give either 'poses' or 'generate', not both")
-        if self.law == "decoupled" and self.gain is not None and self.gain.secondary is None:
-            raise ValueError("law 'decoupled' needs gain.secondary (the orientation task's own gain)")
         return self
 
     def pose_list(self, n_default: int = 20) -> GeneratedPoses | list[PoseTarget]:

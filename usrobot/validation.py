@@ -13,7 +13,7 @@ from usrobot.config import RunConfig
 from usrobot.interfaces import RobotFault, UsrobotError
 from usrobot.runtime import Devices
 from usrobot.servo.control import saturate
-from usrobot.servo.loop import ServoTask, make_estimators
+from usrobot.servo.loop import RECOVERABLE, ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.vision.extract import extract_points
@@ -78,7 +78,7 @@ def run_verification(
             res = task.run()
         finally:
             tel.close()
-        if not res.converged and res.reason not in ("timeout", "features_lost", "not_converged"):
+        if not res.converged and res.reason not in RECOVERABLE:
             raise TaskAborted(res.reason, f"verification ({label} parameters): {res.message}")
         results[label] = {
             "converged": res.converged,

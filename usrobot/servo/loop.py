@@ -50,6 +50,9 @@ class Interrupted(UsrobotError):
         super().__init__(f"interrupted by {signal_name}")
 
 
+#: Servo outcomes after which a campaign may go on with the next pose; anything else ends it.
+RECOVERABLE = ("timeout", "features_lost", "not_converged")
+
 #: How a task ended -> process exit code (documented in README "Safety and faults").
 EXIT_CODES = {
     "converged": 0,
