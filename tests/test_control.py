@@ -6,6 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from usrobot import geometry as geo
 from usrobot.servo import (
@@ -206,6 +209,35 @@ def test_saturation_parts_independent_and_noop_below() -> None:
         saturate(tw, 0.0, 1.0)
 
 
+def test_saturation_keep_direction_uses_one_factor() -> None:
+    """``keep_direction``: the binding limit is met exactly and the other part shrinks by the same factor."""
+    tw = np.array([0.3, -0.4, 0.0, 0.0, 2.0, 0.0])  # linear 0.5 m/s (needs /5), angular 2 rad/s (needs /4)
+    out = saturate(tw, max_linear_m_s=0.1, max_angular_rad_s=0.5, keep_direction=True)
+    np.testing.assert_allclose(out, tw / 5.0)
+    assert np.linalg.norm(out[3:]) == pytest.approx(0.4)
+    tw2 = np.array([0.01, 0.0, 0.0, 3.0, 0.0, -4.0])  # angular 5 rad/s binds
+    np.testing.assert_allclose(saturate(tw2, 0.1, 1.0, keep_direction=True), tw2 / 5.0)
+    below = np.array([0.01, 0.02, -0.02, 0.3, 0.0, -0.4])
+    np.testing.assert_array_equal(saturate(below, 0.1, 1.0, keep_direction=True), below)
+
+
+@given(
+    tw=arrays(np.float64, 6, elements=st.floats(-10, 10)),
+    lin=st.floats(1e-3, 1.0),
+    ang=st.floats(1e-3, 5.0),
+)
+def test_saturation_keep_direction_property(tw: np.ndarray, lin: float, ang: float) -> None:
+    """Within both limits, a non-negative multiple (<= 1) of the input, and unchanged when already within."""
+    out = saturate(tw, lin, ang, keep_direction=True)
+    assert np.linalg.norm(out[:3]) <= lin * (1 + 1e-12)
+    assert np.linalg.norm(out[3:]) <= ang * (1 + 1e-12)
+    k = np.linalg.norm(out) / max(np.linalg.norm(tw), 1e-300)
+    assert k <= 1.0 + 1e-12
+    np.testing.assert_allclose(out, k * tw, atol=1e-12)
+    if np.linalg.norm(tw[:3]) <= lin and np.linalg.norm(tw[3:]) <= ang:
+        np.testing.assert_array_equal(out, tw)
+
+
 def test_probe_twist_to_ee_matches_rigidly_attached_frame() -> None:
     """Independent of eq. (9): move the probe by its body twist, carry the ee frame rigidly along, and
     differentiate the ee pose (velocity of the ee origin and angular velocity, in the ee frame)."""
@@ -244,6 +276,33 @@ def test_servo_law_step_composes_the_pieces() -> None:
     out3 = law.step(P_SEP, desired, U_PROBE, thetau, 3)
     assert out3.rank == 3
     assert not np.allclose(out3.twist_probe, out.twist_probe)
+
+
+def test_decoupled_law_rotation_from_orientation_task_alone() -> None:
+    """Decoupled law: w = -lambda_s theta-u; the translations regulate e1 and cancel the image motion that w
+    is predicted (eq. 3) to cause, so L v = -lambda e1 (the features move as a pure first-order system);
+    saturated with one factor so that the cancellation survives the limit."""
+    gain = AdaptiveGain(5.0, 2.0, 2000.0)
+    thetau = np.deg2rad([4.0, -6.0, 10.0])
+    desired = np.array([[0.03, 0.0], [0.03, 0.0]])
+    e1 = P_SEP.ravel() - desired.ravel()
+    L = interaction_matrix(P_SEP[0], P_SEP[1], U_PROBE[0], U_PROBE[1])
+    free = ServoLaw(gain, EE_T_PROBE, 10.0, 10.0, secondary_gain=2.0)
+    out = free.step(P_SEP, desired, U_PROBE, thetau, 4, decoupled=True)
+    np.testing.assert_allclose(out.twist_probe[3:], -2.0 * thetau)
+    # the rank-3 least-squares residual of the 4x3 translation block aside, L v = -lambda e1
+    Lt = L[:, :3]
+    proj = Lt @ np.linalg.pinv(Lt)
+    np.testing.assert_allclose(proj @ (L @ out.twist_probe), -out.gain * (proj @ e1), atol=1e-12)
+    assert out.gain == pytest.approx(gain(np.linalg.norm(np.linalg.pinv(Lt) @ e1)))
+    assert not out.saturated
+    tight = ServoLaw(gain, EE_T_PROBE, 0.002, np.deg2rad(2.0), secondary_gain=2.0)
+    sat = tight.step(P_SEP, desired, U_PROBE, thetau, 4, decoupled=True)
+    assert sat.saturated
+    raw = probe_twist_to_ee(sat.twist_probe, EE_T_PROBE)
+    k = np.linalg.norm(sat.twist_ee) / np.linalg.norm(raw)
+    assert 0 < k < 1
+    np.testing.assert_allclose(sat.twist_ee, k * raw, atol=1e-15)  # one factor: the same motion, slower
 
 
 def test_servo_law_ee_T_probe_is_updatable() -> None:

@@ -87,17 +87,28 @@ class AdaptiveGain:
         return f"AdaptiveGain({self.gain_at_zero:g}, {self.gain_at_infinity:g}, {self.slope_at_zero:g})"
 
 
-def saturate(twist: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float) -> np.ndarray:
-    """Copy of ``twist`` with its linear (resp. angular) part scaled down uniformly to norm <= its limit,
-    keeping each part's direction."""
+def saturate(
+    twist: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float, keep_direction: bool = False
+) -> np.ndarray:
+    """Copy of ``twist`` scaled down to linear norm <= ``max_linear_m_s`` and angular norm <=
+    ``max_angular_rad_s``: each part on its own (each keeps its direction), or with ``keep_direction`` one
+    factor for all six components (as ViSP's ``vpRobot::saturateVelocities``), so the twist keeps its
+    direction and a rotation slows down together with the translation that compensates its image motion.
+    """
     if not (max_linear_m_s > 0 and max_angular_rad_s > 0):
         raise ValueError(f"saturation limits must be > 0, got {max_linear_m_s!r}, {max_angular_rad_s!r}")
     out = np.array(twist, dtype=float)
+    k = 1.0
     for sl, lim in ((slice(0, 3), max_linear_m_s), (slice(3, 6), max_angular_rad_s)):
         part = out[sl]
         n = math.sqrt(float(part @ part))
         if n > lim:
-            part *= lim / n
+            if keep_direction:
+                k = min(k, lim / n)
+            else:
+                part *= lim / n
+    if k < 1.0:
+        out *= k
     return out
 
 
@@ -189,7 +200,10 @@ class ServoLaw:
             e = primary
             norm = math.sqrt(float(e @ e))
             v_ee_raw = self._W @ v
-            v_ee = saturate(v_ee_raw, self.max_linear_m_s, self.max_angular_rad_s)
+            # one factor for the whole twist: scaled part by part, the translation that cancels the
+            # rotation's image motion would be cut while the rotation went on (the sections then drifted
+            # apart by up to 90 px in campaign poses)
+            v_ee = saturate(v_ee_raw, self.max_linear_m_s, self.max_angular_rad_s, keep_direction=True)
             return ServoOutput(twist_probe=v, twist_ee=v_ee, saturated=not np.array_equal(v_ee, v_ee_raw),
                                rank=rank, task_norm=norm, gain=lam, e1=e1)
         if translation_only:
