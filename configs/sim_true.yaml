@@ -69,10 +69,14 @@ campaign:
   generate: {count: 20, seed: 1, region_px: {row_min: 120, row_max: 460, col_min: 160, col_max: 610},
              max_tilt_deg: 20}
   hold_frames: 10
-  # the campaign poses use the decoupled law (rotation from the orientation task alone, translations hold
-  # the sections on the target), with a faster gain; the verification run keeps the servo: block (the paper's)
-  law: decoupled
-  gain: {kind: adaptive, gain_at_zero: 5, gain_at_infinity: 2, slope_at_zero: 2000, secondary: 2.0}
+  servo:   # keys of the servo: block replaced for the campaign poses (the verification run keeps servo:)
+    law: decoupled          # rotation from the orientation task alone; translations hold the sections on target
+    gain: {kind: adaptive, gain_at_zero: 5, gain_at_infinity: 2, slope_at_zero: 2000, secondary: 2.0}
+    secondary_task_gate_px: 0   # the decoupled law rotates from the start: its rotation never comes from L_s
+    identity_dwell_frames: 5    # no label swap back within 0.2 s (with the rough model labels chattered)
+  # from 6 samples on, servo with the calibration solved so far (better L_s and eq. (9) lever arm); the
+  # safety envelope stays on probe.initial_calibration
+  refine_model: {enabled: true, after_samples: 6, max_residual_rms_m: 0.001}
   on_failure: continue
   max_failures: 5
   verification: {enabled: true}

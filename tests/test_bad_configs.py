@@ -109,6 +109,10 @@ EXPECTED_KEY: dict[str, str] = {
     "campaign_pose_target_outside.yaml": "campaign.poses.6.target_px",
     "campaign_region_outside_image.yaml": "campaign.generate.region_px",
     "campaign_bad_on_failure.yaml": "campaign.on_failure",
+    "campaign_servo_unknown_key.yaml": "campaign.servo.fusion_deadband",
+    "campaign_servo_decoupled_without_secondary.yaml": "campaign.servo",
+    "campaign_servo_bad_gain.yaml": "campaign.servo.gain.lambda",
+    "campaign_refine_too_few_samples.yaml": "campaign.refine_model.after_samples",
 }
 
 #: Reasons that must name what is known or allowed, so the user can fix the file without reading code.
@@ -119,6 +123,7 @@ EXPECTED_REASON: dict[str, tuple[str, ...]] = {
     "unknown_top_level_key.yaml": ("unknown key",),
     "missing_robot.yaml": ("missing",),
     "tag_python_object_apply.yaml": ("python/object/apply",),
+    "campaign_servo_decoupled_without_secondary.yaml": ("gain.secondary",),
 }
 
 

@@ -125,3 +125,45 @@ def test_generated_poses_are_a_short_tour_of_the_same_set():
 
     assert travel(tour) < travel(drawn)
     assert len({tuple(p.target_px) for p in tour}) == 20
+
+
+def test_servo_model_is_refined_from_the_samples(campaign_dir):
+    """From ``refine_model.after_samples`` (6) on, each pose is servoed with the calibration solved on the
+    samples before it; the journal says which, and the summary lists every solve with its figures."""
+    recs = [json.loads(x) for x in (campaign_dir / "samples.jsonl").read_text().splitlines()]
+    assert [r["servo_model_samples"] for r in recs] == [0, 0, 0, 0, 0, 0, 6, 7]
+    summary = json.loads((campaign_dir / "campaign_summary.json").read_text())
+    updates = summary["servo_model_updates"]
+    assert [u["n_samples"] for u in updates] == [6, 7, 8]
+    assert all(u["used"] for u in updates)
+    assert all(u["rms_residual_mm"] < 1.0 and u["condition_number"] > 1 for u in updates)
+
+
+def test_an_untrusted_solve_is_not_used_for_the_servo(repo, tmp_path):
+    """A solve that fits worse than ``max_residual_rms_m`` leaves the servo on the configured calibration."""
+    edits = dict(SHORT)
+    edits["campaign.verification"] = {"enabled": False}
+    edits["campaign.validation"] = {"enabled": False}
+    edits["campaign.refine_model"] = {"enabled": True, "after_samples": 6, "max_residual_rms_m": 1e-9}
+    out = tmp_path / "out"
+    assert main(["run", str(_write(repo, tmp_path, edits)), "--out", str(out), "--quiet"]) == 0
+    recs = [json.loads(x) for x in (out / "samples.jsonl").read_text().splitlines()]
+    assert [r["servo_model_samples"] for r in recs] == [0] * 8
+    updates = json.loads((out / "campaign_summary.json").read_text())["servo_model_updates"]
+    assert [u["n_samples"] for u in updates] == [6, 7, 8]
+    assert not any(u["used"] for u in updates)
+    assert all("RMS residual" in u["reason"] for u in updates)
+
+
+def test_resumed_campaign_servos_with_the_model_of_its_samples(repo, tmp_path):
+    edits = dict(SHORT)
+    edits["campaign.verification"] = {"enabled": False}
+    edits["campaign.validation"] = {"enabled": False}
+    out = tmp_path / "out"
+    assert main(["run", str(_write(repo, tmp_path, edits)), "--out", str(out), "--quiet"]) == 0
+    lines = (out / "samples.jsonl").read_text().splitlines()
+    (out / "samples.jsonl").write_text("\n".join(lines[:6]) + "\n")  # as if stopped after pose 5
+    (out / "calibration.json").unlink()
+    assert main(["resume", str(out), "--quiet"]) == 0
+    recs = [json.loads(x) for x in (out / "samples.jsonl").read_text().splitlines()]
+    assert [r["servo_model_samples"] for r in recs] == [0, 0, 0, 0, 0, 0, 6, 7]

@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 from conftest import apply_edits
 
-from usrobot.config import load_config, parse_config, read_yaml
+from usrobot import geometry as geo
+from usrobot.config import SafetyConfig, ServoConfig, load_config, parse_config, read_yaml
 from usrobot.runtime import open_devices
-from usrobot.servo.loop import ServoTask
+from usrobot.servo.loop import SafetyViolation, ServoTask
 from usrobot.servo.task import run_servo_command
+from usrobot.spatial import PAPER_ROUGH, PAPER_TRUE
+from usrobot.vision.params import VisionParams
 
 
 def _cfg(repo, name="sim.yaml", **edits):
@@ -120,3 +124,23 @@ def test_keyboard_interrupt_stops_the_robot(repo, monkeypatch):
     res, robot = _run_task(cfg)
     assert res.reason == "interrupted"
     assert np.all(robot.command_log[-1][1] == 0)
+
+
+def test_envelope_stays_on_the_configured_calibration():
+    """A task servoing with an estimated calibration checks the workspace on ``envelope_calibration``'s probe
+    origin (a campaign's configured one), not on the estimate's."""
+    base_T_ee = geo.make_T(geo.euler_xyz_to_matrix(np.deg2rad([0.0, 0.0, 0.0])), [0.3, 0.0, 0.2])
+    p_rough = (base_T_ee @ PAPER_ROUGH.ee_T_probe())[:3, 3]
+    p_true = (base_T_ee @ PAPER_TRUE.ee_T_probe())[:3, 3]
+    assert np.linalg.norm(p_rough - p_true) > 0.03  # 37 mm apart: the box below tells them apart
+    box = {"min_m": (p_rough - 0.01).tolist(), "max_m": (p_rough + 0.01).tolist()}
+    safety = SafetyConfig(workspace=box, max_workspace_radius_m=None)
+
+    def task(envelope):
+        return ServoTask(None, None, ServoConfig(), safety, VisionParams(), PAPER_TRUE, (288.0, 384.0),
+                         envelope_calibration=envelope)
+
+    limit = math.radians(45.0)
+    task(PAPER_ROUGH)._check_envelope(base_T_ee, p_rough, base_T_ee[:3, :3], limit)  # inside: no error
+    with pytest.raises(SafetyViolation, match="left the workspace box"):
+        task(None)._check_envelope(base_T_ee, p_true, base_T_ee[:3, :3], limit)

@@ -177,7 +177,7 @@ def resume_campaign(out: Path, progress: bool = True) -> int:
     return _execute(cfg, out, state, progress)
 
 
-def _sample_record(pose: PlannedPose, res: ServoResult, t_s: float) -> dict[str, Any]:
+def _sample_record(pose: PlannedPose, res: ServoResult, t_s: float, model_samples: int) -> dict[str, Any]:
     return {
         "pose_index": pose.index,
         "base_T_ee": np.round(res.held_base_T_ee, 12).tolist(),
@@ -190,7 +190,48 @@ def _sample_record(pose: PlannedPose, res: ServoResult, t_s: float) -> dict[str,
         "final_theta_u_deg": res.final_theta_u_deg,
         "hold_spread_px": res.held_spread_px,
         "iterations": res.iterations,
+        "servo_model_samples": model_samples,  # samples the servo's calibration came from (0: the initial)
     }
+
+
+@dataclass
+class _ServoModel:
+    """The calibration the campaign servos with: the configured one, then solves on the samples so far.
+
+    A better L_s (eq. 3) and eq. (9) lever arm is what the measurements asked for: with the rough guess the
+    rotation's predicted image motion is off, the sections drift and their labels flip; with a solved
+    calibration they stay joined while the probe turns. A solve that fails, warns or fits badly is not used.
+    """
+
+    calibration: SpatialCalibration
+    n_samples: int = 0
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    def update(self, cfg: RunConfig, samples: list[dict[str, Any]]) -> None:
+        """Re-solve on ``samples`` (from ``refine_model.after_samples`` on) and adopt the result if trusted."""
+        import warnings
+
+        from usrobot.calibration import CalibrationWarning
+
+        r = cfg.campaign.refine_model
+        if not r.enabled or len(samples) < r.after_samples or len(samples) == self.n_samples:
+            return
+        entry: dict[str, Any] = {"n_samples": len(samples)}
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error", CalibrationWarning)
+                res = solve_samples(samples, cfg)
+        except (CalibrationError, CalibrationWarning, ValueError, np.linalg.LinAlgError) as exc:
+            entry.update(used=False, reason=f"{type(exc).__name__}: {exc}")
+        else:
+            entry.update(rms_residual_mm=res.rms_residual_m * 1e3, condition_number=res.condition_number)
+            if res.rms_residual_m > r.max_residual_rms_m:
+                entry.update(used=False, reason=f"RMS residual {res.rms_residual_m * 1e3:.3g} mm too large")
+            else:
+                entry["used"] = True
+                self.calibration, self.n_samples = res.calibration, len(samples)
+        log.info("servo model from %d samples: %s", len(samples), entry)
+        self.history.append(entry)
 
 
 def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) -> int:
@@ -215,7 +256,8 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
         start = _start_pose(dev, out)
         pose_servo = cfg.campaign.servo_for_poses(cfg.servo)
         estimators = make_estimators(pose_servo)
-        calib = cfg.probe.initial_calibration
+        model = _ServoModel(cfg.probe.initial_calibration)
+        model.update(cfg, samples)  # a resumed campaign servos with what its samples already tell
         for pose in todo:
             bar.show(
                 f"pose {pose.index + 1}/{len(poses)}: servo to ({pose.target_px[0]:.0f}, "
@@ -229,7 +271,7 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
                     pose_servo,
                     cfg.safety,
                     cfg.vision,
-                    calib,
+                    model.calibration,
                     cfg.probe.center_rc(),
                     switch=dev.switch,
                     target_px=pose.target_px,
@@ -240,15 +282,17 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
                     telemetry=tel,
                     hold_frames=cfg.campaign.hold_frames,
                     world=dev.world,
+                    envelope_calibration=cfg.probe.initial_calibration,
                 )
                 res = task.run()
             finally:
                 tel.close()
             try:
                 if res.converged and res.held_pixel_rc is not None:
-                    rec = _sample_record(pose, res, clock.now())
+                    rec = _sample_record(pose, res, clock.now(), model.n_samples)
                     jr.append(rec)
                     samples.append(rec)
+                    model.update(cfg, samples)
                     bar.show(
                         f"pose {pose.index + 1}/{len(poses)}: converged in {res.time_to_converge_s:.2f} s, "
                         f"error {res.final_error_px:.2f} px"
@@ -283,6 +327,7 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
                 timing = {
                     "campaign_simulated_time_s": sim_time if clock.simulated else None,
                     "campaign_wall_time_s": wall_poses,
+                    "servo_model_updates": model.history,
                 }
                 extras = _finish(cfg, dev, out, samples, start, timing)
             except (KeyboardInterrupt, Interrupted, CalibrationError, DriverError, TaskAborted) as exc:

@@ -105,7 +105,11 @@ class ServoConfig(BaseModel):
     )
     secondary_task_gate_px: float = Field(
         default=0.0, ge=0, le=10000,
-        description="above this visual error (px) the secondary task is scaled down by gate/error; 0 = off",
+        description="translations only from 3x this visual error (px) until back under it (hysteresis); 0 = off",
+    )
+    identity_dwell_frames: int = Field(
+        default=0, ge=0, le=1000,
+        description="frames after a P1/P2 label swap before the next may happen (servo/identity.py); 0 = none",
     )
     convergence: ConvergenceConfig = Field(default_factory=ConvergenceConfig)
     timeout_s: float = Field(default=60.0, gt=0, le=3600)
@@ -196,6 +200,19 @@ class VerificationConfig(BaseModel):
     enabled: bool = True
 
 
+class ModelRefinementConfig(BaseModel):
+    """Solve eq. (2) on the samples so far and servo the next poses with that calibration (L_s, eq. 9)."""
+
+    model_config = _STRICT
+    enabled: bool = True
+    after_samples: int = Field(
+        default=6, ge=4, le=10000, description="first solve once this many poses are sampled, then after each"
+    )
+    max_residual_rms_m: float = Field(
+        default=0.001, gt=0, le=0.1, description="a solve with a larger RMS residual is not used"
+    )
+
+
 class ValidationSweepConfig(BaseModel):
     """Sweep over a straight string and measure its reconstructed straightness (sec. V.C)."""
 
@@ -223,22 +240,18 @@ class CampaignConfig(BaseModel):
     verification: VerificationConfig = Field(default_factory=VerificationConfig)
     validation: ValidationSweepConfig = Field(default_factory=ValidationSweepConfig)
     robust_loss: Literal["linear", "soft_l1", "huber", "cauchy"] = "linear"
-    law: Literal["paper", "decoupled"] | None = Field(
-        default=None, description="servo law for the campaign poses (default: servo.law)"
+    servo: dict[str, Any] | None = Field(
+        default=None,
+        description="keys of the servo: block replaced for the campaign poses (law, gain, ...); the "
+        "verification run keeps servo:",
     )
-    gain: GainConfig | None = Field(default=None, description="gain for the campaign poses (default: servo.gain)")
+    refine_model: ModelRefinementConfig = Field(default_factory=ModelRefinementConfig)
 
     def servo_for_poses(self, servo: ServoConfig) -> ServoConfig:
-        """The ``servo:`` block with this campaign's law and gain overrides applied."""
-        update: dict[str, Any] = {}
-        if self.law is not None:
-            update["law"] = self.law
-        if self.gain is not None:
-            update["gain"] = self.gain
-        out = servo.model_copy(update=update) if update else servo
-        if out.law == "decoupled" and out.gain.secondary is None:
-            raise ValueError("campaign law 'decoupled' needs gain.secondary")
-        return out
+        """The ``servo:`` block with this campaign's ``servo:`` keys replacing its own (pydantic-validated)."""
+        if not self.servo:
+            return servo
+        return ServoConfig.model_validate({**servo.model_dump(by_alias=True), **self.servo})
 
     @field_validator("poses")
     @classmethod
@@ -483,8 +496,8 @@ def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
             raise ConfigError("campaign.generate.region_px", "region extends outside the image", file)
     try:
         raw.campaign.servo_for_poses(raw.servo)
-    except ValueError as exc:
-        raise ConfigError("campaign.gain", str(exc), file) from None
+    except ValidationError as exc:
+        raise validation_to_config_error(exc, file, "campaign.servo") from None
     uses_sim = any(spec.cls.__module__.startswith("usrobot.sim") for spec in drivers.values())
     if uses_sim and raw.sim is None:
         raise ConfigError("sim", "a simulated driver is selected but the config has no 'sim:' block", file)

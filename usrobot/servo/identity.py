@@ -21,11 +21,17 @@ class SectionIdentity:
     """Keeps P1 = wire 1 by undoing swaps that make ``d(P1 - P2)`` oppose its prediction ``(L1 - L2) v dt``."""
 
     def __init__(self, decay: float = 0.9, threshold: float = -0.3, min_pred_px: float = 0.05,
-                 max_sep_px: float = 40.0) -> None:
+                 max_sep_px: float = 40.0, min_dwell_frames: int = 0) -> None:
         self.decay = decay
         self.threshold = threshold
         self.min_pred_px = min_pred_px
         self.max_sep_px = max_sep_px
+        #: frames after a swap before the next may happen: the evidence for a swap back must span them.
+        #: With a poor L_s estimate both labellings can disagree with one frame's prediction, and the labels
+        #: (and the command) then flipped every frame; the paper's law, though, needs the quick correction
+        #: (its rotation comes from the visual task, so a wrong label held for 5 frames can tilt the probe)
+        self.min_dwell_frames = min_dwell_frames
+        self._since_swap = min_dwell_frames
         self._corr = 0.0
         self._energy = 0.0
         self._prev_sep: np.ndarray | None = None
@@ -37,6 +43,7 @@ class SectionIdentity:
         self._prev_sep = None
         self._pred = None
         self._corr = self._energy = 0.0
+        self._since_swap = self.min_dwell_frames
 
     def order(self, pts_px: np.ndarray) -> np.ndarray:
         """The frame's points (2, 2), swapped back if the last frames show a label swap."""
@@ -48,10 +55,13 @@ class SectionIdentity:
             self._corr = self.decay * self._corr + float(d @ self._pred)
             self._energy = self.decay * self._energy + float(self._pred @ self._pred)
             near = math.hypot(sep[0], sep[1]) < self.max_sep_px
-            if near and self._energy > self.min_pred_px**2 and self._corr < self.threshold * self._energy:
+            self._since_swap += 1
+            dwelt = self._since_swap >= self.min_dwell_frames
+            if dwelt and near and self._energy > self.min_pred_px**2 and self._corr < self.threshold * self._energy:
                 pts = pts[::-1].copy()
                 sep = -sep
                 self.swaps += 1
+                self._since_swap = 0
                 self._corr = self._energy = 0.0
         self._prev_sep = sep
         self._pred = None

@@ -133,6 +133,8 @@ class ServoTask:
 
     ``reference_base_R_ee``: the flange orientation the desired rotation is relative to (start of task or
     campaign). ``estimators`` may be carried over from a previous task (the wires do not move).
+    ``envelope_calibration``: where the workspace envelope checks the probe origin (default: ``calibration``);
+    a campaign servoing with a refined estimate keeps its envelope on the configured calibration.
     """
 
     def __init__(
@@ -155,6 +157,7 @@ class ServoTask:
         telemetry: Telemetry | None = None,
         hold_frames: int = 0,
         world=None,
+        envelope_calibration: SpatialCalibration | None = None,
     ) -> None:
         self.robot, self.source, self.switch = robot, source, switch
         self.cfg, self.safety, self.vision = servo, safety, vision
@@ -167,11 +170,14 @@ class ServoTask:
         self.reference_R = reference_base_R_ee
         self.safety_origin = safety_origin_base_T_ee
         self.estimators = estimators if estimators is not None else make_estimators(servo)
-        self.identity = identity if identity is not None else SectionIdentity()
+        self.identity = (
+            identity if identity is not None else SectionIdentity(min_dwell_frames=servo.identity_dwell_frames)
+        )
         self.telemetry = telemetry if telemetry is not None else Telemetry()
         self.hold_frames = hold_frames
         self.world = world
         self.ee_T_probe = calibration.ee_T_probe()
+        self._envelope_ee_T_probe = (envelope_calibration or calibration).ee_T_probe()
         self._W_inv = np.linalg.inv(geo.twist_transform(self.ee_T_probe))
         self._scales = calibration.scales
         #: the wire estimators learn only from frames whose sections are at least this far apart
@@ -223,7 +229,7 @@ class ServoTask:
             base_T_ee0 = robot.pose()
             ref_R = self.reference_R if self.reference_R is not None else base_T_ee0[:3, :3]
             origin_T = self.safety_origin if self.safety_origin is not None else base_T_ee0
-            origin_probe = (origin_T @ self.ee_T_probe)[:3, 3]
+            origin_probe = (origin_T @ self._envelope_ee_T_probe)[:3, 3]
             # desired probe orientation: reference rotated so that the initial error is theta_u (sec. V.B)
             R_hat = self.ee_T_probe[:3, :3]
             desired_R = ref_R @ R_hat @ geo.rotation_from_theta_u(self.theta_u).T
@@ -314,7 +320,7 @@ class ServoTask:
                 else:
                     out = self.law.step(ctrl_m, desired_m, u_probe, tu, rank, decoupled=cfg.law == "decoupled")
                 cmd = self._limit_acceleration(out.twist_ee, prev_cmd, period, lin_acc, ang_acc)
-                self._check_envelope(base_T_ee, base_T_probe, origin_probe, ref_R, max_tilt)
+                self._check_envelope(base_T_ee, origin_probe, ref_R, max_tilt)
                 robot.send_velocity(cmd, "ee")
                 prev_cmd = cmd
                 self.identity.predict(
@@ -417,15 +423,10 @@ class ServoTask:
         return out
 
     def _check_envelope(
-        self,
-        base_T_ee: np.ndarray,
-        base_T_probe: np.ndarray,
-        origin_probe: np.ndarray,
-        ref_R: np.ndarray,
-        max_tilt: float,
+        self, base_T_ee: np.ndarray, origin_probe: np.ndarray, ref_R: np.ndarray, max_tilt: float
     ) -> None:
         s = self.safety
-        p = base_T_probe[:3, 3]
+        p = (base_T_ee @ self._envelope_ee_T_probe)[:3, 3]
         if s.workspace is not None:
             lo, hi = np.asarray(s.workspace.min_m), np.asarray(s.workspace.max_m)
             if np.any(p < lo) or np.any(p > hi):

@@ -1,0 +1,91 @@
+"""The P1/P2 label-swap detector (usrobot/servo/identity.py) on scripted separations and predictions."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from usrobot.servo.identity import SectionIdentity
+
+#: eq. (3) stand-in: P1 moves with (vx, vy), P2 does not, so (L1 - L2) v dt = (vx, vy) dt; px = m here
+L_SEP = np.zeros((4, 6))
+L_SEP[0, 0] = L_SEP[1, 1] = 1.0
+UNIT = np.ones(2)
+
+
+def _run(
+    det: SectionIdentity, seps: np.ndarray, bounce_at: int | None, contradicting: bool = False
+) -> tuple[list[bool], list[bool]]:
+    """Feed the detector the frames of a separation trajectory ``seps`` (n, 2) (P2 fixed at the origin).
+
+    The extractor follows the detector's last order (as the loop passes it back) except at ``bounce_at``,
+    where it mislabels (nearest-previous matching through a crossing). The prediction after each frame is
+    the true next change of wire 1 - wire 2 (the estimators, hence L_s, follow the wires, not the labels);
+    ``contradicting``: instead, minus the next change in the current labels, which no labelling can satisfy.
+    Returns per frame whether the output labels were right and whether the detector swapped.
+    """
+    ext_flipped = False
+    right, swapped = [], []
+    for k, sep in enumerate(seps):
+        if k == bounce_at:
+            ext_flipped = not ext_flipped
+        raw = np.array([sep, [0.0, 0.0]]) if not ext_flipped else np.array([[0.0, 0.0], sep])
+        out = det.order(raw)
+        did = not np.array_equal(out, raw)
+        if did:
+            ext_flipped = not ext_flipped  # the extractor follows the corrected order from now on
+        right.append(not ext_flipped)
+        swapped.append(did)
+        if k + 1 < len(seps):
+            labels = 1.0 if not ext_flipped else -1.0
+            step = (seps[k + 1] - sep) * (-labels if contradicting else 1.0)
+            det.predict(L_SEP, np.r_[step, 0.0, 0.0, 0.0, 0.0], 1.0, UNIT)
+    return right, swapped
+
+
+def test_a_bounce_at_a_crossing_is_undone_within_a_few_frames() -> None:
+    """The plane passes through the crossing; the tracker calls it a bounce; the model's prediction (the
+    separation keeps its course) disagrees with the measured reversal and the labels are swapped back."""
+    seps = np.array([[-10.0 + k, 0.5 * (-10.0 + k)] for k in range(25)])  # through zero at frame 10
+    det = SectionIdentity()
+    right, swapped = _run(det, seps, bounce_at=11)
+    assert sum(swapped) == 1
+    assert all(right[:11])
+    assert not right[11]
+    first_right_again = next(k for k in range(11, 25) if right[k])
+    # the evidence of the agreeing frames before decays (0.9 per frame) before the disagreement wins
+    assert first_right_again <= 11 + 8
+    assert all(right[first_right_again:])
+
+
+def test_agreeing_predictions_never_swap() -> None:
+    seps = np.array([[3.0 + 0.7 * k, -2.0 + 0.3 * k] for k in range(60)])
+    det = SectionIdentity()
+    right, swapped = _run(det, seps, bounce_at=None)
+    assert all(right) and not any(swapped)
+
+
+def test_dwell_bounds_the_swap_rate_when_the_model_contradicts_both_labellings() -> None:
+    """A model wrong in sign (as a rough calibration's L_s can be under rotation) makes every labelling look
+    swapped. Without a dwell the labels (and the command) flipped every other frame; with it, at most one
+    swap per ``min_dwell_frames``."""
+    seps = np.array([[2.0 + 0.8 * k, 1.0 + 0.4 * k] for k in range(60)])
+    fast = SectionIdentity(min_dwell_frames=0)
+    _, swapped_fast = _run(fast, seps, bounce_at=None, contradicting=True)
+    slow = SectionIdentity(min_dwell_frames=5)
+    _, swapped_slow = _run(slow, seps, bounce_at=None, contradicting=True)
+    assert sum(swapped_fast) >= 25
+    idx = np.flatnonzero(swapped_slow)
+    assert len(idx) >= 2  # the detector still acts, only not faster than the dwell
+    assert np.min(np.diff(idx)) >= 5
+    assert sum(swapped_slow) <= 60 // 5 + 1
+
+
+def test_reset_forgets_history_and_dwell() -> None:
+    seps = np.array([[2.0 + 0.8 * k, 1.0 + 0.4 * k] for k in range(8)])
+    det = SectionIdentity(min_dwell_frames=5)
+    _run(det, seps, bounce_at=None, contradicting=True)
+    det.reset()
+    assert det._prev_sep is None and det._pred is None
+    # right after a reset the first frame only sets the reference: no swap on it
+    out = det.order(np.array([[5.0, 5.0], [0.0, 0.0]]))
+    np.testing.assert_array_equal(out, [[5.0, 5.0], [0.0, 0.0]])
