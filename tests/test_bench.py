@@ -32,3 +32,15 @@ def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
     assert soak["completed"] and soak["frames"] == 200 and soak["iterations"] > 150
     assert list(soak["rss_mb"]) == ["22", "100", "200"]
     assert "per-frame latency" in capsys.readouterr().out
+
+
+def test_error_rise_is_the_overshoot_above_the_running_minimum(tmp_path: Path) -> None:
+    from usrobot.bench import _error_rise_px
+
+    csv = tmp_path / "000_telemetry.csv"
+    csv.write_text("t_s,err_max_px\n0.04,10\n0.08,5\n0.12,8\n0.16,2\n0.20,3\n")
+    assert _error_rise_px(csv) == 3.0  # 5 -> 8 after the minimum 5; 2 -> 3 is less
+    csv.write_text("t_s,err_max_px\n0.04,10\n0.08,6\n0.12,1\n")
+    assert _error_rise_px(csv) == 0.0  # monotone: no overshoot
+    csv.write_text("t_s,err_max_px\n")
+    assert _error_rise_px(csv) is None

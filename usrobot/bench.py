@@ -390,6 +390,8 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
     sim_s = summary.get("campaign_simulated_time_s", last_t)
     wall_s = summary.get("campaign_wall_time_s", child.get("wall_s", process_wall))
     converge = [r["time_to_converge_s"] for r in samples if r.get("time_to_converge_s") is not None]
+    rises = [_error_rise_px(f) for f in sorted((out / "poses").glob("*_telemetry.csv"))]
+    rises = [r for r in rises if r is not None]
     return {
         "status": "completed" if proc.returncode == 0 and summary else f"failed (exit {proc.returncode})",
         "completed": proc.returncode == 0 and bool(summary),
@@ -403,11 +405,25 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
         "faster_than_real_time": sim_s / wall_s if wall_s else math.nan,
         "pose_converge_s_median": statistics.median(converge) if converge else None,
         "pose_converge_s_max": max(converge) if converge else None,
+        "poses_over_target_s": sum(1 for t in converge if t > TARGET_CONVERGE_S),
+        "pose_error_rise_px_median": statistics.median(rises) if rises else None,
+        "pose_error_rise_px_max": max(rises) if rises else None,
         "error_vs_truth": summary.get("error_vs_truth"),
         "peak_rss_mb": child.get("peak_rss_mb", resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024),
         "rss_after_imports_mb": child.get("rss_after_imports_mb"),
         "stderr_tail": stderr_tail if proc.returncode else [],
     }
+
+
+def _error_rise_px(telemetry_csv: Path) -> float | None:
+    """Overshoot of one pose: how far (px) the visual error ever rose above its lowest value so far."""
+    import csv
+
+    with open(telemetry_csv, newline="") as fh:
+        err = [float(row["err_max_px"]) for row in csv.DictReader(fh) if row.get("err_max_px")]
+    if not err:
+        return None
+    return float(np.max(np.asarray(err) - np.minimum.accumulate(err)))
 
 
 def solver_data(rng: np.random.Generator, n: int) -> tuple[SpatialCalibration, np.ndarray, np.ndarray]:
@@ -565,7 +581,12 @@ def report(res: dict[str, Any]) -> str:
             lines += [
                 f"  poses converged {camp['poses_converged']}, failed {camp['poses_failed']} "
                 f"{camp['failure_reasons'] or ''}; per pose median {_f(camp['pose_converge_s_median'], '.1f')} s, "
-                f"max {_f(camp['pose_converge_s_max'], '.1f')} s robot time (target <= {TARGET_CONVERGE_S:g} s)",
+                f"max {_f(camp['pose_converge_s_max'], '.1f')} s robot time (target each <= {TARGET_CONVERGE_S:g} s: "
+                f"{_verdict(camp['poses_over_target_s'] == 0 and camp['poses_failed'] == 0)}, "
+                f"{camp['poses_over_target_s']} over)",
+                f"  overshoot: visual error rise above its running minimum, per pose median "
+                f"{_f(camp['pose_error_rise_px_median'], '.1f')} px, "
+                f"max {_f(camp['pose_error_rise_px_max'], '.1f')} px",
                 f"  robot time {_f(camp['simulated_s'], '.1f')} s (target <= {TARGET_CAMPAIGN_S:g} s: "
                 f"{_verdict(camp['simulated_s'] <= TARGET_CAMPAIGN_S)}), wall {_f(camp['wall_s'], '.1f')} s, "
                 f"{_f(camp['faster_than_real_time'], '.1f')}x faster than real time (target >= "
