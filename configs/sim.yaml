@@ -74,7 +74,7 @@ campaign:
     law: decoupled          # rotation from the orientation task alone; translations hold the sections on target
     gain: {kind: adaptive, gain_at_zero: 5, gain_at_infinity: 2, slope_at_zero: 2000, secondary: 2.0}
     secondary_task_gate_px: 0   # the decoupled law rotates from the start: its rotation never comes from L_s
-    identity_dwell_frames: 5    # no label swap back within 0.2 s (with the rough model labels chattered)
+    identity_dwell_frames: 4    # no second label swap within 4 frames (on the rough guess labels chattered)
   # from 6 samples on, servo with the calibration solved so far (better L_s and eq. (9) lever arm); the
   # safety envelope stays on probe.initial_calibration
   refine_model: {enabled: true, after_samples: 6, max_residual_rms_m: 0.001}
