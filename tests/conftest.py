@@ -5,6 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
+
+# property tests check values, never speed: hypothesis' timing health check (data generation "too slow") is
+# the one check here that depends on the machine's load (a property test failed once in a full run and did
+# not reproduce in 20,000 examples or 150 seeds run alone)
+settings.register_profile("usrobot", suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("usrobot")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
