@@ -81,6 +81,13 @@ campaign:
   generate: {count: 20, seed: 1, region_px: {row_min: 120, row_max: 460, col_min: 150, col_max: 570},
              max_tilt_deg: 15}
   hold_frames: 10
+  servo:   # the campaign poses' servo, as measured in simulation (docs/benchmarks.md); not yet on hardware
+    law: decoupled
+    gain: {kind: adaptive, gain_at_zero: 5, gain_at_infinity: 2, slope_at_zero: 2000, secondary: 2.0}
+    secondary_task_gate_px: 0
+    fusion_deadband_px: 0.5
+    identity_dwell_frames: 4
+  refine_model: {enabled: true, after_samples: 6, max_residual_rms_m: 0.001}
   verification: {enabled: true}
   validation: {enabled: true, duration_s: 16, start_offset_m: [0.0, 0.12, 0.0]}   # SET: your straight string
 # recording_dir: ../recordings/can_arm_session1   # record every frame with its pose (configs/replay.yaml)
