@@ -187,25 +187,44 @@ class ServoLaw:
         e1 = p.reshape(4) - np.asarray(desired_m, dtype=float).reshape(4)
         L = interaction_matrix(p[0], p[1], u_probe[0], u_probe[1])
         if decoupled and not translation_only and self.secondary_gain is not None:
-            # rotation from the secondary task alone; translations regulate e1 and cancel the image motion
-            # the rotation is predicted to cause: v_t = -L_t+ (lambda e1 + L_w w), w = -lambda_s thetau
-            Lt_pinv = np.linalg.pinv(L[:, :3])
-            w = -self.secondary_gain * np.asarray(thetau, dtype=float)
-            primary = np.zeros(6)
-            primary[:3] = Lt_pinv @ e1
-            lam = float(self.gain(math.sqrt(float(primary @ primary))))
-            v = np.zeros(6)
-            v[:3] = -lam * primary[:3] - Lt_pinv @ (L[:, 3:] @ w)
-            v[3:] = w
-            e = primary
-            norm = math.sqrt(float(e @ e))
-            v_ee_raw = self._W @ v
+            v, norm, lam = self._decoupled(L, e1, thetau)
             # one factor for the whole twist: scaled part by part, the translation that cancels the
             # rotation's image motion would be cut while the rotation went on (the sections then drifted
             # apart by up to 90 px in campaign poses)
-            v_ee = saturate(v_ee_raw, self.max_linear_m_s, self.max_angular_rad_s, keep_direction=True)
-            return ServoOutput(twist_probe=v, twist_ee=v_ee, saturated=not np.array_equal(v_ee, v_ee_raw),
-                               rank=rank, task_norm=norm, gain=lam, e1=e1)
+            keep_direction = True
+        else:
+            v, norm, lam = self._redundancy(L, e1, thetau, rank, translation_only)
+            keep_direction = False
+        v_ee_raw = self._W @ v
+        v_ee = saturate(v_ee_raw, self.max_linear_m_s, self.max_angular_rad_s, keep_direction=keep_direction)
+        return ServoOutput(
+            twist_probe=v,
+            twist_ee=v_ee,
+            saturated=not np.array_equal(v_ee, v_ee_raw),
+            rank=rank,
+            task_norm=norm,
+            gain=lam,
+            e1=e1,
+        )
+
+    def _decoupled(self, L: np.ndarray, e1: np.ndarray, thetau: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """Rotation from the secondary task alone; translations regulate e1 and cancel the image motion the
+        rotation is predicted to cause: ``v_t = -L_t+ (lambda e1 + L_w w)``, ``w = -lambda_s thetau``."""
+        Lt_pinv = np.linalg.pinv(L[:, :3])
+        w = -self.secondary_gain * np.asarray(thetau, dtype=float)
+        primary = Lt_pinv @ e1
+        norm = math.sqrt(float(primary @ primary))
+        lam = float(self.gain(norm))
+        v = np.zeros(6)
+        v[:3] = -lam * primary - Lt_pinv @ (L[:, 3:] @ w)
+        v[3:] = w
+        return v, norm, lam
+
+    def _redundancy(
+        self, L: np.ndarray, e1: np.ndarray, thetau: np.ndarray, rank: int, translation_only: bool
+    ) -> tuple[np.ndarray, float, float]:
+        """Eqs. (5)-(8): probe twist, ``||e||`` and lambda (the visual task alone on the translations with
+        ``translation_only``; with a secondary gain, the gain schedule sees the visual part only)."""
         if translation_only:
             # the visual task on the three translations only (least squares of the 4x3 block), no rotation
             e = np.zeros(6)
@@ -224,20 +243,8 @@ class ServoLaw:
         if e is not None:
             norm = math.sqrt(float(e @ e))
             lam = float(self.gain(norm))
-            v = velocity(e, lam)
-        else:
-            e = primary + secondary
-            norm = math.sqrt(float(e @ e))
-            lam = float(self.gain(math.sqrt(float(primary @ primary))))
-            v = -lam * primary - self.secondary_gain * secondary
-        v_ee_raw = self._W @ v
-        v_ee = saturate(v_ee_raw, self.max_linear_m_s, self.max_angular_rad_s)
-        return ServoOutput(
-            twist_probe=v,
-            twist_ee=v_ee,
-            saturated=not np.array_equal(v_ee, v_ee_raw),
-            rank=rank,
-            task_norm=norm,
-            gain=lam,
-            e1=e1,
-        )
+            return velocity(e, lam), norm, lam
+        e = primary + secondary
+        norm = math.sqrt(float(e @ e))
+        lam = float(self.gain(math.sqrt(float(primary @ primary))))
+        return -lam * primary - self.secondary_gain * secondary, norm, lam
