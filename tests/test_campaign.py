@@ -137,6 +137,8 @@ def test_servo_model_is_refined_from_the_samples(campaign_dir):
     assert [u["n_samples"] for u in updates] == [6, 7, 8]
     assert all(u["used"] for u in updates)
     assert all(u["rms_residual_mm"] < 1.0 and u["condition_number"] > 1 for u in updates)
+    report = (campaign_dir / "report.html").read_text()
+    assert "servoed with the solve on the samples so far from 6 samples on; 3 solves, 3 used" in report
 
 
 def test_an_untrusted_solve_is_not_used_for_the_servo(repo, tmp_path):
@@ -153,6 +155,9 @@ def test_an_untrusted_solve_is_not_used_for_the_servo(repo, tmp_path):
     assert [u["n_samples"] for u in updates] == [6, 7, 8]
     assert not any(u["used"] for u in updates)
     assert all("RMS residual" in u["reason"] for u in updates)
+    report = (out / "report.html").read_text()
+    assert "never (no solve was trusted); 3 solves, 0 used" in report
+    assert report.count("not used: RMS residual") == 3
 
 
 def test_resumed_campaign_servos_with_the_model_of_its_samples(repo, tmp_path):

@@ -163,6 +163,17 @@ def write_report(
         robot = extras.get("campaign_simulated_time_s")
         robot_txt = f"{robot:.1f} s of simulated robot time, " if robot is not None else ""
         parts.append(f"<p>Poses: {robot_txt}{extras['campaign_wall_time_s']:.1f} s of wall time.</p>")
+    updates = extras.get("servo_model_updates") or []
+    if updates:
+        used = [u for u in updates if u.get("used")]
+        first = f"from {used[0]['n_samples']} samples on" if used else "never (no solve was trusted)"
+        parts.append(
+            f"<p>Servo model: the campaign poses were servoed with the solve on the samples so far {first}; "
+            f"{len(updates)} solves, {len(used)} used (<code>servo_model_samples</code> in samples.jsonl).</p>"
+        )
+        for u in updates:
+            if not u.get("used"):
+                parts.append(f"<p>solve on {u['n_samples']} samples not used: {html.escape(str(u.get('reason')))}</p>")
     parts.append("</body></html>")
     path = out / "report.html"
     path.write_text("\n".join(parts), encoding="utf-8")
