@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
+import signal
+import sys
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -38,3 +42,21 @@ def apply_edits(data: dict, edits: dict) -> dict:
             node = node.setdefault(k, {})
         node[keys[-1]] = value
     return data
+
+
+def fault_matrix_tool() -> ModuleType:
+    """``tools/fault_matrix.py`` (the runs and measurements of the fault matrix), loaded once."""
+    if "fault_matrix" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("fault_matrix", REPO / "tools" / "fault_matrix.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["fault_matrix"] = module  # before exec: its dataclasses look their module up
+        spec.loader.exec_module(module)
+    return sys.modules["fault_matrix"]
+
+
+@pytest.fixture
+def keep_sigterm():
+    """``cli.main`` installs a SIGTERM handler; give pytest its own back."""
+    old = signal.getsignal(signal.SIGTERM)
+    yield
+    signal.signal(signal.SIGTERM, old)

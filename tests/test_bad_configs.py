@@ -6,7 +6,6 @@ with every driver's ``open`` replaced by a recorder, so "no driver opened" is sh
 
 from __future__ import annotations
 
-import signal
 from pathlib import Path
 
 import pytest
@@ -157,12 +156,7 @@ def driver_opens(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     return events
 
 
-@pytest.fixture(autouse=True)
-def _keep_sigterm():
-    """``cli.main`` installs a SIGTERM handler; give pytest its own back."""
-    old = signal.getsignal(signal.SIGTERM)
-    yield
-    signal.signal(signal.SIGTERM, old)
+pytestmark = pytest.mark.usefixtures("keep_sigterm")
 
 
 def test_corpus_is_complete() -> None:

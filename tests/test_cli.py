@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -65,12 +64,7 @@ def procs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Done]:
     return done
 
 
-@pytest.fixture(autouse=True)
-def _keep_sigterm():
-    """``cli.main`` installs a SIGTERM handler; give pytest its own back."""
-    old = signal.getsignal(signal.SIGTERM)
-    yield
-    signal.signal(signal.SIGTERM, old)
+pytestmark = pytest.mark.usefixtures("keep_sigterm")
 
 
 def _subcommands() -> list[str]:

@@ -8,15 +8,14 @@ The runs and measurements are ``tools/fault_matrix.py`` (which also writes ``doc
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import re
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import fault_matrix_tool
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -24,20 +23,7 @@ from usrobot import geometry as geo
 from usrobot.servo.loop import EXIT_CODES, ServoTask
 from usrobot.spatial import SpatialCalibration
 
-
-def _tool() -> Any:
-    """``tools/fault_matrix.py`` (the runs and measurements of the matrix), loaded once."""
-    if "fault_matrix" not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            "fault_matrix", Path(__file__).resolve().parents[1] / "tools" / "fault_matrix.py"
-        )
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["fault_matrix"] = module  # before exec: its dataclasses look their module up
-        spec.loader.exec_module(module)
-    return sys.modules["fault_matrix"]
-
-
-fm = _tool()
+fm = fault_matrix_tool()
 
 TERMINAL = [f for f in fm.FAULTS if not f.recovers]
 SAFETY = fm.base_config()["safety"]

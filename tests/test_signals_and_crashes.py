@@ -5,7 +5,6 @@ being reported and not used; a full disk (ENOSPC on the journal) stops the robot
 from __future__ import annotations
 
 import errno
-import importlib.util
 import json
 import os
 import signal
@@ -18,26 +17,14 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from conftest import fault_matrix_tool
 
 import usrobot.campaign as campaign
 import usrobot.journal as journal
 from usrobot.cli import main
 from usrobot.servo.loop import Interrupted
 
-
-def _tool() -> Any:
-    """``tools/fault_matrix.py`` (the runs and measurements of the matrix), loaded once."""
-    if "fault_matrix" not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            "fault_matrix", Path(__file__).resolve().parents[1] / "tools" / "fault_matrix.py"
-        )
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["fault_matrix"] = module  # before exec: its dataclasses look their module up
-        spec.loader.exec_module(module)
-    return sys.modules["fault_matrix"]
-
-
-fm = _tool()
+fm = fault_matrix_tool()
 
 N_POSES = len(fm.CAMPAIGN_POSES)
 
@@ -119,7 +106,7 @@ def test_interrupt_between_two_poses(tmp_path, monkeypatch) -> None:
     assert row.samples_kept == 1 and row.samples_intact
 
 
-def test_kill_9_then_resume_completes_every_pose_once(tmp_path, capsys) -> None:
+def test_kill_9_then_resume_completes_every_pose_once(tmp_path, capsys, keep_sigterm) -> None:
     proc, out = _start(tmp_path, fm.base_config())
     _wait_for_samples(proc, out, 2)
     proc.send_signal(signal.SIGKILL)
@@ -132,11 +119,7 @@ def test_kill_9_then_resume_completes_every_pose_once(tmp_path, capsys) -> None:
     partial = json.dumps(nxt, separators=(",", ":"))[:150]
     with open(out / "samples.jsonl", "a") as fh:
         fh.write(partial)
-    old_term = signal.getsignal(signal.SIGTERM)
-    try:
-        code = main(["resume", str(out), "--quiet"])
-    finally:
-        signal.signal(signal.SIGTERM, old_term)
+    code = main(["resume", str(out), "--quiet"])
     err = capsys.readouterr().err
     assert code == 0, err
     assert f"resume: samples.jsonl: torn last line ({len(partial)} bytes) from an interrupted write, not used" in err
