@@ -32,7 +32,15 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
 
 from usrobot import kinematics as km
-from usrobot.interfaces import DriverContext, DriverError, DriverOptions, Robot, RobotFault, TwistFrame
+from usrobot.interfaces import (
+    DriverContext,
+    DriverError,
+    DriverOptions,
+    Robot,
+    RobotFault,
+    TwistFrame,
+    checked_twist,
+)
 from usrobot.sim.can_drives import (
     CAN_FAULT_KINDS,
     CanFaultSpec,
@@ -809,11 +817,7 @@ class CANopen402Robot(Robot):
         return self._guarded("pose", _pose)
 
     def send_velocity(self, twist: np.ndarray, frame: TwistFrame = "ee") -> None:
-        if frame not in ("ee", "base"):
-            raise ValueError(f"frame must be 'ee' or 'base', not {frame!r}")
-        tw = np.asarray(twist, dtype=float).reshape(6)
-        if not np.all(np.isfinite(tw)):
-            raise ValueError("twist contains NaN or inf")
+        tw = checked_twist(twist, frame)
         if not self.is_open:
             raise RobotFault("canopen402: not open")
 

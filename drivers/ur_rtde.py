@@ -18,7 +18,15 @@ import rtde_receive
 from pydantic import ConfigDict, Field
 from scipy.spatial.transform import Rotation
 
-from usrobot.interfaces import DriverContext, DriverError, DriverOptions, Robot, RobotFault, TwistFrame
+from usrobot.interfaces import (
+    DriverContext,
+    DriverError,
+    DriverOptions,
+    Robot,
+    RobotFault,
+    TwistFrame,
+    checked_twist,
+)
 
 #: UR safety modes (RTDE ``safety_mode``); only NORMAL and REDUCED allow motion.
 SAFETY_MODES: dict[int, str] = {
@@ -271,11 +279,7 @@ class URRobot(Robot):
         return T
 
     def send_velocity(self, twist: np.ndarray, frame: TwistFrame = "ee") -> None:
-        if frame not in ("ee", "base"):
-            raise ValueError(f"frame must be 'ee' or 'base', not {frame!r}")
-        tw = np.array(twist, dtype=float).reshape(6)
-        if not np.all(np.isfinite(tw)):
-            raise ValueError("twist contains NaN or inf")
+        tw = checked_twist(twist, frame)
         self._require_ok()
         if frame == "ee":
             tw = ee_twist_to_base(pose_to_matrix(self._tcp_pose_now())[:3, :3], tw)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from usrobot import geometry as geo
-from usrobot.interfaces import DriverContext, RobotFault, SimClock
+from usrobot.interfaces import DriverContext, RobotFault, SimClock, checked_twist
 from usrobot.sim.robot import SimRobot, SimRobotOptions
 from usrobot.sim.synthetic import SyntheticImageSource, SyntheticOptions
 from usrobot.sim.world import SimWorldConfig, World
@@ -29,6 +29,27 @@ def test_sim_robot_follows_ee_twist():
     expected = geo.integrate_body_twist(T0, tw, 1.0)
     assert np.allclose(T1[:3, 3], expected[:3, 3], atol=2e-4)
     assert np.degrees(np.linalg.norm(geo.theta_u(expected[:3, :3].T @ T1[:3, :3]))) < 0.05
+
+
+def test_bad_twist_arguments_are_refused_before_motion():
+    """A frame other than ee/base, or a NaN/inf component, is a caller bug: ValueError, nothing commanded."""
+    ctx = _ctx()
+    with SimRobot(SimRobotOptions(latency_s=0.0), ctx) as r:
+        T0 = r.pose()
+        for twist, frame, msg in (
+            (np.zeros(6), "tool", "frame must be 'ee' or 'base'"),
+            (np.array([0.01, np.nan, 0, 0, 0, 0]), "ee", "NaN or inf"),
+            (np.array([0, 0, 0, np.inf, 0, 0]), "base", "NaN or inf"),
+        ):
+            with pytest.raises(ValueError, match=msg):
+                r.send_velocity(twist, frame)
+        ctx.clock.advance(0.5)
+        np.testing.assert_array_equal(r.pose(), T0)
+    tw = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.1])
+    out = checked_twist(tw, "ee")
+    np.testing.assert_array_equal(out, tw)
+    out[0] = 5.0
+    assert tw[0] == 0.01  # a copy: the driver may scale it without touching the caller's array
 
 
 def test_sim_robot_base_twist_latency_and_saturation():

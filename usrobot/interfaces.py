@@ -195,6 +195,17 @@ class ImageSource(Driver):
 TwistFrame = Literal["ee", "base"]
 
 
+def checked_twist(twist: np.ndarray, frame: str) -> np.ndarray:
+    """``twist`` as a new float (6,) array, for ``Robot.send_velocity``; ``ValueError`` for a frame other than
+    "ee" / "base" or a NaN / inf component (caller bugs, refused before anything reaches the arm)."""
+    if frame not in ("ee", "base"):
+        raise ValueError(f"frame must be 'ee' or 'base', not {frame!r}")
+    tw = np.array(twist, dtype=float).reshape(6)
+    if not np.all(np.isfinite(tw)):
+        raise ValueError("twist contains NaN or inf")
+    return tw
+
+
 class Robot(Driver):
     """A 6-DOF arm commanded by Cartesian velocity of its end-effector (flange)."""
 

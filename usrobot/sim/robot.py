@@ -12,7 +12,7 @@ from collections import deque
 import numpy as np
 from pydantic import Field, field_validator
 
-from usrobot.interfaces import DriverContext, DriverOptions, Robot, RobotFault, TwistFrame
+from usrobot.interfaces import DriverContext, DriverOptions, Robot, RobotFault, TwistFrame, checked_twist
 from usrobot.sim.faults import ROBOT_FAULTS, FaultSpec, active_faults, check_kinds
 from usrobot.sim.world import World
 
@@ -160,11 +160,7 @@ class SimRobot(Robot):
         return T
 
     def send_velocity(self, twist: np.ndarray, frame: TwistFrame = "ee") -> None:
-        if frame not in ("ee", "base"):
-            raise ValueError(f"frame must be 'ee' or 'base', not {frame!r}")
-        tw = np.asarray(twist, dtype=float).reshape(6)
-        if not np.all(np.isfinite(tw)):
-            raise ValueError("twist contains NaN or inf")
+        tw = checked_twist(twist, frame)
         self._raise_if("send_velocity")
         self._sync()
         now = self.clock.now()
