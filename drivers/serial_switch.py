@@ -16,7 +16,7 @@ from typing import Any, ClassVar, Literal
 import serial
 from pydantic import ConfigDict, Field, field_validator
 
-from usrobot.interfaces import DriverContext, DriverError, DriverOptions, EnableSwitch, SwitchReleased
+from usrobot.interfaces import DriverContext, DriverError, DriverOptions, EnableSwitch, ReleaseLatch, SwitchReleased
 
 #: longest partial line kept while waiting for a newline (garbage on the line cannot grow memory)
 _MAX_PARTIAL = 256
@@ -60,8 +60,7 @@ class SerialEnableSwitch(EnableSwitch):
     def _reset(self) -> None:
         self._partial = b""
         self._last_beat: float | None = None
-        self._seen_held = False
-        self._released: str | None = None
+        self._latch = ReleaseLatch(self.options.latch)
         self._lost: str | None = None
 
     def _open(self) -> None:
@@ -87,7 +86,7 @@ class SerialEnableSwitch(EnableSwitch):
     @property
     def reason(self) -> str | None:
         """Why the switch is not held (latched release, timeout, lost port), or None when it may be held."""
-        return self._lost or self._released
+        return self._lost or self._latch.released
 
     def _line_held(self) -> bool:
         """Current state of the enable input; raises SerialException/OSError when the port is gone."""
@@ -119,19 +118,17 @@ class SerialEnableSwitch(EnableSwitch):
         except (serial.SerialException, OSError) as exc:
             self._lost = f"serial switch: port {self.options.port} lost ({exc})"
             return False
-        if now_held:
-            self._seen_held = True
-            if not self.options.latch:
-                self._released = None
-            return self._released is None
-        if self._seen_held and self._released is None:
-            what = (
-                f"heartbeat {self.options.heartbeat!r} not seen for {self.options.heartbeat_timeout_s:g} s"
-                if self.options.mode == "heartbeat"
-                else f"{self.options.mode.upper()} line dropped"
-            )
-            self._released = f"serial switch on {self.options.port}: released ({what})"
-        return False
+        return self._latch.update(now_held, self._release_reason)
+
+    def _release_reason(self) -> str:
+        """What a release of this switch looks like on its line (for the latch's message)."""
+        o = self.options
+        what = (
+            f"heartbeat {o.heartbeat!r} not seen for {o.heartbeat_timeout_s:g} s"
+            if o.mode == "heartbeat"
+            else f"{o.mode.upper()} line dropped"
+        )
+        return f"serial switch on {o.port}: released ({what})"
 
     def check(self) -> None:
         """Raise ``SwitchReleased`` with the reason unless the switch is held."""

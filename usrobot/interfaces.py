@@ -10,6 +10,7 @@ from __future__ import annotations
 import abc
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
@@ -239,6 +240,27 @@ class Robot(Driver):
         msg = self.fault()
         if msg:
             raise RobotFault(msg)
+
+
+class ReleaseLatch:
+    """The dead-man latch of an enable switch: once the switch was seen held, a release is remembered (with
+    ``latch``, until the driver is reopened), so motion does not resume by itself when the line comes back."""
+
+    def __init__(self, latch: bool) -> None:
+        self.latch = latch
+        self.seen_held = False
+        self.released: str | None = None  #: why it was released, while that holds
+
+    def update(self, line_held: bool, why: Callable[[], str]) -> bool:
+        """Whether motion is allowed with the input line in state ``line_held``; ``why()`` names a new release."""
+        if line_held:
+            self.seen_held = True
+            if not self.latch:
+                self.released = None
+            return self.released is None
+        if self.seen_held and self.released is None:
+            self.released = why()
+        return False
 
 
 class EnableSwitch(Driver):

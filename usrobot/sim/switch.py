@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pydantic import ConfigDict, Field, field_validator
 
-from usrobot.interfaces import DriverContext, DriverOptions, EnableSwitch, SwitchReleased
+from usrobot.interfaces import DriverContext, DriverOptions, EnableSwitch, ReleaseLatch, SwitchReleased
 from usrobot.sim.faults import SWITCH_FAULTS, FaultSpec, active_faults, check_kinds
 
 #: fault kinds the sim switch can inject
@@ -46,8 +46,7 @@ class SimEnableSwitch(EnableSwitch):
 
     def _reset(self) -> None:
         self._pressed = self.options.initially_held
-        self._seen_held = False
-        self._released: str | None = None
+        self._latch = ReleaseLatch(self.options.latch)
         self._lost: str | None = None
 
     def _open(self) -> None:
@@ -68,7 +67,7 @@ class SimEnableSwitch(EnableSwitch):
     @property
     def reason(self) -> str | None:
         """Why the switch is not held (latched release or lost line), or None."""
-        return self._lost or self._released
+        return self._lost or self._latch.released
 
     def held(self) -> bool:
         t = self.context.clock.now() - self._t_open
@@ -79,16 +78,10 @@ class SimEnableSwitch(EnableSwitch):
             self._lost = f"sim switch: line lost at {t:.3f} s (injected port_lost)"
         if self._lost:
             return False
-        now_held = self._pressed and "release" not in active
-        if now_held:
-            self._seen_held = True
-            if not self.options.latch:
-                self._released = None
-            return self._released is None
-        if self._seen_held and self._released is None:
-            cause = "injected release" if "release" in active else "release()"
-            self._released = f"sim switch: released at {t:.3f} s ({cause})"
-        return False
+        cause = "injected release" if "release" in active else "release()"
+        return self._latch.update(
+            self._pressed and "release" not in active, lambda: f"sim switch: released at {t:.3f} s ({cause})"
+        )
 
     def check(self) -> None:
         """Raise ``SwitchReleased`` with the reason unless the switch is held."""
