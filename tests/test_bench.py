@@ -36,11 +36,20 @@ def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
 
 def test_error_rise_is_the_overshoot_above_the_running_minimum(tmp_path: Path) -> None:
     from usrobot.bench import _error_rise_px
+    from usrobot.servo.telemetry import INDEX, Telemetry
 
-    csv = tmp_path / "000_telemetry.csv"
-    csv.write_text("t_s,err_max_px\n0.04,10\n0.08,5\n0.12,8\n0.16,2\n0.20,3\n")
-    assert _error_rise_px(csv) == 3.0  # 5 -> 8 after the minimum 5; 2 -> 3 is less
-    csv.write_text("t_s,err_max_px\n0.04,10\n0.08,6\n0.12,1\n")
-    assert _error_rise_px(csv) == 0.0  # monotone: no overshoot
-    csv.write_text("t_s,err_max_px\n")
-    assert _error_rise_px(csv) is None
+    def telemetry(errors: list[float]) -> Path:
+        """A pose's telemetry CSV as the servo loop writes it, with these ``err_max_px`` values."""
+        path = tmp_path / "000_telemetry.csv"
+        tel = Telemetry(path)
+        for k, e in enumerate(errors):
+            row = tel.new_row()
+            row[INDEX["t_s"]] = 0.04 * (k + 1)
+            row[INDEX["err_max_px"]] = e
+        tel.close()
+        return path
+
+    assert _error_rise_px(telemetry([10, 5, 8, 2, 3])) == 3.0  # 5 -> 8 after the minimum 5; 2 -> 3 is less
+    assert _error_rise_px(telemetry([10, 6, 1])) == 0.0  # monotone: no overshoot
+    assert _error_rise_px(telemetry([10, float("nan"), 4, 6])) == 2.0  # a frame without sections is skipped
+    assert _error_rise_px(telemetry([])) is None

@@ -39,7 +39,7 @@ from usrobot.config import RunConfig, load_config, parse_config, read_yaml
 from usrobot.interfaces import Frame, ImageSource, ImageSourceError, Robot, TwistFrame
 from usrobot.runtime import Devices, open_devices
 from usrobot.servo.loop import ServoResult, ServoTask
-from usrobot.servo.telemetry import Telemetry
+from usrobot.servo.telemetry import Telemetry, read_csv
 from usrobot.spatial import PAPER_ROUGH, SpatialCalibration
 from usrobot.vision.params import VisionParams
 
@@ -417,13 +417,11 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
 
 def _error_rise_px(telemetry_csv: Path) -> float | None:
     """Overshoot of one pose: how far (px) the visual error ever rose above its lowest value so far."""
-    import csv
-
-    with open(telemetry_csv, newline="") as fh:
-        err = [float(row["err_max_px"]) for row in csv.DictReader(fh) if row.get("err_max_px")]
-    if not err:
+    err = read_csv(telemetry_csv)["err_max_px"]
+    err = err[np.isfinite(err)]  # frames without both sections
+    if not err.size:
         return None
-    return float(np.max(np.asarray(err) - np.minimum.accumulate(err)))
+    return float(np.max(err - np.minimum.accumulate(err)))
 
 
 def solver_data(rng: np.random.Generator, n: int) -> tuple[SpatialCalibration, np.ndarray, np.ndarray]:

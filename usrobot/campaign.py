@@ -12,6 +12,7 @@ import logging
 import math
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,7 @@ import numpy as np
 import yaml
 
 from usrobot import geometry as geo
-from usrobot.calibration.solver import CalibrationError
+from usrobot.calibration.solver import CalibrationError, CalibrationWarning
 from usrobot.config import GeneratedPoses, PoseTarget, RunConfig, parse_config, read_yaml
 from usrobot.interfaces import ConfigError, DriverError, ImageSourceError, SwitchReleased
 from usrobot.journal import Journal, JournalError, cut_torn_tail, read_journal
@@ -209,12 +210,8 @@ class _ServoModel:
 
     def update(self, cfg: RunConfig, samples: list[dict[str, Any]]) -> None:
         """Re-solve on ``samples`` (from ``refine_model.after_samples`` on) and adopt the result if trusted."""
-        import warnings
-
-        from usrobot.calibration import CalibrationWarning
-
         r = cfg.campaign.refine_model
-        if not r.enabled or len(samples) < r.after_samples or len(samples) == self.n_samples:
+        if not r.enabled or len(samples) < r.after_samples:
             return
         entry: dict[str, Any] = {"n_samples": len(samples)}
         try:

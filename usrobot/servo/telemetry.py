@@ -80,6 +80,9 @@ class Telemetry:
 
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
-    """Load a telemetry CSV as columns."""
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    """Load a telemetry CSV as columns (empty columns for a file with the header only)."""
+    with open(path, encoding="utf-8") as fh:
+        fh.readline()
+        rows = fh.read()
+    data = np.loadtxt(io.StringIO(rows), delimiter=",", ndmin=2) if rows.strip() else np.empty((0, len(COLUMNS)))
     return {name: data[:, i] for i, name in enumerate(COLUMNS)}
