@@ -123,13 +123,28 @@ class DriverOptions(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
+@dataclass(frozen=True)
+class GroundTruth:
+    """What a simulated world knows and a real lab does not, offered to the core for telemetry and reports.
+
+    Set by a simulated world on ``DriverContext.truth``; the core reads it only through this type, so it never
+    imports the simulator.
+    """
+
+    calibration: Any  #: the true ``SpatialCalibration`` (typed ``Any``: interfaces import nothing of the core)
+    section_pixels: Callable[[], np.ndarray]  #: (2, 2) true (row, col) of the two wire sections now (NaN if none)
+    wire_directions_base: np.ndarray  #: (2, 3) true unit directions of the two wires in the base frame
+
+
 @dataclass
 class DriverContext:
-    """What a run gives its drivers: the clock, the config's folder, and shared state such as the sim world."""
+    """What a run gives its drivers: the clock, the config's folder, shared state between drivers of one
+    backend (such as a simulated world), and the ground truth when the world is simulated."""
 
     clock: Clock
     config_dir: str = "."
     shared: dict[str, Any] = field(default_factory=dict)
+    truth: GroundTruth | None = None
 
 
 class Driver(abc.ABC):
