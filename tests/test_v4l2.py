@@ -1,16 +1,20 @@
-"""v4l2 image source: the pure conversion on synthetic raw buffers, the capture loop through OpenCV on a
-video file, the timestamp logic, and clear errors at open."""
+"""v4l2 image source: the pure conversion on synthetic raw buffers, the timestamp logic, the grabber thread on
+the capture double of ``tests/doubles/capture.py`` (a device that stalls, drops frames, grants more buffers than
+asked and drops off USB), the capture loop through real OpenCV on a video file, and clear errors at open."""
 
 from __future__ import annotations
 
+import logging
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from doubles.capture import FakeGrabber, frame_number
 from usrobot.drivers.v4l2 import Crop, FrameTimer, V4L2ImageSource, to_gray
 
-from usrobot.interfaces import DriverContext, DriverError, FrameTimeout, ImageSourceError, SimClock
+from usrobot.interfaces import DriverContext, DriverError, FrameTimeout, ImageSourceError, SimClock, WallClock
 
 RNG = np.random.default_rng(3)
 GRAY = RNG.integers(0, 256, (6, 8), dtype=np.uint8)
@@ -88,31 +92,202 @@ def test_unusable_buffers_are_refused() -> None:
 
 
 # -- timestamps ------------------------------------------------------------------------------------------
-def test_driver_timestamps_mapped_on_the_clock_and_gaps_counted() -> None:
-    timer = FrameTimer(period_s=0.04)
-    # driver stamps in its own time base (e.g. 1000 s since boot), read 5 ms later on the run's clock
+def test_kernel_timestamps_are_capture_times_without_a_first_frame_offset() -> None:
+    """V4L2 buffer stamps are CLOCK_MONOTONIC: a frame's time is the run's clock at the read minus the frame's
+    age at the read, whatever the latency of the first frame; gaps count missing frames."""
+    timer = FrameTimer(period_s=0.04, mode="kernel")
     stamps = [1000.00, 1000.04, 1000.08, 1000.20, 1000.24]  # 0.08 -> 0.20 misses two frames
-    out = [timer.stamp(d, now_s=10.005 + (d - 1000.0) + 0.002 * k) for k, d in enumerate(stamps)]
-    assert np.allclose(np.diff(out), np.diff(stamps))
-    assert out[0] == pytest.approx(10.005)
+    latency = [0.030, 0.006, 0.011, 0.004, 0.008]  # read that long after capture (the first one late)
+    clock_offset = 5.0  # the run's clock = time.monotonic() + 5 s
+    out = [timer.stamp(d, mono_s=d + lat, now_s=d + lat + clock_offset) for d, lat in zip(stamps, latency, strict=True)]
+    assert np.allclose(out, np.array(stamps) + clock_offset, atol=1e-9)
     assert timer.dropped == 2 and timer.source == "driver"
+    assert timer.age_s == pytest.approx(0.008)
+
+
+@pytest.mark.parametrize(
+    ("driver_s", "why"),
+    [
+        (1.7e9, "another clock (CLOCK_REALTIME)"),
+        (1000.5, "in the future"),
+        (float("nan"), "not a number"),
+        (0.0, "none"),
+    ],
+)
+def test_kernel_stamp_not_on_the_monotonic_clock_switches_to_the_clock(driver_s: float, why: str) -> None:
+    timer = FrameTimer(period_s=0.04, mode="kernel")
+    assert timer.stamp(999.96, mono_s=1000.0, now_s=1000.0) == pytest.approx(999.96)
+    assert timer.stamp(driver_s, mono_s=1000.04, now_s=1000.04) == pytest.approx(1000.04), why
+    assert timer.source == "clock"
+    assert timer.stamp(1000.05, mono_s=1000.08, now_s=1000.08) == pytest.approx(1000.08)  # for good
 
 
 def test_non_increasing_driver_timestamps_fall_back_to_the_clock() -> None:
-    timer = FrameTimer(period_s=0.04)
-    a = timer.stamp(5.00, now_s=1.00)
-    b = timer.stamp(5.04, now_s=1.04)
-    c = timer.stamp(5.04, now_s=1.08)  # not increasing -> clock from now on
-    d = timer.stamp(9.99, now_s=1.12)
-    assert (a, b) == (pytest.approx(1.00), pytest.approx(1.04))
+    timer = FrameTimer(period_s=0.04, mode="media")
+    a = timer.stamp(5.00, mono_s=0.0, now_s=1.00)
+    b = timer.stamp(5.04, mono_s=0.0, now_s=1.04)
+    c = timer.stamp(5.04, mono_s=0.0, now_s=1.08)  # not increasing -> clock from now on
+    d = timer.stamp(9.99, mono_s=0.0, now_s=1.12)
+    assert (a, b) == (pytest.approx(1.00), pytest.approx(1.04))  # media position mapped at the first frame
     assert (c, d) == (pytest.approx(1.08), pytest.approx(1.12))
     assert timer.source == "clock" and timer.dropped == 0
-    t2 = FrameTimer(period_s=0.04)
-    assert t2.stamp(float("nan"), now_s=2.0) == 2.0 and t2.source == "clock"
-    assert FrameTimer(0.04, use_driver=False).stamp(7.0, now_s=3.0) == 3.0
+    assert FrameTimer(0.04, mode="clock").stamp(7.0, mono_s=2.0, now_s=3.0) == 3.0
 
 
-# -- capture loop through OpenCV on a file ----------------------------------------------------------------
+# -- the grabber thread on the capture double ----------------------------------------------------------
+@pytest.fixture
+def grabber(tmp_path, monkeypatch):
+    """``grabber(**kw)`` -> a ``FakeGrabber`` that ``cv2.VideoCapture`` opens, and sources opened on it."""
+    sources: list[V4L2ImageSource] = []
+
+    def make(**kw) -> FakeGrabber:
+        dev = FakeGrabber(tmp_path / "video0", **kw)
+        monkeypatch.setattr(cv2, "VideoCapture", dev.open)
+        return dev
+
+    def source(dev: FakeGrabber, **opts) -> V4L2ImageSource:
+        opts = {"device": str(dev.path), "fourcc": "GREY", **opts}
+        src = V4L2ImageSource(V4L2ImageSource.Options(**opts), DriverContext(clock=WallClock()))
+        sources.append(src)
+        return src
+
+    make.source = source
+    yield make
+    for src in sources:
+        src.close()
+
+
+def test_grab_never_blocks_longer_than_its_timeout(grabber) -> None:
+    """A grabber that loses its input: OpenCV's read waits in select() (here 1 s, 10 s by default) and ignores
+    CAP_PROP_READ_TIMEOUT_MSEC; grab() returns at its own timeout."""
+    dev = grabber(select_timeout_s=1.0)
+    src = grabber.source(dev, max_consecutive_timeouts=3)
+    src.open()
+    src.grab(timeout_s=0.5)
+    dev.stall()
+    time.sleep(0.05)  # frames already on their way are served
+    while True:
+        try:
+            src.grab(timeout_s=0.05)
+        except FrameTimeout:
+            break
+    for expect in (FrameTimeout, ImageSourceError):
+        t0 = time.monotonic()
+        with pytest.raises(expect):
+            src.grab(timeout_s=0.1)
+        assert time.monotonic() - t0 < 0.1 + 0.15
+    dev.resume()
+    assert frame_number(src.grab(timeout_s=1.5).image) > 0  # frames again, the timeouts forgotten
+
+
+def test_grab_returns_the_newest_frame_when_the_device_queues_more_buffers(grabber) -> None:
+    """Asked for 1 buffer, the driver grants 4 and hands them out oldest first: a reader that pauses would get
+    frames from the start of its pause. The grabber thread drains the queue: grab() gives the newest."""
+    dev = grabber(min_buffers=4, fps=50.0)
+    src = grabber.source(dev, buffer_size=1)
+    src.open()
+    checked = dev.newest_captured()  # about the frame checked at open: a FIFO would serve the next ones
+    time.sleep(0.5)  # the servo loop busy elsewhere for 25 frame periods
+    k = frame_number(src.grab().image)
+    newest = dev.newest_captured()
+    assert k > checked + 8 and k >= newest - 10, (checked, k, newest)
+    assert src.skipped_frames > 0 and src.frame_age_s is not None and src.frame_age_s < 0.1
+
+
+def test_timestamps_are_the_kernel_capture_times(grabber) -> None:
+    dev = grabber(fps=25.0, latency_s=0.02)  # each frame dequeued 20 ms after its capture
+    src = grabber.source(dev)
+    src.open()
+    frames = [src.grab(timeout_s=1.0) for _ in range(5)]
+    t0, fps = dev.last_capture.t0, dev.last_capture.fps
+    for f in frames:
+        assert f.timestamp_s == pytest.approx(t0 + frame_number(f.image) / fps, abs=1e-3)
+    assert src.timestamp_source == "driver"
+
+
+def test_frames_the_device_drops_are_counted(grabber) -> None:
+    dev = grabber(fps=25.0)
+    dev.lose(6, 7, 11)
+    src = grabber.source(dev)
+    src.open()
+    served = [frame_number(src.grab(timeout_s=1.0).image) for _ in range(10)]
+    assert not {6, 7, 11} & set(served)
+    missing = served[-1] - served[0] + 1 - len(served)
+    assert missing >= 3 and src.dropped_frames == missing
+    assert src.dropped_frames == 3 + src.skipped_frames
+
+
+def test_every_set_is_checked_and_read_back(grabber, caplog) -> None:
+    dev = grabber(formats=("GREY", "Y12 "), rates=(25.0, 50.0))
+    with pytest.raises(DriverError, match=r"refused the format: fourcc YUYV \(it gives 'GREY'\)"):
+        grabber.source(dev, fourcc="YUYV").open()
+    with pytest.raises(DriverError, match=r"refused the format: size 320x240 \(it gives 64x48\)"):
+        grabber.source(dev, width_px=320, height_px=240).open()
+    with pytest.raises(DriverError, match=r"refused the format: fps 60 \(it gives 50\)"):
+        grabber.source(dev, fps_hz=60.0).open()
+    with pytest.raises(DriverError, match=r"convert_rgb true \(OpenCV cannot convert 'Y12 ' to BGR"):
+        grabber.source(dev, fourcc="Y12 ", convert_rgb=True).open()
+    src = grabber.source(dev, width_px=64, height_px=48, fps_hz=50.0)
+    src.open()
+    assert src.frame_period_s == pytest.approx(0.02)
+    src.close()
+    fixed = grabber(fixed_buffer_count=True)
+    with caplog.at_level(logging.WARNING, logger="usrobot.drivers.v4l2"):
+        src = grabber.source(fixed, buffer_size=2)
+        src.open()
+    assert "did not take buffer_size 2" in caplog.text
+    src.grab(timeout_s=1.0)
+
+
+def test_reopen_after_the_grabber_drops_off_usb(grabber) -> None:
+    dev = grabber(select_timeout_s=0.3)
+    src = grabber.source(dev, reopen=True, reopen_interval_s=0.05)
+    src.open()
+    src.grab(timeout_s=1.0)
+    dev.unplug()
+    with pytest.raises(ImageSourceError, match=r"lost \(device node gone\); reopening every 0\.05 s"):
+        for _ in range(50):
+            src.grab(timeout_s=0.05)
+    dev.replug()
+    deadline = time.monotonic() + 2.0
+    while True:
+        try:
+            frame = src.grab(timeout_s=0.2)
+            break
+        except ImageSourceError:
+            assert time.monotonic() < deadline, "not reopened"
+            time.sleep(0.02)
+    assert src.reopen_count == 1 and dev.opened == 2
+    assert frame.timestamp_s == pytest.approx(dev.last_capture.t0 + frame_number(frame.image) / dev.fps, abs=1e-3)
+
+
+def test_without_reopen_an_unplugged_grabber_stays_lost(grabber) -> None:
+    dev = grabber(select_timeout_s=0.3)
+    src = grabber.source(dev)
+    src.open()
+    dev.unplug()
+    with pytest.raises(ImageSourceError, match=r"lost \(device node gone: grabber unplugged\?\)"):
+        for _ in range(50):
+            src.grab(timeout_s=0.05)
+    dev.replug()
+    time.sleep(0.1)
+    with pytest.raises(ImageSourceError, match="lost"):
+        src.grab(timeout_s=0.1)
+    assert dev.opened == 1
+
+
+def test_close_with_a_stalled_device_is_bounded(grabber) -> None:
+    dev = grabber(select_timeout_s=0.5)
+    src = grabber.source(dev)
+    src.open()
+    dev.stall()
+    time.sleep(0.1)
+    t0 = time.monotonic()
+    src.close()
+    assert time.monotonic() - t0 < 0.5 + 0.3  # the grabber thread's read ends at the select timeout
+
+
+# -- capture loop through real OpenCV on a file ------------------------------------------------------------
 N_FRAMES = 12
 
 
@@ -136,34 +311,42 @@ def make(video: Path, clock=None, **opts) -> V4L2ImageSource:
     return V4L2ImageSource(V4L2ImageSource.Options(**opts), ctx)
 
 
+def grab_all(src: V4L2ImageSource) -> list:
+    frames = []
+    while True:
+        try:
+            frames.append(src.grab(timeout_s=0.2))
+        except FrameTimeout:
+            return frames
+
+
 def test_capture_loop_on_a_video_file(video: Path) -> None:
+    """Real OpenCV decoding and cropping; the file plays at its 25 fps and grab() serves the newest frame: each
+    served frame is the file frame its media timestamp says, and indices count the frames read."""
     src = make(
         video, fourcc="MJPG", width_px=64, height_px=48, fps_hz=25.0, crop={"row": 5, "col": 25, "rows": 20, "cols": 20}
     )
     with src:
         assert src.frame_period_s == pytest.approx(0.04)
-        frames = [src.grab() for _ in range(N_FRAMES - 1)]  # the first frame of the file was the open check
-        with pytest.raises(FrameTimeout):
-            src.grab()
-    for k, f in enumerate(frames, start=1):
-        assert f.image.shape == (20, 20) and f.image.dtype == np.uint8
-        assert f.index == k - 1
-        assert abs(int(f.image[0, 0]) - 10 * k) <= 2  # background level of file frame k
-        assert f.image[10, 10] >= 240  # the square, at (row 15, col 35) of the full picture
+        frames = grab_all(src)
+    assert len(frames) >= 2
     ts = np.array([f.timestamp_s for f in frames])
-    assert ts[0] == pytest.approx(100.0)  # the simulated clock did not move: stamps come from the driver
-    assert np.allclose(np.diff(ts), 0.04, atol=1e-6)
-    assert src.timestamp_source == "driver" and src.dropped_frames == 0
+    assert ts[0] == pytest.approx(100.0)  # the simulated clock did not move: stamps come from the file
+    k0 = round(int(frames[0].image[0, 0]) / 10)
+    k = k0 + np.round((ts - ts[0]) / 0.04).astype(int)  # file frame numbers, from the media timestamps
+    for f, kf in zip(frames, k, strict=True):
+        assert f.image.shape == (20, 20) and f.image.dtype == np.uint8
+        assert abs(int(f.image[0, 0]) - 10 * kf) <= 2  # background level of file frame kf
+        assert f.image[10, 10] >= 240  # the square, at (row 15, col 35) of the full picture
+    assert np.array_equal(np.diff([f.index for f in frames]), np.diff(k)) and k[-1] == N_FRAMES - 1
+    assert src.timestamp_source == "driver" and src.dropped_frames == k[-1] - k[0] + 1 - len(frames)
 
 
 def test_source_that_stops_delivering_is_dead(video: Path) -> None:
     with make(video, max_consecutive_timeouts=2) as src:
-        for _ in range(N_FRAMES - 1):
-            src.grab()
-        with pytest.raises(FrameTimeout):
-            src.grab()
+        assert grab_all(src)  # ends with a first timeout at the end of the file
         with pytest.raises(ImageSourceError, match="2 times in a row"):
-            src.grab()
+            src.grab(timeout_s=0.1)
 
 
 def test_refused_format_is_a_clear_error_at_open(video: Path) -> None:
@@ -203,3 +386,5 @@ def test_grab_on_closed_source_and_bad_options(video: Path) -> None:
         V4L2ImageSource.Options(fps_hz=float("inf"))
     with pytest.raises(ValueError):
         V4L2ImageSource.Options(crop={"row": 0, "col": 0, "rows": 0, "cols": 4})
+    with pytest.raises(ValueError):
+        V4L2ImageSource.Options(buffer_size=11)  # OpenCV's V4L2 backend takes 1..10

@@ -316,6 +316,7 @@ class RTDEControlInterface:
     # -- the real methods -------------------------------------------------------------------------------
     def setWatchdog(self, min_frequency: float = 10.0) -> bool:
         self._c.calls.append("setWatchdog")
+
         def apply() -> bool:
             self._c.watchdog_hz = float(min_frequency)
             return True
@@ -330,6 +331,7 @@ class RTDEControlInterface:
 
     def setTcp(self, tcp_offset: list[float]) -> bool:
         self._c.calls.append("setTcp")
+
         def apply() -> bool:
             if not self._c.tcp_locked:
                 self._c.tcp = [float(x) for x in tcp_offset]
@@ -523,5 +525,3 @@ def connector(controller: URController) -> Callable[[Any], tuple[RTDEControlInte
         return RTDEControlInterface(controller), receive
 
     return connect
-
-
