@@ -122,13 +122,13 @@ def test_double_matches_real_classes(double: type, real: type) -> None:
 @pytest.mark.parametrize(
     ("calls", "double", "real"),
     [
-        (ur.CONTROL_CALLS, ControlDouble, rtde_control.RTDEControlInterface),
-        (ur.RECEIVE_CALLS, ReceiveDouble, rtde_receive.RTDEReceiveInterface),
+        ("CONTROL_CALLS", ControlDouble, rtde_control.RTDEControlInterface),
+        ("RECEIVE_CALLS", ReceiveDouble, rtde_receive.RTDEReceiveInterface),
     ],
 )
 def test_every_vendor_call_of_the_driver_exists_in_the_real_class_and_the_double(calls, double, real) -> None:
     """The driver calls ur_rtde only through ``_vendor``, which refuses names missing from these lists."""
-    for name in calls:
+    for name in getattr(ur, calls):
         assert hasattr(real, name) and hasattr(double, name), name
     assert ur.REALTIME_CALLS <= ur.CONTROL_CALLS and ur.STATE_READS <= ur.CONTROL_CALLS
 
@@ -420,38 +420,39 @@ def test_a_frozen_process_still_trips_the_watchdog(made) -> None:
 
 # -- issue 14 point 3: the twist dies without send_velocity, whatever is read ------------------------------
 def test_reading_poses_does_not_keep_a_twist_alive(made) -> None:
-    r, c = made(command_timeout_s=0.1)
+    r, c = made()  # command_timeout_s = 0.2
     r.open()
     r.send_velocity(np.array([0.02, 0, 0, 0, 0, math.radians(5.0)]), "base")
     t_cmd = time.monotonic()
-    while time.monotonic() - t_cmd < 0.5:
+    while time.monotonic() - t_cmd < 0.6:
         r.pose()
         time.sleep(0.01)
     t_stop = c.stopped_after(t_cmd)
     assert t_stop is not None, "the arm kept moving while poses were read"
     # deadline + keep-alive tick + speedStop (2 cycles + 0.02 m/s at 10 m/s^2) + scheduling slack
-    assert t_stop - t_cmd < 0.1 + 0.02 + 0.01 + 0.2  # generous: figures in docs/drivers_io.md
+    assert t_stop - t_cmd < 0.2 + 0.02 + 0.01 + 0.2  # generous: figures in docs/drivers_io.md
     assert r.fault() is None and c.runtime == 2  # stopped by the driver, not by the watchdog
 
 
 def test_a_stalled_command_stream_stops_the_arm_and_keeps_the_script(made) -> None:
-    r, c = made(command_timeout_s=0.1)
+    r, c = made()  # command_timeout_s = 0.2, watchdog 0.5 s
     r.open()
     for _ in range(3):
         r.send_velocity(np.array([0.0, 0.02, 0, 0, 0, 0]), "base")
     t_cmd = time.monotonic()
-    time.sleep(0.5)  # the stream stalls
+    time.sleep(0.8)  # the stream stalls
+    c.advance()
+    assert c.runtime == 2 and r.fault() is None  # the script still runs
     t_stop = c.stopped_after(t_cmd)
-    assert t_stop is not None and t_stop - t_cmd < 0.1 + 0.02 + 0.01 + 0.2
-    assert len(r.deadline_stops) == 1 and r.deadline_stops[0] >= t_cmd + 0.1 - 0.01
-    assert c.runtime == 2 and r.fault() is None
+    assert t_stop is not None and t_stop - t_cmd < 0.2 + 0.02 + 0.01 + 0.2
+    assert len(r.deadline_stops) == 1 and r.deadline_stops[0] >= t_cmd + 0.2 - 0.01
     r.send_velocity(np.array([0.0, 0.02, 0, 0, 0, 0]), "base")  # and motion resumes on the next twist
     assert c.speeding
 
 
 def test_stop_from_another_thread_is_serialised_and_fast(made) -> None:
     """The safety guard's watchdog calls stop() from its own thread while the servo thread commands."""
-    r, c = made(command_timeout_s=0.2)
+    r, c = made()
     r.open()
     done = threading.Event()
     errors: list[BaseException] = []
