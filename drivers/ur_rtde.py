@@ -17,9 +17,9 @@ What ur-rtde 1.6.5 does at run time, and what this driver does about it (docs/dr
   waits (bounded) for it, then re-arms the watchdog and sets or checks the TCP. ``RTDEReceiveInterface.reconnect``
   waits for a first state without a timeout: it runs in a helper thread with a bound.
 - After a send error ur_rtde reconnects by itself and re-uploads a script with no watchdog and the installation's
-  TCP. The driver notices it from the receive interface (the program seen not running), from a real-time call
-  that took far longer than a control period, and re-arms the watchdog and re-checks the TCP at every motion
-  start; a detected reconnect stops the arm and latches a fault.
+  TCP. The driver notices it from the receive interface (the program seen not running: a fault), from a
+  real-time call that took far longer than a control period (the arm is stopped, the watchdog re-armed and the
+  TCP set or checked again at once), and re-arms the watchdog and re-checks the TCP at every motion start.
 
 ur_rtde reports a refused command by returning False, so every result is checked; a refusal, a protective or
 emergency stop, a safety fault, a stopped control script or a lost connection latches a robot fault until an
@@ -378,14 +378,22 @@ class URRobot(Robot):
         t1 = time.monotonic()
         if name not in STATE_READS:
             self._last_sent_t = t1
-        if name in REALTIME_CALLS and t1 - t0 > self._suspect_s and self._script_expected:
-            self._latch(
-                f"ur_rtde: {name}() took {t1 - t0:.3f} s, the sign of ur_rtde's own reconnect (its new control "
-                "script has no watchdog and the installation's TCP); motion stopped until reconnect()"
+        rearm = name in REALTIME_CALLS and t1 - t0 > self._suspect_s
+        if rearm:
+            log.warning(
+                "ur_rtde: %s() took %.3f s, the sign of ur_rtde's own reconnect (its new control script has no "
+                "watchdog and the installation's TCP): arm stopped, watchdog re-armed, TCP set or checked again",
+                name,
+                t1 - t0,
             )
             self._stop_pending = True
         if self._stop_pending:
             self._stop_locked()
+        if rearm:
+            try:
+                self._setup()
+            except Exception as exc:  # a refusal or a TCP that does not match: the fault stays
+                self._latch(f"ur_rtde: re-arming after {name}() took {t1 - t0:.3f} s: {exc}")
 
     def _rcv(self, name: str, *args: Any) -> Any:
         """A receive call (its getters are thread-safe reads of the last state); errors as for ``_ctl``."""

@@ -8,6 +8,7 @@ installed ``rtde_control`` / ``rtde_receive`` classes.
 from __future__ import annotations
 
 import inspect
+import logging
 import math
 import os
 import re
@@ -209,8 +210,7 @@ def test_speedl_acceleration_keeps_both_limits(made, lin: float, ang_deg: float)
         time.sleep(0.15)
         r.send_velocity(np.array([-0.05, 0.0, 0.0, 0.0, 0.0, -math.radians(10.0)]), "base")
         time.sleep(0.1)
-        c.advance()
-        acc = c.max_acc.copy()  # before the stop at close (stop_deceleration_m_s2)
+    acc = c.max_acc  # under speedl (stops decelerate at stop_deceleration_m_s2)
     assert 0 < acc[0] <= lin + 1e-9
     assert 0 < acc[1] <= math.radians(ang_deg) + 1e-9
 
@@ -511,26 +511,24 @@ def test_reconnect_gives_up_when_the_script_never_runs(made) -> None:
 
 # -- issue 14 point 4: ur_rtde's own reconnects are detected ------------------------------------------------
 @pytest.mark.parametrize("moving", [True, False])
-def test_automatic_reconnect_inside_a_call_is_detected(made, moving: bool) -> None:
+def test_automatic_reconnect_inside_a_call_is_detected(made, caplog, moving: bool) -> None:
     """A send error makes ur_rtde reconnect inside the call (speedL, or the keep-alive's kickWatchdog) and
-    re-upload a script with no watchdog and the installation's TCP: fault, arm stopped, reconnect() restores."""
+    re-upload a script with no watchdog and the installation's TCP: the driver stops the arm and re-arms both."""
     r, c = made(tcp_xyz_m=(0.0, 0.0, 0.1), timing=replace(FAST, script_start_s=0.1))
     r.open()
+    twist = np.array([0.01, 0, 0, 0, 0, 0])
     if moving:
-        r.send_velocity(np.array([0.01, 0, 0, 0, 0, 0]), "base")
+        r.send_velocity(twist, "base")
     c.break_control_link()
-    if moving:
-        r.send_velocity(np.array([0.01, 0, 0, 0, 0, 0]), "base")  # ur_rtde reconnects inside, then retries
-    else:
-        assert wait_for(lambda: c.script_starts == 2)
-    assert wait_for(lambda: r.fault() is not None)
-    assert "ur_rtde's own reconnect" in r.fault()
-    assert c.script_starts == 2 and c.watchdog_hz is None and c.tcp == [0.0] * 6  # what ur_rtde left
-    assert wait_for(lambda: not c.speeding and not np.any(c.speed()))
-    with pytest.raises(RobotFault, match="ur_rtde's own reconnect"):
-        r.send_velocity(np.array([0.01, 0, 0, 0, 0, 0]), "base")
-    r.reconnect()
-    assert c.watchdog_hz == WATCHDOG_HZ and c.tcp == [0.0, 0.0, 0.1, 0.0, 0.0, 0.0] and r.fault() is None
+    with caplog.at_level(logging.WARNING, logger="usrobot.drivers.ur_rtde"):
+        if moving:
+            r.send_velocity(twist, "base")  # ur_rtde reconnects inside, then retries the speedL on the new script
+        else:
+            assert wait_for(lambda: c.script_starts == 2)
+        assert wait_for(lambda: "ur_rtde's own reconnect" in caplog.text)
+        assert wait_for(lambda: c.watchdog_hz == WATCHDOG_HZ and c.tcp == [0.0, 0.0, 0.1, 0.0, 0.0, 0.0])
+    assert c.script_starts == 2
+    assert wait_for(lambda: not c.speeding and not np.any(c.speed()))  # the retried speedL was stopped
 
 
 def test_automatic_reconnect_from_the_receive_thread_is_detected(made) -> None:

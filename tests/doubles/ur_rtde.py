@@ -96,7 +96,7 @@ class URController:
         self.speed_target = np.zeros(6)
         self.speed_acc = 0.25
         self.stop_decel: float | None = None
-        self.max_acc = np.zeros(2)  #: largest linear (m/s^2) and angular (rad/s^2) acceleration so far
+        self.max_acc = np.zeros(2)  #: largest linear (m/s^2), angular (rad/s^2) acceleration under speedl so far
         self.trace: list[tuple[float, float, float]] = []  #: (t, |v|, |w|) at each cycle while moving
         self.events: list[tuple[float, str]] = []
         self.powered = True
@@ -148,7 +148,8 @@ class URController:
         return not self.speeding and not np.any(self.v)
 
     def _step(self, dt: float) -> None:
-        if self.runtime == PLAYING and self.speeding and not (self.protective or self.emergency):
+        driven = self.runtime == PLAYING and self.speeding and not (self.protective or self.emergency)
+        if driven:
             target, acc = self.speed_target, self.speed_acc
         else:
             target = np.zeros(6)
@@ -161,7 +162,8 @@ class URController:
             if n > acc * dt:
                 dv *= acc * dt / n
             self.v[sl] += dv
-            self.max_acc[k] = max(self.max_acc[k], float(np.linalg.norm(dv)) / dt)
+            if driven:
+                self.max_acc[k] = max(self.max_acc[k], float(np.linalg.norm(dv)) / dt)
         self.v[np.abs(self.v) < 1e-12] = 0.0
         tcp_T = self.flange @ _pose_matrix(self.tcp)
         tcp_T[:3, 3] += self.v[:3] * dt
