@@ -11,8 +11,11 @@ robot:
   tcp_xyz_m: [0.0, 0.0, 0.0]  # TCP = the `ee` frame the calibration is expressed in; the flange here,
   tcp_rotvec_rad: [0.0, 0.0, 0.0]   # so the campaign finds flange -> image (ee_T_probe)
   tcp_mode: set               # set it at open and read it back; `check` only compares with the pendant's
-  acceleration_m_s2: 1.0      # speedL acceleration (the library's 0.25 lags ~0.2 s at 5 cm/s)
-  watchdog_min_hz: 10         # the controller stops the arm if no command comes for 0.1 s
+  acceleration_m_s2: 1.0      # speedL linear acceleration limit (the library's 0.25 lags ~0.2 s at 5 cm/s)
+  angular_acceleration_deg_s2: 90   # angular limit; speedL gets min(1.0, 1.57 rad/s^2) = 1.0 for both parts
+  watchdog_min_hz: 10         # the program stops if the driver process stops for 0.1 s (kept alive between
+                              # commands by the driver itself); use 2-5 on a loaded PC
+  command_timeout_s: 0.1      # the driver stops the arm when no twist came for 0.1 s (3 frames at 30 fps)
   max_linear_m_s: 0.05        # driver-side speed clamp (the safety: block below clamps first)
   max_angular_deg_s: 20
 
@@ -23,7 +26,8 @@ image_source:
   height_px: 1080
   fps_hz: 30
   fourcc: YUYV                # raw luma is used as is (GREY, UYVY too; MJPG is decoded)
-  buffer_size: 1              # always the newest frame
+  buffer_size: 4              # kernel buffers; the driver's grabber thread always serves the newest frame
+  reopen: true                # open the grabber again if it drops off USB (grabs fail meanwhile)
   crop: {row: 252, col: 576, rows: 576, cols: 768}   # SET: the ultrasound picture inside the screen;
                                                      # rows x cols must equal probe.image_size_px
 enable_switch:
