@@ -35,7 +35,7 @@ from usrobot.formats import FormatError
 
 FRAME_PREFIX = "Seq_Frame"
 MAX_HEADER_LINE = 1 << 16
-_READ_CHUNK = 1 << 20
+_READ_CHUNK = 1 << 16
 
 #: MetaImage element types and their numpy dtypes (byte order added from BinaryDataByteOrderMSB).
 MET_TYPES: dict[str, str] = {
