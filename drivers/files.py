@@ -1,9 +1,13 @@
-"""``files`` image source: a folder of images, a video file, or a recorded session, replayed on the run's clock.
+"""``files`` image source: a folder of images, a video file, a recorded session or a PLUS sequence file
+(``.igs.mha``, ``.igs.mhd``, ``.igs.nrrd``), replayed on the run's clock.
 
-Frames are served at their own pace (the session's timestamps, or the folder's / video's frame rate) with
-``realtime: true``, or as fast as they are asked for with ``realtime: false``; ``loop`` starts over at the
-end, else the end is an ``ImageSourceError("end of recording")``. A recorded session also gives the pose
-recorded with each frame (``pose_at``), for offline work.
+Frames are served at their own pace (the session's or sequence's timestamps, or the folder's / video's frame
+rate) with ``realtime: true``, or as fast as they are asked for with ``realtime: false``; ``loop`` starts over
+at the end, else the end is an ``ImageSourceError("end of recording")``. A recorded session, and a sequence
+holding the probe pose (``pose_transform``, default ``ProbeToReference``: the flange in the robot base, mm),
+also give the pose recorded with each frame (``pose_at``, ``base_T_ee`` in m), for offline work. Sequence
+frames are read one at a time (:mod:`usrobot.formats.sequence`); frames whose ImageStatus is not OK are
+skipped and counted as dropped.
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ import numpy as np
 from pydantic import ConfigDict, Field
 from usrobot.drivers.v4l2 import Crop, to_gray
 
+from usrobot.formats import FormatError
+from usrobot.formats.sequence import SequenceReader, is_sequence_file, open_sequence
 from usrobot.interfaces import (
     DriverContext,
     DriverError,
@@ -136,30 +142,86 @@ class _Recorded:
         pass
 
 
+class _Sequence:
+    """Frames of a PLUS sequence file at their timestamps, with the probe pose of each (when present)."""
+
+    def __init__(self, path: Path, fps_hz: float | None, pose_transform: str) -> None:
+        try:
+            self.seq: SequenceReader = open_sequence(path)
+        except FormatError as exc:
+            raise DriverError(f"files: {exc.one_line()}") from None
+        if self.seq.dtype != np.uint8 or self.seq.channels not in (1, 3, 4):
+            raise DriverError(f"files: {path} holds {self.seq.dtype} x {self.seq.channels} pixels, not 8-bit frames")
+        n = len(self.seq)
+        try:
+            ts = [self.seq.timestamp(k) for k in range(n)]
+            self.poses = [self._pose(k, pose_transform) for k in range(n)]
+        except FormatError as exc:
+            raise DriverError(f"files: {exc.one_line()}") from None
+        known = np.array([t for t in ts if t is not None], dtype=float)
+        diffs = np.diff(known)
+        measured = float(np.median(diffs)) if diffs.size and np.median(diffs) > 0 else None
+        self.period_s = 1.0 / fps_hz if fps_hz else (measured or 1.0 / DEFAULT_FPS_HZ)
+        if known.size and np.any(diffs < 0):
+            raise DriverError(f"files: {path}: frame timestamps go backwards")
+        self.times = [(t - known[0]) if t is not None and known.size == n else k * self.period_s
+                      for k, t in enumerate(ts)]
+        self.valid = [k for k in range(n) if self.seq.image_ok(k)]
+        if not self.valid:
+            raise DriverError(f"files: {path} holds no valid frame")
+        self._it = None
+        self.rewind()
+
+    def _pose(self, k: int, name: str) -> np.ndarray | None:
+        T, ok = self.seq.transform(k, name)
+        if T is None or not ok:
+            return None
+        base_T_ee = T.copy()
+        base_T_ee[:3, 3] *= 1e-3  # PLUS files are in mm
+        return base_T_ee
+
+    def next(self) -> tuple[np.ndarray, float, int] | None:
+        for k, image in self._it:
+            if self.seq.image_ok(k):
+                return image, self.times[k], k
+        return None
+
+    def rewind(self) -> None:
+        self._it = self.seq.frames()
+
+    def close(self) -> None:
+        self._it = None
+
+
 class FilesOptions(DriverOptions):
     """Options of the files source (keys of the ``image_source:`` block)."""
 
     model_config = ConfigDict(allow_inf_nan=False)
 
     path: str = Field(min_length=1)
-    kind: Literal["auto", "folder", "video", "session"] = "auto"
+    kind: Literal["auto", "folder", "video", "session", "sequence"] = "auto"
     realtime: bool = True
     loop: bool = False
     fps_hz: float | None = Field(default=None, gt=0, le=1000)
     crop: Crop | None = None
+    pose_transform: str = Field(
+        default="ProbeToReference", min_length=1,
+        description="sequence files: the transform holding the flange pose in the robot base (mm)",
+    )
 
 
 class FilesImageSource(ImageSource):
-    """Replays a folder of images, a video file or a recorded session (with its poses) on the run's clock."""
+    """Replays a folder of images, a video file, a recorded session or a PLUS sequence file (with their poses)
+    on the run's clock."""
 
-    description = "replays a folder of images, a video file or a recorded session (realtime or fast, loop)"
+    description = "replays images, a video, a recorded session or a PLUS sequence file (realtime or fast, loop)"
     Options = FilesOptions
 
     def __init__(self, options: FilesOptions, context: DriverContext) -> None:
         super().__init__(options, context)
         self.options: FilesOptions = options
         self.path = Path(context.config_dir, os.path.expanduser(options.path))
-        self._reader: _Folder | _Video | _Recorded | None = None
+        self._reader: _Folder | _Video | _Recorded | _Sequence | None = None
         self._pending: tuple[np.ndarray, float, int] | None = None
         self._shape: tuple[int, int] | None = None
         self._served = 0
@@ -177,8 +239,8 @@ class FilesImageSource(ImageSource):
         if kind == "auto":
             if self.path.is_dir():
                 return "session" if is_session(self.path) else "folder"
-            return "video"
-        if (kind == "video") == self.path.is_dir():
+            return "sequence" if is_sequence_file(self.path) else "video"
+        if (kind in ("video", "sequence")) == self.path.is_dir():
             raise DriverError(f"files: {self.path} is {'a folder' if self.path.is_dir() else 'a file'}, not a {kind}")
         return kind
 
@@ -189,6 +251,8 @@ class FilesImageSource(ImageSource):
             self._reader = _Folder(self.path, 1.0 / (o.fps_hz or DEFAULT_FPS_HZ))
         elif kind == "video":
             self._reader = _Video(self.path, o.fps_hz)
+        elif kind == "sequence":
+            self._reader = _Sequence(self.path, o.fps_hz, o.pose_transform)
         else:
             self._reader = _Recorded(read_session(self.path), o.fps_hz)
         self._served = self._dropped = 0
@@ -212,7 +276,7 @@ class FilesImageSource(ImageSource):
 
     @property
     def kind(self) -> str:
-        """``"folder"``, ``"video"`` or ``"session"`` once opened, ``""`` before."""
+        """``"folder"``, ``"video"``, ``"session"`` or ``"sequence"`` once opened, ``""`` before."""
         return self._kind_name
 
     @property
@@ -229,14 +293,19 @@ class FilesImageSource(ImageSource):
     def session(self) -> Session:
         """The recorded session being replayed (for offline work); ``DriverError`` for other kinds."""
         if not isinstance(self._reader, _Recorded):
-            raise DriverError(f"files: {self.path} is not a recorded session")
+            raise DriverError(f"files: {self.path} is not a recorded session or a sequence file with poses")
         return self._reader.session
 
     def pose_at(self, index: int) -> np.ndarray | None:
-        """Pose recorded with the frame this source served as ``Frame.index == index`` (None if none)."""
-        session = self.session
+        """Pose recorded with the frame this source served as ``Frame.index == index`` (None if none):
+        ``base_T_ee`` in m, from a recorded session or from a sequence file's ``pose_transform``."""
         if index < 0:
             raise IndexError(f"frame index {index} < 0")
+        if isinstance(self._reader, _Sequence):
+            valid = self._reader.valid
+            T = self._reader.poses[valid[index % len(valid)]]
+            return None if T is None else T.copy()
+        session = self.session
         T = session.frames[index % len(session)].base_T_ee
         return None if T is None else T.copy()
 

@@ -23,6 +23,7 @@ import yaml
 from usrobot import geometry as geo
 from usrobot.calibration.solver import CalibrationError, CalibrationWarning
 from usrobot.config import GeneratedPoses, PoseTarget, RunConfig, parse_config, read_yaml
+from usrobot.formats.export import probe_record
 from usrobot.interfaces import ConfigError, DriverError, ImageSourceError, SwitchReleased
 from usrobot.journal import Journal, JournalError, cut_torn_tail, read_journal
 from usrobot.runtime import Devices, open_devices
@@ -428,6 +429,7 @@ def _finish(
 
     result = solve_samples(samples, cfg)
     calib_json = result.to_json_dict()
+    calib_json["probe"] = probe_record(cfg.probe)  # image centre and imaging settings, for the exports
     world = dev.world
     extras: dict[str, Any] = {"n_samples": len(samples), **(timing or {})}
     if world is not None:
@@ -497,7 +499,8 @@ def solve_offline(out: Path) -> int:
         result = solve_samples(samples, cfg, str(path))
     except CalibrationError as exc:
         raise ConfigError("samples", str(exc), str(path)) from None
-    (out / "calibration.json").write_text(json.dumps(result.to_json_dict(), indent=2) + "\n")
+    calib_json = {**result.to_json_dict(), "probe": probe_record(cfg.probe)}
+    (out / "calibration.json").write_text(json.dumps(calib_json, indent=2) + "\n")
     print(_result_text(result, {}))
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)

@@ -1,4 +1,4 @@
-"""``usrobot`` command line: drivers, check, servo, run, resume, solve, bench.
+"""``usrobot`` command line: drivers, check, servo, run, resume, solve, export, convert, reconstruct, bench.
 
 Exit codes: 0 success; 1 task or campaign not achieved; 2 usage or config error; 3 robot fault or enable
 switch released; 4 image source lost or features lost; 5 safety envelope; 6 journal (disk) error;
@@ -82,6 +82,44 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     return solve_offline(Path(args.dir))
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from usrobot.formats.export import export_calibration
+
+    for path in export_calibration(Path(args.dir), args.format, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from usrobot.formats.convert import convert_session
+    from usrobot.reconstruction.reconstruct import ProgressLine
+
+    M = None
+    if args.calibration:
+        from usrobot.formats.export import load_calibration, plus_image_to_probe
+
+        cal = Path(args.calibration)
+        info = load_calibration(cal.parent if cal.name == "calibration.json" else cal)
+        M = plus_image_to_probe(info["calibration"], info["center_rc"])
+    res = convert_session(args.session, args.out, image_to_probe_mm=M, compress=not args.no_compression,
+                          progress=None if args.quiet else ProgressLine("convert"))
+    extra = f", {res['without_pose']} without a pose (INVALID)" if res["without_pose"] else ""
+    with_ir = " and ImageToReference" if M is not None else ""
+    print(f"wrote {args.out}: {res['frames']} frames {res['shape_rc'][1]} x {res['shape_rc'][0]} px with "
+          f"ProbeToReference{with_ir}{extra}")
+    return 0
+
+
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    from usrobot.reconstruction.command import run_reconstruct
+
+    return run_reconstruct(
+        args.sequence, args.out, config=args.config, calibration=args.calibration, spacing_mm=args.spacing_mm,
+        image_to_reference=args.image_to_reference, accumulation_out=args.accumulation,
+        straightness=args.straightness, progress=not args.quiet,
+    )
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from usrobot.bench import main as bench_main
 
@@ -122,6 +160,31 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="re-solve the calibration offline from DIR/samples.jsonl")
     s.add_argument("dir")
     s.set_defaults(func=_cmd_solve)
+    s = sub.add_parser("export", help="write DIR's calibration for PLUS (device-set XML) and 3D Slicer (.h5, .tfm)")
+    s.add_argument("dir", help="campaign folder holding calibration.json")
+    s.add_argument("--format", default="all", choices=["plus", "slicer", "all"])
+    s.add_argument("--out", default=None, help="output folder (default DIR/export)")
+    s.set_defaults(func=_cmd_export)
+    s = sub.add_parser("convert", help="convert a recorded session to a PLUS sequence file (.igs.mha)")
+    s.add_argument("session", help="session folder (session.json, frames.jsonl, PNGs)")
+    s.add_argument("--out", required=True, help="sequence file to write (.igs.mha or .igs.mhd)")
+    s.add_argument("--calibration", help="calibration.json: also write ImageToReference per frame")
+    s.add_argument("--no-compression", action="store_true", help="raw pixels (default: zlib, as PLUS)")
+    s.add_argument("--quiet", action="store_true", help="no progress line")
+    s.set_defaults(func=_cmd_convert)
+    s = sub.add_parser("reconstruct", help="reconstruct a volume from a PLUS sequence file (PLUS's algorithm)")
+    s.add_argument("sequence", help="PLUS sequence file (.igs.mha, .igs.mhd, .igs.nrrd)")
+    s.add_argument("--out", required=True, help="volume to write (.mha, .mhd, .nrrd, .nhdr)")
+    s.add_argument("--config", help="PLUS device set (.xml) or YAML with VolumeReconstruction (and "
+                   "CoordinateDefinitions)")
+    s.add_argument("--calibration", help="usrobot calibration.json: ImageToProbe (Probe = the flange)")
+    s.add_argument("--spacing-mm", type=float, default=None, help="isotropic OutputSpacing (overrides the config)")
+    s.add_argument("--image-to-reference", default=None,
+                   help="transform to reconstruct in, as PLUS's --image-to-reference-transform (ImageToReference)")
+    s.add_argument("--accumulation", default=None, help="also write the accumulation buffer to this volume file")
+    s.add_argument("--straightness", action="store_true", help="fit the string in the volume, print its straightness")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_reconstruct)
     s = sub.add_parser("bench", help="performance benchmark (same as tools/bench.py; see usrobot bench --help)",
                        add_help=False)
     s.set_defaults(func=_cmd_bench, bench_args=[])

@@ -38,6 +38,12 @@ class ProbeConfig(BaseModel):
         default=None, description="(u0, v0); default: middle of the image"
     )
     initial_calibration: SpatialCalibration = PAPER_ROUGH
+    # imaging settings the calibration is valid for (a calibration is specific to a depth); free text where
+    # the scanner's own names are the best description; copied into calibration.json and the exports
+    depth_m: float | None = Field(default=None, gt=0, le=0.5, description="imaging depth set on the scanner, m")
+    model: str | None = Field(default=None, min_length=1, max_length=200, description="probe model (free text)")
+    preset: str | None = Field(default=None, min_length=1, max_length=200, description="scanner preset (free text)")
+    notes: str | None = Field(default=None, max_length=2000, description="other imaging settings (free text)")
 
     def center_rc(self) -> tuple[float, float]:
         if self.image_center_px is not None:

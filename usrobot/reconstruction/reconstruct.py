@@ -240,8 +240,10 @@ def sequence_poses(
         have = ", ".join(names) or "none"
         raise ConfigError(
             f"{image_frame}To{reference_frame}",
-            f"no frame of {seq.path} gives a valid {image_frame}To{reference_frame} transform (frame transforms: "
-            f"{have}; static: {', '.join(f'{t.from_frame}To{t.to_frame}' for t in static) or 'none'})",
+            f"no frame gives a valid {image_frame}To{reference_frame} transform (frame transforms: {have}; static: "
+            f"{', '.join(f'{t.from_frame}To{t.to_frame}' for t in static) or 'none'}; a device set or "
+            "--calibration gives ImageToProbe)",
+            str(seq.path),
         )
     return out
 
