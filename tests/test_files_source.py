@@ -182,3 +182,75 @@ def test_pose_at_needs_a_session(folder) -> None:
 def test_grab_on_closed_source() -> None:
     with pytest.raises(ImageSourceError, match="closed"):
         make("x").grab()
+
+
+# -- PLUS sequence files -------------------------------------------------------------------------------------
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "plus-volrec"
+
+
+@pytest.fixture
+def sequence(tmp_path: Path) -> tuple[Path, list[np.ndarray], list[np.ndarray | None]]:
+    """A sequence file with irregular timestamps, a frame without a pose and one with an invalid image."""
+    from usrobot.formats.sequence import SequenceWriter
+
+    imgs = [RNG.integers(0, 256, (12, 18), dtype=np.uint8) for _ in range(5)]
+    poses: list[np.ndarray | None] = []
+    path = tmp_path / "sweep.igs.mha"
+    with SequenceWriter(path) as w:
+        for k, (im, t) in enumerate(zip(imgs, [20.0, 20.05, 20.09, 20.15, 20.2], strict=True)):
+            T = np.eye(4)
+            T[:3, 3] = [100.0 * k, 5.0, 300.0]  # mm in the file
+            pose = None if k == 1 else T
+            poses.append(pose)
+            w.write(im, timestamp_s=t, transforms={"ProbeToReference": pose, "StylusToTracker": np.eye(4)},
+                    image_ok=k != 3, frame_number=k)
+    return path, imgs, poses
+
+
+def test_sequence_file_replayed_at_its_timestamps_with_poses_in_metres(sequence) -> None:
+    path, imgs, poses = sequence
+    clock = SimClock(1.0)
+    with make(path, clock=clock) as src:
+        assert src.kind == "sequence" and src.frame_period_s == pytest.approx(0.05)
+        got = [src.grab() for _ in range(4)]  # frame 3 has an invalid image: skipped, counted as dropped
+        with pytest.raises(ImageSourceError, match="end of recording"):
+            src.grab()
+        assert src.dropped_frames == 1
+        for f, k in zip(got, [0, 1, 2, 4], strict=True):
+            assert np.array_equal(f.image, imgs[k])
+            pose = src.pose_at(f.index)
+            if poses[k] is None:
+                assert pose is None
+            else:
+                assert np.allclose(pose[:3, 3], poses[k][:3, 3] / 1000)  # base_T_ee in m
+    assert [f.timestamp_s for f in got] == pytest.approx([1.0, 1.05, 1.09, 1.2])
+
+
+def test_sequence_loops_and_other_pose_transforms(sequence) -> None:
+    path, imgs, _ = sequence
+    with make(path, loop=True, realtime=False, pose_transform="StylusToTracker") as src:
+        got = [src.grab() for _ in range(9)]
+        assert np.array_equal(got[4].image, imgs[0]) and np.array_equal(got[8].image, imgs[0])
+        assert np.array_equal(src.pose_at(got[5].index), np.eye(4))
+    with make(path, pose_transform="NoSuchToThing") as src:
+        assert src.pose_at(src.grab().index) is None
+
+
+def test_bad_sequence_files_are_driver_errors(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.igs.mha"
+    bad.write_bytes(b"ObjectType = Image\nNDims = 3\nDimSize = 4 4 2\nElementType = MET_UCHAR\n"
+                    b"ElementDataFile = LOCAL\n" + bytes(5))
+    with pytest.raises(DriverError, match=r"bad\.igs\.mha.*truncated"):
+        make(bad).open()
+    with pytest.raises(DriverError, match="is a folder, not a sequence"):
+        make(tmp_path, kind="sequence").open()
+
+
+@pytest.mark.skipif(not (DATA / "NwirePhantomFreehand.igs.mha").is_file(), reason=f"PLUS test data not in {DATA}")
+def test_plus_recording_replays_with_its_tracker_pose() -> None:
+    with make(DATA / "NwirePhantomFreehand.igs.mha", realtime=False, pose_transform="ProbeToTracker") as src:
+        frames = [src.grab() for _ in range(97)]
+        T = src.pose_at(frames[0].index)
+        assert src.frame_period_s == pytest.approx(0.078, abs=0.01)
+    assert frames[0].image.shape == (616, 820)
+    assert np.allclose(T[:3, 3], [-0.190886, -0.0980911, -1.94907])  # the file's mm, in m
