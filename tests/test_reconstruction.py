@@ -408,3 +408,51 @@ def test_straightness_of_a_string_in_a_volume(seed: int) -> None:
     bent, expected = _tube_volume(rng, direction, 2.0)
     got = string_straightness(bent)["rms_mm"]
     assert expected > 0.5 and got == pytest.approx(expected, rel=0.15)
+
+
+def test_reconstruct_command_writes_a_volume_slicer_can_read(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from usrobot.cli import main
+    from usrobot.formats.volume import read_volume
+
+    rng = np.random.default_rng(16)
+    shape = (20, 30)
+    poses = sweep_poses(rng, 6)
+    seq = _sequence(tmp_path, poses, [np.full(shape, 90, np.uint8)] * 6, [True] * 6)
+    cfg = tmp_path / "recon.yaml"
+    cfg.write_text("VolumeReconstruction:\n  OutputSpacing: [0.6, 0.6, 0.6]\n  CompoundingMode: MAXIMUM\n")
+    for out in ("v.mha", "v.nrrd"):
+        assert main(["reconstruct", str(seq), "--config", str(cfg), "--out", str(tmp_path / out),
+                     "--accumulation", str(tmp_path / ("acc_" + out)), "--quiet"]) == 0
+        data, origin, spacing = read_volume(tmp_path / out)
+        acc = read_volume(tmp_path / ("acc_" + out))[0]
+        grid_origin, _ = output_grid(poses, shape, ReconstructionOptions(OutputSpacing=(0.6, 0.6, 0.6)))
+        assert np.allclose(origin, grid_origin) and np.allclose(spacing, 0.6)
+        assert set(np.unique(data)) == {0, 90} and np.array_equal(acc > 0, data > 0)
+    assert "reconstructed 6 frames" in capsys.readouterr().out
+    assert main(["reconstruct", str(seq), "--out", str(tmp_path / "x.mha"), "--spacing-mm", "1", "--quiet",
+                 "--image-to-reference", "ImageToReference"]) == 0
+    cfg.write_text("VolumeReconstruction:\n  OutputSpacing: [0.6, 0.6]\n")
+    assert main(["reconstruct", str(seq), "--config", str(cfg), "--out", str(tmp_path / "y.mha")]) == 2
+    err = capsys.readouterr().err
+    assert str(cfg) in err and "OutputSpacing" in err and len(err.strip().splitlines()) == 1
+    assert main(["reconstruct", str(seq), "--out", str(tmp_path / "y.mha")]) == 2  # no options at all
+    assert main(["reconstruct", str(tmp_path / "none.mha"), "--spacing-mm", "1", "--out", str(tmp_path / "y.mha")]) == 2
+    assert "cannot read" in capsys.readouterr().err and not (tmp_path / "y.mha").exists()
+
+
+def test_progress_line_only_on_a_terminal() -> None:
+    import io
+
+    from usrobot.reconstruction.reconstruct import ProgressLine
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    plain, tty = io.StringIO(), Tty()
+    for stream in (plain, tty):
+        p = ProgressLine("reconstruct", stream=stream, min_interval_s=0.0)
+        for k in range(1, 4):
+            p(k, 3)
+    assert plain.getvalue() == ""
+    assert "reconstruct: 3/3 frames 100.0 %" in tty.getvalue() and tty.getvalue().endswith("\n")
