@@ -132,3 +132,30 @@ def test_sim_sweep_of_the_validation_string_reconstructs_a_straight_string(tmp_p
     assert angle < 1.0 and np.linalg.norm(off) < 0.2, (angle, off)
     assert true["length_mm"] > 12
     assert results["rough"]["rms_mm"] > 5 * true["rms_mm"], results["rough"]["rms_mm"]  # 0.75-0.8 mm
+
+
+@pytest.mark.slow
+def test_convert_and_reconstruct_commands_with_a_calibration(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import json
+
+    d, _, _, _ = _sweep_session(tmp_path, 23)
+    camp = tmp_path / "campaign"
+    camp.mkdir()
+    (camp / "calibration.json").write_text(json.dumps({**PAPER_TRUE.model_dump(), "probe": {
+        "image_size_px": {"rows": SWEEP_SHAPE[0], "cols": SWEEP_SHAPE[1]},
+        "image_center_px": {"row": SWEEP_CENTER[0], "col": SWEEP_CENTER[1]}}}))
+    seq = tmp_path / "sweep.igs.mha"
+    assert main(["convert", str(d), "--out", str(seq), "--calibration", str(camp / "calibration.json"),
+                 "--quiet"]) == 0
+    assert "with ProbeToReference and ImageToReference" in capsys.readouterr().out
+    bare = tmp_path / "bare.igs.mha"  # ProbeToReference only: ImageToProbe composed from --calibration
+    assert main(["convert", str(d), "--out", str(bare), "--quiet"]) == 0
+    rms = []
+    for path, how in ((seq, []), (bare, ["--calibration", str(camp)])):
+        assert main(["reconstruct", str(path), "--out", str(tmp_path / "v.nrrd"), "--spacing-mm", "0.3",
+                     "--straightness", "--quiet", *how]) == 0
+        line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("straightness: "))
+        rms.append(json.loads(line.removeprefix("straightness: "))["rms_mm"])
+    assert rms[0] == pytest.approx(rms[1], rel=0.02) and rms[0] < 0.1, rms
+    assert main(["reconstruct", str(bare), "--out", str(tmp_path / "w.nrrd"), "--spacing-mm", "0.3"]) == 2
+    assert "ImageToReference" in capsys.readouterr().err  # no calibration: no ImageToProbe

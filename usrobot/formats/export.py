@@ -138,10 +138,12 @@ def _imaging_text(probe: dict[str, Any]) -> str:
         parts.append(f"preset {probe['preset']}")
     if probe.get("notes"):
         parts.append(str(probe["notes"]))
+    if not parts:
+        parts.append("depth, probe model and preset not recorded")
     size = probe.get("image_size_px") or {}
     if size:
         parts.append(f"image {size.get('cols')} x {size.get('rows')} px")
-    return ", ".join(parts) or "imaging settings not recorded"
+    return ", ".join(parts)
 
 
 def export_calibration(directory: str | Path, fmt: str = "all", out_dir: str | Path | None = None) -> list[Path]:
