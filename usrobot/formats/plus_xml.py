@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from usrobot.interfaces import ConfigError
-from usrobot.reconstruction.options import HoleFillingElement, ReconstructionOptions
+from usrobot.reconstruction.options import ReconstructionOptions
 
 MAX_XML_BYTES = 4 << 20
 #: PLUS attributes usrobot reads but does not implement: allowed only with the value that changes nothing.
@@ -196,9 +196,8 @@ def device_set_xml(
     name: str,
     description: str,
     comments: list[str],
-    reconstruction: ReconstructionOptions | None = None,
 ) -> str:
-    """A PLUS device set with no devices: name and description, ``<CoordinateDefinitions>`` (+ reconstruction)."""
+    """A PLUS device set with no devices: name and description, ``<CoordinateDefinitions>``."""
     esc = _escape
     out = ['<?xml version="1.0" encoding="UTF-8"?>', "<!--"]
     out += [f"  {esc(c, comment=True)}" for c in comments]
@@ -217,9 +216,6 @@ def device_set_xml(
         indent = " " * 14
         out.append(f'    <Transform {attrs}\n      Matrix="{format_matrix_rows(t.matrix, indent)}"{extra}/>')
     out.append("  </CoordinateDefinitions>")
-    if reconstruction is not None:
-        attrs = " ".join(f'{k}="{esc(v)}"' for k, v in reconstruction.plus_attributes().items())
-        out.append(f"  <VolumeReconstruction {attrs}/>")
     out.append("</PlusConfiguration>")
     return "\n".join(out) + "\n"
 
@@ -229,12 +225,3 @@ def _escape(s: str, comment: bool = False) -> str:
         return s.replace("--", "- -")
     return s.replace("&", "&amp;").replace('"', "&quot;").replace("<", "&lt;").replace(">", "&gt;")
 
-
-__all__ = [
-    "CoordinateTransform",
-    "HoleFillingElement",
-    "PlusConfig",
-    "device_set_xml",
-    "read_plus_config",
-    "reconstruction_options",
-]

@@ -27,7 +27,7 @@ import shutil
 import zlib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 import numpy as np
 
@@ -371,14 +371,6 @@ class SequenceReader:
                     yield k, self._to_image(bytes(pending[:fb]))
                 del pending[:fb]
 
-    def read_frame(self, k: int) -> np.ndarray:
-        """Frame k alone (a seek for raw data; decompresses up to it for compressed data)."""
-        if not 0 <= k < self.n_frames:
-            raise IndexError(f"frame {k} not in 0..{self.n_frames - 1}")
-        for _, image in self.frames(start=k, step=self.n_frames):
-            return image
-        raise FormatError("ElementDataFile", f"frame {k} could not be read", str(self.path))
-
 
 class SequenceWriter:
     """Writes a PLUS sequence file (``.mha`` or ``.mhd`` + ``.raw``/``.zraw``) frame by frame.
@@ -563,19 +555,3 @@ def open_sequence(path: str | Path) -> SequenceReader:
 def is_sequence_file(path: str | Path) -> bool:
     """True for the names of PLUS sequence files (``.mha``, ``.mhd``, ``.nrrd``, ``.nhdr``)."""
     return Path(path).suffix.lower() in (".mha", ".mhd", ".nrrd", ".nhdr")
-
-
-def describe(reader: SequenceReader) -> dict[str, Any]:
-    """A short summary (for logs and ``--help``-style listings)."""
-    ts = [reader.timestamp(k) for k in range(len(reader))]
-    ts = [t for t in ts if t is not None]
-    return {
-        "frames": len(reader),
-        "shape_rc": reader.shape,
-        "dtype": str(reader.dtype),
-        "compressed": reader.compressed,
-        "orientation": reader.orientation,
-        "transforms": reader.transform_names(),
-        "duration_s": (ts[-1] - ts[0]) if len(ts) > 1 else 0.0,
-    }
-

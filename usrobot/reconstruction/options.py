@@ -120,19 +120,3 @@ class ReconstructionOptions(BaseModel):
     def fan_clipping(self) -> bool:
         """PLUS ``FanClippingApplied``: a fan angle is not zero."""
         return self.fan_angles_deg != (0.0, 0.0)
-
-    def plus_attributes(self) -> dict[str, str]:
-        """These options as PLUS XML attribute strings (the ones set or differing from PLUS's defaults)."""
-        out: dict[str, str] = {}
-        for name, field in type(self).model_fields.items():
-            value = getattr(self, name)
-            if name == "hole_filling" or value is None:
-                continue
-            if isinstance(value, bool):
-                text = "ON" if value else "OFF"
-            elif isinstance(value, tuple):
-                text = " ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in value)
-            else:
-                text = f"{value:g}" if isinstance(value, float) else str(value)
-            out[field.alias or name] = text
-        return out
