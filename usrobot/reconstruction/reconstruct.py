@@ -146,7 +146,7 @@ class Reconstructor:
         self.spacing_mm = np.array(options.output_spacing, float)
         dims = [self.extent[2 * d + 1] - self.extent[2 * d] + 1 for d in range(3)]
         voxels = dims[0] * dims[1] * dims[2]
-        if voxels > 2_000_000_000:
+        if voxels > 1_000_000_000:  # 3 GB with the accumulation buffer
             raise ConfigError("OutputSpacing", f"the volume would have {voxels:.3g} voxels; use a larger spacing")
         self.dtype = np.dtype(dtype)
         if self.dtype.kind not in "uif" or (self.dtype.itemsize > 4 and self.dtype.kind != "f"):
