@@ -14,6 +14,7 @@ from usrobot import geometry as geo
 from usrobot.servo import (
     AdaptiveGain,
     ConstantGain,
+    DecoupledLaw,
     ServoLaw,
     interaction_matrix,
     probe_twist_to_ee,
@@ -287,8 +288,8 @@ def test_decoupled_law_rotation_from_orientation_task_alone() -> None:
     desired = np.array([[0.03, 0.0], [0.03, 0.0]])
     e1 = P_SEP.ravel() - desired.ravel()
     L = interaction_matrix(P_SEP[0], P_SEP[1], U_PROBE[0], U_PROBE[1])
-    free = ServoLaw(gain, EE_T_PROBE, 10.0, 10.0, secondary_gain=2.0)
-    out = free.step(P_SEP, desired, U_PROBE, thetau, 4, decoupled=True)
+    free = DecoupledLaw(gain, EE_T_PROBE, 10.0, 10.0, secondary_gain=2.0)
+    out = free.step(P_SEP, desired, U_PROBE, thetau, 4)
     np.testing.assert_allclose(out.twist_probe[3:], -2.0 * thetau)
     # the rank-3 least-squares residual of the 4x3 translation block aside, L v = -lambda e1
     Lt = L[:, :3]
@@ -296,8 +297,8 @@ def test_decoupled_law_rotation_from_orientation_task_alone() -> None:
     np.testing.assert_allclose(proj @ (L @ out.twist_probe), -out.gain * (proj @ e1), atol=1e-12)
     assert out.gain == pytest.approx(gain(np.linalg.norm(np.linalg.pinv(Lt) @ e1)))
     assert not out.saturated
-    tight = ServoLaw(gain, EE_T_PROBE, 0.002, np.deg2rad(2.0), secondary_gain=2.0)
-    sat = tight.step(P_SEP, desired, U_PROBE, thetau, 4, decoupled=True)
+    tight = DecoupledLaw(gain, EE_T_PROBE, 0.002, np.deg2rad(2.0), secondary_gain=2.0)
+    sat = tight.step(P_SEP, desired, U_PROBE, thetau, 4)
     assert sat.saturated
     raw = probe_twist_to_ee(sat.twist_probe, EE_T_PROBE)
     k = np.linalg.norm(sat.twist_ee) / np.linalg.norm(raw)

@@ -20,7 +20,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from usrobot import geometry as geo
-from usrobot.servo.loop import EXIT_CODES, ServoTask
+from usrobot.cli import EXIT_CODES
+from usrobot.safety import limit_acceleration
 from usrobot.spatial import SpatialCalibration
 
 fm = fault_matrix_tool()
@@ -280,7 +281,7 @@ twist = st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(np.array)
 @given(twist, twist, st.floats(1e-3, 0.1), st.floats(0.01, 5.0), st.floats(0.01, 10.0))
 def test_property_acceleration_limiter(cmd, prev, dt, lin_acc, ang_acc) -> None:
     """Each part moves from ``prev`` towards ``cmd`` by at most acc x dt, along the requested change."""
-    out = ServoTask._limit_acceleration(cmd, prev, dt, lin_acc, ang_acc)
+    out = limit_acceleration(cmd, prev, dt, lin_acc, ang_acc)
     for sl, a in ((slice(0, 3), lin_acc), (slice(3, 6), ang_acc)):
         step, want = out[sl] - prev[sl], cmd[sl] - prev[sl]
         assert np.linalg.norm(step) <= a * dt * (1 + 1e-9)

@@ -14,7 +14,7 @@ from usrobot.config import load_config, parse_config
 from usrobot.interfaces import DriverError, Frame, ImageSourceError
 from usrobot.recording import read_session
 from usrobot.runtime import open_devices
-from usrobot.servo.task import run_servo_command
+from usrobot.servo.run import run_servo_command
 from usrobot.sim.synthetic import SyntheticImageSource
 
 REPO = Path(__file__).resolve().parents[1]

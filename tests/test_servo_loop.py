@@ -3,19 +3,18 @@
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import pytest
 from conftest import apply_edits
 
 from usrobot import geometry as geo
-from usrobot.config import SafetyConfig, ServoConfig, load_config, parse_config, read_yaml
+from usrobot.config import SafetyConfig, load_config, parse_config, read_yaml
 from usrobot.runtime import open_devices
-from usrobot.servo.loop import SafetyViolation, ServoTask
-from usrobot.servo.task import run_servo_command
+from usrobot.safety import Envelope, SafetyViolation
+from usrobot.servo.run import run_servo_command
+from usrobot.servo.task import ServoTask
 from usrobot.spatial import PAPER_ROUGH, PAPER_TRUE
-from usrobot.vision.params import VisionParams
 
 
 def _cfg(repo, name="sim.yaml", **edits):
@@ -78,10 +77,9 @@ def test_wire_directions_converge_with_the_true_parameters(vb_runs):
 
 def _run_task(cfg, **task_kw):
     with open_devices(cfg) as dev:
-        task = ServoTask(dev.robot, dev.source, cfg.servo, cfg.safety, cfg.vision, cfg.probe.initial_calibration,
-                         cfg.probe.center_rc(), switch=dev.switch, world=dev.world, **task_kw)
+        task = ServoTask.from_config(cfg, dev, **task_kw)
         res = task.run()
-        return res, dev.robot
+        return res, dev.robot.driver
 
 
 @pytest.mark.parametrize(
@@ -109,7 +107,7 @@ def test_every_stop_cause_stops_the_robot(repo, edits, reason):
 
 def test_keyboard_interrupt_stops_the_robot(repo, monkeypatch):
     cfg = _cfg(repo)
-    import usrobot.servo.loop as loop
+    import usrobot.servo.task as loop
 
     calls = {"n": 0}
     real = loop.extract_points
@@ -127,8 +125,8 @@ def test_keyboard_interrupt_stops_the_robot(repo, monkeypatch):
 
 
 def test_envelope_stays_on_the_configured_calibration():
-    """A task servoing with an estimated calibration checks the workspace on ``envelope_calibration``'s probe
-    origin (a campaign's configured one), not on the estimate's."""
+    """The guard checks the workspace on the envelope calibration's probe origin (the configured one, whatever
+    calibration a task servos with), not on an estimate's."""
     base_T_ee = geo.make_T(geo.euler_xyz_to_matrix(np.deg2rad([0.0, 0.0, 0.0])), [0.3, 0.0, 0.2])
     p_rough = (base_T_ee @ PAPER_ROUGH.ee_T_probe())[:3, 3]
     p_true = (base_T_ee @ PAPER_TRUE.ee_T_probe())[:3, 3]
@@ -136,11 +134,11 @@ def test_envelope_stays_on_the_configured_calibration():
     box = {"min_m": (p_rough - 0.01).tolist(), "max_m": (p_rough + 0.01).tolist()}
     safety = SafetyConfig(workspace=box, max_workspace_radius_m=None)
 
-    def task(envelope):
-        return ServoTask(None, None, ServoConfig(), safety, VisionParams(), PAPER_TRUE, (288.0, 384.0),
-                         envelope_calibration=envelope)
+    def envelope(calibration):
+        env = Envelope(safety, calibration)
+        env.set_reference(base_T_ee)
+        return env
 
-    limit = math.radians(45.0)
-    task(PAPER_ROUGH)._check_envelope(base_T_ee, p_rough, base_T_ee[:3, :3], limit)  # inside: no error
+    envelope(PAPER_ROUGH).check(base_T_ee)  # inside: no error
     with pytest.raises(SafetyViolation, match="left the workspace box"):
-        task(None)._check_envelope(base_T_ee, p_true, base_T_ee[:3, :3], limit)
+        envelope(PAPER_TRUE).check(base_T_ee)

@@ -22,7 +22,7 @@ from conftest import fault_matrix_tool
 import usrobot.campaign as campaign
 import usrobot.journal as journal
 from usrobot.cli import main
-from usrobot.servo.loop import Interrupted
+from usrobot.interfaces import Interrupted
 
 fm = fault_matrix_tool()
 

@@ -24,8 +24,8 @@ from usrobot.drivers.canopen402 import CANopen402Robot, decode_statusword
 from usrobot import cli
 from usrobot.config import RunConfig, parse_config
 from usrobot.interfaces import DriverContext, SimClock
-from usrobot.servo.loop import ServoResult
-from usrobot.servo.task import run_servo_command
+from usrobot.servo.result import ServoResult
+from usrobot.servo.run import run_servo_command
 from usrobot.sim.world import SimWorldConfig
 
 REPO = Path(__file__).resolve().parents[1]

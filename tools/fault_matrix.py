@@ -350,13 +350,14 @@ class Recorder:
         return call
 
 
-def wrap(dev: Any, events: list[Event], throttle: tuple[float, float] | None = None) -> Any:
-    """The opened drivers behind recorders (same context, hence same clock and simulated world)."""
-    from usrobot.runtime import Devices
+def recorders(events: list[Event], throttle: tuple[float, float] | None = None) -> Any:
+    """An ``open_devices`` wrap: the opened drivers behind recorders, under the safety guard."""
 
-    switch = None if dev.switch is None else Recorder(dev.switch, "switch", events)
-    return Devices(Recorder(dev.robot, "robot", events), Recorder(dev.source, "source", events, throttle),
-                   switch, dev.context)  # fmt: skip
+    def wrap(robot: Any, source: Any, switch: Any) -> tuple[Any, Any, Any]:
+        sw = None if switch is None else Recorder(switch, "switch", events)
+        return Recorder(robot, "robot", events), Recorder(source, "source", events, throttle), sw
+
+    return wrap
 
 
 class _FarEnd:
@@ -418,7 +419,8 @@ class Run:
 
     @property
     def robot(self) -> Any:
-        return self.dev.robot
+        """The robot driver as recorded under the safety guard (its test aids: stop_times, command_log)."""
+        return self.dev.robot.driver
 
 
 def run_cli(command: str, d: dict[str, Any], out: Path, fault: Fault | None = None, at_s: float = 0.0) -> Run:
@@ -429,7 +431,6 @@ def run_cli(command: str, d: dict[str, Any], out: Path, fault: Fault | None = No
     import yaml
 
     import usrobot.campaign as campaign
-    import usrobot.servo.task as servo_task
     from usrobot.cli import main
     from usrobot.journal import Journal
     from usrobot.runtime import open_devices
@@ -446,9 +447,9 @@ def run_cli(command: str, d: dict[str, Any], out: Path, fault: Fault | None = No
 
     @contextlib.contextmanager
     def recorded(cfg: Any, context: Any = None) -> Iterator[Any]:
-        with open_devices(cfg, context) as dev:
+        with open_devices(cfg, context, wrap=recorders(events, throttle)) as dev:
             captured.append(dev)
-            yield wrap(dev, events, throttle)
+            yield dev
 
     class RecordingJournal(Journal):
         def append(self, record: dict[str, Any]) -> None:
@@ -464,13 +465,11 @@ def run_cli(command: str, d: dict[str, Any], out: Path, fault: Fault | None = No
     try:
         with (
             serial_far_end(fault, at_s),
-            _patched(campaign, "open_devices", recorded),
-            _patched(servo_task, "open_devices", recorded),
             _patched(campaign, "Journal", RecordingJournal),
             contextlib.redirect_stderr(err),
             contextlib.redirect_stdout(std),
         ):
-            code = main(argv)
+            code = main(argv, devices=recorded)
     finally:
         signal.signal(signal.SIGTERM, old_term)
     return Run(code, err.getvalue(), std.getvalue(), out, captured[0] if captured else None, events, appended)
@@ -602,8 +601,8 @@ def run_servo(fault: Fault | None, out: Path, d: dict[str, Any] | None = None, a
     row.outcome = "recovered" if fault is not None and fault.recovers and reason == "converged" else reason
     row.message = summary.get("message", run.stderr.strip())
     row.extra["summary"] = summary
-    world = run.dev.world if run.dev is not None else None
-    row.extra["true_px"] = world.line_pixels()[:2] if world is not None else None
+    truth = run.dev.context.truth if run.dev is not None else None
+    row.extra["true_px"] = truth.section_pixels() if truth is not None else None
     return measure(row, fault, run)
 
 

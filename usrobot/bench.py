@@ -37,8 +37,9 @@ from usrobot.calibration import solve_point_phantom
 from usrobot.campaign import plan_poses, run_campaign
 from usrobot.config import RunConfig, load_config, parse_config, read_yaml
 from usrobot.interfaces import Frame, ImageSource, ImageSourceError, Robot, TwistFrame
-from usrobot.runtime import Devices, open_devices
-from usrobot.servo.loop import ServoResult, ServoTask
+from usrobot.runtime import DriverWrap, open_devices
+from usrobot.servo.result import ServoResult
+from usrobot.servo.task import ServoTask
 from usrobot.servo.telemetry import Telemetry, read_csv
 from usrobot.spatial import PAPER_ROUGH, SpatialCalibration
 from usrobot.vision.params import VisionParams
@@ -215,20 +216,16 @@ class InstrumentedRobot:
         self._source.command_sent()
 
 
-def make_task(cfg: RunConfig, dev: Devices, source: ImageSource, robot: Robot | None = None, **kw: Any) -> ServoTask:
-    """A ``ServoTask`` of ``cfg`` on the opened devices, reading frames from ``source``."""
-    kw.setdefault("world", dev.world)
-    return ServoTask(
-        robot if robot is not None else dev.robot,
-        source,
-        kw.pop("servo", cfg.servo),
-        kw.pop("safety", cfg.safety),
-        cfg.vision,
-        cfg.probe.initial_calibration,
-        cfg.probe.center_rc(),
-        switch=dev.switch,
-        **kw,
-    )
+def instrumented(source_kw: dict[str, Any], robot_too: bool = False) -> tuple[DriverWrap, dict[str, Any]]:
+    """An ``open_devices`` wrap putting an ``InstrumentedSource`` (and ``InstrumentedRobot``) under the guard;
+    the dict gets the source as ``"source"`` once the devices are open."""
+    made: dict[str, Any] = {}
+
+    def wrap(robot: Robot, source: ImageSource, switch: Any) -> tuple[Any, Any, Any]:
+        src = made["source"] = InstrumentedSource(source, **source_kw)
+        return (InstrumentedRobot(robot, src) if robot_too else robot), src, switch
+
+    return wrap, made
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -259,13 +256,14 @@ def bench_latency(cfg_path: Path, n_frames: int, hold_frames: int = 100, episode
         pose = poses[k % len(poses)]
         k += 1
         tel = Telemetry()
-        with open_devices(cfg) as dev:
-            src = InstrumentedSource(dev.source, floors, max_frames=n_frames - done + servo.max_lost_frames + 1)
-            task = make_task(
+        wrap, made = instrumented(
+            {"floors": floors, "max_frames": n_frames - done + servo.max_lost_frames + 1}, robot_too=True
+        )
+        with open_devices(cfg, wrap=wrap) as dev:
+            src = made["source"]
+            task = ServoTask.from_config(
                 cfg,
                 dev,
-                src,
-                robot=InstrumentedRobot(dev.robot, src),
                 servo=servo,
                 target_px=pose.target_px,
                 theta_u_deg=pose.theta_u_deg,
@@ -322,7 +320,7 @@ def bench_convergence(paths: dict[str, Path], timeout_s: float | None = None) ->
 
             cfg = load(path, edit)
             with open_devices(cfg) as dev:
-                task = make_task(cfg, dev, dev.source)
+                task = ServoTask.from_config(cfg, dev)
                 t0 = time.perf_counter()
                 res: ServoResult = task.run()
                 wall = time.perf_counter() - t0
@@ -486,17 +484,18 @@ def bench_soak(cfg_path: Path, n_frames: int, tmp: Path) -> dict[str, Any]:
     def edit(data: dict[str, Any]) -> None:
         if isinstance(data.get("robot"), dict) and data["robot"].get("driver") == "sim":
             data["robot"]["command_log_len"] = 1000
+        data.setdefault("safety", {}).update(max_linear_m_s=1e-9, max_angular_deg_s=1e-7)
 
     cfg = load(cfg_path, edit)
     marks = tuple(sorted({max(n_frames // 9, 1), max(n_frames // 2, 1), n_frames}))
     servo = cfg.servo.model_copy(update={"timeout_s": 2.0 * n_frames + 60.0})  # beyond any frame period
-    safety = cfg.safety.model_copy(update={"max_linear_m_s": 1e-9, "max_angular_deg_s": 1e-7})
     tel = Telemetry(tmp / "soak_telemetry.csv")
     t0 = time.perf_counter()
+    wrap, made = instrumented({"max_frames": n_frames, "rss_at": marks})
     try:
-        with open_devices(cfg) as dev:
-            src = InstrumentedSource(dev.source, max_frames=n_frames, rss_at=marks)
-            res = make_task(cfg, dev, src, servo=servo, safety=safety, telemetry=tel).run()
+        with open_devices(cfg, wrap=wrap) as dev:
+            src = made["source"]
+            res = ServoTask.from_config(cfg, dev, servo=servo, telemetry=tel).run()
             sim_s = dev.clock.now()
     finally:
         tel.close()

@@ -23,10 +23,13 @@ import yaml
 from usrobot import geometry as geo
 from usrobot.calibration.solver import CalibrationError, CalibrationWarning
 from usrobot.config import GeneratedPoses, PoseTarget, RunConfig, parse_config, read_yaml
-from usrobot.interfaces import ConfigError, DriverError, ImageSourceError, SwitchReleased
+from usrobot.interfaces import ConfigError, DriverError, Interrupted
 from usrobot.journal import Journal, JournalError, cut_torn_tail, read_journal
-from usrobot.runtime import Devices, open_devices
-from usrobot.servo.loop import EXIT_CODES, RECOVERABLE, Interrupted, ServoResult, ServoTask, make_estimators
+from usrobot.outcome import Outcome, reason_of
+from usrobot.runtime import DeviceFactory, Devices, open_devices
+from usrobot.safety import SafetyViolation
+from usrobot.servo.result import ServoResult
+from usrobot.servo.task import ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.validation import TaskAborted
@@ -150,16 +153,16 @@ class _Progress:
             sys.stderr.write("\n")
 
 
-def run_campaign(cfg: RunConfig, out: Path, progress: bool = True) -> int:
+def run_campaign(cfg: RunConfig, out: Path, progress: bool = True, devices: DeviceFactory = open_devices) -> int:
     """``usrobot run``: a fresh campaign into an empty (or new) folder."""
     if out.exists() and any((out / n).exists() for n in ("campaign.yaml", "samples.jsonl")):
         raise ConfigError("--out", f"{out} already holds a campaign; use 'usrobot resume {out}'", str(out))
     out.mkdir(parents=True, exist_ok=True)
     (out / "campaign.yaml").write_text(yaml.safe_dump(cfg.data, sort_keys=False))
-    return _execute(cfg, out, CampaignState(), progress)
+    return _execute(cfg, out, CampaignState(), progress, devices)
 
 
-def resume_campaign(out: Path, progress: bool = True) -> int:
+def resume_campaign(out: Path, progress: bool = True, devices: DeviceFactory = open_devices) -> int:
     """``usrobot resume``: continue with the first pose not recorded; a torn journal tail is not used."""
     cfg_path = out / "campaign.yaml"
     if not cfg_path.exists():
@@ -175,7 +178,7 @@ def resume_campaign(out: Path, progress: bool = True) -> int:
         f"resume: {len(state.samples)} samples and {len(state.failures)} failed poses already recorded",
         file=sys.stderr,
     )
-    return _execute(cfg, out, state, progress)
+    return _execute(cfg, out, state, progress, devices)
 
 
 def _sample_record(pose: PlannedPose, res: ServoResult, t_s: float, model_samples: int) -> dict[str, Any]:
@@ -231,26 +234,27 @@ class _ServoModel:
         self.history.append(entry)
 
 
-def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) -> int:
+def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool, devices: DeviceFactory) -> int:
     poses = plan_poses(cfg.campaign.pose_list())
     done = state.done()
     todo = [p for p in poses if p.index not in done]
     (out / "poses").mkdir(exist_ok=True)
     bar = _Progress(progress)
     failures = len(state.failures)
-    exit_reason = "completed"
+    exit_reason = Outcome.COMPLETED
     message = ""
     samples = list(state.samples)
     wall0 = time.monotonic()
     sim_time = 0.0
     with (
-        open_devices(cfg) as dev,
+        devices(cfg) as dev,
         Journal(out / "samples.jsonl") as jr,
         Journal(out / "failures.jsonl") as jf,
         _StopOnInterrupt(dev) as interrupt,
     ):
         clock = dev.clock
         start = _start_pose(dev, out)
+        dev.robot.set_reference(start)  # the safety envelope's sphere and tilt: around the campaign's start
         pose_servo = cfg.campaign.servo_for_poses(cfg.servo)
         estimators = make_estimators(pose_servo)
         model = _ServoModel(cfg.probe.initial_calibration)
@@ -262,24 +266,17 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
             )
             tel = Telemetry(out / "poses" / f"{pose.index:03d}_telemetry.csv")
             try:
-                task = ServoTask(
-                    dev.robot,
-                    dev.source,
-                    pose_servo,
-                    cfg.safety,
-                    cfg.vision,
-                    model.calibration,
-                    cfg.probe.center_rc(),
-                    switch=dev.switch,
+                task = ServoTask.from_config(
+                    cfg,
+                    dev,
+                    servo=pose_servo,
+                    calibration=model.calibration,
                     target_px=pose.target_px,
                     theta_u_deg=pose.theta_u_deg,
                     reference_base_R_ee=start[:3, :3],
-                    safety_origin_base_T_ee=start,
                     estimators=estimators,
                     telemetry=tel,
                     hold_frames=cfg.campaign.hold_frames,
-                    world=dev.world,
-                    envelope_calibration=cfg.probe.initial_calibration,
                 )
                 res = task.run()
             finally:
@@ -307,19 +304,19 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
                     log.warning("pose %d failed: %s", pose.index, res.message)
             except JournalError as exc:
                 dev.robot.stop()
-                exit_reason, message = "journal", str(exc)
+                exit_reason, message = reason_of(exc)
                 break
             if not res.converged:
-                if res.reason not in RECOVERABLE:
+                if not res.reason.recoverable:
                     exit_reason, message = res.reason, f"pose {pose.index}: {res.message}"
                     break
                 if cfg.campaign.on_failure == "abort" or failures > cfg.campaign.max_failures:
-                    exit_reason, message = "campaign_failed", f"pose {pose.index}: {res.message}; aborting"
+                    exit_reason, message = Outcome.CAMPAIGN_FAILED, f"pose {pose.index}: {res.message}; aborting"
                     break
         sim_time = clock.now()
         wall_poses = time.monotonic() - wall0
         bar.done()
-        if exit_reason == "completed":
+        if exit_reason is Outcome.COMPLETED:
             try:
                 timing = {
                     "campaign_simulated_time_s": sim_time if clock.simulated else None,
@@ -327,7 +324,7 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
                     "servo_model_updates": model.history,
                 }
                 extras = _finish(cfg, dev, out, samples, start, timing)
-            except (KeyboardInterrupt, Interrupted, CalibrationError, DriverError, TaskAborted) as exc:
+            except (KeyboardInterrupt, Interrupted, CalibrationError, DriverError, TaskAborted, SafetyViolation) as exc:
                 dev.robot.stop()
                 exit_reason, message = _finish_failure(exc, len(samples))
             else:
@@ -336,13 +333,15 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
                 extras["total_wall_time_s"] = time.monotonic() - wall0
                 (out / "campaign_summary.json").write_text(json.dumps(extras, indent=2, default=float) + "\n")
     if interrupt.by is not None:
-        exit_reason, message = "interrupted", f"interrupted by {interrupt.by}"
-    if exit_reason != "completed":
+        exit_reason, message = Outcome.INTERRUPTED, f"interrupted by {interrupt.by}"
+    if exit_reason is not Outcome.COMPLETED:
         print(
             f"campaign stopped: {exit_reason}: {message}; robot stopped (samples kept: "
             f"{_records_on_disk(out / 'samples.jsonl', len(samples))} in {out / 'samples.jsonl'})",
             file=sys.stderr,
         )
+        from usrobot.cli import EXIT_CODES
+
         return EXIT_CODES.get(exit_reason, 7)
     return 0
 
@@ -374,20 +373,11 @@ class _StopOnInterrupt:
         return True
 
 
-def _finish_failure(exc: BaseException, n_samples: int) -> tuple[str, str]:
-    """Exit reason and message when solving, verification or the validation sweep could not finish."""
-    if isinstance(exc, KeyboardInterrupt | Interrupted):
-        name = exc.signal_name if isinstance(exc, Interrupted) else "SIGINT"
-        return "interrupted", f"interrupted by {name}"
-    if isinstance(exc, TaskAborted):
-        return exc.reason, str(exc)
+def _finish_failure(exc: BaseException, n_samples: int) -> tuple[Outcome, str]:
+    """Outcome and message when solving, verification or the validation sweep could not finish."""
     if isinstance(exc, CalibrationError):
-        return "campaign_failed", f"no calibration from {n_samples} samples: {exc}"
-    if isinstance(exc, SwitchReleased):
-        return "switch_released", str(exc)
-    if isinstance(exc, ImageSourceError):
-        return "image_source", f"image source: {exc}"
-    return "robot_fault", f"robot fault: {exc}"
+        return Outcome.CAMPAIGN_FAILED, f"no calibration from {n_samples} samples: {exc}"
+    return reason_of(exc)
 
 
 def _start_pose(dev: Devices, out: Path) -> np.ndarray:
@@ -428,11 +418,11 @@ def _finish(
 
     result = solve_samples(samples, cfg)
     calib_json = result.to_json_dict()
-    world = dev.world
+    truth = dev.context.truth
     extras: dict[str, Any] = {"n_samples": len(samples), **(timing or {})}
-    if world is not None:
-        extras["truth"] = world.truth.model_dump()
-        extras["error_vs_truth"] = calibration_error(result.calibration, world.truth)
+    if truth is not None:
+        extras["truth"] = truth.calibration.model_dump()
+        extras["error_vs_truth"] = calibration_error(result.calibration, truth.calibration)
         calib_json["error_vs_truth"] = extras["error_vs_truth"]
     (out / "calibration.json").write_text(json.dumps(calib_json, indent=2) + "\n")
     verification = None

@@ -12,11 +12,36 @@ import logging
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from usrobot import __version__, registry
-from usrobot.interfaces import ConfigError, UsrobotError
+from usrobot.interfaces import ConfigError, Interrupted, UsrobotError
+from usrobot.outcome import Outcome, reason_of
+
+if TYPE_CHECKING:
+    from usrobot.observer import Observer
+    from usrobot.runtime import DeviceFactory
 
 log = logging.getLogger("usrobot")
+
+#: How a task or a campaign ended -> process exit code (the module doc, and README "Safety and faults").
+EXIT_CODES: dict[Outcome, int] = {
+    Outcome.CONVERGED: 0,
+    Outcome.COMPLETED: 0,
+    Outcome.NOT_CONVERGED: 1,
+    Outcome.TIMEOUT: 1,
+    Outcome.CAMPAIGN_FAILED: 1,
+    Outcome.FEATURES_LOST: 4,
+    Outcome.IMAGE_SOURCE: 4,
+    Outcome.ROBOT_FAULT: 3,
+    Outcome.SWITCH_RELEASED: 3,
+    Outcome.SAFETY: 5,
+    Outcome.JOURNAL: 6,
+    Outcome.EXCEPTION: 7,
+    Outcome.INTERRUPTED: 130,
+}
+#: usage or config error (nothing opened)
+EXIT_USAGE = 2
 
 
 def _cmd_drivers(args: argparse.Namespace) -> int:
@@ -48,11 +73,10 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_servo(args: argparse.Namespace) -> int:
-    from usrobot.servo.loop import EXIT_CODES
-    from usrobot.servo.task import run_servo_command
+    from usrobot.servo.run import run_servo_command
 
     cfg = _load(args.config)
-    res = run_servo_command(cfg, Path(args.out), plots=not args.no_plots)
+    res = run_servo_command(cfg, Path(args.out), plots=not args.no_plots, **args.inject)
     s = res.summary()
     print(
         f"servo: {res.reason}: {res.message}; final error {res.final_error_px:.2f} px, "
@@ -60,20 +84,20 @@ def _cmd_servo(args: argparse.Namespace) -> int:
         f"compute median {s['compute_ms_median'] or 0:.3f} ms p99 {s['compute_ms_p99'] or 0:.3f} ms"
     )
     print(f"wrote {args.out}/telemetry.csv, summary.json, fig4-6 PNGs")
-    return EXIT_CODES.get(res.reason, 7)
+    return EXIT_CODES[res.reason]
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from usrobot.campaign import run_campaign
 
     cfg = _load(args.config)
-    return run_campaign(cfg, Path(args.out), progress=not args.quiet)
+    return run_campaign(cfg, Path(args.out), progress=not args.quiet, **args.inject)
 
 
 def _cmd_resume(args: argparse.Namespace) -> int:
     from usrobot.campaign import resume_campaign
 
-    return resume_campaign(Path(args.dir), progress=not args.quiet)
+    return resume_campaign(Path(args.dir), progress=not args.quiet, **args.inject)
 
 
 def _cmd_solve(args: argparse.Namespace) -> int:
@@ -129,15 +153,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _on_sigterm(signum: int, frame: object) -> None:
-    from usrobot.servo.loop import Interrupted
-
     raise Interrupted("SIGTERM")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``usrobot`` console script."""
+def main(
+    argv: list[str] | None = None, *, devices: DeviceFactory | None = None, observer: Observer | None = None
+) -> int:
+    """Entry point of the ``usrobot`` console script; ``devices`` (how drivers are opened) and ``observer`` (who
+    watches the tasks) are for in-process callers: the fault matrix, a live view."""
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
+    args.inject = {k: v for k, v in (("devices", devices), ("observer", observer)) if v is not None}
     if args.command == "bench":
         args.bench_args = extra
     elif extra:
@@ -148,18 +174,13 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args))
     except ConfigError as exc:
         print(exc.one_line(), file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted by SIGINT", file=sys.stderr)
-        return 130
+        return EXIT_USAGE
+    except (KeyboardInterrupt, Interrupted) as exc:
+        print(reason_of(exc)[1], file=sys.stderr)
+        return EXIT_CODES[Outcome.INTERRUPTED]
     except UsrobotError as exc:
-        from usrobot.servo.loop import Interrupted
-
-        if isinstance(exc, Interrupted):
-            print(str(exc), file=sys.stderr)
-            return 130
         print(f"error: {exc}", file=sys.stderr)
-        return 7
+        return EXIT_CODES[Outcome.EXCEPTION]
     except Exception as exc:
         if args.log_level == "debug":
             raise
@@ -167,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             f"internal error: {type(exc).__name__}: {exc} (rerun with --log-level debug for details)",
             file=sys.stderr,
         )
-        return 7
+        return EXIT_CODES[Outcome.EXCEPTION]
 
 
 if __name__ == "__main__":

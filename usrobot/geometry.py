@@ -5,8 +5,14 @@ Transforms are 4x4 arrays named ``a_T_b``: they map points from frame b to frame
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+#: ``theta_u_fast`` hands rotations within about 26 deg of a half turn (cos theta < -0.9) to scipy: there the
+#: antisymmetric part of R, which the closed form reads, loses precision.
+_NEAR_HALF_TURN_COS = -0.9
 
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -29,14 +35,6 @@ def inv(a_T_b: np.ndarray) -> np.ndarray:
     return out
 
 
-def compose(*transforms: np.ndarray) -> np.ndarray:
-    """Product ``T1 @ T2 @ ...`` of homogeneous transforms."""
-    out = np.eye(4)
-    for T in transforms:
-        out = out @ T
-    return out
-
-
 def transform_points(a_T_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     """Map (N, 3) or (3,) points from frame b to frame a."""
     p = np.asarray(points_b, dtype=float)
@@ -52,6 +50,18 @@ def skew(v: np.ndarray) -> np.ndarray:
 def theta_u(R: np.ndarray) -> np.ndarray:
     """Theta-u (rotation vector, rad) of a rotation matrix: axis u times angle theta."""
     return Rotation.from_matrix(R).as_rotvec()
+
+
+def theta_u_fast(R: np.ndarray) -> np.ndarray:
+    """``theta_u`` in closed form, for per-frame paths (scipy's general conversion only near a half turn)."""
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    cos = 0.5 * (a + e + i - 1.0)
+    if cos < _NEAR_HALF_TURN_COS:
+        return theta_u(R)
+    x, y, z = h - f, c - g, d - b  # 2 sin(theta) u
+    s = 0.5 * math.sqrt(x * x + y * y + z * z)
+    k = 0.5 * math.atan2(s, cos) / s if s > 1e-12 else 0.5
+    return np.array([k * x, k * y, k * z])
 
 
 def rotation_from_theta_u(thetau: np.ndarray) -> np.ndarray:

@@ -17,9 +17,17 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
+from usrobot.outcome import Outcome
+
 
 class UsrobotError(Exception):
-    """Base of every error usrobot raises on purpose."""
+    """Base of every error usrobot raises on purpose.
+
+    A subclass that ends a task in a known way names it: ``outcome`` (an ``Outcome``) and ``prefix`` (the start of
+    its one-line message), read by ``usrobot.outcome.reason_of``; without them an error is an ``EXCEPTION``.
+    """
+
+    prefix: ClassVar[str] = ""
 
 
 class ConfigError(UsrobotError):
@@ -43,9 +51,15 @@ class DriverError(UsrobotError):
 class RobotFault(DriverError):
     """The robot is (or went) in a state where it must not move: protective stop, lost link, drive fault."""
 
+    outcome: ClassVar[Outcome] = Outcome.ROBOT_FAULT
+    prefix: ClassVar[str] = "robot fault: "
+
 
 class ImageSourceError(DriverError):
     """The image source died or returned something that is not a frame."""
+
+    outcome: ClassVar[Outcome] = Outcome.IMAGE_SOURCE
+    prefix: ClassVar[str] = "image source: "
 
 
 class FrameTimeout(ImageSourceError):
@@ -54,6 +68,18 @@ class FrameTimeout(ImageSourceError):
 
 class SwitchReleased(DriverError):
     """The operator's enable (dead-man) switch is not held, or its line was lost."""
+
+    outcome: ClassVar[Outcome] = Outcome.SWITCH_RELEASED
+
+
+class Interrupted(UsrobotError):
+    """The operator asked to stop (SIGINT / SIGTERM)."""
+
+    outcome: ClassVar[Outcome] = Outcome.INTERRUPTED
+
+    def __init__(self, signal_name: str = "SIGINT") -> None:
+        self.signal_name = signal_name
+        super().__init__(f"interrupted by {signal_name}")
 
 
 class Clock(abc.ABC):
@@ -239,7 +265,13 @@ class Robot(Driver):
 
     @abc.abstractmethod
     def stop(self) -> None:
-        """Command zero velocity now. Must never raise: it is called on every exit path."""
+        """Command zero velocity now. Must never raise: it is called on every exit path.
+
+        Must also be safe to call from another thread, even while another call of the driver is in progress:
+        on the wall clock the safety guard's command watchdog (``usrobot.safety``) calls it from its own thread
+        when the command stream stalls (the guard serialises its own calls, but a stalled call is exactly when
+        the watchdog must get through).
+        """
 
     @abc.abstractmethod
     def fault(self) -> str | None:

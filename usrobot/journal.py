@@ -5,11 +5,15 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
+
+from usrobot.outcome import Outcome
 
 
 class JournalError(Exception):
     """The journal could not be written (disk full, I/O error): the run must stop."""
+
+    outcome: ClassVar[Outcome] = Outcome.JOURNAL
 
 
 class Journal:

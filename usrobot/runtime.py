@@ -1,4 +1,5 @@
-"""Building a run from a validated config: clock, simulated world, drivers; and opening them safely.
+"""Building a run from a validated config: clock, simulated world, drivers; and opening them safely, the robot
+behind the safety guard.
 
 With ``recording_dir`` set, the image source is wrapped in a ``RecordingSource``: every grabbed frame is
 stored with the robot pose at grab time (``usrobot.recording``), for replay by the ``files`` source.
@@ -9,7 +10,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +22,7 @@ from usrobot.interfaces import (
     Clock,
     DriverContext,
     EnableSwitch,
+    GroundTruth,
     ImageSource,
     Robot,
     RobotFault,
@@ -27,16 +30,24 @@ from usrobot.interfaces import (
     WallClock,
 )
 from usrobot.recording import Recorder, RecordingSource
+from usrobot.safety import SafetyGuard
 from usrobot.sim.world import World
 
 log = logging.getLogger(__name__)
 
 
+#: Wraps the opened drivers (robot, image source, enable switch) before the guard goes around the robot: test
+#: spies and benchmark instrumentation sit there, so they see what the devices themselves receive.
+DriverWrap = Callable[
+    [Robot, ImageSource, EnableSwitch | None], tuple[Robot, ImageSource, EnableSwitch | None]
+]
+
+
 @dataclass
 class Devices:
-    """The opened drivers of a run."""
+    """The opened drivers of a run; ``robot`` is the safety guard around the robot driver (``usrobot.safety``)."""
 
-    robot: Robot
+    robot: SafetyGuard
     source: ImageSource
     switch: EnableSwitch | None
     context: DriverContext
@@ -45,10 +56,9 @@ class Devices:
     def clock(self) -> Clock:
         return self.context.clock
 
-    @property
-    def world(self) -> World | None:
-        w = self.context.shared.get("world")
-        return w if isinstance(w, World) else None
+
+#: How a command gets its devices: ``open_devices`` or a wrapper of it (the fault matrix, the benchmark).
+DeviceFactory = Callable[[RunConfig], AbstractContextManager[Devices]]
 
 
 def make_context(cfg: RunConfig) -> DriverContext:
@@ -57,7 +67,8 @@ def make_context(cfg: RunConfig) -> DriverContext:
     ctx = DriverContext(clock=clock, config_dir=str(Path(cfg.path).resolve().parent))
     if cfg.sim is not None:
         size = cfg.probe.image_size_px
-        ctx.shared["world"] = World(cfg.sim, (size.rows, size.cols), cfg.probe.center_rc())
+        world = ctx.shared["world"] = World(cfg.sim, (size.rows, size.cols), cfg.probe.center_rc())
+        ctx.truth = GroundTruth(world.truth, lambda: world.line_pixels()[:2], world.line_dirs[:2])
     return ctx
 
 
@@ -76,41 +87,47 @@ def _pose_or_none(robot: Robot) -> np.ndarray | None:
         return None
 
 
+def _logged(what: str, call: Callable[[], object]) -> Callable[[], None]:
+    """``call`` for an exit path: an exception is logged, never raised (everything else must still close)."""
+
+    def run() -> None:
+        try:
+            call()
+        except Exception:
+            log.exception("%s failed", what)
+
+    return run
+
+
 @contextlib.contextmanager
-def open_devices(cfg: RunConfig, context: DriverContext | None = None) -> Iterator[Devices]:
-    """Construct and open the drivers; on any exit the robot is stopped and everything is closed."""
+def open_devices(
+    cfg: RunConfig, context: DriverContext | None = None, wrap: DriverWrap | None = None
+) -> Iterator[Devices]:
+    """Construct and open the drivers, put the safety guard around the robot; on any exit the robot is stopped
+    and everything is closed. ``wrap`` (test spies, instrumentation) wraps the opened drivers under the guard."""
     ctx = context or make_context(cfg)
     specs = cfg.drivers
-    opened: list = []
-    robot = source = switch = None
-    recorder: Recorder | None = None
-    try:
+    with contextlib.ExitStack() as stack:
         robot = specs["robot"].cls(specs["robot"].options, ctx)
         source = specs["image_source"].cls(specs["image_source"].options, ctx)
         session = recording_path(cfg, ctx)
         if session is not None:  # before anything is opened: an existing recording is refused here
             recorder = Recorder(session, frame_period_s=source.frame_period_s)
+            # closed with its source; here too when the source never opened
+            stack.callback(_logged(f"closing the recording {recorder.directory}", recorder.close))
             source = RecordingSource(source, recorder, lambda r=robot: _pose_or_none(r))
+        switch = None
         if "enable_switch" in specs:
             switch = specs["enable_switch"].cls(specs["enable_switch"].options, ctx)
         for drv in (switch, source, robot):
             if drv is not None:
                 drv.open()
-                opened.append(drv)
-        yield Devices(robot, source, switch, ctx)
-    finally:
-        if robot is not None and robot.is_open:
-            try:
-                robot.stop()
-            except Exception:  # stop() must not raise; log and carry on closing
-                log.exception("robot.stop() raised while closing")
-        for drv in reversed(opened):
-            try:
-                drv.close()
-            except Exception:
-                log.exception("closing %s failed", type(drv).__name__)
-        if recorder is not None:  # closed with its source; here too when the source never opened
-            try:
-                recorder.close()
-            except Exception:
-                log.exception("closing the recording %s failed", recorder.directory)
+                stack.callback(_logged(f"closing {type(drv).__name__}", drv.close))
+        stack.callback(_logged("robot.stop() while closing", robot.stop))  # stop() must not raise; log it
+        if wrap is not None:
+            robot, source, switch = wrap(robot, source, switch)
+        guard = SafetyGuard(
+            robot, cfg.safety, cfg.probe.initial_calibration, ctx.clock, source.frame_period_s, switch
+        )
+        stack.callback(guard.close)
+        yield Devices(guard, source, switch, ctx)

@@ -1,4 +1,8 @@
-"""After a campaign: the verification run (sec. V.B second experiment) and the straightness sweep (sec. V.C)."""
+"""After a campaign: the verification run (sec. V.B second experiment) and the straightness sweep (sec. V.C).
+
+Both move the arm through the safety guard (``Devices.robot``): ``move_to`` declares each transfer to it
+(``set_reference`` with ``path_from``), the sweep commands its twists through ``command``.
+"""
 
 from __future__ import annotations
 
@@ -11,44 +15,53 @@ import numpy as np
 from usrobot import geometry as geo
 from usrobot.config import RunConfig
 from usrobot.interfaces import RobotFault, UsrobotError
+from usrobot.outcome import Outcome
 from usrobot.runtime import Devices
-from usrobot.servo.control import saturate
-from usrobot.servo.loop import RECOVERABLE, ServoTask, make_estimators
+from usrobot.servo.task import ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.vision.extract import extract_points
+
+#: ``move_to`` is there when the flange is this close to the target (m, deg)
+MOVE_TOLERANCE_M = 5e-5
+MOVE_TOLERANCE_DEG = 0.02
+#: ``move_to``'s proportional gain (1/s) on the position and orientation errors
+MOVE_GAIN_PER_S = 2.0
+#: the sweep stops seeing the string before this many frames: no line to fit
+MIN_SWEEP_FRAMES = 10
 
 
 class TaskAborted(UsrobotError):
     """A servo task after the poses (verification) ended by a stop cause that must end the campaign."""
 
-    def __init__(self, reason: str, message: str) -> None:
-        self.reason = reason
+    def __init__(self, outcome: Outcome, message: str) -> None:
+        self.outcome = outcome
         super().__init__(message)
 
 
-def move_to(dev: Devices, target_base_T_ee: np.ndarray, cfg: RunConfig, timeout_s: float = 30.0) -> None:
-    """Closed-loop Cartesian move of the flange to a pose, at frame rate, within the safety limits."""
+def move_to(dev: Devices, target_base_T_ee: np.ndarray, timeout_s: float = 30.0) -> None:
+    """Closed-loop Cartesian move of the flange to a pose, at frame rate, through the safety guard (which ramps
+    and saturates the twists and checks the envelope around the segment from here to the target)."""
     robot, clock = dev.robot, dev.clock
     period = dev.source.frame_period_s
-    vmax = cfg.safety.max_linear_m_s
-    wmax = math.radians(cfg.safety.max_angular_deg_s)
     t_end = clock.now() + timeout_s
+    declared = False
     try:
         while clock.now() < t_end:
-            if dev.switch is not None:
-                dev.switch.check()
             T = robot.pose()
+            if not declared:  # the transfer's envelope: around the segment from here to the target
+                robot.set_reference(target_base_T_ee, path_from=T)
+                declared = True
             dp = target_base_T_ee[:3, 3] - T[:3, 3]
             dw = geo.theta_u(target_base_T_ee[:3, :3] @ T[:3, :3].T)
-            if np.linalg.norm(dp) < 5e-5 and np.linalg.norm(dw) < math.radians(0.02):
+            if np.linalg.norm(dp) < MOVE_TOLERANCE_M and np.linalg.norm(dw) < math.radians(MOVE_TOLERANCE_DEG):
                 return
-            twist = saturate(np.concatenate([dp, dw]) * 2.0, vmax, wmax)
-            robot.send_velocity(twist, "base")
+            robot.command(np.concatenate([dp, dw]) * MOVE_GAIN_PER_S, "base")  # saturated, ramped by the guard
             clock.sleep(period)
         raise RobotFault(f"move to the start pose did not finish within {timeout_s:g} s")
     finally:
         robot.stop()
+        robot.set_reference(target_base_T_ee)
 
 
 def run_verification(
@@ -57,28 +70,22 @@ def run_verification(
     """Run the ``servo:`` task from the start pose with the rough and with the calibrated parameters."""
     results: dict[str, Any] = {}
     for label, calib in (("rough", cfg.probe.initial_calibration), ("calibrated", calibrated)):
-        move_to(dev, start, cfg)
+        move_to(dev, start)
         tel = Telemetry(out / f"verification_{label}_telemetry.csv")
         try:
-            task = ServoTask(
-                dev.robot,
-                dev.source,
-                cfg.servo,
-                cfg.safety,
-                cfg.vision,
-                calib,
-                cfg.probe.center_rc(),
-                switch=dev.switch,
+            task = ServoTask.from_config(
+                cfg,
+                dev,
+                calibration=calib,
                 reference_base_R_ee=start[:3, :3],
-                safety_origin_base_T_ee=start,
                 estimators=make_estimators(cfg.servo),
                 telemetry=tel,
-                world=dev.world,
+                info={"kind": "verification", "servo_model": label},
             )
             res = task.run()
         finally:
             tel.close()
-        if not res.converged and res.reason not in RECOVERABLE:
+        if not res.converged and not res.reason.recoverable:
             raise TaskAborted(res.reason, f"verification ({label} parameters): {res.message}")
         results[label] = {
             "converged": res.converged,
@@ -121,7 +128,7 @@ def run_validation_sweep(
     robot, clock, source = dev.robot, dev.clock, dev.source
     sweep_start = start.copy()
     sweep_start[:3, 3] += np.asarray(v.start_offset_m)
-    move_to(dev, sweep_start, cfg)
+    move_to(dev, sweep_start)
     ee_T_probe = calibrated.ee_T_probe()
     W = geo.twist_transform(ee_T_probe)
     w = 2 * math.pi / v.period_s
@@ -130,8 +137,7 @@ def run_validation_sweep(
     t0 = clock.now()
     try:
         while clock.now() - t0 < v.duration_s:
-            if dev.switch is not None:
-                dev.switch.check()
+            robot.check_enabled()
             frame = source.grab(timeout_s=2.5 * source.frame_period_s)
             T = robot.pose()
             res = extract_points(frame.image, None, cfg.vision)
@@ -150,13 +156,10 @@ def run_validation_sweep(
                     amp_rot * w * math.cos(w * t + 0.5),
                 ]
             )
-            twist_ee = saturate(
-                W @ twist_probe, cfg.safety.max_linear_m_s, math.radians(cfg.safety.max_angular_deg_s)
-            )
-            robot.send_velocity(twist_ee, "ee")
+            robot.command(W @ twist_probe, "ee")  # saturated (and ramped from rest) by the guard
     finally:
         robot.stop()
-    if len(pixels) < 10:
+    if len(pixels) < MIN_SWEEP_FRAMES:
         raise RobotFault(f"validation sweep saw the string in only {len(pixels)} frames")
     px = np.asarray(pixels)
     Ts = np.asarray(poses)

@@ -1,5 +1,6 @@
-"""Control law of the adaptive ultrasound visual servo: redundancy task (eqs. (5)-(7)), velocity (eq. (8)),
-gains, saturation and the probe-to-end-effector twist (eq. (9)).
+"""Control laws of the adaptive ultrasound visual servo: redundancy task (eqs. (5)-(7)), velocity (eq. (8)),
+gains, saturation and the probe-to-end-effector twist (eq. (9)); the laws as strategies (paper, translation-only
+phase, decoupled), chosen once from the config.
 
 Twists are ``(vx, vy, vz, wx, wy, wz)`` (m/s, rad/s). The probe twist is the probe's body twist (velocity of
 the probe frame w.r.t. the base, expressed in the probe frame, at its origin): the convention of eq. (3).
@@ -10,11 +11,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from usrobot.geometry import twist_transform
 from usrobot.servo.interaction import interaction_matrix, pseudo_inverse
+
+if TYPE_CHECKING:
+    from usrobot.config import ServoConfig
 
 #: A gain schedule: lambda as a function of the task norm ``||e||``.
 Gain = Callable[[float], float]
@@ -131,10 +136,15 @@ class ServoOutput:
 
 
 class ServoLaw:
-    """One iteration of the adaptive law: eq. (3) -> L+ (rank 3/4) -> eqs. (5)-(8) -> eq. (9) -> saturation.
+    """The paper's law, one iteration: eq. (3) -> L+ (rank 3/4) -> eqs. (5)-(8) -> eq. (9) -> saturation.
 
     ``ee_T_probe``: the current spatial calibration (settable); limits (m/s, rad/s) apply to the ee twist.
+    Subclasses (``TranslationLaw``, ``DecoupledLaw``) replace the velocity of eqs. (5)-(8): a law is chosen
+    once, from the config (``make_schedule``), never per call.
     """
+
+    #: saturate the ee twist with one factor for all six components (else each part on its own)
+    keep_direction: bool = False
 
     def __init__(
         self,
@@ -167,36 +177,20 @@ class ServoLaw:
         self._W = twist_transform(self._ee_T_probe)
 
     def step(
-        self,
-        points_m: np.ndarray,
-        desired_m: np.ndarray,
-        u_probe: np.ndarray,
-        thetau: np.ndarray,
-        rank: int,
-        translation_only: bool = False,
-        decoupled: bool = False,
+        self, points_m: np.ndarray, desired_m: np.ndarray, u_probe: np.ndarray, thetau: np.ndarray, rank: int
     ) -> ServoOutput:
         """Control for one frame.
 
         ``points_m``, ``desired_m``: (2, 2) measured and desired ``(x, y)`` of P1, P2 in the probe frame (m);
         ``u_probe``: (2, 3) estimated wire directions in the probe frame; ``thetau``: (3,) rad, theta-u of
-        ``desired_R_current`` (see ``secondary_task_gradient``); ``rank``: 3 or 4 (``choose_rank``);
-        ``translation_only``: solve the visual task with the three translations alone (no rotation).
+        ``desired_R_current`` (see ``secondary_task_gradient``); ``rank``: 3 or 4 (``choose_rank``).
         """
         p = np.asarray(points_m, dtype=float)
         e1 = p.reshape(4) - np.asarray(desired_m, dtype=float).reshape(4)
         L = interaction_matrix(p[0], p[1], u_probe[0], u_probe[1])
-        if decoupled and not translation_only and self.secondary_gain is not None:
-            v, norm, lam = self._decoupled(L, e1, thetau)
-            # one factor for the whole twist: scaled part by part, the translation that cancels the
-            # rotation's image motion would be cut while the rotation went on (the sections then drifted
-            # apart by up to 90 px in campaign poses)
-            keep_direction = True
-        else:
-            v, norm, lam = self._redundancy(L, e1, thetau, rank, translation_only)
-            keep_direction = False
+        v, norm, lam = self._velocity(L, e1, thetau, rank)
         v_ee_raw = self._W @ v
-        v_ee = saturate(v_ee_raw, self.max_linear_m_s, self.max_angular_rad_s, keep_direction=keep_direction)
+        v_ee = saturate(v_ee_raw, self.max_linear_m_s, self.max_angular_rad_s, keep_direction=self.keep_direction)
         return ServoOutput(
             twist_probe=v,
             twist_ee=v_ee,
@@ -207,9 +201,63 @@ class ServoLaw:
             e1=e1,
         )
 
-    def _decoupled(self, L: np.ndarray, e1: np.ndarray, thetau: np.ndarray) -> tuple[np.ndarray, float, float]:
-        """Rotation from the secondary task alone; translations regulate e1 and cancel the image motion the
-        rotation is predicted to cause: ``v_t = -L_t+ (lambda e1 + L_w w)``, ``w = -lambda_s thetau``."""
+    def _velocity(
+        self, L: np.ndarray, e1: np.ndarray, thetau: np.ndarray, rank: int
+    ) -> tuple[np.ndarray, float, float]:
+        """Eqs. (5)-(8): probe twist, ``||e||`` and lambda (with a secondary gain, the gain schedule sees the
+        visual part only)."""
+        if self.secondary_gain is None:
+            e = task_function(pseudo_inverse(L, rank), L, e1, secondary_task_gradient(thetau))
+            norm = math.sqrt(float(e @ e))
+            lam = float(self.gain(norm))
+            return velocity(e, lam), norm, lam
+        Lp = pseudo_inverse(L, rank)
+        primary = Lp @ e1
+        g = secondary_task_gradient(thetau)
+        secondary = g - Lp @ (L @ g)
+        e = primary + secondary
+        norm = math.sqrt(float(e @ e))
+        lam = float(self.gain(math.sqrt(float(primary @ primary))))
+        return -lam * primary - self.secondary_gain * secondary, norm, lam
+
+
+class TranslationLaw(ServoLaw):
+    """The visual task on the three translations alone (least squares of the 4x3 block of L), no rotation: far
+    from the target translations can join the sections on it (3 constraints), while rotating with an uncertain
+    L_s there only couples the tasks and tilts the probe."""
+
+    def _velocity(
+        self, L: np.ndarray, e1: np.ndarray, thetau: np.ndarray, rank: int
+    ) -> tuple[np.ndarray, float, float]:
+        e = np.zeros(6)
+        e[:3] = np.linalg.pinv(L[:, :3]) @ e1
+        norm = math.sqrt(float(e @ e))
+        lam = float(self.gain(norm))
+        return velocity(e, lam), norm, lam
+
+
+class DecoupledLaw(ServoLaw):
+    """Rotation from the secondary task alone; translations regulate e1 and cancel the image motion the
+    rotation is predicted to cause: ``v_t = -L_t+ (lambda e1 + L_w w)``, ``w = -lambda_s thetau``.
+
+    The twist is saturated with one factor: scaled part by part, the translation that cancels the rotation's
+    image motion would be cut while the rotation went on (the sections then drifted apart by up to 90 px in
+    campaign poses).
+    """
+
+    keep_direction = True
+
+    def __init__(
+        self, gain: Gain, ee_T_probe: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float,
+        secondary_gain: float | None = None,
+    ) -> None:  # fmt: skip
+        if secondary_gain is None:
+            raise ValueError("the decoupled law needs a secondary gain (the orientation task's own)")
+        super().__init__(gain, ee_T_probe, max_linear_m_s, max_angular_rad_s, secondary_gain)
+
+    def _velocity(
+        self, L: np.ndarray, e1: np.ndarray, thetau: np.ndarray, rank: int
+    ) -> tuple[np.ndarray, float, float]:
         Lt_pinv = np.linalg.pinv(L[:, :3])
         w = -self.secondary_gain * np.asarray(thetau, dtype=float)
         primary = Lt_pinv @ e1
@@ -220,31 +268,57 @@ class ServoLaw:
         v[3:] = w
         return v, norm, lam
 
-    def _redundancy(
-        self, L: np.ndarray, e1: np.ndarray, thetau: np.ndarray, rank: int, translation_only: bool
-    ) -> tuple[np.ndarray, float, float]:
-        """Eqs. (5)-(8): probe twist, ``||e||`` and lambda (the visual task alone on the translations with
-        ``translation_only``; with a secondary gain, the gain schedule sees the visual part only)."""
-        if translation_only:
-            # the visual task on the three translations only (least squares of the 4x3 block), no rotation
-            e = np.zeros(6)
-            e[:3] = np.linalg.pinv(L[:, :3]) @ e1
-            if self.secondary_gain is not None:
-                primary, secondary, e = e, np.zeros(6), None
-        else:
-            e = None
-            if self.secondary_gain is None:
-                e = task_function(pseudo_inverse(L, rank), L, e1, secondary_task_gradient(thetau))
-            else:
-                Lp = pseudo_inverse(L, rank)
-                primary = Lp @ e1
-                g = secondary_task_gradient(thetau)
-                secondary = g - Lp @ (L @ g)
-        if e is not None:
-            norm = math.sqrt(float(e @ e))
-            lam = float(self.gain(norm))
-            return velocity(e, lam), norm, lam
-        e = primary + secondary
-        norm = math.sqrt(float(e @ e))
-        lam = float(self.gain(math.sqrt(float(primary @ primary))))
-        return -lam * primary - self.secondary_gain * secondary, norm, lam
+
+#: The translation-only phase starts at this many gates of visual error (and ends below one gate).
+FAR_GATES = 3.0
+
+
+class LawSchedule:
+    """Which law runs on a frame: here always the same one (``make_schedule`` picks the schedule once)."""
+
+    translation_only = False
+
+    def __init__(self, law: ServoLaw) -> None:
+        self.law = law
+
+    def select(self, err_px: float) -> ServoLaw:
+        """The law for a frame with visual error ``err_px`` (max over P1, P2)."""
+        return self.law
+
+
+class GatedSchedule(LawSchedule):
+    """The translation-only phase: ``TranslationLaw`` from ``FAR_GATES`` gates of visual error on, the full law
+    again once below one gate (hysteresis); it starts in the translation phase."""
+
+    def __init__(self, law: ServoLaw, translation: TranslationLaw, gate_px: float) -> None:
+        super().__init__(law)
+        self.translation = translation
+        self.gate_px = gate_px
+        self.translation_only = True
+
+    def select(self, err_px: float) -> ServoLaw:
+        if err_px > FAR_GATES * self.gate_px:
+            self.translation_only = True
+        elif err_px < self.gate_px:
+            self.translation_only = False
+        return self.translation if self.translation_only else self.law
+
+
+def make_gain(cfg: ServoConfig) -> ConstantGain | AdaptiveGain:
+    """Constant lambda or adaptive gain from the config."""
+    g = cfg.gain
+    if g.kind == "adaptive":
+        return AdaptiveGain(g.gain_at_zero, g.gain_at_infinity, g.slope_at_zero)
+    return ConstantGain(g.lambda_)
+
+
+def make_schedule(
+    cfg: ServoConfig, ee_T_probe: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float
+) -> LawSchedule:
+    """The laws of ``servo:``: ``law`` (paper / decoupled), behind the translation-only phase when
+    ``secondary_task_gate_px`` > 0."""
+    args = (make_gain(cfg), ee_T_probe, max_linear_m_s, max_angular_rad_s, cfg.gain.secondary)
+    law = DecoupledLaw(*args) if cfg.law == "decoupled" else ServoLaw(*args)
+    if cfg.secondary_task_gate_px > 0:
+        return GatedSchedule(law, TranslationLaw(*args), cfg.secondary_task_gate_px)
+    return LawSchedule(law)

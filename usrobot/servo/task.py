@@ -1,52 +1,398 @@
-"""``usrobot servo``: one visual-servo task from a config, with telemetry, summary and plots."""
+"""One visual-servo task, one iteration per frame, in steps: acquire -> measure -> command -> statistics ->
+convergence / hold.
+
+Works with any ``ImageSource`` and the safety guard around any ``Robot`` (``Devices``). Every way out
+(convergence, timeout, lost features, robot fault, safety violation, exception, Ctrl-C) goes through
+``robot.stop()``; how it ended is an ``Outcome`` (``usrobot.outcome.reason_of`` for the exceptions).
+"""
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
+import logging
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from usrobot.config import RunConfig
-from usrobot.runtime import open_devices
-from usrobot.servo.loop import ServoResult, ServoTask
-from usrobot.servo.plots import plot_servo
-from usrobot.servo.telemetry import Telemetry
+from usrobot import geometry as geo
+from usrobot.config import SafetyConfig, ServoConfig
+from usrobot.interfaces import Frame, FrameTimeout, ImageSourceError, UsrobotError
+from usrobot.observer import NULL_OBSERVER, Observer
+from usrobot.outcome import Outcome, reason_of
+from usrobot.servo.control import ServoOutput, make_schedule
+from usrobot.servo.estimator import LineEstimator, points_to_base
+from usrobot.servo.identity import SectionIdentity
+from usrobot.servo.interaction import choose_rank, interaction_matrix
+from usrobot.servo.result import ConvergenceHold, IterationStats, ServoResult
+from usrobot.servo.telemetry import INDEX, Telemetry
+from usrobot.spatial import SpatialCalibration
+from usrobot.vision.extract import PointsResult, extract_points
+from usrobot.vision.params import VisionParams
+
+if TYPE_CHECKING:
+    from usrobot.config import RunConfig
+    from usrobot.runtime import Devices
+
+log = logging.getLogger(__name__)
+
+#: The wire estimators learn only from frames whose sections are at least this far apart (px): closer, which
+#: section is which is uncertain.
+ESTIMATE_MIN_SEP_PX = 8.0
+#: A grab waits this many frame periods for its frame (at least ``MIN_GRAB_TIMEOUT_S``) before the frame counts
+#: as lost.
+GRAB_TIMEOUT_PERIODS = 2.5
+MIN_GRAB_TIMEOUT_S = 0.05
+#: One section found where the two were within this many rank-3 thresholds last frame: they joined (P1 = P2).
+JOINED_THRESHOLDS = 2.0
 
 
-def run_servo_command(cfg: RunConfig, out_dir: Path, plots: bool = True) -> ServoResult:
-    """Open the drivers, run the ``servo:`` task, write telemetry.csv, summary.json and the Fig. 4-6 plots."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tel = Telemetry(out_dir / "telemetry.csv")
-    try:
-        with open_devices(cfg) as dev:
-            task = ServoTask(
-                dev.robot,
-                dev.source,
-                cfg.servo,
-                cfg.safety,
-                cfg.vision,
-                cfg.probe.initial_calibration,
-                cfg.probe.center_rc(),
-                switch=dev.switch,
-                telemetry=tel,
-                world=dev.world,
-            )
-            result = task.run()
-            true_u = dev.world.line_dirs[:2] if dev.world is not None else None
-            est = [e.direction_base().tolist() for e in task.estimators]
-            result.extras["estimated_u_base"] = est
-            if true_u is not None:
-                ang = [
-                    float(np.degrees(np.arccos(np.clip(abs(np.dot(e, u)), -1, 1))))
-                    for e, u in zip(np.array(est), true_u, strict=True)
-                ]
-                result.extras["wire_direction_error_deg"] = ang
-            result.extras["simulated_time_s"] = dev.clock.now() if dev.clock.simulated else None
-    finally:
-        tel.close()
-    (out_dir / "summary.json").write_text(json.dumps(result.summary(), indent=2) + "\n")
-    if plots and result.iterations:
-        data = np.loadtxt(out_dir / "telemetry.csv", delimiter=",", skiprows=1, ndmin=2)
-        plot_servo(data, out_dir, cfg.servo.target_px.as_array(), true_u, "")
-    return result
+class FeaturesLost(UsrobotError):
+    """The wire sections were not found for more than ``servo.max_lost_frames`` frames."""
+
+    outcome = Outcome.FEATURES_LOST
+
+
+@dataclass(frozen=True)
+class TaskSetup:
+    """What one servo task is: the configured law and limits, the calibration it servos with, and its goal.
+
+    ``reference_base_R_ee``: the flange orientation the desired rotation is relative to (default: the one at
+    the start of the task); ``hold_frames``: frames held after convergence, averaged into the task's sample;
+    ``info``: what the observer is told the task is (``kind``, ``pose_index``, ``n_poses``, ``servo_model``).
+    """
+
+    servo: ServoConfig
+    safety: SafetyConfig
+    vision: VisionParams
+    calibration: SpatialCalibration
+    image_center_rc: tuple[float, float]
+    target_px: np.ndarray
+    theta_u_deg: np.ndarray
+    reference_base_R_ee: np.ndarray | None = None
+    hold_frames: int = 0
+    info: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Goal:
+    """Where the task servos to, fixed at its start: the desired probe orientation (sec. V.B) and points."""
+
+    desired_R: np.ndarray  #: base_R_probe the orientation task drives to
+    desired_m: np.ndarray  #: (2, 2) desired (x, y) of P1 = P2 in the probe frame
+
+
+@dataclass
+class Measurement:
+    """One frame's features and pose, as the command and convergence steps use them."""
+
+    res: PointsResult
+    state: str  #: "separated", "fused" or "joined"
+    pts_px: np.ndarray  #: (2, 2) P1, P2 (row, col), labels checked by the identity tracker
+    pts_m: np.ndarray  #: (2, 2) the same in the probe frame (m), through the task's calibration
+    base_T_ee: np.ndarray
+    u_probe: np.ndarray  #: (2, 3) estimated wire directions in the probe frame
+    tu: np.ndarray  #: theta-u of desired_R^T base_R_probe (rad)
+    rank: int
+    d: np.ndarray  #: (2, 2) pts_px - target_px
+    err_px: float  #: max over P1, P2 of |d|
+    sep_px: float  #: |P1 - P2|
+
+
+@dataclass
+class LoopState:
+    """What the task carries from frame to frame."""
+
+    t_start: float
+    lost: int = 0  #: frames in a row without an image or without both sections
+    previous: np.ndarray | None = None  #: the last ordered points (the extractor's tracking seed)
+    last_pts: np.ndarray | None = None
+    err_px: float = math.inf
+    tu_deg: float = math.inf
+    outcome: Outcome | None = None
+    message: str = ""
+    fault_seen: float | None = None
+
+
+def make_estimators(cfg: ServoConfig) -> list[LineEstimator]:
+    """The two wire estimators with the config's initial values (sec. III-C)."""
+    e = cfg.estimator
+    return [LineEstimator(np.array(t), e.f0, e.forgetting) for t in (e.theta0_wire1, e.theta0_wire2)]
+
+
+_SETUP_KEYS = {f.name for f in fields(TaskSetup)}
+_TASK_KEYS = {"estimators", "identity", "telemetry", "observer"}
+
+
+class ServoTask:
+    """One visual-servo task: bring both wire sections onto ``target_px`` at orientation ``theta_u_deg``.
+
+    ``estimators`` may be carried over from a previous task (the wires do not move); ``observer`` sees every
+    iteration after its command is sent (``usrobot.observer``).
+    """
+
+    def __init__(
+        self,
+        devices: Devices,
+        setup: TaskSetup,
+        *,
+        estimators: list[LineEstimator] | None = None,
+        identity: SectionIdentity | None = None,
+        telemetry: Telemetry | None = None,
+        observer: Observer = NULL_OBSERVER,
+    ) -> None:
+        self.robot, self.source = devices.robot, devices.source
+        self.clock = devices.clock
+        self.truth = devices.context.truth
+        self.setup = setup
+        self.cfg = setup.servo
+        self.calibration = setup.calibration
+        self.center = np.asarray(setup.image_center_rc, dtype=float)
+        self.target_px = np.asarray(setup.target_px, dtype=float)
+        self.theta_u = np.deg2rad(np.asarray(setup.theta_u_deg))
+        self.estimators = estimators if estimators is not None else make_estimators(self.cfg)
+        self.identity = identity if identity is not None else SectionIdentity(
+            min_dwell_frames=self.cfg.identity_dwell_frames
+        )
+        self.telemetry = telemetry if telemetry is not None else Telemetry()
+        self.observer = observer
+        self.period = self.source.frame_period_s
+        self.ee_T_probe = self.calibration.ee_T_probe()
+        self._W_inv = np.linalg.inv(geo.twist_transform(self.ee_T_probe))
+        self.schedule = make_schedule(
+            self.cfg, self.ee_T_probe, setup.safety.max_linear_m_s, math.radians(setup.safety.max_angular_deg_s)
+        )
+        self._new_run_state()
+
+    def _new_run_state(self) -> None:
+        self.stats = IterationStats(self.period)
+        c = self.cfg.convergence
+        self.hold = ConvergenceHold(c.tolerance_px, c.theta_u_tolerance_deg, c.hold_frames, self.setup.hold_frames)
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, devices: Devices, **overrides: Any) -> ServoTask:
+        """The config's task on opened devices; ``overrides``: any ``TaskSetup`` field (``servo``, ``target_px``,
+        ``calibration``, ...; target and orientation default to those of the ``servo`` used) and the keyword
+        arguments of ``ServoTask`` (``estimators``, ``identity``, ``telemetry``, ``observer``)."""
+        unknown = set(overrides) - _SETUP_KEYS - _TASK_KEYS
+        if unknown:
+            raise TypeError(f"ServoTask.from_config: unknown overrides {sorted(unknown)}")
+        servo = overrides.get("servo", cfg.servo)
+        setup = {
+            "servo": servo,
+            "safety": cfg.safety,
+            "vision": cfg.vision,
+            "calibration": cfg.probe.initial_calibration,
+            "image_center_rc": cfg.probe.center_rc(),
+            "target_px": servo.target_px.as_array(),
+            "theta_u_deg": servo.theta_u_deg,
+        }
+        setup.update({k: v for k, v in overrides.items() if k in _SETUP_KEYS and v is not None})
+        task = {k: v for k, v in overrides.items() if k in _TASK_KEYS}
+        return cls(devices, TaskSetup(**setup), **task)
+
+    # ------------------------------------------------------------------------------------------------
+    def run(self) -> ServoResult:
+        """Run until converged (and held), or until a stop cause; the robot is stopped on every exit."""
+        st = LoopState(t_start=self.clock.now())
+        self._new_run_state()
+        swaps0 = self.identity.swaps
+        self.observer.task_started(self._info())
+        stop_time: float | None = None
+        try:
+            goal = self.goal(self.robot.pose())
+            while st.outcome is None:
+                frame = self.acquire(st)
+                if frame is not None:
+                    self.iterate(st, goal, frame)
+        except (Exception, KeyboardInterrupt) as exc:
+            st.fault_seen = self.clock.now()
+            st.outcome, st.message = reason_of(exc)
+            if st.outcome is Outcome.EXCEPTION:
+                log.debug("servo loop exception", exc_info=True)
+        finally:
+            try:
+                self.robot.stop()
+            finally:
+                stop_time = self.clock.now()
+        result = self._result(st, stop_time, swaps0)
+        self.observer.task_ended({**result.summary(), "stop_time_s": stop_time})
+        return result
+
+    def iterate(self, st: LoopState, goal: Goal, frame: Frame) -> None:
+        """One frame: measure, command, statistics, telemetry, observer, convergence."""
+        t0 = time.perf_counter()
+        self.stats.frame_seen(frame.index)
+        res = extract_points(frame.image, st.previous, self.setup.vision)
+        row = self.telemetry.new_row()
+        row[INDEX["t_s"]] = frame.timestamp_s - st.t_start
+        row[INDEX["frame"]] = frame.index
+        row[INDEX["n_found"]] = res.n_found
+        m = self.measure(st, res, goal)
+        if m is None:
+            self.observer.frame(frame.image, row, self._features(res, res.points_px, "lost"))
+            return
+        out, cmd = self.command(m, goal, row)
+        ms = (time.perf_counter() - t0) * 1e3
+        self.stats.iteration(ms)
+        st.tu_deg = math.degrees(float(np.linalg.norm(m.tu)))
+        self.stats.path(m.pts_px)
+        self._fill_row(row, m, st, out, cmd, ms)
+        self.observer.frame(frame.image, row, self._features(res, m.pts_px, m.state))
+        done = self.hold.update(frame.timestamp_s - st.t_start, m.err_px, st.tu_deg, m.pts_px, m.base_T_ee)
+        if done is not None:
+            st.outcome, st.message = Outcome.CONVERGED, done
+
+    # -- steps ------------------------------------------------------------------------------------------
+    def goal(self, base_T_ee0: np.ndarray) -> Goal:
+        """The reference rotated so that the initial orientation error is theta_u (sec. V.B), and the target."""
+        ref_R = self.setup.reference_base_R_ee if self.setup.reference_base_R_ee is not None else base_T_ee0[:3, :3]
+        R_hat = self.ee_T_probe[:3, :3]
+        desired_R = ref_R @ R_hat @ geo.rotation_from_theta_u(self.theta_u).T
+        desired_m = np.tile(self.calibration.pixels_to_probe(self.target_px[None, :], self.center), (2, 1))
+        return Goal(desired_R, desired_m)
+
+    def acquire(self, st: LoopState) -> Frame | None:
+        """The next frame; None for a lost one (the robot is then stopped). Ends the task at its timeout; raises
+        ``SwitchReleased``, or ``ImageSourceError`` after more than ``max_lost_frames`` lost frames in a row."""
+        cfg = self.cfg
+        if self.clock.now() - st.t_start > cfg.timeout_s:
+            st.outcome, st.message = Outcome.TIMEOUT, f"not converged within {cfg.timeout_s:g} s"
+            return None
+        self.robot.check_enabled()
+        try:
+            return self.source.grab(timeout_s=max(GRAB_TIMEOUT_PERIODS * self.period, MIN_GRAB_TIMEOUT_S))
+        except FrameTimeout as exc:
+            st.lost += 1
+            self.robot.stop()
+            if st.lost > cfg.max_lost_frames:
+                raise ImageSourceError(f"image lost for {st.lost} frames: {exc}") from exc
+            return None
+
+    def measure(self, st: LoopState, res: PointsResult, goal: Goal) -> Measurement | None:
+        """Features and pose of a frame: section labels (identity), the wire estimators, the errors. None when
+        the sections are lost (the robot is then stopped); ``FeaturesLost`` after too many such frames."""
+        cfg = self.cfg
+        pts_px = np.asarray(res.points_px, dtype=float)
+        state = "fused" if res.fused else "separated"
+        joined = (
+            res.n_found == 1
+            and st.last_pts is not None
+            and float(np.hypot(*(st.last_pts[0] - st.last_pts[1]))) <= JOINED_THRESHOLDS * cfg.rank3_threshold_px
+            and np.all(np.isfinite(pts_px[0]))
+        )
+        if joined:  # one section where two were about to join: full overlap, P1 = P2
+            pts_px, state = np.tile(np.nanmean(pts_px, axis=0), (2, 1)), "joined"
+        elif res.n_found < 2 and not res.fused:
+            self.identity.reset()
+            st.lost += 1
+            self.robot.stop()
+            if st.lost > cfg.max_lost_frames:
+                raise FeaturesLost(f"wire sections lost for {st.lost} frames (found {res.n_found})")
+            return None
+        st.lost = 0
+        base_T_ee = self.robot.pose()
+        base_T_probe = base_T_ee @ self.ee_T_probe
+        pts_px = self.identity.order(pts_px)
+        st.previous = st.last_pts = pts_px  # nearest-previous matching (a bounce); crossings: the identity
+        pts_m = self.calibration.pixels_to_probe(pts_px, self.center)
+        sep_px = float(np.hypot(*(pts_px[0] - pts_px[1])))
+        if sep_px >= ESTIMATE_MIN_SEP_PX:
+            for est, p in zip(self.estimators, points_to_base(pts_m, base_T_probe), strict=True):
+                est.update(p)
+        u_probe = np.stack([est.direction_probe(base_T_probe[:3, :3]) for est in self.estimators])
+        d = pts_px - self.target_px
+        st.err_px = float(np.max(np.hypot(d[:, 0], d[:, 1])))
+        return Measurement(
+            res=res,
+            state=state,
+            pts_px=pts_px,
+            pts_m=pts_m,
+            base_T_ee=base_T_ee,
+            u_probe=u_probe,
+            tu=geo.theta_u_fast(goal.desired_R.T @ base_T_probe[:3, :3]),
+            rank=choose_rank(pts_px, cfg.rank3_threshold_px),
+            d=d,
+            err_px=st.err_px,
+            sep_px=sep_px,
+        )
+
+    def command(self, m: Measurement, goal: Goal, row: np.ndarray) -> tuple[ServoOutput, np.ndarray]:
+        """The law of the frame (translation-only phase or not), its twist through the safety guard, and the
+        identity tracker told what was sent. Returns the law's output and the twist sent."""
+        law = self.schedule.select(m.err_px)
+        row[INDEX["translation_only"]] = float(self.schedule.translation_only)
+        ctrl_m = m.pts_m
+        if m.sep_px < self.cfg.fusion_deadband_px:
+            # sections this close: which is which is a coin toss and the depth is within tolerance; steer their
+            # midpoint only, so a wrong label cannot drive the plane off the crossing
+            ctrl_m = np.tile(m.pts_m.mean(axis=0), (2, 1))
+        out = law.step(ctrl_m, goal.desired_m, m.u_probe, m.tu, m.rank)
+        cmd = self.robot.command(out.twist_ee, "ee")
+        L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
+        self.identity.predict(L, self._W_inv @ cmd, self.period, self.calibration.scales)
+        return out, cmd
+
+    # -- records ----------------------------------------------------------------------------------------
+    def _fill_row(
+        self, row: np.ndarray, m: Measurement, st: LoopState, out: ServoOutput, cmd: np.ndarray, ms: float
+    ) -> None:
+        row[INDEX["u1"] : INDEX["v2"] + 1] = m.pts_px.reshape(4)
+        row[INDEX["fused"]] = float(m.res.fused)
+        row[INDEX["err_norm_px"]] = float(np.linalg.norm(m.d))
+        row[INDEX["err_max_px"]] = m.err_px
+        row[INDEX["theta_u_deg"]] = st.tu_deg
+        row[INDEX["rank"]] = out.rank
+        row[INDEX["gain"]] = out.gain
+        row[INDEX["task_norm"]] = out.task_norm
+        row[INDEX["vx"] : INDEX["wz"] + 1] = cmd
+        row[INDEX["saturated"]] = float(out.saturated)
+        row[INDEX["compute_ms"]] = ms
+        row[INDEX["u1_base_x"] : INDEX["u1_base_z"] + 1] = self.estimators[0].direction_base()
+        row[INDEX["u2_base_x"] : INDEX["u2_base_z"] + 1] = self.estimators[1].direction_base()
+        if self.truth is not None:
+            row[INDEX["true_u1"] : INDEX["true_v2"] + 1] = self.truth.section_pixels().reshape(4)
+
+    def _features(self, res: PointsResult, pts_px: np.ndarray, state: str) -> dict[str, Any]:
+        return {
+            "points_px": pts_px,
+            "n_found": res.n_found,
+            "fused": res.fused,
+            "target_px": self.target_px,
+            "roi": res.diagnostics.roi,
+            "state": state,
+        }
+
+    def _info(self) -> dict[str, Any]:
+        return {
+            "kind": "servo",
+            "pose_index": None,
+            "n_poses": None,
+            "servo_model": None,
+            **self.setup.info,
+            "target_px": self.target_px.tolist(),
+            "theta_u_deg": np.asarray(self.setup.theta_u_deg, dtype=float).tolist(),
+        }
+
+    def _result(self, st: LoopState, stop_time: float | None, swaps0: int) -> ServoResult:
+        outcome = st.outcome or Outcome.TIMEOUT
+        result = ServoResult(
+            reason=outcome,
+            message=st.message,
+            converged=outcome is Outcome.CONVERGED,
+            time_to_converge_s=self.hold.converged_at,
+            final_error_px=st.err_px,
+            final_theta_u_deg=st.tu_deg,
+            iterations=len(self.stats.compute_ms),
+            late_iterations=self.stats.late,
+            skipped_frames=max(self.stats.skipped, self.source.dropped_frames),
+            compute_ms=np.asarray(self.stats.compute_ms),
+            stop_time_s=stop_time,
+            fault_seen_time_s=st.fault_seen,
+            path_ratio=self.stats.path_ratio(),
+            extras={"identity_swaps": self.identity.swaps - swaps0},
+        )
+        self.hold.fill(result)
+        return result
