@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import importlib.util
 import signal
 import sys
 from pathlib import Path
-from types import ModuleType
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -19,6 +17,9 @@ settings.load_profile("usrobot")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
+# the checkout's developer tools (benchmarks/) are not installed: the tests import them from here
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
 
 
 @pytest.fixture
@@ -42,16 +43,6 @@ def apply_edits(data: dict, edits: dict) -> dict:
             node = node.setdefault(k, {})
         node[keys[-1]] = value
     return data
-
-
-def fault_matrix_tool() -> ModuleType:
-    """``tools/fault_matrix.py`` (the runs and measurements of the fault matrix), loaded once."""
-    if "fault_matrix" not in sys.modules:
-        spec = importlib.util.spec_from_file_location("fault_matrix", REPO / "tools" / "fault_matrix.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["fault_matrix"] = module  # before exec: its dataclasses look their module up
-        spec.loader.exec_module(module)
-    return sys.modules["fault_matrix"]
 
 
 @pytest.fixture

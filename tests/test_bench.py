@@ -1,4 +1,5 @@
-"""Smoke test of ``usrobot bench --quick``: every section runs and lands in the JSON (no timing asserted)."""
+"""Smoke test of ``usrobot bench --quick`` (``benchmarks/bench.py`` through the command line's entry point): every
+section runs and lands in the JSON (no timing asserted)."""
 
 from __future__ import annotations
 
@@ -6,12 +7,12 @@ import json
 import math
 from pathlib import Path
 
-from usrobot.bench import main
+from usrobot import cli
 
 
 def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
     out = tmp_path / "bench.json"
-    assert main(["--quick", "--frames", "60", "--soak-frames", "200", "--json", str(out)]) == 0
+    assert cli.main(["bench", "--quick", "--frames", "60", "--soak-frames", "200", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
     for key in ("machine", "latency", "convergence", "campaign", "solver", "soak"):
         assert key in res, key
@@ -35,7 +36,7 @@ def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
 
 
 def test_error_rise_is_the_overshoot_above_the_running_minimum(tmp_path: Path) -> None:
-    from usrobot.bench import _error_rise_px
+    from benchmarks.bench import _error_rise_px
     from usrobot.servo.telemetry import INDEX, Telemetry
 
     def telemetry(errors: list[float]) -> Path:

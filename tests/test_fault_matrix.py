@@ -3,7 +3,7 @@ within one control period of being seen (simulated time), ends or rides through 
 the documented exit code, and leaves ``samples.jsonl`` with every sample recorded before it, intact. Then the
 controller's safety envelope: workspace box and sphere, tilt, per-pose timeout, speed and acceleration limits.
 
-The runs and measurements are ``tools/fault_matrix.py`` (which also writes ``docs/fault_matrix.md``).
+The runs and measurements are ``tests/faults`` (``python tools/fault_matrix.py`` also writes ``docs/fault_matrix.md``).
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ import re
 from pathlib import Path
 from typing import Any
 
+import faults as fm
 import numpy as np
 import pytest
-from conftest import fault_matrix_tool
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -23,8 +23,6 @@ from usrobot import geometry as geo
 from usrobot.cli import EXIT_CODES
 from usrobot.safety import limit_acceleration
 from usrobot.spatial import SpatialCalibration
-
-fm = fault_matrix_tool()
 
 TERMINAL = [f for f in fm.FAULTS if not f.recovers]
 SAFETY = fm.base_config()["safety"]

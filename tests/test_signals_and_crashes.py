@@ -14,17 +14,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+import faults as fm
 import numpy as np
 import pytest
 import yaml
-from conftest import fault_matrix_tool
 
-import usrobot.campaign as campaign
+import usrobot.campaign.runner as campaign
 import usrobot.journal as journal
 from usrobot.cli import main
 from usrobot.interfaces import Interrupted
-
-fm = fault_matrix_tool()
 
 N_POSES = len(fm.CAMPAIGN_POSES)
 
@@ -90,14 +88,14 @@ def test_signal_stops_the_robot_and_closes_the_journal(tmp_path, sig) -> None:
 
 def test_interrupt_between_two_poses(tmp_path, monkeypatch) -> None:
     """A signal outside a servo task (here: as the second pose starts) ends the run the same way."""
-    real = campaign._Progress.show
+    real = campaign.Progress.show
 
     def show(self: Any, text: str) -> None:
         if text.startswith("pose 2/"):
             raise Interrupted("SIGTERM")
         real(self, text)
 
-    monkeypatch.setattr(campaign._Progress, "show", show)
+    monkeypatch.setattr(campaign.Progress, "show", show)
     row = fm.run_campaign(None, tmp_path / "out")
     assert row.exit_code == 130
     assert "campaign stopped: interrupted: interrupted by SIGTERM; robot stopped (samples kept: 1 in" in row.message

@@ -1,14 +1,17 @@
-"""Performance benchmark of issue 7 (same as ``usrobot bench``): latency vs the OpenCV floor, convergence,
-campaign, solver, memory.
+"""Performance benchmark of issue 7 (same as ``usrobot bench``; the code is ``benchmarks/bench.py``): latency vs
+the OpenCV floor, convergence, campaign, solver, memory.
 
-    /work/venv/bin/python tools/bench.py [--quick] [--json bench.json] [--frames N] [--soak-frames N]
+    .venv/bin/python tools/bench.py [--quick] [--json bench.json] [--frames N] [--soak-frames N]
 """
 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
-from usrobot.bench import main
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.bench import main
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))

@@ -9,9 +9,12 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 from pathlib import Path
 
-from usrobot.bench import bench_solver
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.bench import bench_solver
 
 
 def main() -> None:

@@ -19,6 +19,7 @@ from usrobot.interfaces import ConfigError, Interrupted, UsrobotError
 from usrobot.outcome import Outcome, reason_of
 
 if TYPE_CHECKING:
+    from usrobot.campaign import CampaignOutcome
     from usrobot.observer import Observer
     from usrobot.runtime import DeviceFactory
 
@@ -87,27 +88,56 @@ def _cmd_servo(args: argparse.Namespace) -> int:
     return EXIT_CODES[res.reason]
 
 
+def _campaign_ended(outcome: CampaignOutcome) -> int:
+    """Print how a campaign ended (result lines on stdout, or the stop line on stderr); its exit code."""
+    if outcome.completed:
+        print(outcome.text)
+    else:
+        print(outcome.stop_line(), file=sys.stderr)
+    return EXIT_CODES[outcome.outcome]
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from usrobot.campaign import run_campaign
 
     cfg = _load(args.config)
-    return run_campaign(cfg, Path(args.out), progress=not args.quiet, **args.inject)
+    return _campaign_ended(run_campaign(cfg, Path(args.out), progress=not args.quiet, **args.inject))
 
 
 def _cmd_resume(args: argparse.Namespace) -> int:
-    from usrobot.campaign import resume_campaign
+    from usrobot.campaign import prepare_resume, resume_campaign
 
-    return resume_campaign(Path(args.dir), progress=not args.quiet, **args.inject)
+    resumption = prepare_resume(Path(args.dir))
+    for note in resumption.notes:
+        print(f"resume: {note}", file=sys.stderr)
+    return _campaign_ended(resume_campaign(resumption, progress=not args.quiet, **args.inject))
 
 
 def _cmd_solve(args: argparse.Namespace) -> int:
     from usrobot.campaign import solve_offline
 
-    return solve_offline(Path(args.dir))
+    solved = solve_offline(Path(args.dir))
+    print(solved.text)
+    for w in solved.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    return 0
+
+
+def checkout_benchmarks() -> Path | None:
+    """The checkout's ``benchmarks/`` (an editable install's, else the current folder's), or None."""
+    for root in (Path(__file__).resolve().parents[1], Path.cwd()):
+        if (root / "benchmarks" / "bench.py").is_file():
+            return root / "benchmarks"
+    return None
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from usrobot.bench import main as bench_main
+    bench_dir = checkout_benchmarks()
+    if bench_dir is None:
+        print("usrobot bench: benchmarks/bench.py not found; run it from a checkout of usrobot", file=sys.stderr)
+        return EXIT_USAGE
+    sys.path.insert(0, str(bench_dir.parent))
+    from benchmarks.bench import main as bench_main
 
     return bench_main(args.bench_args)
 
@@ -146,8 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="re-solve the calibration offline from DIR/samples.jsonl")
     s.add_argument("dir")
     s.set_defaults(func=_cmd_solve)
-    s = sub.add_parser("bench", help="performance benchmark (same as tools/bench.py; see usrobot bench --help)",
-                       add_help=False)
+    s = sub.add_parser("bench", help="performance benchmark from the checkout (benchmarks/bench.py; see usrobot bench "
+                       "--help)", add_help=False)
     s.set_defaults(func=_cmd_bench, bench_args=[])
     return p
 

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from usrobot.interfaces import DriverError, Frame, ImageSource
+from usrobot.wrappers import SourceWrapper
 
 FRAMES_FILE = "frames.jsonl"
 META_FILE = "session.json"
@@ -168,7 +169,7 @@ class Recorder:
         self.close()
 
 
-class RecordingSource(ImageSource):
+class RecordingSource(SourceWrapper):
     """Wraps any image source and records every frame it delivers (with ``pose_fn()``'s pose, when given)."""
 
     description = "records the frames of another image source to a session folder"
@@ -179,32 +180,20 @@ class RecordingSource(ImageSource):
         recorder: Recorder,
         pose_fn: Callable[[], np.ndarray | None] | None = None,
     ) -> None:
-        super().__init__(source.options, source.context)
-        self.source = source
+        super().__init__(source)
         self.recorder = recorder
         self.pose_fn = pose_fn
 
-    def _open(self) -> None:
-        self.source.open()
-
-    def _close(self) -> None:
+    def close(self) -> None:
         try:
-            self.source.close()
+            self.inner.close()
         finally:
             self.recorder.close()
 
     def grab(self, timeout_s: float = 1.0) -> Frame:
-        frame = self.source.grab(timeout_s)
+        frame = self.inner.grab(timeout_s)
         self.recorder.write(frame, self.pose_fn() if self.pose_fn else None)
         return frame
-
-    @property
-    def frame_period_s(self) -> float:
-        return self.source.frame_period_s
-
-    @property
-    def dropped_frames(self) -> int:
-        return self.source.dropped_frames
 
 
 @dataclass(frozen=True)

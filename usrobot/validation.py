@@ -15,6 +15,7 @@ import numpy as np
 from usrobot import geometry as geo
 from usrobot.config import RunConfig
 from usrobot.interfaces import RobotFault, UsrobotError
+from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.outcome import Outcome
 from usrobot.runtime import Devices
 from usrobot.servo.task import ServoTask, make_estimators
@@ -65,7 +66,12 @@ def move_to(dev: Devices, target_base_T_ee: np.ndarray, timeout_s: float = 30.0)
 
 
 def run_verification(
-    cfg: RunConfig, dev: Devices, out: Path, start: np.ndarray, calibrated: SpatialCalibration
+    cfg: RunConfig,
+    dev: Devices,
+    out: Path,
+    start: np.ndarray,
+    calibrated: SpatialCalibration,
+    observer: Observer = NULL_OBSERVER,
 ) -> dict[str, Any]:
     """Run the ``servo:`` task from the start pose with the rough and with the calibrated parameters."""
     results: dict[str, Any] = {}
@@ -80,6 +86,7 @@ def run_verification(
                 reference_base_R_ee=start[:3, :3],
                 estimators=make_estimators(cfg.servo),
                 telemetry=tel,
+                observer=observer,
                 info={"kind": "verification", "servo_model": label},
             )
             res = task.run()

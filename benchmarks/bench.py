@@ -1,4 +1,5 @@
-"""``usrobot bench``: the performance figures of the project, measured side by side in one run.
+"""``usrobot bench``: the performance figures of the project, measured side by side in one run (a developer tool:
+it lives in the checkout, not in the installed package; ``usrobot bench`` and ``python tools/bench.py`` run it).
 
 - latency of the whole servo iteration (extract + estimate + control law + command, ``ServoResult.compute_ms``)
   on 576x768 synthetic frames, against the bare OpenCV floor timed on the same frames in the same run;
@@ -35,6 +36,7 @@ from scipy.spatial.transform import Rotation
 from usrobot import geometry as geo
 from usrobot.calibration import solve_point_phantom
 from usrobot.campaign import plan_poses, run_campaign
+from usrobot.cli import EXIT_CODES
 from usrobot.config import RunConfig, load_config, parse_config, read_yaml
 from usrobot.interfaces import Frame, ImageSource, ImageSourceError, Robot, TwistFrame
 from usrobot.runtime import DriverWrap, open_devices
@@ -43,12 +45,11 @@ from usrobot.servo.task import ServoTask
 from usrobot.servo.telemetry import Telemetry, read_csv
 from usrobot.spatial import PAPER_ROUGH, SpatialCalibration
 from usrobot.vision.params import VisionParams
+from usrobot.wrappers import RobotWrapper, SourceWrapper
 
-#: the checkout's configs/ (editable install), else ./configs (run from the checkout after a regular install)
-CONFIGS = next(
-    (p for p in (Path(__file__).resolve().parents[1] / "configs", Path.cwd() / "configs") if p.is_dir()),
-    Path("configs"),
-)
+#: the checkout this file is in, and its configs/
+CHECKOUT = Path(__file__).resolve().parents[1]
+CONFIGS = CHECKOUT / "configs"
 #: Fixed level of the floor's threshold: about the extractor's own (auto) level on these frames (55-57).
 FLOOR_LEVEL = 60
 #: Frame periods the headroom is given for (s).
@@ -148,7 +149,7 @@ class OpenCvFloor:
         self.components(self.closed, labels=self.labels, connectivity=self.connectivity, ltype=cv2.CV_32S)
 
 
-class InstrumentedSource:
+class InstrumentedSource(SourceWrapper):
     """An image source as the servo loop sees it, plus: OpenCV floors timed (wall and CPU) on every frame
     handed out, RSS samples at given frame counts, and an end (``ImageSourceError``) after ``max_frames``.
 
@@ -163,7 +164,7 @@ class InstrumentedSource:
         max_frames: int | None = None,
         rss_at: tuple[int, ...] = (),
     ) -> None:
-        self._inner = inner
+        super().__init__(inner)
         self._floors = floors or {}
         self.max_frames = max_frames
         self._rss_at = set(rss_at)
@@ -174,14 +175,11 @@ class InstrumentedSource:
         self._cpu_mark: float | None = None
         self.rss_mb: dict[int, float] = {}
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
-
     def grab(self, timeout_s: float = 1.0) -> Frame:
         """The inner source's next frame (the floors' time is spent here, outside the loop's timing)."""
         if self.max_frames is not None and self.frames >= self.max_frames:
             raise ImageSourceError(f"benchmark: {self.frames} frames done")
-        frame = self._inner.grab(timeout_s)
+        frame = self.inner.grab(timeout_s)
         self.frames += 1
         for name, floor in self._floors.items():
             c0, t0 = time.process_time(), time.perf_counter()
@@ -200,19 +198,16 @@ class InstrumentedSource:
             self._cpu_mark = None
 
 
-class InstrumentedRobot:
-    """The robot as the servo loop sees it; tells ``source`` when a command has gone out."""
+class InstrumentedRobot(RobotWrapper):
+    """The robot driver as the guard sees it; tells ``source`` when a command has gone out."""
 
     def __init__(self, inner: Robot, source: InstrumentedSource) -> None:
-        self._inner = inner
+        super().__init__(inner)
         self._source = source
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
 
     def send_velocity(self, twist: np.ndarray, frame: TwistFrame = "ee") -> None:
         """Forward the command, then mark the end of the iteration's CPU timing."""
-        self._inner.send_velocity(twist, frame)
+        super().send_velocity(twist, frame)
         self._source.command_sent()
 
 
@@ -345,7 +340,7 @@ def campaign_child(cfg_path: str, out_dir: str, result_path: str) -> int:
     rss0 = rss_mb()
     cfg = load_config(cfg_path)
     t0 = time.perf_counter()
-    code = run_campaign(cfg, Path(out_dir), progress=False)
+    code = EXIT_CODES[run_campaign(cfg, Path(out_dir), progress=False).outcome]
     wall = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
     info = {"exit_code": code, "wall_s": wall, "rss_after_imports_mb": rss0, "peak_rss_mb": peak}
@@ -369,7 +364,7 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
     """The config's campaign in a subprocess: robot time, wall time, their ratio, peak RSS; failures as such."""
     out, res_path = tmp / "campaign", tmp / "campaign_child.json"
     code = (
-        "import sys\nfrom usrobot.bench import campaign_child\n"
+        f"import sys\nsys.path.insert(0, {str(CHECKOUT)!r})\nfrom benchmarks.bench import campaign_child\n"
         "sys.exit(campaign_child(sys.argv[1], sys.argv[2], sys.argv[3]))"
     )
     cmd = [sys.executable, "-c", code, str(cfg_path), str(out), str(res_path)]
