@@ -31,19 +31,22 @@ def _table(rows: list[tuple[str, ...]], head: tuple[str, ...]) -> str:
     return f"<table><tr>{h}</tr>{body}</table>"
 
 
-def write_report(
-    out: Path,
-    cfg,
-    result,
-    samples: list[dict[str, Any]],
-    verification: dict | None,
-    validation: dict | None,
-    extras: dict[str, Any],
-) -> Path:
-    """Write ``out/report.html`` and return its path."""
-    c = result.calibration
-    std = result.std
-    truth = extras.get("truth")
+#: which truth value belongs to which row of the result table
+_TRUTH_OF = {
+    "Sx": ("sx_m_per_px", None),
+    "Sy": ("sy_m_per_px", None),
+    "tx": ("translation_m", 0),
+    "ty": ("translation_m", 1),
+    "tz": ("translation_m", 2),
+    "Euler a": ("euler_xyz_deg", 0),
+    "Euler b": ("euler_xyz_deg", 1),
+    "Euler c": ("euler_xyz_deg", 2),
+}
+
+
+def _result_rows(result, truth: dict[str, Any] | None) -> list[tuple[str, ...]]:
+    """Parameter, estimate, 1-sigma, truth (when simulated), unit."""
+    c, std = result.calibration, result.std
     rows = []
     for key, val, unit, s in (
         ("Sx", c.sx_m_per_px, "m/px", std.get("sx_m_per_px")),
@@ -57,18 +60,13 @@ def write_report(
     ):
         tv = ""
         if truth is not None:
-            tmap = {
-                "Sx": truth["sx_m_per_px"],
-                "Sy": truth["sy_m_per_px"],
-                "tx": truth["translation_m"][0],
-                "ty": truth["translation_m"][1],
-                "tz": truth["translation_m"][2],
-                "Euler a": truth["euler_xyz_deg"][0],
-                "Euler b": truth["euler_xyz_deg"][1],
-                "Euler c": truth["euler_xyz_deg"][2],
-            }
-            tv = f"{tmap[key]:.6g}"
+            name, k = _TRUTH_OF[key]
+            tv = f"{(truth[name] if k is None else truth[name][k]):.6g}"
         rows.append((key, f"{val:.6g}", f"{s:.2g}" if s is not None else "", tv, unit))
+    return rows
+
+
+def _head(cfg, result, extras: dict[str, Any]) -> list[str]:
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>usrobot calibration report</title>",
         "<style>body{font-family:sans-serif;max-width:1000px;margin:auto}table{border-collapse:collapse}"
@@ -77,7 +75,7 @@ def write_report(
         f"{result.n_samples}; RMS residual {result.rms_residual_m * 1e3:.4f} mm; condition number "
         f"{result.condition_number:.3g}</p>",
         "<h2>Result</h2>",
-        _table(rows, ("parameter", "estimate", "1-sigma", "truth (sim)", "unit")),
+        _table(_result_rows(result, extras.get("truth")), ("parameter", "estimate", "1-sigma", "truth (sim)", "unit")),
     ]
     if "error_vs_truth" in extras:
         e = extras["error_vs_truth"]
@@ -86,9 +84,11 @@ def write_report(
             f"rotation {e['rotation_deg']:.3f} deg, Sx {e['sx_percent']:.3f} %, "
             f"Sy {e['sy_percent']:.3f} %</p>"
         )
-    for w in result.warnings:
-        parts.append(f"<p><b>warning:</b> {html.escape(w)}</p>")
-    # per-pose convergence
+    parts += [f"<p><b>warning:</b> {html.escape(w)}</p>" for w in result.warnings]
+    return parts
+
+
+def _convergence(out: Path, samples: list[dict[str, Any]]) -> list[str]:
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.5))
     for p in sorted(out.glob("poses/*_telemetry.csv")):
         d = read_csv(p)
@@ -101,9 +101,13 @@ def write_report(
     ax[1].bar(idx, [s.get("time_to_converge_s") or 0 for s in samples])
     ax[1].set_xlabel("pose")
     ax[1].set_ylabel("time to converge (s)")
-    parts += ["<h2>Per-pose convergence</h2>", _png(fig)]
+    return ["<h2>Per-pose convergence</h2>", _png(fig)]
+
+
+def _residuals(result, samples: list[dict[str, Any]]) -> list[str]:
+    std = result.std
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.5))
-    ax[0].bar(idx, result.distances_m * 1e3)
+    ax[0].bar([s["pose_index"] for s in samples], result.distances_m * 1e3)
     ax[0].set_xlabel("pose")
     ax[0].set_ylabel("residual distance (mm)")
     ax[0].set_title("residual per sample")
@@ -112,53 +116,61 @@ def write_report(
     ax[1].barh(names, vals)
     ax[1].set_xlabel("1-sigma (mm, deg, um/px)")
     ax[1].set_title("parameter uncertainty")
-    parts += ["<h2>Residuals and uncertainty</h2>", _png(fig)]
-    if verification:
-        rows = [
-            (
-                k,
-                v["converged"],
-                f"{v['time_to_converge_s'] or float('nan'):.2f}",
-                v["iterations"],
-                f"{v['path_ratio'] or float('nan'):.3f}",
-            )
-            for k, v in verification.items()
-        ]
-        parts += [
-            "<h2>Verification (sec. V.B task, rough vs calibrated parameters)</h2>",
-            _table(rows, ("parameters", "converged", "time (s)", "frames", "path / straight")),
-        ]
-        fig, ax = plt.subplots(1, 2, figsize=(11, 4))
-        for k in verification:
-            p = out / f"verification_{k}_telemetry.csv"
-            if p.exists():
-                d = read_csv(p)
-                ok = np.isfinite(d["u1"])
-                ax[0].semilogy(d["t_s"][ok], d["err_max_px"][ok] + 1e-3, label=k)
-                for w in (1, 2):
-                    ax[1].plot(d[f"v{w}"][ok], d[f"u{w}"][ok], label=f"{k} P{w}")
-        ax[0].set_xlabel("time (s)")
-        ax[0].set_ylabel("max point error (px)")
-        ax[0].legend()
-        ax[1].invert_yaxis()
-        ax[1].set_xlabel("col (px)")
-        ax[1].set_ylabel("row (px)")
-        ax[1].legend(fontsize=7)
-        ax[1].set_title("image trajectories (Fig. 6 style)")
-        parts.append(_png(fig))
-    if validation:
-        parts.append(
-            f"<h2>Validation sweep (sec. V.C)</h2><p>{validation['n_frames']} frames; straightness "
-            f"RMS initial {validation['rms_initial_mm']:.3f} mm, calibrated "
-            f"{validation['rms_calibrated_mm']:.3f} mm ({validation['improvement']:.1f}x better)</p>"
+    return ["<h2>Residuals and uncertainty</h2>", _png(fig)]
+
+
+def _verification(out: Path, verification: dict) -> list[str]:
+    rows = [
+        (
+            k,
+            v["converged"],
+            f"{v['time_to_converge_s'] or float('nan'):.2f}",
+            v["iterations"],
+            f"{v['path_ratio'] or float('nan'):.3f}",
         )
-        fig = plt.figure(figsize=(10, 4.5))
-        for k, label in enumerate(("initial", "calibrated")):
-            ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-            P = validation[f"_points_{label}"] * 1e3
-            ax.plot(P[:, 0], P[:, 1], P[:, 2], ".", ms=2)
-            ax.set_title(f"string, {label} parameters (mm)")
-        parts.append(_png(fig))
+        for k, v in verification.items()
+    ]
+    parts = [
+        "<h2>Verification (sec. V.B task, rough vs calibrated parameters)</h2>",
+        _table(rows, ("parameters", "converged", "time (s)", "frames", "path / straight")),
+    ]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    for k in verification:
+        p = out / f"verification_{k}_telemetry.csv"
+        if p.exists():
+            d = read_csv(p)
+            ok = np.isfinite(d["u1"])
+            ax[0].semilogy(d["t_s"][ok], d["err_max_px"][ok] + 1e-3, label=k)
+            for w in (1, 2):
+                ax[1].plot(d[f"v{w}"][ok], d[f"u{w}"][ok], label=f"{k} P{w}")
+    ax[0].set_xlabel("time (s)")
+    ax[0].set_ylabel("max point error (px)")
+    ax[0].legend()
+    ax[1].invert_yaxis()
+    ax[1].set_xlabel("col (px)")
+    ax[1].set_ylabel("row (px)")
+    ax[1].legend(fontsize=7)
+    ax[1].set_title("image trajectories (Fig. 6 style)")
+    return [*parts, _png(fig)]
+
+
+def _validation(validation: dict) -> list[str]:
+    parts = [
+        f"<h2>Validation sweep (sec. V.C)</h2><p>{validation['n_frames']} frames; straightness "
+        f"RMS initial {validation['rms_initial_mm']:.3f} mm, calibrated "
+        f"{validation['rms_calibrated_mm']:.3f} mm ({validation['improvement']:.1f}x better)</p>"
+    ]
+    fig = plt.figure(figsize=(10, 4.5))
+    for k, label in enumerate(("initial", "calibrated")):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        P = validation[f"_points_{label}"] * 1e3
+        ax.plot(P[:, 0], P[:, 1], P[:, 2], ".", ms=2)
+        ax.set_title(f"string, {label} parameters (mm)")
+    return [*parts, _png(fig)]
+
+
+def _timing_and_model(extras: dict[str, Any]) -> list[str]:
+    parts = []
     if extras.get("campaign_wall_time_s") is not None:
         robot = extras.get("campaign_simulated_time_s")
         robot_txt = f"{robot:.1f} s of simulated robot time, " if robot is not None else ""
@@ -174,7 +186,25 @@ def write_report(
         for u in updates:
             if not u.get("used"):
                 parts.append(f"<p>solve on {u['n_samples']} samples not used: {html.escape(str(u.get('reason')))}</p>")
-    parts.append("</body></html>")
+    return parts
+
+
+def write_report(
+    out: Path,
+    cfg,
+    result,
+    samples: list[dict[str, Any]],
+    verification: dict | None,
+    validation: dict | None,
+    extras: dict[str, Any],
+) -> Path:
+    """Write ``out/report.html`` and return its path."""
+    parts = _head(cfg, result, extras) + _convergence(out, samples) + _residuals(result, samples)
+    if verification:
+        parts += _verification(out, verification)
+    if validation:
+        parts += _validation(validation)
+    parts += [*_timing_and_model(extras), "</body></html>"]
     path = out / "report.html"
     path.write_text("\n".join(parts), encoding="utf-8")
     return path

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from faults.catalog import BY_NAME, FAULTS, RIDE_THROUGH_AT_S, SERVO_FAULT_AT_S, Fault, base_config, inject
 from faults.recorder import Event, Run, run_cli
 

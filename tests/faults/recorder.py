@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 import yaml
-from faults.catalog import HEARTBEAT_THROTTLE_S, Fault
 
+from faults.catalog import HEARTBEAT_THROTTLE_S, Fault
 from usrobot.observer import Observer
 from usrobot.wrappers import DriverWrapper, RobotWrapper, SourceWrapper, SwitchWrapper
 
