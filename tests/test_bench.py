@@ -7,9 +7,12 @@ import json
 import math
 from pathlib import Path
 
+import pytest
+
 from usrobot import cli
 
 
+@pytest.mark.slow
 def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
     out = tmp_path / "bench.json"
     assert cli.main(["bench", "--quick", "--frames", "60", "--soak-frames", "200", "--json", str(out)]) == 0

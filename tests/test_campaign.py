@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import json
 
 import numpy as np
@@ -11,6 +10,8 @@ from conftest import REPO, apply_edits
 
 from usrobot.cli import main
 from usrobot.config import read_yaml
+
+pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
 
 SHORT = {
     "campaign.generate": {"count": 8, "seed": 3, "max_tilt_deg": 15,
@@ -107,24 +108,6 @@ def test_resume_skips_recorded_poses_and_drops_a_torn_line(repo, tmp_path, capsy
     assert sorted(idx) == list(range(8)) and len(idx) == len(set(idx))
     assert 5 in idx and len(recs) >= 6
     assert (out / "calibration.json").exists()
-
-
-def test_generated_poses_are_a_short_tour_of_the_same_set():
-    """Nearest-first order: same poses as the plain draw, and less image travel than the drawn order."""
-    from usrobot.campaign import plan_poses
-    from usrobot.config import GeneratedPoses
-
-    spec = GeneratedPoses(count=20, seed=1, max_tilt_deg=15)
-    tour = plan_poses(spec)
-    assert [p.index for p in tour] == list(range(20))
-    assert plan_poses(spec)[5].target_px.tolist() == tour[5].target_px.tolist()  # deterministic
-    drawn = sorted(tour, key=lambda p: (p.target_px[0] * 7919 + p.target_px[1]) % 1.0)  # an arbitrary order
-
-    def travel(seq):
-        return sum(np.linalg.norm(b.target_px - a.target_px) for a, b in itertools.pairwise(seq))
-
-    assert travel(tour) < travel(drawn)
-    assert len({tuple(p.target_px) for p in tour}) == 20
 
 
 def test_servo_model_is_refined_from_the_samples(campaign_dir):

@@ -73,6 +73,7 @@ def _subcommands() -> list[str]:
     return sorted(sub.choices)
 
 
+@pytest.mark.slow  # a process per command
 def test_drivers_lists_sim_and_synthetic_with_descriptions(procs: dict[str, Done]) -> None:
     res = procs["drivers"]
     assert res.returncode == 0, res.stderr
@@ -87,6 +88,7 @@ def test_drivers_lists_sim_and_synthetic_with_descriptions(procs: dict[str, Done
     assert "usrobot.robots" in res.stdout and "usrobot.image_sources" in res.stdout
 
 
+@pytest.mark.slow  # a process per command
 def test_check_default_config_names_its_drivers(procs: dict[str, Done]) -> None:
     res = procs["check"]
     assert res.returncode == 0, res.stderr
@@ -134,6 +136,7 @@ def _one_config_error(stderr: str, file: str) -> str:
     return key_path
 
 
+@pytest.mark.slow  # a process per command
 @pytest.mark.parametrize("name", sorted(SUBPROCESS_CASES))
 def test_bad_config_in_a_subprocess(name: str, procs: dict[str, Done]) -> None:
     res = procs[name]
@@ -143,6 +146,7 @@ def test_bad_config_in_a_subprocess(name: str, procs: dict[str, Done]) -> None:
     assert list(res.cwd.iterdir()) == [], "something was created (a YAML tag ran?)"
 
 
+@pytest.mark.slow  # a process per command
 def test_run_with_a_bad_config_starts_nothing(procs: dict[str, Done]) -> None:
     res = procs["run_bad"]
     assert res.returncode == 2, res.stderr

@@ -16,13 +16,12 @@ from typing import Any
 import faults as fm
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from usrobot import geometry as geo
 from usrobot.cli import EXIT_CODES
-from usrobot.safety import limit_acceleration
 from usrobot.spatial import SpatialCalibration
+
+pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
 
 TERMINAL = [f for f in fm.FAULTS if not f.recovers]
 SAFETY = fm.base_config()["safety"]
@@ -270,20 +269,3 @@ def test_acceleration_limit_holds_after_a_lost_frame_stop(tmp_path) -> None:
     assert row.outcome == "recovered"
     assert row.max_linear_step_m_s <= LOW_ACC["max_linear_acc_m_s2"] * 0.04 * (1 + 1e-9)
     assert row.max_angular_step_deg_s <= LOW_ACC["max_angular_acc_deg_s2"] * 0.04 * (1 + 1e-9)
-
-
-twist = st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(np.array)
-
-
-@settings(max_examples=60, deadline=None)
-@given(twist, twist, st.floats(1e-3, 0.1), st.floats(0.01, 5.0), st.floats(0.01, 10.0))
-def test_property_acceleration_limiter(cmd, prev, dt, lin_acc, ang_acc) -> None:
-    """Each part moves from ``prev`` towards ``cmd`` by at most acc x dt, along the requested change."""
-    out = limit_acceleration(cmd, prev, dt, lin_acc, ang_acc)
-    for sl, a in ((slice(0, 3), lin_acc), (slice(3, 6), ang_acc)):
-        step, want = out[sl] - prev[sl], cmd[sl] - prev[sl]
-        assert np.linalg.norm(step) <= a * dt * (1 + 1e-9)
-        if np.linalg.norm(want) <= a * dt:
-            np.testing.assert_allclose(out[sl], cmd[sl])
-        else:
-            np.testing.assert_allclose(step, want * (a * dt / np.linalg.norm(want)), atol=1e-12)

@@ -17,6 +17,8 @@ from usrobot.runtime import open_devices
 from usrobot.servo.run import run_servo_command
 from usrobot.sim.synthetic import SyntheticImageSource
 
+pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
+
 REPO = Path(__file__).resolve().parents[1]
 SIM_YAML = REPO / "configs" / "sim.yaml"
 REPLAY_YAML = REPO / "configs" / "replay.yaml"

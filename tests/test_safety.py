@@ -13,12 +13,14 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import REPO, apply_edits
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from usrobot import geometry as geo
 from usrobot.config import SafetyConfig, parse_config, read_yaml
 from usrobot.interfaces import DriverContext, DriverOptions, Robot, SimClock, SwitchReleased, WallClock, checked_twist
 from usrobot.runtime import open_devices
-from usrobot.safety import Envelope, SafetyGuard, SafetyViolation
+from usrobot.safety import Envelope, SafetyGuard, SafetyViolation, limit_acceleration
 from usrobot.sim.robot import SimRobot, SimRobotOptions
 from usrobot.sim.switch import SimEnableSwitch, SimSwitchOptions
 from usrobot.sim.world import PoseModel, SimWorldConfig, World
@@ -168,6 +170,26 @@ def test_a_transfer_is_checked_around_its_segment() -> None:
         env.check(_about_probe(A, -50.0))
 
 
+def test_envelope_stays_on_the_configured_calibration():
+    """The guard checks the workspace on the envelope calibration's probe origin (the configured one, whatever
+    calibration a task servos with), not on an estimate's."""
+    base_T_ee = geo.make_T(geo.euler_xyz_to_matrix(np.deg2rad([0.0, 0.0, 0.0])), [0.3, 0.0, 0.2])
+    p_rough = (base_T_ee @ PAPER_ROUGH.ee_T_probe())[:3, 3]
+    p_true = (base_T_ee @ PAPER_TRUE.ee_T_probe())[:3, 3]
+    assert np.linalg.norm(p_rough - p_true) > 0.03  # 37 mm apart: the box below tells them apart
+    box = {"min_m": (p_rough - 0.01).tolist(), "max_m": (p_rough + 0.01).tolist()}
+    safety = SafetyConfig(workspace=box, max_workspace_radius_m=None)
+
+    def envelope(calibration):
+        env = Envelope(safety, calibration)
+        env.set_reference(base_T_ee)
+        return env
+
+    envelope(PAPER_ROUGH).check(base_T_ee)  # inside: no error
+    with pytest.raises(SafetyViolation, match="left the workspace box"):
+        envelope(PAPER_TRUE).check(base_T_ee)
+
+
 def test_devices_put_the_guard_on_the_configured_calibration() -> None:
     """``open_devices`` wraps the robot once; its envelope is on ``probe.initial_calibration`` (not the truth)."""
     cfg = _cfg()
@@ -179,6 +201,23 @@ def test_devices_put_the_guard_on_the_configured_calibration() -> None:
         )
         assert not np.allclose(dev.robot.envelope.probe_origin(T), (T @ PAPER_TRUE.ee_T_probe())[:3, 3])
         assert dev.robot.command_period_s == dev.source.frame_period_s
+
+
+TWISTS = st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(np.array)
+
+
+@settings(max_examples=60, deadline=None)
+@given(TWISTS, TWISTS, st.floats(1e-3, 0.1), st.floats(0.01, 5.0), st.floats(0.01, 10.0))
+def test_property_acceleration_limiter(cmd, prev, dt, lin_acc, ang_acc) -> None:
+    """Each part moves from ``prev`` towards ``cmd`` by at most acc x dt, along the requested change."""
+    out = limit_acceleration(cmd, prev, dt, lin_acc, ang_acc)
+    for sl, a in ((slice(0, 3), lin_acc), (slice(3, 6), ang_acc)):
+        step, want = out[sl] - prev[sl], cmd[sl] - prev[sl]
+        assert np.linalg.norm(step) <= a * dt * (1 + 1e-9)
+        if np.linalg.norm(want) <= a * dt:
+            np.testing.assert_allclose(out[sl], cmd[sl])
+        else:
+            np.testing.assert_allclose(step, want * (a * dt / np.linalg.norm(want)), atol=1e-12)
 
 
 # -- the watchdog ------------------------------------------------------------------------------------------
@@ -301,6 +340,7 @@ def test_move_to_is_ramped_and_stops_at_the_box(tmp_path: Path) -> None:
     assert p0[1] + 0.01 < y <= p0[1] + 0.01 + cfg.safety.max_linear_m_s * PERIOD * 3  # at the wall, not beyond
 
 
+@pytest.mark.slow  # a move and a 2 s sweep on the simulated world
 def test_the_validation_sweep_is_ramped_and_saturated(tmp_path: Path) -> None:
     edits = {"campaign.validation": {"enabled": True, "duration_s": 2.0, "period_s": 1.0, "lateral_amplitude_m": 0.01,
                                      "start_offset_m": [0.0, 0.12, 0.0]}}  # fmt: skip

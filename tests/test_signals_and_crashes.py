@@ -24,6 +24,8 @@ import usrobot.journal as journal
 from usrobot.cli import main
 from usrobot.interfaces import Interrupted
 
+pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
+
 N_POSES = len(fm.CAMPAIGN_POSES)
 
 

@@ -28,6 +28,8 @@ from usrobot.servo.result import ServoResult
 from usrobot.servo.run import run_servo_command
 from usrobot.sim.world import SimWorldConfig
 
+pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
+
 REPO = Path(__file__).resolve().parents[1]
 SIM_YAML = REPO / "configs" / "sim.yaml"
 SIM_CAN_YAML = REPO / "configs" / "sim_can.yaml"

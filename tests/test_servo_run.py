@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 from conftest import apply_edits
 
-from usrobot import geometry as geo
-from usrobot.config import SafetyConfig, load_config, parse_config, read_yaml
+from usrobot.config import load_config, parse_config, read_yaml
 from usrobot.runtime import open_devices
-from usrobot.safety import Envelope, SafetyViolation
 from usrobot.servo.run import run_servo_command
 from usrobot.servo.task import ServoTask
-from usrobot.spatial import PAPER_ROUGH, PAPER_TRUE
+
+pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
 
 
 def _cfg(repo, name="sim.yaml", **edits):
@@ -122,23 +121,3 @@ def test_keyboard_interrupt_stops_the_robot(repo, monkeypatch):
     res, robot = _run_task(cfg)
     assert res.reason == "interrupted"
     assert np.all(robot.command_log[-1][1] == 0)
-
-
-def test_envelope_stays_on_the_configured_calibration():
-    """The guard checks the workspace on the envelope calibration's probe origin (the configured one, whatever
-    calibration a task servos with), not on an estimate's."""
-    base_T_ee = geo.make_T(geo.euler_xyz_to_matrix(np.deg2rad([0.0, 0.0, 0.0])), [0.3, 0.0, 0.2])
-    p_rough = (base_T_ee @ PAPER_ROUGH.ee_T_probe())[:3, 3]
-    p_true = (base_T_ee @ PAPER_TRUE.ee_T_probe())[:3, 3]
-    assert np.linalg.norm(p_rough - p_true) > 0.03  # 37 mm apart: the box below tells them apart
-    box = {"min_m": (p_rough - 0.01).tolist(), "max_m": (p_rough + 0.01).tolist()}
-    safety = SafetyConfig(workspace=box, max_workspace_radius_m=None)
-
-    def envelope(calibration):
-        env = Envelope(safety, calibration)
-        env.set_reference(base_T_ee)
-        return env
-
-    envelope(PAPER_ROUGH).check(base_T_ee)  # inside: no error
-    with pytest.raises(SafetyViolation, match="left the workspace box"):
-        envelope(PAPER_TRUE).check(base_T_ee)
