@@ -26,11 +26,14 @@ class Observer:
         (row0, row1, col0, col1) and ``state`` ("separated", "fused", "joined", "lost")."""
 
     def task_ended(self, info: Mapping[str, Any]) -> None:
-        """The task ended: ``reason``, ``message``, ``converged`` and the summary figures."""
+        """The task ended: ``reason``, ``message``, ``converged`` and the summary figures (``ServoResult.summary``,
+        plus ``stop_time_s``)."""
 
     def campaign(self, event: str, info: Mapping[str, Any]) -> None:
-        """Campaign progress: ``started`` (n_poses), ``pose_done`` (pose_index, outcome, time_s, reason, message),
-        ``model`` (the servo model in use: n_samples, rms_residual_mm), ``finished`` (outcome, message, report)."""
+        """Campaign progress: ``started`` (n_poses, todo), ``pose_done`` (pose_index, outcome "sample" / "failed",
+        time_s, reason, message, sample: the record journaled or None), ``model`` (the servo model in use:
+        n_samples, rms_residual_mm; solve: the solve's entry), ``finished`` (outcome, message, report: the path of
+        report.html or None)."""
 
 
 NULL_OBSERVER = Observer()
