@@ -76,10 +76,14 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     """Distance from point ``p`` to the segment ``[a, b]`` (to the point ``a`` when ``a == b``)."""
     seg = b - a
     length2 = float(seg @ seg)
-    if length2 == 0.0:
-        return float(np.linalg.norm(p - a))
-    t = min(max(float((p - a) @ seg) / length2, 0.0), 1.0)
-    return float(np.linalg.norm(p - (a + t * seg)))
+    t = 0.0 if length2 == 0.0 else min(max(float((p - a) @ seg) / length2, 0.0), 1.0)
+    d = p - (a + t * seg)
+    return math.sqrt(float(d @ d))
+
+
+def _norm3(v: np.ndarray) -> float:
+    x, y, z = v.tolist()
+    return math.sqrt(x * x + y * y + z * z)
 
 
 class Envelope:
@@ -113,8 +117,8 @@ class Envelope:
         s = self.safety
         p = self.probe_origin(base_T_ee)
         if s.workspace is not None:
-            lo, hi = np.asarray(s.workspace.min_m), np.asarray(s.workspace.max_m)
-            if np.any(p < lo) or np.any(p > hi):
+            lo, hi = s.workspace.min_m, s.workspace.max_m
+            if not all(a <= x <= b for a, x, b in zip(lo, p.tolist(), hi, strict=True)):
                 raise SafetyViolation(f"probe origin {np.round(p, 4).tolist()} m left the workspace box")
         if self.reference is None or self._origins is None:
             return
@@ -125,7 +129,7 @@ class Envelope:
                     f"probe origin {r * 1e3:.1f} mm from its start, limit {s.max_workspace_radius_m * 1e3:.1f} mm"
                 )
         R = base_T_ee[:3, :3]
-        tilt = min(float(np.linalg.norm(geo.theta_u_fast(T[:3, :3].T @ R))) for T in self.reference)
+        tilt = min(_norm3(geo.theta_u_fast(T[:3, :3].T @ R)) for T in self.reference)
         if tilt > self.max_tilt_rad:
             raise SafetyViolation(f"tilt {math.degrees(tilt):.1f} deg from the start, limit {s.max_tilt_deg:g} deg")
 
@@ -187,7 +191,7 @@ class SafetyGuard:
     @property
     def moving(self) -> bool:
         """Whether the last twist sent was not zero (and no stop came since)."""
-        return bool(np.any(self._prev))
+        return any(self._prev.tolist())
 
     def set_reference(self, base_T_ee: np.ndarray, path_from: np.ndarray | None = None) -> None:
         """Centre the sphere and the tilt limit on ``base_T_ee`` (a campaign's start pose); with ``path_from``,
@@ -269,7 +273,7 @@ class SafetyGuard:
 
     def _previous_in(self, frame: TwistFrame) -> np.ndarray:
         """The last twist sent, expressed in ``frame`` (both parts rotate with the flange orientation)."""
-        if frame == self._prev_frame or not np.any(self._prev):
+        if frame == self._prev_frame or not self.moving:
             return self._prev
         R = self._pose_for_check()[:3, :3]
         rot = R.T if frame == "ee" else R  # base -> ee, or ee -> base
@@ -292,7 +296,7 @@ class SafetyGuard:
 
     def _stale(self) -> bool:
         t = self._last_command_t
-        return self.moving and t is not None and self.clock.now() - t > self.watchdog_timeout_s
+        return t is not None and self.clock.now() - t > self.watchdog_timeout_s and self.moving
 
     def _lazy_watchdog(self) -> None:
         """On a simulated clock the watchdog looks at each call (time moves only inside calls)."""
