@@ -1,4 +1,5 @@
-"""``usrobot bench``: the performance figures of the project, measured side by side in one run.
+"""``usrobot bench``: the performance figures of the project, measured side by side in one run (a developer tool:
+it lives in the checkout, not in the installed package; ``usrobot bench`` and ``python tools/bench.py`` run it).
 
 - latency of the whole servo iteration (extract + estimate + control law + command, ``ServoResult.compute_ms``)
   on 576x768 synthetic frames, against the bare OpenCV floor timed on the same frames in the same run;
@@ -35,19 +36,20 @@ from scipy.spatial.transform import Rotation
 from usrobot import geometry as geo
 from usrobot.calibration import solve_point_phantom
 from usrobot.campaign import plan_poses, run_campaign
+from usrobot.cli import EXIT_CODES
 from usrobot.config import RunConfig, load_config, parse_config, read_yaml
 from usrobot.interfaces import Frame, ImageSource, ImageSourceError, Robot, TwistFrame
-from usrobot.runtime import Devices, open_devices
-from usrobot.servo.loop import ServoResult, ServoTask
+from usrobot.runtime import DriverWrap, open_devices
+from usrobot.servo.result import ServoResult
+from usrobot.servo.task import ServoTask
 from usrobot.servo.telemetry import Telemetry, read_csv
 from usrobot.spatial import PAPER_ROUGH, SpatialCalibration
 from usrobot.vision.params import VisionParams
+from usrobot.wrappers import RobotWrapper, SourceWrapper
 
-#: the checkout's configs/ (editable install), else ./configs (run from the checkout after a regular install)
-CONFIGS = next(
-    (p for p in (Path(__file__).resolve().parents[1] / "configs", Path.cwd() / "configs") if p.is_dir()),
-    Path("configs"),
-)
+#: the checkout this file is in, and its configs/
+CHECKOUT = Path(__file__).resolve().parents[1]
+CONFIGS = CHECKOUT / "configs"
 #: Fixed level of the floor's threshold: about the extractor's own (auto) level on these frames (55-57).
 FLOOR_LEVEL = 60
 #: Frame periods the headroom is given for (s).
@@ -147,7 +149,7 @@ class OpenCvFloor:
         self.components(self.closed, labels=self.labels, connectivity=self.connectivity, ltype=cv2.CV_32S)
 
 
-class InstrumentedSource:
+class InstrumentedSource(SourceWrapper):
     """An image source as the servo loop sees it, plus: OpenCV floors timed (wall and CPU) on every frame
     handed out, RSS samples at given frame counts, and an end (``ImageSourceError``) after ``max_frames``.
 
@@ -162,7 +164,7 @@ class InstrumentedSource:
         max_frames: int | None = None,
         rss_at: tuple[int, ...] = (),
     ) -> None:
-        self._inner = inner
+        super().__init__(inner)
         self._floors = floors or {}
         self.max_frames = max_frames
         self._rss_at = set(rss_at)
@@ -173,14 +175,11 @@ class InstrumentedSource:
         self._cpu_mark: float | None = None
         self.rss_mb: dict[int, float] = {}
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
-
     def grab(self, timeout_s: float = 1.0) -> Frame:
         """The inner source's next frame (the floors' time is spent here, outside the loop's timing)."""
         if self.max_frames is not None and self.frames >= self.max_frames:
             raise ImageSourceError(f"benchmark: {self.frames} frames done")
-        frame = self._inner.grab(timeout_s)
+        frame = self.inner.grab(timeout_s)
         self.frames += 1
         for name, floor in self._floors.items():
             c0, t0 = time.process_time(), time.perf_counter()
@@ -199,36 +198,29 @@ class InstrumentedSource:
             self._cpu_mark = None
 
 
-class InstrumentedRobot:
-    """The robot as the servo loop sees it; tells ``source`` when a command has gone out."""
+class InstrumentedRobot(RobotWrapper):
+    """The robot driver as the guard sees it; tells ``source`` when a command has gone out."""
 
     def __init__(self, inner: Robot, source: InstrumentedSource) -> None:
-        self._inner = inner
+        super().__init__(inner)
         self._source = source
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
 
     def send_velocity(self, twist: np.ndarray, frame: TwistFrame = "ee") -> None:
         """Forward the command, then mark the end of the iteration's CPU timing."""
-        self._inner.send_velocity(twist, frame)
+        super().send_velocity(twist, frame)
         self._source.command_sent()
 
 
-def make_task(cfg: RunConfig, dev: Devices, source: ImageSource, robot: Robot | None = None, **kw: Any) -> ServoTask:
-    """A ``ServoTask`` of ``cfg`` on the opened devices, reading frames from ``source``."""
-    kw.setdefault("world", dev.world)
-    return ServoTask(
-        robot if robot is not None else dev.robot,
-        source,
-        kw.pop("servo", cfg.servo),
-        kw.pop("safety", cfg.safety),
-        cfg.vision,
-        cfg.probe.initial_calibration,
-        cfg.probe.center_rc(),
-        switch=dev.switch,
-        **kw,
-    )
+def instrumented(source_kw: dict[str, Any], robot_too: bool = False) -> tuple[DriverWrap, dict[str, Any]]:
+    """An ``open_devices`` wrap putting an ``InstrumentedSource`` (and ``InstrumentedRobot``) under the guard;
+    the dict gets the source as ``"source"`` once the devices are open."""
+    made: dict[str, Any] = {}
+
+    def wrap(robot: Robot, source: ImageSource, switch: Any) -> tuple[Any, Any, Any]:
+        src = made["source"] = InstrumentedSource(source, **source_kw)
+        return (InstrumentedRobot(robot, src) if robot_too else robot), src, switch
+
+    return wrap, made
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -259,13 +251,14 @@ def bench_latency(cfg_path: Path, n_frames: int, hold_frames: int = 100, episode
         pose = poses[k % len(poses)]
         k += 1
         tel = Telemetry()
-        with open_devices(cfg) as dev:
-            src = InstrumentedSource(dev.source, floors, max_frames=n_frames - done + servo.max_lost_frames + 1)
-            task = make_task(
+        wrap, made = instrumented(
+            {"floors": floors, "max_frames": n_frames - done + servo.max_lost_frames + 1}, robot_too=True
+        )
+        with open_devices(cfg, wrap=wrap) as dev:
+            src = made["source"]
+            task = ServoTask.from_config(
                 cfg,
                 dev,
-                src,
-                robot=InstrumentedRobot(dev.robot, src),
                 servo=servo,
                 target_px=pose.target_px,
                 theta_u_deg=pose.theta_u_deg,
@@ -322,7 +315,7 @@ def bench_convergence(paths: dict[str, Path], timeout_s: float | None = None) ->
 
             cfg = load(path, edit)
             with open_devices(cfg) as dev:
-                task = make_task(cfg, dev, dev.source)
+                task = ServoTask.from_config(cfg, dev)
                 t0 = time.perf_counter()
                 res: ServoResult = task.run()
                 wall = time.perf_counter() - t0
@@ -347,7 +340,7 @@ def campaign_child(cfg_path: str, out_dir: str, result_path: str) -> int:
     rss0 = rss_mb()
     cfg = load_config(cfg_path)
     t0 = time.perf_counter()
-    code = run_campaign(cfg, Path(out_dir), progress=False)
+    code = EXIT_CODES[run_campaign(cfg, Path(out_dir), progress=False).outcome]
     wall = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
     info = {"exit_code": code, "wall_s": wall, "rss_after_imports_mb": rss0, "peak_rss_mb": peak}
@@ -371,7 +364,7 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
     """The config's campaign in a subprocess: robot time, wall time, their ratio, peak RSS; failures as such."""
     out, res_path = tmp / "campaign", tmp / "campaign_child.json"
     code = (
-        "import sys\nfrom usrobot.bench import campaign_child\n"
+        f"import sys\nsys.path.insert(0, {str(CHECKOUT)!r})\nfrom benchmarks.bench import campaign_child\n"
         "sys.exit(campaign_child(sys.argv[1], sys.argv[2], sys.argv[3]))"
     )
     cmd = [sys.executable, "-c", code, str(cfg_path), str(out), str(res_path)]
@@ -486,17 +479,18 @@ def bench_soak(cfg_path: Path, n_frames: int, tmp: Path) -> dict[str, Any]:
     def edit(data: dict[str, Any]) -> None:
         if isinstance(data.get("robot"), dict) and data["robot"].get("driver") == "sim":
             data["robot"]["command_log_len"] = 1000
+        data.setdefault("safety", {}).update(max_linear_m_s=1e-9, max_angular_deg_s=1e-7)
 
     cfg = load(cfg_path, edit)
     marks = tuple(sorted({max(n_frames // 9, 1), max(n_frames // 2, 1), n_frames}))
     servo = cfg.servo.model_copy(update={"timeout_s": 2.0 * n_frames + 60.0})  # beyond any frame period
-    safety = cfg.safety.model_copy(update={"max_linear_m_s": 1e-9, "max_angular_deg_s": 1e-7})
     tel = Telemetry(tmp / "soak_telemetry.csv")
     t0 = time.perf_counter()
+    wrap, made = instrumented({"max_frames": n_frames, "rss_at": marks})
     try:
-        with open_devices(cfg) as dev:
-            src = InstrumentedSource(dev.source, max_frames=n_frames, rss_at=marks)
-            res = make_task(cfg, dev, src, servo=servo, safety=safety, telemetry=tel).run()
+        with open_devices(cfg, wrap=wrap) as dev:
+            src = made["source"]
+            res = ServoTask.from_config(cfg, dev, servo=servo, telemetry=tel).run()
             sim_s = dev.clock.now()
     finally:
         tel.close()
