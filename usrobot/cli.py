@@ -1,4 +1,4 @@
-"""``usrobot`` command line: drivers, check, servo, run, resume, solve, bench.
+"""``usrobot`` command line: drivers, check, servo, run, resume, solve, inspect, bench.
 
 Exit codes: 0 success; 1 task or campaign not achieved; 2 usage or config error; 3 robot fault or enable
 switch released; 4 image source lost or features lost; 5 safety envelope; 6 journal (disk) error;
@@ -15,6 +15,8 @@ from pathlib import Path
 
 from usrobot import __version__, registry
 from usrobot.interfaces import ConfigError, UsrobotError
+from usrobot.monitor.cli import add_arguments as add_monitor_arguments
+from usrobot.monitor.cli import parse_address, seconds
 
 log = logging.getLogger("usrobot")
 
@@ -48,32 +50,58 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_servo(args: argparse.Namespace) -> int:
+    from usrobot.monitor.cli import run_monitored
     from usrobot.servo.loop import EXIT_CODES
     from usrobot.servo.task import run_servo_command
 
     cfg = _load(args.config)
-    res = run_servo_command(cfg, Path(args.out), plots=not args.no_plots)
-    s = res.summary()
-    print(
-        f"servo: {res.reason}: {res.message}; final error {res.final_error_px:.2f} px, "
-        f"theta-u {res.final_theta_u_deg:.2f} deg, {res.iterations} frames, "
-        f"compute median {s['compute_ms_median'] or 0:.3f} ms p99 {s['compute_ms_p99'] or 0:.3f} ms"
-    )
-    print(f"wrote {args.out}/telemetry.csv, summary.json, fig4-6 PNGs")
-    return EXIT_CODES.get(res.reason, 7)
+
+    def body(observer) -> int:
+        res = run_servo_command(cfg, Path(args.out), plots=not args.no_plots, observer=observer)
+        s = res.summary()
+        print(
+            f"servo: {res.reason}: {res.message}; final error {res.final_error_px:.2f} px, "
+            f"theta-u {res.final_theta_u_deg:.2f} deg, {res.iterations} frames, "
+            f"compute median {s['compute_ms_median'] or 0:.3f} ms p99 {s['compute_ms_p99'] or 0:.3f} ms"
+        )
+        print(f"wrote {args.out}/telemetry.csv, summary.json, fig4-6 PNGs")
+        return EXIT_CODES.get(res.reason, 7)
+
+    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.sim is not None,
+                         title=f"usrobot servo {args.config}")  # fmt: skip
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from usrobot.campaign import run_campaign
+    from usrobot.monitor.cli import run_monitored
 
     cfg = _load(args.config)
-    return run_campaign(cfg, Path(args.out), progress=not args.quiet)
+    return run_monitored(
+        args, lambda obs: run_campaign(cfg, Path(args.out), progress=not args.quiet, observer=obs),
+        run_dir=Path(args.out), simulated=cfg.sim is not None, title=f"usrobot run {args.config}",
+    )  # fmt: skip
 
 
 def _cmd_resume(args: argparse.Namespace) -> int:
     from usrobot.campaign import resume_campaign
+    from usrobot.config import read_yaml
+    from usrobot.monitor.cli import run_monitored
 
-    return resume_campaign(Path(args.dir), progress=not args.quiet)
+    saved = Path(args.dir) / "campaign.yaml"
+    simulated = saved.is_file() and isinstance(data := read_yaml(saved), dict) and data.get("sim") is not None
+    return run_monitored(
+        args, lambda obs: resume_campaign(Path(args.dir), progress=not args.quiet, observer=obs),
+        run_dir=Path(args.dir), simulated=simulated, title=f"usrobot resume {args.dir}",
+    )  # fmt: skip
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from usrobot.monitor.inspect import run_inspect
+
+    return run_inspect(
+        Path(args.path), Path(args.config) if args.config else None, args.monitor, args.monitor_linger,
+        Path(args.csv) if args.csv else None, args.kind,
+    )  # fmt: skip
 
 
 def _cmd_solve(args: argparse.Namespace) -> int:
@@ -109,19 +137,33 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("config")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    add_monitor_arguments(s)
     s.set_defaults(func=_cmd_servo)
     s = sub.add_parser("run", help="run the whole calibration campaign of a config")
     s.add_argument("config")
     s.add_argument("--out", required=True, help="output folder (must not hold another campaign)")
     s.add_argument("--quiet", action="store_true", help="no live progress line")
+    add_monitor_arguments(s)
     s.set_defaults(func=_cmd_run)
     s = sub.add_parser("resume", help="continue a crashed or interrupted campaign from its folder")
     s.add_argument("dir")
     s.add_argument("--quiet", action="store_true", help="no live progress line")
+    add_monitor_arguments(s)
     s.set_defaults(func=_cmd_resume)
     s = sub.add_parser("solve", help="re-solve the calibration offline from DIR/samples.jsonl")
     s.add_argument("dir")
     s.set_defaults(func=_cmd_solve)
+    s = sub.add_parser("inspect", help="play a recording through the feature extractor (overlays, diagnostics)")
+    s.add_argument("path", help="folder of images, video file or recorded session (what the files source reads)")
+    s.add_argument("--config", help="take the vision: block from this config (re-read when the file changes)")
+    s.add_argument("--kind", default="auto", choices=["auto", "folder", "video", "session"],
+                   help="what PATH is (files source 'kind')")  # fmt: skip
+    s.add_argument("--csv", help="write the per-frame diagnostics to this CSV file (without --monitor)")
+    s.add_argument("--monitor", metavar="[HOST:]PORT", type=parse_address,
+                   help="step through the recording on http://HOST:PORT/ instead of printing a summary")
+    s.add_argument("--monitor-linger", metavar="S", type=seconds,
+                   help="serve S seconds, then exit (default: until Ctrl-C)")  # fmt: skip
+    s.set_defaults(func=_cmd_inspect)
     s = sub.add_parser("bench", help="performance benchmark (same as tools/bench.py; see usrobot bench --help)",
                        add_help=False)
     s.set_defaults(func=_cmd_bench, bench_args=[])
