@@ -227,6 +227,7 @@ def bench_monitor(
     pacer = WallClockPacer(1.0) if paced else None
     per: dict[str, dict[str, list]] = {m: {"compute": [], "hook": [], "cpu": [], "hook_cpu": []} for m in ("off", "on")}
     images = {"n": 0, "s": 0.0}
+    block_p99: dict[str, list[float]] = {"off": [], "on": []}
     cpu = {"monitor_s": 0.0, "browser_s": 0.0}
     monitor_pid = mon._proc.pid
     browser_pid = driver.service.process.pid if driver is not None else None
@@ -239,7 +240,10 @@ def bench_monitor(
             shown0 = _images(driver, client)
             browser_pids = _tree(browser_pid) if browser_pid else []
             c_mon, c_brw, t0 = _cpu_s([monitor_pid]), _cpu_s(browser_pids), time.perf_counter()
+            n0 = len(per[mode]["compute"])
             k = _block(cfg, servo, poses, k, frames_per_block, obs, hold_frames, per[mode], pacer)
+            it = np.add(per[mode]["compute"][n0:], per[mode]["hook"][n0:])
+            block_p99[mode].append(float(np.percentile(it, 99)))
             if mode == "on":
                 images["n"] += _images(driver, client) - shown0
                 images["s"] += time.perf_counter() - t0
@@ -268,6 +272,9 @@ def bench_monitor(
     out["ratio_p99"] = out["on"]["iteration"]["p99_ms"] / out["off"]["iteration"]["p99_ms"]
     out["ratio_p99_compute"] = out["on"]["compute"]["p99_ms"] / out["off"]["compute"]["p99_ms"]
     out["ratio_median"] = out["on"]["iteration"]["median_ms"] / out["off"]["iteration"]["median_ms"]
+    pairs = np.array(block_p99["on"]) / np.array(block_p99["off"][: len(block_p99["on"])])
+    out["block_p99_ms"] = block_p99
+    out["pair_ratio_p99"] = {"median": float(np.median(pairs)), "min": float(pairs.min()), "max": float(pairs.max())}
     out["ratio_p99_cpu"] = out["on"]["iteration_cpu"]["p99_ms"] / out["off"]["iteration_cpu"]["p99_ms"]
     out["page_images_per_s"] = images["n"] / images["s"] if images["s"] else math.nan
     out["monitor_process_cpu_percent"] = 100 * cpu["monitor_s"] / images["s"] if images["s"] else math.nan
@@ -305,6 +312,8 @@ def report(r: dict[str, Any]) -> str:
         f"  p99 ratio on/off: iteration {r['ratio_p99']:.3f} (target <= {r['target_p99_ratio']}: "
         f"{'OK' if r['ratio_p99'] <= r['target_p99_ratio'] else 'MISSED'}), loop compute {r['ratio_p99_compute']:.3f}, "
         f"CPU time {r['ratio_p99_cpu']:.3f}; median ratio {r['ratio_median']:.3f}",
+        f"  p99 ratio of adjacent off/on blocks: median {r['pair_ratio_p99']['median']:.3f} "
+        f"(min {r['pair_ratio_p99']['min']:.3f}, max {r['pair_ratio_p99']['max']:.3f})",
         f"  page: {r['page_images_per_s']:.1f} images/s while on; frames handed over "
         f"{r['frames_handed_over']} of {r['frames_offered']} offered; console errors: {len(r['console_errors'])}",
         f"  CPU while on: monitor process {r['monitor_process_cpu_percent']:.0f} % of a core, browser "

@@ -149,6 +149,9 @@ class Inspector:
         self.generation = 0
         self._lock = threading.RLock()
         self._stop = threading.Event()
+        if hub is not None:
+            hub.set_state({"mode": "inspect", "title": f"usrobot inspect {path.name}", "run": {"status": "inspecting"},
+                           "plots": PLOTS, "x": "frame"})  # fmt: skip
 
     def _config_mtime(self) -> float | None:
         try:
@@ -388,8 +391,6 @@ def run_inspect(
 
     hub = Hub(COLUMNS)
     ins = Inspector(path, config, hub, kind)
-    hub.set_state({"mode": "inspect", "title": f"usrobot inspect {path.name}", "run": {"status": "inspecting"},
-                   "plots": PLOTS, "x": "frame"})  # fmt: skip
     try:
         server = MonitorHTTPServer(monitor, hub, run_dir=None, on_control=ins.control,
                                    title=f"usrobot inspect {path.name}")  # fmt: skip
