@@ -408,3 +408,30 @@ def test_request_stop_is_the_ctrl_c_path(tmp_path: Path) -> None:
             proc.kill()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["reason"] == "interrupted" and summary["iterations"] > 3
+
+
+def test_handed_over_frames_are_never_torn(tmp_path: Path) -> None:
+    """Uniform frames whose gray level encodes their index, offered as fast as the loop can: every frame the
+    monitor shows is whole and is the one its telemetry row names (the writer copies only when asked)."""
+    with LiveMonitor("127.0.0.1", 0, tmp_path, max_fps=1000) as mon:
+        mon.task_started({"kind": "servo"})
+        imgs = [np.full((576, 768), 20 + 10 * v, np.uint8) for v in range(20)]
+        checked = 0
+        k = 0
+        deadline = time.monotonic() + 60
+        while checked < 15 and time.monotonic() < deadline:
+            for _ in range(200):
+                row = _row(k)
+                mon.frame(imgs[k % 20], row, _features(0))
+                k += 1
+            st = json.loads(get(mon.url + "state.json")[2])
+            _, hdr, body = get(mon.url + "frame.jpg")
+            if int(hdr["X-Frame-Seq"]) != st["frame_seq"] or not st["frame"]:
+                continue  # a newer frame came between the two requests
+            img = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_GRAYSCALE)
+            stripe = img[30:540, 600:700]  # clear of the overlays
+            expected = 20 + 10 * (int(st["frame"]["frame"]) % 20)
+            assert abs(float(np.percentile(stripe, 2)) - expected) <= 3
+            assert abs(float(np.percentile(stripe, 98)) - expected) <= 3
+            checked += 1
+        assert checked >= 15

@@ -46,6 +46,7 @@ class Feeder:
         self.next_want = 0.0
         self.state: dict = {}
         self._plot_idx = [INDEX[c] for c in PLOT_COLUMNS]
+        self.requested = True  # WANT is ours to set only after we took the frame it brought
         self.b.header[shm.H_WANT] = 1
 
     def poll(self) -> None:
@@ -62,7 +63,7 @@ class Feeder:
         idx = np.arange(start, n) % shm.RING_ROWS
         rows = self.b.ring[idx].copy()
         n2 = int(h[shm.H_ROWS])
-        keep = np.arange(start, n) >= n2 - shm.RING_ROWS  # not overwritten while copying
+        keep = np.arange(start, n) > n2 - shm.RING_ROWS  # not (being) overwritten while copying
         rows = rows[keep]
         self.rows_seen = n
         if not len(rows):
@@ -104,8 +105,10 @@ class Feeder:
             f = b.features.copy()
             row = b.frame_row.copy()
             self.next_want = now + self.min_period
+            self.requested = False
             self._publish(img, f, row, stride)
-        if not h[shm.H_WANT] and now >= self.next_want:
+        if not self.requested and now >= self.next_want:
+            self.requested = True
             h[shm.H_WANT] = 1  # ready for the next frame; everything in between was dropped by the writer
 
     def _publish(self, img: np.ndarray, f: np.ndarray, row: np.ndarray, stride: int) -> None:

@@ -68,6 +68,8 @@ class Block:
             n = int(np.prod(shape))
             setattr(self, name, np.frombuffer(self._mm, dtype, n, offset).reshape(shape))
         if create:
+            self.ring[:] = 0.0  # touch every page now, not on the servo loop's first hand-over
+            self.image[:] = 0
             self.header[H_MAGIC] = MAGIC
         elif self.header[H_MAGIC] != MAGIC:
             raise ValueError(f"{path} is not a monitor block")
