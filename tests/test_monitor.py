@@ -209,7 +209,7 @@ def test_non_loopback_binding_is_read_only(run_dir: Path) -> None:
     try:
         local = f"http://127.0.0.1:{srv.server_address[1]}/"
         page = get(local)[2].decode()
-        assert '"readonly": true' in page and '"stop": false' in page and "Read-only" in page
+        assert '"readonly": true' in page and '"stop": false' in page  # the banner: tests/test_monitor_browser.py
         assert post(local + "stop", headers={"X-Monitor-Token": srv.token})[0] == 403
         assert post(local + "control", b"{}", headers={"X-Monitor-Token": srv.token})[0] == 403
         assert stops == []

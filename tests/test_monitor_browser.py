@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 
 from usrobot.monitor.annotate import P1_BGR, P2_BGR
+from usrobot.monitor.hub import Hub
+from usrobot.monitor.server import MonitorHTTPServer
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -109,6 +111,19 @@ def test_page_in_headless_chromium_during_a_servo_run(browser, tmp_path: Path) -
     finally:
         proc.send_signal(2)  # Ctrl-C ends the linger
         assert proc.wait(timeout=30) == 0
+    # bound to a non-loopback address: the page says it is read-only and offers no stop button
+    browser.get("about:blank")
+    browser.get_log("browser")  # what the first page logged once its server had gone is expected
+    srv = MonitorHTTPServer(("0.0.0.0", 0), Hub([]), on_stop=lambda: None)
+    srv.start()
+    try:
+        browser.get(f"http://127.0.0.1:{srv.server_address[1]}/")
+        banner = _until(lambda: browser.find_element("id", "banner"), what="the page")
+        assert banner.is_displayed() and "Read-only" in banner.text
+        assert not browser.find_element("id", "stop").is_displayed()
+        assert _errors(browser) == []
+    finally:
+        srv.stop()
 
 
 @pytest.mark.skipif(not os.environ.get("USROBOT_UPDATE_SCREENSHOT"), reason="set USROBOT_UPDATE_SCREENSHOT=1 "

@@ -156,8 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("inspect", help="play a recording through the feature extractor (overlays, diagnostics)")
     s.add_argument("path", help="folder of images, video file or recorded session (what the files source reads)")
     s.add_argument("--config", help="take the vision: block from this config (re-read when the file changes)")
-    s.add_argument("--kind", default="auto", choices=["auto", "folder", "video", "session"],
-                   help="what PATH is (files source 'kind')")  # fmt: skip
+    s.add_argument("--kind", default="auto", help="what PATH is: the files source's 'kind' (default auto)")
     s.add_argument("--csv", help="write the per-frame diagnostics to this CSV file (without --monitor)")
     s.add_argument("--monitor", metavar="[HOST:]PORT", type=parse_address,
                    help="step through the recording on http://HOST:PORT/ instead of printing a summary")
