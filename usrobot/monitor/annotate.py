@@ -7,9 +7,7 @@ place that converts. Coordinates are drawn sub-pixel (``shift``), so a section i
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
 
 import cv2
 import numpy as np
@@ -45,27 +43,6 @@ class Overlay:
     scales_m_per_px: np.ndarray | None = None  # (Sx, Sy) the servo uses
     lines: tuple[str, ...] = ()  # text lines at the bottom left
     stride: int = 1
-
-    @classmethod
-    def from_features(cls, features: Mapping[str, Any], lines: tuple[str, ...] = (), stride: int = 1) -> Overlay:
-        """From an observer's ``features`` mapping (``usrobot.observer.Observer.frame``)."""
-
-        def arr(key: str) -> np.ndarray | None:
-            v = features.get(key)
-            return None if v is None else np.asarray(v, dtype=float)
-
-        roi = features.get("roi")
-        return cls(
-            points_px=arr("points_px") if features.get("points_px") is not None else np.full((2, 2), np.nan),
-            n_found=int(features.get("n_found", 0)),
-            state=str(features.get("state", "")),
-            target_px=arr("target_px"),
-            roi=tuple(int(x) for x in roi) if roi is not None else None,
-            u_probe=arr("u_probe"),
-            scales_m_per_px=arr("scales_m_per_px"),
-            lines=lines,
-            stride=stride,
-        )
 
 
 def wire_traces_px(points_px: np.ndarray, u_probe: np.ndarray, scales: np.ndarray, travel_m: float) -> np.ndarray:

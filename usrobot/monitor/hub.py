@@ -110,10 +110,6 @@ class Hub:
                 self._cond.wait_for(lambda: self.closed or self._frame_seq > after, timeout_s)
             return self._jpeg, self._frame_seq
 
-    def state(self) -> dict[str, Any]:
-        with self._cond:
-            return self._state
-
     def snapshot(self) -> dict[str, Any]:
         """``/state.json``: the latest telemetry row, the frame's overlay data, task / campaign / run state."""
         with self._cond:
