@@ -26,7 +26,7 @@ from usrobot.monitor.annotate import P1_BGR, P2_BGR, Overlay, cv_point, draw, wi
 from usrobot.monitor.cli import parse_address
 from usrobot.monitor.hub import MAX_ROWS_PER_MESSAGE, Cursor, Hub
 from usrobot.monitor.live import LiveMonitor
-from usrobot.monitor.observers import WallClockPacer
+from usrobot.monitor.observers import Tee, WallClockPacer
 from usrobot.monitor.server import MonitorHTTPServer, is_loopback
 from usrobot.servo.telemetry import COLUMNS, INDEX
 from usrobot.spatial import SpatialCalibration
@@ -435,3 +435,39 @@ def test_handed_over_frames_are_never_torn(tmp_path: Path) -> None:
             assert abs(float(np.percentile(stripe, 98)) - expected) <= 3
             checked += 1
         assert checked >= 15
+
+
+FAULTS = [
+    ("robot", {"kind": "protective_stop", "at_s": 0.6}, "robot_fault"),
+    ("image_source", {"kind": "blank_frames", "at_s": 0.6}, "features_lost"),
+    ("enable_switch", {"kind": "release", "at_s": 0.6}, "switch_released"),
+]
+
+
+def test_the_page_state_gives_the_stop_reason_of_real_servo_tasks(tmp_path: Path) -> None:
+    """Simulated servo tasks with an injected fault each, watched by one monitor (paced at 10x real time): the
+    state names why each stopped, and the rows of lost frames reach it."""
+    from conftest import apply_edits
+
+    from usrobot.bench import make_task
+    from usrobot.config import parse_config, read_yaml
+    from usrobot.runtime import open_devices
+
+    with LiveMonitor("127.0.0.1", 0, tmp_path, max_fps=1000) as mon:
+        for block, fault, reason in FAULTS:
+            edits = {f"{block}.faults": [fault]}
+            if block == "enable_switch":
+                edits["enable_switch.driver"] = "sim"
+            data = apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), edits)
+            cfg = parse_config(data, str(REPO / "configs" / "sim.yaml"))
+            with open_devices(cfg) as dev:
+                res = make_task(cfg, dev, dev.source, observer=Tee(mon, WallClockPacer(10.0))).run()
+            assert res.reason == reason
+            def ended(reason: str = reason) -> dict | None:
+                s = json.loads(get(mon.url + "state.json")[2])
+                return s if s["task"].get("result", {}).get("reason") == reason else None
+
+            st = _wait_for(ended)
+            assert st["task"]["result"]["message"] == res.message
+            if reason == "features_lost":  # the rows of the frames without sections reached the page
+                assert st["row"]["n_found"] == 0 and st["row"]["err_max_px"] is None

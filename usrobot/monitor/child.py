@@ -1,7 +1,10 @@
 """The monitor process: drains the shared block (``usrobot.monitor.shm``), annotates and encodes the newest
 frame, serves the page. Started by ``LiveMonitor``; ends when its stdin closes (the run ended or died).
 
-    python -m usrobot.monitor.child BLOCK HOST PORT RUN_DIR PARENT_PID MAX_FPS TITLE
+    python -m usrobot.monitor.child BLOCK HOST PORT RUN_DIR PARENT_PID MAX_FPS TITLE COLUMNS
+
+It imports neither the servo nor scipy (COLUMNS, the telemetry's column names, come on the command line): it
+listens within a fraction of a second.
 """
 
 from __future__ import annotations
@@ -20,7 +23,6 @@ from usrobot.monitor import shm
 from usrobot.monitor.annotate import Overlay, draw, encode_jpeg
 from usrobot.monitor.hub import Hub
 from usrobot.monitor.server import MonitorHTTPServer
-from usrobot.servo.telemetry import COLUMNS, INDEX
 
 #: what the live page plots (x: t_s)
 PLOT_COLUMNS = ("t_s", "err_max_px", "theta_u_deg", "gain", "rank", "compute_ms", "n_found")
@@ -37,21 +39,24 @@ POLL_S = 0.005
 class Feeder:
     """Copies what the control process left in the block into the hub."""
 
-    def __init__(self, block: shm.Block, hub: Hub, max_fps: float) -> None:
+    def __init__(self, block: shm.Block, hub: Hub, max_fps: float, columns: list[str]) -> None:
         self.b, self.hub = block, hub
+        self.columns = columns
+        self.index = {c: i for i, c in enumerate(columns)}
         self.min_period = 1.0 / max_fps
         self.rows_seen = 0
         self.state_seq = 0
         self.frame_seq = 0
         self.next_want = 0.0
         self.state: dict = {}
-        self._plot_idx = [INDEX[c] for c in PLOT_COLUMNS]
+        self._plot_idx = [self.index[c] for c in PLOT_COLUMNS]
         self.requested = True  # WANT is ours to set only after we took the frame it brought
         self.b.header[shm.H_WANT] = 1
 
     def poll(self) -> None:
-        self._rows()
+        """State first: rows written before a state change are then read in the same poll (seen with it)."""
         self._state()
+        self._rows()
         self._frame()
 
     def _rows(self) -> None:
@@ -69,11 +74,12 @@ class Feeder:
         if not len(rows):
             return
         # one hub call per task (a task change resets the plots)
-        tasks = rows[:, shm.N_COLS].astype(int)
+        tasks = rows[:, self.b.n_cols].astype(int)
         for t in np.unique(tasks):  # in order: task ids only grow
             part = rows[tasks == t]
-            last = part[-1, : shm.N_COLS]
-            self.hub.add_rows(int(t), part[:, self._plot_idx].tolist(), dict(zip(COLUMNS, last.tolist(), strict=True)))
+            last = part[-1, : self.b.n_cols]
+            latest = dict(zip(self.columns, last.tolist(), strict=True))
+            self.hub.add_rows(int(t), part[:, self._plot_idx].tolist(), latest)
 
     def _state(self) -> None:
         h = self.b.header
@@ -115,15 +121,16 @@ class Feeder:
         state = shm.STATES[int(f[shm.F_STATE])] if np.isfinite(f[shm.F_STATE]) else ""
         has_u = bool(f[shm.F_HAS_U] == 1)
         roi = f[shm.F_ROI : shm.F_ROI + 4]
-        t, err, tu = row[INDEX["t_s"]], row[INDEX["err_max_px"]], row[INDEX["theta_u_deg"]]
+        ix = self.index
+        t, err, tu = row[ix["t_s"]], row[ix["err_max_px"]], row[ix["theta_u_deg"]]
         task = self.state.get("task") or {}
         head = []
         if task.get("pose_index") is not None:
             head.append(f"pose {task['pose_index'] + 1}/{task.get('n_poses')}")
-        head.append(f"frame {row[INDEX['frame']]:.0f}  t {t:.2f} s")
+        head.append(f"frame {row[ix['frame']]:.0f}  t {t:.2f} s")
         lines = ["  ".join(head)]
         if np.isfinite(err):
-            lines.append(f"error {err:.2f} px  theta-u {tu:.2f} deg  gain {row[INDEX['gain']]:.3g}")
+            lines.append(f"error {err:.2f} px  theta-u {tu:.2f} deg  gain {row[ix['gain']]:.3g}")
         ov = Overlay(
             points_px=f[shm.F_POINTS : shm.F_POINTS + 4].reshape(2, 2),
             n_found=int(f[shm.F_N_FOUND]) if np.isfinite(f[shm.F_N_FOUND]) else 0,
@@ -141,7 +148,7 @@ class Feeder:
             "roi": ov.roi,
             "state": state,
             "n_found": ov.n_found,
-            "frame": row[INDEX["frame"]],
+            "frame": row[ix["frame"]],
             "t_s": t,
             "stride": stride,
         }
@@ -149,13 +156,14 @@ class Feeder:
 
 
 def main(argv: list[str]) -> int:
-    path, host, port, run_dir, parent_pid, max_fps, title = argv
+    path, host, port, run_dir, parent_pid, max_fps, title, columns = argv
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the run's; the run ends this process
     try:
         os.nice(10)  # the servo comes first when the CPUs are busy
     except OSError:
         pass
-    block = shm.Block(Path(path), create=False)
+    cols = columns.split(",")
+    block = shm.Block(Path(path), create=False, n_cols=len(cols))
     hub = Hub(PLOT_COLUMNS)
     pid = int(parent_pid)
     try:
@@ -171,7 +179,7 @@ def main(argv: list[str]) -> int:
         return 1
     print(json.dumps({"ok": True, "url": server.url, "readonly": server.readonly}), flush=True)
     server.start()
-    feeder = Feeder(block, hub, float(max_fps))
+    feeder = Feeder(block, hub, float(max_fps), cols)
     stdin = sys.stdin.fileno()
     try:
         while True:

@@ -27,6 +27,7 @@ from usrobot.interfaces import ConfigError
 from usrobot.monitor import shm
 from usrobot.monitor.hub import clean
 from usrobot.observer import Observer
+from usrobot.servo.telemetry import COLUMNS
 
 log = logging.getLogger(__name__)
 
@@ -60,12 +61,12 @@ class LiveMonitor(Observer):
     # lifecycle ----------------------------------------------------------------------------------------
     def start(self) -> str:
         """Start the monitor process and wait until it listens; ``ConfigError`` (exit 2) if it cannot."""
-        block = shm.Block.create()
+        block = shm.Block.create(len(COLUMNS))
         try:
             cmd = [
                 sys.executable, "-m", "usrobot.monitor.child", str(block.path), self.host, str(self.port),
                 str(self.run_dir.resolve()) if self.run_dir is not None else "", str(os.getpid()),
-                repr(float(self.max_fps)), self.title,
+                repr(float(self.max_fps)), self.title, ",".join(COLUMNS),
             ]  # fmt: skip
             self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
             reply = self._read_reply()
@@ -160,8 +161,8 @@ class LiveMonitor(Observer):
             h = b.header
             k = int(h[shm.H_ROWS])
             slot = b.ring[k % shm.RING_ROWS]
-            slot[: shm.N_COLS] = row
-            slot[shm.N_COLS] = self._task_id
+            slot[: b.n_cols] = row
+            slot[b.n_cols] = self._task_id
             h[shm.H_ROWS] = k + 1
             h[shm.H_OFFERED] += 1
             if h[shm.H_WANT]:
