@@ -25,7 +25,6 @@ from usrobot.calibration.solver import CalibrationError, CalibrationWarning
 from usrobot.config import GeneratedPoses, PoseTarget, RunConfig, parse_config, read_yaml
 from usrobot.interfaces import ConfigError, DriverError, ImageSourceError, SwitchReleased
 from usrobot.journal import Journal, JournalError, cut_torn_tail, read_journal
-from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.runtime import Devices, open_devices
 from usrobot.servo.loop import EXIT_CODES, RECOVERABLE, Interrupted, ServoResult, ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
@@ -151,16 +150,16 @@ class _Progress:
             sys.stderr.write("\n")
 
 
-def run_campaign(cfg: RunConfig, out: Path, progress: bool = True, observer: Observer = NULL_OBSERVER) -> int:
+def run_campaign(cfg: RunConfig, out: Path, progress: bool = True) -> int:
     """``usrobot run``: a fresh campaign into an empty (or new) folder."""
     if out.exists() and any((out / n).exists() for n in ("campaign.yaml", "samples.jsonl")):
         raise ConfigError("--out", f"{out} already holds a campaign; use 'usrobot resume {out}'", str(out))
     out.mkdir(parents=True, exist_ok=True)
     (out / "campaign.yaml").write_text(yaml.safe_dump(cfg.data, sort_keys=False))
-    return _execute(cfg, out, CampaignState(), progress, observer)
+    return _execute(cfg, out, CampaignState(), progress)
 
 
-def resume_campaign(out: Path, progress: bool = True, observer: Observer = NULL_OBSERVER) -> int:
+def resume_campaign(out: Path, progress: bool = True) -> int:
     """``usrobot resume``: continue with the first pose not recorded; a torn journal tail is not used."""
     cfg_path = out / "campaign.yaml"
     if not cfg_path.exists():
@@ -176,7 +175,7 @@ def resume_campaign(out: Path, progress: bool = True, observer: Observer = NULL_
         f"resume: {len(state.samples)} samples and {len(state.failures)} failed poses already recorded",
         file=sys.stderr,
     )
-    return _execute(cfg, out, state, progress, observer)
+    return _execute(cfg, out, state, progress)
 
 
 def _sample_record(pose: PlannedPose, res: ServoResult, t_s: float, model_samples: int) -> dict[str, Any]:
@@ -232,7 +231,7 @@ class _ServoModel:
         self.history.append(entry)
 
 
-def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool, observer: Observer) -> int:
+def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) -> int:
     poses = plan_poses(cfg.campaign.pose_list())
     done = state.done()
     todo = [p for p in poses if p.index not in done]
@@ -256,14 +255,12 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool, ob
         estimators = make_estimators(pose_servo)
         model = _ServoModel(cfg.probe.initial_calibration)
         model.update(cfg, samples)  # a resumed campaign servos with what its samples already tell
-        observer.campaign("started", {"n_poses": len(poses), "already_done": len(done)})
         for pose in todo:
             bar.show(
                 f"pose {pose.index + 1}/{len(poses)}: servo to ({pose.target_px[0]:.0f}, "
                 f"{pose.target_px[1]:.0f}) px, theta-u {np.round(pose.theta_u_deg, 1).tolist()} deg"
             )
             tel = Telemetry(out / "poses" / f"{pose.index:03d}_telemetry.csv")
-            t_pose = clock.now()
             try:
                 task = ServoTask(
                     dev.robot,
@@ -283,9 +280,6 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool, ob
                     hold_frames=cfg.campaign.hold_frames,
                     world=dev.world,
                     envelope_calibration=cfg.probe.initial_calibration,
-                    observer=observer,
-                    task_info={"kind": "pose", "pose_index": pose.index, "n_poses": len(poses),
-                               "servo_model": {"n_samples": model.n_samples}},
                 )
                 res = task.run()
             finally:
@@ -295,11 +289,7 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool, ob
                     rec = _sample_record(pose, res, clock.now(), model.n_samples)
                     jr.append(rec)
                     samples.append(rec)
-                    n_updates = len(model.history)
                     model.update(cfg, samples)
-                    if len(model.history) > n_updates:
-                        observer.campaign("model", {**model.history[-1], "n_samples_used": model.n_samples,
-                                                    "calibration": model.calibration.model_dump()})
                     bar.show(
                         f"pose {pose.index + 1}/{len(poses)}: converged in {res.time_to_converge_s:.2f} s, "
                         f"error {res.final_error_px:.2f} px"
@@ -319,9 +309,6 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool, ob
                 dev.robot.stop()
                 exit_reason, message = "journal", str(exc)
                 break
-            observer.campaign("pose_done", {"pose_index": pose.index, "outcome": res.reason,
-                                            "time_s": clock.now() - t_pose, "reason": res.reason,
-                                            "message": res.message})
             if not res.converged:
                 if res.reason not in RECOVERABLE:
                     exit_reason, message = res.reason, f"pose {pose.index}: {res.message}"
@@ -350,9 +337,6 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool, ob
                 (out / "campaign_summary.json").write_text(json.dumps(extras, indent=2, default=float) + "\n")
     if interrupt.by is not None:
         exit_reason, message = "interrupted", f"interrupted by {interrupt.by}"
-    report = out / "report.html"
-    observer.campaign("finished", {"outcome": exit_reason, "message": message,
-                                   "report": str(report) if report.exists() and exit_reason == "completed" else None})
     if exit_reason != "completed":
         print(
             f"campaign stopped: {exit_reason}: {message}; robot stopped (samples kept: "

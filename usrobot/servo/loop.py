@@ -26,7 +26,6 @@ from usrobot.interfaces import (
     SwitchReleased,
     UsrobotError,
 )
-from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.servo.control import AdaptiveGain, ConstantGain, ServoLaw
 from usrobot.servo.estimator import LineEstimator, points_to_base
 from usrobot.servo.identity import SectionIdentity
@@ -159,10 +158,7 @@ class ServoTask:
         hold_frames: int = 0,
         world=None,
         envelope_calibration: SpatialCalibration | None = None,
-        observer: Observer = NULL_OBSERVER,
-        task_info: dict | None = None,
     ) -> None:
-        self.observer, self.task_info = observer, task_info or {}
         self.robot, self.source, self.switch = robot, source, switch
         self.cfg, self.safety, self.vision = servo, safety, vision
         self.calibration = calibration
@@ -240,10 +236,6 @@ class ServoTask:
             desired_m = np.tile(
                 self.calibration.pixels_to_probe(self.target_px[None, :], self.center), (2, 1)
             )
-            self.observer.task_started(
-                {"kind": "servo", "pose_index": None, "n_poses": None, "servo_model": None, **self.task_info,
-                 "target_px": self.target_px.tolist(), "theta_u_deg": np.degrees(self.theta_u).tolist()}
-            )
             while True:
                 now = clock.now()
                 if now - t_start > cfg.timeout_s:
@@ -283,9 +275,6 @@ class ServoTask:
                     lost += 1
                     robot.stop()
                     prev_cmd = np.zeros(6)
-                    self.observer.frame(frame.image, row, {
-                        "points_px": pts_px, "n_found": res.n_found, "fused": res.fused,
-                        "target_px": self.target_px, "roi": res.diagnostics.roi, "state": "lost"})
                     if fault_seen is None and lost > cfg.max_lost_frames:
                         fault_seen = clock.now()
                         reason = "features_lost"
@@ -352,10 +341,6 @@ class ServoTask:
                     path_len += np.hypot(step[:, 0], step[:, 1])
                 path_last = pts_px.copy()
                 self._fill_row(row, pts_px, res, d, err_px, tu_deg, out, cmd, ms, base_T_probe)
-                self.observer.frame(frame.image, row, {
-                    "points_px": pts_px, "n_found": res.n_found, "fused": res.fused, "target_px": self.target_px,
-                    "roi": res.diagnostics.roi, "u_probe": u_probe, "scales_m_per_px": self._scales,
-                    "state": "joined" if joined else "fused" if res.fused else "separated"})
                 if err_px <= tol and tu_deg <= tu_tol:
                     in_tol += 1
                     if in_tol >= K and converged_at is None:
@@ -421,7 +406,6 @@ class ServoTask:
                 np.max(np.linalg.norm(np.array(held_px) - res_.held_pixel_rc, axis=1))
             )
             res_.held_base_T_ee = _average_pose(held_T)
-        self.observer.task_ended(res_.summary())
         return res_
 
     # ------------------------------------------------------------------------------------------------

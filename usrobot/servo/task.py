@@ -8,16 +8,13 @@ from pathlib import Path
 import numpy as np
 
 from usrobot.config import RunConfig
-from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.runtime import open_devices
 from usrobot.servo.loop import ServoResult, ServoTask
 from usrobot.servo.plots import plot_servo
 from usrobot.servo.telemetry import Telemetry
 
 
-def run_servo_command(
-    cfg: RunConfig, out_dir: Path, plots: bool = True, observer: Observer = NULL_OBSERVER
-) -> ServoResult:
+def run_servo_command(cfg: RunConfig, out_dir: Path, plots: bool = True) -> ServoResult:
     """Open the drivers, run the ``servo:`` task, write telemetry.csv, summary.json and the Fig. 4-6 plots."""
     out_dir.mkdir(parents=True, exist_ok=True)
     tel = Telemetry(out_dir / "telemetry.csv")
@@ -34,7 +31,6 @@ def run_servo_command(
                 switch=dev.switch,
                 telemetry=tel,
                 world=dev.world,
-                observer=observer,
             )
             result = task.run()
             true_u = dev.world.line_dirs[:2] if dev.world is not None else None
