@@ -1,4 +1,4 @@
-"""``usrobot`` command line: drivers, check, servo, run, resume, solve, export, convert, reconstruct, bench.
+"""``usrobot`` command line: drivers, check, servo, run, resume, solve, export, convert, reconstruct, inspect, bench.
 
 Exit codes: 0 success; 1 task or campaign not achieved; 2 usage or config error; 3 robot fault or enable
 switch released; 4 image source lost or features lost; 5 safety envelope; 6 journal (disk) error;
@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING
 
 from usrobot import __version__, registry
 from usrobot.interfaces import ConfigError, Interrupted, UsrobotError
+from usrobot.monitor.cli import add_arguments as add_monitor_arguments
+from usrobot.monitor.cli import parse_address, run_monitored, seconds
 from usrobot.outcome import Outcome, reason_of
 
 if TYPE_CHECKING:
@@ -77,15 +79,32 @@ def _cmd_servo(args: argparse.Namespace) -> int:
     from usrobot.servo.run import run_servo_command
 
     cfg = _load(args.config)
-    res = run_servo_command(cfg, Path(args.out), plots=not args.no_plots, **args.inject)
-    s = res.summary()
-    print(
-        f"servo: {res.reason}: {res.message}; final error {res.final_error_px:.2f} px, "
-        f"theta-u {res.final_theta_u_deg:.2f} deg, {res.iterations} frames, "
-        f"compute median {s['compute_ms_median'] or 0:.3f} ms p99 {s['compute_ms_p99'] or 0:.3f} ms"
-    )
-    print(f"wrote {args.out}/telemetry.csv, summary.json, fig4-6 PNGs")
-    return EXIT_CODES[res.reason]
+
+    def body(observer: Observer) -> int:
+        res = run_servo_command(cfg, Path(args.out), plots=not args.no_plots, **_inject(args, observer))
+        s = res.summary()
+        print(
+            f"servo: {res.reason}: {res.message}; final error {res.final_error_px:.2f} px, "
+            f"theta-u {res.final_theta_u_deg:.2f} deg, {res.iterations} frames, "
+            f"compute median {s['compute_ms_median'] or 0:.3f} ms p99 {s['compute_ms_p99'] or 0:.3f} ms"
+        )
+        print(f"wrote {args.out}/telemetry.csv, summary.json, fig4-6 PNGs")
+        return EXIT_CODES[res.reason]
+
+    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.sim is not None,
+                         title=f"usrobot servo {args.config}")  # fmt: skip
+
+
+def _inject(args: argparse.Namespace, monitor: Observer) -> dict:
+    """The in-process injections (``main(devices=, observer=)``) with the monitor's observer added."""
+    from usrobot.observer import NULL_OBSERVER
+
+    inject = dict(args.inject)
+    if monitor is not NULL_OBSERVER:
+        from usrobot.monitor.observers import Tee
+
+        inject["observer"] = Tee(monitor, inject["observer"]) if "observer" in inject else monitor
+    return inject
 
 
 def _campaign_ended(outcome: CampaignOutcome) -> int:
@@ -101,7 +120,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from usrobot.campaign import run_campaign
 
     cfg = _load(args.config)
-    return _campaign_ended(run_campaign(cfg, Path(args.out), progress=not args.quiet, **args.inject))
+    return run_monitored(
+        args,
+        lambda obs: _campaign_ended(run_campaign(cfg, Path(args.out), progress=not args.quiet, **_inject(args, obs))),
+        run_dir=Path(args.out), simulated=cfg.sim is not None, title=f"usrobot run {args.config}",
+    )  # fmt: skip
 
 
 def _cmd_resume(args: argparse.Namespace) -> int:
@@ -110,7 +133,20 @@ def _cmd_resume(args: argparse.Namespace) -> int:
     resumption = prepare_resume(Path(args.dir))
     for note in resumption.notes:
         print(f"resume: {note}", file=sys.stderr)
-    return _campaign_ended(resume_campaign(resumption, progress=not args.quiet, **args.inject))
+    return run_monitored(
+        args,
+        lambda obs: _campaign_ended(resume_campaign(resumption, progress=not args.quiet, **_inject(args, obs))),
+        run_dir=Path(args.dir), simulated=resumption.cfg.sim is not None, title=f"usrobot resume {args.dir}",
+    )  # fmt: skip
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from usrobot.monitor.inspect import run_inspect
+
+    return run_inspect(
+        Path(args.path), Path(args.config) if args.config else None, args.monitor, args.monitor_linger,
+        Path(args.csv) if args.csv else None, args.kind,
+    )  # fmt: skip
 
 
 def _cmd_solve(args: argparse.Namespace) -> int:
@@ -201,15 +237,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("config")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    add_monitor_arguments(s)
     s.set_defaults(func=_cmd_servo)
     s = sub.add_parser("run", help="run the whole calibration campaign of a config")
     s.add_argument("config")
     s.add_argument("--out", required=True, help="output folder (must not hold another campaign)")
     s.add_argument("--quiet", action="store_true", help="no live progress line")
+    add_monitor_arguments(s)
     s.set_defaults(func=_cmd_run)
     s = sub.add_parser("resume", help="continue a crashed or interrupted campaign from its folder")
     s.add_argument("dir")
     s.add_argument("--quiet", action="store_true", help="no live progress line")
+    add_monitor_arguments(s)
     s.set_defaults(func=_cmd_resume)
     s = sub.add_parser("solve", help="re-solve the calibration offline from DIR/samples.jsonl")
     s.add_argument("dir")
@@ -239,6 +278,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--straightness", action="store_true", help="fit the string in the volume, print its straightness")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_reconstruct)
+    s = sub.add_parser("inspect", help="play a recording through the feature extractor (overlays, diagnostics)")
+    s.add_argument("path", help="folder of images, video file, recorded session or PLUS sequence (what the files "
+                   "source reads)")
+    s.add_argument("--config", help="take the vision: block from this config (re-read when the file changes)")
+    s.add_argument("--kind", default="auto", help="what PATH is: the files source's 'kind' (default auto)")
+    s.add_argument("--csv", help="write the per-frame diagnostics to this CSV file (without --monitor)")
+    s.add_argument("--monitor", metavar="[HOST:]PORT", type=parse_address,
+                   help="step through the recording on http://HOST:PORT/ instead of printing a summary")
+    s.add_argument("--monitor-linger", metavar="S", type=seconds,
+                   help="serve S seconds, then exit (default: until Ctrl-C)")  # fmt: skip
+    s.set_defaults(func=_cmd_inspect)
     s = sub.add_parser("bench", help="performance benchmark from the checkout (benchmarks/bench.py; see usrobot bench "
                        "--help)", add_help=False)
     s.set_defaults(func=_cmd_bench, bench_args=[])
