@@ -6,9 +6,11 @@ it lives in the checkout, not in the installed package; ``usrobot bench`` and ``
 - servo convergence (simulated seconds) for the constant and adaptive gains, rough and true parameters;
 - the default campaign of ``configs/sim.yaml``: robot (simulated) time, wall time, peak RSS (a subprocess);
 - the point-phantom solver for 20, 200 and 2000 samples;
-- RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time).
+- RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time);
+- the servo iteration with the live monitor off / on with headless Chromium on the page / on with a Python client
+  (``benchmarks/bench_monitor.py``; Chromium where it is installed; ``--quick``: one round, the Python client).
 
-    usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N]
+    usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N] [--monitor-rounds N] [--only SECTION ...]
 """
 
 from __future__ import annotations
@@ -611,10 +613,14 @@ def report(res: dict[str, Any]) -> str:
             f"  iteration median {soak['loop']['median_ms']:.3f} ms, p99 {soak['loop']['p99_ms']:.3f} ms, "
             f"max {soak['loop']['max_ms']:.1f} ms",
         ]
+    if res.get("monitor"):
+        from benchmarks.bench_monitor import report as monitor_report
+
+        lines += ["", monitor_report(res["monitor"])]
     return "\n".join(lines)
 
 
-SECTIONS = ("latency", "convergence", "campaign", "solver", "soak")
+SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "monitor")
 
 
 def main(argv: list[str]) -> int:
@@ -639,11 +645,17 @@ def main(argv: list[str]) -> int:
         help="sim config, true parameters",
     )
     ap.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="run only these sections")
+    ap.add_argument(
+        "--monitor-rounds", type=int, metavar="N", help="rounds of the monitor section, one block of 400 frames per "
+        "mode each (default 10; quick: 1 round of 100 frames, Python client only)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     frames = args.frames or (300 if args.quick else 5000)
     soak_frames = args.soak_frames or (2000 if args.quick else 90000)
     if frames < 10 or soak_frames < 10:
         ap.error("--frames and --soak-frames must be >= 10")
+    if args.monitor_rounds is not None and args.monitor_rounds < 1:
+        ap.error("--monitor-rounds must be >= 1")
     for p in (args.config, args.true_config):
         if not p.is_file():
             ap.error(f"config not found: {p} (pass --config / --true-config)")
@@ -663,6 +675,12 @@ def main(argv: list[str]) -> int:
             res["solver"] = bench_solver((20, 200, 2000), repeats=1 if args.quick else 7)
         if "soak" in args.only:
             res["soak"] = bench_soak(args.config, soak_frames, tmp)
+        if "monitor" in args.only:
+            from benchmarks.bench_monitor import bench_monitor
+
+            block = min(frames, 100) if args.quick else 400
+            rounds = args.monitor_rounds or (1 if args.quick else 10)
+            res["monitor"] = bench_monitor(args.config, block, rounds, browser=not args.quick)
     res["load_end"] = loadavg()
     print(report(res))
     if args.json_path is not None:

@@ -1,13 +1,24 @@
 """The servo iteration with and without the live monitor, side by side in one run (issue 17).
 
-One monitor process and its clients stay up for the whole run: headless Chromium on the page (or, without
-Chromium, a Python client that reads the stream and pulls frames as the page does), plus a stalled client that
-opens the stream and ``/frame.jpg`` and never reads. Blocks of servo episodes alternate monitor off (the loop's
-observer does nothing) and on (``LiveMonitor``), on the same planned poses, so machine load falls on both alike.
-An iteration is the loop's own ``compute_ms`` (extract + estimate + law + command) plus the observer call that
-follows it; the target is: p99 with the monitor <= 1.10 x p99 without.
+One monitor process stays up for the whole run, with two stalled connections (the stream and ``/frame.jpg``,
+never read). Blocks of servo episodes on the same planned poses take turns, round after round (the order
+rotated each round), so the machine's load falls on every mode alike:
 
-    python benchmarks/bench_monitor.py [--frames-per-block N] [--blocks N] [--no-browser] [--paced] [--json PATH]
+- ``off``: the loop's observer does nothing (the monitor process idles, no client is on the page);
+- ``browser``: ``LiveMonitor`` is the observer and headless Chromium shows the page (loaded at the block's
+  start; ``about:blank`` in the other blocks);
+- ``python``: ``LiveMonitor`` and a Python client doing what the page does (reads the stream, long-polls
+  ``/frame.jpg?after=N``) with no rendering: the monitor's own cost apart from the browser's.
+
+An iteration is the loop's own ``compute_ms`` (extract + estimate + law + command) plus the observer call that
+follows it; its CPU time (this process's, grab -> command sent, plus the observer call) is given beside the
+wall time, since on a shared machine the wall time also counts what other processes take. The target is: p99
+with the monitor and a browser <= 1.10 x p99 without.
+
+    python benchmarks/bench_monitor.py [--rounds N] [--frames-per-block N] [--no-browser] [--paced]
+        [--browser-nice N] [--browser-cpus LIST] [--json PATH]
+
+``bench_monitor(...) -> dict`` is the entry point for ``usrobot bench --only monitor``.
 """
 
 from __future__ import annotations
@@ -24,18 +35,24 @@ import threading
 import time
 import urllib.request
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from usrobot.bench import CONFIGS, InstrumentedRobot, InstrumentedSource, load, loadavg, machine, make_task, stats_ms
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: the checkout, for benchmarks.bench
+
+from benchmarks.bench import CONFIGS, instrumented, load, loadavg, machine, stats_ms
 from usrobot.campaign import plan_poses
+from usrobot.campaign.plan import PlannedPose
+from usrobot.config import RunConfig, ServoConfig
 from usrobot.monitor import shm
 from usrobot.monitor.live import LiveMonitor
 from usrobot.monitor.observers import Tee, WallClockPacer
 from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.runtime import open_devices
+from usrobot.servo.task import ServoTask
 from usrobot.servo.telemetry import Telemetry
 
 TARGET_P99_RATIO = 1.10
@@ -101,29 +118,37 @@ class TimedObserver(Observer):
 
 
 class PageClient:
-    """What the page does, in Python: read the event stream, pull ``/frame.jpg`` for each new frame."""
+    """What the page does, in Python, with no rendering: read the event stream, and long-poll
+    ``/frame.jpg?after=N`` for the frame after the one it has (one request per frame it can take)."""
 
     def __init__(self, url: str) -> None:
         self.url = url
         self.images = 0
+        self.messages = 0
         self._stop = threading.Event()
-        self._seq = 0
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self._threads = [threading.Thread(target=f, daemon=True) for f in (self._stream, self._frames)]
+        for t in self._threads:
+            t.start()
 
-    def _run(self) -> None:
+    def _stream(self) -> None:
         with urllib.request.urlopen(self.url + "events", timeout=10) as stream:
-            while not self._stop.is_set():
+            while not self._stop.is_set():  # a heartbeat comes every 2 s: a stopped client ends by then
                 line = stream.readline()
                 if not line:
                     return
                 if line.startswith(b"data: "):
-                    seq = json.loads(line[6:]).get("frame_seq")
-                    if seq and seq > self._seq:
-                        self._seq = seq
-                        with urllib.request.urlopen(self.url + f"frame.jpg?seq={seq}", timeout=10) as r:
-                            r.read()
-                        self.images += 1
+                    json.loads(line[6:])
+                    self.messages += 1
+
+    def _frames(self) -> None:
+        shown = 0
+        while not self._stop.is_set():
+            with urllib.request.urlopen(self.url + f"frame.jpg?after={shown}", timeout=10) as r:
+                seq = int(r.headers.get("X-Frame-Seq", 0))
+                r.read()
+            if seq > shown:
+                shown = seq
+                self.images += 1
 
     def stop(self) -> None:
         self._stop.set()
@@ -142,30 +167,40 @@ def stalled_client(url: str) -> list[socket.socket]:
     return socks
 
 
-def _block(
-    cfg, servo, poses, k0: int, frames: int, observer: Observer, hold_frames: int, d: dict[str, list],
-    pacer: Observer | None = None,
-) -> int:
-    """Servo episodes until ``frames`` iterations are timed (the pacer's sleep outside the timing); appends to
-    ``d``'s lists; returns the next pose index."""
-    done, k = 0, k0
-    while done < frames:
-        pose = poses[k % len(poses)]
-        k += 1
-        timed = TimedObserver(observer)
-        with open_devices(cfg) as dev:
-            src = InstrumentedSource(dev.source)
-            task = make_task(cfg, dev, src, robot=InstrumentedRobot(dev.robot, src), servo=servo,
-                             target_px=pose.target_px, theta_u_deg=pose.theta_u_deg, hold_frames=hold_frames,
-                             telemetry=Telemetry(), observer=timed if pacer is None else Tee(timed, pacer))  # fmt: skip
-            res = task.run()
-        n = min(res.compute_ms.size, len(timed.hook_ms), len(src.cpu_ms), frames - done)
-        d["compute"].extend(res.compute_ms[:n].tolist())
-        d["hook"].extend(timed.hook_ms[:n])
-        d["cpu"].extend(src.cpu_ms[:n])
-        d["hook_cpu"].extend(timed.hook_cpu_ms[:n])
-        done += n
-    return k
+@dataclass
+class Episodes:
+    """Servo episodes on the planned poses in turn, each in a fresh simulated world, the task built by
+    ``ServoTask.from_config`` as the commands build it; ``pacer`` (if any) sleeps after the timed observer call."""
+
+    cfg: RunConfig
+    servo: ServoConfig
+    poses: list[PlannedPose]
+    hold_frames: int
+    pacer: Observer | None = None
+    k: int = 0  #: the next pose
+
+    def block(self, frames: int, observer: Observer, d: dict[str, list]) -> None:
+        """Episodes until ``frames`` iterations are timed; appends to ``d``'s lists."""
+        done = 0
+        while done < frames:
+            pose = self.poses[self.k % len(self.poses)]
+            self.k += 1
+            timed = TimedObserver(observer)
+            wrap, made = instrumented({}, robot_too=True)
+            with open_devices(self.cfg, wrap=wrap) as dev:
+                task = ServoTask.from_config(
+                    self.cfg, dev, servo=self.servo, target_px=pose.target_px, theta_u_deg=pose.theta_u_deg,
+                    hold_frames=self.hold_frames, telemetry=Telemetry(),
+                    observer=timed if self.pacer is None else Tee(timed, self.pacer),
+                )  # fmt: skip
+                res = task.run()
+            src = made["source"]
+            n = min(res.compute_ms.size, len(timed.hook_ms), len(src.cpu_ms), frames - done)
+            d["compute"].extend(res.compute_ms[:n].tolist())
+            d["hook"].extend(timed.hook_ms[:n])
+            d["cpu"].extend(src.cpu_ms[:n])
+            d["hook_cpu"].extend(timed.hook_cpu_ms[:n])
+            done += n
 
 
 def _cpu_s(pids: list[int]) -> float:
@@ -199,139 +234,230 @@ def _tree(pid: int) -> list[int]:
     return out
 
 
+def _tune(pids: list[int], nice: int | None, cpus: set[int] | None) -> None:
+    """Renice and / or pin every thread of ``pids`` (Linux applies both per thread; new threads inherit)."""
+    for pid in pids:
+        try:
+            tids = [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()]
+        except OSError:
+            continue
+        for tid in tids:
+            try:
+                if nice is not None:
+                    os.setpriority(os.PRIO_PROCESS, tid, nice)
+                if cpus is not None:
+                    os.sched_setaffinity(tid, cpus)
+            except OSError:  # the thread ended meanwhile
+                pass
+
+
+MODES = ("off", "browser", "python")
+
+
+class _Clients:
+    """The page's clients of the run: headless Chromium (when there is one) and the Python client, one at a time."""
+
+    def __init__(self, url: str, browser: bool, tmp: str, nice: int | None, cpus: set[int] | None) -> None:
+        self.url, self.nice, self.cpus = url, nice, cpus
+        found = find_chromium() if browser else "not asked for"
+        self.why_no_browser = found if isinstance(found, str) else ""
+        self.driver = chromium_driver(tmp) if not isinstance(found, str) else None
+        self.python: PageClient | None = None
+        self.console: list[str] = []
+        if self.driver is not None:
+            self.driver.get("about:blank")
+
+    @property
+    def modes(self) -> tuple[str, ...]:
+        return MODES if self.driver is not None else ("off", "python")
+
+    def pids(self, mode: str) -> list[int]:
+        return _tree(self.driver.service.process.pid) if mode == "browser" and self.driver else []
+
+    def open(self, mode: str) -> None:
+        if mode == "browser":
+            self.driver.get(self.url)
+            if self.nice is not None or self.cpus is not None:
+                _tune(self.pids(mode), self.nice, self.cpus)
+        elif mode == "python":
+            self.python = PageClient(self.url)
+
+    def images(self, mode: str) -> int:
+        if mode == "browser":
+            return int(self.driver.execute_script("return window.monitorStats ? window.monitorStats.images : 0"))
+        return self.python.images if mode == "python" and self.python is not None else 0
+
+    def close(self, mode: str) -> None:
+        if mode == "browser":
+            self.console += [e.get("message", "") for e in self.driver.get_log("browser") if e.get("level") == "SEVERE"]
+            self.driver.get("about:blank")
+        elif mode == "python" and self.python is not None:
+            self.python.stop()
+            self.python = None
+
+    def quit(self) -> None:
+        if self.python is not None:
+            self.python.stop()
+        if self.driver is not None:
+            self.driver.quit()
+
+
 def bench_monitor(
     cfg_path: Path = CONFIGS / "sim.yaml",
     frames_per_block: int = 400,
-    blocks: int = 20,
+    rounds: int = 10,
     browser: bool = True,
     paced: bool = False,
     hold_frames: int = 100,
+    browser_nice: int | None = None,
+    browser_cpus: set[int] | None = None,
 ) -> dict[str, Any]:
-    """Iteration figures with the monitor off and on (alternating blocks), the page's update rate, the clients."""
+    """Iteration figures per mode (off / browser / python, a block each per round), the page's update rate, the
+    CPU the monitor process and the browser took; ``browser_nice`` / ``browser_cpus`` renice / pin the browser."""
     cfg = load(cfg_path)
     servo = cfg.servo.model_copy(update={"timeout_s": min(cfg.servo.timeout_s, 20.0)})
-    poses = plan_poses(cfg.campaign.pose_list())
+    episodes = Episodes(cfg, servo, plan_poses(cfg.campaign.pose_list()), hold_frames,
+                        WallClockPacer(1.0) if paced else None)  # fmt: skip
     tmp = tempfile.mkdtemp(prefix="bench-monitor-")
+    load0 = loadavg()
     mon = LiveMonitor("127.0.0.1", 0, None, title="bench_monitor")
     url = mon.start()
-    driver = client = None
-    why_no_browser = ""
-    found = find_chromium() if browser else "not asked for (--no-browser)"
-    if browser and not isinstance(found, str):
-        driver = chromium_driver(tmp)
-        driver.get(url)
-    else:
-        why_no_browser = found if isinstance(found, str) else ""
-        client = PageClient(url)
-    stalled = stalled_client(url)
-    pacer = WallClockPacer(1.0) if paced else None
-    per: dict[str, dict[str, list]] = {m: {"compute": [], "hook": [], "cpu": [], "hook_cpu": []} for m in ("off", "on")}
-    images = {"n": 0, "s": 0.0}
-    block_p99: dict[str, list[float]] = {"off": [], "on": []}
-    cpu = {"monitor_s": 0.0, "browser_s": 0.0}
-    monitor_pid = mon._proc.pid
-    browser_pid = driver.service.process.pid if driver is not None else None
-    k = 0
+    stalled: list[socket.socket] = []
+    clients: _Clients | None = None
     wall0 = time.perf_counter()
     try:
-        for b in range(blocks):
-            mode = "off" if b % 2 == 0 else "on"
-            obs: Observer = mon if mode == "on" else NULL_OBSERVER
-            shown0 = _images(driver, client)
-            browser_pids = _tree(browser_pid) if browser_pid else []
-            c_mon, c_brw, t0 = _cpu_s([monitor_pid]), _cpu_s(browser_pids), time.perf_counter()
-            n0 = len(per[mode]["compute"])
-            k = _block(cfg, servo, poses, k, frames_per_block, obs, hold_frames, per[mode], pacer)
-            it = np.add(per[mode]["compute"][n0:], per[mode]["hook"][n0:])
-            block_p99[mode].append(float(np.percentile(it, 99)))
-            if mode == "on":
-                images["n"] += _images(driver, client) - shown0
-                images["s"] += time.perf_counter() - t0
-                cpu["monitor_s"] += _cpu_s([monitor_pid]) - c_mon
-                cpu["browser_s"] += _cpu_s(browser_pids) - c_brw
-        console = [e for e in driver.get_log("browser") if e.get("level") == "SEVERE"] if driver else []
+        stalled = stalled_client(url)
+        clients = _Clients(url, browser, tmp, browser_nice, browser_cpus)
+        modes = clients.modes
+        per = {m: {"compute": [], "hook": [], "cpu": [], "hook_cpu": [], "block_p99_ms": [], "block_load": []}
+               for m in modes}  # fmt: skip
+        use = {m: {"images": 0, "s": 0.0, "monitor_s": 0.0, "browser_s": 0.0} for m in modes}
+        monitor_pid = mon._proc.pid
+        scratch: dict[str, list] = {"compute": [], "hook": [], "cpu": [], "hook_cpu": []}
+        episodes.block(min(frames_per_block, 100), NULL_OBSERVER, scratch)  # warm-up (caches, first allocations)
+        for r in range(rounds):
+            for mode in modes[r % len(modes) :] + modes[: r % len(modes)]:
+                d, u = per[mode], use[mode]
+                clients.open(mode)
+                pids = clients.pids(mode)
+                c_mon, c_brw, shown0 = _cpu_s([monitor_pid]), _cpu_s(pids), clients.images(mode)
+                t0 = time.perf_counter()
+                n0 = len(d["compute"])
+                episodes.block(frames_per_block, NULL_OBSERVER if mode == "off" else mon, d)
+                u["s"] += time.perf_counter() - t0
+                u["images"] += clients.images(mode) - shown0
+                u["monitor_s"] += _cpu_s([monitor_pid]) - c_mon
+                u["browser_s"] += _cpu_s(pids) - c_brw
+                clients.close(mode)
+                d["block_p99_ms"].append(float(np.percentile(np.add(d["compute"][n0:], d["hook"][n0:]), 99)))
+                d["block_load"].append(float(loadavg().split()[0] or "nan"))
         offered, copied = int(mon._block.header[shm.H_OFFERED]), int(mon._block.header[shm.H_COPIED])
+        console = clients.console
+        client_info = {"browser": "headless Chromium" if clients.driver else f"none ({clients.why_no_browser})",
+                       "browser_nice": browser_nice, "browser_cpus": sorted(browser_cpus) if browser_cpus else None}
     finally:
-        for s in stalled:
-            s.close()
-        if driver is not None:
-            driver.quit()
-        if client is not None:
-            client.stop()
+        for sock in stalled:
+            sock.close()
+        if clients is not None:
+            clients.quit()
         mon.close()
         shutil.rmtree(tmp, ignore_errors=True)
-    out: dict[str, Any] = {"machine": machine(), "loadavg": loadavg(), "frames_per_block": frames_per_block,
-                           "blocks": blocks, "paced": paced,
-                           "client": "chromium" if driver else f"python ({why_no_browser})",
-                           "stalled_connections": len(stalled)}  # fmt: skip
+    out: dict[str, Any] = {
+        "machine": machine(), "load_start": load0, "load_end": loadavg(), "frames_per_block": frames_per_block,
+        "rounds": rounds, "paced": paced, "modes": list(modes), "clients": client_info,
+        "stalled_connections": len(stalled),
+    }  # fmt: skip
     for mode, d in per.items():
         c, h = np.asarray(d["compute"]), np.asarray(d["hook"])
         cc, hc = np.asarray(d["cpu"]), np.asarray(d["hook_cpu"])
-        out[mode] = {"frames": int(c.size), "compute": stats_ms(c), "hook": stats_ms(h), "iteration": stats_ms(c + h),
-                     "iteration_cpu": stats_ms(cc + hc)}  # fmt: skip
-    out["ratio_p99"] = out["on"]["iteration"]["p99_ms"] / out["off"]["iteration"]["p99_ms"]
-    out["ratio_p99_compute"] = out["on"]["compute"]["p99_ms"] / out["off"]["compute"]["p99_ms"]
-    out["ratio_median"] = out["on"]["iteration"]["median_ms"] / out["off"]["iteration"]["median_ms"]
-    pairs = np.array(block_p99["on"]) / np.array(block_p99["off"][: len(block_p99["on"])])
-    out["block_p99_ms"] = block_p99
-    out["pair_ratio_p99"] = {"median": float(np.median(pairs)), "min": float(pairs.min()), "max": float(pairs.max())}
-    out["ratio_p99_cpu"] = out["on"]["iteration_cpu"]["p99_ms"] / out["off"]["iteration_cpu"]["p99_ms"]
-    out["page_images_per_s"] = images["n"] / images["s"] if images["s"] else math.nan
-    out["monitor_process_cpu_percent"] = 100 * cpu["monitor_s"] / images["s"] if images["s"] else math.nan
-    out["browser_cpu_percent"] = 100 * cpu["browser_s"] / images["s"] if images["s"] and driver else None
+        u = use[mode]
+        out[mode] = {
+            "frames": int(c.size), "compute": stats_ms(c), "hook": stats_ms(h), "iteration": stats_ms(c + h),
+            "iteration_cpu": stats_ms(cc + hc), "block_p99_ms": d["block_p99_ms"], "block_load_1min": d["block_load"],
+            "page_images_per_s": u["images"] / u["s"] if mode != "off" and u["s"] else None,
+            "monitor_process_cpu_percent": 100 * u["monitor_s"] / u["s"] if u["s"] else math.nan,
+            "browser_cpu_percent": 100 * u["browser_s"] / u["s"] if mode == "browser" and u["s"] else None,
+        }  # fmt: skip
+    off = out["off"]
+    out["ratios"] = {}
+    for mode in modes[1:]:
+        on = out[mode]
+        pairs = np.array(on["block_p99_ms"]) / np.array(off["block_p99_ms"])
+        out["ratios"][mode] = {
+            "p99": on["iteration"]["p99_ms"] / off["iteration"]["p99_ms"],
+            "p99_compute": on["compute"]["p99_ms"] / off["compute"]["p99_ms"],
+            "p99_cpu": on["iteration_cpu"]["p99_ms"] / off["iteration_cpu"]["p99_ms"],
+            "median": on["iteration"]["median_ms"] / off["iteration"]["median_ms"],
+            "round_p99": {"median": float(np.median(pairs)), "min": float(pairs.min()), "max": float(pairs.max())},
+        }
     out["frames_offered"], out["frames_handed_over"] = offered, copied
-    out["console_errors"] = [e.get("message") for e in console]
+    out["console_errors"] = console
     out["target_p99_ratio"] = TARGET_P99_RATIO
-    out["ok"] = out["ratio_p99"] <= TARGET_P99_RATIO and not console
+    out["target_mode"] = modes[1]
+    out["ok"] = out["ratios"][modes[1]]["p99"] <= TARGET_P99_RATIO and not console
     out["wall_s"] = time.perf_counter() - wall0
     return out
 
 
-def _images(driver, client: PageClient | None) -> int:
-    if driver is not None:
-        return int(driver.execute_script("return window.monitorStats ? window.monitorStats.images : 0"))
-    return client.images if client is not None else 0
-
-
 def report(r: dict[str, Any]) -> str:
-    def row(name: str, st: dict[str, float]) -> str:
-        return f"  {name:34s} {st['median_ms']:8.3f} {st['p99_ms']:8.3f} {st['max_ms']:8.2f}"
+    """The printed table: per mode, the iteration (wall and CPU time), the loop's compute, the observer call."""
 
+    def row(name: str, st: dict[str, float]) -> str:
+        return f"  {name:40s} {st['median_ms']:8.3f} {st['p99_ms']:8.3f} {st['max_ms']:8.2f}"
+
+    c = r["clients"]
+    tuned = ", ".join(f"{k.split('_')[1]} {v}" for k, v in c.items() if k != "browser" and v is not None)
     lines = [
-        f"monitor benchmark: {r['blocks']} alternating blocks of {r['frames_per_block']} frames, "
-        f"{'paced to 25 fps' if r['paced'] else 'simulated clock, unpaced'}; client: {r['client']}, "
-        f"plus {r['stalled_connections']} stalled connections; load average {r['loadavg']}",
-        f"  {'':34s} {'median':>8s} {'p99':>8s} {'max':>8s}  (ms)",
+        f"monitor benchmark: {r['rounds']} rounds of {len(r['modes'])} blocks ({' / '.join(r['modes'])}) of "
+        f"{r['frames_per_block']} frames, {'paced to 25 fps' if r['paced'] else 'simulated clock, unpaced'}; "
+        f"browser: {c['browser']}{f' ({tuned})' if tuned else ''}; {r['stalled_connections']} stalled "
+        f"connections; load average {r['load_start']} -> {r['load_end']}",
+        f"  {'':40s} {'median':>8s} {'p99':>8s} {'max':>8s}  (ms)",
     ]
-    for mode in ("off", "on"):
+    for mode in r["modes"]:
         m = r[mode]
-        lines += [row(f"monitor {mode}: iteration", m["iteration"]), row(f"monitor {mode}: loop compute", m["compute"]),
-                  row(f"monitor {mode}: observer call", m["hook"]),
-                  row(f"monitor {mode}: iteration CPU time", m["iteration_cpu"])]  # fmt: skip
-    lines += [
-        f"  p99 ratio on/off: iteration {r['ratio_p99']:.3f} (target <= {r['target_p99_ratio']}: "
-        f"{'OK' if r['ratio_p99'] <= r['target_p99_ratio'] else 'MISSED'}), loop compute {r['ratio_p99_compute']:.3f}, "
-        f"CPU time {r['ratio_p99_cpu']:.3f}; median ratio {r['ratio_median']:.3f}",
-        f"  p99 ratio of adjacent off/on blocks: median {r['pair_ratio_p99']['median']:.3f} "
-        f"(min {r['pair_ratio_p99']['min']:.3f}, max {r['pair_ratio_p99']['max']:.3f})",
-        f"  page: {r['page_images_per_s']:.1f} images/s while on; frames handed over "
-        f"{r['frames_handed_over']} of {r['frames_offered']} offered; console errors: {len(r['console_errors'])}",
-        f"  CPU while on: monitor process {r['monitor_process_cpu_percent']:.0f} % of a core, browser "
-        + (f"{r['browser_cpu_percent']:.0f} %" if r["browser_cpu_percent"] is not None else "n/a"),
-    ]
+        lines += [row(f"{mode}: iteration", m["iteration"]), row(f"{mode}: iteration CPU time", m["iteration_cpu"]),
+                  row(f"{mode}: loop compute", m["compute"]), row(f"{mode}: observer call", m["hook"])]  # fmt: skip
+    for mode, q in r["ratios"].items():
+        m = r[mode]
+        target = f" (target <= {r['target_p99_ratio']}: {'ok' if q['p99'] <= r['target_p99_ratio'] else 'MISSED'})"
+        lines += [
+            f"  {mode} / off, p99: iteration {q['p99']:.3f}{target if mode == r['target_mode'] else ''}, "
+            f"CPU time {q['p99_cpu']:.3f}, loop compute {q['p99_compute']:.3f}; median {q['median']:.3f}; "
+            f"per round {q['round_p99']['median']:.2f} ({q['round_p99']['min']:.2f}-{q['round_p99']['max']:.2f})",
+            f"    page {m['page_images_per_s']:.1f} images/s; CPU: monitor process "
+            f"{m['monitor_process_cpu_percent']:.0f} % of a core"
+            + (f", browser {m['browser_cpu_percent']:.0f} %" if m["browser_cpu_percent"] is not None else ""),
+        ]
+    lines.append(f"  frames handed over {r['frames_handed_over']} of {r['frames_offered']} offered; "
+                 f"console errors: {len(r['console_errors'])}")  # fmt: skip
     return "\n".join(lines)
+
+
+def _cpus(text: str) -> set[int]:
+    """``0``, ``0,1`` or ``0-1`` (as taskset -c)."""
+    out: set[int] = set()
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out.update(range(int(lo), int(hi or lo) + 1))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", type=Path, default=CONFIGS / "sim.yaml")
     p.add_argument("--frames-per-block", type=int, default=400)
-    p.add_argument("--blocks", type=int, default=20, help="even: as many off as on")
-    p.add_argument("--no-browser", action="store_true", help="a Python client instead of headless Chromium")
-    p.add_argument("--paced", action="store_true", help="25 fps wall-clock pacing in both modes (slow)")
+    p.add_argument("--rounds", type=int, default=10, help="each round: one block per mode (order rotated)")
+    p.add_argument("--no-browser", action="store_true", help="no headless Chromium: modes off / python only")
+    p.add_argument("--paced", action="store_true", help="25 fps wall-clock pacing in every mode (slow)")
+    p.add_argument("--browser-nice", type=int, metavar="N", help="renice the browser's threads to N")
+    p.add_argument("--browser-cpus", type=_cpus, metavar="LIST", help="pin the browser's threads (taskset -c LIST)")
     p.add_argument("--json", type=Path)
     a = p.parse_args(argv)
-    r = bench_monitor(a.config, a.frames_per_block, a.blocks, not a.no_browser, a.paced)
+    if a.rounds < 1 or a.frames_per_block < 1:
+        p.error("--rounds and --frames-per-block must be >= 1")
+    r = bench_monitor(a.config, a.frames_per_block, a.rounds, not a.no_browser, a.paced,
+                      browser_nice=a.browser_nice, browser_cpus=a.browser_cpus)  # fmt: skip
     print(report(r))
     if a.json:
         a.json.write_text(json.dumps(r, indent=2, default=float) + "\n")

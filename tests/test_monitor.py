@@ -28,6 +28,7 @@ from usrobot.monitor.hub import MAX_ROWS_PER_MESSAGE, Cursor, Hub
 from usrobot.monitor.live import LiveMonitor
 from usrobot.monitor.observers import Tee, WallClockPacer
 from usrobot.monitor.server import MonitorHTTPServer, is_loopback
+from usrobot.observer import Observer
 from usrobot.servo.telemetry import COLUMNS, INDEX
 from usrobot.spatial import SpatialCalibration
 
@@ -292,18 +293,19 @@ def test_live_monitor_serves_frames_rows_and_state(tmp_path: Path) -> None:
     (tmp_path / "report.html").write_text("r")
     with LiveMonitor("127.0.0.1", 0, tmp_path) as mon:
         img = np.random.default_rng(0).integers(0, 50, (576, 768), dtype=np.uint8)
-        mon.campaign("started", {"n_poses": 3, "already_done": 0})
+        mon.campaign("started", {"n_poses": 3, "todo": 3})
         mon.task_started({"kind": "pose", "pose_index": 0, "n_poses": 3, "target_px": [144, 384]})
         for k in range(400):
             mon.frame(img, _row(k), _features(k))
             time.sleep(0.001)
         mon.task_ended({"reason": "converged", "message": "ok", "final_error_px": float("inf")})
-        mon.campaign("pose_done", {"pose_index": 0, "outcome": "timeout", "time_s": 9.5, "message": "late"})
+        mon.campaign("pose_done", {"pose_index": 0, "outcome": "failed", "time_s": 9.5, "reason": "timeout",
+                                   "message": "late", "sample": None})
         mon.campaign("finished", {"outcome": "completed", "message": "", "report": str(tmp_path / "report.html")})
         mon.finish(0, "finished")
         st = _wait_for(lambda: (s := json.loads(get(mon.url + "state.json")[2]))["run"]["status"] == "ended" and s)
         assert st["row"]["frame"] == 399 and st["task"]["result"]["final_error_px"] is None
-        assert st["campaign"]["poses"][0]["outcome"] == "timeout"
+        assert st["campaign"]["poses"][0]["outcome"] == "failed" and st["campaign"]["poses"][0]["reason"] == "timeout"
         assert st["campaign"]["finished"]["report_url"] == "/run/report.html"
         assert get(mon.url + "run/report.html")[2] == b"r"
         frame = cv2.imdecode(np.frombuffer(get(mon.url + "frame.jpg")[2], np.uint8), cv2.IMREAD_COLOR)
@@ -327,7 +329,7 @@ def test_a_stalled_monitor_process_never_blocks_the_hooks(tmp_path: Path) -> Non
                 for k in range(100):
                     mon.frame(img, _row(k), _features(k))
                 mon.task_ended({"reason": "converged", "message": ""})
-                mon.campaign("pose_done", {"pose_index": p, "outcome": "converged", "time_s": 1.0})
+                mon.campaign("pose_done", {"pose_index": p, "outcome": "sample", "time_s": 1.0})
             done.set()
 
         threading.Thread(target=loop, daemon=True).start()
@@ -449,9 +451,9 @@ def test_the_page_state_gives_the_stop_reason_of_real_servo_tasks(tmp_path: Path
     state names why each stopped, and the rows of lost frames reach it."""
     from conftest import apply_edits
 
-    from usrobot.bench import make_task
     from usrobot.config import parse_config, read_yaml
     from usrobot.runtime import open_devices
+    from usrobot.servo.task import ServoTask
 
     with LiveMonitor("127.0.0.1", 0, tmp_path, max_fps=1000) as mon:
         for block, fault, reason in FAULTS:
@@ -461,7 +463,7 @@ def test_the_page_state_gives_the_stop_reason_of_real_servo_tasks(tmp_path: Path
             data = apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), edits)
             cfg = parse_config(data, str(REPO / "configs" / "sim.yaml"))
             with open_devices(cfg) as dev:
-                res = make_task(cfg, dev, dev.source, observer=Tee(mon, WallClockPacer(10.0))).run()
+                res = ServoTask.from_config(cfg, dev, observer=Tee(mon, WallClockPacer(10.0))).run()
             assert res.reason == reason
             def ended(reason: str = reason) -> dict | None:
                 s = json.loads(get(mon.url + "state.json")[2])
@@ -471,3 +473,77 @@ def test_the_page_state_gives_the_stop_reason_of_real_servo_tasks(tmp_path: Path
             assert st["task"]["result"]["message"] == res.message
             if reason == "features_lost":  # the rows of the frames without sections reached the page
                 assert st["row"]["n_found"] == 0 and st["row"]["err_max_px"] is None
+
+
+class _Recorder(Observer):
+    """What the core sends the observer: task kinds, their ends, the features of each kind's frames."""
+
+    def __init__(self) -> None:
+        self.tasks: list[dict] = []
+        self.ended: list[dict] = []
+        self.frames: dict[str, list[dict]] = {}
+        self.events: list[tuple[str, dict]] = []
+
+    def task_started(self, info) -> None:
+        self.tasks.append(dict(info))
+
+    def frame(self, image, row, features) -> None:
+        kind = self.tasks[-1]["kind"]
+        if len(self.frames.setdefault(kind, [])) < 2000:
+            self.frames[kind].append({**features, "t_s": float(row[INDEX["t_s"]]), "n_found": features["n_found"]})
+
+    def task_ended(self, info) -> None:
+        self.ended.append(dict(info))
+
+    def campaign(self, event, info) -> None:
+        self.events.append((event, dict(info)))
+
+
+@pytest.mark.slow
+def test_a_campaign_reaches_the_page_state(tmp_path: Path) -> None:
+    """A short simulated campaign watched by the monitor: what the core sends (poses, solves of the servo model
+    with the calibration so far, verification, validation sweep, the end) is what /state.json carries, with the
+    keys the page reads; pose frames carry the wire directions and scales the traces are drawn from."""
+    from conftest import apply_edits
+
+    from usrobot.campaign import run_campaign
+    from usrobot.config import parse_config, read_yaml
+
+    edits = {
+        "campaign.generate": {"count": 7, "seed": 5, "max_tilt_deg": 12,
+                              "region_px": {"row_min": 140, "row_max": 440, "col_min": 180, "col_max": 590}},
+        "campaign.hold_frames": 5,
+        "campaign.validation": {"enabled": True, "duration_s": 4, "period_s": 2, "start_offset_m": [0.0, 0.12, 0.0]},
+    }  # fmt: skip
+    cfg = parse_config(apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), edits), "short.yaml")
+    rec = _Recorder()
+    out = tmp_path / "campaign"
+    out.mkdir()
+    with LiveMonitor("127.0.0.1", 0, out) as mon:
+        outcome = run_campaign(cfg, out, progress=False, observer=Tee(mon, rec))
+        assert outcome.completed, outcome.message
+        st = _wait_for(lambda: (s := json.loads(get(mon.url + "state.json")[2]))["campaign"].get("finished") and s)
+    kinds = [t["kind"] for t in rec.tasks]
+    assert kinds == ["pose"] * 7 + ["verification"] * 2 + ["validation sweep"]
+    assert [t["pose_index"] for t in rec.tasks[:7]] == list(range(7))
+    assert [t["servo_model"] for t in rec.tasks[7:]] == ["rough", "calibrated", "calibrated"]
+    assert rec.tasks[6]["servo_model"] == 6  # the 7th pose servoes on the solve of the first six samples
+    assert len(rec.ended) == 10 and rec.ended[-1]["reason"] == "completed"
+    pose_frames = [f for f in rec.frames["pose"] if f["state"] != "lost"]
+    assert pose_frames and all(f["u_probe"].shape == (2, 3) and f["scales_m_per_px"].shape == (2,)
+                               for f in pose_frames)  # fmt: skip
+    assert np.allclose(pose_frames[0]["scales_m_per_px"], cfg.probe.initial_calibration.scales)
+    sweep = rec.frames["validation sweep"]
+    assert len(sweep) > 50 and sum(f["n_found"] >= 1 for f in sweep) > 0.8 * len(sweep)
+    assert np.all(np.diff([f["t_s"] for f in sweep]) > 0)
+    # the page's state
+    c = st["campaign"]
+    assert c["n_poses"] == 7 and c["todo"] == 7
+    assert [p["outcome"] for p in c["poses"]] == ["sample"] * 7 and all(p["pixel"] for p in c["poses"])
+    m = c["model"]
+    assert m["n_samples"] == 7 and m["solve"]["used"] and m["rms_residual_mm"] == m["solve"]["rms_residual_mm"]
+    truth = json.loads((out / "calibration.json").read_text())["error_vs_truth"]
+    assert truth["translation_mm"] < 1.0
+    assert set(m["calibration"]) == {"sx_m_per_px", "sy_m_per_px", "translation_m", "euler_xyz_deg"}
+    assert c["finished"]["outcome"] == "completed" and c["finished"]["report_url"] == "/run/report.html"
+    assert st["task"]["kind"] == "validation sweep" and st["task"]["result"]["reason"] == "completed"

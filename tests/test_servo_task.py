@@ -222,9 +222,13 @@ def test_observer_sees_every_iteration_after_its_command() -> None:
         assert shape == (576, 768) and row.shape == (len(COLUMNS),)
         np.testing.assert_array_equal(row[INDEX["vx"] : INDEX["wz"] + 1], sent)  # the command was already sent
         np.testing.assert_array_equal(row[INDEX["u1"] : INDEX["v2"] + 1], features["points_px"].reshape(4))
-        assert set(features) == {"points_px", "n_found", "fused", "target_px", "roi", "state"}
+        assert set(features) == {"points_px", "n_found", "fused", "target_px", "roi", "state", "u_probe",
+                                 "scales_m_per_px"}  # fmt: skip
         assert len(features["roi"]) == 4
+        assert np.allclose(np.linalg.norm(features["u_probe"], axis=1), 1.0)  # the wire directions, probe frame
+        np.testing.assert_array_equal(features["scales_m_per_px"], cfg.probe.initial_calibration.scales)
     for _, _, features, sent in lost:
         assert features["n_found"] == 0 and not np.any(sent)  # stopped before the observer saw it
+        assert features["u_probe"] is None
     ended = watcher.events[-1][1]
     assert ended["reason"] == res.reason == "timeout" and ended["iterations"] == res.iterations

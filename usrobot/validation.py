@@ -16,10 +16,10 @@ from usrobot import geometry as geo
 from usrobot.config import RunConfig
 from usrobot.interfaces import RobotFault, UsrobotError
 from usrobot.observer import NULL_OBSERVER, Observer
-from usrobot.outcome import Outcome
+from usrobot.outcome import Outcome, reason_of
 from usrobot.runtime import Devices
 from usrobot.servo.task import ServoTask, make_estimators
-from usrobot.servo.telemetry import Telemetry
+from usrobot.servo.telemetry import COLUMNS, INDEX, Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.vision.extract import extract_points
 
@@ -126,11 +126,17 @@ def reconstruct(
 
 
 def run_validation_sweep(
-    cfg: RunConfig, dev: Devices, out: Path, start: np.ndarray, calibrated: SpatialCalibration
+    cfg: RunConfig,
+    dev: Devices,
+    out: Path,
+    start: np.ndarray,
+    calibrated: SpatialCalibration,
+    observer: Observer = NULL_OBSERVER,
 ) -> dict[str, Any]:
     """Sweep the probe over a straight string (constant z translation, sinusoidal lateral motions and
     rotations, sec. V.C), reconstruct the string with the initial and the calibrated parameters and report
-    the RMS distance to a fitted 3-D line (straightness) for both."""
+    the RMS distance to a fitted 3-D line (straightness) for both. ``observer`` sees the sweep as a task of kind
+    "validation sweep" (each frame after its command, with a telemetry row of time, frame, section, twist)."""
     v = cfg.campaign.validation
     robot, clock, source = dev.robot, dev.clock, dev.source
     sweep_start = start.copy()
@@ -141,6 +147,11 @@ def run_validation_sweep(
     w = 2 * math.pi / v.period_s
     amp_rot = math.radians(v.rotation_amplitude_deg)
     pixels, poses = [], []
+    row = np.full(len(COLUMNS), np.nan)  # the observer's row, reused (observers copy what they keep)
+    head = [INDEX[c] for c in ("t_s", "frame", "n_found", "fused")]
+    outcome, message = Outcome.COMPLETED, ""
+    observer.task_started({"kind": "validation sweep", "pose_index": None, "n_poses": None,
+                           "servo_model": "calibrated", "target_px": None, "theta_u_deg": None})  # fmt: skip
     t0 = clock.now()
     try:
         while clock.now() - t0 < v.duration_s:
@@ -163,9 +174,21 @@ def run_validation_sweep(
                     amp_rot * w * math.cos(w * t + 0.5),
                 ]
             )
-            robot.command(W @ twist_probe, "ee")  # saturated (and ramped from rest) by the guard
+            cmd = robot.command(W @ twist_probe, "ee")  # saturated (and ramped from rest) by the guard
+            row[head] = t, frame.index, res.n_found, res.fused
+            row[INDEX["u1"] : INDEX["v2"] + 1] = np.ravel(res.points_px)
+            row[INDEX["vx"] : INDEX["wz"] + 1] = cmd
+            observer.frame(frame.image, row, {
+                "points_px": res.points_px, "n_found": res.n_found, "fused": res.fused, "target_px": None,
+                "roi": res.diagnostics.roi, "state": "" if res.n_found else "lost",
+            })  # fmt: skip
+    except (Exception, KeyboardInterrupt) as exc:
+        outcome, message = reason_of(exc)
+        raise
     finally:
         robot.stop()
+        observer.task_ended({"reason": outcome, "message": message or f"string seen in {len(pixels)} frames",
+                             "iterations": len(pixels)})  # fmt: skip
     if len(pixels) < MIN_SWEEP_FRAMES:
         raise RobotFault(f"validation sweep saw the string in only {len(pixels)} frames")
     px = np.asarray(pixels)

@@ -277,7 +277,8 @@ class CampaignRun:
         entry = model.update(self.cfg, self.samples)
         if entry is not None:
             rms = entry.get("rms_residual_mm") if entry["used"] else None
-            self.observer.campaign("model", {"n_samples": model.n_samples, "rms_residual_mm": rms, "solve": entry})
+            self.observer.campaign("model", {"n_samples": model.n_samples, "rms_residual_mm": rms, "solve": entry,
+                                             "calibration": model.calibration.model_dump()})  # fmt: skip
 
     # -- after the poses --------------------------------------------------------------------------------
     def finish(self, dev: Devices, start: np.ndarray, timing: dict[str, Any]) -> None:
@@ -336,7 +337,7 @@ def finish_campaign(
         extras["verification"] = verification
     validation = None
     if cfg.campaign.validation.enabled:
-        validation = run_validation_sweep(cfg, dev, out, start, result.calibration)
+        validation = run_validation_sweep(cfg, dev, out, start, result.calibration, observer)
         extras["validation"] = {k: v for k, v in validation.items() if not k.startswith("_")}
     write_report(out, cfg, result, samples, verification, validation, extras)
     return extras, result_text(result, extras)

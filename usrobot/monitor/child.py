@@ -127,6 +127,9 @@ class Feeder:
         head = []
         if task.get("pose_index") is not None:
             head.append(f"pose {task['pose_index'] + 1}/{task.get('n_poses')}")
+        elif task.get("kind") not in (None, "servo"):  # verification (rough / calibrated), validation sweep
+            model = task.get("servo_model")
+            head.append(task["kind"] + (f" ({model})" if task["kind"] == "verification" and model else ""))
         head.append(f"frame {row[ix['frame']]:.0f}  t {t:.2f} s")
         lines = ["  ".join(head)]
         if np.isfinite(err):

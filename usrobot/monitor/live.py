@@ -216,8 +216,12 @@ class LiveMonitor(Observer):
         c = self._state.setdefault("campaign", {"poses": []})
         if event == "started":
             c.update(info, status="running")
-        elif event == "pose_done":
-            c["poses"].append(dict(info))
+        elif event == "pose_done":  # what the page shows of it (the journaled sample: only its pixel)
+            pose = {k: info.get(k) for k in ("pose_index", "outcome", "time_s", "reason", "message")}
+            sample = info.get("sample")
+            if sample:
+                pose["pixel"] = sample.get("pixel")
+            c["poses"].append(pose)
         elif event == "model":
             c["model"] = dict(info)
         elif event == "finished":

@@ -160,6 +160,7 @@ class ServoTask:
         self.observer = observer
         self.period = self.source.frame_period_s
         self.ee_T_probe = self.calibration.ee_T_probe()
+        self.scales = self.calibration.scales  #: (Sx, Sy) m/px, once: the identity tracker and the observer use it
         self._W_inv = np.linalg.inv(geo.twist_transform(self.ee_T_probe))
         self.schedule = make_schedule(
             self.cfg, self.ee_T_probe, setup.safety.max_linear_m_s, math.radians(setup.safety.max_angular_deg_s)
@@ -232,7 +233,7 @@ class ServoTask:
         row[INDEX["n_found"]] = res.n_found
         m = self.measure(st, res, goal)
         if m is None:
-            self.observer.frame(frame.image, row, self._features(res, res.points_px, "lost"))
+            self.observer.frame(frame.image, row, self._features(res, res.points_px, "lost", None))
             return
         out, cmd = self.command(m, goal, row)
         ms = (time.perf_counter() - t0) * 1e3
@@ -240,7 +241,7 @@ class ServoTask:
         st.tu_deg = math.degrees(float(np.linalg.norm(m.tu)))
         self.stats.path(m.pts_px)
         self._fill_row(row, m, st, out, cmd, ms)
-        self.observer.frame(frame.image, row, self._features(res, m.pts_px, m.state))
+        self.observer.frame(frame.image, row, self._features(res, m.pts_px, m.state, m.u_probe))
         done = self.hold.update(frame.timestamp_s - st.t_start, m.err_px, st.tu_deg, m.pts_px, m.base_T_ee)
         if done is not None:
             st.outcome, st.message = Outcome.CONVERGED, done
@@ -332,7 +333,7 @@ class ServoTask:
         out = law.step(ctrl_m, goal.desired_m, m.u_probe, m.tu, m.rank)
         cmd = self.robot.command(out.twist_ee, "ee")
         L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
-        self.identity.predict(L, self._W_inv @ cmd, self.period, self.calibration.scales)
+        self.identity.predict(L, self._W_inv @ cmd, self.period, self.scales)
         return out, cmd
 
     # -- records ----------------------------------------------------------------------------------------
@@ -355,7 +356,11 @@ class ServoTask:
         if self.truth is not None:
             row[INDEX["true_u1"] : INDEX["true_v2"] + 1] = self.truth.section_pixels().reshape(4)
 
-    def _features(self, res: PointsResult, pts_px: np.ndarray, state: str) -> dict[str, Any]:
+    def _features(
+        self, res: PointsResult, pts_px: np.ndarray, state: str, u_probe: np.ndarray | None
+    ) -> dict[str, Any]:
+        """The observer's ``features`` of a frame: references to what the step computed anyway, no copies
+        (``u_probe`` and ``scales_m_per_px`` let a live view draw where each wire runs)."""
         return {
             "points_px": pts_px,
             "n_found": res.n_found,
@@ -363,6 +368,8 @@ class ServoTask:
             "target_px": self.target_px,
             "roi": res.diagnostics.roi,
             "state": state,
+            "u_probe": u_probe,
+            "scales_m_per_px": self.scales,
         }
 
     def _info(self) -> dict[str, Any]:
