@@ -126,6 +126,48 @@ def test_page_in_headless_chromium_during_a_servo_run(browser, tmp_path: Path) -
         srv.stop()
 
 
+@pytest.mark.slow
+def test_page_in_headless_chromium_during_a_campaign(browser, tmp_path: Path) -> None:
+    """A short simulated campaign (paced at 20x): the page counts the poses, lists each with its outcome, shows
+    the servo model solved so far, and ends with the validation sweep, the campaign's outcome and report link."""
+    import yaml
+    from conftest import apply_edits
+
+    from usrobot.config import read_yaml
+
+    edits = {
+        "campaign.generate": {"count": 7, "seed": 5, "max_tilt_deg": 12,
+                              "region_px": {"row_min": 140, "row_max": 440, "col_min": 180, "col_max": 590}},
+        "campaign.hold_frames": 5,
+        "campaign.validation": {"enabled": True, "duration_s": 4, "period_s": 2, "start_offset_m": [0.0, 0.12, 0.0]},
+    }  # fmt: skip
+    cfg = tmp_path / "short.yaml"
+    cfg.write_text(yaml.safe_dump(apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), edits)))
+    proc, url = _start(["run", str(cfg), "--out", str(tmp_path / "campaign"), "--quiet", "--monitor", "127.0.0.1:0",
+                        "--monitor-speed", "20", "--monitor-linger", "60"])  # fmt: skip
+    try:
+        browser.get(url)
+        _until(lambda: "pose 7 / 7 done" in browser.find_element("id", "pose-k").text, 120, "all poses done")
+        _until(lambda: "exit code 0" in browser.find_element("id", "run-status").text, 60, "the run's end")
+        rows = browser.find_elements("css selector", "#poses tbody tr")
+        cells = [r.find_elements("css selector", "td") for r in rows]
+        assert sorted(int(c[0].text) for c in cells) == list(range(1, 8))
+        assert all(c[1].text == "sample" for c in cells) and "failed" not in browser.find_element("id", "pose-k").text
+        model = browser.find_element("id", "model").text
+        assert "solved on 7 samples" in model and "in use" in model and "RMS residual mm" in model
+        assert "Sx, Sy mm/px" in model and "translation mm" in model
+        assert "Campaign completed" in browser.find_element("id", "outcome").text
+        link = browser.find_element("css selector", "#outcome a")
+        assert link.get_attribute("href") == url + "run/report.html"
+        task = browser.find_element("id", "task").text
+        assert "validation sweep" in task and "calibrated parameters" in task
+        assert "Task ended: completed" in browser.find_element("id", "stop-reason").text
+        assert _errors(browser) == []
+    finally:
+        proc.send_signal(2)
+        assert proc.wait(timeout=30) == 0
+
+
 @pytest.mark.skipif(not os.environ.get("USROBOT_UPDATE_SCREENSHOT"), reason="set USROBOT_UPDATE_SCREENSHOT=1 "
                     "to regenerate docs/monitor.jpg")  # fmt: skip
 def test_update_readme_screenshot(browser, tmp_path: Path) -> None:
