@@ -7,8 +7,9 @@ rotated each round), so the machine's load falls on every mode alike:
 - ``off``: the loop's observer does nothing (the monitor process idles, no client is on the page);
 - ``browser``: ``LiveMonitor`` is the observer and headless Chromium shows the page (loaded at the block's
   start; ``about:blank`` in the other blocks);
-- ``python``: ``LiveMonitor`` and a Python client doing what the page does (reads the stream, long-polls
-  ``/frame.jpg?after=N``) with no rendering: the monitor's own cost apart from the browser's.
+- ``python``: ``LiveMonitor`` and a Python client in its own process (``page_client.py``) doing what the page
+  does (reads the stream, long-polls ``/frame.jpg?after=N``) with no rendering: the monitor's own cost apart
+  from the browser's.
 
 An iteration is the loop's own ``compute_ms`` (extract + estimate + law + command) plus the observer call that
 follows it; its CPU time (this process's, grab -> command sent, plus the observer call) is given beside the
@@ -29,11 +30,10 @@ import math
 import os
 import shutil
 import socket
+import subprocess
 import sys
 import tempfile
-import threading
 import time
-import urllib.request
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -117,41 +117,21 @@ class TimedObserver(Observer):
         self.inner.task_ended(info)
 
 
-class PageClient:
-    """What the page does, in Python, with no rendering: read the event stream, and long-poll
-    ``/frame.jpg?after=N`` for the frame after the one it has (one request per frame it can take)."""
+class PythonClient:
+    """``page_client.py`` in its own process (as a real client is): what the page does, without rendering."""
 
     def __init__(self, url: str) -> None:
-        self.url = url
-        self.images = 0
-        self.messages = 0
-        self._stop = threading.Event()
-        self._threads = [threading.Thread(target=f, daemon=True) for f in (self._stream, self._frames)]
-        for t in self._threads:
-            t.start()
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("page_client.py")), url],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # fmt: skip
+        line = self.proc.stdout.readline()
+        if line.strip() != "ready":
+            self.proc.kill()
+            raise RuntimeError(f"page client: {line.strip() or 'exited'}")
 
-    def _stream(self) -> None:
-        with urllib.request.urlopen(self.url + "events", timeout=10) as stream:
-            while not self._stop.is_set():  # a heartbeat comes every 2 s: a stopped client ends by then
-                line = stream.readline()
-                if not line:
-                    return
-                if line.startswith(b"data: "):
-                    json.loads(line[6:])
-                    self.messages += 1
-
-    def _frames(self) -> None:
-        shown = 0
-        while not self._stop.is_set():
-            with urllib.request.urlopen(self.url + f"frame.jpg?after={shown}", timeout=10) as r:
-                seq = int(r.headers.get("X-Frame-Seq", 0))
-                r.read()
-            if seq > shown:
-                shown = seq
-                self.images += 1
-
-    def stop(self) -> None:
-        self._stop.set()
+    def stop(self) -> dict[str, int]:
+        """End the client; what it received."""
+        out, _ = self.proc.communicate(timeout=30)
+        return json.loads(out.strip().splitlines()[-1])
 
 
 def stalled_client(url: str) -> list[socket.socket]:
@@ -262,7 +242,7 @@ class _Clients:
         found = find_chromium() if browser else "not asked for"
         self.why_no_browser = found if isinstance(found, str) else ""
         self.driver = chromium_driver(tmp) if not isinstance(found, str) else None
-        self.python: PageClient | None = None
+        self.python: PythonClient | None = None
         self.console: list[str] = []
         if self.driver is not None:
             self.driver.get("about:blank")
@@ -271,29 +251,31 @@ class _Clients:
     def modes(self) -> tuple[str, ...]:
         return MODES if self.driver is not None else ("off", "python")
 
-    def pids(self, mode: str) -> list[int]:
-        return _tree(self.driver.service.process.pid) if mode == "browser" and self.driver else []
-
     def open(self, mode: str) -> None:
         if mode == "browser":
             self.driver.get(self.url)
             if self.nice is not None or self.cpus is not None:
                 _tune(self.pids(mode), self.nice, self.cpus)
         elif mode == "python":
-            self.python = PageClient(self.url)
+            self.python = PythonClient(self.url)
 
-    def images(self, mode: str) -> int:
-        if mode == "browser":
-            return int(self.driver.execute_script("return window.monitorStats ? window.monitorStats.images : 0"))
-        return self.python.images if mode == "python" and self.python is not None else 0
+    def pids(self, mode: str) -> list[int]:
+        """The client's processes (for their CPU time)."""
+        if mode == "browser" and self.driver is not None:
+            return _tree(self.driver.service.process.pid)
+        return [self.python.proc.pid] if mode == "python" and self.python is not None else []
 
-    def close(self, mode: str) -> None:
+    def close(self, mode: str) -> int:
+        """Take the client off the page; the images it showed since ``open``."""
         if mode == "browser":
+            shown = int(self.driver.execute_script("return window.monitorStats ? window.monitorStats.images : 0"))
             self.console += [e.get("message", "") for e in self.driver.get_log("browser") if e.get("level") == "SEVERE"]
             self.driver.get("about:blank")
-        elif mode == "python" and self.python is not None:
-            self.python.stop()
-            self.python = None
+            return shown
+        if mode == "python" and self.python is not None:
+            client, self.python = self.python, None
+            return client.stop()["images"]
+        return 0
 
     def quit(self) -> None:
         if self.python is not None:
@@ -331,7 +313,7 @@ def bench_monitor(
         modes = clients.modes
         per = {m: {"compute": [], "hook": [], "cpu": [], "hook_cpu": [], "block_p99_ms": [], "block_load": []}
                for m in modes}  # fmt: skip
-        use = {m: {"images": 0, "s": 0.0, "monitor_s": 0.0, "browser_s": 0.0} for m in modes}
+        use = {m: {"images": 0, "s": 0.0, "monitor_s": 0.0, "client_s": 0.0} for m in modes}
         monitor_pid = mon._proc.pid
         scratch: dict[str, list] = {"compute": [], "hook": [], "cpu": [], "hook_cpu": []}
         episodes.block(min(frames_per_block, 100), NULL_OBSERVER, scratch)  # warm-up (caches, first allocations)
@@ -340,15 +322,13 @@ def bench_monitor(
                 d, u = per[mode], use[mode]
                 clients.open(mode)
                 pids = clients.pids(mode)
-                c_mon, c_brw, shown0 = _cpu_s([monitor_pid]), _cpu_s(pids), clients.images(mode)
-                t0 = time.perf_counter()
+                c_mon, c_cli, t0 = _cpu_s([monitor_pid]), _cpu_s(pids), time.perf_counter()
                 n0 = len(d["compute"])
                 episodes.block(frames_per_block, NULL_OBSERVER if mode == "off" else mon, d)
                 u["s"] += time.perf_counter() - t0
-                u["images"] += clients.images(mode) - shown0
                 u["monitor_s"] += _cpu_s([monitor_pid]) - c_mon
-                u["browser_s"] += _cpu_s(pids) - c_brw
-                clients.close(mode)
+                u["client_s"] += _cpu_s(pids) - c_cli
+                u["images"] += clients.close(mode)
                 d["block_p99_ms"].append(float(np.percentile(np.add(d["compute"][n0:], d["hook"][n0:]), 99)))
                 d["block_load"].append(float(loadavg().split()[0] or "nan"))
         offered, copied = int(mon._block.header[shm.H_OFFERED]), int(mon._block.header[shm.H_COPIED])
@@ -373,10 +353,11 @@ def bench_monitor(
         u = use[mode]
         out[mode] = {
             "frames": int(c.size), "compute": stats_ms(c), "hook": stats_ms(h), "iteration": stats_ms(c + h),
-            "iteration_cpu": stats_ms(cc + hc), "block_p99_ms": d["block_p99_ms"], "block_load_1min": d["block_load"],
+            "iteration_cpu": stats_ms(cc + hc), "compute_cpu": stats_ms(cc), "block_p99_ms": d["block_p99_ms"],
+            "block_load_1min": d["block_load"],
             "page_images_per_s": u["images"] / u["s"] if mode != "off" and u["s"] else None,
             "monitor_process_cpu_percent": 100 * u["monitor_s"] / u["s"] if u["s"] else math.nan,
-            "browser_cpu_percent": 100 * u["browser_s"] / u["s"] if mode == "browser" and u["s"] else None,
+            "client_cpu_percent": 100 * u["client_s"] / u["s"] if mode != "off" and u["s"] else None,
         }  # fmt: skip
     off = out["off"]
     out["ratios"] = {}
@@ -387,6 +368,7 @@ def bench_monitor(
             "p99": on["iteration"]["p99_ms"] / off["iteration"]["p99_ms"],
             "p99_compute": on["compute"]["p99_ms"] / off["compute"]["p99_ms"],
             "p99_cpu": on["iteration_cpu"]["p99_ms"] / off["iteration_cpu"]["p99_ms"],
+            "p99_compute_cpu": on["compute_cpu"]["p99_ms"] / off["compute_cpu"]["p99_ms"],
             "median": on["iteration"]["median_ms"] / off["iteration"]["median_ms"],
             "round_p99": {"median": float(np.median(pairs)), "min": float(pairs.min()), "max": float(pairs.max())},
         }
@@ -417,17 +399,19 @@ def report(r: dict[str, Any]) -> str:
     for mode in r["modes"]:
         m = r[mode]
         lines += [row(f"{mode}: iteration", m["iteration"]), row(f"{mode}: iteration CPU time", m["iteration_cpu"]),
-                  row(f"{mode}: loop compute", m["compute"]), row(f"{mode}: observer call", m["hook"])]  # fmt: skip
+                  row(f"{mode}: loop compute", m["compute"]), row(f"{mode}: loop compute CPU time", m["compute_cpu"]),
+                  row(f"{mode}: observer call", m["hook"])]  # fmt: skip
     for mode, q in r["ratios"].items():
         m = r[mode]
         target = f" (target <= {r['target_p99_ratio']}: {'ok' if q['p99'] <= r['target_p99_ratio'] else 'MISSED'})"
         lines += [
             f"  {mode} / off, p99: iteration {q['p99']:.3f}{target if mode == r['target_mode'] else ''}, "
-            f"CPU time {q['p99_cpu']:.3f}, loop compute {q['p99_compute']:.3f}; median {q['median']:.3f}; "
+            f"CPU time {q['p99_cpu']:.3f} (loop compute alone {q['p99_compute_cpu']:.3f}), loop compute "
+            f"{q['p99_compute']:.3f}; median {q['median']:.3f}; "
             f"per round {q['round_p99']['median']:.2f} ({q['round_p99']['min']:.2f}-{q['round_p99']['max']:.2f})",
             f"    page {m['page_images_per_s']:.1f} images/s; CPU: monitor process "
             f"{m['monitor_process_cpu_percent']:.0f} % of a core"
-            + (f", browser {m['browser_cpu_percent']:.0f} %" if m["browser_cpu_percent"] is not None else ""),
+            + (f", client {m['client_cpu_percent']:.0f} %" if m["client_cpu_percent"] is not None else ""),
         ]
     lines.append(f"  frames handed over {r['frames_handed_over']} of {r['frames_offered']} offered; "
                  f"console errors: {len(r['console_errors'])}")  # fmt: skip
