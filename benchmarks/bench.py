@@ -676,11 +676,11 @@ def main(argv: list[str]) -> int:
         if "soak" in args.only:
             res["soak"] = bench_soak(args.config, soak_frames, tmp)
         if "monitor" in args.only:
-            from benchmarks.bench_monitor import bench_monitor
+            from benchmarks.bench_monitor import ClientOptions, bench_monitor
 
             block = min(frames, 100) if args.quick else 400
             rounds = args.monitor_rounds or (1 if args.quick else 10)
-            res["monitor"] = bench_monitor(args.config, block, rounds, browser=not args.quick)
+            res["monitor"] = bench_monitor(args.config, block, rounds, clients=ClientOptions(browser=not args.quick))
     res["load_end"] = loadavg()
     print(report(res))
     if args.json_path is not None:

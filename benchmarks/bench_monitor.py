@@ -214,7 +214,7 @@ def _tree(pid: int) -> list[int]:
     return out
 
 
-def _tune(pids: list[int], nice: int | None, cpus: set[int] | None) -> None:
+def _tune(pids: list[int], nice: int | None, cpus: frozenset[int] | None) -> None:
     """Renice and / or pin every thread of ``pids`` (Linux applies both per thread; new threads inherit)."""
     for pid in pids:
         try:
@@ -231,39 +231,66 @@ def _tune(pids: list[int], nice: int | None, cpus: set[int] | None) -> None:
                 pass
 
 
-MODES = ("off", "browser", "python")
+#: a process busy ``fraction`` of each 100 ms (one core at most): the control mode's stand-in for a browser's CPU
+BURNER = """
+import sys, time
+busy = 0.1 * float(sys.argv[1])
+while True:
+    end = time.perf_counter() + busy
+    while time.perf_counter() < end:
+        pass
+    time.sleep(0.1 - busy)
+"""
+
+
+@dataclass(frozen=True)
+class ClientOptions:
+    """Who is on the page: headless Chromium (if installed and ``browser``), reniced / pinned if asked, and the
+    Python client. ``burn``: also a control mode, monitor off and a process burning that fraction of a core (the
+    browser's share) with nothing of the monitor: what that much CPU contention alone does to the loop."""
+
+    browser: bool = True
+    nice: int | None = None
+    cpus: frozenset[int] | None = None
+    burn: float | None = None
 
 
 class _Clients:
-    """The page's clients of the run: headless Chromium (when there is one) and the Python client, one at a time."""
+    """The page's clients of the run, one at a time: headless Chromium (when there is one), the Python client,
+    the control mode's burner."""
 
-    def __init__(self, url: str, browser: bool, tmp: str, nice: int | None, cpus: set[int] | None) -> None:
-        self.url, self.nice, self.cpus = url, nice, cpus
-        found = find_chromium() if browser else "not asked for"
+    def __init__(self, url: str, opts: ClientOptions, tmp: str) -> None:
+        self.url, self.opts = url, opts
+        found = find_chromium() if opts.browser else "not asked for"
         self.why_no_browser = found if isinstance(found, str) else ""
         self.driver = chromium_driver(tmp) if not isinstance(found, str) else None
         self.python: PythonClient | None = None
+        self.burner: subprocess.Popen | None = None
         self.console: list[str] = []
         if self.driver is not None:
             self.driver.get("about:blank")
 
     @property
     def modes(self) -> tuple[str, ...]:
-        return MODES if self.driver is not None else ("off", "python")
+        on = ("browser", "python") if self.driver is not None else ("python",)
+        return ("off", *on, *(("burn",) if self.opts.burn else ()))
 
     def open(self, mode: str) -> None:
         if mode == "browser":
             self.driver.get(self.url)
-            if self.nice is not None or self.cpus is not None:
-                _tune(self.pids(mode), self.nice, self.cpus)
+            if self.opts.nice is not None or self.opts.cpus is not None:
+                _tune(self.pids(mode), self.opts.nice, self.opts.cpus)
         elif mode == "python":
             self.python = PythonClient(self.url)
+        elif mode == "burn":
+            self.burner = subprocess.Popen([sys.executable, "-c", BURNER, repr(self.opts.burn)])
 
     def pids(self, mode: str) -> list[int]:
         """The client's processes (for their CPU time)."""
         if mode == "browser" and self.driver is not None:
             return _tree(self.driver.service.process.pid)
-        return [self.python.proc.pid] if mode == "python" and self.python is not None else []
+        proc = self.python.proc if mode == "python" and self.python else self.burner if mode == "burn" else None
+        return [proc.pid] if proc is not None else []
 
     def close(self, mode: str) -> int:
         """Take the client off the page; the images it showed since ``open``."""
@@ -275,11 +302,20 @@ class _Clients:
         if mode == "python" and self.python is not None:
             client, self.python = self.python, None
             return client.stop()["images"]
+        if mode == "burn" and self.burner is not None:
+            self._end_burner()
         return 0
+
+    def _end_burner(self) -> None:
+        burner, self.burner = self.burner, None
+        if burner is not None:
+            burner.kill()
+            burner.wait()
 
     def quit(self) -> None:
         if self.python is not None:
             self.python.stop()
+        self._end_burner()
         if self.driver is not None:
             self.driver.quit()
 
@@ -288,14 +324,12 @@ def bench_monitor(
     cfg_path: Path = CONFIGS / "sim.yaml",
     frames_per_block: int = 400,
     rounds: int = 10,
-    browser: bool = True,
     paced: bool = False,
     hold_frames: int = 100,
-    browser_nice: int | None = None,
-    browser_cpus: set[int] | None = None,
+    clients: ClientOptions = ClientOptions(),
 ) -> dict[str, Any]:
-    """Iteration figures per mode (off / browser / python, a block each per round), the page's update rate, the
-    CPU the monitor process and the browser took; ``browser_nice`` / ``browser_cpus`` renice / pin the browser."""
+    """Iteration figures per mode (off / browser / python [/ burn], a block each per round), the page's update
+    rate, the CPU the monitor process and the clients took."""
     cfg = load(cfg_path)
     servo = cfg.servo.model_copy(update={"timeout_s": min(cfg.servo.timeout_s, 20.0)})
     episodes = Episodes(cfg, servo, plan_poses(cfg.campaign.pose_list()), hold_frames,
@@ -305,11 +339,11 @@ def bench_monitor(
     mon = LiveMonitor("127.0.0.1", 0, None, title="bench_monitor")
     url = mon.start()
     stalled: list[socket.socket] = []
-    clients: _Clients | None = None
+    opts, clients = clients, None
     wall0 = time.perf_counter()
     try:
         stalled = stalled_client(url)
-        clients = _Clients(url, browser, tmp, browser_nice, browser_cpus)
+        clients = _Clients(url, opts, tmp)
         modes = clients.modes
         per = {m: {"compute": [], "hook": [], "cpu": [], "hook_cpu": [], "block_p99_ms": [], "block_load": []}
                for m in modes}  # fmt: skip
@@ -324,7 +358,7 @@ def bench_monitor(
                 pids = clients.pids(mode)
                 c_mon, c_cli, t0 = _cpu_s([monitor_pid]), _cpu_s(pids), time.perf_counter()
                 n0 = len(d["compute"])
-                episodes.block(frames_per_block, NULL_OBSERVER if mode == "off" else mon, d)
+                episodes.block(frames_per_block, NULL_OBSERVER if mode in ("off", "burn") else mon, d)
                 u["s"] += time.perf_counter() - t0
                 u["monitor_s"] += _cpu_s([monitor_pid]) - c_mon
                 u["client_s"] += _cpu_s(pids) - c_cli
@@ -333,8 +367,11 @@ def bench_monitor(
                 d["block_load"].append(float(loadavg().split()[0] or "nan"))
         offered, copied = int(mon._block.header[shm.H_OFFERED]), int(mon._block.header[shm.H_COPIED])
         console = clients.console
-        client_info = {"browser": "headless Chromium" if clients.driver else f"none ({clients.why_no_browser})",
-                       "browser_nice": browser_nice, "browser_cpus": sorted(browser_cpus) if browser_cpus else None}
+        client_info = {
+            "browser": "headless Chromium" if clients.driver else f"none ({clients.why_no_browser})",
+            "browser_nice": opts.nice, "browser_cpus": sorted(opts.cpus) if opts.cpus else None,
+            "burn_fraction": opts.burn,
+        }  # fmt: skip
     finally:
         for sock in stalled:
             sock.close()
@@ -355,7 +392,7 @@ def bench_monitor(
             "frames": int(c.size), "compute": stats_ms(c), "hook": stats_ms(h), "iteration": stats_ms(c + h),
             "iteration_cpu": stats_ms(cc + hc), "compute_cpu": stats_ms(cc), "block_p99_ms": d["block_p99_ms"],
             "block_load_1min": d["block_load"],
-            "page_images_per_s": u["images"] / u["s"] if mode != "off" and u["s"] else None,
+            "page_images_per_s": u["images"] / u["s"] if mode in ("browser", "python") and u["s"] else None,
             "monitor_process_cpu_percent": 100 * u["monitor_s"] / u["s"] if u["s"] else math.nan,
             "client_cpu_percent": 100 * u["client_s"] / u["s"] if mode != "off" and u["s"] else None,
         }  # fmt: skip
@@ -388,11 +425,12 @@ def report(r: dict[str, Any]) -> str:
         return f"  {name:40s} {st['median_ms']:8.3f} {st['p99_ms']:8.3f} {st['max_ms']:8.2f}"
 
     c = r["clients"]
-    tuned = ", ".join(f"{k.split('_')[1]} {v}" for k, v in c.items() if k != "browser" and v is not None)
+    tuned = ", ".join(f"{k.split('_')[1]} {c[k]}" for k in ("browser_nice", "browser_cpus") if c[k] is not None)
+    burn = f"; control mode burn: a process busy {c['burn_fraction']:.2f} of a core" if c["burn_fraction"] else ""
     lines = [
         f"monitor benchmark: {r['rounds']} rounds of {len(r['modes'])} blocks ({' / '.join(r['modes'])}) of "
         f"{r['frames_per_block']} frames, {'paced to 25 fps' if r['paced'] else 'simulated clock, unpaced'}; "
-        f"browser: {c['browser']}{f' ({tuned})' if tuned else ''}; {r['stalled_connections']} stalled "
+        f"browser: {c['browser']}{f' ({tuned})' if tuned else ''}{burn}; {r['stalled_connections']} stalled "
         f"connections; load average {r['load_start']} -> {r['load_end']}",
         f"  {'':40s} {'median':>8s} {'p99':>8s} {'max':>8s}  (ms)",
     ]
@@ -409,8 +447,8 @@ def report(r: dict[str, Any]) -> str:
             f"CPU time {q['p99_cpu']:.3f} (loop compute alone {q['p99_compute_cpu']:.3f}), loop compute "
             f"{q['p99_compute']:.3f}; median {q['median']:.3f}; "
             f"per round {q['round_p99']['median']:.2f} ({q['round_p99']['min']:.2f}-{q['round_p99']['max']:.2f})",
-            f"    page {m['page_images_per_s']:.1f} images/s; CPU: monitor process "
-            f"{m['monitor_process_cpu_percent']:.0f} % of a core"
+            ("    " if m["page_images_per_s"] is None else f"    page {m['page_images_per_s']:.1f} images/s; ")
+            + f"CPU: monitor process {m['monitor_process_cpu_percent']:.0f} % of a core"
             + (f", client {m['client_cpu_percent']:.0f} %" if m["client_cpu_percent"] is not None else ""),
         ]
     lines.append(f"  frames handed over {r['frames_handed_over']} of {r['frames_offered']} offered; "
@@ -418,13 +456,13 @@ def report(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _cpus(text: str) -> set[int]:
+def _cpus(text: str) -> frozenset[int]:
     """``0``, ``0,1`` or ``0-1`` (as taskset -c)."""
     out: set[int] = set()
     for part in text.split(","):
         lo, _, hi = part.partition("-")
         out.update(range(int(lo), int(hi or lo) + 1))
-    return out
+    return frozenset(out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -436,12 +474,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--paced", action="store_true", help="25 fps wall-clock pacing in every mode (slow)")
     p.add_argument("--browser-nice", type=int, metavar="N", help="renice the browser's threads to N")
     p.add_argument("--browser-cpus", type=_cpus, metavar="LIST", help="pin the browser's threads (taskset -c LIST)")
+    p.add_argument("--burn", type=float, metavar="FRACTION",
+                   help="add a control mode: monitor off, a process busy FRACTION of a core (e.g. the browser's)")
     p.add_argument("--json", type=Path)
     a = p.parse_args(argv)
+    if a.burn is not None and not 0 < a.burn < 1:
+        p.error("--burn must be in (0, 1)")
     if a.rounds < 1 or a.frames_per_block < 1:
         p.error("--rounds and --frames-per-block must be >= 1")
-    r = bench_monitor(a.config, a.frames_per_block, a.rounds, not a.no_browser, a.paced,
-                      browser_nice=a.browser_nice, browser_cpus=a.browser_cpus)  # fmt: skip
+    opts = ClientOptions(not a.no_browser, a.browser_nice, a.browser_cpus, a.burn)
+    r = bench_monitor(a.config, a.frames_per_block, a.rounds, a.paced, clients=opts)
     print(report(r))
     if a.json:
         a.json.write_text(json.dumps(r, indent=2, default=float) + "\n")
