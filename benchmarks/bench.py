@@ -7,7 +7,8 @@ it lives in the checkout, not in the installed package; ``usrobot bench`` and ``
 - the default campaign of ``configs/sim.yaml``: robot (simulated) time, wall time, peak RSS (a subprocess);
 - the point-phantom solver for 20, 200 and 2000 samples;
 - RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time);
-- the servo iteration with the live monitor off / on with headless Chromium on the page / on with a Python client
+- the servo iteration with the live monitor off / on with headless Chromium on the page / on with a Python client,
+  and monitor off with a process taking a third of a core (the control: CPU contention alone)
   (``benchmarks/bench_monitor.py``; Chromium where it is installed; ``--quick``: one round, the Python client).
 
     usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N] [--monitor-rounds N] [--only SECTION ...]
@@ -680,7 +681,8 @@ def main(argv: list[str]) -> int:
 
             block = min(frames, 100) if args.quick else 400
             rounds = args.monitor_rounds or (1 if args.quick else 10)
-            res["monitor"] = bench_monitor(args.config, block, rounds, clients=ClientOptions(browser=not args.quick))
+            clients = ClientOptions(browser=False) if args.quick else ClientOptions(burn=0.35)  # burn: the control
+            res["monitor"] = bench_monitor(args.config, block, rounds, clients=clients)
     res["load_end"] = loadavg()
     print(report(res))
     if args.json_path is not None:

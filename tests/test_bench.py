@@ -17,7 +17,7 @@ def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
     out = tmp_path / "bench.json"
     assert cli.main(["bench", "--quick", "--frames", "60", "--soak-frames", "200", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
-    for key in ("machine", "latency", "convergence", "campaign", "solver", "soak"):
+    for key in ("machine", "latency", "convergence", "campaign", "solver", "soak", "monitor"):
         assert key in res, key
     lat = res["latency"]
     assert lat["frames"] == 60 and lat["floor_frames"] >= 60
@@ -35,6 +35,11 @@ def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
     soak = res["soak"]
     assert soak["completed"] and soak["frames"] == 200 and soak["iterations"] > 150
     assert list(soak["rss_mb"]) == ["22", "100", "200"]
+    mon = res["monitor"]  # quick: one round of 60 frames per mode, the Python client (no browser)
+    assert mon["modes"] == ["off", "python"] and mon["rounds"] == 1
+    assert mon["off"]["frames"] == mon["python"]["frames"] == 60
+    assert 0 < mon["frames_handed_over"] < mon["frames_offered"] and mon["console_errors"] == []
+    assert mon["python"]["page_images_per_s"] > 0
     assert "per-frame latency" in capsys.readouterr().out
 
 
