@@ -1,20 +1,21 @@
 # configs/sim.yaml with the arm replaced by six CiA 402 joint drives on python-can's virtual CAN bus: every
 # motion goes through NMT, SDO set-up, RPDO / SYNC / TPDO frames and the drives' state machine, and the
-# simulated drives move the simulated world's arm. Everything below the robot block is configs/sim.yaml's.
+# simulated drives move the simulated world's arm. The robot block is the real canopen402 driver, which does
+# not know the drives are simulated: the sim world starts them on the same channel (sim.can_drives, sharing
+# the robot block's joints and DH table through YAML anchors). Everything else is configs/sim.yaml's.
 # For a real CAN arm start from configs/can_arm_v4l2.yaml instead.
 # Units are in the key names: _m metres, _deg degrees, _px pixels, _s seconds, _hz hertz.
 
 robot:
   driver: canopen402          # an arm of CiA 402 joint drives over CANopen (extra `can`), see docs/drivers_can.md
   interface: virtual          # python-can's in-process bus (a real arm: socketcan, pcan, kvaser, slcan, ...)
-  channel: usrobot-sim-can    # virtual channel name: one per running process
-  simulate_drives: true       # CiA 402 drive simulators (usrobot.sim.can_drives) answer on the same channel
+  channel: &channel usrobot-sim-can   # virtual channel name: one per running process
   control_rate_hz: 250        # SYNC / RPDO rate
   mode: 9                     # 9 cyclic synchronous velocity, 3 profile velocity
   heartbeat_period_ms: 50     # producer time written to each drive (0x1017)
   heartbeat_timeout_s: 1.0    # wall time, like pdo_timeout_s: generous for a loaded machine running the
   pdo_timeout_s: 0.5          # simulation (on a real bus the defaults 0.25 s and 0.1 s are right)
-  joints:                     # base -> flange; 17-bit encoders behind 101:1 gears
+  joints: &joints             # base -> flange; 17-bit encoders behind 101:1 gears
     - {node_id: 1, counts_per_rev: 131072, gear_ratio: 101, direction: 1,  min_position_deg: -93.6,
        max_position_deg: 146.4, max_velocity_deg_s: 60}
     - {node_id: 2, counts_per_rev: 131072, gear_ratio: 101, direction: -1, min_position_deg: -225.0,
@@ -27,17 +28,13 @@ robot:
        max_position_deg: 165.0, max_velocity_deg_s: 90}
     - {node_id: 6, counts_per_rev: 131072, gear_ratio: 101, direction: -1, min_position_deg: -56.4,
        max_position_deg: 183.6, max_velocity_deg_s: 90}
-  dh:                         # Universal Robots UR5e, standard DH (base -> flange)
+  dh: &dh                     # Universal Robots UR5e, standard DH (base -> flange)
     - {a_m: 0.0,     d_m: 0.1625, alpha_deg: 90.0}
     - {a_m: -0.425,  d_m: 0.0,    alpha_deg: 0.0}
     - {a_m: -0.3922, d_m: 0.0,    alpha_deg: 0.0}
     - {a_m: 0.0,     d_m: 0.1333, alpha_deg: 90.0}
     - {a_m: 0.0,     d_m: 0.0997, alpha_deg: -90.0}
     - {a_m: 0.0,     d_m: 0.0996, alpha_deg: 0.0}
-  # joint angles at power-up: the flange is then at sim.start_pose, (0.30, 0, 0.20) m with the base's
-  # orientation, to 2 um; elbow up, wrist 2 at 90 deg (far from the singularities; docs/drivers_can.md)
-  sim_initial_joints_deg: [26.381, -131.167, -125.762, 166.929, 90.0, 63.619]
-  faults: []                  # injected faults, e.g. [{kind: emcy, at_s: 30, node_id: 3}]
 
 image_source:
   driver: synthetic           # B-mode-like frames of the simulated phantom
@@ -69,6 +66,14 @@ sim:
     wire2_direction: [-0.30, -0.25, 1.0]
     strings:                                    # straight string for the validation sweep (sec. V.C)
       - {point_m: [0.4954, 0.1022, 0.2092], direction: [0.15, -0.10, 1.0]}   # 12 cm beside the wires
+  can_drives:                  # the simulated hardware: CiA 402 drives on the robot's virtual channel
+    channel: *channel
+    joints: *joints            # the arm is what the robot block says it is
+    dh: *dh
+    # joint angles at power-up: the flange is then at start_pose, (0.30, 0, 0.20) m with the base's
+    # orientation, to 2 um; elbow up, wrist 2 at 90 deg (far from the singularities; docs/drivers_can.md)
+    initial_joints_deg: [26.381, -131.167, -125.762, 166.929, 90.0, 63.619]
+    faults: []                 # faults of the simulated hardware, e.g. [{kind: emcy, at_s: 30, node_id: 3}]
 
 vision: {}                    # extractor parameters (defaults suit synthetic and real B-mode frames)
 

@@ -11,9 +11,11 @@ TPDO (statusword 0x6041, position actual 0x6064). Heartbeat loss, EMCY, a drive 
 enabled", a bus error or an exception in a driver call latch a fault: every drive gets zero velocity
 and quick stop at once. Close: zero velocity, shutdown, NMT stop, bus shut down.
 
-With a simulated clock the cycle runs inside each call (``pose``, ``send_velocity``, ``stop``), so motion
-follows the run's clock; with the wall clock a thread runs it at ``control_rate_hz``.
-``simulate_drives: true`` starts ``usrobot.sim.can_drives`` on the same virtual channel.
+One code path for hardware and CI: a thread runs the cycle at ``control_rate_hz`` of the run's clock
+(``Clock.every``: wall time on hardware; in lockstep with a simulated clock, which waits for each cycle), and the
+public calls only read what the cycle measured or hand it the next command (``stop`` sends zero velocity at
+once). The driver knows nothing of simulators: simulated drives (``usrobot.sim.can_drives``) are other nodes on
+the bus, started by the simulated world.
 """
 
 from __future__ import annotations
@@ -23,15 +25,27 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 import can
 import canopen
 import numpy as np
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from usrobot import cia402 as c4
 from usrobot import kinematics as km
+from usrobot.cia402 import (
+    DISABLE_VOLTAGE,
+    ENABLE_OPERATION,
+    FAULT,
+    FAULT_REACTION_ACTIVE,
+    OPERATION_ENABLED,
+    QUICK_STOP,
+    SHUTDOWN,
+    decode_statusword,
+    next_controlword,
+)
 from usrobot.interfaces import (
     DriverContext,
     DriverError,
@@ -41,73 +55,12 @@ from usrobot.interfaces import (
     TwistFrame,
     checked_twist,
 )
-from usrobot.sim.can_drives import (
-    CAN_FAULT_KINDS,
-    CanFaultSpec,
-    SimDriveSpec,
-    SimulatedCiA402Drives,
-    cia402_object_dictionary,
-)
-from usrobot.sim.faults import FaultSpec
-from usrobot.sim.world import PoseModel, World
+from usrobot.spatial import PoseModel
 
 log = logging.getLogger(__name__)
 
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 _INT32 = (-(2**31), 2**31 - 1)
-
-# -- CiA 402 ---------------------------------------------------------------------------------------------
-SHUTDOWN = 0x06
-SWITCH_ON = 0x07
-ENABLE_OPERATION = 0x0F
-DISABLE_VOLTAGE = 0x00
-QUICK_STOP = 0x02
-FAULT_RESET = 0x80
-
-NOT_READY = "NOT READY TO SWITCH ON"
-SWITCH_ON_DISABLED = "SWITCH ON DISABLED"
-READY_TO_SWITCH_ON = "READY TO SWITCH ON"
-SWITCHED_ON = "SWITCHED ON"
-OPERATION_ENABLED = "OPERATION ENABLED"
-QUICK_STOP_ACTIVE = "QUICK STOP ACTIVE"
-FAULT_REACTION_ACTIVE = "FAULT REACTION ACTIVE"
-FAULT = "FAULT"
-
-#: (mask, value, state) of the CiA 402 statusword, bits 0-3, 5, 6.
-_STATUS_PATTERNS = (
-    (0x4F, 0x00, NOT_READY),
-    (0x4F, 0x40, SWITCH_ON_DISABLED),
-    (0x6F, 0x21, READY_TO_SWITCH_ON),
-    (0x6F, 0x23, SWITCHED_ON),
-    (0x6F, 0x27, OPERATION_ENABLED),
-    (0x6F, 0x07, QUICK_STOP_ACTIVE),
-    (0x4F, 0x0F, FAULT_REACTION_ACTIVE),
-    (0x4F, 0x08, FAULT),
-)
-STATUS_REMOTE = 1 << 9
-
-
-def decode_statusword(sw: int) -> str:
-    """CiA 402 power state named by a statusword (``"UNKNOWN"`` if no pattern matches)."""
-    for mask, value, state in _STATUS_PATTERNS:
-        if sw & mask == value:
-            return state
-    return "UNKNOWN"
-
-
-def next_controlword(state: str, last_cw: int) -> int | None:
-    """Controlword that moves a drive one step towards OPERATION ENABLED (None once there).
-
-    Fault reset acts on a rising edge of bit 7, so it alternates 0x80 and 0x00 until the fault clears.
-    """
-    if state == OPERATION_ENABLED:
-        return None
-    if state == FAULT:
-        return DISABLE_VOLTAGE if last_cw & FAULT_RESET else FAULT_RESET
-    return {SWITCH_ON_DISABLED: SHUTDOWN, READY_TO_SWITCH_ON: SWITCH_ON, SWITCHED_ON: ENABLE_OPERATION}.get(
-        state, DISABLE_VOLTAGE
-    )
-
 
 # -- options ---------------------------------------------------------------------------------------------
 class JointOptions(BaseModel):
@@ -147,16 +100,6 @@ class DHOptions(BaseModel):
     theta_offset_deg: float = 0.0
 
 
-def _fault_tag(v: Any) -> str:
-    kind = v.get("kind") if isinstance(v, dict) else getattr(v, "kind", None)
-    return "can" if kind in CAN_FAULT_KINDS else "robot"
-
-
-InjectedFault = Annotated[
-    Annotated[FaultSpec, Tag("robot")] | Annotated[CanFaultSpec, Tag("can")], Discriminator(_fault_tag)
-]
-
-
 class CANopen402Options(DriverOptions):
     """Options of the ``canopen402`` robot driver."""
 
@@ -182,19 +125,6 @@ class CANopen402Options(DriverOptions):
     damping: float = Field(default=0.05, ge=0)
     damping_threshold: float = Field(default=0.05, gt=0)
     eds_file: str | None = None
-    simulate_drives: bool = False
-    sim_initial_joints_deg: list[float] | None = None
-    faults: list[InjectedFault] = Field(default_factory=list)
-
-    @field_validator("faults")
-    @classmethod
-    def _fault_kinds(cls, v: list[FaultSpec | CanFaultSpec]) -> list[FaultSpec | CanFaultSpec]:
-        for f in v:
-            if isinstance(f, FaultSpec) and f.kind != "exception":
-                raise ValueError(
-                    f"canopen402 cannot inject {f.kind!r} (it can: exception, {', '.join(CAN_FAULT_KINDS)})"
-                )
-        return v
 
     @model_validator(mode="after")
     def _consistent(self) -> CANopen402Options:
@@ -206,17 +136,6 @@ class CANopen402Options(DriverOptions):
             raise ValueError(f"joint node ids must be distinct (got {ids})")
         if self.heartbeat_timeout_s <= 1.5e-3 * self.heartbeat_period_ms:
             raise ValueError("heartbeat_timeout_s must exceed 1.5 x heartbeat_period_ms")
-        if self.simulate_drives:
-            if self.interface != "virtual":
-                raise ValueError("simulate_drives needs interface: virtual")
-            q0 = self.sim_initial_joints_deg
-            if q0 is None or len(q0) != n:
-                raise ValueError(f"simulate_drives needs sim_initial_joints_deg with {n} values")
-            for j, q in zip(self.joints, q0, strict=True):
-                if not j.min_position_deg <= q <= j.max_position_deg:
-                    raise ValueError(f"sim_initial_joints_deg: {q} is outside the limits of node {j.node_id}")
-        elif self.faults or self.sim_initial_joints_deg is not None:
-            raise ValueError("faults and sim_initial_joints_deg need simulate_drives: true")
         return self
 
 
@@ -242,7 +161,6 @@ class CANopen402Robot(Robot):
         super().__init__(options, context)
         o = options
         self.clock = context.clock
-        self._simulated = bool(type(self.clock).simulated)
         self.kin = km.ArmKinematics(
             [km.DHLink(r.a_m, r.d_m, np.deg2rad(r.alpha_deg), np.deg2rad(r.theta_offset_deg)) for r in o.dh],
             None if o.base_T_robot is None else o.base_T_robot.matrix(),
@@ -258,11 +176,6 @@ class CANopen402Robot(Robot):
             np.deg2rad([j.max_velocity_deg_s for j in js]),
         )
         self._period = 1.0 / o.control_rate_hz
-        world = context.shared.get("world")
-        self._world = world if isinstance(world, World) else None
-        self._robot_faults = [f for f in o.faults if isinstance(f, FaultSpec)]
-        self._can_faults = [f for f in o.faults if isinstance(f, CanFaultSpec)]
-        self.sim: SimulatedCiA402Drives | None = None
         self.network: canopen.Network | None = None
         self._nodes: list[canopen.RemoteNode] = []
         self._rpdo: list[Any] = []
@@ -281,15 +194,11 @@ class CANopen402Robot(Robot):
         self._fault_lock = threading.Lock()
         self._fault: str | None = None
         self._seen: set[str] = set()
-        self._halt_unconfirmed = False
+        self._drive_faults: set[int] = set()  #: drives whose FAULT state was logged
         self._armed = False
         self._cmd: tuple[np.ndarray, TwistFrame] = (np.zeros(6), "base")
-        self._cmd_wall = time.monotonic()
-        self._last_cycle_t: float | None = None
-        self._sample_t = -np.inf
-        self._last_cmds: list[tuple[int, int]] = [(ENABLE_OPERATION, 0)] * n
-        self._dt_pred = self._period
-        self._t_open = self.clock.now()
+        self._cmd_t = self.clock.now()
+        self._samples = 0  #: completed TPDO sets (one per cycle that got every answer)
         self._thread: threading.Thread | None = None
         self._stop_thread = threading.Event()
         #: every fault seen, in order: (run clock s, message); the first one is ``fault()``
@@ -306,12 +215,9 @@ class CANopen402Robot(Robot):
 
     def _open(self) -> None:
         o = self.options
-        self._t_open = self.clock.now()
         self._fault = None
         self._seen.clear()
-        self._halt_unconfirmed = False
-        self._sample_t = -np.inf
-        self._last_cycle_t = None
+        self._drive_faults.clear()
         try:
             self._connect()
             for i, node in enumerate(self._nodes):
@@ -327,23 +233,14 @@ class CANopen402Robot(Robot):
         for i, node in enumerate(self._nodes):  # an EMCY that came while opening and was not reset since
             if node.emcy.active:
                 self._on_emcy(i, node.emcy.active[-1])
-        self._cmd_wall = time.monotonic()
-        if not self._simulated:
-            self._stop_thread.clear()
-            self._thread = threading.Thread(target=self._run, name="canopen402-cycle", daemon=True)
-            self._thread.start()
+        self._cmd = (np.zeros(6), "base")
+        self._cmd_t = self.clock.now()
+        self._stop_thread.clear()
+        self._thread = threading.Thread(target=self._run, name="canopen402-cycle", daemon=True)
+        self._thread.start()
 
     def _connect(self) -> None:
         o = self.options
-        if o.simulate_drives:
-            specs = [
-                SimDriveSpec(j.node_id, float(np.deg2rad(q) * c))
-                for j, q, c in zip(o.joints, o.sim_initial_joints_deg or [], self._cpr, strict=True)
-            ]
-            self.sim = SimulatedCiA402Drives(
-                o.channel, specs, self.clock, self._can_faults, self._pose_of_counts, self._world
-            )
-            self.sim.start()
         kwargs: dict[str, Any] = {"interface": o.interface, "channel": o.channel}
         if o.interface != "virtual":
             kwargs["bitrate"] = o.bitrate
@@ -351,8 +248,6 @@ class CANopen402Robot(Robot):
             bus = can.Bus(**kwargs)
         except Exception as exc:
             raise DriverError(f"canopen402: cannot open CAN interface {o.interface}:{o.channel}: {exc}") from exc
-        if self.sim is not None:
-            bus = self.sim.wrap_master_bus(bus)
         net = canopen.Network(bus)
         net.NOTIFIER_CYCLE = 0.05  # quick close: the notifier thread polls the bus at this period
         net.listeners.append(_ErrorFrames(self._on_error_frame))
@@ -362,7 +257,7 @@ class CANopen402Robot(Robot):
         if o.eds_file is not None:
             od_source = str(Path(self.context.config_dir) / o.eds_file)
         for i, nid in enumerate(self.node_ids):
-            node = canopen.RemoteNode(nid, od_source or cia402_object_dictionary(nid))
+            node = canopen.RemoteNode(nid, od_source or c4.object_dictionary(nid))
             node.sdo.RESPONSE_TIMEOUT = o.sdo_timeout_s
             net.add_node(node)
             node.nmt.add_heartbeat_callback(lambda state, i=i: self._on_heartbeat(i, state))
@@ -402,7 +297,7 @@ class CANopen402Robot(Robot):
         self._map_pdos(i, node)
         self._counts[i] = self._sdo_read(node, 0x6064)
         self._statusword[i] = self._sdo_read(node, 0x6041)
-        if not self._statusword[i] & STATUS_REMOTE:
+        if not self._statusword[i] & c4.SW_REMOTE:
             raise DriverError(f"canopen402: node {nid} is in local mode (statusword bit 9 'remote' clear)")
 
     def _interpolation_period(self, node: canopen.RemoteNode) -> None:
@@ -478,15 +373,19 @@ class CANopen402Robot(Robot):
             time.sleep(min(self._period, 0.002))
 
     def _close(self) -> None:
+        self._cmd = (np.zeros(6), "base")
+        try:
+            if self._fault is None:
+                self._wait_standstill()
+        except Exception as exc:
+            log.warning("canopen402: close: waiting for standstill failed: %s", exc)
         self._stop_thread.set()
         if self._thread is not None:
-            self._thread.join(timeout=1.0)
+            self._thread.join(timeout=2.0)
             self._thread = None
         self._armed = False
         n = len(self._nodes)
         try:
-            if self._fault is None:
-                self._wait_standstill()
             deadline = time.monotonic() + self.options.state_timeout_s
             while time.monotonic() < deadline:
                 if not self._exchange([(SHUTDOWN, 0)] * n, self.options.pdo_timeout_s, allow_faulted=True):
@@ -509,18 +408,19 @@ class CANopen402Robot(Robot):
         self._teardown()
 
     def _wait_standstill(self) -> None:
-        """Zero velocity until two position samples agree (the drives ramped down) or ``state_timeout_s``."""
-        n = len(self._nodes)
-        deadline = time.monotonic() + self.options.state_timeout_s
-        before = None
-        while time.monotonic() < deadline:
-            if not self._exchange([(ENABLE_OPERATION, 0)] * n, self.options.pdo_timeout_s):
-                return
+        """Zero velocity (the cycle goes on) until two position samples agree or ``state_timeout_s`` of the
+        run's clock passed; each wait is one control period of the run's clock."""
+        t_end = self.clock.now() + self.options.state_timeout_s
+        before, seen = None, self._samples
+        while self.clock.now() < t_end and self._fault is None:
+            self.clock.sleep(self._period)
+            if self._samples == seen:
+                continue
+            seen = self._samples
             now = self.joint_positions()
             if before is not None and np.array_equal(now, before):
                 return
             before = now
-            time.sleep(self._period)
 
     def _teardown(self) -> None:
         if self.network is not None:
@@ -529,12 +429,6 @@ class CANopen402Robot(Robot):
             except Exception as exc:
                 log.warning("canopen402: closing the bus failed: %s", exc)
             self.network = None
-        if self.sim is not None:
-            try:
-                self.sim.stop()
-            except Exception as exc:
-                log.warning("canopen402: stopping the simulated drives failed: %s", exc)
-            self.sim = None
         self._nodes = []
         self._rpdo = []
 
@@ -610,8 +504,8 @@ class CANopen402Robot(Robot):
     def _set_fault(self, msg: str, from_bus: bool = False) -> None:
         """Latch a fault (the first message is kept) and command zero velocity + quick stop at once.
 
-        From a bus callback (``from_bus``) the halt is sent without waiting; the next call from the run
-        (``fault()``, hence every public call) repeats it and waits for the drives' answers."""
+        From a bus callback (``from_bus``) the halt is sent without waiting for the drives' answers; the cycle
+        repeats it every period from then on."""
         with self._fault_lock:
             if msg not in self._seen:  # a condition that persists is logged once
                 self._seen.add(msg)
@@ -622,16 +516,15 @@ class CANopen402Robot(Robot):
         if first:
             log.error("%s", msg)
             self.stop_times.append(self.clock.now())
-            self._halt_unconfirmed = from_bus
             self._halt(wait=not from_bus)
 
     def _halt(self, wait: bool) -> None:
-        """Zero target velocity and quick stop to every drive, then SYNC (and, with ``wait``, the TPDOs);
-        never raises."""
+        """Zero target velocity and quick stop to every drive, then SYNC (and, with ``wait``, up to one period
+        for the TPDOs); never raises."""
         try:
             if wait:
                 with self._cycle_lock:
-                    self._exchange([(QUICK_STOP, 0)] * len(self._rpdo), self._tpdo_wait_s(), allow_faulted=True)
+                    self._exchange([(QUICK_STOP, 0)] * len(self._rpdo), self._halt_wait_s(), allow_faulted=True)
                 return
             with self._tx_lock:
                 for m in self._rpdo:
@@ -643,9 +536,8 @@ class CANopen402Robot(Robot):
         except Exception as exc:
             log.warning("canopen402: sending quick stop failed: %s", exc)
 
-    def _tpdo_wait_s(self) -> float:
-        """How long a cycle waits for the TPDOs: to the answer on a simulated clock, a period on hardware."""
-        return self.options.pdo_timeout_s if self._simulated else self._period
+    def _halt_wait_s(self) -> float:
+        return min(self._period, self.options.pdo_timeout_s)
 
     def _check_links(self) -> None:
         """Heartbeat ages (wall time: bus traffic is real even on a simulated clock)."""
@@ -656,26 +548,25 @@ class CANopen402Robot(Robot):
             self._set_fault(f"canopen402: node {self.node_ids[i]}: heartbeat lost (none within {timeout} s)")
 
     def _check_states(self) -> None:
-        """Drive faults are always logged; any other state than OPERATION ENABLED is a fault when first."""
+        """A drive fault is always logged (once, with 0x603F); any other state than OPERATION ENABLED is a fault
+        when it is the first."""
         for i, sw in enumerate(self._statusword):
             state = decode_statusword(sw)
             nid = self.node_ids[i]
             if state in (FAULT, FAULT_REACTION_ACTIVE):
-                code = self._error_code(i)
-                self._set_fault(f"canopen402: node {nid}: drive fault (statusword 0x{sw:04X}, error code 0x{code:04X})")
-            elif state != OPERATION_ENABLED and self._fault is None:
-                self._set_fault(f"canopen402: node {nid} left OPERATION ENABLED: {state} (statusword 0x{sw:04X})")
-
-    def _raise_injected(self, call: str) -> None:
-        t = self.clock.now() - self._t_open
-        if any(f.active(t) for f in self._robot_faults):
-            raise RuntimeError(f"canopen402: injected exception in {call}()")
+                if i not in self._drive_faults:
+                    self._drive_faults.add(i)
+                    code = self._error_code(i)
+                    self._set_fault(
+                        f"canopen402: node {nid}: drive fault (statusword 0x{sw:04X}, error code 0x{code:04X})"
+                    )
+            else:
+                self._drive_faults.discard(i)
+                if state != OPERATION_ENABLED and self._fault is None:
+                    self._set_fault(f"canopen402: node {nid} left OPERATION ENABLED: {state} (statusword 0x{sw:04X})")
 
     def fault(self) -> str | None:
         self._check_links()
-        if self._halt_unconfirmed:
-            self._halt_unconfirmed = False
-            self._halt(wait=True)
         return self._fault
 
     def reset_faults(self) -> None:
@@ -696,6 +587,7 @@ class CANopen402Robot(Robot):
             with self._fault_lock:
                 self._fault = None
                 self._seen.clear()
+                self._drive_faults.clear()
 
     # -- control cycle ---------------------------------------------------------------------------------
     def _exchange(self, cmds: list[tuple[int, int]], wait_s: float, allow_faulted: bool = False) -> bool:
@@ -714,7 +606,6 @@ class CANopen402Robot(Robot):
                 assert self.network is not None
                 self.network.sync.transmit()
                 self._last_cw = [cw for cw, _ in cmds]
-                self._last_cmds = list(cmds)
         except can.CanError as exc:
             self._set_fault(f"canopen402: bus error: {type(exc).__name__}: {exc}")
             return False
@@ -722,45 +613,36 @@ class CANopen402Robot(Robot):
 
     def _joint_counts_per_s(self, q: np.ndarray) -> np.ndarray:
         twist, frame = self._cmd
-        if not self._simulated and time.monotonic() - self._cmd_wall > self.options.command_timeout_s:
+        if self.clock.now() - self._cmd_t > self.options.command_timeout_s:
             twist = np.zeros(6)  # watchdog: the loop stopped commanding
         if not np.any(twist):
             self.last_command = km.JointVelocityCommand(np.zeros(len(q)), 1.0, np.zeros(len(q), bool))
             return np.zeros(len(q), dtype=np.int64)
         o = self.options
+        # look two periods ahead for the joint limits: this command acts from the next SYNC on, for a period
         cmd = km.twist_to_joint_velocities(
-            self.kin, q, twist, frame, self.limits, self._dt_pred, o.damping, o.damping_threshold
+            self.kin, q, twist, frame, self.limits, 2 * self._period, o.damping, o.damping_threshold
         )
         self.last_command = cmd
         counts = np.rint(cmd.qd_rad_s * self._cpr * self._vel_factor)
         return np.clip(counts, *_INT32).astype(np.int64)
 
-    def _cycle(self, command: bool = True) -> None:
-        """One control cycle: held twist -> joint velocities -> RPDO + SYNC -> TPDO -> checks.
-
-        ``command=False`` only samples: the drives keep the velocities they have. On a simulated clock,
-        when time moved since the last sample, the positions are sampled first so that the twist is
-        solved at the current joint angles."""
+    def _cycle(self) -> None:
+        """One control cycle: held twist -> joint velocities -> RPDO + SYNC -> TPDO -> checks; faulted: the
+        quick stop again."""
         with self._cycle_lock:
             self._check_links()
             if self._fault is not None:
                 self._halt(wait=True)
+                self._check_states()
                 return
-            now = self.clock.now()
-            if not command or (self._simulated and now > self._sample_t):
-                self._transfer(self._last_cmds)
-                if not command or self._fault is not None:
-                    return
-            if self._last_cycle_t is not None and self._simulated:
-                self._dt_pred = max(self._period, now - self._last_cycle_t)
-            self._last_cycle_t = now
             vel = self._joint_counts_per_s(self.joint_positions())
             self._transfer([(ENABLE_OPERATION, int(v)) for v in vel])
 
     def _transfer(self, cmds: list[tuple[int, int]]) -> None:
         """Exchange + the checks of the answer: TPDO ages, drive states."""
-        if self._exchange(cmds, self._tpdo_wait_s()):
-            self._sample_t = self.clock.now()
+        if self._exchange(cmds, self.options.pdo_timeout_s):
+            self._samples += 1
         elif self._fault is None:
             late = time.monotonic() - self._tpdo_time > self.options.pdo_timeout_s
             if late.any():
@@ -769,25 +651,17 @@ class CANopen402Robot(Robot):
         self._check_states()
 
     def _run(self) -> None:
-        """Wall-clock cycle thread (hardware): one cycle per control period."""
-        next_t = time.monotonic()
-        while not self._stop_thread.is_set():
+        """The cycle thread: one cycle per control period of the run's clock."""
+        for _ in self.clock.every(self._period, self._stop_thread):
             try:
                 self._cycle()
             except Exception as exc:
                 self._set_fault(f"canopen402: control cycle failed: {type(exc).__name__}: {exc}")
-            next_t += self._period
-            delay = next_t - time.monotonic()
-            if delay < 0:
-                next_t = time.monotonic()
-            else:
-                self._stop_thread.wait(delay)
 
     def _guarded(self, call: str, fn: Callable[[], Any]) -> Any:
         """Run a public call; an unexpected exception latches a fault (quick stop) before propagating."""
         try:
             self.check()
-            self._raise_injected(call)
             return fn()
         except RobotFault:
             raise
@@ -801,20 +675,10 @@ class CANopen402Robot(Robot):
         with self._tpdo_lock:
             return self._counts / self._cpr
 
-    def _pose_of_counts(self, counts: np.ndarray) -> np.ndarray:
-        return self.kin.forward(np.asarray(counts, dtype=float) / self._cpr)
-
     def pose(self) -> np.ndarray:
         if not self.is_open:
             raise RobotFault("canopen402: not open")
-
-        def _pose() -> np.ndarray:
-            if self._simulated:
-                self._cycle(command=False)
-                self.check()
-            return self.kin.forward(self.joint_positions())
-
-        return self._guarded("pose", _pose)
+        return self._guarded("pose", lambda: self.kin.forward(self.joint_positions()))
 
     def send_velocity(self, twist: np.ndarray, frame: TwistFrame = "ee") -> None:
         tw = checked_twist(twist, frame)
@@ -823,24 +687,22 @@ class CANopen402Robot(Robot):
 
         def _send() -> None:
             self._cmd = (tw.copy(), frame)
-            self._cmd_wall = time.monotonic()
-            if self._simulated:
-                self._cycle()
-            self.check()
+            self._cmd_t = self.clock.now()
 
         self._guarded("send_velocity", _send)
 
     def stop(self) -> None:
-        """Zero velocity now (quick stop again when faulted); never raises."""
+        """Zero velocity now (quick stop again when faulted), not waiting for the next cycle; never raises."""
         try:
             self._cmd = (np.zeros(6), "base")
-            self._cmd_wall = time.monotonic()
+            self._cmd_t = self.clock.now()
             if not self.is_open:
                 return
             self.stop_times.append(self.clock.now())
             if self._fault is not None:
                 self._halt(wait=True)
-            else:
-                self._cycle()
+                return
+            with self._cycle_lock:
+                self._transfer([(ENABLE_OPERATION, 0)] * len(self._nodes))
         except Exception as exc:
             log.warning("canopen402: stop: %s", exc)

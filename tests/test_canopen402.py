@@ -1,7 +1,9 @@
 """The ``canopen402`` driver against the simulated CiA 402 drives, over python-can's virtual bus.
 
-A bus monitor (a second ``can.Bus`` on the same virtual channel) records every frame; the frame checks
-below decode CiA 301 / 402 by hand, independently of canopen and of the driver.
+The test fixture starts the simulated drives on a fresh virtual channel (as the ``sim`` world does from
+``sim.can_drives``); the driver only sees nodes on a bus. A bus monitor (a second ``can.Bus`` on the same
+channel) records every frame; the frame checks below decode CiA 301 / 402 by hand, independently of canopen
+and of the driver.
 """
 
 from __future__ import annotations
@@ -17,14 +19,16 @@ import canopen
 import numpy as np
 import pytest
 from pydantic import ValidationError
-from usrobot.drivers.canopen402 import CANopen402Options, CANopen402Robot, decode_statusword, next_controlword
+from usrobot.drivers.canopen402 import CANopen402Options, CANopen402Robot
 
+from usrobot import cia402
 from usrobot import geometry as geo
-from usrobot import kinematics as km
+from usrobot.cia402 import decode_statusword, next_controlword
 from usrobot.interfaces import DriverContext, DriverError, RobotFault, SimClock, WallClock
 from usrobot.kinematics import UR5E_DH
-from usrobot.sim.can_drives import SimDriveSpec, SimulatedCiA402Drives, cia402_object_dictionary
-from usrobot.sim.world import SimWorldConfig, World
+from usrobot.sim.can_drives import SimulatedCiA402Drives
+from usrobot.sim.can_options import SimCanDrivesOptions
+from usrobot.sim.world import SimWorldOptions, World
 
 Q0_DEG = [26.381, -131.167, -125.762, 166.929, 90.0, 63.619]  # flange at (0.30, 0, 0.20) m, z up
 CPR = 131072
@@ -54,15 +58,21 @@ def _options(channel: str, **over: Any) -> CANopen402Options:
     raw: dict[str, Any] = {
         "interface": "virtual",
         "channel": channel,
-        "simulate_drives": True,
         "joints": _joints(),
         "dh": DH,
-        "sim_initial_joints_deg": Q0_DEG,
         "heartbeat_period_ms": 20,
-        "heartbeat_timeout_s": 0.5,  # wall time: generous, the test machine may be loaded
+        "heartbeat_timeout_s": 0.5,  # wall time, like pdo_timeout_s: generous, the test machine may be loaded
+        "pdo_timeout_s": 0.5,
     }
     raw.update(over)
     return CANopen402Options.model_validate(raw)
+
+
+def _sim_options(channel: str, **over: Any) -> SimCanDrivesOptions:
+    """The simulated hardware: the same joints and DH table as the driver's (a lab's arm), at Q0."""
+    raw: dict[str, Any] = {"channel": channel, "joints": _joints(), "dh": DH, "initial_joints_deg": Q0_DEG}
+    raw.update(over)
+    return SimCanDrivesOptions.model_validate(raw)
 
 
 def _channel() -> str:
@@ -70,14 +80,20 @@ def _channel() -> str:
 
 
 class Rig:
-    """Robot + simulated drives + world + bus monitor on one fresh virtual channel."""
+    """Simulated drives (started as the sim world would) + world + bus monitor + the driver, on one fresh
+    virtual channel; ``sim`` keys go to the simulated hardware, the others to the driver."""
 
-    def __init__(self, clock: Any = None, config_dir: str = ".", **over: Any) -> None:
+    def __init__(
+        self, clock: Any = None, config_dir: str = ".", sim: dict[str, Any] | None = None, **over: Any
+    ) -> None:
         self.channel = _channel()
         self.clock = clock or SimClock()
-        self.world = World(SimWorldConfig())
+        self.world = World(SimWorldOptions())
         self.monitor = can.Bus(interface="virtual", channel=self.channel)
-        ctx = DriverContext(clock=self.clock, config_dir=config_dir, shared={"world": self.world})
+        self.sim = SimulatedCiA402Drives(_sim_options(self.channel, **(sim or {})), self.clock, self.world)
+        self.sim.start()
+        ctx = DriverContext(clock=self.clock, config_dir=config_dir)
+        ctx.provide(self.world)
         self.robot = CANopen402Robot(_options(self.channel, **over), ctx)
         self.frames: list[can.Message] = []
 
@@ -89,6 +105,7 @@ class Rig:
 
     def close(self) -> None:
         self.robot.close()
+        self.sim.stop()
         self.drain()
         self.monitor.shutdown()
 
@@ -162,7 +179,7 @@ def test_frames_follow_cia402(rig) -> None:
     for _ in range(3):
         r.robot.send_velocity(np.array([0.01, 0, 0, 0, 0, 0.05]), "ee")
         r.clock.advance(FRAME_S)
-    sim = r.robot.sim
+    sim = r.sim
     r.robot.close()
     f = r.drain()
     ids = [j.node_id for j in r.robot.options.joints]
@@ -218,45 +235,60 @@ def test_ee_twist_moves_the_pose_as_the_jacobian_predicts(rig) -> None:
     r = rig()
     robot = r.robot
     robot.open()
+    period = robot.control_period_s
     T0 = robot.pose()
     np.testing.assert_allclose(T0, robot.kin.forward(np.deg2rad(Q0_DEG)), atol=1e-5)
     np.testing.assert_allclose(r.world.true_base_T_ee(), T0, atol=1e-5)
     twist = np.array([0.01, -0.005, 0.008, 0.03, -0.02, 0.05])
-    q0 = robot.joint_positions()
     robot.send_velocity(twist, "ee")
-    qd = robot.last_command.qd_rad_s
-    np.testing.assert_allclose(robot.kin.jacobian(q0, "ee") @ qd, twist, atol=1e-12)
-    # the target velocities on the bus are these joint velocities in counts/s
-    sent = [_rpdo(r.drain(), n)[-1] for n in robot.node_ids]
-    assert all(cw == 0x0F for cw, _ in sent)
-    np.testing.assert_allclose([v for _, v in sent], qd * robot._cpr, atol=0.5)
     n = 10
     for _ in range(n):
         r.clock.advance(FRAME_S)
         robot.send_velocity(twist, "ee")
+    # each cycle solved the twist at the joint angles it measured: J(q) qd = twist, and that went on the bus
+    qd = robot.last_command.qd_rad_s
+    np.testing.assert_allclose(robot.kin.jacobian(robot.joint_positions(), "ee") @ qd, twist, atol=5e-5)
+    sent = [_rpdo(r.drain(), nid)[-1] for nid in robot.node_ids]
+    assert all(cw == 0x0F for cw, _ in sent)
+    np.testing.assert_allclose([v for _, v in sent], qd * robot._cpr, atol=0.5)
+    # the commanded constant body twist, to first order, from the first cycle after the command on
     T1 = robot.pose()
-    # the joints moved as the DLS velocities re-solved at each command, held for each frame
-    q = q0.copy()
-    for _ in range(n):
-        q = q + km.twist_to_joint_velocities(robot.kin, q, twist, "ee", robot.limits, FRAME_S).qd_rad_s * FRAME_S
-    np.testing.assert_allclose(robot.joint_positions(), q, atol=1e-6)
-    np.testing.assert_allclose(T1, robot.kin.forward(q), atol=1e-6)
-    # which is the commanded constant body twist, to first order in the frame period
-    expect = geo.integrate_body_twist(T0, twist, n * FRAME_S)
+    expect = geo.integrate_body_twist(T0, twist, n * FRAME_S - period)
     np.testing.assert_allclose(T1[:3, 3], expect[:3, 3], atol=1e-4)
     assert np.linalg.norm(geo.theta_u(expect[:3, :3].T @ T1[:3, :3])) < 1e-4
     assert np.linalg.norm(T1[:3, 3] - T0[:3, 3]) > 0.004  # it did move
     # the world (synthetic images) sees the same arm
     np.testing.assert_allclose(r.world.true_base_T_ee(), T1, atol=1e-5)
-    # a base-frame twist moves the flange origin along base axes
+    # stopped at once, then a base-frame twist moves the flange origin along base axes
+    robot.stop()
+    T1 = robot.pose()
     robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
     r.clock.advance(0.2)
     T2 = robot.pose()
-    np.testing.assert_allclose(T2[:3, 3] - T1[:3, 3], [0.0, 0.0, 0.002], atol=2e-5)
+    np.testing.assert_allclose(T2[:3, 3] - T1[:3, 3], [0.0, 0.0, 0.01 * (0.2 - period)], atol=5e-6)
     robot.stop()
     r.clock.advance(0.2)
     np.testing.assert_allclose(robot.pose(), T2, atol=1e-6)
     assert robot.fault() is None
+
+
+def test_the_cycle_runs_at_its_rate_of_the_run_clock(rig) -> None:
+    """One code path: the cycle thread runs at control_rate_hz of the run's clock, a simulated one too (in
+    lockstep), whether the loop calls the driver or not; pose() only reads what the cycle measured."""
+    r = rig(control_rate_hz=200.0)
+    r.robot.open()
+    start = len([m for m in r.drain() if m.arbitration_id == 0x80])
+    r.clock.advance(1.0)
+    syncs = len([m for m in r.drain() if m.arbitration_id == 0x80]) - start
+    assert syncs == 200
+    def process_data() -> int:  # SYNC, TPDOs, RPDOs (heartbeats go on in wall time)
+        return len([m for m in r.drain() if m.arbitration_id == 0x80 or 0x180 < m.arbitration_id < 0x280])
+
+    before = process_data()
+    for _ in range(20):
+        r.robot.pose()
+    assert process_data() == before  # reading the pose does not run a cycle
+    assert r.robot._thread is not None and r.robot._thread.is_alive()
 
 
 def test_profile_velocity_mode_ramps(rig) -> None:
@@ -264,7 +296,7 @@ def test_profile_velocity_mode_ramps(rig) -> None:
     r.robot.open()
     writes = {(i, s): v for _, i, s, v in _sdo_downloads(r.drain(), 1)}
     assert writes[(0x6060, 0)] == 3 and (0x6083, 0) in writes
-    assert r.robot.sim.drive_state(1) == "OPERATION ENABLED"
+    assert r.sim.drive_state(1) == "OPERATION ENABLED"
     T0 = r.robot.pose()
     r.robot.send_velocity(np.array([0, 0, 0.02, 0, 0, 0]), "base")
     r.clock.advance(0.01)
@@ -308,21 +340,20 @@ def _halt_frames_after(frames: list[can.Message], k0: int, ids: list[int]) -> in
         ({"kind": "drive_fault", "at_s": 0.2, "node_id": 2}, "node 2: EMCY 0x2310"),
         ({"kind": "heartbeat_loss", "at_s": 0.2, "node_id": 3}, "node 3: heartbeat lost"),
         ({"kind": "bus_error", "at_s": 0.2, "duration_s": 0.1}, "bus error"),
-        ({"kind": "exception", "at_s": 0.2}, "RuntimeError in send_velocity()"),
     ],
 )
-def test_injected_fault_stops_every_drive(rig, fault: dict[str, Any], expect: str) -> None:
-    r = rig(faults=[fault])
+def test_fault_of_the_hardware_stops_every_drive(rig, fault: dict[str, Any], expect: str) -> None:
+    """Faults of the simulated hardware (``sim.can_drives.faults``), seen by the driver as it would see them on
+    a real bus: every drive gets zero velocity and quick stop, and stays stopped."""
+    r = rig(sim={"faults": [fault]})
     robot = r.robot
     robot.open()
     twist = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.05])
-    raised: Exception | None = None
     deadline = time.monotonic() + 5.0
     while robot.fault() is None and time.monotonic() < deadline:
         try:
             robot.send_velocity(twist, "ee")
-        except (RobotFault, RuntimeError) as exc:
-            raised = exc
+        except RobotFault:
             break
         if r.clock.now() < 0.3:
             r.clock.advance(FRAME_S)
@@ -333,8 +364,6 @@ def test_injected_fault_stops_every_drive(rig, fault: dict[str, Any], expect: st
     # zero velocity + quick stop went out at the run-clock time the fault was seen
     assert robot.stop_times and robot.stop_times[0] == pytest.approx(robot.fault_log[0][0])
     assert r.clock.now() <= fault["at_s"] + FRAME_S + 1e-9 or fault["kind"] == "heartbeat_loss"
-    if fault["kind"] == "exception":
-        assert isinstance(raised, RuntimeError)
     with pytest.raises(RobotFault, match="canopen402"):
         robot.send_velocity(twist, "ee")
     with pytest.raises(RobotFault):
@@ -351,13 +380,13 @@ def test_injected_fault_stops_every_drive(rig, fault: dict[str, Any], expect: st
             assert v == 0 and cw != 0x0F
     # the drives stopped (after the quick-stop ramp): no motion of the simulated arm from here on
     r.clock.advance(0.1)
-    r.robot.sim.sync()
-    before = r.robot.sim.positions_counts().copy()
+    r.sim.sync()
+    before = r.sim.positions_counts().copy()
     r.clock.advance(0.5)
-    r.robot.sim.sync()
-    np.testing.assert_allclose(r.robot.sim.positions_counts(), before, atol=1e-6)
+    r.sim.sync()
+    np.testing.assert_allclose(r.sim.positions_counts(), before, atol=1e-6)
     if fault["kind"] == "drive_fault":
-        assert r.robot.sim.drive_state(2) == "FAULT"
+        assert r.sim.drive_state(2) == "FAULT"
         assert any(
             "node 2: drive fault (statusword 0x" in m and "error code 0x2310" in m for _, m in robot.fault_log
         ), robot.fault_log
@@ -366,12 +395,58 @@ def test_injected_fault_stops_every_drive(rig, fault: dict[str, Any], expect: st
         assert emcy and _halt_frames_after(f, emcy[0], ids) > emcy[0]
     if fault["kind"] == "bus_error":
         assert any(m.is_error_frame for m in f)
-    assert r.robot.sim.drive_state(1) in ("QUICK STOP ACTIVE", "SWITCH ON DISABLED")
+    assert r.sim.drive_state(1) in ("QUICK STOP ACTIVE", "SWITCH ON DISABLED")
     robot.close()  # never raises, even faulted
 
 
+def test_exception_inside_a_driver_call_latches_a_fault(rig) -> None:
+    """An unexpected exception inside a public call (here the kinematics) latches a fault: quick stop to every
+    drive at once, and every later call refused."""
+    r = rig()
+    robot = r.robot
+    robot.open()
+    robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+    r.clock.advance(FRAME_S)
+
+    def broken(q: np.ndarray) -> np.ndarray:
+        raise ZeroDivisionError("bad kinematics")
+
+    robot.kin.forward = broken  # type: ignore[method-assign]
+    k0 = len(r.drain())
+    with pytest.raises(ZeroDivisionError):
+        robot.pose()
+    assert "ZeroDivisionError in pose(): bad kinematics" in (robot.fault() or "")
+    assert robot.stop_times == [pytest.approx(r.clock.now())]
+    _halt_frames_after(r.drain(), k0, robot.node_ids)
+    with pytest.raises(RobotFault):
+        robot.send_velocity(np.zeros(6), "ee")
+
+
+def test_faulty_wrapper_injects_exceptions_without_touching_the_driver(rig) -> None:
+    """``faulty`` (the spy:// idea): the wrapped canopen402 driver runs its own code path; the wrapper raises in
+    pose() / send_velocity() while its fault is active, and forwards stop() and fault() untouched."""
+    from usrobot.sim.faults import FaultyRobot, FaultyRobotOptions
+
+    r = rig()
+    block = {"driver": "canopen402", **r.robot.options.model_dump(mode="json", exclude_none=True)}
+    opts = FaultyRobotOptions.model_validate({"wraps": block, "faults": [{"kind": "exception", "at_s": 0.1}]})
+    wrapped = FaultyRobot(opts, r.robot.context)
+    r.robot = wrapped  # closed by the fixture
+    wrapped.open()
+    assert isinstance(wrapped.inner, CANopen402Robot) and wrapped.inner.is_open
+    wrapped.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+    r.clock.advance(0.12)
+    with pytest.raises(RuntimeError, match=r"canopen402 \(faulty wrapper\): injected exception in pose\(\)"):
+        wrapped.pose()
+    wrapped.stop()
+    assert wrapped.fault() is None and wrapped.stop_times  # the driver itself saw no fault; it was stopped
+    with pytest.raises(ValidationError, match=r"wraps\.joints"):
+        FaultyRobotOptions.model_validate({"wraps": {**block, "joints": []}})
+
+
 def test_fault_reset_is_confirmed_and_motion_resumes(rig) -> None:
-    r = rig(faults=[{"kind": "drive_fault", "at_s": 0.1, "duration_s": 0.2, "node_id": 5}], state_timeout_s=0.2)
+    fault = {"kind": "drive_fault", "at_s": 0.1, "duration_s": 0.2, "node_id": 5}
+    r = rig(sim={"faults": [fault]}, state_timeout_s=0.2)
     robot = r.robot
     robot.open()
     for _ in range(5):
@@ -384,25 +459,26 @@ def test_fault_reset_is_confirmed_and_motion_resumes(rig) -> None:
     r.clock.advance(0.3)  # the fault condition is gone now
     robot.reset_faults()
     assert robot.fault() is None
-    assert all(robot.sim.drive_state(n) == "OPERATION ENABLED" for n in robot.node_ids)
+    assert all(r.sim.drive_state(n) == "OPERATION ENABLED" for n in robot.node_ids)
     cws = _dedupe([cw for cw, _ in _rpdo(r.drain(), 5)])
     assert 0x80 in cws and cws[-3:] == [0x06, 0x07, 0x0F]
     T0 = robot.pose()
     robot.send_velocity(np.array([0, 0, 0.01, 0, 0, 0]), "base")
     r.clock.advance(0.1)
-    assert robot.pose()[2, 3] - T0[2, 3] == pytest.approx(0.001, abs=2e-5)
+    assert robot.pose()[2, 3] - T0[2, 3] == pytest.approx(0.01 * (0.1 - robot.control_period_s), abs=5e-6)
 
 
 def test_vendor_eds_file_describes_the_drives(tmp_path) -> None:
     """``eds_file``: the master takes the drives' object dictionary from an EDS (here the simulator's own)."""
-    canopen.export_od(cia402_object_dictionary(1), str(tmp_path / "drive.eds"), doc_type="eds")
+    canopen.export_od(cia402.object_dictionary(1), str(tmp_path / "drive.eds"), doc_type="eds")
     r = Rig(eds_file="drive.eds", config_dir=str(tmp_path))
     try:
         r.robot.open()
         T0 = r.robot.pose()
         r.robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
         r.clock.advance(0.1)
-        assert r.robot.pose()[2, 3] - T0[2, 3] == pytest.approx(0.001, abs=2e-5)
+        dz = 0.01 * (0.1 - r.robot.control_period_s)
+        assert r.robot.pose()[2, 3] - T0[2, 3] == pytest.approx(dz, abs=5e-6)
     finally:
         r.close()
     bad = Rig(eds_file="missing.eds", config_dir=str(tmp_path))
@@ -414,33 +490,38 @@ def test_vendor_eds_file_describes_the_drives(tmp_path) -> None:
 
 
 def test_emcy_while_opening_is_a_fault_once_armed(rig) -> None:
-    """An EMCY sent during open (never reset) latches the fault as soon as the driver is armed."""
-    r = rig(faults=[{"kind": "emcy", "at_s": 0.0, "node_id": 3}])
-    r.robot.open()
+    """An EMCY sent during open (here right after the NMT start, never reset) latches the fault as soon as the
+    driver is armed."""
+    r = rig()
+
+    class EmcyOnStart(can.Listener):
+        def on_message_received(self, msg: can.Message) -> None:
+            if msg.arbitration_id == 0 and bytes(msg.data) == bytes([0x01, 3]):
+                with r.sim._lock:
+                    r.sim.drive(3).send_emcy(0x4210, cia402.ERR_GENERIC | cia402.ERR_TEMPERATURE)
+
+    watcher = can.Bus(interface="virtual", channel=r.channel)
+    notifier = can.Notifier(watcher, [EmcyOnStart()], timeout=0.01)
+    try:
+        r.robot.open()
+    finally:
+        notifier.stop()
+        watcher.shutdown()
     assert "node 3: EMCY 0x4210" in (r.robot.fault() or "")
     with pytest.raises(RobotFault):
         r.robot.send_velocity(np.zeros(6), "ee")
 
 
-def test_refused_mode_is_an_error_at_open() -> None:
+def test_refused_mode_is_an_error_at_open(rig) -> None:
     """A drive that stores 0x6060 but does not take the mode (0x6061 unchanged) is caught by the read-back."""
-    channel = _channel()
-    clock = SimClock()
-    opts = _options(channel, simulate_drives=False, sim_initial_joints_deg=None, state_timeout_s=0.1)
-    specs = [SimDriveSpec(j.node_id, 0.0) for j in opts.joints]
-    sim = SimulatedCiA402Drives(channel, specs, clock, supported_modes=(3,))
-    sim.start()
-    try:
-        robot = CANopen402Robot(opts, DriverContext(clock=clock))
-        with pytest.raises(DriverError, match=r"node 1 did not take mode of operation 9 \(0x6061 shows 0\)"):
-            robot.open()
-        assert not robot.is_open
-    finally:
-        sim.stop()
+    r = rig(sim={"supported_modes": [3]}, state_timeout_s=0.1)
+    with pytest.raises(DriverError, match=r"node 1 did not take mode of operation 9 \(0x6061 shows 0\)"):
+        r.robot.open()
+    assert not r.robot.is_open
 
 
 def test_no_drives_is_a_clear_error() -> None:
-    opts = _options(_channel(), simulate_drives=False, sim_initial_joints_deg=None, sdo_timeout_s=0.05)
+    opts = _options(_channel(), sdo_timeout_s=0.05)
     robot = CANopen402Robot(opts, DriverContext(clock=SimClock()))
     with pytest.raises(DriverError, match="node 1: no SDO answer reading 0x1000"):
         robot.open()
@@ -467,7 +548,7 @@ def test_wall_clock_cycle_thread_and_command_watchdog(rig) -> None:
 
 
 def test_wall_clock_fault_keeps_the_drives_stopped(rig) -> None:
-    r = rig(clock=WallClock(), pdo_timeout_s=0.5, faults=[{"kind": "emcy", "at_s": 0.3, "node_id": 6}])
+    r = rig(clock=WallClock(), pdo_timeout_s=0.5, sim={"faults": [{"kind": "emcy", "at_s": 0.3, "node_id": 6}]})
     robot = r.robot
     robot.open()
     deadline = time.monotonic() + 3.0
@@ -487,10 +568,10 @@ def test_wall_clock_fault_keeps_the_drives_stopped(rig) -> None:
 
 def test_options_are_validated() -> None:
     ch = _channel()
-    with pytest.raises(ValidationError, match="simulate_drives needs interface: virtual"):
-        _options(ch, interface="socketcan")
-    with pytest.raises(ValidationError, match="cannot inject 'disconnect'"):
-        _options(ch, faults=[{"kind": "disconnect", "at_s": 1.0}])
+    with pytest.raises(ValidationError, match="simulate_drives"):  # the driver has no simulator switch
+        _options(ch, simulate_drives=True)
+    with pytest.raises(ValidationError, match="faults"):  # nor injected faults: those are the hardware's
+        _options(ch, faults=[{"kind": "emcy", "at_s": 1.0}])
     with pytest.raises(ValidationError, match="dh has 5 rows"):
         _options(ch, dh=DH[:5])
     with pytest.raises(ValidationError):
@@ -498,8 +579,8 @@ def test_options_are_validated() -> None:
     with pytest.raises(ValidationError, match="node ids must be distinct"):
         _options(ch, joints=_joints({1: {"node_id": 1}}))
     with pytest.raises(ValidationError, match="outside the limits"):
-        _options(ch, sim_initial_joints_deg=[0.0] * 6)
-    with pytest.raises(ValidationError, match="need simulate_drives"):
-        _options(ch, simulate_drives=False)
-    ok = _options(ch, faults=[{"kind": "emcy", "at_s": 1.0, "node_id": 2}, {"kind": "exception", "at_s": 2.0}])
-    assert [f.kind for f in ok.faults] == ["emcy", "exception"]
+        _sim_options(ch, initial_joints_deg=[0.0] * 6)
+    with pytest.raises(ValidationError, match="not one of the drives"):
+        _sim_options(ch, faults=[{"kind": "emcy", "at_s": 1.0, "node_id": 9}])
+    ok = _sim_options(ch, faults=[{"kind": "emcy", "at_s": 1.0, "node_id": 2}, {"kind": "bus_error", "at_s": 2.0}])
+    assert [f.kind for f in ok.faults] == ["emcy", "bus_error"]

@@ -216,7 +216,7 @@ def test_max_tilt_in_a_campaign_and_with_the_can_arm(baseline, tmp_path) -> None
 
     def edit(d: dict) -> None:
         d["safety"]["max_tilt_deg"] = limit
-        d["robot"] = fm.can_robot_block([])
+        fm.use_can_arm(d, [])
 
     row = _run_edited(tmp_path, edit, "campaign")
     assert row.exit_code == 5, row.message

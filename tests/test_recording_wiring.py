@@ -16,6 +16,7 @@ from usrobot.recording import read_session
 from usrobot.runtime import open_devices
 from usrobot.servo.task import run_servo_command
 from usrobot.sim.synthetic import SyntheticImageSource
+from usrobot.sim.world import World
 
 REPO = Path(__file__).resolve().parents[1]
 SIM_YAML = REPO / "configs" / "sim.yaml"
@@ -42,7 +43,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
     def spy(self: SyntheticImageSource, timeout_s: float = 1.0) -> Frame:
         frame = real_grab(self, timeout_s)
-        grabbed.append((frame, self.context.shared["world"].true_base_T_ee().copy()))
+        grabbed.append((frame, self.context.service(World).true_base_T_ee().copy()))
         return frame
 
     with pytest.MonkeyPatch.context() as mp:

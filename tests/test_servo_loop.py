@@ -79,7 +79,7 @@ def test_wire_directions_converge_with_the_true_parameters(vb_runs):
 def _run_task(cfg, **task_kw):
     with open_devices(cfg) as dev:
         task = ServoTask(dev.robot, dev.source, cfg.servo, cfg.safety, cfg.vision, cfg.probe.initial_calibration,
-                         cfg.probe.center_rc(), switch=dev.switch, world=dev.world, **task_kw)
+                         cfg.probe.center_rc(), switch=dev.switch, world=dev.truth, **task_kw)
         res = task.run()
         return res, dev.robot
 

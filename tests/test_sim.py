@@ -9,12 +9,12 @@ from usrobot import geometry as geo
 from usrobot.interfaces import DriverContext, RobotFault, SimClock, checked_twist
 from usrobot.sim.robot import SimRobot, SimRobotOptions
 from usrobot.sim.synthetic import SyntheticImageSource, SyntheticOptions
-from usrobot.sim.world import SimWorldConfig, World
+from usrobot.sim.world import SimWorldOptions, World
 
 
 def _ctx() -> DriverContext:
     ctx = DriverContext(clock=SimClock())
-    ctx.shared["world"] = World(SimWorldConfig())
+    ctx.provide(World(SimWorldOptions()))
     return ctx
 
 
@@ -92,7 +92,7 @@ def test_sim_robot_injected_fault():
 def test_rendered_wire_centres_match_analytic_intersection():
     """The intensity centroid of each rendered section lies within 0.5 px of the line/plane intersection."""
     ctx = _ctx()
-    world = ctx.shared["world"]
+    world = ctx.service(World)
     src = SyntheticImageSource(SyntheticOptions(), ctx)
     with SimRobot(SimRobotOptions(), ctx) as robot, src:
         robot.send_velocity(np.array([0.003, 0.002, 0.004, 0.02, -0.03, 0.05]), "ee")
@@ -112,7 +112,7 @@ def test_rendered_wire_centres_match_analytic_intersection():
 
 def test_world_truth_is_consistent():
     """Pixel of a line = projection of the analytic intersection point; directions are unit."""
-    world = World(SimWorldConfig())
+    world = World(SimWorldOptions())
     T = world.true_base_T_probe()
     q = world.line_intersections_probe(T)
     assert np.allclose(q[:, 2], 0, atol=1e-12)

@@ -1,8 +1,10 @@
 """``configs/sim_can.yaml``: the default simulated task run through the ``canopen402`` arm over CAN frames.
 
 The config is loaded as a lab would use it (only the virtual channel name is made unique per test), then run
-by the same code paths as ``usrobot servo`` / ``usrobot run``. A bus monitor (a second ``can.Bus`` on that
-channel) records every frame of the servo run; the frames are decoded by hand, independently of canopen.
+by the same code paths as ``usrobot servo`` / ``usrobot run``: the ``sim`` world starts the simulated drives
+(``sim.can_drives``), the ``canopen402`` driver talks to them as to hardware. A bus monitor (a second
+``can.Bus`` on that channel) records every frame of the servo run; the frames are decoded by hand,
+independently of canopen.
 """
 
 from __future__ import annotations
@@ -19,14 +21,15 @@ import can
 import numpy as np
 import pytest
 import yaml
-from usrobot.drivers.canopen402 import CANopen402Robot, decode_statusword
+from usrobot.drivers.canopen402 import CANopen402Robot
 
 from usrobot import cli
+from usrobot.cia402 import decode_statusword
 from usrobot.config import RunConfig, parse_config
 from usrobot.interfaces import DriverContext, SimClock
 from usrobot.servo.loop import ServoResult
 from usrobot.servo.task import run_servo_command
-from usrobot.sim.world import SimWorldConfig
+from usrobot.sim.world import SimWorldOptions
 
 REPO = Path(__file__).resolve().parents[1]
 SIM_YAML = REPO / "configs" / "sim.yaml"
@@ -51,7 +54,8 @@ def _yaml(path: Path) -> dict[str, Any]:
 def _can_data(**top: Any) -> dict[str, Any]:
     """configs/sim_can.yaml as a mapping, on a fresh virtual channel, with top-level blocks replaced."""
     data = _yaml(SIM_CAN_YAML)
-    data["robot"]["channel"] = f"usrobot-sim-can-test-{uuid.uuid4().hex[:10]}"
+    channel = f"usrobot-sim-can-test-{uuid.uuid4().hex[:10]}"
+    data["robot"]["channel"] = data["sim"]["can_drives"]["channel"] = channel
     data.update(top)
     return data
 
@@ -63,13 +67,19 @@ def _config(data: dict[str, Any], path: Path) -> RunConfig:
 def test_sim_can_is_sim_yaml_with_the_can_arm_at_the_same_start() -> None:
     can_data, sim_data = _yaml(SIM_CAN_YAML), _yaml(SIM_YAML)
     assert can_data["robot"]["driver"] == "canopen402" and sim_data["robot"]["driver"] == "sim"
+    drives = can_data["sim"].pop("can_drives")
     assert {k: v for k, v in can_data.items() if k != "robot"} == {k: v for k, v in sim_data.items() if k != "robot"}
+    # the simulated hardware is the arm the robot block describes, on its channel (YAML anchors)
+    robot_block = can_data["robot"]
+    assert (drives["channel"], drives["joints"], drives["dh"]) == (
+        robot_block["channel"], robot_block["joints"], robot_block["dh"]
+    )
     cfg = _config(_can_data(), SIM_CAN_YAML)
     spec = cfg.drivers["robot"]
-    assert spec.options.interface == "virtual" and spec.options.simulate_drives
+    assert spec.options.interface == "virtual"
     robot = CANopen402Robot(spec.options, DriverContext(clock=SimClock(), config_dir=str(REPO / "configs")))
-    T0 = robot.kin.forward(np.deg2rad(spec.options.sim_initial_joints_deg))
-    for start in (cfg.sim.start_pose.matrix(), SimWorldConfig().start_pose.matrix()):
+    T0 = robot.kin.forward(np.deg2rad(cfg.sim.can_drives.initial_joints_deg))
+    for start in (cfg.sim.start_pose.matrix(), SimWorldOptions().start_pose.matrix()):
         np.testing.assert_allclose(T0[:3, 3], start[:3, 3], atol=5e-6)
         np.testing.assert_allclose(T0[:3, :3], start[:3, :3], atol=1e-9)
 
@@ -138,7 +148,7 @@ def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[s
     assert len(cycles) >= res.iterations
     rpdo = {i: [struct.unpack("<Hi", bytes(m.data)) for m in pdo if m.arbitration_id == 0x200 + i] for i in ids}
     tpdo = {i: [struct.unpack("<Hi", bytes(m.data)) for m in pdo if m.arbitration_id == 0x180 + i] for i in ids}
-    for joint, q0_deg in zip(opts.joints, opts.sim_initial_joints_deg, strict=True):
+    for joint, q0_deg in zip(opts.joints, servo_runs["cfg"].sim.can_drives.initial_joints_deg, strict=True):
         nid = joint.node_id
         # controlwords: shutdown -> switch on -> enable operation, held through the run, shutdown at close
         assert [cw for cw, _ in itertools.groupby(cw for cw, _ in rpdo[nid])] == [0x06, 0x07, 0x0F, 0x06]
@@ -158,6 +168,7 @@ def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[s
         assert [s for s, _ in itertools.groupby(hb)] == [0x00, 0x7F, 0x05, 0x04]
 
 
+@pytest.mark.slow
 def test_campaign_over_can(tmp_path: Path) -> None:
     """``usrobot run`` on configs/sim_can.yaml with a short campaign: every pose converges over CAN and the
     calibration is recovered from the paper's rough guess."""

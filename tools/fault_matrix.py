@@ -210,10 +210,10 @@ FAULTS: list[Fault] = [
     Fault(
         "exception in a CAN driver call",
         "can",
-        {"kind": "exception"},
+        {"kind": "exception"},  # by the faulty wrapper around canopen402 (the spy:// idea), not by the driver
         "exception",
         7,
-        r"RuntimeError: canopen402: injected exception in pose\(\)",
+        r"RuntimeError: canopen402 \(faulty wrapper\): injected exception in pose\(\)",
     ),
 ]
 BY_NAME = {f.name: f for f in FAULTS}
@@ -242,8 +242,24 @@ def base_config() -> dict[str, Any]:
     return d
 
 
-def can_robot_block(faults: list[dict[str, Any]]) -> dict[str, Any]:
-    """A UR5e of six simulated CiA 402 drives on a fresh virtual CAN channel."""
+def use_can_arm(d: dict[str, Any], faults: list[dict[str, Any]]) -> None:
+    """Replace the sim arm of config ``d`` by the CAN arm: the canopen402 robot block and, in the sim world, its
+    simulated drives on the same fresh channel with the hardware ``faults``; an ``exception`` fault goes to the
+    faulty wrapper around the driver instead."""
+    robot = can_robot_block()
+    wrapper = [f for f in faults if f["kind"] == "exception"]
+    d["robot"] = {"driver": "faulty", "wraps": robot, "faults": wrapper} if wrapper else robot
+    d["sim"]["can_drives"] = {
+        "channel": robot["channel"],
+        "joints": robot["joints"],
+        "dh": robot["dh"],
+        "initial_joints_deg": CAN_Q0_DEG,
+        "faults": [f for f in faults if f["kind"] != "exception"],
+    }
+
+
+def can_robot_block() -> dict[str, Any]:
+    """A UR5e of six CiA 402 drives on a fresh virtual CAN channel (the drives: ``use_can_arm``)."""
     from usrobot.kinematics import UR5E_DH
 
     joints = [
@@ -263,18 +279,15 @@ def can_robot_block(faults: list[dict[str, Any]]) -> dict[str, Any]:
         "driver": "canopen402",
         "interface": "virtual",
         "channel": f"usrobot-fm-{uuid.uuid4().hex[:10]}",
-        "simulate_drives": True,
         "control_rate_hz": 250,
         "heartbeat_period_ms": 50,
-        # wall-time timeouts, generous for a loaded machine (on a simulated clock nothing waits for them)
-        "heartbeat_timeout_s": 0.5 if any(f["kind"] == "heartbeat_loss" for f in faults) else 1.0,
+        # wall-time timeouts, generous for a loaded machine (a simulated clock waits for the cycle, not for them)
+        "heartbeat_timeout_s": 0.5,
         "pdo_timeout_s": 0.5,
         "sdo_timeout_s": 1.0,
         "state_timeout_s": 2.0,
         "joints": joints,
         "dh": dh,
-        "sim_initial_joints_deg": CAN_Q0_DEG,
-        "faults": faults,
     }
 
 
@@ -300,7 +313,7 @@ def inject(d: dict[str, Any], fault: Fault, at_s: float) -> dict[str, Any]:
     elif fault.where == "serial":
         d["enable_switch"] = {"driver": "serial", "port": "loop://", "mode": "cts"}
     elif fault.where == "can":
-        d["robot"] = can_robot_block([spec])
+        use_can_arm(d, [spec])
     else:
         raise ValueError(fault.where)
     return d
@@ -602,8 +615,8 @@ def run_servo(fault: Fault | None, out: Path, d: dict[str, Any] | None = None, a
     row.outcome = "recovered" if fault is not None and fault.recovers and reason == "converged" else reason
     row.message = summary.get("message", run.stderr.strip())
     row.extra["summary"] = summary
-    world = run.dev.world if run.dev is not None else None
-    row.extra["true_px"] = world.line_pixels()[:2] if world is not None else None
+    truth = run.dev.truth if run.dev is not None else None
+    row.extra["true_px"] = truth.section_pixels() if truth is not None else None
     return measure(row, fault, run)
 
 

@@ -217,7 +217,7 @@ class InstrumentedRobot:
 
 def make_task(cfg: RunConfig, dev: Devices, source: ImageSource, robot: Robot | None = None, **kw: Any) -> ServoTask:
     """A ``ServoTask`` of ``cfg`` on the opened devices, reading frames from ``source``."""
-    kw.setdefault("world", dev.world)
+    kw.setdefault("world", dev.truth)
     return ServoTask(
         robot if robot is not None else dev.robot,
         source,

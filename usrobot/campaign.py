@@ -278,7 +278,7 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
                     estimators=estimators,
                     telemetry=tel,
                     hold_frames=cfg.campaign.hold_frames,
-                    world=dev.world,
+                    world=dev.truth,
                     envelope_calibration=cfg.probe.initial_calibration,
                 )
                 res = task.run()
@@ -428,11 +428,11 @@ def _finish(
 
     result = solve_samples(samples, cfg)
     calib_json = result.to_json_dict()
-    world = dev.world
+    truth = dev.truth
     extras: dict[str, Any] = {"n_samples": len(samples), **(timing or {})}
-    if world is not None:
-        extras["truth"] = world.truth.model_dump()
-        extras["error_vs_truth"] = calibration_error(result.calibration, world.truth)
+    if truth is not None:
+        extras["truth"] = truth.calibration.model_dump()
+        extras["error_vs_truth"] = calibration_error(result.calibration, truth.calibration)
         calib_json["error_vs_truth"] = extras["error_vs_truth"]
     (out / "calibration.json").write_text(json.dumps(calib_json, indent=2) + "\n")
     verification = None

@@ -24,6 +24,7 @@ def _cmd_drivers(args: argparse.Namespace) -> int:
         ("robot", "robots"),
         ("image_source", "image sources"),
         ("enable_switch", "enable switches"),
+        ("world", "simulated worlds"),
     ):
         print(f"{title} (entry point group {registry.GROUPS[kind]}):")
         for name, desc in registry.describe(kind):
@@ -42,7 +43,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
     print(f"{args.config}: OK")
     for spec in cfg.drivers.values():
         print(f"  would open {spec.key}: {spec.name} ({spec.cls.description})")
-    clock = "simulated" if cfg.sim is not None else "wall-clock"
+    clock = f"simulated ({cfg.world.name} world)" if cfg.world is not None else "wall-clock"
     print(f"  clock: {clock}; initial calibration: {cfg.probe.initial_calibration.model_dump()}")
     return 0
 

@@ -14,7 +14,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from usrobot import registry
 from usrobot.interfaces import ConfigError, DriverOptions
-from usrobot.sim.world import SimWorldConfig
 from usrobot.spatial import PAPER_ROUGH, PixelRC, SpatialCalibration
 
 MAX_CONFIG_BYTES = 1 << 20
@@ -288,7 +287,6 @@ class RawConfig(BaseModel):
     image_source: DriverBlock
     enable_switch: DriverBlock | None = None
     probe: ProbeConfig = Field(default_factory=ProbeConfig)
-    sim: SimWorldConfig | None = None
     vision: dict[str, Any] = Field(default_factory=dict)
     servo: ServoConfig = Field(default_factory=ServoConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
@@ -310,19 +308,41 @@ class DriverSpec:
         return f"{self.key}: {self.name} ({self.cls.__module__}.{self.cls.__qualname__})"
 
 
+class WorldSpec:
+    """A validated simulated world: its top-level block (= entry point name), plug-in class and options."""
+
+    def __init__(self, name: str, cls: type, options: DriverOptions) -> None:
+        self.name, self.cls, self.options = name, cls, options
+
+    def __repr__(self) -> str:
+        return f"{self.name}: ({self.cls.__module__}.{self.cls.__qualname__})"
+
+
 class RunConfig:
-    """A fully validated run configuration."""
+    """A fully validated run configuration; ``cfg.<world block>`` (e.g. ``cfg.sim``) is the world's options."""
 
     def __init__(
-        self, raw: RawConfig, data: dict[str, Any], path: str, drivers: dict[str, DriverSpec], vision: Any
+        self,
+        raw: RawConfig,
+        data: dict[str, Any],
+        path: str,
+        drivers: dict[str, DriverSpec],
+        vision: Any,
+        world: WorldSpec | None = None,
     ) -> None:
         self.raw = raw
         self.data = data
         self.path = path
         self.drivers = drivers
         self.vision = vision
+        self.world = world
 
     def __getattr__(self, name: str) -> Any:
+        world = self.__dict__.get("world")
+        if world is not None and name == world.name:
+            return world.options
+        if name in registry.available("world"):
+            return None  # a world block the config does not have
         return getattr(self.raw, name)
 
 
@@ -462,13 +482,37 @@ _StrictLoader.add_constructor("tag:yaml.org,2002:int", _StrictLoader.construct_y
 _StrictLoader.add_constructor("tag:yaml.org,2002:map", _StrictLoader.construct_mapping)
 
 
+def _world_spec(data: dict[str, Any], file: str) -> tuple[dict[str, Any], WorldSpec | None]:
+    """The config without its world block (a top-level key naming a ``usrobot.worlds`` plug-in), and that
+    world validated by its own options model; two world blocks or a block that is not a mapping are errors."""
+    worlds = registry.available("world")
+    keys = [k for k in data if k in worlds]
+    if len(keys) > 1:
+        raise ConfigError(keys[1], f"one simulated world per run (also {keys[0]!r})", file)
+    if not keys or data[keys[0]] is None:
+        return {k: v for k, v in data.items() if k not in keys}, None
+    name = keys[0]
+    block = data[name]
+    if not isinstance(block, dict):
+        raise ConfigError(name, f"must be a mapping of the world's keys, not a {type(block).__name__}", file)
+    try:
+        cls = registry.resolve("world", name, name)
+        options = cls.Options(**block)
+    except ConfigError as exc:
+        raise ConfigError(exc.key_path, exc.reason, file) from None
+    except ValidationError as exc:
+        raise validation_to_config_error(exc, file, name) from None
+    return {k: v for k, v in data.items() if k != name}, WorldSpec(name, cls, options)
+
+
 def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
     """Validate a config mapping: sections, driver names, driver options, cross-field checks."""
     bad = _non_finite(data, "", set())
     if bad:
         raise ConfigError(bad, "must be a finite number (got NaN or inf)", file)
+    rest, world = _world_spec(data, file)
     try:
-        raw = RawConfig.model_validate(data)
+        raw = RawConfig.model_validate(rest)
     except ValidationError as exc:
         raise validation_to_config_error(exc, file) from None
     drivers = {
@@ -498,10 +542,14 @@ def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
         raw.campaign.servo_for_poses(raw.servo)
     except ValidationError as exc:
         raise validation_to_config_error(exc, file, "campaign.servo") from None
-    uses_sim = any(spec.cls.__module__.startswith("usrobot.sim") for spec in drivers.values())
-    if uses_sim and raw.sim is None:
-        raise ConfigError("sim", "a simulated driver is selected but the config has no 'sim:' block", file)
-    return RunConfig(raw, data, file, drivers, vision)
+    for spec in drivers.values():
+        need = getattr(spec.cls, "requires_world", None)
+        if need is not None and (world is None or world.name != need):
+            raise ConfigError(
+                need, f"the simulated {spec.key} driver {spec.name!r} needs a simulated world: add a '{need}:' block",
+                file,
+            )
+    return RunConfig(raw, data, file, drivers, vision, world)
 
 
 def load_config(path: str | Path) -> RunConfig:

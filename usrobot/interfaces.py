@@ -8,14 +8,19 @@ lifecycle follows ros2_control: construct (configure) -> ``open()`` (activate) -
 from __future__ import annotations
 
 import abc
+import itertools
+import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict
+
+log = logging.getLogger(__name__)
+_T = TypeVar("_T")
 
 
 class UsrobotError(Exception):
@@ -73,6 +78,19 @@ class Clock(abc.ABC):
         """Wait ``dt_s`` seconds of this clock's time."""
         self.sleep_until(self.now() + max(0.0, dt_s))
 
+    def every(self, period_s: float, stop: threading.Event) -> Iterator[float]:
+        """For a periodic thread (a driver's control cycle): yield this clock's time once per period, the first
+        time at once, until ``stop`` is set. A period that starts late is not made up for (no bursts)."""
+        next_t = self.now()
+        while not stop.is_set():
+            yield self.now()
+            next_t += period_s
+            delay = next_t - self.now()
+            if delay < 0:
+                next_t = self.now()
+            elif stop.wait(delay):
+                return
+
 
 class WallClock(Clock):
     """``time.monotonic`` based clock for hardware runs."""
@@ -86,26 +104,103 @@ class WallClock(Clock):
             time.sleep(dt)
 
 
+@dataclass(eq=False)
+class _Ticker:
+    """A periodic thread registered on a ``SimClock``: its next due time (``start + k period``, no drift) and
+    whether it is doing a period."""
+
+    start: float
+    period: float
+    order: int
+    thread: threading.Thread
+    wake: threading.Condition
+    k: int = 0
+    running: bool = True
+
+    @property
+    def due(self) -> float:
+        return self.start + self.k * self.period
+
+
 class SimClock(Clock):
-    """Simulated time: ``sleep_until`` jumps forward at once, so loops run as fast as the CPU allows."""
+    """Simulated time: ``sleep_until`` jumps forward at once, so loops run as fast as the CPU allows.
+
+    Periodic threads (``every``) run in lockstep with it, as a simulator steps its plug-ins: time that moves
+    past a thread's due time stops there, lets that thread do its period's work and waits until it has (each
+    due time in turn, earliest first, ties in registration order), so a driver's control cycle runs at its
+    rate of simulated time whatever the speed of the machine. Only the run's own thread moves time.
+    """
 
     simulated: ClassVar[bool] = True
+    #: wall seconds a periodic thread may take over one period before a warning is logged (and again after as long)
+    STALL_WARNING_S: ClassVar[float] = 5.0
+    #: wall seconds between two looks at a periodic thread's ``stop`` event while it waits for its due time
+    STOP_POLL_S: ClassVar[float] = 0.01
+    #: a due time this close after the time slept to counts as reached (sums of frame periods drift by ulps)
+    EPS_S: ClassVar[float] = 1e-9
 
     def __init__(self, start_s: float = 0.0) -> None:
         self._t = float(start_s)
         self._lock = threading.Lock()
+        self._idle = threading.Condition(self._lock)  #: notified when a periodic thread finished a period
+        self._tickers: list[_Ticker] = []
+        self._order = itertools.count()
 
     def now(self) -> float:
         return self._t
 
     def sleep_until(self, t_s: float) -> None:
         with self._lock:
+            if any(tk.thread is threading.current_thread() for tk in self._tickers):
+                raise RuntimeError("SimClock: a periodic thread cannot move simulated time")
+            while True:
+                self._wait_idle()
+                due = [tk for tk in self._tickers if tk.due <= t_s + self.EPS_S]
+                if not due:
+                    break
+                tk = min(due, key=lambda k: (k.due, k.order))
+                self._t = max(self._t, tk.due)
+                tk.running = True
+                tk.wake.notify()
             if t_s > self._t:
                 self._t = float(t_s)
+
+    def _wait_idle(self) -> None:
+        """Wait (lock held) until no periodic thread is doing a period."""
+        waited = 0.0
+        while any(tk.running for tk in self._tickers):
+            if not self._idle.wait(self.STALL_WARNING_S):
+                waited += self.STALL_WARNING_S
+                busy = [tk.thread.name for tk in self._tickers if tk.running]
+                log.warning("SimClock: periodic thread(s) %s busy for %.0f s of wall time at t = %.3f s",
+                            busy, waited, self._t)  # fmt: skip
 
     def advance(self, dt_s: float) -> None:
         """Move simulated time forward by ``dt_s``."""
         self.sleep_until(self._t + dt_s)
+
+    def every(self, period_s: float, stop: threading.Event) -> Iterator[float]:
+        if period_s <= 0:
+            raise ValueError("period_s must be positive")
+        with self._lock:
+            tk = _Ticker(self._t, period_s, next(self._order), threading.current_thread(),
+                         threading.Condition(self._lock))  # fmt: skip
+            self._tickers.append(tk)
+        try:
+            while not stop.is_set():
+                yield self._t
+                with self._lock:
+                    tk.k += 1
+                    while tk.due <= self._t:  # time moved on without it (it was late registering): no burst
+                        tk.k += 1
+                    tk.running = False
+                    self._idle.notify_all()
+                    while not tk.running and not stop.is_set():
+                        tk.wake.wait(self.STOP_POLL_S)
+        finally:
+            with self._lock:
+                self._tickers.remove(tk)
+                self._idle.notify_all()
 
 
 @dataclass(frozen=True)
@@ -138,13 +233,37 @@ class GroundTruth:
 
 @dataclass
 class DriverContext:
-    """What a run gives its drivers: the clock, the config's folder, shared state between drivers of one
-    backend (such as a simulated world), and the ground truth when the world is simulated."""
+    """What a run gives its drivers: the clock, the config's folder, typed services of the run (such as a
+    simulated world, found by its type with ``service``) and the ground truth when the world is simulated.
+
+    ``close()`` (at the end of the run, after the drivers closed) runs what was registered with ``on_close``."""
 
     clock: Clock
     config_dir: str = "."
-    shared: dict[str, Any] = field(default_factory=dict)
     truth: GroundTruth | None = None
+    services: list[Any] = field(default_factory=list)
+    _closers: list[Callable[[], None]] = field(default_factory=list, repr=False)
+
+    def provide(self, service: Any) -> None:
+        """Offer a service (any object) to the run's drivers."""
+        self.services.append(service)
+
+    def service(self, kind: type[_T]) -> _T | None:
+        """The first service that is a ``kind``, or None."""
+        return next((s for s in self.services if isinstance(s, kind)), None)
+
+    def on_close(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` when the run ends (last registered, first run)."""
+        self._closers.append(fn)
+
+    def close(self) -> None:
+        """Run the ``on_close`` callbacks once; never raises (each failure is logged)."""
+        while self._closers:
+            fn = self._closers.pop()
+            try:
+                fn()
+            except Exception:
+                log.exception("closing the run's context: %r failed", fn)
 
 
 class Driver(abc.ABC):
@@ -154,6 +273,8 @@ class Driver(abc.ABC):
     description: ClassVar[str] = ""
     #: Pydantic model validating this driver's keys in the YAML block.
     Options: ClassVar[type[DriverOptions]] = DriverOptions
+    #: Name of the simulated world (top-level config block, entry point of ``usrobot.worlds``) this driver needs.
+    requires_world: ClassVar[str | None] = None
 
     def __init__(self, options: DriverOptions, context: DriverContext) -> None:
         self.options = options
@@ -255,6 +376,25 @@ class Robot(Driver):
         msg = self.fault()
         if msg:
             raise RobotFault(msg)
+
+
+class WorldPlugin(abc.ABC):
+    """A simulated world, found by name like the drivers (entry-point group ``usrobot.worlds``) and configured by
+    the top-level config block of that name. It builds the run's context: its clock, the services its simulated
+    drivers find there (``DriverContext.service``), the ground truth (``DriverContext.truth``), and what it
+    starts (e.g. simulated hardware on a virtual bus), stopped by ``DriverContext.close``."""
+
+    description: ClassVar[str] = ""
+    Options: ClassVar[type[DriverOptions]] = DriverOptions
+
+    def __init__(self, options: DriverOptions) -> None:
+        self.options = options
+
+    @abc.abstractmethod
+    def context(
+        self, config_dir: str, image_size_rc: tuple[int, int], image_center_rc: tuple[float, float]
+    ) -> DriverContext:
+        """The run's context, for a probe image of ``image_size_rc`` with centre ``image_center_rc`` (u0, v0)."""
 
 
 class ReleaseLatch:

@@ -1,7 +1,8 @@
 """Driver registry: drivers are found by name through entry points, as python-can finds its interfaces.
 
-Groups: ``usrobot.robots``, ``usrobot.image_sources``, ``usrobot.enable_switches``. A lab registers its own
-driver from its own package's ``pyproject.toml`` without touching usrobot.
+Groups: ``usrobot.robots``, ``usrobot.image_sources``, ``usrobot.enable_switches``, and ``usrobot.worlds`` for
+simulated worlds (the ``sim:`` block names the ``sim`` world). A lab registers its own driver (or world) from
+its own package's ``pyproject.toml`` without touching usrobot.
 """
 
 from __future__ import annotations
@@ -9,13 +10,16 @@ from __future__ import annotations
 from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
 
-from usrobot.interfaces import ConfigError, Driver
+from usrobot.interfaces import ConfigError, Driver, WorldPlugin
 
 GROUPS: dict[str, str] = {
     "robot": "usrobot.robots",
     "image_source": "usrobot.image_sources",
     "enable_switch": "usrobot.enable_switches",
+    "world": "usrobot.worlds",
 }
+#: the base class an entry point of each kind must load
+BASES: dict[str, type] = {"world": WorldPlugin}
 
 
 @dataclass(frozen=True)
@@ -26,26 +30,28 @@ class DriverInfo:
     name: str
     entry_point: EntryPoint
 
-    def load(self) -> type[Driver]:
-        """Import the driver class; an ImportError means an optional extra is missing."""
+    def load(self) -> type:
+        """Import the driver (or world) class; an ImportError means an optional extra is missing."""
         cls = self.entry_point.load()
-        if not (isinstance(cls, type) and issubclass(cls, Driver)):
-            raise TypeError(f"entry point {self.entry_point.value} is not a usrobot Driver class")
+        base = BASES.get(self.kind, Driver)
+        if not (isinstance(cls, type) and issubclass(cls, base)):
+            raise TypeError(f"entry point {self.entry_point.value} is not a usrobot {base.__name__} class")
         return cls
 
 
 def available(kind: str) -> dict[str, DriverInfo]:
-    """Registered drivers of one kind (``robot``, ``image_source``, ``enable_switch``), by name."""
+    """Registered drivers of one kind (``robot``, ``image_source``, ``enable_switch``, ``world``), by name."""
     group = GROUPS[kind]
     return {ep.name: DriverInfo(kind, ep.name, ep) for ep in entry_points(group=group)}
 
 
-def resolve(kind: str, name: str, key_path: str) -> type[Driver]:
+def resolve(kind: str, name: str, key_path: str) -> type:
     """Driver class for ``name``; unknown names and missing extras are config errors at ``key_path``."""
     drivers = available(kind)
     if name not in drivers:
         known = ", ".join(sorted(drivers)) or "none"
-        raise ConfigError(key_path, f"unknown {kind.replace('_', ' ')} driver {name!r} (known: {known})")
+        what = "simulated world" if kind == "world" else f"{kind.replace('_', ' ')} driver"
+        raise ConfigError(key_path, f"unknown {what} {name!r} (known: {known})")
     try:
         return drivers[name].load()
     except ImportError as exc:

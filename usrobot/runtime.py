@@ -1,4 +1,4 @@
-"""Building a run from a validated config: clock, simulated world, drivers; and opening them safely.
+"""Building a run from a validated config: clock (and simulated world, a plug-in), drivers; opening them safely.
 
 With ``recording_dir`` set, the image source is wrapped in a ``RecordingSource``: every grabbed frame is
 stored with the robot pose at grab time (``usrobot.recording``), for replay by the ``files`` source.
@@ -20,14 +20,13 @@ from usrobot.interfaces import (
     Clock,
     DriverContext,
     EnableSwitch,
+    GroundTruth,
     ImageSource,
     Robot,
     RobotFault,
-    SimClock,
     WallClock,
 )
 from usrobot.recording import Recorder, RecordingSource
-from usrobot.sim.world import World
 
 log = logging.getLogger(__name__)
 
@@ -46,19 +45,19 @@ class Devices:
         return self.context.clock
 
     @property
-    def world(self) -> World | None:
-        w = self.context.shared.get("world")
-        return w if isinstance(w, World) else None
+    def truth(self) -> GroundTruth | None:
+        """The simulated world's ground truth (None on hardware)."""
+        return self.context.truth
 
 
 def make_context(cfg: RunConfig) -> DriverContext:
-    """Simulated clock and world when the config has a ``sim:`` block, wall clock otherwise."""
-    clock: Clock = SimClock() if cfg.sim is not None else WallClock()
-    ctx = DriverContext(clock=clock, config_dir=str(Path(cfg.path).resolve().parent))
-    if cfg.sim is not None:
-        size = cfg.probe.image_size_px
-        ctx.shared["world"] = World(cfg.sim, (size.rows, size.cols), cfg.probe.center_rc())
-    return ctx
+    """The context the config's simulated world (a ``usrobot.worlds`` plug-in) builds (its clock, services,
+    truth, simulated hardware started), or the wall clock alone on hardware. ``close()`` it after the drivers."""
+    config_dir = str(Path(cfg.path).resolve().parent)
+    if cfg.world is None:
+        return DriverContext(clock=WallClock(), config_dir=config_dir)
+    size = cfg.probe.image_size_px
+    return cfg.world.cls(cfg.world.options).context(config_dir, (size.rows, size.cols), cfg.probe.center_rc())
 
 
 def recording_path(cfg: RunConfig, context: DriverContext) -> Path | None:
@@ -114,3 +113,5 @@ def open_devices(cfg: RunConfig, context: DriverContext | None = None) -> Iterat
                 recorder.close()
             except Exception:
                 log.exception("closing the recording %s failed", recorder.directory)
+        if context is None:  # what the simulated world started (e.g. drives on a virtual bus) stops last
+            ctx.close()

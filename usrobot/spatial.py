@@ -32,6 +32,19 @@ class PixelRC(BaseModel):
         return np.array([self.row, self.col], dtype=float)
 
 
+class PoseModel(BaseModel):
+    """A pose in a config: translation (m) and X-Y-Z Euler angles (deg), R = Rx(a) Ry(b) Rz(c)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    translation_m: tuple[float, float, float]
+    euler_xyz_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def matrix(self) -> np.ndarray:
+        """The 4x4 transform."""
+        return geo.make_T(geo.euler_xyz_to_matrix(np.deg2rad(self.euler_xyz_deg)), self.translation_m)
+
+
 class SpatialCalibration(BaseModel):
     """Sx, Sy (m/px) and ``ee_T_probe`` as a translation (m) and X-Y-Z Euler angles (deg)."""
 

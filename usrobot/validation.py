@@ -73,7 +73,7 @@ def run_verification(
                 safety_origin_base_T_ee=start,
                 estimators=make_estimators(cfg.servo),
                 telemetry=tel,
-                world=dev.world,
+                world=dev.truth,
             )
             res = task.run()
         finally:

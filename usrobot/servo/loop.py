@@ -458,7 +458,7 @@ class ServoTask:
         row[INDEX["u1_base_x"] : INDEX["u1_base_z"] + 1] = self.estimators[0].direction_base()
         row[INDEX["u2_base_x"] : INDEX["u2_base_z"] + 1] = self.estimators[1].direction_base()
         if self.world is not None:
-            row[INDEX["true_u1"] : INDEX["true_v2"] + 1] = self.world.line_pixels()[:2].reshape(4)
+            row[INDEX["true_u1"] : INDEX["true_v2"] + 1] = self.world.section_pixels().reshape(4)
 
 
 def _average_pose(Ts: list[np.ndarray]) -> np.ndarray:

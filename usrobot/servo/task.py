@@ -30,10 +30,10 @@ def run_servo_command(cfg: RunConfig, out_dir: Path, plots: bool = True) -> Serv
                 cfg.probe.center_rc(),
                 switch=dev.switch,
                 telemetry=tel,
-                world=dev.world,
+                world=dev.truth,
             )
             result = task.run()
-            true_u = dev.world.line_dirs[:2] if dev.world is not None else None
+            true_u = dev.truth.wire_directions_base if dev.truth is not None else None
             est = [e.direction_base().tolist() for e in task.estimators]
             result.extras["estimated_u_base"] = est
             if true_u is not None:

@@ -1,16 +1,18 @@
-"""Simulated CiA 402 joint drives answering on python-can's virtual bus (the ros2_control mock-hardware idea).
+"""Simulated CiA 402 joint drives on python-can's virtual bus (the ros2_control mock-hardware idea).
 
-Each drive is a canopen ``LocalNode`` (NMT slave, heartbeat producer, SDO server, EMCY producer) with an
-object dictionary built in code, plus what canopen does not do for a local node: PDO mapping written by
-SDO (changes refused unless the PDO is invalid and the node pre-operational, as CiA 301 asks),
-synchronous RPDO/TPDO on SYNC, the CiA 402 state machine driven by the controlword, velocity modes
-3 (profile velocity, ramped) and 9 (cyclic synchronous velocity), software position limits, and the
-encoder position integrated on the run's clock (so a ``SimClock`` that jumps 40 ms per frame gives the
-same motion as wall time). Bus traffic itself is real: threads and wall-clock timing.
+Started by the ``sim`` world from ``sim.can_drives`` (or by a test), never by the ``canopen402`` driver, which
+cannot tell them from hardware. Each drive is a canopen ``LocalNode`` (NMT slave, heartbeat producer, SDO
+server, EMCY producer) with its own object dictionary (``usrobot.cia402``), plus what canopen does not do for a
+local node: PDO mapping written by SDO (changes refused unless the PDO is invalid and the node pre-operational,
+as CiA 301 asks), synchronous RPDOs actuated and TPDOs sampled on SYNC, the CiA 402 state machine, velocity
+modes 3 and 9 in the drive's own velocity unit (0x60A9), ramps and the quick stop per 0x605A, software position
+limits, the heartbeat consumer (0x1016) with the abort connection option (0x6007), and the encoder integrated on
+the run's clock. A strict drive refuses what demanding hardware refuses, with its SDO abort code (a TPDO COB-ID
+that allows RTR: 0x06090030; PDO 3/4 it lacks: 0x06020000).
 
-The drives bring the shared sim ``World`` up to date (``world.attach_robot``), so synthetic images follow
-the CAN arm. Faults (``CanFaultSpec``) are injected on the run's clock: heartbeat loss, EMCY, drive fault,
-bus error (the master's bus refuses to send, and an error frame is seen).
+Bus traffic, SDO configuration and the drives' heartbeats are real (threads, wall time); motion, the heartbeat
+consumer and the injected faults run on the run's clock, driven by a periodic thread (``Clock.every``, in
+lockstep with a ``SimClock``). Faults (``CanFaultSpec``) are timed from ``start()``.
 """
 
 from __future__ import annotations
@@ -18,172 +20,106 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
-from typing import Literal
+import time
+from typing import Any
 
 import can
 import canopen
 import numpy as np
 from canopen import objectdictionary as odl
 from canopen.sdo import SdoAbortedError
-from pydantic import BaseModel, ConfigDict, Field
 
+from usrobot import cia402 as c4
+from usrobot import kinematics as km
 from usrobot.interfaces import Clock
+from usrobot.sim.can_options import DEFAULT_EMCY_CODE, SimCanDrivesOptions, SimJoint
 from usrobot.sim.world import World
 
 log = logging.getLogger(__name__)
 
-CanFaultKind = Literal["heartbeat_loss", "emcy", "drive_fault", "bus_error"]
-CAN_FAULT_KINDS: tuple[str, ...] = ("heartbeat_loss", "emcy", "drive_fault", "bus_error")
-
-#: EMCY codes sent by default (CiA 301 / 402): excess temperature of the device; continuous over-current.
-DEFAULT_EMCY_CODE = {"emcy": 0x4210, "drive_fault": 0x2310}
-#: CiA 402 device type (0x1000): profile 402, servo drive.
-DEVICE_TYPE_402 = 0x00020192
-_PDO_INVALID = 1 << 31
-_ABORT_STATE = 0x08000022  # data cannot be transferred or stored because of the present device state
-_ABORT_NOT_MAPPABLE = 0x06040041
-_ABORT_RANGE = 0x06090030
+#: run-clock period of the drives' own work when no SYNC comes (heartbeat consumer, faults, EMCY); the motion
+#: and the consumer's reaction are computed exactly in between, this only bounds when they show on the bus
+TICK_S = 0.01
+#: RPDOs received this close (run-clock s) before a SYNC were queued in the same instant as it by the master
+SAME_INSTANT_S = 0.5e-3
+#: error register of each injected EMCY kind (CiA 301 bits: generic, current, temperature)
+_EMCY_REGISTER = {"emcy": c4.ERR_GENERIC | c4.ERR_TEMPERATURE, "emcy_warning": c4.ERR_TEMPERATURE}
+#: 0x605A codes that stop on the slow-down ramp (0x6084); the others use the quick-stop ramp (0x6085)
+_SLOW_DOWN_RAMP = (1, 5)
 
 
-class CanFaultSpec(BaseModel):
-    """One injected CAN fault: what, on which drive (None: every drive), from when (s of the run's clock
-    since the drives started), for how long (0 = forever), and the EMCY code to send where one applies."""
+class _DrivesBus(can.BusABC):
+    """The drives' side of the bus: while the master's adapter is bus-off nothing passes either way."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    def __init__(self, inner: can.BusABC, off: Any) -> None:
+        self._inner = inner
+        self._off = off
+        self.channel_info = f"{inner.channel_info} (simulated CiA 402 drives)"
+        super().__init__(channel=getattr(inner, "channel", None))
 
-    kind: CanFaultKind
-    at_s: float = Field(ge=0)
-    duration_s: float = Field(default=0.0, ge=0)
-    node_id: int | None = Field(default=None, ge=1, le=127)
-    emcy_code: int | None = Field(default=None, ge=0x1000, le=0xFFFF)
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not self._off():
+            self._inner.send(msg, timeout)
 
-    def active(self, t_s: float) -> bool:
-        """True while the fault is in effect at ``t_s`` (s since the drives started)."""
-        return t_s >= self.at_s and (self.duration_s == 0.0 or t_s < self.at_s + self.duration_s)
+    def send_raw(self, msg: can.Message) -> None:
+        """Send whatever the state (the error frame that announces the bus-off)."""
+        self._inner.send(msg)
 
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        msg = self._inner.recv(timeout)
+        return (None if msg is not None and self._off() else msg), False
 
-def _var(
-    name: str,
-    index: int,
-    subindex: int,
-    data_type: int,
-    access: str = "rw",
-    default: int = 0,
-    pdo: bool = False,
-) -> odl.ODVariable:
-    v = odl.ODVariable(name, index, subindex)
-    v.data_type = data_type
-    v.access_type = access
-    v.default = default
-    v.pdo_mappable = pdo
-    return v
-
-
-def cia402_object_dictionary(node_id: int) -> canopen.ObjectDictionary:
-    """Object dictionary of a CiA 402 velocity drive: the communication objects (0x1000-0x1A03) and the
-    drive objects usrobot uses. The driver also takes it as the description of a standard drive."""
-    od = canopen.ObjectDictionary()
-    u8, u16, u32 = odl.UNSIGNED8, odl.UNSIGNED16, odl.UNSIGNED32
-    i8, i16, i32 = odl.INTEGER8, odl.INTEGER16, odl.INTEGER32
-    od.add_object(_var("Device type", 0x1000, 0, u32, "ro", DEVICE_TYPE_402))
-    od.add_object(_var("Error register", 0x1001, 0, u8, "ro"))
-    od.add_object(_var("Producer heartbeat time", 0x1017, 0, u16))
-    for k in range(4):
-        for base, tx, mapping in ((0x1400, False, 0x1600), (0x1800, True, 0x1A00)):
-            com = odl.ODRecord(f"{'T' if tx else 'R'}PDO{k + 1} communication parameter", base + k)
-            com.add_member(_var("Highest sub-index", base + k, 0, u8, "ro", 5 if tx else 2))
-            cob = (0x180 if tx else 0x200) + 0x100 * k + node_id
-            com.add_member(_var("COB-ID", base + k, 1, u32, "rw", cob | _PDO_INVALID))
-            com.add_member(_var("Transmission type", base + k, 2, u8, "rw", 255))
-            if tx:
-                com.add_member(_var("Inhibit time", base + k, 3, u16))
-                com.add_member(_var("Event timer", base + k, 5, u16))
-            od.add_object(com)
-            m = odl.ODRecord(f"{'T' if tx else 'R'}PDO{k + 1} mapping parameter", mapping + k)
-            m.add_member(_var("Number of mapped objects", mapping + k, 0, u8))
-            for s in range(1, 9):
-                m.add_member(_var(f"Mapped object {s}", mapping + k, s, u32))
-            od.add_object(m)
-    od.add_object(_var("Error code", 0x603F, 0, u16, "ro", pdo=True))
-    od.add_object(_var("Controlword", 0x6040, 0, u16, pdo=True))
-    od.add_object(_var("Statusword", 0x6041, 0, u16, "ro", pdo=True))
-    od.add_object(_var("Quick stop option code", 0x605A, 0, i16, "rw", 2))
-    od.add_object(_var("Modes of operation", 0x6060, 0, i8, pdo=True))
-    od.add_object(_var("Modes of operation display", 0x6061, 0, i8, "ro", pdo=True))
-    od.add_object(_var("Position actual value", 0x6064, 0, i32, "ro", pdo=True))
-    od.add_object(_var("Velocity actual value", 0x606C, 0, i32, "ro", pdo=True))
-    lim = odl.ODRecord("Software position limit", 0x607D)
-    lim.add_member(_var("Highest sub-index", 0x607D, 0, u8, "ro", 2))
-    lim.add_member(_var("Min position limit", 0x607D, 1, i32, "rw", -(2**31)))
-    lim.add_member(_var("Max position limit", 0x607D, 2, i32, "rw", 2**31 - 1))
-    od.add_object(lim)
-    od.add_object(_var("Profile acceleration", 0x6083, 0, u32, "rw", 10_000_000))
-    od.add_object(_var("Profile deceleration", 0x6084, 0, u32, "rw", 10_000_000))
-    od.add_object(_var("Quick stop deceleration", 0x6085, 0, u32, "rw", 50_000_000))
-    ip = odl.ODRecord("Interpolation time period", 0x60C2)
-    ip.add_member(_var("Highest sub-index", 0x60C2, 0, u8, "ro", 2))
-    ip.add_member(_var("Interpolation time period value", 0x60C2, 1, u8, "rw", 1))
-    ip.add_member(_var("Interpolation time index", 0x60C2, 2, i8, "rw", -3))
-    od.add_object(ip)
-    od.add_object(_var("Target velocity", 0x60FF, 0, i32, pdo=True))
-    od.add_object(_var("Supported drive modes", 0x6502, 0, u32, "ro", (1 << 2) | (1 << 8)))
-    return od
-
-
-#: CiA 402 power states of the simulated drive and their statusword bits (bits 0-3, 5, 6).
-_STATUS_BITS = {
-    "NOT READY TO SWITCH ON": 0x0000,
-    "SWITCH ON DISABLED": 0x0040,
-    "READY TO SWITCH ON": 0x0021,
-    "SWITCHED ON": 0x0023,
-    "OPERATION ENABLED": 0x0027,
-    "QUICK STOP ACTIVE": 0x0007,
-    "FAULT REACTION ACTIVE": 0x000F,
-    "FAULT": 0x0008,
-}
-_SW_VOLTAGE_ENABLED = 1 << 4
-_SW_REMOTE = 1 << 9
-_SW_TARGET_REACHED = 1 << 10
-_SW_INTERNAL_LIMIT = 1 << 11
-
-
-@dataclass(frozen=True)
-class SimDriveSpec:
-    """One simulated drive: its node id and encoder position at power-up (counts)."""
-
-    node_id: int
-    initial_counts: float
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._inner.shutdown()
 
 
 class _Drive:
     """One simulated CiA 402 drive: state machine, velocity loop and encoder behind a canopen LocalNode."""
 
-    def __init__(self, spec: SimDriveSpec, supported_modes: tuple[int, ...], owner: SimulatedCiA402Drives) -> None:
-        self.node = canopen.LocalNode(spec.node_id, cia402_object_dictionary(spec.node_id))
-        self.id = spec.node_id
-        self.owner = owner
-        self.supported_modes = supported_modes
-        self.state = "SWITCH ON DISABLED"  # NOT READY TO SWITCH ON -> SOD is automatic at power-up
-        self.position = float(spec.initial_counts)
-        self.velocity = 0.0
-        self.target_velocity = 0
+    def __init__(self, joint: SimJoint, initial_counts: float, chain: SimulatedCiA402Drives) -> None:
+        o = chain.options
+        unit, exp = joint.velocity_unit, joint.velocity_unit_exponent
+        si = None
+        if o.si_units:
+            acc = joint.acceleration_unit_code
+            si = (c4.POSITION_UNIT_INCREMENTS, c4.velocity_unit_code(unit, exp),
+                  acc if acc is not None else c4.acceleration_unit_code(unit, exp))  # fmt: skip
+        od = c4.object_dictionary(joint.node_id, o.pdos, si, joint.counts_per_rev if o.si_units else None)
+        self.node = canopen.LocalNode(joint.node_id, od)
+        self.id = joint.node_id
+        self.chain = chain
+        #: drive velocity units per encoder count/s (accelerations: the same per second)
+        self.units = c4.velocity_units_per_count_s(unit, exp, joint.counts_per_rev)
+        self.state = c4.SWITCH_ON_DISABLED  # NOT READY TO SWITCH ON -> SOD is automatic at power-up
+        self.position = float(initial_counts)  #: true encoder position, counts
+        self.velocity = 0.0  #: counts/s
+        self.target = 0  #: 0x60FF, drive units
         self.mode = 0
+        self._pending_mode: tuple[int, float] | None = None  # (mode, wall time it takes effect)
         self.controlword = 0
         self.error_code = 0
         self.error_register = 0
         self.fault_condition = False
         self.internal_limit = False
-        self._pending: dict[int, bytes] = {}
-        self._sync_counts = [0, 0, 0, 0]
+        self.warning = False
+        self._rng = np.random.default_rng(o.seed * 1000 + joint.node_id)
+        self._sync_counts = [0] * o.pdos
         self._rx_cobs: dict[int, int] = {}
         self._config: dict[tuple[int, int], int] = {}
+        self._carry: dict[int, bytes] = {}  # RPDOs a SYNC overtook: in the drive from just after that SYNC
+        self._mapped: dict[int, list[tuple[int, int, int, odl.ODVariable]]] = {}
+        #: heartbeat consumer (0x1016): (producer id, time s); the run-clock time of its last heartbeat heard
+        self.consumer: tuple[int, float] | None = None
+        self.consumer_last: float | None = None
+        #: run-clock times: of the heartbeat consumer timeout, and of standstill after the quick stop it caused
+        self.consumer_timeout_at: float | None = None
+        self.stopped_at: float | None = None
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
 
     # -- object dictionary -----------------------------------------------------------------------------
-    def _raw(self, index: int, subindex: int = 0) -> int:
+    def raw(self, index: int, subindex: int = 0) -> int:
         """A configuration value (communication, mapping, ramps, limits), cached until written."""
         key = (index, subindex)
         if key not in self._config:
@@ -193,170 +129,188 @@ class _Drive:
 
     def statusword(self) -> int:
         """The CiA 402 statusword of the present state and flags."""
-        sw = _STATUS_BITS[self.state] | _SW_REMOTE
-        if self.state != "NOT READY TO SWITCH ON":
-            sw |= _SW_VOLTAGE_ENABLED
-        if self.state not in ("QUICK STOP ACTIVE", "FAULT REACTION ACTIVE"):
-            sw |= 1 << 5  # quick stop bit is active low
-        if self.state == "OPERATION ENABLED" and abs(self.velocity - self.target_velocity) < 1.0:
-            sw |= _SW_TARGET_REACHED
+        sw = c4.statusword_bits(self.state) | c4.SW_REMOTE
+        if self.state != c4.NOT_READY:
+            sw |= c4.SW_VOLTAGE_ENABLED
+        if self.state == c4.OPERATION_ENABLED and abs(self.velocity - self.target / self.units) < 1.0:
+            sw |= c4.SW_TARGET_REACHED
         if self.internal_limit:
-            sw |= _SW_INTERNAL_LIMIT
+            sw |= c4.SW_INTERNAL_LIMIT
+        if self.warning:
+            sw |= c4.SW_WARNING
         return sw
 
+    def _reported_position(self) -> int:
+        n = self.chain.options.position_noise_counts
+        return round(self.position) + (int(self._rng.integers(-n, n + 1)) if n else 0)
+
     def _on_read(self, index: int, subindex: int, od: odl.ODVariable) -> int | None:
-        with self.owner._lock:
-            if index == 0x6041:
-                return self.statusword()
-            if index == 0x6064:
-                self.owner._advance(self.owner.clock.now())
-                return round(self.position)
-            if index == 0x606C:
-                return round(self.velocity)
-            if index == 0x6061:
-                return self.mode
-            if index == 0x603F:
-                return self.error_code
-            if index == 0x1001:
-                return self.error_register
+        """An SDO upload: the drive integrated up to now first."""
+        with self.chain._lock:
+            if index == c4.POSITION_ACTUAL:
+                self.chain._advance(self.chain.clock.now())
+            return self._value(index)
+
+    def _value(self, index: int) -> int | None:
+        """The present value of a process object (None: the stored one)."""
+        if index == c4.STATUSWORD:
+            return self.statusword()
+        if index == c4.POSITION_ACTUAL:
+            return self._reported_position()
+        if index == c4.VELOCITY_ACTUAL:
+            return round(self.velocity * self.units)
+        if index == c4.MODES_OF_OPERATION_DISPLAY:
+            if self._pending_mode is not None and time.monotonic() >= self._pending_mode[1]:
+                self.mode, self._pending_mode = self._pending_mode[0], None
+            return self.mode
+        if index == c4.ERROR_CODE:
+            return self.error_code
+        if index == c4.ERROR_REGISTER:
+            return self.error_register
         return None
 
     def _on_write(self, index: int, subindex: int, od: odl.ODVariable, data: bytes) -> None:
         value = od.decode_raw(data)
-        with self.owner._lock:
-            if 0x1400 <= index <= 0x1403 and subindex == 1:
-                self.owner._resubscribe(self, index - 0x1400, value)
-            elif 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03:
-                self._check_mapping_write(index, subindex, value)
-            elif index == 0x6040:
-                self._command(value)
-            elif index == 0x60FF:
-                self.target_velocity = value
-            elif index == 0x6060:
-                if value in self.supported_modes:
-                    self.mode = value  # an unsupported mode is stored but not taken: 0x6061 tells
-            elif index == 0x605A and not -1 <= value <= 8:
-                raise SdoAbortedError(_ABORT_RANGE)
+        with self.chain._lock:
+            self._check_write(index, subindex, value)
             self._config[(index, subindex)] = value
+            self._mapped.clear()
+
+    def _check_write(self, index: int, subindex: int, value: int) -> None:
+        """Act on an SDO (or RPDO) write; refusals raise the SDO abort a strict drive gives."""
+        o = self.chain.options
+        if c4.RPDO_COMMUNICATION <= index < c4.RPDO_COMMUNICATION + o.pdos and subindex == 1:
+            self.chain._resubscribe(self, index - c4.RPDO_COMMUNICATION, value)
+        elif c4.TPDO_COMMUNICATION <= index < c4.TPDO_COMMUNICATION + o.pdos and subindex == 1:
+            if o.refuse_rtr_tpdo and not value & c4.RTR_NOT_ALLOWED:
+                raise SdoAbortedError(c4.ABORT_VALUE_RANGE)  # this drive has no RTR: bit 30 must be set
+        elif c4.RPDO_MAPPING <= index < c4.RPDO_MAPPING + o.pdos or c4.TPDO_MAPPING <= index < c4.TPDO_MAPPING + o.pdos:
+            self._check_mapping_write(index, subindex, value)
+        elif index == c4.CONTROLWORD:
+            self._command(value)
+        elif index == c4.TARGET_VELOCITY:
+            self.target = value
+        elif index == c4.MODES_OF_OPERATION:
+            if value in o.supported_modes:  # an unsupported mode is stored but not taken: 0x6061 tells
+                self._pending_mode = (value, time.monotonic() + o.mode_switch_s)
+        elif index == c4.QUICK_STOP_OPTION and value not in c4.QUICK_STOP_OPTIONS:
+            raise SdoAbortedError(c4.ABORT_VALUE_RANGE)
+        elif index == c4.ABORT_CONNECTION_OPTION and not c4.ABORT_NO_ACTION <= value <= c4.ABORT_QUICK_STOP:
+            raise SdoAbortedError(c4.ABORT_VALUE_RANGE)
+        elif index == c4.CONSUMER_HEARTBEAT_TIME and subindex == 1:
+            producer, ms = c4.decode_heartbeat_consumer_entry(value)
+            self.consumer = (producer, ms / 1000.0) if producer and ms else None
+            self.consumer_last = None  # CiA 301: monitoring starts with the first heartbeat received
+            if self.consumer is not None:
+                self.chain._listen_heartbeat(producer)
 
     def _pdo_valid(self, com_index: int) -> bool:
-        return not self._raw(com_index, 1) & _PDO_INVALID
+        return not self.raw(com_index, 1) & c4.PDO_INVALID
 
     def _check_mapping_write(self, index: int, subindex: int, value: int) -> None:
         com = index - 0x200  # 0x1600 -> 0x1400, 0x1A00 -> 0x1800
         if self._pdo_valid(com) or self.node.nmt.state == "OPERATIONAL":
-            raise SdoAbortedError(_ABORT_STATE)
+            raise SdoAbortedError(c4.ABORT_DEVICE_STATE)
         if subindex == 0:
             if value > 8:
-                raise SdoAbortedError(_ABORT_RANGE)
+                raise SdoAbortedError(c4.ABORT_VALUE_RANGE)
             return
-        obj_index, obj_sub = value >> 16, (value >> 8) & 0xFF
         if value == 0:
             return
+        obj_index, obj_sub = value >> 16, (value >> 8) & 0xFF
         try:
             obj = self.node._find_object(obj_index, obj_sub)
         except SdoAbortedError:
-            raise SdoAbortedError(_ABORT_NOT_MAPPABLE) from None
+            raise SdoAbortedError(c4.ABORT_NOT_MAPPABLE) from None
         if not obj.pdo_mappable or len(obj) != value & 0xFF:
-            raise SdoAbortedError(_ABORT_NOT_MAPPABLE)
+            raise SdoAbortedError(c4.ABORT_NOT_MAPPABLE)
 
-    def _mapping(self, map_index: int) -> list[tuple[int, int, int]]:
-        n = self._raw(map_index, 0)
-        entries = [self._raw(map_index, s) for s in range(1, n + 1)]
-        return [(e >> 16, (e >> 8) & 0xFF, (e & 0xFF) // 8) for e in entries]
+    def _mapping(self, map_index: int) -> list[tuple[int, int, int, odl.ODVariable]]:
+        """(index, subindex, bytes, OD variable) of each object a PDO maps, cached until an SDO write."""
+        if map_index not in self._mapped:
+            n = self.raw(map_index, 0)
+            entries = [self.raw(map_index, s) for s in range(1, n + 1)]
+            self._mapped[map_index] = [
+                (e >> 16, (e >> 8) & 0xFF, (e & 0xFF) // 8, self.node._find_object(e >> 16, (e >> 8) & 0xFF))
+                for e in entries
+            ]
+        return self._mapped[map_index]
 
     # -- CiA 402 state machine -------------------------------------------------------------------------
     def _command(self, cw: int) -> None:
-        """Apply a controlword (CiA 402 transitions 2-12, 15)."""
         prev, self.controlword = self.controlword, cw
-        st = self.state
-        if st == "FAULT":
-            if cw & 0x80 and not prev & 0x80 and not self.fault_condition:
-                self.state = "SWITCH ON DISABLED"
-                self.error_code = 0
-                self.error_register = 0
-                self._send_emcy(0)
-            return
-        if cw & 0x80 or st in ("FAULT REACTION ACTIVE", "NOT READY TO SWITCH ON"):
-            return
-        disable_voltage = not cw & 0x02
-        quick_stop = (cw & 0x06) == 0x02
-        shutdown = (cw & 0x07) == 0x06
-        switch_on = (cw & 0x0F) == 0x07
-        enable = (cw & 0x0F) == 0x0F
-        if st == "SWITCH ON DISABLED" and shutdown:
-            self.state = "READY TO SWITCH ON"
-        elif st == "READY TO SWITCH ON":
-            if switch_on:
-                self.state = "SWITCHED ON"
-            elif enable:
-                self.state = "OPERATION ENABLED"  # transitions 3 + 4
-            elif disable_voltage or quick_stop:
-                self.state = "SWITCH ON DISABLED"
-        elif st == "SWITCHED ON":
-            if enable:
-                self.state = "OPERATION ENABLED"
-            elif shutdown:
-                self.state = "READY TO SWITCH ON"
-            elif disable_voltage or quick_stop:
-                self.state = "SWITCH ON DISABLED"
-        elif st == "OPERATION ENABLED":
-            if switch_on:
-                self.state = "SWITCHED ON"
-            elif shutdown:
-                self.state = "READY TO SWITCH ON"
-            elif disable_voltage:
-                self.state = "SWITCH ON DISABLED"
-            elif quick_stop:
-                self.state = "QUICK STOP ACTIVE"
-        elif st == "QUICK STOP ACTIVE":
-            if disable_voltage:
-                self.state = "SWITCH ON DISABLED"
-            elif enable and self._raw(0x605A) >= 5:
-                self.state = "OPERATION ENABLED"
-
-    def set_fault(self, on: bool, code: int) -> None:
-        """Injected drive fault: fault reaction (brake), FAULT state, EMCY; the condition clears when off."""
-        self.fault_condition = on
-        if on:
-            self.state = "FAULT"  # fault reaction is instantaneous here: the brake holds the joint
-            self.velocity = 0.0
-            self.error_code = code
-            self.error_register = 0x03  # generic + current
-            self._send_emcy(code)
-
-    def _send_emcy(self, code: int) -> None:
-        if code:
-            self.node.emcy.send(code, self.error_register)
-        else:
+        was = self.state
+        self.state = c4.drive_transition(was, cw, prev, self.raw(c4.QUICK_STOP_OPTION), self.fault_condition)
+        if was == c4.FAULT and self.state != c4.FAULT:  # fault reset
+            self.error_code = self.error_register = 0
             self.node.emcy.reset()
 
-    def send_emcy(self, code: int) -> None:
-        """Injected EMCY: an error message without a state change (e.g. a temperature warning)."""
-        self.error_register |= 0x09  # generic + temperature
-        self._send_emcy(code)
+    def enter_fault(self, code: int, register: int, condition: bool) -> None:
+        """A fault: fault reaction (the brake holds the joint), FAULT state, EMCY; resettable once the
+        condition is gone."""
+        self.fault_condition = condition
+        self.state = c4.FAULT
+        self.velocity = 0.0
+        self.error_code = code
+        self.error_register = register
+        self._emcy(code)
+
+    def _emcy(self, code: int) -> None:
+        if self.node.nmt.state in ("OPERATIONAL", "PRE-OPERATIONAL"):  # no EMCY in STOPPED
+            self.node.emcy.send(code, self.error_register)
+
+    def send_emcy(self, code: int, register: int) -> None:
+        """An EMCY without a state change (an error the drive reports but rides, or a warning)."""
+        self.error_register |= register
+        self._emcy(code)
 
     def block_heartbeat(self, on: bool) -> None:
-        """Injected heartbeat loss: stop (or resume) the heartbeat producer."""
+        """Stop (or resume) the heartbeat producer."""
         if on:
             self.node.nmt.stop_heartbeat()
         else:
-            self.node.nmt.start_heartbeat(self._raw(0x1017))
+            self.node.nmt.start_heartbeat(self.raw(c4.PRODUCER_HEARTBEAT_TIME))
+
+    def heartbeat_heard(self, producer: int, t: float) -> None:
+        if self.consumer is not None and self.consumer[0] == producer:
+            self.consumer_last = t
+
+    def consumer_deadline(self) -> float | None:
+        """Run-clock time at which the heartbeat consumer times out (None: not monitoring, or timed out)."""
+        if self.consumer is None or self.consumer_last is None or self.consumer_timeout_at is not None:
+            return None
+        return self.consumer_last + self.consumer[1]
+
+    def consumer_timeout(self, t: float) -> None:
+        """No heartbeat of the master within the consumer time: EMCY 0x8130, then the 0x6007 reaction."""
+        self.consumer_timeout_at = t
+        self.error_register |= c4.ERR_GENERIC | c4.ERR_COMMUNICATION
+        self._emcy(c4.EMCY_HEARTBEAT_ERROR)
+        option = self.raw(c4.ABORT_CONNECTION_OPTION)
+        if option == c4.ABORT_FAULT:
+            self.enter_fault(c4.EMCY_HEARTBEAT_ERROR, self.error_register, condition=False)
+        elif option == c4.ABORT_DISABLE_VOLTAGE and self.state != c4.FAULT:
+            self.state = c4.SWITCH_ON_DISABLED
+        elif option == c4.ABORT_QUICK_STOP and self.state == c4.OPERATION_ENABLED:
+            self._command(c4.QUICK_STOP)
 
     # -- motion ----------------------------------------------------------------------------------------
-    def advance(self, dt: float) -> None:
-        """Integrate velocity and position over ``dt`` s: ramps in mode 3 and quick stop, limits, brake."""
+    def advance(self, dt: float, t_end: float) -> None:
+        """Integrate velocity and position over ``dt`` s (ending at run-clock ``t_end``): ramps in mode 3 and in
+        the quick stop, limits, brake; the end of a quick stop per 0x605A."""
         if dt <= 0:
             return
-        if self.state == "OPERATION ENABLED":
-            target = float(self.target_velocity)
-            if self.mode == 9:
+        if self.state == c4.OPERATION_ENABLED:
+            target = self.target / self.units
+            if self.mode == c4.CYCLIC_SYNCHRONOUS_VELOCITY:
                 rate = math.inf
             else:
                 speeding_up = abs(target) > abs(self.velocity) and target * self.velocity >= 0
-                rate = float(self._raw(0x6083 if speeding_up else 0x6084))
-        elif self.state == "QUICK STOP ACTIVE":
-            target, rate = 0.0, float(self._raw(0x6085))
+                rate = self.raw(c4.PROFILE_ACCELERATION if speeding_up else c4.PROFILE_DECELERATION) / self.units
+        elif self.state == c4.QUICK_STOP_ACTIVE:
+            slow = self.raw(c4.QUICK_STOP_OPTION) in _SLOW_DOWN_RAMP
+            ramp = c4.PROFILE_DECELERATION if slow else c4.QUICK_STOP_DECELERATION
+            target, rate = 0.0, self.raw(ramp) / self.units
         else:
             target, rate = 0.0, math.inf
             self.velocity = 0.0
@@ -371,117 +325,111 @@ class _Drive:
             a = math.copysign(rate, dv)
             self.position += v0 * dt + 0.5 * a * dt**2
             self.velocity = v0 + a * dt
-        lo, hi = self._raw(0x607D, 1), self._raw(0x607D, 2)
+        lo, hi = self.raw(c4.SOFTWARE_POSITION_LIMIT, 1), self.raw(c4.SOFTWARE_POSITION_LIMIT, 2)
         self.internal_limit = False
         if lo < hi and (self.position > hi or self.position < lo):
             self.position = min(max(self.position, lo), hi)
             self.velocity = 0.0
             self.internal_limit = True
-        if self.state == "QUICK STOP ACTIVE" and self.velocity == 0.0 and 1 <= self._raw(0x605A) <= 4:
-            self.state = "SWITCH ON DISABLED"  # quick stop option codes 1-4: disable after standstill
+        if self.state == c4.QUICK_STOP_ACTIVE and self.velocity == 0.0:
+            if self.stopped_at is None:
+                self.stopped_at = t_end - max(0.0, dt - t_ramp)
+            if 1 <= self.raw(c4.QUICK_STOP_OPTION) <= 4:
+                self.state = c4.SWITCH_ON_DISABLED  # quick stop option codes 1-4: disable after standstill
 
     # -- PDOs ------------------------------------------------------------------------------------------
     def on_rpdo(self, k: int, data: bytes) -> None:
         """An RPDO arrived: synchronous ones (type 0-240) act at the next SYNC, others at once."""
-        if self.node.nmt.state != "OPERATIONAL" or not self._pdo_valid(0x1400 + k):
+        if self.node.nmt.state != "OPERATIONAL" or not self._pdo_valid(c4.RPDO_COMMUNICATION + k):
             return
-        if self._raw(0x1400 + k, 2) <= 240:
-            self._pending[k] = bytes(data)
+        if self.raw(c4.RPDO_COMMUNICATION + k, 2) <= c4.SYNCHRONOUS_MAX:
+            self.chain._arrived(self, k, bytes(data))
         else:
-            self._apply_rpdo(k, bytes(data))
+            self.apply_rpdo(k, bytes(data))
 
-    def _apply_rpdo(self, k: int, data: bytes) -> None:
+    def apply_rpdo(self, k: int, data: bytes) -> None:
+        """Write the mapped objects, as an SDO download of each would (same checks and effects)."""
         offset = 0
-        for index, subindex, size in self._mapping(0x1600 + k):
+        for index, subindex, size, var in self._mapping(c4.RPDO_MAPPING + k):
             chunk = data[offset : offset + size]
             offset += size
-            if len(chunk) == size:
-                self.node.set_data(index, subindex, chunk, check_writable=True)
+            if len(chunk) == size and var.writable:
+                value = var.decode_raw(chunk)
+                self._check_write(index, subindex, value)
+                self.node.data_store.setdefault(index, {})[subindex] = chunk
 
-    def on_sync(self) -> None:
-        """SYNC: actuate the received synchronous RPDOs, then sample and send the synchronous TPDOs."""
+    def on_sync(self, arrived: dict[int, bytes], overtaken: dict[int, bytes]) -> None:
+        """SYNC: actuate the synchronous RPDOs received before it (``arrived``; those it ``overtook`` act at
+        the next one), then sample and send the synchronous TPDOs."""
         if self.node.nmt.state != "OPERATIONAL":
             return
-        for k in sorted(self._pending):
-            self._apply_rpdo(k, self._pending.pop(k))
-        for k in range(4):
-            cob = self._raw(0x1800 + k, 1)
-            trans = self._raw(0x1800 + k, 2)
-            if cob & _PDO_INVALID or not 1 <= trans <= 240:
+        for k in sorted(set(self._carry) | set(arrived)):
+            for data in (self._carry.pop(k, None), arrived.get(k)):
+                if data is not None:
+                    self.apply_rpdo(k, data)
+        self._carry.update(overtaken)
+        for k in range(len(self._sync_counts)):
+            cob = self.raw(c4.TPDO_COMMUNICATION + k, 1)
+            trans = self.raw(c4.TPDO_COMMUNICATION + k, 2)
+            if cob & c4.PDO_INVALID or not 1 <= trans <= c4.SYNCHRONOUS_MAX:
                 continue
             self._sync_counts[k] += 1
             if self._sync_counts[k] % trans:
                 continue
-            payload = b"".join(self.node.get_data(i, s)[:size] for i, s, size in self._mapping(0x1A00 + k))
+            payload = b"".join(self._encoded(i, s, var) for i, s, _, var in self._mapping(c4.TPDO_MAPPING + k))
             self.node.network.send_message(cob & 0x7FF, payload)
 
-
-class _FaultInjectingBus(can.BusABC):
-    """The master's bus, seen through the simulator: sends fail while an injected bus error is active."""
-
-    def __init__(self, inner: can.BusABC, failing: Callable[[], bool]) -> None:
-        self._inner = inner
-        self._failing = failing
-        self.channel_info = f"{inner.channel_info} (with simulated faults)"
-        super().__init__(channel=getattr(inner, "channel", None))
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if self._failing():
-            raise can.CanOperationError("bus-off: transmit failed (injected bus error)")
-        self._inner.send(msg, timeout)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self._inner.recv(timeout), True
-
-    def shutdown(self) -> None:
-        super().shutdown()
-        self._inner.shutdown()
+    def _encoded(self, index: int, subindex: int, var: odl.ODVariable) -> bytes:
+        value = self._value(index)
+        return self.node.get_data(index, subindex) if value is None else var.encode_raw(value)
 
 
 class SimulatedCiA402Drives:
-    """A chain of simulated CiA 402 drives on one python-can virtual channel.
+    """The simulated drives of an arm (``sim.can_drives``) on one python-can virtual channel.
 
-    ``pose_of_counts`` maps the true encoder positions (counts, in ``drives`` order) to ``base_T_ee``; with
-    a ``world`` the drives keep its true pose up to date. Faults are timed on ``clock`` from ``start()``.
+    With a ``world`` the drives keep its true flange pose up to date (forward kinematics of the true encoder
+    positions), so synthetic images follow the CAN arm. Faults are timed on ``clock`` from ``start()``.
     """
 
     NOTIFIER_CYCLE_S = 0.05
 
-    def __init__(
-        self,
-        channel: str | int,
-        drives: Sequence[SimDriveSpec],
-        clock: Clock,
-        faults: Sequence[CanFaultSpec] = (),
-        pose_of_counts: Callable[[np.ndarray], np.ndarray] | None = None,
-        world: World | None = None,
-        supported_modes: tuple[int, ...] = (3, 9),
-    ) -> None:
-        self.channel = channel
+    def __init__(self, options: SimCanDrivesOptions, clock: Clock, world: World | None = None) -> None:
+        self.options = options
         self.clock = clock
-        self.faults = tuple(faults)
-        self.pose_of_counts = pose_of_counts
         self.world = world
+        o = options
+        self.kin = km.ArmKinematics(
+            [km.DHLink(r.a_m, r.d_m, np.deg2rad(r.alpha_deg), np.deg2rad(r.theta_offset_deg)) for r in o.dh],
+            None if o.base_T_robot is None else o.base_T_robot.matrix(),
+            None if o.flange_T_ee is None else o.flange_T_ee.matrix(),
+        )
+        self._cpr = np.array([km.counts_per_rad(j.counts_per_rev, j.gear_ratio, j.direction) for j in o.joints])
         self._lock = threading.RLock()
         self.network = canopen.Network()
         self.network.NOTIFIER_CYCLE = self.NOTIFIER_CYCLE_S
-        self.drives = [_Drive(s, supported_modes, self) for s in drives]
+        q0 = np.deg2rad(o.initial_joints_deg) * self._cpr
+        self.drives = [_Drive(j, float(c), self) for j, c in zip(o.joints, q0, strict=True)]
         self._by_id = {d.id: d for d in self.drives}
-        if len(self._by_id) != len(self.drives):
-            raise ValueError("simulated drives need distinct node ids")
-        self._fault_on = [False] * len(self.faults)
-        self._signalled: set[int] = set()
+        self._fault_on = [False] * len(o.faults)
+        self._arrivals: list[tuple[float, _Drive, int, bytes]] = []
+        self._listening: set[int] = set()
         self._t0 = clock.now()
         self._t = self._t0
         self._running = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------------
     def start(self) -> None:
-        """Connect to the virtual channel and power the drives up (boot-up message, pre-operational)."""
-        self.network.connect(interface="virtual", channel=self.channel, receive_own_messages=False)
+        """Connect to the virtual channel, power the drives up (boot-up message, pre-operational) and start
+        their periodic work on the run's clock."""
+        inner = can.Bus(interface="virtual", channel=self.options.channel, receive_own_messages=False)
+        self._bus = _DrivesBus(inner, self.bus_off)
+        self.network.bus = self._bus
+        self.network.connect()
         for d in self.drives:
             self.network.add_node(d.node)
-        self.network.subscribe(0x80, self._on_sync)
+        self.network.subscribe(c4.SYNC_COB_ID, self._on_sync)
         self._t0 = self._t = self.clock.now()
         for d in self.drives:
             d.node.nmt.send_command(0x81)  # -> INITIALISING: boot-up message 0x700+id [0]
@@ -490,27 +438,50 @@ class SimulatedCiA402Drives:
         if self.world is not None:
             self.world.attach_robot(self.sync)
         self._publish()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="sim-cia402-drives", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        for _ in self.clock.every(TICK_S, self._stop):
+            try:
+                self.sync()
+            except Exception:
+                log.exception("simulated drives: periodic work failed")
 
     def stop(self) -> None:
-        """Stop heartbeats and disconnect (idempotent)."""
+        """Stop the periodic work and the heartbeats, and disconnect (idempotent)."""
         if not self._running:
             return
         self._running = False
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
         for d in self.drives:
             d.node.nmt.stop_heartbeat()
         self.network.disconnect()
 
     # -- the run's clock -------------------------------------------------------------------------------
     def _advance(self, t: float) -> None:
-        dt = t - self._t
-        if dt > 0:
+        """Integrate every drive up to ``t``, stopping at each heartbeat consumer timeout to react exactly then."""
+        while True:
+            deadlines = [dl for d in self.drives if (dl := d.consumer_deadline()) is not None and dl <= t]
+            step_to = max(min(deadlines), self._t) if deadlines else t
+            dt = step_to - self._t
+            if dt > 0:
+                for d in self.drives:
+                    d.advance(dt, step_to)
+                self._t = step_to
+            if not deadlines:
+                break
             for d in self.drives:
-                d.advance(dt)
-            self._t = t
+                dl = d.consumer_deadline()
+                if dl is not None and dl <= step_to:
+                    d.consumer_timeout(step_to)
         self._apply_faults(t - self._t0)
 
     def _apply_faults(self, t_rel: float) -> None:
-        for i, f in enumerate(self.faults):
+        for i, f in enumerate(self.options.faults):
             on = f.active(t_rel)
             if on == self._fault_on[i]:
                 continue
@@ -521,25 +492,20 @@ class SimulatedCiA402Drives:
                 if f.kind == "heartbeat_loss":
                     d.block_heartbeat(on)
                 elif f.kind == "drive_fault":
-                    d.set_fault(on, code)
-                elif f.kind == "emcy" and on:
-                    d.send_emcy(code)
-            if f.kind == "bus_error" and on:
-                self._signal_bus_error(i)
+                    d.fault_condition = on
+                    if on:
+                        d.enter_fault(code, c4.ERR_GENERIC | c4.ERR_CURRENT, condition=True)
+                elif f.kind in _EMCY_REGISTER:
+                    d.warning = on and f.kind == "emcy_warning"
+                    if on:
+                        d.send_emcy(code, _EMCY_REGISTER[f.kind])
+            if f.kind == "bus_error" and on:  # the master's controller reports bus-off: an error frame
+                self._bus.send_raw(can.Message(is_error_frame=True, arbitration_id=0x20000040, data=[0] * 8))
 
-    def _signal_bus_error(self, i: int) -> None:
-        """One error frame per injected bus error (controller error: bus-off), as the master would see."""
-        if i not in self._signalled:
-            self._signalled.add(i)
-            self.network.bus.send(can.Message(is_error_frame=True, arbitration_id=0x20000040, data=[0] * 8))
-
-    def bus_error_active(self) -> bool:
+    def bus_off(self) -> bool:
         """True while an injected bus error is in effect (on the run's clock)."""
         t_rel = self.clock.now() - self._t0
-        active = [i for i, f in enumerate(self.faults) if f.kind == "bus_error" and f.active(t_rel)]
-        for i in active:
-            self._signal_bus_error(i)
-        return bool(active)
+        return any(f.kind == "bus_error" and f.active(t_rel) for f in self.options.faults)
 
     def sync(self) -> None:
         """Integrate the drives up to the clock's time and publish the true pose (``World.attach_robot``)."""
@@ -547,39 +513,59 @@ class SimulatedCiA402Drives:
             self._advance(self.clock.now())
             self._publish()
 
+    def _arrived(self, drive: _Drive, k: int, data: bytes) -> None:
+        self._arrivals.append((self.clock.now(), drive, k, data))
+
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         with self._lock:
-            self._advance(self.clock.now())
+            now = self.clock.now()
+            self._advance(now)
+            n_late = self.options.adapter_tx_mailboxes - 1
+            same_instant = [a for a in self._arrivals if now - a[0] <= SAME_INSTANT_S]
+            late = {id(a) for a in same_instant[-n_late:]} if n_late else set()
+            arrived: dict[_Drive, dict[int, bytes]] = {d: {} for d in self.drives}
+            overtaken: dict[_Drive, dict[int, bytes]] = {d: {} for d in self.drives}
+            for a in self._arrivals:
+                (overtaken if id(a) in late else arrived)[a[1]][a[2]] = a[3]
+            self._arrivals.clear()
             for d in self.drives:
-                d.on_sync()
+                d.on_sync(arrived[d], overtaken[d])
             self._publish()
+
+    def _listen_heartbeat(self, producer: int) -> None:
+        if producer not in self._listening:
+            self._listening.add(producer)
+            self.network.subscribe(0x700 + producer, self._on_heartbeat)
+
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self._lock:
+            now = self.clock.now()
+            self._advance(now)
+            for d in self.drives:
+                d.heartbeat_heard(can_id - 0x700, now)
 
     def _resubscribe(self, drive: _Drive, k: int, cob_value: int) -> None:
         old = drive._rx_cobs.pop(k, None)
         if old is not None:
             self.network.unsubscribe(old)
-        if not cob_value & _PDO_INVALID:
+        if not cob_value & c4.PDO_INVALID:
             cob = cob_value & 0x7FF
             drive._rx_cobs[k] = cob
             self.network.subscribe(cob, lambda _id, data, _ts, d=drive, k=k: d.on_rpdo(k, data))
 
     def _publish(self) -> None:
-        if self.world is not None and self.pose_of_counts is not None:
-            self.world.set_true_pose(self.pose_of_counts(self.positions_counts()))
+        if self.world is not None:
+            self.world.set_true_pose(self.kin.forward(self.positions_counts() / self._cpr))
 
-    # -- for the driver and tests ----------------------------------------------------------------------
-    def wrap_master_bus(self, bus: can.BusABC) -> can.BusABC:
-        """The master's bus with the injected bus errors applied to its sends."""
-        return _FaultInjectingBus(bus, self.bus_error_active)
-
+    # -- for tests -------------------------------------------------------------------------------------
     def positions_counts(self) -> np.ndarray:
         """True encoder positions (float counts), in ``drives`` order."""
         return np.array([d.position for d in self.drives])
 
+    def drive(self, node_id: int) -> _Drive:
+        """One drive by node id."""
+        return self._by_id[node_id]
+
     def drive_state(self, node_id: int) -> str:
         """CiA 402 state of one drive (e.g. ``"OPERATION ENABLED"``)."""
         return self._by_id[node_id].state
-
-    def statusword(self, node_id: int) -> int:
-        """Current statusword of one drive."""
-        return self._by_id[node_id].statusword()

@@ -90,11 +90,12 @@ class SimRobot(Robot):
 
     description = "simulated arm: integrates commanded twists on the simulated clock (latency, limits, noise)"
     Options = SimRobotOptions
+    requires_world = "sim"
 
     def __init__(self, options: SimRobotOptions, context: DriverContext) -> None:
         super().__init__(options, context)
-        world = context.shared.get("world")
-        if not isinstance(world, World):
+        world = context.service(World)
+        if world is None:
             raise RobotFault("sim robot: the config has no simulated world (add a 'sim:' block)")
         self.world: World = world
         self.clock = context.clock

@@ -37,6 +37,7 @@ class SimEnableSwitch(EnableSwitch):
 
     description = "simulated enable switch: scriptable press/release, injected release, line loss, exception"
     Options = SimSwitchOptions
+    requires_world = "sim"  #: its faults are timed on the simulated clock
 
     def __init__(self, options: SimSwitchOptions, context: DriverContext) -> None:
         super().__init__(options, context)

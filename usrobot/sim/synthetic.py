@@ -31,11 +31,12 @@ class SyntheticImageSource(ImageSource):
 
     description = "simulated B-mode frames of the sim world's phantom (speckle, blur, gain, faults)"
     Options = SyntheticOptions
+    requires_world = "sim"
 
     def __init__(self, options: SyntheticOptions, context: DriverContext) -> None:
         super().__init__(options, context)
-        world = context.shared.get("world")
-        if not isinstance(world, World):
+        world = context.service(World)
+        if world is None:
             raise ImageSourceError("synthetic source: the config has no simulated world (add a 'sim:' block)")
         self.world: World = world
         self.clock = context.clock

@@ -1,6 +1,10 @@
-"""The simulated world: true spatial calibration, cross-wire phantom and the true probe pose.
+"""The simulated world, a plug-in like the drivers (``usrobot.worlds`` entry point ``sim``, the ``sim:`` block).
 
-The ``sim`` robot writes the true pose, the ``synthetic`` source reads it, so the image follows the robot.
+``SimWorld`` builds the run's context: a simulated clock, the ``World`` (true spatial calibration, cross-wire
+phantom, true flange pose) as a service the ``sim`` drivers find with ``context.service(World)``, the ground
+truth for the core (``context.truth``), and, with ``can_drives``, simulated CiA 402 drives started on
+python-can's virtual bus for the ``canopen402`` driver. The ``sim`` robot (or the simulated drives) write the
+true pose, the ``synthetic`` source reads it, so the image follows the arm.
 """
 
 from __future__ import annotations
@@ -11,7 +15,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from usrobot import geometry as geo
-from usrobot.spatial import PAPER_TRUE, SpatialCalibration
+from usrobot.interfaces import DriverContext, DriverOptions, GroundTruth, SimClock, WorldPlugin
+from usrobot.sim.can_options import SimCanDrivesOptions
+from usrobot.spatial import PAPER_TRUE, PoseModel, SpatialCalibration
 
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
@@ -30,18 +36,6 @@ class StringModel(BaseModel):
         if float(np.linalg.norm(v)) < 1e-9:
             raise ValueError("direction must be a non-zero vector")
         return v
-
-
-class PoseModel(BaseModel):
-    """A pose given as translation (m) and X-Y-Z Euler angles (deg)."""
-
-    model_config = _STRICT
-
-    translation_m: tuple[float, float, float]
-    euler_xyz_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-
-    def matrix(self) -> np.ndarray:
-        return geo.make_T(geo.euler_xyz_to_matrix(np.deg2rad(self.euler_xyz_deg)), self.translation_m)
 
 
 #: Start pose of the flange in the default scenario (base frame z roughly along the probe's z axis).
@@ -73,15 +67,27 @@ class PhantomModel(BaseModel):
         return v
 
 
-class SimWorldConfig(BaseModel):
-    """The ``sim:`` block: truth of the simulated world."""
-
-    model_config = _STRICT
+class SimWorldOptions(DriverOptions):
+    """The ``sim:`` block: truth of the simulated world, and the simulated hardware it starts."""
 
     seed: int = 1
     truth: SpatialCalibration = PAPER_TRUE
     phantom: PhantomModel = Field(default_factory=PhantomModel)
     start_pose: PoseModel = DEFAULT_START
+    can_drives: SimCanDrivesOptions | None = Field(
+        default=None, description="simulated CiA 402 drives on python-can's virtual bus (for canopen402)"
+    )
+
+    @field_validator("can_drives")
+    @classmethod
+    def _can_extra(cls, v: SimCanDrivesOptions | None) -> SimCanDrivesOptions | None:
+        if v is not None:
+            try:
+                import can  # noqa: F401
+                import canopen  # noqa: F401
+            except ImportError as exc:
+                raise ValueError(f"simulated CAN drives need the 'can' extra ({exc.name} is missing)") from None
+        return v
 
 
 class World:
@@ -89,7 +95,7 @@ class World:
 
     def __init__(
         self,
-        config: SimWorldConfig,
+        config: SimWorldOptions,
         image_size_rc: tuple[int, int] = (576, 768),
         image_center_rc: tuple[float, float] = (288.0, 384.0),
     ) -> None:
@@ -141,7 +147,34 @@ class World:
         q = self.line_intersections_probe(base_T_probe)
         return self.truth.probe_to_pixels(q[:, :2], self.image_center_rc)
 
-    def wire_directions_probe(self, base_T_probe: np.ndarray | None = None) -> np.ndarray:
-        """(K, 3) true unit directions of the lines in the probe frame."""
-        T = self.true_base_T_probe() if base_T_probe is None else base_T_probe
-        return self.line_dirs @ T[:3, :3]
+    def ground_truth(self) -> GroundTruth:
+        """What the core may know of this world (telemetry, reports): calibration, wire sections, directions."""
+        return GroundTruth(
+            calibration=self.truth,
+            section_pixels=lambda: self.line_pixels()[:2],
+            wire_directions_base=self.line_dirs[:2].copy(),
+        )
+
+
+class SimWorld(WorldPlugin):
+    """The ``sim`` world plug-in: simulated clock, the ``World`` service, ground truth, simulated CAN drives."""
+
+    description = "simulated world: simulated clock, phantom, true calibration (and CiA 402 drives on a virtual bus)"
+    Options = SimWorldOptions
+
+    def context(
+        self, config_dir: str, image_size_rc: tuple[int, int], image_center_rc: tuple[float, float]
+    ) -> DriverContext:
+        opts: SimWorldOptions = self.options  # type: ignore[assignment]
+        clock = SimClock()
+        world = World(opts, image_size_rc, image_center_rc)
+        ctx = DriverContext(clock=clock, config_dir=config_dir, truth=world.ground_truth())
+        ctx.provide(world)
+        if opts.can_drives is not None:
+            from usrobot.sim.can_drives import SimulatedCiA402Drives
+
+            drives = SimulatedCiA402Drives(opts.can_drives, clock, world)
+            drives.start()
+            ctx.on_close(drives.stop)
+            ctx.provide(drives)
+        return ctx

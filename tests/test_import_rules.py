@@ -1,0 +1,140 @@
+"""Import rules of the architecture, checked on the source (AST), so that adding a forbidden import fails here:
+
+- the core (``usrobot/`` outside ``usrobot/sim/``) never imports the simulator (``usrobot.sim``);
+- no device driver (``drivers/``, installed as ``usrobot.drivers``) imports the simulator;
+- the core never imports a device driver.
+
+The simulator is a plug-in like the drivers (entry points), so nothing needs these imports. Every form counts:
+``import``, ``from ... import`` (relative ones resolved), and ``importlib.import_module`` / ``__import__`` of a
+literal name, at module level or inside a function.
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SIM, DRIVERS = "usrobot.sim", "usrobot.drivers"
+
+
+def _module_name(path: Path) -> str:
+    """The installed module name of a source file (``drivers/`` is installed as ``usrobot.drivers``)."""
+    rel = path.relative_to(REPO).with_suffix("")
+    parts = list(rel.parts)
+    if parts[0] == "drivers":
+        parts = ["usrobot", *parts]
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def imported_names(source: str, module: str, is_package: bool = False) -> Iterator[tuple[int, str]]:
+    """``(line, absolute module name)`` of every import in ``source`` (the code of ``module``); for ``from a
+    import b`` both ``a`` and ``a.b`` (``b`` may be a submodule)."""
+    package = module if is_package else module.rpartition(".")[0]
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield node.lineno, alias.name
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base_parts = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                base = ".".join([*base_parts, *([node.module] if node.module else [])])
+            else:
+                base = node.module or ""
+            yield node.lineno, base
+            for alias in node.names:
+                yield node.lineno, f"{base}.{alias.name}"
+        elif isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant):
+            func = node.func
+            name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+            if name in ("import_module", "__import__") and isinstance(node.args[0].value, str):
+                yield node.lineno, node.args[0].value
+
+
+def _is(name: str, forbidden: str) -> bool:
+    return name == forbidden or name.startswith(forbidden + ".")
+
+
+def violations(files: list[Path], forbidden: str) -> list[str]:
+    """``file:line: name`` of every import of ``forbidden`` (or a submodule) in ``files``."""
+    out = []
+    for path in files:
+        module = _module_name(path)
+        for line, name in imported_names(path.read_text(), module, path.name == "__init__.py"):
+            if _is(name, forbidden):
+                out.append(f"{path.relative_to(REPO)}:{line}: {name}")
+    return sorted(set(out))
+
+
+def _core_files() -> list[Path]:
+    sim_dir = REPO / "usrobot" / "sim"
+    return [p for p in sorted((REPO / "usrobot").rglob("*.py")) if sim_dir not in p.parents]
+
+
+def _driver_files() -> list[Path]:
+    return sorted((REPO / "drivers").rglob("*.py"))
+
+
+def test_the_trees_are_there() -> None:
+    """The rules below look at real files (a moved tree must not make them pass vacuously)."""
+    assert len(_core_files()) > 20 and any(p.name == "runtime.py" for p in _core_files())
+    assert any(p.name == "canopen402.py" for p in _driver_files())
+
+
+def test_the_core_does_not_import_the_simulator() -> None:
+    assert violations(_core_files(), SIM) == []
+
+
+def test_no_driver_imports_the_simulator() -> None:
+    assert violations(_driver_files(), SIM) == []
+
+
+def test_the_core_does_not_import_a_driver() -> None:
+    assert violations(_core_files(), DRIVERS) == []
+
+
+@pytest.mark.parametrize(
+    ("source", "module"),
+    [
+        ("import usrobot.sim\n", "usrobot.runtime"),
+        ("import usrobot.sim.world as w\n", "usrobot.runtime"),
+        ("from usrobot.sim.world import World\n", "usrobot.config"),
+        ("from usrobot import sim\n", "usrobot.config"),
+        ("from .sim import world\n", "usrobot.config"),
+        ("from . import sim\n", "usrobot.config"),
+        ("from ..sim.can_drives import X\n", "usrobot.servo.loop"),
+        ("from ..sim import can_drives\n", "usrobot.drivers.canopen402"),
+        ("def f():\n    from usrobot.sim.faults import FaultSpec\n", "usrobot.drivers.canopen402"),
+        ("import importlib\nm = importlib.import_module('usrobot.sim.world')\n", "usrobot.runtime"),
+        ("m = __import__('usrobot.sim')\n", "usrobot.runtime"),
+    ],
+)
+def test_every_form_of_import_is_caught(source: str, module: str) -> None:
+    """The checker sees each way of writing the import (so the rules above can fail)."""
+    names = [name for _, name in imported_names(source, module)]
+    assert any(_is(n, SIM) for n in names), names
+
+
+@pytest.mark.parametrize(
+    "source",
+    ["import usrobot.simulation\n", "from usrobot.spatial import PoseModel\n", "from usrobot import interfaces\n"],
+)
+def test_look_alike_names_are_not_the_simulator(source: str) -> None:
+    assert not any(_is(n, SIM) for _, n in imported_names(source, "usrobot.runtime"))
+
+
+def test_a_file_with_a_forbidden_import_is_reported(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """End to end on a file: an added ``from usrobot.sim.world import World`` in the core is reported."""
+    fake_repo = tmp_path / "repo"
+    bad = fake_repo / "usrobot" / "runtime.py"
+    bad.parent.mkdir(parents=True)
+    bad.write_text('"""x"""\n\nimport numpy as np\n\n\ndef f():\n    from usrobot.sim.world import World\n')
+    monkeypatch.setattr(sys.modules[__name__], "REPO", fake_repo)
+    found = violations([bad], SIM)
+    assert found == ["usrobot/runtime.py:7: usrobot.sim.world", "usrobot/runtime.py:7: usrobot.sim.world.World"]
