@@ -17,7 +17,13 @@ robot:
   heartbeat_timeout_s: 0.25   # a silent node for this long is a fault: every drive quick-stops
   pdo_timeout_s: 0.1          # no TPDO this long after SYNC is a fault
   command_timeout_s: 0.5      # no command from the loop this long: the cycle sends zero velocity
-  quick_stop_deceleration_deg_s2: 720
+  quick_stop_deceleration_deg_s2: 720   # 0x6085, in the drive's velocity unit per second
+  quick_stop_option: 6        # 0x605A: 6 = quick-stop ramp, stay powered at rest; 2 = the ramp, then disabled
+  master_node_id: 127         # SET if 127 is taken: the master's heartbeat goes out as 0x700 + this id
+  master_heartbeat_period_ms: 20    # sent by the control cycle: if usrobot dies or hangs, it stops
+  master_heartbeat_timeout_ms: 100  # written to each drive (0x1016, with 0x6007 = quick stop): the drives stop
+                                    # by themselves this long after the master's last heartbeat
+  standstill_tolerance_counts: 8    # encoder jitter still counted as at rest when closing
   # eds_file: drives.eds      # SET if your drives need their own object dictionary (path from this file)
   joints:                     # SET: base -> flange, from the drives' and gearboxes' data sheets
     - {node_id: 1, counts_per_rev: 131072, gear_ratio: 101, direction: 1, min_position_deg: -90.0,
@@ -32,7 +38,9 @@ robot:
        max_position_deg: 170.0, max_velocity_deg_s: 45}
     - {node_id: 6, counts_per_rev: 131072, gear_ratio: 101, direction: 1, min_position_deg: -180.0,
        max_position_deg: 180.0, max_velocity_deg_s: 45}
-    # velocity_factor: 0x60FF units per count/s (default 1); e.g. 60 / counts_per_rev for drives taking rpm
+    # SET per joint the unit of the drive's 0x60FF (checked against its 0x60A9 at open; a mismatch is refused):
+    # velocity_unit: counts_per_s (default) | rpm | rev_per_s, velocity_unit_exponent: -3 for 0.001 rpm, and
+    # acceleration_unit_code: 0x........ if the drive reports 0x60AA for rpm/s in its own code (see its manual)
   dh:                         # SET: your arm's standard DH table (here a UR5e); encoder zero offsets go
     - {a_m: 0.0,     d_m: 0.1625, alpha_deg: 90.0, theta_offset_deg: 0.0}    # into theta_offset_deg
     - {a_m: -0.425,  d_m: 0.0,    alpha_deg: 0.0,  theta_offset_deg: 0.0}

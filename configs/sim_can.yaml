@@ -15,19 +15,28 @@ robot:
   heartbeat_period_ms: 50     # producer time written to each drive (0x1017)
   heartbeat_timeout_s: 1.0    # wall time, like pdo_timeout_s: generous for a loaded machine running the
   pdo_timeout_s: 0.5          # simulation (on a real bus the defaults 0.25 s and 0.1 s are right)
-  joints: &joints             # base -> flange; 17-bit encoders behind 101:1 gears
+  master_heartbeat_period_ms: 20    # the master's heartbeat, sent by the control cycle
+  master_heartbeat_timeout_ms: 100  # each drive quick-stops without it for this long (0x1016, 0x6007 = 3)
+  quick_stop_option: 6        # 0x605A: quick-stop ramp (quick_stop_deceleration_deg_s2), then powered at rest
+  joints: &joints             # base -> flange; 17-bit encoders behind 101:1 gears, drives in 0.001 rpm
     - {node_id: 1, counts_per_rev: 131072, gear_ratio: 101, direction: 1,  min_position_deg: -93.6,
-       max_position_deg: 146.4, max_velocity_deg_s: 60}
+       max_position_deg: 146.4, max_velocity_deg_s: 60,
+       velocity_unit: rpm, velocity_unit_exponent: -3}
     - {node_id: 2, counts_per_rev: 131072, gear_ratio: 101, direction: -1, min_position_deg: -225.0,
-       max_position_deg: -45.0, max_velocity_deg_s: 60}
+       max_position_deg: -45.0, max_velocity_deg_s: 60,
+       velocity_unit: rpm, velocity_unit_exponent: -3}
     - {node_id: 3, counts_per_rev: 131072, gear_ratio: 101, direction: 1,  min_position_deg: -170.0,
-       max_position_deg: -15.0, max_velocity_deg_s: 60}
+       max_position_deg: -15.0, max_velocity_deg_s: 60,
+       velocity_unit: rpm, velocity_unit_exponent: -3}
     - {node_id: 4, counts_per_rev: 131072, gear_ratio: 101, direction: -1, min_position_deg: 46.9,
-       max_position_deg: 286.9, max_velocity_deg_s: 90}
+       max_position_deg: 286.9, max_velocity_deg_s: 90,
+       velocity_unit: rpm, velocity_unit_exponent: -3}
     - {node_id: 5, counts_per_rev: 131072, gear_ratio: 101, direction: 1,  min_position_deg: 15.0,
-       max_position_deg: 165.0, max_velocity_deg_s: 90}
+       max_position_deg: 165.0, max_velocity_deg_s: 90,
+       velocity_unit: rpm, velocity_unit_exponent: -3}
     - {node_id: 6, counts_per_rev: 131072, gear_ratio: 101, direction: -1, min_position_deg: -56.4,
-       max_position_deg: 183.6, max_velocity_deg_s: 90}
+       max_position_deg: 183.6, max_velocity_deg_s: 90,
+       velocity_unit: rpm, velocity_unit_exponent: -3}
   dh: &dh                     # Universal Robots UR5e, standard DH (base -> flange)
     - {a_m: 0.0,     d_m: 0.1625, alpha_deg: 90.0}
     - {a_m: -0.425,  d_m: 0.0,    alpha_deg: 0.0}
@@ -73,6 +82,14 @@ sim:
     # joint angles at power-up: the flange is then at start_pose, (0.30, 0, 0.20) m with the base's
     # orientation, to 2 um; elbow up, wrist 2 at 90 deg (far from the singularities; docs/drivers_can.md)
     initial_joints_deg: [26.381, -131.167, -125.762, 166.929, 90.0, 63.619]
+    # strict drives, like demanding hardware: TPDO COB-IDs that allow RTR refused (SDO abort 0x06090030), no
+    # PDO 3/4, a slow mode switch, +-1 count of encoder jitter, and an adapter whose SYNC overtakes the last
+    # two RPDOs sent with it; every drive honours its heartbeat consumer (0x1016) and 0x6007 / 0x605A
+    pdos: 2
+    refuse_rtr_tpdo: true
+    mode_switch_s: 0.02        # wall time before 0x6061 shows the new mode
+    position_noise_counts: 1
+    adapter_tx_mailboxes: 3
     faults: []                 # faults of the simulated hardware, e.g. [{kind: emcy, at_s: 30, node_id: 3}]
 
 vision: {}                    # extractor parameters (defaults suit synthetic and real B-mode frames)

@@ -21,8 +21,10 @@ the bus, started by the simulated world.
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
@@ -64,11 +66,11 @@ _INT32 = (-(2**31), 2**31 - 1)
 
 # -- options ---------------------------------------------------------------------------------------------
 class JointOptions(BaseModel):
-    """One joint drive: node id, encoder and gear, direction, position and speed limits.
+    """One joint drive: node id, encoder and gear, direction, position and speed limits, velocity unit.
 
     Joint angle ``q = direction * counts / (counts_per_rev * gear_ratio)`` turns; a zero offset goes into
-    the DH ``theta_offset_deg``. ``velocity_factor`` = 0x60FF units per count/s (1 when the drive takes
-    counts/s; e.g. ``60 / counts_per_rev`` for a drive taking motor rpm).
+    the DH ``theta_offset_deg``. Target velocities (0x60FF) go out in ``velocity_unit`` x 10^``exponent``,
+    ramps (0x6083-0x6085) in that unit per second; the drive's own 0x60A9 / 0x60AA must agree (checked at open).
     """
 
     model_config = _STRICT
@@ -80,7 +82,14 @@ class JointOptions(BaseModel):
     min_position_deg: float
     max_position_deg: float
     max_velocity_deg_s: float = Field(gt=0)
-    velocity_factor: float = Field(default=1.0, gt=0)
+    velocity_unit: Literal["counts_per_s", "rpm", "rev_per_s"] = Field(
+        default="counts_per_s", description="the unit of the drive's 0x60FF / 0x606C (motor side)"
+    )
+    velocity_unit_exponent: int = Field(default=0, ge=-6, le=6, description="10^n prefix, e.g. -3: 0.001 rpm")
+    acceleration_unit_code: int | None = Field(
+        default=None, ge=0, le=2**32 - 1,
+        description="0x60AA the drive must report when usrobot cannot derive it (rpm/s has no common code)",
+    )
 
     @model_validator(mode="after")
     def _range(self) -> JointOptions:
@@ -125,6 +134,20 @@ class CANopen402Options(DriverOptions):
     damping: float = Field(default=0.05, ge=0)
     damping_threshold: float = Field(default=0.05, gt=0)
     eds_file: str | None = None
+    master_node_id: int = Field(default=127, ge=1, le=127, description="node id of the master's heartbeat")
+    master_heartbeat_period_ms: int = Field(default=20, ge=1, le=1000, description="sent by the control cycle")
+    master_heartbeat_timeout_ms: int = Field(
+        default=100, ge=2, le=65535,
+        description="consumer time written to each drive (0x1016): no master heartbeat this long -> quick stop "
+        "(0x6007 = 3)",
+    )
+    quick_stop_option: int = Field(
+        default=6, ge=1, le=8,
+        description="0x605A: 1/2 slow-down/quick-stop ramp then disabled, 5/6 the same and stay powered at rest",
+    )
+    standstill_tolerance_counts: int = Field(
+        default=8, ge=0, le=10**6, description="position jitter still counted as standstill (at close)"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> CANopen402Options:
@@ -134,8 +157,12 @@ class CANopen402Options(DriverOptions):
         ids = [j.node_id for j in self.joints]
         if len(set(ids)) != n:
             raise ValueError(f"joint node ids must be distinct (got {ids})")
+        if self.master_node_id in ids:
+            raise ValueError(f"master_node_id {self.master_node_id} is also a joint's node id")
         if self.heartbeat_timeout_s <= 1.5e-3 * self.heartbeat_period_ms:
             raise ValueError("heartbeat_timeout_s must exceed 1.5 x heartbeat_period_ms")
+        if self.master_heartbeat_timeout_ms <= 1.5 * self.master_heartbeat_period_ms:
+            raise ValueError("master_heartbeat_timeout_ms must exceed 1.5 x master_heartbeat_period_ms")
         return self
 
 
@@ -156,6 +183,8 @@ class CANopen402Robot(Robot):
 
     description = "arm of CiA 402 joint drives over CANopen (python-can bus, DH kinematics, DLS velocity)"
     Options = CANopen402Options
+    #: position samples (one per cycle) over which the joints must stay within the standstill tolerance
+    STANDSTILL_SAMPLES = 5
 
     def __init__(self, options: CANopen402Options, context: DriverContext) -> None:
         super().__init__(options, context)
@@ -169,7 +198,10 @@ class CANopen402Robot(Robot):
         js = o.joints
         self.node_ids = [j.node_id for j in js]
         self._cpr = np.array([km.counts_per_rad(j.counts_per_rev, j.gear_ratio, j.direction) for j in js])
-        self._vel_factor = np.array([j.velocity_factor for j in js])
+        #: drive velocity units per encoder count/s, per joint (ramps: the same per second)
+        self._units = np.array(
+            [c4.velocity_units_per_count_s(j.velocity_unit, j.velocity_unit_exponent, j.counts_per_rev) for j in js]
+        )
         self.limits = km.JointLimits(
             np.deg2rad([j.min_position_deg for j in js]),
             np.deg2rad([j.max_position_deg for j in js]),
@@ -183,7 +215,6 @@ class CANopen402Robot(Robot):
         self._counts = np.zeros(n)
         self._statusword = [0] * n
         self._last_cw = [0] * n
-        self._tpdo_time = np.zeros(n)
         self._hb_time = np.zeros(n)
         self._hb_state = [0] * n
         self._awaiting: set[int] = set()
@@ -198,11 +229,15 @@ class CANopen402Robot(Robot):
         self._armed = False
         self._cmd: tuple[np.ndarray, TwistFrame] = (np.zeros(6), "base")
         self._cmd_t = self.clock.now()
-        self._samples = 0  #: completed TPDO sets (one per cycle that got every answer)
+        self._next_heartbeat_t = -np.inf
+        self._history: deque[np.ndarray] = deque(maxlen=self.STANDSTILL_SAMPLES)
         self._thread: threading.Thread | None = None
         self._stop_thread = threading.Event()
+        self._cycling = threading.Event()  #: set once the cycle thread has done its first cycle
         #: every fault seen, in order: (run clock s, message); the first one is ``fault()``
         self.fault_log: list[tuple[float, str]] = []
+        #: warnings the drives reported (EMCY without the generic error bit): (run clock s, message)
+        self.warnings: list[tuple[float, str]] = []
         #: run-clock times at which zero velocity went on the bus (``stop()``, and quick stops on faults)
         self.stop_times: list[float] = []
         #: last joint velocity command (rad/s), its speed-limit scale and the joints held at a limit
@@ -218,6 +253,8 @@ class CANopen402Robot(Robot):
         self._fault = None
         self._seen.clear()
         self._drive_faults.clear()
+        self._history.clear()
+        self._next_heartbeat_t = -np.inf
         try:
             self._connect()
             for i, node in enumerate(self._nodes):
@@ -230,14 +267,17 @@ class CANopen402Robot(Robot):
                 raise
             raise DriverError(f"canopen402 on {o.interface}:{o.channel}: {type(exc).__name__}: {exc}") from exc
         self._armed = True
-        for i, node in enumerate(self._nodes):  # an EMCY that came while opening and was not reset since
-            if node.emcy.active:
-                self._on_emcy(i, node.emcy.active[-1])
+        for i, node in enumerate(self._nodes):  # an error EMCY that came while opening and was not reset since
+            for e in [e for e in node.emcy.active if c4.emcy_is_error(e.code, e.register)][-1:]:
+                self._on_emcy(i, e)
         self._cmd = (np.zeros(6), "base")
         self._cmd_t = self.clock.now()
         self._stop_thread.clear()
+        self._cycling.clear()
         self._thread = threading.Thread(target=self._run, name="canopen402-cycle", daemon=True)
         self._thread.start()
+        if not self._cycling.wait(max(1.0, 10 * self.options.pdo_timeout_s)):  # its first cycle, at open time
+            log.warning("canopen402: the control cycle did not start in time")
 
     def _connect(self) -> None:
         o = self.options
@@ -265,69 +305,162 @@ class CANopen402Robot(Robot):
             self._nodes.append(node)
 
     def _configure(self, i: int, node: canopen.RemoteNode) -> None:
-        """SDO set-up of one drive in pre-operational: identity, heartbeat, mode, ramps, limits, PDOs."""
+        """SDO set-up of one drive in pre-operational: identity, units, heartbeats and what the drive does
+        without its master, quick stop, mode, ramps, limits, PDOs."""
         o = self.options
         nid = node.id
         node.nmt.state = "PRE-OPERATIONAL"
-        device_type = self._sdo_read(node, 0x1000)
-        if device_type & 0xFFFF != 402:
+        device_type = self._sdo_read(node, c4.DEVICE_TYPE)
+        if device_type & 0xFFFF != c4.DEVICE_PROFILE_402:
             raise DriverError(f"canopen402: node {nid} is not a CiA 402 drive (device type 0x{device_type:08X})")
-        self._sdo_write(node, 0x1017, o.heartbeat_period_ms)
-        self._sdo_write(node, 0x60FF, 0)
-        self._sdo_write(node, 0x6060, o.mode)
+        self._check_units(i, node)
+        self._sdo_write(node, c4.PRODUCER_HEARTBEAT_TIME, o.heartbeat_period_ms)
+        # the drive watches the master's heartbeat and quick-stops without it (process died or hangs, adapter
+        # unplugged, bus-off): CiA 301 starts the watch with the first heartbeat, which the cycle sends
+        entry = c4.heartbeat_consumer_entry(o.master_node_id, o.master_heartbeat_timeout_ms)
+        self._sdo_write(node, c4.CONSUMER_HEARTBEAT_TIME, entry, 1)
+        self._sdo_write(node, c4.ABORT_CONNECTION_OPTION, c4.ABORT_QUICK_STOP)
+        self._sdo_write(node, c4.QUICK_STOP_OPTION, o.quick_stop_option)
+        self._sdo_write(node, c4.TARGET_VELOCITY, 0)
+        self._sdo_write(node, c4.MODES_OF_OPERATION, o.mode)
         deadline = time.monotonic() + o.state_timeout_s
-        while (shown := self._sdo_read(node, 0x6061)) != o.mode:
+        while (shown := self._sdo_read(node, c4.MODES_OF_OPERATION_DISPLAY)) != o.mode:
             if time.monotonic() > deadline:
                 raise DriverError(
                     f"canopen402: node {nid} did not take mode of operation {o.mode} (0x6061 shows {shown})"
                 )
             time.sleep(0.005)
-        cpr = abs(self._cpr[i])
-        acc = int(min(np.deg2rad(o.profile_acceleration_deg_s2) * cpr, 2**32 - 1))
-        if o.mode == 3:
-            self._sdo_write(node, 0x6083, acc)
-            self._sdo_write(node, 0x6084, acc)
-        self._sdo_write(node, 0x6085, int(min(np.deg2rad(o.quick_stop_deceleration_deg_s2) * cpr, 2**32 - 1)))
-        if o.mode == 9:
+        per_rad_s2 = abs(self._cpr[i]) * self._units[i]  # drive units/s per rad/s^2 of the joint
+        acc = int(min(np.deg2rad(o.profile_acceleration_deg_s2) * per_rad_s2, 2**32 - 1))
+        if o.mode == c4.PROFILE_VELOCITY:
+            self._sdo_write(node, c4.PROFILE_ACCELERATION, acc)
+            self._sdo_write(node, c4.PROFILE_DECELERATION, acc)
+        qs = int(min(np.deg2rad(o.quick_stop_deceleration_deg_s2) * per_rad_s2, 2**32 - 1))
+        self._sdo_write(node, c4.QUICK_STOP_DECELERATION, qs)
+        if o.mode == c4.CYCLIC_SYNCHRONOUS_VELOCITY:
             self._interpolation_period(node)
         lo, hi = sorted((self.limits.min_rad[i] * self._cpr[i], self.limits.max_rad[i] * self._cpr[i]))
         # software position limits: optional in CiA 402 (the driver's own limits remain without them)
-        self._sdo_write(node, 0x607D, int(np.clip(np.floor(lo), *_INT32)), 1, optional=True)
-        self._sdo_write(node, 0x607D, int(np.clip(np.ceil(hi), *_INT32)), 2, optional=True)
+        self._sdo_write(node, c4.SOFTWARE_POSITION_LIMIT, int(np.clip(np.floor(lo), *_INT32)), 1, optional=True)
+        self._sdo_write(node, c4.SOFTWARE_POSITION_LIMIT, int(np.clip(np.ceil(hi), *_INT32)), 2, optional=True)
         self._map_pdos(i, node)
-        self._counts[i] = self._sdo_read(node, 0x6064)
-        self._statusword[i] = self._sdo_read(node, 0x6041)
+        self._counts[i] = self._sdo_read(node, c4.POSITION_ACTUAL)
+        self._statusword[i] = self._sdo_read(node, c4.STATUSWORD)
         if not self._statusword[i] & c4.SW_REMOTE:
             raise DriverError(f"canopen402: node {nid} is in local mode (statusword bit 9 'remote' clear)")
+
+    def _check_units(self, i: int, node: canopen.RemoteNode) -> None:
+        """The drive's units (0x60A8-0x60AA, 0x608F; from the EDS where the drive lacks them) must be the ones
+        the config says; a mismatch is refused (a 30 deg/s command in the wrong unit can be full speed)."""
+        j = self.options.joints[i]
+        nid, key = node.id, f"joints.{i}"
+        pos = self._optional_u32(node, c4.SI_UNIT_POSITION)
+        if pos is not None and pos[0] != c4.POSITION_UNIT_INCREMENTS:
+            raise DriverError(
+                f"canopen402: node {nid}: position unit 0x60A8 = 0x{pos[0]:08X} ({pos[1]}), but usrobot reads "
+                "0x6064 in encoder increments (0x00B50000): set the drive's position unit to increments"
+            )
+        inc = self._optional_u32(node, c4.POSITION_ENCODER_RESOLUTION, 1)
+        revs = self._optional_u32(node, c4.POSITION_ENCODER_RESOLUTION, 2)
+        if inc is not None and revs is not None and revs[0] and inc[0] / revs[0] != j.counts_per_rev:
+            raise DriverError(
+                f"canopen402: node {nid}: encoder resolution 0x608F is {inc[0]}/{revs[0]} counts per motor turn "
+                f"({inc[1]}), but {key}.counts_per_rev is {j.counts_per_rev:g}"
+            )
+        want = c4.velocity_unit_code(j.velocity_unit, j.velocity_unit_exponent)
+        configured = c4.velocity_unit_name(want)
+        vel = self._optional_u32(node, c4.SI_UNIT_VELOCITY)
+        if vel is None and want != c4.velocity_unit_code("counts_per_s"):
+            raise DriverError(
+                f"canopen402: node {nid} does not report its velocity unit (no 0x60A9 on the drive or in the EDS): "
+                f"{key}.velocity_unit {configured} cannot be checked; only counts_per_s can be assumed"
+            )
+        if vel is not None and vel[0] != want:
+            raise DriverError(
+                f"canopen402: node {nid}: velocity unit mismatch: the drive's 0x60A9 is "
+                f"{c4.velocity_unit_name(vel[0])} (0x{vel[0]:08X}, {vel[1]}) but {key}.velocity_unit is {configured}"
+            )
+        acc = self._optional_u32(node, c4.SI_UNIT_ACCELERATION)
+        if acc is not None:
+            want_acc = j.acceleration_unit_code
+            if want_acc is None:
+                want_acc = c4.acceleration_unit_code(j.velocity_unit, j.velocity_unit_exponent)
+            if want_acc is None:
+                raise DriverError(
+                    f"canopen402: node {nid} reports its acceleration unit 0x60AA = 0x{acc[0]:08X} ({acc[1]}), which "
+                    f"usrobot cannot check for {configured}: if the manual says it is {configured}/s, set "
+                    f"{key}.acceleration_unit_code: 0x{acc[0]:08X}"
+                )
+            if acc[0] != want_acc:
+                raise DriverError(
+                    f"canopen402: node {nid}: acceleration unit mismatch: the drive's 0x60AA is 0x{acc[0]:08X} "
+                    f"({acc[1]}) but usrobot writes the ramps 0x6083-0x6085 in 0x{want_acc:08X} ({configured}/s)"
+                )
+
+    def _optional_u32(self, node: canopen.RemoteNode, index: int, subindex: int = 0) -> tuple[int, str] | None:
+        """(value, where from) of an object a drive may lack: read by SDO, else the EDS's value, else None."""
+        try:
+            return int.from_bytes(node.sdo.upload(index, subindex)[:4], "little"), "drive"
+        except SdoAbortedError as exc:
+            if exc.code not in (c4.ABORT_OBJECT_DOES_NOT_EXIST, c4.ABORT_SUBINDEX_DOES_NOT_EXIST):
+                where = f"0x{index:04X}:{subindex}"
+                raise DriverError(f"canopen402: node {node.id} refused reading {where}: {exc}") from exc
+        except SdoCommunicationError as exc:
+            raise DriverError(f"canopen402: node {node.id}: no SDO answer reading 0x{index:04X}: {exc}") from exc
+        if self.options.eds_file is None:
+            return None  # the built-in dictionary describes no drive in particular
+        od = node.object_dictionary
+        if index not in od:
+            return None
+        var = od[index]
+        if not isinstance(var, canopen.objectdictionary.ODVariable):
+            var = var[subindex] if subindex in var else None
+        value = None if var is None else (var.value if var.value is not None else var.default)
+        return (int(value), "from the EDS") if value is not None else None
 
     def _interpolation_period(self, node: canopen.RemoteNode) -> None:
         """0x60C2 = the SYNC period (value x 10^index s), for cyclic synchronous velocity."""
         for index in (-3, -4, -5):
             value = self._period * 10.0 ** (-index)
             if abs(value - round(value)) < 1e-6 and round(value) <= 255:
-                self._sdo_write(node, 0x60C2, round(value), 1, optional=True)
-                self._sdo_write(node, 0x60C2, index, 2, optional=True)
+                self._sdo_write(node, c4.INTERPOLATION_TIME_PERIOD, round(value), 1, optional=True)
+                self._sdo_write(node, c4.INTERPOLATION_TIME_PERIOD, index, 2, optional=True)
                 return
         log.warning("canopen402: node %d: control period %.6f s does not fit 0x60C2", node.id, self._period)
 
     def _map_pdos(self, i: int, node: canopen.RemoteNode) -> None:
         """RPDO1 = controlword + target velocity, TPDO1 = statusword + position actual, both synchronous
-        (type 1); PDOs 2-4 disabled. Written by SDO (canopen ``PdoMap.save``) in pre-operational."""
-        nid = node.id
-        for pdo, objects, cob in ((node.rpdo, (0x6040, 0x60FF), 0x200), (node.tpdo, (0x6041, 0x6064), 0x180)):
-            for k in (1, 2, 3, 4):
-                m = pdo[k]
-                m.clear()
-                m.cob_id = m.predefined_cob_id
-                m.enabled = k == 1
-                m.trans_type = 1 if k == 1 else None
-                if k == 1:
-                    m.cob_id = cob + nid
-                    for obj in objects:
-                        m.add_variable(obj)
-                m.save()
+        (type 1: the drive actuates the RPDO and samples the TPDO at each SYNC); TPDO COB-IDs with bit 30 set
+        (no RTR: drives without it refuse the other). PDOs 2-4 are disabled where the drive has them. Written
+        by SDO (canopen ``PdoMap.save``) in pre-operational."""
+        for pdo, objects, cob in (
+            (node.rpdo, (c4.CONTROLWORD, c4.TARGET_VELOCITY), 0x200),
+            (node.tpdo, (c4.STATUSWORD, c4.POSITION_ACTUAL), 0x180),
+        ):
+            m = pdo[1]
+            m.clear()
+            m.cob_id = cob + node.id
+            m.rtr_allowed = pdo is not node.tpdo
+            m.enabled = True
+            m.trans_type = c4.SYNCHRONOUS_EVERY_SYNC
+            for obj in objects:
+                m.add_variable(obj)
+            m.save()
+        for k in (1, 2, 3):
+            self._disable_pdo(node, c4.RPDO_COMMUNICATION + k, (0x200 + 0x100 * k + node.id) | c4.PDO_INVALID)
+            cob = (0x180 + 0x100 * k + node.id) | c4.PDO_INVALID | c4.RTR_NOT_ALLOWED
+            self._disable_pdo(node, c4.TPDO_COMMUNICATION + k, cob)
         node.tpdo[1].add_callback(lambda m, i=i: self._on_tpdo(i, m))
         self._rpdo.append(node.rpdo[1])
+
+    def _disable_pdo(self, node: canopen.RemoteNode, com_index: int, cob_id: int) -> None:
+        try:
+            node.sdo.download(com_index, 1, struct.pack("<I", cob_id))
+        except SdoAbortedError as exc:
+            if exc.code not in (c4.ABORT_OBJECT_DOES_NOT_EXIST, c4.ABORT_SUBINDEX_DOES_NOT_EXIST):
+                raise DriverError(f"canopen402: node {node.id} refused disabling PDO 0x{com_index:04X}: {exc}") from exc
+        except SdoCommunicationError as exc:
+            raise DriverError(f"canopen402: node {node.id}: no SDO answer writing 0x{com_index:04X}: {exc}") from exc
 
     def _start_nodes(self) -> None:
         """NMT start, confirmed by a heartbeat reporting OPERATIONAL from every node."""
@@ -336,15 +469,15 @@ class CANopen402Robot(Robot):
         for node in self._nodes:
             node.nmt.state = "OPERATIONAL"
         deadline = time.monotonic() + o.state_timeout_s + o.heartbeat_timeout_s
-        while any(s != 5 for s in self._hb_state):
+        while any(s != c4.NMT_OPERATIONAL for s in self._hb_state):
             if time.monotonic() > deadline:
-                bad = [self.node_ids[i] for i, s in enumerate(self._hb_state) if s != 5]
+                bad = [self.node_ids[i] for i, s in enumerate(self._hb_state) if s != c4.NMT_OPERATIONAL]
                 raise DriverError(f"canopen402: node(s) {bad}: no heartbeat reporting OPERATIONAL after NMT start")
             time.sleep(0.002)
 
     def _enable(self) -> None:
-        """Shutdown -> switch on -> enable operation (fault reset first where needed), over RPDO + SYNC,
-        each step confirmed by the TPDO statusword; a drive that does not progress in time is an error."""
+        """Shutdown -> switch on -> enable operation (fault reset first where needed), by RPDO, each step
+        confirmed by the TPDO statusword after the next SYNC; a drive that does not progress in time is an error."""
         o = self.options
         n = len(self._nodes)
         progress = [time.monotonic()] * n
@@ -353,8 +486,8 @@ class CANopen402Robot(Robot):
             cws = [next_controlword(s, last) for s, last in zip(states, self._last_cw, strict=True)]
             if all(cw is None for cw in cws):
                 return
-            cmds = [(ENABLE_OPERATION if cw is None else cw, 0) for cw in cws]
-            if not self._exchange(cmds, o.pdo_timeout_s, allow_faulted=True):
+            self._send_rpdos([(ENABLE_OPERATION if cw is None else cw, 0) for cw in cws], allow_faulted=True)
+            if not self._sync(o.pdo_timeout_s):
                 missing = sorted(self.node_ids[i] for i in self._awaiting)
                 raise DriverError(f"canopen402: no TPDO from node(s) {missing} after SYNC while enabling")
             now = time.monotonic()
@@ -375,8 +508,9 @@ class CANopen402Robot(Robot):
     def _close(self) -> None:
         self._cmd = (np.zeros(6), "base")
         try:
-            if self._fault is None:
-                self._wait_standstill()
+            if self._fault is None and not self._wait_standstill():
+                timeout = self.options.state_timeout_s
+                log.warning("canopen402: close: no standstill within %.3f s; disabling anyway", timeout)
         except Exception as exc:
             log.warning("canopen402: close: waiting for standstill failed: %s", exc)
         self._stop_thread.set()
@@ -385,15 +519,22 @@ class CANopen402Robot(Robot):
             self._thread = None
         self._armed = False
         n = len(self._nodes)
+        disabled = False
         try:
             deadline = time.monotonic() + self.options.state_timeout_s
-            while time.monotonic() < deadline:
-                if not self._exchange([(SHUTDOWN, 0)] * n, self.options.pdo_timeout_s, allow_faulted=True):
+            while time.monotonic() < deadline and not disabled:
+                self._send_rpdos([(SHUTDOWN, 0)] * n, allow_faulted=True)
+                if not self._sync(self.options.pdo_timeout_s):
                     break
-                if all(decode_statusword(sw) != OPERATION_ENABLED for sw in self._statusword):
-                    break
+                disabled = all(decode_statusword(sw) != OPERATION_ENABLED for sw in self._statusword)
         except Exception as exc:
             log.warning("canopen402: close: disabling the drives failed: %s", exc)
+        if disabled:  # the drives are not enabled any more: they need not watch the master's heartbeat now
+            for node in self._nodes:
+                try:
+                    self._sdo_write(node, c4.CONSUMER_HEARTBEAT_TIME, 0, 1)
+                except DriverError as exc:
+                    log.warning("canopen402: close: %s", exc)
         self._hb_state = [0] * len(self._nodes)
         for node in self._nodes:
             try:
@@ -401,26 +542,29 @@ class CANopen402Robot(Robot):
             except Exception as exc:
                 log.warning("canopen402: close: NMT stop of node %d failed: %s", node.id, exc)
         deadline = time.monotonic() + self.options.heartbeat_timeout_s
-        while any(s != 4 for s in self._hb_state) and time.monotonic() < deadline:
+        while any(s != c4.NMT_STOPPED for s in self._hb_state) and time.monotonic() < deadline:
             time.sleep(0.002)  # confirmation: a heartbeat reporting STOPPED from each node
-        if any(s != 4 for s in self._hb_state):
+        if any(s != c4.NMT_STOPPED for s in self._hb_state):
             log.warning("canopen402: close: not every node confirmed NMT STOPPED by heartbeat")
         self._teardown()
 
-    def _wait_standstill(self) -> None:
-        """Zero velocity (the cycle goes on) until two position samples agree or ``state_timeout_s`` of the
-        run's clock passed; each wait is one control period of the run's clock."""
+    def _standstill(self) -> bool:
+        """Every joint within ``standstill_tolerance_counts`` over the last ``STANDSTILL_SAMPLES`` samples."""
+        if len(self._history) < self.STANDSTILL_SAMPLES:
+            return False
+        h = np.array(self._history)
+        return bool(np.all(h.max(axis=0) - h.min(axis=0) <= self.options.standstill_tolerance_counts))
+
+    def _wait_standstill(self) -> bool:
+        """Zero velocity (the cycle goes on) until the joints are at rest, waiting one control period of the
+        run's clock at a time, at most ``state_timeout_s`` of it; whether they came to rest."""
         t_end = self.clock.now() + self.options.state_timeout_s
-        before, seen = None, self._samples
+        self._history.clear()
         while self.clock.now() < t_end and self._fault is None:
             self.clock.sleep(self._period)
-            if self._samples == seen:
-                continue
-            seen = self._samples
-            now = self.joint_positions()
-            if before is not None and np.array_equal(now, before):
-                return
-            before = now
+            if self._standstill():
+                return True
+        return False
 
     def _teardown(self) -> None:
         if self.network is not None:
@@ -460,21 +604,22 @@ class CANopen402Robot(Robot):
                 )
                 return
             raise DriverError(f"canopen402: node {node.id} refused writing {where} = {value}: {exc}") from exc
+        except KeyError:
+            raise DriverError(f"canopen402: node {node.id}: the object dictionary has no {where}") from None
 
     def _error_code(self, i: int) -> int:
         try:
-            return self._sdo_read(self._nodes[i], 0x603F)
+            return self._sdo_read(self._nodes[i], c4.ERROR_CODE)
         except Exception:
             return 0
 
     # -- bus callbacks (notifier thread: never wait for the bus here) -----------------------------------
     def _on_tpdo(self, i: int, m: Any) -> None:
-        sw = int(m[0x6041].raw)
-        counts = int(m[0x6064].raw)
+        sw = int(m[c4.STATUSWORD].raw)
+        counts = int(m[c4.POSITION_ACTUAL].raw)
         with self._tpdo_lock:
             self._statusword[i] = sw
             self._counts[i] = counts
-            self._tpdo_time[i] = time.monotonic()
             self._awaiting.discard(i)
             if not self._awaiting:
                 self._tpdo_event.set()
@@ -482,7 +627,7 @@ class CANopen402Robot(Robot):
     def _on_heartbeat(self, i: int, state: int) -> None:
         self._hb_time[i] = time.monotonic()
         self._hb_state[i] = state
-        if self._armed and state != 5:
+        if self._armed and state != c4.NMT_OPERATIONAL:
             name = canopen.nmt.NMT_STATES.get(state, f"0x{state:02X}")
             self._set_fault(
                 f"canopen402: node {self.node_ids[i]} left NMT OPERATIONAL (heartbeat reports {name})", from_bus=True
@@ -493,19 +638,20 @@ class CANopen402Robot(Robot):
             self._set_fault(msg, from_bus=True)
 
     def _on_emcy(self, i: int, e: canopen.emcy.EmcyError) -> None:
-        if self._armed and e.code & 0xFF00:
-            self._set_fault(
-                f"canopen402: node {self.node_ids[i]}: EMCY 0x{e.code:04X} ({e.get_desc()}), "
-                f"error register 0x{e.register:02X}",
-                from_bus=True,
-            )
+        """An error EMCY latches a fault; a warning (error register without the generic bit) is logged once."""
+        what = f"node {self.node_ids[i]}: EMCY 0x{e.code:04X} ({e.get_desc()}), error register 0x{e.register:02X}"
+        if c4.emcy_is_error(e.code, e.register):
+            if self._armed:
+                self._set_fault(f"canopen402: {what}", from_bus=True)
+        elif e.code & 0xFF00 and f"warning {what}" not in self._seen:
+            self._seen.add(f"warning {what}")
+            self.warnings.append((self.clock.now(), what))
+            log.warning("canopen402: %s (a warning: not a fault)", what)
 
     # -- faults ----------------------------------------------------------------------------------------
     def _set_fault(self, msg: str, from_bus: bool = False) -> None:
-        """Latch a fault (the first message is kept) and command zero velocity + quick stop at once.
-
-        From a bus callback (``from_bus``) the halt is sent without waiting for the drives' answers; the cycle
-        repeats it every period from then on."""
+        """Latch a fault (the first message is kept) and send zero velocity + quick stop to every drive at once
+        (acting at the next SYNC, at most a period away; the cycle repeats it every period from then on)."""
         with self._fault_lock:
             if msg not in self._seen:  # a condition that persists is logged once
                 self._seen.add(msg)
@@ -516,28 +662,14 @@ class CANopen402Robot(Robot):
         if first:
             log.error("%s", msg)
             self.stop_times.append(self.clock.now())
-            self._halt(wait=not from_bus)
+            self._halt()
 
-    def _halt(self, wait: bool) -> None:
-        """Zero target velocity and quick stop to every drive, then SYNC (and, with ``wait``, up to one period
-        for the TPDOs); never raises."""
+    def _halt(self) -> None:
+        """Zero target velocity and quick stop to every drive (RPDOs, acted on at the next SYNC); never raises."""
         try:
-            if wait:
-                with self._cycle_lock:
-                    self._exchange([(QUICK_STOP, 0)] * len(self._rpdo), self._halt_wait_s(), allow_faulted=True)
-                return
-            with self._tx_lock:
-                for m in self._rpdo:
-                    m[0x6040].raw = QUICK_STOP
-                    m[0x60FF].raw = 0
-                    m.transmit()
-                if self.network is not None:
-                    self.network.sync.transmit()
+            self._send_rpdos([(QUICK_STOP, 0)] * len(self._rpdo), allow_faulted=True)
         except Exception as exc:
             log.warning("canopen402: sending quick stop failed: %s", exc)
-
-    def _halt_wait_s(self) -> float:
-        return min(self._period, self.options.pdo_timeout_s)
 
     def _check_links(self) -> None:
         """Heartbeat ages (wall time: bus traffic is real even on a simulated clock)."""
@@ -577,10 +709,11 @@ class CANopen402Robot(Robot):
             self._armed = False
             self._cmd = (np.zeros(6), "base")
             try:
-                self._exchange([(DISABLE_VOLTAGE, 0)] * len(self._nodes), self.options.pdo_timeout_s, True)
+                self._send_rpdos([(DISABLE_VOLTAGE, 0)] * len(self._nodes), allow_faulted=True)
+                self._sync(self.options.pdo_timeout_s)
                 self._enable()
             except Exception:
-                self._halt(wait=True)  # drives already re-enabled must not stay so while another is faulted
+                self._halt()  # drives already re-enabled must not stay so while another is faulted
                 raise
             finally:
                 self._armed = True
@@ -590,28 +723,47 @@ class CANopen402Robot(Robot):
                 self._drive_faults.clear()
 
     # -- control cycle ---------------------------------------------------------------------------------
-    def _exchange(self, cmds: list[tuple[int, int]], wait_s: float, allow_faulted: bool = False) -> bool:
-        """RPDO (controlword, target velocity) to every drive, SYNC, then wait for every TPDO."""
+    def _sync(self, wait_s: float) -> bool:
+        """The master's heartbeat when due, SYNC, then wait for every TPDO (sampled at this SYNC); whether
+        every drive answered in time."""
+        assert self.network is not None
         with self._tpdo_lock:
             self._awaiting = set(range(len(self._nodes)))
             self._tpdo_event.clear()
         try:
             with self._tx_lock:
-                if self._fault is not None and not allow_faulted:
-                    return False
-                for m, (cw, vel) in zip(self._rpdo, cmds, strict=True):
-                    m[0x6040].raw = cw
-                    m[0x60FF].raw = vel
-                    m.transmit()
-                assert self.network is not None
+                now = self.clock.now()
+                if now + 0.5 * self._period >= self._next_heartbeat_t:  # at the cycle nearest its due time
+                    self.network.send_message(0x700 + self.options.master_node_id, [c4.NMT_OPERATIONAL])
+                    self._next_heartbeat_t = now + self.options.master_heartbeat_period_ms / 1000.0
                 self.network.sync.transmit()
-                self._last_cw = [cw for cw, _ in cmds]
         except can.CanError as exc:
             self._set_fault(f"canopen402: bus error: {type(exc).__name__}: {exc}")
             return False
-        return self._tpdo_event.wait(wait_s)
+        if not self._tpdo_event.wait(wait_s):
+            return False
+        with self._tpdo_lock:
+            self._history.append(self._counts.copy())
+        return True
 
-    def _joint_counts_per_s(self, q: np.ndarray) -> np.ndarray:
+    def _send_rpdos(self, cmds: list[tuple[int, int]], allow_faulted: bool = False) -> None:
+        """RPDO (controlword, target velocity) to every drive, acted on at the next SYNC (synchronous RPDOs:
+        their order on the bus, or a SYNC overtaking them, does not matter). Once faulted, only a quick stop
+        goes out, whoever sends."""
+        try:
+            with self._tx_lock:
+                if self._fault is not None and not allow_faulted:
+                    cmds = [(QUICK_STOP, 0)] * len(cmds)
+                for m, (cw, vel) in zip(self._rpdo, cmds, strict=True):
+                    m[c4.CONTROLWORD].raw = cw
+                    m[c4.TARGET_VELOCITY].raw = vel
+                    m.transmit()
+                self._last_cw = [cw for cw, _ in cmds]
+        except can.CanError as exc:
+            self._set_fault(f"canopen402: bus error: {type(exc).__name__}: {exc}")
+
+    def _joint_velocities(self, q: np.ndarray) -> np.ndarray:
+        """0x60FF of each drive (drive units) for the held twist at joint angles ``q``."""
         twist, frame = self._cmd
         if self.clock.now() - self._cmd_t > self.options.command_timeout_s:
             twist = np.zeros(6)  # watchdog: the loop stopped commanding
@@ -624,31 +776,24 @@ class CANopen402Robot(Robot):
             self.kin, q, twist, frame, self.limits, 2 * self._period, o.damping, o.damping_threshold
         )
         self.last_command = cmd
-        counts = np.rint(cmd.qd_rad_s * self._cpr * self._vel_factor)
-        return np.clip(counts, *_INT32).astype(np.int64)
+        units = np.rint(cmd.qd_rad_s * self._cpr * self._units)
+        return np.clip(units, *_INT32).astype(np.int64)
 
     def _cycle(self) -> None:
-        """One control cycle: held twist -> joint velocities -> RPDO + SYNC -> TPDO -> checks; faulted: the
-        quick stop again."""
+        """One control cycle: SYNC -> TPDOs (positions, states) -> checks -> joint velocities of the held twist
+        at the positions just measured -> RPDOs (acted on at the next SYNC); faulted: the quick stop again."""
         with self._cycle_lock:
             self._check_links()
-            if self._fault is not None:
-                self._halt(wait=True)
-                self._check_states()
-                return
-            vel = self._joint_counts_per_s(self.joint_positions())
-            self._transfer([(ENABLE_OPERATION, int(v)) for v in vel])
-
-    def _transfer(self, cmds: list[tuple[int, int]]) -> None:
-        """Exchange + the checks of the answer: TPDO ages, drive states."""
-        if self._exchange(cmds, self.options.pdo_timeout_s):
-            self._samples += 1
-        elif self._fault is None:
-            late = time.monotonic() - self._tpdo_time > self.options.pdo_timeout_s
-            if late.any():
-                nodes = [self.node_ids[i] for i in np.flatnonzero(late)]
+            answered = self._sync(self.options.pdo_timeout_s if self._fault is None else self._period)
+            if not answered and self._fault is None:
+                nodes = sorted(self.node_ids[i] for i in self._awaiting)
                 self._set_fault(f"canopen402: node(s) {nodes}: no TPDO within {self.options.pdo_timeout_s} s of SYNC")
-        self._check_states()
+            self._check_states()
+            if self._fault is not None:
+                self._halt()
+                return
+            vel = self._joint_velocities(self.joint_positions())
+            self._send_rpdos([(ENABLE_OPERATION, int(v)) for v in vel])
 
     def _run(self) -> None:
         """The cycle thread: one cycle per control period of the run's clock."""
@@ -657,6 +802,7 @@ class CANopen402Robot(Robot):
                 self._cycle()
             except Exception as exc:
                 self._set_fault(f"canopen402: control cycle failed: {type(exc).__name__}: {exc}")
+            self._cycling.set()
 
     def _guarded(self, call: str, fn: Callable[[], Any]) -> Any:
         """Run a public call; an unexpected exception latches a fault (quick stop) before propagating."""
@@ -692,17 +838,15 @@ class CANopen402Robot(Robot):
         self._guarded("send_velocity", _send)
 
     def stop(self) -> None:
-        """Zero velocity now (quick stop again when faulted), not waiting for the next cycle; never raises."""
+        """Zero velocity (quick stop when faulted) to every drive now, acting at the next SYNC, not waiting for
+        the cycle; never raises."""
         try:
             self._cmd = (np.zeros(6), "base")
             self._cmd_t = self.clock.now()
             if not self.is_open:
                 return
             self.stop_times.append(self.clock.now())
-            if self._fault is not None:
-                self._halt(wait=True)
-                return
             with self._cycle_lock:
-                self._transfer([(ENABLE_OPERATION, 0)] * len(self._nodes))
+                self._send_rpdos([(ENABLE_OPERATION, 0)] * len(self._nodes))
         except Exception as exc:
             log.warning("canopen402: stop: %s", exc)

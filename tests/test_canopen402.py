@@ -61,8 +61,11 @@ def _options(channel: str, **over: Any) -> CANopen402Options:
         "joints": _joints(),
         "dh": DH,
         "heartbeat_period_ms": 20,
-        "heartbeat_timeout_s": 0.5,  # wall time, like pdo_timeout_s: generous, the test machine may be loaded
+        # wall time on a wall clock: generous, the test machine may be loaded (on a simulated clock the drives'
+        # consumer of the master heartbeat runs on it, and only pdo and heartbeat timeouts are wall time)
+        "heartbeat_timeout_s": 0.5,
         "pdo_timeout_s": 0.5,
+        "master_heartbeat_timeout_ms": 500,
     }
     raw.update(over)
     return CANopen402Options.model_validate(raw)
@@ -195,15 +198,21 @@ def test_frames_follow_cia402(rig) -> None:
         # PDO mapping (CiA 301 procedure): RPDO1 = 0x6040 (16 bit) + 0x60FF (32), TPDO1 = 0x6041 + 0x6064
         assert writes[(0x1600, 1)] == 0x60400010 and writes[(0x1600, 2)] == 0x60FF0020 and writes[(0x1600, 0)] == 2
         assert writes[(0x1A00, 1)] == 0x60410010 and writes[(0x1A00, 2)] == 0x60640020 and writes[(0x1A00, 0)] == 2
-        assert writes[(0x1400, 1)] == 0x200 + nid and writes[(0x1800, 1)] == 0x180 + nid
+        # TPDO COB-ID with bit 30 set: no remote transmission request (a drive without RTR refuses bit 30 clear)
+        assert writes[(0x1400, 1)] == 0x200 + nid and writes[(0x1800, 1)] == (0x180 + nid) | 1 << 30
         assert writes[(0x1400, 2)] == 1 and writes[(0x1800, 2)] == 1  # synchronous, every SYNC
         # mode confirmed by reading 0x6061 (upload request 0x40) and its answer 9
         reads = [m for m in f if m.arbitration_id == 0x600 + nid and m.data[0] == 0x40]
         assert any(m.data[1:4] == bytearray([0x61, 0x60, 0]) for m in reads)
         answers = [m for m in f if m.arbitration_id == 0x580 + nid and m.data[1:4] == bytearray([0x61, 0x60, 0])]
         assert answers and answers[-1].data[4] == 9
-        # everything configured by SDO in pre-operational, before the NMT start
-        assert nmt[0] < min(k for k, *_ in sdo) and max(k for k, *_ in sdo) < start[0]
+        # everything configured by SDO in pre-operational, before the NMT start; at close, once the drive is
+        # shut down, its heartbeat consumer is switched off before the NMT stop
+        config = [k for k, i, *_ in sdo if i != 0x1016 or (writes[(0x1016, 1)] != 0 and k < start[0])]
+        assert nmt[0] < min(config) and max(config) < start[0]
+        off = [k for k, i, sub, v in sdo if (i, sub, v) == (0x1016, 1, 0)]
+        shutdown = [k for k in _positions(f, lambda m, n=nid: m.arbitration_id == 0x200 + n) if f[k].data[0] == 0x06]
+        assert len(off) == 1 and shutdown and shutdown[-1] < off[0] < stop[0]
         # controlwords on RPDO 0x200+id: shutdown -> switch on -> enable operation ... shutdown at close
         rpdo_pos = _positions(f, lambda m, n=nid: m.arbitration_id == 0x200 + n)
         assert start[0] < rpdo_pos[0] and rpdo_pos[-1] < stop[0]
@@ -219,16 +228,24 @@ def test_frames_follow_cia402(rig) -> None:
         assert hb == [0, 0x7F, 5, 4]
         assert hb_at[-1] > stop[0]
         assert sim.drives[nid - 1].node.nmt.state == "STOPPED"
-    # each cycle: one RPDO per node, then one SYNC (0x80, no data), then the TPDOs
+    # each SYNC (0x80, no data) is answered by the TPDO of every node, and the RPDOs go out after those TPDOs,
+    # to act at the next SYNC: one per node and cycle (opening and closing send their own before a SYNC)
+    _check_cycles(f, ids)
+
+
+def _check_cycles(f: list[can.Message], ids: list[int], transitions: int = 2) -> None:
     syncs = _positions(f, lambda m: m.arbitration_id == 0x80)
     assert syncs and all(len(f[k].data) == 0 for k in syncs)
+    odd = 0
     for a, b in itertools.pairwise(syncs):
-        between = [f[k].arbitration_id for k in range(a + 1, b)]
-        assert sorted(c for c in between if 0x200 < c < 0x280) == [0x200 + n for n in ids]
-        assert sorted(c for c in between if 0x180 < c < 0x200) == [0x180 + n for n in ids]
-        assert max(k for k in range(a + 1, b) if 0x180 < f[k].arbitration_id < 0x200) < min(
-            k for k in range(a + 1, b) if 0x200 < f[k].arbitration_id < 0x280
-        )
+        between = [(k, f[k].arbitration_id) for k in range(a + 1, b)]
+        tpdo = [(k, c) for k, c in between if 0x180 < c < 0x200]
+        rpdo = [(k, c) for k, c in between if 0x200 < c < 0x280]
+        assert sorted(c for _, c in tpdo) == [0x180 + n for n in ids]
+        if rpdo:
+            assert max(k for k, _ in tpdo) < min(k for k, _ in rpdo)
+        odd += sorted(c for _, c in rpdo) != [0x200 + n for n in ids]
+    assert odd <= transitions
 
 
 def test_ee_twist_moves_the_pose_as_the_jacobian_predicts(rig) -> None:
@@ -245,30 +262,35 @@ def test_ee_twist_moves_the_pose_as_the_jacobian_predicts(rig) -> None:
     for _ in range(n):
         r.clock.advance(FRAME_S)
         robot.send_velocity(twist, "ee")
-    # each cycle solved the twist at the joint angles it measured: J(q) qd = twist, and that went on the bus
+    # each cycle solved the twist at the joint angles it had just measured: J(q) qd = twist, sent on the bus
     qd = robot.last_command.qd_rad_s
-    np.testing.assert_allclose(robot.kin.jacobian(robot.joint_positions(), "ee") @ qd, twist, atol=5e-5)
+    np.testing.assert_allclose(robot.kin.jacobian(robot.joint_positions(), "ee") @ qd, twist, atol=1e-10)
     sent = [_rpdo(r.drain(), nid)[-1] for nid in robot.node_ids]
     assert all(cw == 0x0F for cw, _ in sent)
     np.testing.assert_allclose([v for _, v in sent], qd * robot._cpr, atol=0.5)
-    # the commanded constant body twist, to first order, from the first cycle after the command on
+    # the commanded constant body twist, to first order: computed at the first cycle after the command, it acts
+    # from the SYNC after that (synchronous RPDO)
     T1 = robot.pose()
-    expect = geo.integrate_body_twist(T0, twist, n * FRAME_S - period)
+    expect = geo.integrate_body_twist(T0, twist, n * FRAME_S - 2 * period)
     np.testing.assert_allclose(T1[:3, 3], expect[:3, 3], atol=1e-4)
     assert np.linalg.norm(geo.theta_u(expect[:3, :3].T @ T1[:3, :3])) < 1e-4
     assert np.linalg.norm(T1[:3, 3] - T0[:3, 3]) > 0.004  # it did move
     # the world (synthetic images) sees the same arm
     np.testing.assert_allclose(r.world.true_base_T_ee(), T1, atol=1e-5)
-    # stopped at once, then a base-frame twist moves the flange origin along base axes
+    # stopped at the next SYNC, then a base-frame twist moves the flange origin along base axes
     robot.stop()
+    r.clock.advance(period)
     T1 = robot.pose()
     robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
     r.clock.advance(0.2)
     T2 = robot.pose()
-    np.testing.assert_allclose(T2[:3, 3] - T1[:3, 3], [0.0, 0.0, 0.01 * (0.2 - period)], atol=5e-6)
-    robot.stop()
+    np.testing.assert_allclose(T2[:3, 3] - T1[:3, 3], [0.0, 0.0, 0.01 * (0.2 - 2 * period)], atol=5e-6)
+    robot.stop()  # zero velocity from the next SYNC on: one more period of motion at most
+    r.clock.advance(period)
+    T3 = robot.pose()
+    assert np.linalg.norm(T3[:3, 3] - T2[:3, 3]) <= 0.01 * period + 1e-6
     r.clock.advance(0.2)
-    np.testing.assert_allclose(robot.pose(), T2, atol=1e-6)
+    np.testing.assert_allclose(robot.pose(), T3, atol=1e-6)
     assert robot.fault() is None
 
 
@@ -299,9 +321,10 @@ def test_profile_velocity_mode_ramps(rig) -> None:
     assert r.sim.drive_state(1) == "OPERATION ENABLED"
     T0 = r.robot.pose()
     r.robot.send_velocity(np.array([0, 0, 0.02, 0, 0, 0]), "base")
-    r.clock.advance(0.01)
+    r.clock.advance(0.02)
     dz_early = r.robot.pose()[2, 3] - T0[2, 3]
-    assert 0 < dz_early < 0.02 * 0.01 * 0.9  # still accelerating on the ramp
+    moving_s = 0.02 - 2 * r.robot.control_period_s  # from the SYNC after the first cycle that had the command
+    assert 0 < dz_early < 0.02 * moving_s * 0.9  # still accelerating on the ramp
 
 
 def test_joint_limit_holds_the_joint(rig) -> None:
@@ -417,6 +440,7 @@ def test_exception_inside_a_driver_call_latches_a_fault(rig) -> None:
         robot.pose()
     assert "ZeroDivisionError in pose(): bad kinematics" in (robot.fault() or "")
     assert robot.stop_times == [pytest.approx(r.clock.now())]
+    r.clock.advance(robot.control_period_s)  # the quick stop went out at once and acts at the next SYNC
     _halt_frames_after(r.drain(), k0, robot.node_ids)
     with pytest.raises(RobotFault):
         robot.send_velocity(np.zeros(6), "ee")
@@ -465,7 +489,7 @@ def test_fault_reset_is_confirmed_and_motion_resumes(rig) -> None:
     T0 = robot.pose()
     robot.send_velocity(np.array([0, 0, 0.01, 0, 0, 0]), "base")
     r.clock.advance(0.1)
-    assert robot.pose()[2, 3] - T0[2, 3] == pytest.approx(0.01 * (0.1 - robot.control_period_s), abs=5e-6)
+    assert robot.pose()[2, 3] - T0[2, 3] == pytest.approx(0.01 * (0.1 - 2 * robot.control_period_s), abs=5e-6)
 
 
 def test_vendor_eds_file_describes_the_drives(tmp_path) -> None:
@@ -477,7 +501,7 @@ def test_vendor_eds_file_describes_the_drives(tmp_path) -> None:
         T0 = r.robot.pose()
         r.robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
         r.clock.advance(0.1)
-        dz = 0.01 * (0.1 - r.robot.control_period_s)
+        dz = 0.01 * (0.1 - 2 * r.robot.control_period_s)
         assert r.robot.pose()[2, 3] - T0[2, 3] == pytest.approx(dz, abs=5e-6)
     finally:
         r.close()
@@ -584,3 +608,223 @@ def test_options_are_validated() -> None:
         _sim_options(ch, faults=[{"kind": "emcy", "at_s": 1.0, "node_id": 9}])
     ok = _sim_options(ch, faults=[{"kind": "emcy", "at_s": 1.0, "node_id": 2}, {"kind": "bus_error", "at_s": 2.0}])
     assert [f.kind for f in ok.faults] == ["emcy", "bus_error"]
+
+
+# -- issue 14: the drives without their master, units, strict drives, frame order, standstill, EMCY severity --
+def test_the_drives_watch_the_master(rig) -> None:
+    """Each drive gets a heartbeat consumer on the master (0x1016), quick stop as its reaction to losing it
+    (0x6007 = 3) and the configured quick stop option (0x605A); the master's heartbeat (0x700 + master id,
+    state OPERATIONAL) comes from the control cycle, at its period of the run's clock."""
+    r = rig(quick_stop_option=5, master_heartbeat_period_ms=20, master_heartbeat_timeout_ms=80)
+    r.robot.open()
+    k0 = len(r.drain())
+    r.clock.advance(1.0)
+    f = r.drain()
+    for nid in r.robot.node_ids:
+        writes = {(i, s): v for _, i, s, v in _sdo_downloads(f, nid)}
+        assert writes[(0x1016, 1)] == (127 << 16) | 80
+        assert writes[(0x6007, 0)] == 3 and writes[(0x605A, 0)] == 5
+        assert r.sim.drive(nid).consumer == (127, 0.08)
+    hb = [m for m in f[k0:] if m.arbitration_id == 0x77F]
+    assert {bytes(m.data) for m in hb} == {b"\x05"}
+    assert abs(len(hb) - 50) <= 1  # every 20 ms of the run's clock
+
+
+def _moving_rig(rig, **over: Any) -> Any:
+    """An open rig whose arm moves (every joint) under a twist held by the loop."""
+    r = rig(**over)
+    r.robot.open()
+    twist = np.array([0.02, -0.01, 0.015, 0.05, -0.04, 0.08])
+    for _ in range(5):
+        r.robot.send_velocity(twist, "ee")
+        r.clock.sleep(FRAME_S) if isinstance(r.clock, SimClock) else time.sleep(FRAME_S)
+    assert all(abs(d.velocity) > 0 for d in r.sim.drives)
+    return r
+
+
+def _kill_master(robot: CANopen402Robot) -> None:
+    """The master dies or hangs: its cycle, and with it its heartbeat, stops; nothing else is sent."""
+    robot._stop_thread.set()
+    assert robot._thread is not None
+    robot._thread.join()
+
+
+def test_master_killed_every_drive_quick_stops_within_its_consumer_time(rig) -> None:
+    """Master kill on the simulated clock: each drive quick-stops exactly when its consumer time (0x1016) has
+    passed since the master's last heartbeat (0x6007 = quick stop), sends EMCY 0x8130, and decelerates on the
+    quick-stop ramp (0x6085) to rest; before the fix the drives held their last velocity for ever."""
+    r = _moving_rig(rig, master_heartbeat_timeout_ms=100, quick_stop_deceleration_deg_s2=720.0)
+    k0 = len(r.drain())
+    _kill_master(r.robot)
+    t_kill = r.clock.now()
+    speeds = [abs(d.target / d.units) for d in r.sim.drives]  # CSV: the velocity the last SYNC set
+    for _ in range(50):
+        r.clock.advance(0.01)
+    f = r.drain()[k0:]
+    for d, v in zip(r.sim.drives, speeds, strict=True):
+        assert d.consumer_last is not None and d.consumer_last <= t_kill
+        assert d.consumer_timeout_at == pytest.approx(d.consumer_last + 0.1)
+        assert d.consumer_timeout_at - t_kill <= 0.1 + 1e-9
+        assert d.state == "QUICK STOP ACTIVE" and d.velocity == 0.0
+        decel = d.raw(0x6085) / d.units  # counts/s^2
+        assert d.stopped_at - d.consumer_timeout_at == pytest.approx(v / decel, abs=1e-9)
+        emcy = [m for m in f if m.arbitration_id == 0x80 + d.id]
+        assert emcy and struct.unpack_from("<HB", bytes(emcy[0].data)) == (0x8130, 0x11)
+    before = r.sim.positions_counts().copy()
+    r.clock.advance(0.5)
+    r.sim.sync()
+    np.testing.assert_array_equal(r.sim.positions_counts(), before)
+
+
+def test_master_killed_on_the_wall_clock(rig) -> None:
+    """The same with real threads and time: the drives react on their own within a firmware tick."""
+    r = _moving_rig(rig, clock=WallClock(), master_heartbeat_timeout_ms=200)
+    _kill_master(r.robot)
+    t_kill = r.clock.now()
+    deadline = t_kill + 3.0
+    while any(d.stopped_at is None for d in r.sim.drives) and r.clock.now() < deadline:
+        time.sleep(0.01)
+    for d in r.sim.drives:
+        assert d.consumer_timeout_at is not None and d.consumer_timeout_at - t_kill <= 0.2 + 1e-6
+        assert d.state == "QUICK STOP ACTIVE" and d.stopped_at is not None
+        assert d.stopped_at - t_kill <= 0.2 + 0.1  # consumer time, then the ramp (a few ms at these speeds)
+
+
+def test_a_velocity_unit_mismatch_is_refused_at_open(rig) -> None:
+    """Drive 3 works in rpm (0x60A9 = 0x00B44700), the config says counts/s: refused before anything moves
+    (before the fix, 0x60FF went out in counts/s: 2184 times too fast on a 17-bit encoder)."""
+    r = rig(sim={"joints": _joints({2: {"velocity_unit": "rpm"}})})
+    with pytest.raises(DriverError) as info:
+        r.robot.open()
+    msg = str(info.value)
+    assert "node 3: velocity unit mismatch: the drive's 0x60A9 is rpm (0x00B44700, drive)" in msg
+    assert "joints.2.velocity_unit is counts_per_s" in msg and "\n" not in msg
+    assert not r.robot.is_open
+    assert not any(0x200 < m.arbitration_id < 0x280 for m in r.drain())  # no RPDO: nothing was enabled
+
+
+def test_rpm_drives_get_rpm_and_their_ramps_in_rpm_per_s(rig) -> None:
+    """Drives in 0.001 rpm: target velocities and the ramps go out in that unit, and the arm moves as commanded."""
+    joints = _joints({i: {"velocity_unit": "rpm", "velocity_unit_exponent": -3} for i in range(6)})
+    r = rig(joints=joints, sim={"joints": joints}, quick_stop_deceleration_deg_s2=720.0)
+    robot = r.robot
+    robot.open()
+    writes = {(i, s): v for _, i, s, v in _sdo_downloads(r.drain(), 1)}
+    assert writes[(0x6085, 0)] == round(720 / 360 * GEAR * 60 * 1000)  # joint 2 rev/s^2 = motor 12000 rpm/s
+    T0 = robot.pose()
+    robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+    r.clock.advance(0.2)
+    np.testing.assert_allclose(robot.pose()[:3, 3] - T0[:3, 3], [0, 0, 0.01 * (0.2 - 2 * robot.control_period_s)],
+                               atol=5e-6)  # fmt: skip
+    qd = robot.last_command.qd_rad_s
+    sent = [v for _, v in (_rpdo(r.drain(), nid)[-1] for nid in robot.node_ids)]
+    np.testing.assert_allclose(sent, np.rint(qd * robot._cpr * 60 / CPR * 1000), atol=0.5)
+
+
+def test_units_the_drive_does_not_report_cannot_be_assumed(rig) -> None:
+    """A drive without 0x60A9 (nor an EDS saying it): only counts/s can be assumed; rpm is refused."""
+    joints = _joints({0: {"velocity_unit": "rpm"}})
+    r = rig(joints=joints, sim={"si_units": False, "joints": joints})
+    with pytest.raises(DriverError, match=r"node 1 does not report its velocity unit .*only counts_per_s"):
+        r.robot.open()
+    ok = rig(sim={"si_units": False})
+    ok.robot.open()
+    assert ok.robot.fault() is None
+
+
+def test_an_encoder_resolution_mismatch_is_refused(rig) -> None:
+    r = rig(sim={"joints": _joints({4: {"counts_per_rev": 4096}})})
+    match = r"node 5: encoder resolution 0x608F is 4096/1 counts per motor turn \(drive\), but joints\.4\."
+    with pytest.raises(DriverError, match=match):
+        r.robot.open()
+
+
+def test_the_strict_drive_refuses_what_demanding_hardware_refuses(rig) -> None:
+    """The strict double: TPDO COB-IDs allowing RTR refused (abort 0x06090030), no PDO 3/4 (0x06020000), a slow
+    mode switch; the driver opens on it (before the fix it wrote bit 30 clear and disabled PDO 3/4: refused)."""
+    r = rig(sim={"pdos": 2, "refuse_rtr_tpdo": True, "mode_switch_s": 0.05})
+    net = canopen.Network(can.Bus(interface="virtual", channel=r.channel))
+    net.connect()
+    try:
+        node = net.add_node(1, cia402.object_dictionary(1))
+        with pytest.raises(canopen.sdo.SdoAbortedError) as refused:
+            node.sdo.download(0x1800, 1, struct.pack("<I", 0x181 | 1 << 31))  # invalid, but RTR allowed
+        assert refused.value.code == 0x06090030
+        with pytest.raises(canopen.sdo.SdoAbortedError) as missing:
+            node.sdo.upload(0x1402, 1)
+        assert missing.value.code == 0x06020000
+    finally:
+        net.disconnect()
+    k0 = len(r.drain())
+    t0 = time.monotonic()
+    r.robot.open()
+    assert time.monotonic() - t0 >= 0.05  # 0x6061 showed the new mode only after the switch time
+    f = r.drain()[k0:]
+    for nid in r.robot.node_ids:
+        tpdo_cobs = [v for _, i, s, v in _sdo_downloads(f, nid) if (i, s) == (0x1800, 1)]
+        assert tpdo_cobs and all(v & 1 << 30 for v in tpdo_cobs)
+    r.robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+    r.clock.advance(0.1)
+    assert r.robot.fault() is None
+
+
+def test_a_sync_overtaking_the_rpdos_does_not_split_the_joints(rig) -> None:
+    """An adapter with 3 transmit mailboxes: a SYNC queued with the RPDOs wins arbitration over the last two. The
+    RPDOs go out right after the TPDOs, a period before the next SYNC, so every joint takes its new velocity at
+    the same SYNC (before the fix joints 5 and 6 ran one cycle behind)."""
+    r = rig(sim={"adapter_tx_mailboxes": 3})
+    r.robot.open()
+    t0 = r.clock.now()
+    r.robot.send_velocity(np.array([0.01, 0.0, 0.0, 0.0, 0.05, 0.0]), "ee")
+    r.clock.advance(0.1)
+    r.robot.stop()
+    r.clock.advance(0.1)
+    starts = {min(t for t, v in d.target_changes if t > t0 and v != 0) for d in r.sim.drives}
+    stops = {max(t for t, v in d.target_changes if v == 0) for d in r.sim.drives}
+    assert len(starts) == 1 and len(stops) == 1, (starts, stops)
+
+
+def test_close_finds_standstill_despite_encoder_jitter(rig) -> None:
+    """Encoders jitter by +-2 counts: close still sees the arm at rest within a few cycles and shuts down (before
+    the fix it waited for two bit-identical samples, which never come, for the whole state_timeout_s)."""
+    r = rig(sim={"position_noise_counts": 2}, state_timeout_s=2.0)
+    r.robot.open()
+    r.robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+    r.clock.advance(0.1)
+    r.robot.stop()
+    r.robot.close()
+    f = r.drain()
+    rpdo2 = _positions(f, lambda m: m.arbitration_id == 0x202)
+    moving = max(k for k in rpdo2 if struct.unpack("<Hi", bytes(f[k].data))[1])
+    shutdown = min(k for k in rpdo2 if k > moving and f[k].data[0] == 0x06)
+    syncs = [k for k in _positions(f, lambda m: m.arbitration_id == 0x80) if moving < k < shutdown]
+    assert len(syncs) <= 12, len(syncs)  # 5 samples within the tolerance, and the ramp of a CSV drive is instant
+
+
+def test_a_warning_emcy_does_not_stop_the_arm(rig) -> None:
+    """An EMCY whose error register lacks the generic error bit (a temperature warning, 0x08) is logged as a
+    warning; the arm goes on (before the fix every EMCY latched a fault); an error EMCY still stops it."""
+    r = rig(sim={"faults": [{"kind": "emcy_warning", "at_s": 0.1, "node_id": 4},
+                            {"kind": "emcy", "at_s": 0.5, "node_id": 2}]})  # fmt: skip
+    robot = r.robot
+    robot.open()
+    T0 = robot.pose()
+    for _ in range(10):
+        robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+        r.clock.advance(FRAME_S)
+    assert robot.fault() is None
+    assert [m for _, m in robot.warnings] == ["node 4: EMCY 0x4210 (Temperature), error register 0x08"]
+    assert robot.pose()[2, 3] - T0[2, 3] > 0.003
+    with pytest.raises(RobotFault, match=r"node 2: EMCY 0x4210 .*error register 0x09"):
+        for _ in range(10):
+            r.clock.advance(FRAME_S)
+            robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+
+
+@pytest.mark.parametrize(
+    ("code", "register", "error"),
+    [(0x4210, 0x08, False), (0x4210, 0x09, True), (0x2310, 0x03, True), (0x8130, 0x10, True), (0x0000, 0x00, False),
+     (0xFF01, 0x80, False), (0xFF01, 0x81, True)],
+)  # fmt: skip
+def test_emcy_severity(code: int, register: int, error: bool) -> None:
+    assert cia402.emcy_is_error(code, register) is error

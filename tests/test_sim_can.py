@@ -131,21 +131,24 @@ def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[s
     nmt = [bytes(m.data) for m in frames if m.arbitration_id == 0]
     assert sorted(d for d in nmt if d[0] == 0x01) == [bytes([0x01, n]) for n in ids]
     assert sorted(d for d in nmt if d[0] == 0x02) == [bytes([0x02, n]) for n in ids]
-    # the process data, heartbeats (0x700+id) and SDO set-up left aside: RPDO to every node, SYNC, TPDO of every
-    # node, cycle after cycle, from the first SYNC to the last
+    # the process data, heartbeats (0x700+id) and SDO set-up left aside: every SYNC answered by the TPDO of every
+    # node, then the RPDOs to every node (in node order), acted on at the next SYNC; opening (enable steps) and
+    # closing (shutdown) send theirs just before a SYNC
     pdo = [m for m in frames if m.arbitration_id in (0x80, *rpdo_ids, *tpdo_ids)]
     syncs = [k for k, m in enumerate(pdo) if m.arbitration_id == 0x80]
     assert all(len(pdo[k].data) == 0 for k in syncs)
     n = len(ids)
-    assert syncs[0] == n and len(pdo) == len(syncs) * (2 * n + 1)
-    cycles = [pdo[k : k + 2 * n + 1] for k in range(0, len(pdo), 2 * n + 1)]
-    for cycle in cycles:
-        assert [m.arbitration_id for m in cycle[:n]] == rpdo_ids
-        assert cycle[n].arbitration_id == 0x80
-        assert sorted(m.arbitration_id for m in cycle[n + 1 :]) == tpdo_ids
-    # one control cycle per servo frame at least (sample + command)
+    cycles = [pdo[a + 1 : b] for a, b in itertools.pairwise(syncs)]
+    assert all(sorted(m.arbitration_id for m in c[:n]) == tpdo_ids for c in cycles)
+    sets = [len(c[n:]) // n for c in cycles]
+    assert all([m.arbitration_id for m in c[n:]] == rpdo_ids * k for c, k in zip(cycles, sets, strict=True))
+    # one set per cycle, but none at the end of enabling, one more for each stop() (zero velocity sent at once:
+    # at the end of the task and when the run closes) and for the shutdown at close
+    assert sum(k != 1 for k in sets) <= 4 and set(sets) <= {0, 1, 2, 3}
+    # the cycle ran at control_rate_hz of the simulated clock for the whole task, whatever the machine's speed
+    # (plus the SYNCs of the enable steps at open and of the standstill wait and shutdown at close)
     res: ServoResult = servo_runs["can"]
-    assert len(cycles) >= res.iterations
+    assert 0 <= len(syncs) - res.stop_time_s * opts.control_rate_hz <= 20
     rpdo = {i: [struct.unpack("<Hi", bytes(m.data)) for m in pdo if m.arbitration_id == 0x200 + i] for i in ids}
     tpdo = {i: [struct.unpack("<Hi", bytes(m.data)) for m in pdo if m.arbitration_id == 0x180 + i] for i in ids}
     for joint, q0_deg in zip(opts.joints, servo_runs["cfg"].sim.can_drives.initial_joints_deg, strict=True):
@@ -153,6 +156,8 @@ def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[s
         # controlwords: shutdown -> switch on -> enable operation, held through the run, shutdown at close
         assert [cw for cw, _ in itertools.groupby(cw for cw, _ in rpdo[nid])] == [0x06, 0x07, 0x0F, 0x06]
         states = [s for s, _ in itertools.groupby(decode_statusword(sw) for sw, _ in tpdo[nid])]
+        if states[0] == "SWITCH ON DISABLED":  # this drive's first step came a SYNC later: the SYNC overtook it
+            states = states[1:]
         assert states == ["READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED", "READY TO SWITCH ON"]
         # the run moved the joint by target velocities, and ended at zero velocity before the shutdown
         velocities = [v for cw, v in rpdo[nid] if cw == 0x0F]

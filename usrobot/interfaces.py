@@ -78,6 +78,11 @@ class Clock(abc.ABC):
         """Wait ``dt_s`` seconds of this clock's time."""
         self.sleep_until(self.now() + max(0.0, dt_s))
 
+    def hold_while(self, busy: Callable[[], bool]) -> Callable[[], None]:
+        """Hold time while ``busy()`` is true (a simulator's work in flight, e.g. frames not yet received);
+        returns what removes the hold. Real time does not wait: a no-op here."""
+        return lambda: None
+
     def every(self, period_s: float, stop: threading.Event) -> Iterator[float]:
         """For a periodic thread (a driver's control cycle): yield this clock's time once per period, the first
         time at once, until ``stop`` is set. A period that starts late is not made up for (no bursts)."""
@@ -128,7 +133,9 @@ class SimClock(Clock):
     Periodic threads (``every``) run in lockstep with it, as a simulator steps its plug-ins: time that moves
     past a thread's due time stops there, lets that thread do its period's work and waits until it has (each
     due time in turn, earliest first, ties in registration order), so a driver's control cycle runs at its
-    rate of simulated time whatever the speed of the machine. Only the run's own thread moves time.
+    rate of simulated time whatever the speed of the machine. Time also holds while a ``hold_while`` predicate
+    is true (simulated hardware still handling frames sent at this instant). Only the run's own thread moves
+    time.
     """
 
     simulated: ClassVar[bool] = True
@@ -138,12 +145,15 @@ class SimClock(Clock):
     STOP_POLL_S: ClassVar[float] = 0.01
     #: a due time this close after the time slept to counts as reached (sums of frame periods drift by ulps)
     EPS_S: ClassVar[float] = 1e-9
+    #: wall seconds between two looks at the ``hold_while`` predicates
+    HOLD_POLL_S: ClassVar[float] = 0.0002
 
     def __init__(self, start_s: float = 0.0) -> None:
         self._t = float(start_s)
         self._lock = threading.Lock()
         self._idle = threading.Condition(self._lock)  #: notified when a periodic thread finished a period
         self._tickers: list[_Ticker] = []
+        self._holds: list[Callable[[], bool]] = []
         self._order = itertools.count()
 
     def now(self) -> float:
@@ -166,14 +176,34 @@ class SimClock(Clock):
                 self._t = float(t_s)
 
     def _wait_idle(self) -> None:
-        """Wait (lock held) until no periodic thread is doing a period."""
-        waited = 0.0
-        while any(tk.running for tk in self._tickers):
-            if not self._idle.wait(self.STALL_WARNING_S):
-                waited += self.STALL_WARNING_S
-                busy = [tk.thread.name for tk in self._tickers if tk.running]
-                log.warning("SimClock: periodic thread(s) %s busy for %.0f s of wall time at t = %.3f s",
-                            busy, waited, self._t)  # fmt: skip
+        """Wait (lock held) until no periodic thread is doing a period and nothing holds time."""
+        t0 = time.monotonic()
+        warned = 0
+        while True:
+            busy = [tk.thread.name for tk in self._tickers if tk.running]
+            if busy:
+                self._idle.wait(self.STALL_WARNING_S)
+            elif any(hold() for hold in self._holds):
+                busy = ["hold_while"]
+                self._idle.wait(self.HOLD_POLL_S)
+            else:
+                return
+            waited = time.monotonic() - t0
+            if waited > self.STALL_WARNING_S * (warned + 1):
+                warned += 1
+                log.warning("SimClock: %s busy for %.0f s of wall time at t = %.3f s", busy, waited, self._t)
+
+    def hold_while(self, busy: Callable[[], bool]) -> Callable[[], None]:
+        with self._lock:
+            self._holds.append(busy)
+
+        def release() -> None:
+            with self._lock:
+                if busy in self._holds:
+                    self._holds.remove(busy)
+                self._idle.notify_all()
+
+        return release
 
     def advance(self, dt_s: float) -> None:
         """Move simulated time forward by ``dt_s``."""

@@ -21,6 +21,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from typing import Any
 
 import can
@@ -49,13 +50,21 @@ _SLOW_DOWN_RAMP = (1, 5)
 
 
 class _DrivesBus(can.BusABC):
-    """The drives' side of the bus: while the master's adapter is bus-off nothing passes either way."""
+    """The drives' side of the bus: while the master's adapter is bus-off nothing passes either way.
 
-    def __init__(self, inner: can.BusABC, off: Any) -> None:
+    ``busy()`` is true from the moment a frame reaches the drives' queue until they have handled it (the
+    notifier asks for the next one), so that simulated time holds while frames are in flight (zero latency)."""
+
+    def __init__(self, inner: can.interfaces.virtual.VirtualBus, off: Any) -> None:
         self._inner = inner
         self._off = off
+        self._handed_out = False
         self.channel_info = f"{inner.channel_info} (simulated CiA 402 drives)"
         super().__init__(channel=getattr(inner, "channel", None))
+
+    def busy(self) -> bool:
+        """Frames received but not handled yet (python-can's virtual queue counts every put until task_done)."""
+        return self._inner.queue.unfinished_tasks > 0
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if not self._off():
@@ -66,7 +75,11 @@ class _DrivesBus(can.BusABC):
         self._inner.send(msg)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self._handed_out:  # the notifier asks for the next frame: the previous one is handled
+            self._handed_out = False
+            self._inner.queue.task_done()
         msg = self._inner.recv(timeout)
+        self._handed_out = msg is not None
         return (None if msg is not None and self._off() else msg), False
 
     def shutdown(self) -> None:
@@ -112,9 +125,14 @@ class _Drive:
         #: heartbeat consumer (0x1016): (producer id, time s); the run-clock time of its last heartbeat heard
         self.consumer: tuple[int, float] | None = None
         self.consumer_last: float | None = None
-        #: run-clock times: of the heartbeat consumer timeout, and of standstill after the quick stop it caused
+        #: run-clock times: of the heartbeat consumer timeout (and when the drive acted on it: its next tick or
+        #: SYNC), of the last entry into QUICK STOP ACTIVE, and of the standstill that ended it
         self.consumer_timeout_at: float | None = None
+        self.consumer_reacted_at: float | None = None
+        self.quick_stop_at: float | None = None
         self.stopped_at: float | None = None
+        #: (run-clock time it took effect, new 0x60FF), the latest ones, for tests
+        self.target_changes: deque[tuple[float, int]] = deque(maxlen=1000)
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
 
@@ -189,6 +207,8 @@ class _Drive:
         elif index == c4.CONTROLWORD:
             self._command(value)
         elif index == c4.TARGET_VELOCITY:
+            if value != self.target:
+                self.target_changes.append((self.chain.clock.now(), value))
             self.target = value
         elif index == c4.MODES_OF_OPERATION:
             if value in o.supported_modes:  # an unsupported mode is stored but not taken: 0x6061 tells
@@ -237,10 +257,12 @@ class _Drive:
         return self._mapped[map_index]
 
     # -- CiA 402 state machine -------------------------------------------------------------------------
-    def _command(self, cw: int) -> None:
+    def _command(self, cw: int, t: float | None = None) -> None:
         prev, self.controlword = self.controlword, cw
         was = self.state
         self.state = c4.drive_transition(was, cw, prev, self.raw(c4.QUICK_STOP_OPTION), self.fault_condition)
+        if self.state == c4.QUICK_STOP_ACTIVE and was != c4.QUICK_STOP_ACTIVE:
+            self.quick_stop_at, self.stopped_at = self.chain.clock.now() if t is None else t, None
         if was == c4.FAULT and self.state != c4.FAULT:  # fault reset
             self.error_code = self.error_register = 0
             self.node.emcy.reset()
@@ -284,6 +306,7 @@ class _Drive:
     def consumer_timeout(self, t: float) -> None:
         """No heartbeat of the master within the consumer time: EMCY 0x8130, then the 0x6007 reaction."""
         self.consumer_timeout_at = t
+        self.consumer_reacted_at = self.chain.clock.now()
         self.error_register |= c4.ERR_GENERIC | c4.ERR_COMMUNICATION
         self._emcy(c4.EMCY_HEARTBEAT_ERROR)
         option = self.raw(c4.ABORT_CONNECTION_OPTION)
@@ -292,7 +315,7 @@ class _Drive:
         elif option == c4.ABORT_DISABLE_VOLTAGE and self.state != c4.FAULT:
             self.state = c4.SWITCH_ON_DISABLED
         elif option == c4.ABORT_QUICK_STOP and self.state == c4.OPERATION_ENABLED:
-            self._command(c4.QUICK_STOP)
+            self._command(c4.QUICK_STOP, t)
 
     # -- motion ----------------------------------------------------------------------------------------
     def advance(self, dt: float, t_end: float) -> None:
@@ -425,6 +448,7 @@ class SimulatedCiA402Drives:
         their periodic work on the run's clock."""
         inner = can.Bus(interface="virtual", channel=self.options.channel, receive_own_messages=False)
         self._bus = _DrivesBus(inner, self.bus_off)
+        self._release_hold = self.clock.hold_while(self._bus.busy)
         self.network.bus = self._bus
         self.network.connect()
         for d in self.drives:
@@ -459,6 +483,7 @@ class SimulatedCiA402Drives:
             self._thread.join(timeout=2.0)
         for d in self.drives:
             d.node.nmt.stop_heartbeat()
+        self._release_hold()
         self.network.disconnect()
 
     # -- the run's clock -------------------------------------------------------------------------------
