@@ -276,3 +276,50 @@ def test_duplicate_keys_are_refused(tmp_path: Path) -> None:
     """A second ``robot:`` block would silently replace the first one (safe_load keeps the last)."""
     err = refused(write(tmp_path, MINIMAL + "robot: {driver: sim, latency_s: 0.5}\n"))
     assert "duplicate" in err.reason.lower() and "robot" in err.one_line()
+
+
+def _can_config() -> dict[str, Any]:
+    return yaml.safe_load((REPO / "configs" / "sim_can.yaml").read_text())
+
+
+@pytest.mark.parametrize(
+    ("edit", "key_path", "words"),
+    [
+        (lambda d: d["sim"]["can_drives"].update(pdo=2), "sim.can_drives.pdo", ("unknown key",)),
+        (lambda d: d["sim"]["can_drives"].update(initial_joints_deg=[0.0] * 6), "sim.can_drives",
+         ("is outside the limits of node",)),
+        (lambda d: d["sim"]["can_drives"]["faults"].append({"kind": "emcy", "at_s": 1, "node_id": 9}),
+         "sim.can_drives", ("not one of the drives",)),
+        (lambda d: d["sim"]["can_drives"]["faults"].append({"kind": "exception", "at_s": 1}),
+         "sim.can_drives.faults.0.kind", ()),
+        (lambda d: d.update(sim=[1, 2]), "sim", ("must be a mapping",)),
+        (lambda d: d.pop("sim"), "sim", ("needs a simulated world", "'sim:' block")),
+        (lambda d: d["robot"].update(simulate_drives=True), "robot.simulate_drives", ("unknown key",)),
+        (lambda d: d["robot"].update(joints=[{**d["robot"]["joints"][0], "velocity_unit": "rad_per_s"}]),
+         "robot.joints.0.velocity_unit", ()),  # the robot's own copy (the anchor shares one list with the world)
+        (lambda d: d["robot"].update(quick_stop_option=0), "robot.quick_stop_option", ()),
+        (lambda d: d["robot"].update(master_node_id=3), "robot", ("also a joint's node id",)),
+        (lambda d: d["robot"].update(master_heartbeat_timeout_ms=20), "robot", ("1.5 x master_heartbeat_period",)),
+    ],
+    ids=["unknown can_drives key", "initial joints outside", "fault on a missing node", "driver fault kind",
+         "world block not a mapping", "sim driver without world", "no simulator switch", "unknown unit",
+         "coasting quick stop", "master id clash", "consumer time too short"],
+)  # fmt: skip
+def test_the_world_and_can_blocks_are_validated(tmp_path: Path, edit: Any, key_path: str, words: tuple) -> None:
+    """The sim world (a plug-in) validates its own block, with the same one-line errors as every block."""
+    d = _can_config()
+    if key_path == "sim":  # a sim driver needs the sim world
+        d = {**minimal(), **({"sim": d["sim"]} if "sim" in d else {})}
+    edit(d)
+    err = refused(write(tmp_path, yaml.safe_dump(d)))
+    assert err.key_path == key_path, err.one_line()
+    assert all(w in err.reason for w in words), err.one_line()
+
+
+def test_worlds_are_found_by_name_like_drivers() -> None:
+    assert "sim" in registry.available("world")
+    cfg = parse_config(_can_config(), str(REPO / "configs" / "sim_can.yaml"))
+    assert cfg.world is not None and cfg.world.name == "sim" and cfg.sim is cfg.world.options
+    assert cfg.sim.can_drives is not None and cfg.sim.can_drives.channel == cfg.drivers["robot"].options.channel
+    hw = load_config(REPO / "configs" / "can_arm_v4l2.yaml")
+    assert hw.world is None and hw.sim is None

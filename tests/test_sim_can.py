@@ -106,6 +106,7 @@ def servo_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"sim": sim, "can": res, "cfg": cfg, "frames": frames, "out": out}
 
 
+@pytest.mark.slow
 def test_servo_over_can_converges_like_the_sim_robot(servo_runs: dict[str, Any]) -> None:
     sim: ServoResult = servo_runs["sim"]
     res: ServoResult = servo_runs["can"]
@@ -120,6 +121,7 @@ def test_servo_over_can_converges_like_the_sim_robot(servo_runs: dict[str, Any])
     assert summary["converged"] and summary["simulated_time_s"] == pytest.approx(res.stop_time_s, abs=0.1)
 
 
+@pytest.mark.slow
 def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[str, Any]) -> None:
     opts = servo_runs["cfg"].drivers["robot"].options
     ids = [j.node_id for j in opts.joints]

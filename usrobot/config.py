@@ -298,6 +298,9 @@ class RawConfig(BaseModel):
     )
 
 
+_RAW_FIELDS = frozenset(RawConfig.model_fields)
+
+
 class DriverSpec:
     """A validated driver choice: class, options, and where it came from in the config."""
 
@@ -338,12 +341,14 @@ class RunConfig:
         self.world = world
 
     def __getattr__(self, name: str) -> Any:
+        if name in _RAW_FIELDS:
+            return getattr(self.__dict__["raw"], name)
         world = self.__dict__.get("world")
         if world is not None and name == world.name:
             return world.options
         if name in registry.available("world"):
             return None  # a world block the config does not have
-        return getattr(self.raw, name)
+        raise AttributeError(name)
 
 
 def _loc(err: dict[str, Any], prefix: str = "") -> str:
