@@ -28,8 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from usrobot.bench import CONFIGS, InstrumentedRobot, InstrumentedSource, load, loadavg, machine, make_task, stats_ms
+
 from usrobot.campaign import plan_poses
 from usrobot.monitor import shm
 from usrobot.monitor.live import LiveMonitor

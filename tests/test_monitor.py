@@ -448,8 +448,8 @@ def test_the_page_state_gives_the_stop_reason_of_real_servo_tasks(tmp_path: Path
     """Simulated servo tasks with an injected fault each, watched by one monitor (paced at 10x real time): the
     state names why each stopped, and the rows of lost frames reach it."""
     from conftest import apply_edits
-
     from usrobot.bench import make_task
+
     from usrobot.config import parse_config, read_yaml
     from usrobot.runtime import open_devices
 

@@ -23,8 +23,8 @@ from usrobot.runtime import open_devices
 from usrobot.safety import Envelope, SafetyGuard, SafetyViolation, limit_acceleration
 from usrobot.sim.robot import SimRobot, SimRobotOptions
 from usrobot.sim.switch import SimEnableSwitch, SimSwitchOptions
-from usrobot.sim.world import PoseModel, SimWorldConfig, World
-from usrobot.spatial import PAPER_ROUGH, PAPER_TRUE
+from usrobot.sim.world import SimWorldOptions, World
+from usrobot.spatial import PAPER_ROUGH, PAPER_TRUE, PoseModel
 from usrobot.validation import move_to, run_validation_sweep
 
 SAFETY = SafetyConfig(max_linear_m_s=0.02, max_angular_deg_s=10.0, max_linear_acc_m_s2=0.5,
@@ -39,8 +39,8 @@ def _cfg(**edits: Any):
 
 def _sim_guard(safety: SafetyConfig = SAFETY, start_deg=(0.0, 0.0, 0.0), switch=None) -> SafetyGuard:
     ctx = DriverContext(clock=SimClock())
-    ctx.shared["world"] = World(SimWorldConfig(start_pose=PoseModel(translation_m=(0.3, 0.0, 0.2),
-                                                                    euler_xyz_deg=start_deg)))  # fmt: skip
+    ctx.provide(World(SimWorldOptions(start_pose=PoseModel(translation_m=(0.3, 0.0, 0.2),
+                                                           euler_xyz_deg=start_deg))))  # fmt: skip
     robot = SimRobot(SimRobotOptions(latency_s=0.0), ctx)
     robot.open()
     return SafetyGuard(robot, safety, PAPER_ROUGH, ctx.clock, PERIOD, switch)

@@ -16,6 +16,7 @@ from faults.catalog import (
     campaign_block,
     can_robot_block,
     inject,
+    use_can_arm,
 )
 from faults.matrix import (
     Row,
@@ -54,4 +55,5 @@ __all__ = [
     "run_campaign",
     "run_cli",
     "run_servo",
+    "use_can_arm",
 ]
