@@ -1,0 +1,499 @@
+"""Worlds benchmark (issue 13 point 7): the default campaign in N simulated labs it has never seen.
+
+Each lab is ``configs/sim.yaml`` with its ``sim:`` world redrawn from the distribution below and everything
+else unchanged (in particular the rough guess ``probe.initial_calibration`` the controller starts from). Every
+lab runs ``usrobot run`` in its own subprocess (``--jobs`` at a time) and is classified from its exit code and
+its ``calibration.json``:
+
+- **accurate**: exit 0 and the calibration within ``TOLERANCE`` of the truth;
+- **refused**: a non-zero exit other than 7, with its one-line message (read it: is it a reason a user can act
+  on?);
+- **crashed**: exit 7 (internal error) or no exit at all (killed after ``--timeout``);
+- **silently wrong**: exit 0 but an error over ``TOLERANCE``: the case that must never happen.
+
+Per lab it also writes the signed error and the error / sigma of every parameter (sigma from
+``calibration.json`` ``std``) and, from ``samples.jsonl`` replayed in the lab's world, how far the image plane
+was from the crossing at each recorded pose and how far the recorded pixel was from the crossing's true
+projection (the audit behind point 6).
+
+Distribution (``draw_lab``; one ``numpy`` generator seeded by ``--seed`` draws every lab in turn):
+
+- truth: ``Sx, Sy ~ U(0.09, 0.15)`` mm/px; translation = the paper's (206, -7, 1) mm + ``U(+-25, +-15, +-8)``
+  mm; X-Y-Z Euler angles ``U(-4, 4)`` deg each;
+- phantom: crossing = the default crossing + ``U(-4, 4)`` mm on each base axis; each wire tilted ``U(15, 30)``
+  deg from the base z axis, wire 1 at azimuth ``U(0, 360)`` deg and wire 2 ``U(140, 220)`` deg further round;
+  the validation string keeps its offset from the crossing;
+- start pose: the default flange pose + ``U(-5, 5)`` mm on each axis, ``U(-2, 2)`` deg on each Euler angle;
+- seeds: ``sim.seed``, ``image_source.render.seed`` and ``campaign.generate.seed`` each ``U{1, 10000}``.
+
+About a quarter of these labs have one wire section outside the image at the start pose (the truth moves the
+image plane away from where the rough guess expects it): ``start_view`` says which.
+
+    python benchmarks/worlds.py [--count 50] [--seed 1] [--jobs 2] [--out out/worlds] [--timeout 900]
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import copy
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from usrobot import geometry as geo
+from usrobot.sim.world import SimWorldConfig, World
+from usrobot.spatial import SpatialCalibration
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE_CONFIG = ROOT / "configs" / "sim.yaml"
+
+#: An exit-0 calibration farther than this from the truth is "silently wrong" (issue 13).
+TOLERANCE = {"translation_mm": 0.5, "rotation_deg": 0.3, "sx_percent": 0.5, "sy_percent": 0.5}
+#: Parameters of the error / sigma statistics: (name in calibration.json ``std``, unit factor to the error).
+PARAMS = ("sx_m_per_px", "sy_m_per_px", "tx_m", "ty_m", "tz_m", "euler_a_deg", "euler_b_deg", "euler_c_deg")
+#: Error / sigma targets of point 6, and the worst errors allowed there.
+Z_MEAN_MAX, Z_RMS_MAX = 1.0, 2.0
+WORST_TARGET = {"translation_mm": 0.1, "rotation_deg": 0.1, "sx_percent": 0.1, "sy_percent": 0.1}
+
+_PAPER_T = np.array([0.206, -0.007, 0.001])
+#: Where the crossing is put at the start pose: its true pixel (row, col ranges) and its distance in front of
+#: (or behind) the image plane.
+PLACEMENT_ROW_PX = (0.0, 575.0)
+PLACEMENT_COL_PX = (0.0, 767.0)
+PLACEMENT_DEPTH_M = (0.003, 0.016)
+#: The validation string, in the true probe frame at the start pose: where the default world has it (the sweep
+#: starts 12 cm beside the start pose).
+STRING_POINT_PROBE_M = np.array([-0.0174, 0.1085, 0.0054])
+STRING_DIRECTION_PROBE = np.array([0.1977, -0.0577, 0.9950])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the labs
+
+
+def _wire(rng: np.random.Generator, azimuth_deg: float) -> np.ndarray:
+    tilt = math.radians(rng.uniform(15.0, 30.0))
+    az = math.radians(azimuth_deg)
+    return np.array([math.tan(tilt) * math.cos(az), math.tan(tilt) * math.sin(az), 1.0])
+
+
+def draw_lab(rng: np.random.Generator, base: dict[str, Any]) -> dict[str, Any]:
+    """One lab's ``sim:`` block, placement and seeds (module docstring), from the base config."""
+    sim = copy.deepcopy(base["sim"])
+    center = np.array([base["probe"]["image_center_px"]["row"], base["probe"]["image_center_px"]["col"]], float)
+    t = _PAPER_T + rng.uniform(-1.0, 1.0, 3) * np.array([0.025, 0.015, 0.008])
+    truth = SpatialCalibration(
+        sx_m_per_px=round(rng.uniform(0.9e-4, 1.5e-4), 9),
+        sy_m_per_px=round(rng.uniform(0.9e-4, 1.5e-4), 9),
+        translation_m=tuple(round(float(x), 6) for x in t),
+        euler_xyz_deg=tuple(round(float(x), 3) for x in rng.uniform(-4.0, 4.0, 3)),
+    )
+    sim["truth"] = truth.model_dump(mode="json")
+    st = sim["start_pose"]
+    st["translation_m"] = [round(float(x), 6) for x in np.asarray(st["translation_m"]) + rng.uniform(-5e-3, 5e-3, 3)]
+    st["euler_xyz_deg"] = [round(float(x), 3) for x in np.asarray(st["euler_xyz_deg"]) + rng.uniform(-2, 2, 3)]
+    # the phantom, placed in the true probe frame at the start pose, then written in the base frame
+    base_T_probe = geo.make_T(
+        geo.euler_xyz_to_matrix(np.deg2rad(st["euler_xyz_deg"])), np.asarray(st["translation_m"])
+    ) @ truth.ee_T_probe()
+    R = base_T_probe[:3, :3]
+    pixel = np.array([rng.uniform(*PLACEMENT_ROW_PX), rng.uniform(*PLACEMENT_COL_PX)])
+    depth = rng.choice([-1.0, 1.0]) * rng.uniform(*PLACEMENT_DEPTH_M)
+    xy = truth.pixels_to_probe(pixel[None, :], center)[0]
+    crossing = geo.transform_points(base_T_probe, np.array([xy[0], xy[1], depth]))
+    az1 = rng.uniform(0.0, 360.0)
+    w1, w2 = _wire(rng, az1), _wire(rng, az1 + rng.uniform(140.0, 220.0))
+    ph = sim["phantom"]
+    ph["crossing_m"] = [round(float(x), 6) for x in crossing]
+    ph["wire1_direction"] = [round(float(x), 6) for x in R @ w1]
+    ph["wire2_direction"] = [round(float(x), 6) for x in R @ w2]
+    ph["strings"] = [
+        {
+            "point_m": [round(float(x), 6) for x in geo.transform_points(base_T_probe, STRING_POINT_PROBE_M)],
+            "direction": [round(float(x), 6) for x in R @ STRING_DIRECTION_PROBE],
+        }
+    ]
+    sim["seed"] = int(rng.integers(1, 10001))
+    return {
+        "sim": sim,
+        "placement": {"pixel_rc": np.round(pixel, 1).tolist(), "depth_mm": round(float(depth) * 1e3, 3)},
+        "render_seed": int(rng.integers(1, 10001)),
+        "generate_seed": int(rng.integers(1, 10001)),
+    }
+
+
+def lab_config(base: dict[str, Any], lab: dict[str, Any]) -> dict[str, Any]:
+    """The campaign config of a lab: the base config with the lab's world and seeds; nothing else changed."""
+    cfg = copy.deepcopy(base)
+    cfg["sim"] = lab["sim"]
+    cfg["image_source"].setdefault("render", {})["seed"] = lab["render_seed"]
+    cfg["campaign"]["generate"]["seed"] = lab["generate_seed"]
+    return cfg
+
+
+def _world(cfg: dict[str, Any]) -> World:
+    size = cfg["probe"]["image_size_px"]
+    c = cfg["probe"]["image_center_px"]
+    return World(SimWorldConfig(**cfg["sim"]), (size["rows"], size["cols"]), (c["row"], c["col"]))
+
+
+def start_view(cfg: dict[str, Any]) -> dict[str, Any]:
+    """Which wire sections are in the image at the start pose, the crossing's distance from the plane there."""
+    w = _world(cfg)
+    px = w.line_pixels()[:2]
+    rows, cols = w.image_size_rc
+    inside = [bool(np.all(np.isfinite(p)) and 0 <= p[0] <= rows - 1 and 0 <= p[1] <= cols - 1) for p in px]
+    cross_probe = geo.transform_points(geo.inv(w.true_base_T_probe()), w.crossing_base_m)
+    return {
+        "sections_in_view": int(sum(inside)),
+        "section_pixels": np.round(px, 1).tolist(),
+        "crossing_plane_distance_mm": float(cross_probe[2] * 1e3),
+    }
+
+
+#: Fixed labs run besides the drawn ones: the default world with only the truth changed (issue 13's lab: at the
+#: start pose one section is below the image; it used to end exit 0 with 3.7 mm / 1.6 deg of error).
+NAMED_LABS: dict[str, dict[str, Any]] = {
+    "issue13": {
+        "truth": {
+            "sx_m_per_px": 9.1e-5,
+            "sy_m_per_px": 1.05e-4,
+            "translation_m": [0.183, 0.012, -0.004],
+            "euler_xyz_deg": [-2.2, 3.1, 1.4],
+        }
+    },
+}
+
+
+def named_lab_config(base: dict[str, Any], name: str) -> dict[str, Any]:
+    """The base config with a named lab's ``sim:`` keys replaced."""
+    cfg = copy.deepcopy(base)
+    cfg["sim"].update(copy.deepcopy(NAMED_LABS[name]))
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------------------
+# one lab
+
+
+def run_lab(index: int | str, cfg: dict[str, Any], lab_dir: Path, timeout_s: float) -> dict[str, Any]:
+    """Run ``usrobot run`` on one lab in a subprocess and classify the outcome."""
+    lab_dir.mkdir(parents=True, exist_ok=True)
+    cfg_path = lab_dir / "lab.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    out = lab_dir / "run"
+    cmd = [sys.executable, "-m", "usrobot.cli", "run", str(cfg_path), "--out", str(out), "--quiet"]
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+        code: int | None = proc.returncode
+        stderr = proc.stderr
+    except subprocess.TimeoutExpired as exc:
+        code, stderr = None, (exc.stderr or b"").decode(errors="replace") if isinstance(exc.stderr, bytes) else ""
+    wall = time.perf_counter() - t0
+    (lab_dir / "stderr.txt").write_text(stderr or "")
+    rec: dict[str, Any] = {
+        "lab": index,
+        "truth": cfg["sim"]["truth"],
+        "start": start_view(cfg),
+        "exit_code": code,
+        "wall_s": wall,
+        "message": _message(code, stderr or "", timeout_s),
+    }
+    samples = _journal(out / "samples.jsonl")
+    rec["n_samples"] = len(samples)
+    rec["n_failed_poses"] = len(_journal(out / "failures.jsonl"))
+    rec["sample_audit"] = audit_samples(cfg, samples) if samples else None
+    calib_path = out / "calibration.json"
+    if calib_path.exists():
+        calib = json.loads(calib_path.read_text())
+        truth = SpatialCalibration(**cfg["sim"]["truth"])
+        rec.update(compare(calib, truth))
+        rec["solver_warnings"] = calib.get("warnings", [])
+        rec["rms_residual_mm"] = calib.get("rms_residual_mm")
+    rec["outcome"] = classify(rec)
+    return rec
+
+
+def _message(code: int | None, stderr: str, timeout_s: float) -> str:
+    if code is None:
+        return f"killed: no exit within {timeout_s:g} s"
+    lines = [ln.strip() for ln in stderr.splitlines() if ln.strip() and "Warning" not in ln]
+    lines = [ln for ln in lines if not ln.startswith("return ") and not ln.startswith("warnings.warn")]
+    stop = [ln for ln in lines if ln.startswith(("campaign stopped", "error:", "internal error", "config error"))]
+    if stop:
+        return stop[-1]
+    return lines[-1] if (lines and code != 0) else ""
+
+
+def _journal(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    recs = []
+    for line in path.read_text().splitlines():
+        try:
+            recs.append(json.loads(line))
+        except ValueError:
+            continue
+    return recs
+
+
+def compare(calib: dict[str, Any], truth: SpatialCalibration) -> dict[str, Any]:
+    """Errors of a ``calibration.json`` against the truth: the issue's norms, signed errors, error / sigma."""
+    est = SpatialCalibration(**{k: calib[k] for k in ("sx_m_per_px", "sy_m_per_px", "translation_m", "euler_xyz_deg")})
+    Te, Tt = est.ee_T_probe(), truth.ee_T_probe()
+    norms = {
+        "translation_mm": float(np.linalg.norm(Te[:3, 3] - Tt[:3, 3]) * 1e3),
+        "rotation_deg": float(np.degrees(np.linalg.norm(geo.theta_u(Tt[:3, :3].T @ Te[:3, :3])))),
+        "sx_percent": float(abs(est.sx_m_per_px / truth.sx_m_per_px - 1) * 100),
+        "sy_percent": float(abs(est.sy_m_per_px / truth.sy_m_per_px - 1) * 100),
+    }
+    signed = dict(
+        zip(
+            PARAMS,
+            [
+                est.sx_m_per_px - truth.sx_m_per_px,
+                est.sy_m_per_px - truth.sy_m_per_px,
+                *(np.asarray(est.translation_m) - np.asarray(truth.translation_m)).tolist(),
+                *(np.asarray(est.euler_xyz_deg) - np.asarray(truth.euler_xyz_deg)).tolist(),
+            ],
+            strict=True,
+        )
+    )
+    std = calib.get("std", {})
+    z = {k: (signed[k] / std[k] if std.get(k) else math.nan) for k in PARAMS}
+    return {"error": norms, "signed_error": signed, "std": {k: std.get(k) for k in PARAMS}, "z": z}
+
+
+def audit_samples(cfg: dict[str, Any], samples: list[dict[str, Any]]) -> dict[str, Any]:
+    """Replay the recorded samples in the lab's world (the sim robot's pose is exact): how far the image plane
+    was from the crossing at each held pose, the recorded pixel minus the crossing's orthogonal projection on
+    the plane (what eq. (2) assumes it is) and minus the true midpoint of the two sections (what the servo
+    held on target: the difference is the extractor's error)."""
+    w = _world(cfg)
+    T = np.array([s["base_T_ee"] for s in samples], dtype=float)
+    px = np.array([[s["pixel"]["row"], s["pixel"]["col"]] for s in samples], dtype=float)
+    dist, d_proj, d_mid = [], [], []
+    for Ti, p in zip(T, px, strict=True):
+        base_T_probe = Ti @ w.ee_T_probe
+        q = geo.transform_points(geo.inv(base_T_probe), w.crossing_base_m)
+        dist.append(q[2])
+        d_proj.append(p - w.truth.probe_to_pixels(q[None, :2], w.image_center_rc)[0])
+        d_mid.append(p - w.line_pixels(base_T_probe)[:2].mean(axis=0))
+    dist_mm = np.asarray(dist) * 1e3
+    a, b = np.asarray(d_proj), np.asarray(d_mid)
+    return {
+        "plane_distance_mm": np.round(dist_mm, 4).tolist(),
+        "pixel_minus_projection_px": np.round(a, 3).tolist(),
+        "pixel_minus_midpoint_px": np.round(b, 3).tolist(),
+        "max_plane_distance_mm": float(np.max(np.abs(dist_mm))),
+        "plane_distance_mean_std_mm": [float(dist_mm.mean()), float(dist_mm.std())],
+        "pixel_minus_projection_mean_std_px": [a.mean(axis=0).tolist(), a.std(axis=0).tolist()],
+        "pixel_minus_midpoint_mean_std_px": [b.mean(axis=0).tolist(), b.std(axis=0).tolist()],
+    }
+
+
+def classify(rec: dict[str, Any]) -> str:
+    """accurate / refused / crashed / silently_wrong (module docstring)."""
+    code = rec["exit_code"]
+    if code is None or code == 7:
+        return "crashed"
+    if code != 0:
+        return "refused"
+    err = rec.get("error")
+    if err is None:
+        return "silently_wrong"  # exit 0 without a calibration to check
+    return "accurate" if all(err[k] <= TOLERANCE[k] for k in TOLERANCE) else "silently_wrong"
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the whole benchmark
+
+
+def z_stats(labs: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Mean and RMS of error / sigma per parameter over the given labs."""
+    out = {}
+    for k in PARAMS:
+        z = np.array([r["z"][k] for r in labs if r.get("z") and math.isfinite(r["z"][k])])
+        out[k] = {
+            "n": int(z.size),
+            "mean": float(z.mean()) if z.size else math.nan,
+            "rms": float(np.sqrt(np.mean(z**2))) if z.size else math.nan,
+            "max_abs": float(np.max(np.abs(z))) if z.size else math.nan,
+        }
+    return out
+
+
+def summarize(labs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The tally (overall and by start view), error / sigma statistics and worst errors."""
+    outcomes = ("accurate", "refused", "crashed", "silently_wrong")
+    tally = {o: sum(r["outcome"] == o for r in labs) for o in outcomes}
+    by_view = {}
+    for view, name in ((2, "both_in_view"), (1, "one_hidden"), (0, "none_in_view")):
+        sub = [r for r in labs if r["start"]["sections_in_view"] == view]
+        by_view[name] = {"labs": len(sub), **{o: sum(r["outcome"] == o for r in sub) for o in outcomes}}
+    ok = [r for r in labs if r["outcome"] == "accurate"]
+    exit0 = [r for r in labs if r["exit_code"] == 0 and r.get("z")]
+    worst = {k: max((r["error"][k] for r in ok), default=math.nan) for k in TOLERANCE}
+    return {
+        "labs": len(labs),
+        "tally": tally,
+        "by_start_view": by_view,
+        "z_accurate": z_stats(ok),
+        "z_exit0": z_stats(exit0),
+        "worst_error_accurate": worst,
+        "point6_met": bool(
+            ok
+            and all(abs(s["mean"]) <= Z_MEAN_MAX and s["rms"] <= Z_RMS_MAX for s in z_stats(ok).values())
+            and all(worst[k] <= WORST_TARGET[k] for k in WORST_TARGET)
+        ),
+    }
+
+
+def _fmt(x: Any, f: str = ".3f") -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, f)
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The per-lab table, the tally and the error / sigma statistics as markdown."""
+    s = result["summary"]
+    lines = [
+        f"# Worlds benchmark: {s['labs']} labs (seed {result['seed']}, {result['jobs']} processes, "
+        f"{result['wall_s']:.0f} s wall)",
+        "",
+        "| outcome | labs | both sections in view | one hidden | none in view |",
+        "|---|---|---|---|---|",
+    ]
+    bv = s["by_start_view"]
+    for o in ("accurate", "refused", "crashed", "silently_wrong"):
+        lines.append(
+            f"| {o} | {s['tally'][o]} | {bv['both_in_view'][o]} | {bv['one_hidden'][o]} | {bv['none_in_view'][o]} |"
+        )
+    lines.append(
+        f"| all | {s['labs']} | {bv['both_in_view']['labs']} | {bv['one_hidden']['labs']} | "
+        f"{bv['none_in_view']['labs']} |"
+    )
+    lines += [
+        "",
+        "error / sigma over the accurate labs (and over every exit-0 lab):",
+        "",
+        "| parameter | n | mean | RMS | max abs | exit-0 n | exit-0 mean | exit-0 RMS |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for k in PARAMS:
+        a, e = s["z_accurate"][k], s["z_exit0"][k]
+        lines.append(
+            f"| {k} | {a['n']} | {_fmt(a['mean'], '+.2f')} | {_fmt(a['rms'], '.2f')} | {_fmt(a['max_abs'], '.2f')} "
+            f"| {e['n']} | {_fmt(e['mean'], '+.2f')} | {_fmt(e['rms'], '.2f')} |"
+        )
+    w = s["worst_error_accurate"]
+    for name, r in result.get("named", {}).items():
+        e = r.get("error") or {}
+        lines += ["", f"named lab {name}: {r['outcome']}, exit {r['exit_code']}, translation "
+                  f"{_fmt(e.get('translation_mm'))} mm, rotation {_fmt(e.get('rotation_deg'))} deg; {r['message']}"]
+    lines += [
+        "",
+        f"worst error of the accurate labs: translation {_fmt(w['translation_mm'])} mm, rotation "
+        f"{_fmt(w['rotation_deg'])} deg, Sx {_fmt(w['sx_percent'])} %, Sy {_fmt(w['sy_percent'])} %",
+        "",
+        "| lab | view | outcome | exit | t mm | R deg | Sx % | Sy % | samples | failed | max plane dist mm | message |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["labs"]:
+        e = r.get("error") or {}
+        a = r.get("sample_audit") or {}
+        msg = (r["message"] or "").replace("|", "/")
+        if r.get("solver_warnings"):
+            msg = f"{msg} [solver: {'; '.join(w[:60] for w in r['solver_warnings'])}]".strip()
+        lines.append(
+            f"| {r['lab']} | {r['start']['sections_in_view']} | {r['outcome']} | {r['exit_code']} | "
+            f"{_fmt(e.get('translation_mm'))} | {_fmt(e.get('rotation_deg'))} | {_fmt(e.get('sx_percent'))} | "
+            f"{_fmt(e.get('sy_percent'))} | {r['n_samples']} | {r['n_failed_poses']} | "
+            f"{_fmt(a.get('max_plane_distance_mm'), '.2f')} | {msg[:160]} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def run_worlds(
+    count: int, seed: int, jobs: int, out: Path, timeout_s: float = 900.0, base_config: Path = BASE_CONFIG,
+    only: list[int] | None = None, named: bool = True,
+) -> dict[str, Any]:
+    """Draw ``count`` labs from ``seed``, run them ``jobs`` at a time, write ``worlds.json`` and ``worlds.md``."""
+    base = yaml.safe_load(base_config.read_text())
+    rng = np.random.default_rng(seed)
+    labs = [lab_config(base, draw_lab(rng, base)) for _ in range(count)]
+    jobs_list: list[tuple[int | str, dict[str, Any]]] = [
+        (i, labs[i]) for i in range(count) if only is None or i in only
+    ]
+    if named:
+        jobs_list += [(name, named_lab_config(base, name)) for name in NAMED_LABS]
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results: list[dict[str, Any]] = []
+    with concurrent.futures.ThreadPoolExecutor(max_workers=jobs) as pool:
+        futs = [pool.submit(run_lab, i, c, out / (f"lab_{i:03d}" if isinstance(i, int) else f"lab_{i}"), timeout_s)
+                for i, c in jobs_list]
+        for fut in concurrent.futures.as_completed(futs):
+            r = fut.result()
+            results.append(r)
+            e = r.get("error") or {}
+            print(
+                f"lab {r['lab']!s:>7} view {r['start']['sections_in_view']} {r['outcome']:<14} exit {r['exit_code']} "
+                f"t {_fmt(e.get('translation_mm'))} mm R {_fmt(e.get('rotation_deg'))} deg  {r['message'][:100]}",
+                flush=True,
+            )
+    results.sort(key=lambda r: (isinstance(r["lab"], str), str(r["lab"]).zfill(6)))
+    drawn = [r for r in results if isinstance(r["lab"], int)]
+    result = {
+        "seed": seed,
+        "count": count,
+        "jobs": jobs,
+        "tolerance": TOLERANCE,
+        "wall_s": time.perf_counter() - t0,
+        "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+        "summary": summarize(drawn),
+        "named": {r["lab"]: {k: r.get(k) for k in ("outcome", "exit_code", "message", "error")}
+                  for r in results if isinstance(r["lab"], str)},
+        "labs": results,
+    }
+    (out / "worlds.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
+    (out / "worlds.md").write_text(markdown(result))
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line: run the benchmark, print the markdown; exit 1 when a lab is silently wrong or crashed."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--count", type=int, default=50, help="number of labs (default 50)")
+    ap.add_argument("--seed", type=int, default=1, help="seed of the lab distribution (default 1)")
+    ap.add_argument("--jobs", type=int, default=2, help="labs run at a time (default 2)")
+    ap.add_argument("--out", type=Path, default=Path("out/worlds"), help="output folder (default out/worlds)")
+    ap.add_argument("--timeout", type=float, default=900.0, help="seconds before a lab's process is killed")
+    ap.add_argument("--only", type=int, nargs="+", help="run only these lab indices (of the same draw)")
+    ap.add_argument("--no-named", action="store_true", help="skip the named labs (NAMED_LABS)")
+    args = ap.parse_args(argv)
+    if args.count < 1 or args.jobs < 1:
+        ap.error("--count and --jobs must be >= 1")
+    result = run_worlds(
+        args.count, args.seed, args.jobs, args.out, args.timeout, only=args.only, named=not args.no_named
+    )
+    print(markdown(result))
+    print(f"wrote {args.out / 'worlds.json'} and {args.out / 'worlds.md'}")
+    t = result["summary"]["tally"]
+    t_named = [r["outcome"] for r in result["named"].values()]
+    if "silently_wrong" in t_named or "crashed" in t_named:
+        return 1
+    return 0 if t["silently_wrong"] == 0 and t["crashed"] == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
