@@ -176,7 +176,7 @@ def test_outliers_with_robust_loss() -> None:
         return dt, dr, ds
 
     with pytest.warns(CalibrationWarning, match="possible outliers"):
-        plain = solve_point_phantom(T, px, CENTER, PAPER_ROUGH)
+        plain = solve_point_phantom(T, px, CENTER, PAPER_ROUGH, noise="isotropic")  # ordinary least squares
     with pytest.warns(CalibrationWarning, match="down-weighted"):
         robust = solve_point_phantom(T, px, CENTER, PAPER_ROUGH, loss="soft_l1", f_scale_m=1e-3)
     with pytest.warns(CalibrationWarning):

@@ -39,8 +39,9 @@ def samples() -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_reaches_reference_optimum_from_paper_rough_guess(samples) -> None:
+    """The reference is ordinary least squares: the isotropic noise model must reach the same optimum."""
     T, pixels = samples
-    result = solve_point_phantom(T, pixels, (0.0, 0.0), PAPER_ROUGH)
+    result = solve_point_phantom(T, pixels, (0.0, 0.0), PAPER_ROUGH, noise="isotropic")
     cal = result.calibration
     assert result.n_samples == 54
     assert result.rms_residual_m * 1e3 == pytest.approx(REF_RMS_MM, rel=5e-3)
@@ -58,6 +59,23 @@ def test_reaches_reference_optimum_from_paper_rough_guess(samples) -> None:
     assert result.warnings == []
     assert result.condition_number < 100
     assert 0 < result.std["tx_m"] < 1e-3 and 0 < result.std["euler_a_deg"] < 1.0
+
+
+def test_anisotropic_model_stays_within_the_reference_uncertainty(samples) -> None:
+    """The default (anisotropic, 54 samples) fit weights the tracker's noise by direction: same answer within
+    2 sigma of the reference fit, no outliers on this clean data, and the noise axes are resolved."""
+    T, pixels = samples
+    ref = solve_point_phantom(T, pixels, (0.0, 0.0), PAPER_ROUGH, noise="isotropic")
+    fgls = solve_point_phantom(T, pixels, (0.0, 0.0), PAPER_ROUGH)
+    assert fgls.noise_model == "anisotropic" and ref.noise_model == "isotropic"
+    vec = lambda r: np.r_[r.calibration.scales, r.calibration.translation_m, r.calibration.euler_xyz_deg]  # noqa: E731
+    names = ("sx_m_per_px", "sy_m_per_px", "tx_m", "ty_m", "tz_m", "euler_a_deg", "euler_b_deg", "euler_c_deg")
+    z = (vec(fgls) - vec(ref)) / np.array([ref.std[k] for k in names])
+    assert np.all(np.abs(z) < 2.0), dict(zip(names, z.round(2), strict=True))
+    assert fgls.outliers == () and fgls.warnings == []
+    axes = np.sqrt(np.linalg.eigvalsh(fgls.residual_covariance_m2)) * 1e3
+    assert 0.2 < axes[0] < axes[-1] < 1.5  # mm: the tracker's ~1 mm noise, not one isotropic value
+    assert axes[-1] > 1.5 * axes[0]
 
 
 def test_real_tracker_rigidity_passes_and_worse_is_refused(samples) -> None:

@@ -5,7 +5,10 @@ from usrobot.calibration.solver import (
     STD_NAMES,
     CalibrationError,
     CalibrationWarning,
+    Outlier,
+    OutlierSolve,
     PointPhantomResult,
+    drop_outliers,
     rigidity_errors,
     solve_point_phantom,
 )
@@ -15,7 +18,10 @@ __all__ = [
     "STD_NAMES",
     "CalibrationError",
     "CalibrationWarning",
+    "Outlier",
+    "OutlierSolve",
     "PointPhantomResult",
+    "drop_outliers",
     "rigidity_errors",
     "solve_point_phantom",
 ]
