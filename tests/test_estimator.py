@@ -153,3 +153,70 @@ def test_forgetting_does_not_wind_up_when_the_probe_is_held_still():
         est.update(p)
     assert np.all(np.isfinite(est.F)) and np.trace(est.F) <= 4e3 * 1e6 * (1 + 1e-9)
     assert np.all(np.isfinite(est.direction_base()))
+
+
+# ----- degenerate estimates (issue 13 point 4) ------------------------------------------------------------
+
+
+def sideways_points(rng: np.random.Generator, n: int) -> np.ndarray:
+    """What the estimator gets when the probe slides sideways with a wrong pixel scale (lab 48: the estimate
+    went to b = -17): the section's apparent base-frame point moves along y 17 times more than along z."""
+    z = np.linspace(0.2, 0.2015, n)
+    return line_points(np.array([0.0, -17.0, 0.5, 3.4]), z) + rng.normal(0, 1e-5, (n, 3))
+
+
+def test_flat_estimate_is_reset_to_the_prior_before_it_reaches_the_servo() -> None:
+    """The two labs of the worlds benchmark that ended with exit 7: points without depth change taught the RLS
+    a wire parallel to the image plane. The estimator now goes back to its prior first."""
+    rng = np.random.default_rng(5)
+    theta0 = np.array([0.2, 0.2, 0.0, 0.0])
+    est = LineEstimator(theta0, 1e6, forgetting=0.99)
+    R = np.eye(3)  # probe z along base z: the image plane is the base x-y plane
+    for p in line_points(np.array([0.35, 0.15, 0.43, -0.07]), np.linspace(0.19, 0.21, 30)):
+        est.update(p)
+    assert est.resets == 0 and abs(est.direction_probe(R)[2]) > 0.9
+    flat = None
+    for p in sideways_points(rng, 400):
+        est.update(p)
+        u = est.direction_probe(R)
+        assert abs(u[2]) >= np.sin(np.deg2rad(10.0)) - 1e-12  # never flatter than the limit
+        if est.resets and flat is None:
+            flat = est.last_reset
+    assert est.resets >= 1 and "deg from the image plane" in flat
+    # right after a reset the servo gets the prior's direction
+    est.reset()
+    np.testing.assert_allclose(est.direction_probe(R), est.direction_base(), atol=0)
+    np.testing.assert_allclose(est.direction_base(), np.array([0.2, 0.2, 1.0]) / np.linalg.norm([0.2, 0.2, 1.0]))
+
+
+def test_a_sound_estimate_is_never_reset() -> None:
+    rng = np.random.default_rng(6)
+    est = LineEstimator(np.array([0.2, 0.2, 0.0, 0.0]), 1e6, forgetting=0.99)
+    theta = np.array([0.35, 0.15, 0.43, -0.07])
+    R = geo.euler_xyz_to_matrix(np.deg2rad([12.0, -9.0, 5.0]))
+    for p in line_points(theta, rng.uniform(0.19, 0.21, 500)) + rng.normal(0, 1e-4, (500, 3)):
+        est.update(p)
+        est.direction_probe(R)
+    assert est.resets == 0 and est.last_reset is None
+
+
+def test_non_finite_point_is_skipped_and_numerical_failure_resets() -> None:
+    theta0 = np.array([0.2, 0.2, 0.0, 0.0])
+    est = LineEstimator(theta0, 1e6)
+    est.update([0.3, 0.1, 0.2])
+    theta = est.theta
+    est.update([np.nan, 0.1, 0.2])
+    est.update([0.3, np.inf, 0.2])
+    np.testing.assert_array_equal(est.theta, theta)
+    assert est.n_updates == 1 and est.resets == 0
+    with np.errstate(all="ignore"):
+        est.update([1e300, 1e300, 1e300])  # overflows F: a numerical failure
+    assert est.resets == 1 and "numerical failure" in est.last_reset
+    np.testing.assert_array_equal(est.theta, theta0)
+    assert np.all(np.isfinite(est.F)) and est.n_updates == 0
+
+
+@pytest.mark.parametrize("value", [-1.0, 90.0, np.nan])
+def test_invalid_min_elevation(value: float) -> None:
+    with pytest.raises(ValueError, match="min_elevation_deg"):
+        LineEstimator(np.zeros(4), 1.0, min_elevation_deg=value)

@@ -6,7 +6,19 @@ intersection point ``(x, y, z)`` gives ``Y = (x, y) = Phi^T theta``, ``Phi^T = [
 
 from __future__ import annotations
 
+import logging
+import math
+
 import numpy as np
+
+log = logging.getLogger(__name__)
+
+#: Smallest angle (deg) between an estimated wire and the image plane that ``direction_probe`` accepts. A
+#: wire must cross the image plane to be seen, and a phantom is set up so that it crosses it steeply; an
+#: estimate this flat comes from points without motion along the wire (the probe stalled, every point at the
+#: same depth: the slope is fitted to noise), and at 0 deg eq. (3) is undefined. Below it the estimator goes
+#: back to its prior and learns again.
+MIN_ELEVATION_DEG = 10.0
 
 
 def points_to_base(xy_probe_m: np.ndarray, base_T_probe: np.ndarray) -> np.ndarray:
@@ -22,9 +34,15 @@ class LineEstimator:
 
     ``forgetting`` (mu in (0, 1]) generalises eq. (14) to ``F[k]^-1 = mu F[k-1]^-1 + Phi Phi^T``; the paper's
     estimator is ``mu = 1`` (the default). ``F`` is updated in covariance form (matrix inversion lemma, 2x2).
+
+    A degenerate estimate never reaches the servo: an update that is not finite (a non-finite point, a
+    numerical failure) is undone by a reset to the prior, and so is an estimate that ``direction_probe`` finds
+    within ``min_elevation_deg`` of the image plane. ``resets`` counts them, ``last_reset`` says why.
     """
 
-    def __init__(self, theta0: np.ndarray, f0: float, forgetting: float = 1.0) -> None:
+    def __init__(
+        self, theta0: np.ndarray, f0: float, forgetting: float = 1.0, min_elevation_deg: float = MIN_ELEVATION_DEG
+    ) -> None:
         theta0 = np.asarray(theta0, dtype=float)
         if theta0.shape != (4,) or not np.all(np.isfinite(theta0)):
             raise ValueError(f"theta0 must be 4 finite numbers (a, b, c, d), got {theta0!r}")
@@ -32,6 +50,11 @@ class LineEstimator:
             raise ValueError(f"f0 must be a finite number > 0, got {f0!r}")
         if not (0.0 < forgetting <= 1.0):
             raise ValueError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        if not (0.0 <= min_elevation_deg < 90.0):
+            raise ValueError(f"min_elevation_deg must be in [0, 90), got {min_elevation_deg!r}")
+        self._min_uz = math.sin(math.radians(min_elevation_deg))
+        self.resets = 0
+        self.last_reset: str | None = None
         self._theta0 = theta0.copy()
         self._f0 = float(f0)
         self._mu = float(forgetting)
@@ -55,9 +78,21 @@ class LineEstimator:
         """Current covariance matrix ``F[k]`` (4x4, symmetric positive definite; a copy)."""
         return self._F.copy()
 
+    def _reset_after(self, why: str) -> None:
+        """Back to the prior after a degenerate estimate, counted and logged (``resets``, ``last_reset``)."""
+        self.resets += 1
+        self.last_reset = why
+        log.warning("wire estimate reset to its prior (%d so far): %s", self.resets, why)
+        self.reset()
+
     def update(self, point_base_m: np.ndarray) -> None:
-        """One step of eqs. (13)-(14) with a measured point ``(x, y, z)`` of the wire, base frame (m)."""
+        """One step of eqs. (13)-(14) with a measured point ``(x, y, z)`` of the wire, base frame (m).
+
+        A non-finite point is skipped; a step that leaves the estimate or ``F`` non-finite resets to the prior.
+        """
         x, y, z = float(point_base_m[0]), float(point_base_m[1]), float(point_base_m[2])
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return
         phi = self._phi
         phi[0, 0] = phi[1, 1] = z
         F = self._F
@@ -84,6 +119,8 @@ class LineEstimator:
         F += F.T
         F *= 0.5
         self.n_updates += 1
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(F))):
+            self._reset_after(f"numerical failure at update {self.n_updates} (non-finite estimate)")
 
     def direction_base(self) -> np.ndarray:
         """Eq. (15): unit direction ``(a, b, 1) / ||(a, b, 1)||`` of the wire in the base frame (+z sense)."""
@@ -91,5 +128,18 @@ class LineEstimator:
         return d / np.sqrt(d @ d)
 
     def direction_probe(self, base_R_probe: np.ndarray) -> np.ndarray:
-        """Eq. (15): the unit direction in the probe frame, ``probe_R_base @ u0``."""
-        return base_R_probe.T @ self.direction_base()
+        """Eq. (15): the unit direction in the probe frame, ``probe_R_base @ u0``.
+
+        An estimate within ``min_elevation_deg`` of the image plane (``|u_z| < sin``) is degenerate: the
+        estimator resets to its prior first and the prior's direction is returned (the servo goes on with it
+        while the estimator learns again).
+        """
+        u = base_R_probe.T @ self.direction_base()
+        if abs(u[2]) < self._min_uz:
+            elevation = math.degrees(math.asin(min(abs(float(u[2])), 1.0)))
+            self._reset_after(
+                f"estimate {elevation:.2g} deg from the image plane (u_probe = {np.round(u, 4).tolist()}, "
+                f"after {self.n_updates} updates)"
+            )
+            u = base_R_probe.T @ self.direction_base()
+        return u
