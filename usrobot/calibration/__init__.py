@@ -1,5 +1,14 @@
-"""Spatial calibration: the Detmer point-phantom solver (paper sec. II, eq. (2))."""
+"""Spatial calibration: the Detmer point-phantom solver (paper sec. II, eq. (2)) and its accuracy figures."""
 
+from usrobot.calibration.accuracy import (
+    PointReconstruction,
+    Reproducibility,
+    accuracy_summary,
+    calibration_reproducibility,
+    corners_in_flange,
+    point_reconstruction_accuracy,
+    reconstruct_points,
+)
 from usrobot.calibration.solver import (
     MIN_SAMPLES,
     STD_NAMES,
@@ -21,7 +30,14 @@ __all__ = [
     "Outlier",
     "OutlierSolve",
     "PointPhantomResult",
+    "PointReconstruction",
+    "Reproducibility",
+    "accuracy_summary",
+    "calibration_reproducibility",
+    "corners_in_flange",
     "drop_outliers",
+    "point_reconstruction_accuracy",
+    "reconstruct_points",
     "rigidity_errors",
     "solve_point_phantom",
 ]
