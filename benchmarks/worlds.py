@@ -344,9 +344,11 @@ def summarize(labs: list[dict[str, Any]]) -> dict[str, Any]:
     ok = [r for r in labs if r["outcome"] == "accurate"]
     exit0 = [r for r in labs if r["exit_code"] == 0 and r.get("z")]
     worst = {k: max((r["error"][k] for r in ok), default=math.nan) for k in TOLERANCE}
+    warned = [r["lab"] for r in labs if r["exit_code"] == 0 and r.get("solver_warnings")]
     return {
         "labs": len(labs),
         "tally": tally,
+        "exit0_with_solver_warnings": warned,
         "by_start_view": by_view,
         "z_accurate": z_stats(ok),
         "z_exit0": z_stats(exit0),
@@ -383,6 +385,9 @@ def markdown(result: dict[str, Any]) -> str:
         f"{bv['none_in_view']['labs']} |"
     )
     lines += [
+        "",
+        f"exit 0 although the final solve warned: {len(s['exit0_with_solver_warnings'])} lab(s) "
+        f"{s['exit0_with_solver_warnings']}",
         "",
         "error / sigma over the accurate labs (and over every exit-0 lab):",
         "",
