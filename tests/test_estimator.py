@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from usrobot import geometry as geo
 from usrobot.servo import LineEstimator, points_to_base
+from usrobot.servo.estimator import MIN_ELEVATION_DEG
 
 
 def line_points(theta: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -160,9 +161,10 @@ def test_forgetting_does_not_wind_up_when_the_probe_is_held_still():
 
 def sideways_points(rng: np.random.Generator, n: int) -> np.ndarray:
     """What the estimator gets when the probe slides sideways with a wrong pixel scale (lab 48: the estimate
-    went to b = -17): the section's apparent base-frame point moves along y 17 times more than along z."""
+    went through b = -17 on its way to a wire in the image plane): the section's apparent base-frame point
+    moves along y 40 times more than along z."""
     z = np.linspace(0.2, 0.2015, n)
-    return line_points(np.array([0.0, -17.0, 0.5, 3.4]), z) + rng.normal(0, 1e-5, (n, 3))
+    return line_points(np.array([0.0, -40.0, 0.5, 8.0]), z) + rng.normal(0, 1e-5, (n, 3))
 
 
 def test_flat_estimate_is_reset_to_the_prior_before_it_reaches_the_servo() -> None:
@@ -179,7 +181,7 @@ def test_flat_estimate_is_reset_to_the_prior_before_it_reaches_the_servo() -> No
     for p in sideways_points(rng, 400):
         est.update(p)
         u = est.direction_probe(R)
-        assert abs(u[2]) >= np.sin(np.deg2rad(10.0)) - 1e-12  # never flatter than the limit
+        assert abs(u[2]) >= np.sin(np.deg2rad(MIN_ELEVATION_DEG)) - 1e-12  # never flatter than the limit
         if est.resets and flat is None:
             flat = est.last_reset
     assert est.resets >= 1 and "deg from the image plane" in flat

@@ -15,10 +15,12 @@ log = logging.getLogger(__name__)
 
 #: Smallest angle (deg) between an estimated wire and the image plane that ``direction_probe`` accepts. A
 #: wire must cross the image plane to be seen, and a phantom is set up so that it crosses it steeply; an
-#: estimate this flat comes from points without motion along the wire (the probe stalled, every point at the
-#: same depth: the slope is fitted to noise), and at 0 deg eq. (3) is undefined. Below it the estimator goes
-#: back to its prior and learns again.
-MIN_ELEVATION_DEG = 10.0
+#: estimate this flat comes from points that move sideways more than in depth (the probe slides with a
+#: wrong pixel scale: the apparent point follows it), and at 0 deg eq. (3) is undefined. Below it the
+#: estimator goes back to its prior and learns again. 5, not 10: flat but usable estimates (9-10 deg) were
+#: seen to converge in the worlds benchmark, and a reset there cost one lab its campaign; the degenerate
+#: ones run on down to 0 within a few frames.
+MIN_ELEVATION_DEG = 5.0
 
 
 def points_to_base(xy_probe_m: np.ndarray, base_T_probe: np.ndarray) -> np.ndarray:
