@@ -140,7 +140,8 @@ def test_drop_outliers_stops_at_its_limits() -> None:
     assert len(out.kept) >= MIN_SAMPLES and len(out.dropped) <= 1
     _, T, px, _ = servo_like_data(303)
     T[[0, 3, 7], :3, 3] += 0.01
-    once = drop_outliers(T, px, CENTER, PAPER_ROUGH, max_drop=1)
+    with pytest.warns(CalibrationWarning, match="possible outliers"):  # the final solve's warning is re-emitted
+        once = drop_outliers(T, px, CENTER, PAPER_ROUGH, max_drop=1)
     assert len(once.dropped) == 1 and not once.clean  # the others are still flagged: the caller sees it
 
 
