@@ -50,7 +50,7 @@ import numpy as np
 import yaml
 
 from usrobot import geometry as geo
-from usrobot.sim.world import SimWorldConfig, World
+from usrobot.sim.world import SimWorldOptions, World
 from usrobot.spatial import SpatialCalibration
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -143,7 +143,7 @@ def lab_config(base: dict[str, Any], lab: dict[str, Any]) -> dict[str, Any]:
 def _world(cfg: dict[str, Any]) -> World:
     size = cfg["probe"]["image_size_px"]
     c = cfg["probe"]["image_center_px"]
-    return World(SimWorldConfig(**cfg["sim"]), (size["rows"], size["cols"]), (c["row"], c["col"]))
+    return World(SimWorldOptions(**cfg["sim"]), (size["rows"], size["cols"]), (c["row"], c["col"]))
 
 
 def start_view(cfg: dict[str, Any]) -> dict[str, Any]:

@@ -75,6 +75,25 @@ def fourcc_str(code: float) -> str:
     return int(code).to_bytes(4, "little").decode("ascii", errors="replace")
 
 
+def _flat_to_gray(buf: np.ndarray, fmt: str, shape: tuple[int, int] | None) -> np.ndarray:
+    """2-D uint8 picture of a flat byte buffer: MJPG decoded, raw GREY / YUYV / UYVY / BGR of ``shape`` reshaped."""
+    if fmt in ("MJPG", "JPEG"):
+        gray = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+        if gray is None:
+            raise ImageSourceError(f"corrupt {fmt} frame ({buf.size} bytes)")
+        return gray
+    if shape is None:
+        raise ImageSourceError(f"flat {buf.size}-byte buffer of format {fmt or '?'} and no frame size")
+    h, w = shape
+    if buf.size == h * w:
+        return buf.reshape(h, w)
+    if buf.size == 2 * h * w and fmt in ("YUYV", "YUY2", "UYVY"):
+        return buf.reshape(h, w, 2)[:, :, 1 if fmt == "UYVY" else 0]
+    if buf.size == 3 * h * w:
+        return cv2.cvtColor(buf.reshape(h, w, 3), cv2.COLOR_BGR2GRAY)
+    raise ImageSourceError(f"{buf.size}-byte buffer does not fit a {h}x{w} {fmt or '?'} frame")
+
+
 def to_gray(raw: np.ndarray, fourcc: str | None, crop: Crop | None, shape: tuple[int, int] | None = None) -> np.ndarray:
     """2-D uint8 picture from a grabbed buffer, cropped.
 
@@ -88,23 +107,7 @@ def to_gray(raw: np.ndarray, fourcc: str | None, crop: Crop | None, shape: tuple
     fmt = (fourcc or "").upper()
     flat = a.ndim == 1 or (a.ndim == 2 and a.shape[0] == 1)
     if flat:
-        buf = a.reshape(-1)
-        if fmt in ("MJPG", "JPEG"):
-            gray = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
-            if gray is None:
-                raise ImageSourceError(f"corrupt {fmt} frame ({buf.size} bytes)")
-        elif shape is None:
-            raise ImageSourceError(f"flat {buf.size}-byte buffer of format {fmt or '?'} and no frame size")
-        else:
-            h, w = shape
-            if buf.size == h * w:
-                gray = buf.reshape(h, w)
-            elif buf.size == 2 * h * w and fmt in ("YUYV", "YUY2", "UYVY"):
-                gray = buf.reshape(h, w, 2)[:, :, 1 if fmt == "UYVY" else 0]
-            elif buf.size == 3 * h * w:
-                gray = cv2.cvtColor(buf.reshape(h, w, 3), cv2.COLOR_BGR2GRAY)
-            else:
-                raise ImageSourceError(f"{buf.size}-byte buffer does not fit a {h}x{w} {fmt or '?'} frame")
+        gray = _flat_to_gray(a.reshape(-1), fmt, shape)
     elif a.ndim == 2:
         gray = a
     elif a.ndim == 3 and a.shape[2] == 3:

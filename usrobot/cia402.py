@@ -161,6 +161,44 @@ def next_controlword(state: str, last_cw: int) -> int | None:
     )
 
 
+def command_of(cw: int) -> str:
+    """The CiA 402 device-control command a controlword gives (bits 0-3; the five are mutually exclusive)."""
+    if not cw & 0x02:
+        return "disable_voltage"
+    if not cw & 0x04:
+        return "quick_stop"
+    if not cw & 0x01:
+        return "shutdown"
+    return "enable_operation" if cw & 0x08 else "switch_on"
+
+
+#: state -> command -> next state (CiA 402 transitions 2-12, 15 and 16 as a table; a command not listed keeps the
+#: state). The quick stop of OPERATION ENABLED and the return from QUICK STOP ACTIVE depend on 0x605A: see
+#: ``drive_transition``.
+_TRANSITIONS: dict[str, dict[str, str]] = {
+    SWITCH_ON_DISABLED: {"shutdown": READY_TO_SWITCH_ON},
+    READY_TO_SWITCH_ON: {
+        "switch_on": SWITCHED_ON,
+        "enable_operation": OPERATION_ENABLED,  # transitions 3 + 4
+        "disable_voltage": SWITCH_ON_DISABLED,
+        "quick_stop": SWITCH_ON_DISABLED,
+    },
+    SWITCHED_ON: {
+        "enable_operation": OPERATION_ENABLED,
+        "shutdown": READY_TO_SWITCH_ON,
+        "disable_voltage": SWITCH_ON_DISABLED,
+        "quick_stop": SWITCH_ON_DISABLED,
+    },
+    OPERATION_ENABLED: {
+        "switch_on": SWITCHED_ON,
+        "shutdown": READY_TO_SWITCH_ON,
+        "disable_voltage": SWITCH_ON_DISABLED,
+        "quick_stop": QUICK_STOP_ACTIVE,
+    },
+    QUICK_STOP_ACTIVE: {"disable_voltage": SWITCH_ON_DISABLED, "enable_operation": OPERATION_ENABLED},
+}
+
+
 def drive_transition(state: str, cw: int, prev_cw: int, quick_stop_option: int, fault_present: bool) -> str:
     """The drive's state after controlword ``cw`` (CiA 402 transitions 2-12, 15, 16; the previous controlword
     ``prev_cw`` gives the fault-reset edge). Automatic transitions (0, 1, 13, 14, the end of a quick stop) are
@@ -169,41 +207,13 @@ def drive_transition(state: str, cw: int, prev_cw: int, quick_stop_option: int, 
         return SWITCH_ON_DISABLED if cw & FAULT_RESET and not prev_cw & FAULT_RESET and not fault_present else FAULT
     if cw & FAULT_RESET or state in (FAULT_REACTION_ACTIVE, NOT_READY):
         return state
-    disable_voltage = not cw & 0x02
-    quick_stop = (cw & 0x06) == 0x02
-    shutdown = (cw & 0x07) == 0x06
-    switch_on = (cw & 0x0F) == 0x07
-    enable = (cw & 0x0F) == 0x0F
-    if state == SWITCH_ON_DISABLED:
-        return READY_TO_SWITCH_ON if shutdown else state
-    if state == READY_TO_SWITCH_ON:
-        if switch_on:
-            return SWITCHED_ON
-        if enable:
-            return OPERATION_ENABLED  # transitions 3 + 4
-        return SWITCH_ON_DISABLED if disable_voltage or quick_stop else state
-    if state == SWITCHED_ON:
-        if enable:
-            return OPERATION_ENABLED
-        if shutdown:
-            return READY_TO_SWITCH_ON
-        return SWITCH_ON_DISABLED if disable_voltage or quick_stop else state
-    if state == OPERATION_ENABLED:
-        if switch_on:
-            return SWITCHED_ON
-        if shutdown:
-            return READY_TO_SWITCH_ON
-        if disable_voltage:
-            return SWITCH_ON_DISABLED
-        if quick_stop:
-            return SWITCH_ON_DISABLED if quick_stop_option == 0 else QUICK_STOP_ACTIVE
-        return state
-    if state == QUICK_STOP_ACTIVE:
-        if disable_voltage:
-            return SWITCH_ON_DISABLED
-        if enable and quick_stop_option >= 5:
-            return OPERATION_ENABLED  # transition 16
-    return state
+    command = command_of(cw)
+    nxt = _TRANSITIONS.get(state, {}).get(command, state)
+    if state == OPERATION_ENABLED and command == "quick_stop" and quick_stop_option == 0:
+        return SWITCH_ON_DISABLED  # option 0: disable the drive function at once
+    if state == QUICK_STOP_ACTIVE and command == "enable_operation" and quick_stop_option < 5:
+        return state  # transition 16 only with the options that stay in QUICK STOP ACTIVE (5-8)
+    return nxt
 
 
 # -- SI units (CiA DR-303-2 as 0x60A8-0x60AA use them: prefix exponent, numerator, denominator, 0) -----------
