@@ -20,7 +20,7 @@ from usrobot.reconstruction.reconstruct import reconstruct_sequence
 from usrobot.reconstruction.straightness import string_straightness
 from usrobot.recording import Recorder
 from usrobot.sim.render import Renderer, RenderParams
-from usrobot.sim.world import PhantomModel, SimWorldConfig, StringModel, World
+from usrobot.sim.world import PhantomModel, SimWorldOptions, StringModel, World
 from usrobot.spatial import PAPER_ROUGH, PAPER_TRUE
 
 CENTER = (288.0, 384.0)
@@ -84,13 +84,13 @@ def _sweep_session(tmp_path: Path, seed: int) -> tuple[Path, World, np.ndarray, 
     """A robot sweep over a straight string (paper sec. V.C style: forward, lateral and tilt oscillation),
     recorded as a session; returns the session, the world, the string's point and direction (base, mm)."""
     rng = np.random.default_rng(seed)
-    base_T_ee0 = SimWorldConfig().start_pose.matrix()
+    base_T_ee0 = SimWorldOptions().start_pose.matrix()
     base_T_probe0 = base_T_ee0 @ PAPER_TRUE.ee_T_probe()
     p_probe = np.array([rng.uniform(0.004, 0.012), rng.uniform(-0.01, 0.01), 0.0])
     d_probe = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), 1.0])
     point = geo.transform_points(base_T_probe0, p_probe)
     direction = base_T_probe0[:3, :3] @ (d_probe / np.linalg.norm(d_probe))
-    cfg = SimWorldConfig(phantom=PhantomModel(strings=[StringModel(point_m=tuple(point), direction=tuple(direction))]))
+    cfg = SimWorldOptions(phantom=PhantomModel(strings=[StringModel(point_m=tuple(point), direction=tuple(direction))]))
     world = World(cfg, image_size_rc=SWEEP_SHAPE, image_center_rc=SWEEP_CENTER)
     renderer = Renderer(SWEEP_SHAPE, RenderParams(radius_px=4, seed=seed))
     d = tmp_path / f"sweep{seed}"

@@ -17,7 +17,7 @@ from usrobot.formats.export import SLICER_FILES, export_calibration, pixel_to_fl
 from usrobot.formats.plus_xml import read_plus_config
 from usrobot.formats.slicer import F_RAS_LPS, read_transform
 from usrobot.interfaces import ConfigError
-from usrobot.sim.world import SimWorldConfig, World
+from usrobot.sim.world import SimWorldOptions, World
 from usrobot.spatial import PAPER_TRUE, SpatialCalibration
 
 
@@ -91,10 +91,10 @@ def test_plus_image_frame_matches_the_simulated_world(tmp_path: Path) -> None:
     """Where the world's string cuts the image plane: its pixel, through PLUS's ImageToProbe and the flange
     pose, lands on the string (mm, robot base)."""
     rng = np.random.default_rng(7)
-    world = World(SimWorldConfig(), image_size_rc=(576, 768), image_center_rc=(300.0, 370.0))
+    world = World(SimWorldOptions(), image_size_rc=(576, 768), image_center_rc=(300.0, 370.0))
     M = plus_image_to_probe(PAPER_TRUE, (300.0, 370.0))
     for _ in range(5):
-        T = SimWorldConfig().start_pose.matrix() @ geo.make_T(geo.euler_xyz_to_matrix(rng.uniform(-0.2, 0.2, 3)),
+        T = SimWorldOptions().start_pose.matrix() @ geo.make_T(geo.euler_xyz_to_matrix(rng.uniform(-0.2, 0.2, 3)),
                                                              rng.uniform(-0.005, 0.005, 3))
         world.set_true_pose(T)
         px = world.line_pixels()  # (row, col) of each wire

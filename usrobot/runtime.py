@@ -1,5 +1,5 @@
-"""Building a run from a validated config: clock, simulated world, drivers; and opening them safely, the robot
-behind the safety guard.
+"""Building a run from a validated config: clock (and simulated world, a plug-in), drivers; opening them
+safely, the robot behind the safety guard.
 
 With ``recording_dir`` set, the image source is wrapped in a ``RecordingSource``: every grabbed frame is
 stored with the robot pose at grab time (``usrobot.recording``), for replay by the ``files`` source.
@@ -26,12 +26,10 @@ from usrobot.interfaces import (
     ImageSource,
     Robot,
     RobotFault,
-    SimClock,
     WallClock,
 )
 from usrobot.recording import Recorder, RecordingSource
 from usrobot.safety import SafetyGuard
-from usrobot.sim.world import World
 
 log = logging.getLogger(__name__)
 
@@ -56,20 +54,23 @@ class Devices:
     def clock(self) -> Clock:
         return self.context.clock
 
+    @property
+    def truth(self) -> GroundTruth | None:
+        """The simulated world's ground truth (None on hardware)."""
+        return self.context.truth
 
 #: How a command gets its devices: ``open_devices`` or a wrapper of it (the fault matrix, the benchmark).
 DeviceFactory = Callable[[RunConfig], AbstractContextManager[Devices]]
 
 
 def make_context(cfg: RunConfig) -> DriverContext:
-    """Simulated clock and world when the config has a ``sim:`` block, wall clock otherwise."""
-    clock: Clock = SimClock() if cfg.sim is not None else WallClock()
-    ctx = DriverContext(clock=clock, config_dir=str(Path(cfg.path).resolve().parent))
-    if cfg.sim is not None:
-        size = cfg.probe.image_size_px
-        world = ctx.shared["world"] = World(cfg.sim, (size.rows, size.cols), cfg.probe.center_rc())
-        ctx.truth = GroundTruth(world.truth, lambda: world.line_pixels()[:2], world.line_dirs[:2])
-    return ctx
+    """The context the config's simulated world (a ``usrobot.worlds`` plug-in) builds (its clock, services,
+    truth, simulated hardware started), or the wall clock alone on hardware. ``close()`` it after the drivers."""
+    config_dir = str(Path(cfg.path).resolve().parent)
+    if cfg.world is None:
+        return DriverContext(clock=WallClock(), config_dir=config_dir)
+    size = cfg.probe.image_size_px
+    return cfg.world.cls(cfg.world.options).context(config_dir, (size.rows, size.cols), cfg.probe.center_rc())
 
 
 def recording_path(cfg: RunConfig, context: DriverContext) -> Path | None:
@@ -108,6 +109,8 @@ def open_devices(
     ctx = context or make_context(cfg)
     specs = cfg.drivers
     with contextlib.ExitStack() as stack:
+        if context is None:  # what the simulated world started (e.g. drives on a virtual bus) stops last
+            stack.callback(_logged("closing the run's context", ctx.close))
         robot = specs["robot"].cls(specs["robot"].options, ctx)
         source = specs["image_source"].cls(specs["image_source"].options, ctx)
         session = recording_path(cfg, ctx)
