@@ -22,7 +22,7 @@ from usrobot.geometry import make_T
 from usrobot.interfaces import ConfigError
 from usrobot.monitor import server as server_mod
 from usrobot.monitor import shm
-from usrobot.monitor.annotate import P1_BGR, P2_BGR, Overlay, cv_point, draw, wire_traces_px
+from usrobot.monitor.annotate import P1_BGR, P2_BGR, Overlay, cv_point, draw, encode_jpeg, wire_traces_px
 from usrobot.monitor.cli import parse_address
 from usrobot.monitor.hub import MAX_ROWS_PER_MESSAGE, Cursor, Hub
 from usrobot.monitor.live import LiveMonitor
@@ -67,6 +67,19 @@ def test_row_col_points_are_drawn_at_x_col_y_row() -> None:
     assert p1[6:15, 44:57].any() and not p1[85:95, 145:155].any()  # P1 ring around row 10, col 50
     assert p2[85:95, 145:155].any() and not p2[6:15, 44:57].any()
     assert not p1[45:56, 5:16].any()  # nothing at the transposed place (row 50, col 10)
+
+
+def test_fused_sections_show_both_rings_through_the_jpeg() -> None:
+    """P1 = P2 (fused): P2's ring would hide P1's; P1's is drawn around it, and both survive JPEG encoding (the
+    page's image), not only the labels."""
+    pts = np.array([[60.0, 100.0], [60.4, 100.3]])
+    img = draw(np.full((120, 200), 30, np.uint8), Overlay(points_px=pts, n_found=1, state="fused"))
+    jpeg = cv2.imdecode(np.frombuffer(encode_jpeg(img), np.uint8), cv2.IMREAD_COLOR)
+    ring = np.zeros((120, 200), bool)
+    ring[50:71, 90:111] = True  # around the point, clear of the labels (right of col 108)
+    ring[:, 107:] = False
+    for shot in (img, jpeg):
+        assert (colour_mask(shot, P1_BGR, 60) & ring).sum() > 15 and (colour_mask(shot, P2_BGR, 60) & ring).sum() > 15
 
 
 def test_lost_frames_show_no_points_and_the_state() -> None:

@@ -92,7 +92,8 @@ def draw(gray: np.ndarray, ov: Overlay) -> np.ndarray:
             p = pts[k]
             if not np.all(np.isfinite(p)):
                 continue
-            cv2.circle(img, cv_point(p), 4 * _ONE, colors[k], 2, aa, _SHIFT)
+            radius = 7 if same and k == 0 else 4  # fused: P1's ring around P2's, so both stay visible
+            cv2.circle(img, cv_point(p), radius * _ONE, colors[k], 2, aa, _SHIFT)
             dx, dy = (8, -6) if k == 0 or not same else (8, 14)  # fused: the labels one above the other
             _text(img, name, (round(p[1]) + dx, round(p[0]) + dy), colors[k])
     if ov.state:
