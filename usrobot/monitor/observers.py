@@ -41,7 +41,8 @@ class WallClockPacer(Observer):
     The one observer that waits on purpose: after each iteration's command (where a real grabber would wait for
     the next frame) it sleeps until the wall clock has caught up with the frame's simulated time. It never
     speeds anything up; a task that falls behind (a slow machine) is re-anchored instead of rushed. Only
-    servo tasks are paced: moves between them call no hook. Never install it on a wall-clock run.
+    servo tasks and the validation sweep are paced: moves between them call no hook. Never install it on a
+    wall-clock run.
     """
 
     #: behind by more than this, the pacing starts over from now instead of running fast to catch up
