@@ -443,7 +443,7 @@ def test_reconstruct_command_writes_a_volume_slicer_can_read(tmp_path: Path, cap
 def test_progress_line_only_on_a_terminal() -> None:
     import io
 
-    from usrobot.reconstruction.reconstruct import ProgressLine
+    from usrobot.progress import ProgressLine
 
     class Tty(io.StringIO):
         def isatty(self) -> bool:

@@ -1,4 +1,4 @@
-"""``usrobot`` command line: drivers, check, servo, run, resume, solve, export, convert, reconstruct, bench.
+"""``usrobot`` command line: drivers, check, servo, run, resume, solve, export, convert, reconstruct, sweep, bench.
 
 Exit codes: 0 success; 1 task or campaign not achieved; 2 usage or config error; 3 robot fault or enable
 switch released; 4 image source lost or features lost; 5 safety envelope; 6 journal (disk) error;
@@ -141,7 +141,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 def _cmd_convert(args: argparse.Namespace) -> int:
     from usrobot.formats.convert import convert_session
-    from usrobot.reconstruction.reconstruct import ProgressLine
+    from usrobot.progress import ProgressLine
 
     M = None
     if args.calibration:
@@ -167,6 +167,19 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         image_to_reference=args.image_to_reference, accumulation_out=args.accumulation,
         straightness=args.straightness, progress=not args.quiet,
     )
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from usrobot.sweep import run_sweep
+
+    cfg = _load(args.config)
+    res = run_sweep(cfg, Path(args.out), calibration=args.calibration, compress=args.compress,
+                    progress=not args.quiet, **{k: v for k, v in args.inject.items() if k == "devices"})
+    if res.completed:
+        print(res.text())
+    else:
+        print(res.stop_line(), file=sys.stderr)
+    return EXIT_CODES[res.outcome]
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -239,6 +252,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--straightness", action="store_true", help="fit the string in the volume, print its straightness")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_reconstruct)
+    s = sub.add_parser("sweep", help="move the probe along the config's sweep: trajectory, recording every frame with "
+                       "its pose into DIR/sweep.igs.mha")
+    s.add_argument("config")
+    s.add_argument("--out", required=True, help="output folder (must not hold another sweep)")
+    s.add_argument("--calibration", help="calibration.json (or its campaign folder) for ImageToReference; default "
+                   "the config's probe.initial_calibration")
+    s.add_argument("--compress", action="store_true", help="zlib-compress the pixels of sweep.igs.mha (slower)")
+    s.add_argument("--quiet", action="store_true", help="no progress line")
+    s.set_defaults(func=_cmd_sweep)
     s = sub.add_parser("bench", help="performance benchmark from the checkout (benchmarks/bench.py; see usrobot bench "
                        "--help)", add_help=False)
     s.set_defaults(func=_cmd_bench, bench_args=[])

@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from usrobot import registry
 from usrobot.interfaces import ConfigError, DriverOptions
+from usrobot.motion import StringMotion, SweepConfig
 from usrobot.sim.world import SimWorldConfig
 from usrobot.spatial import PAPER_ROUGH, PixelRC, SpatialCalibration
 
@@ -219,19 +220,25 @@ class ModelRefinementConfig(BaseModel):
     )
 
 
-class ValidationSweepConfig(BaseModel):
-    """Sweep over a straight string and measure its reconstructed straightness (sec. V.C)."""
+class VolumeStraightnessConfig(BaseModel):
+    """Straightness of the validation string also from a reconstructed volume (issue 16): each frame's window
+    around the string's section is pasted (PLUS's nearest-neighbour MEAN) and the string's centreline fitted."""
 
     model_config = _STRICT
     enabled: bool = True
-    duration_s: float = Field(default=16.0, gt=0, le=600)
-    forward_speed_m_s: float = Field(default=0.002, gt=0, le=0.05)
-    lateral_amplitude_m: float = Field(default=0.003, ge=0, le=0.05)
-    rotation_amplitude_deg: float = Field(default=4.0, ge=0, le=30)
-    period_s: float = Field(default=8.0, gt=0, le=600)
+    voxel_size_m: float = Field(default=2.5e-4, ge=5e-5, le=0.005, description="isotropic voxel size, m")
+    window_px: int = Field(default=48, ge=8, le=512, description="side of the square pasted around the string, px")
+
+
+class ValidationSweepConfig(StringMotion):
+    """Sweep over a straight string and measure its reconstructed straightness (sec. V.C); the motion's keys
+    are ``usrobot.motion.StringMotion``'s."""
+
+    enabled: bool = True
     start_offset_m: tuple[float, float, float] = Field(
         default=(0.0, 0.12, 0.0), description="base-frame offset of the sweep's start from the campaign start pose"
     )
+    volume: VolumeStraightnessConfig = Field(default_factory=VolumeStraightnessConfig)
 
 
 class CampaignConfig(BaseModel):
@@ -299,6 +306,7 @@ class RawConfig(BaseModel):
     servo: ServoConfig = Field(default_factory=ServoConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     campaign: CampaignConfig = Field(default_factory=CampaignConfig)
+    sweep: SweepConfig | None = Field(default=None, description="the trajectory of usrobot sweep")
     recording_dir: str | None = Field(
         default=None,
         min_length=1,
@@ -495,6 +503,9 @@ def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
     _check_target(raw.servo.target_px, size, "servo.target_px", file)
     for i, pose in enumerate(raw.campaign.poses or []):
         _check_target(pose.target_px, size, f"campaign.poses.{i}.target_px", file)
+    pivot = getattr(raw.sweep, "pivot_px", None)
+    if pivot is not None:
+        _check_target(pivot, size, "sweep.pivot_px", file)
     gen = raw.campaign.generate
     if gen is not None:
         r = gen.region_px

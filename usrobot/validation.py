@@ -1,7 +1,8 @@
 """After a campaign: the verification run (sec. V.B second experiment) and the straightness sweep (sec. V.C).
 
 Both move the arm through the safety guard (``Devices.robot``): ``move_to`` declares each transfer to it
-(``set_reference`` with ``path_from``), the sweep commands its twists through ``command``.
+(``set_reference`` with ``path_from``), the sweep is ``usrobot.motion.run_motion`` (the loop ``usrobot sweep``
+drives too) on the V.C motion.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import numpy as np
 
 from usrobot import geometry as geo
 from usrobot.config import RunConfig
-from usrobot.interfaces import RobotFault, UsrobotError
+from usrobot.interfaces import Frame, RobotFault, UsrobotError
+from usrobot.motion import Trajectory, run_motion
 from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.outcome import Outcome
 from usrobot.runtime import Devices
@@ -125,59 +127,104 @@ def reconstruct(
     return np.einsum("nij,nj->ni", T[:, :3, :3], p_probe) + T[:, :3, 3]
 
 
+def _window(image: np.ndarray, center_rc: np.ndarray, size: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """The ``size`` x ``size`` square of ``image`` around a pixel (moved inside the image at its borders) and
+    the (row, col) of its first pixel."""
+    rows, cols = image.shape[:2]
+    r0 = int(min(max(round(center_rc[0]) - size // 2, 0), max(rows - size, 0)))
+    c0 = int(min(max(round(center_rc[1]) - size // 2, 0), max(cols - size, 0)))
+    return image[r0 : r0 + size, c0 : c0 + size].copy(), (r0, c0)
+
+
+def volume_straightness(
+    windows: list[np.ndarray],
+    corners_rc: list[tuple[int, int]],
+    poses: np.ndarray,
+    calib: SpatialCalibration,
+    center_rc: tuple[float, float],
+    voxel_size_m: float,
+) -> dict[str, Any]:
+    """Reconstruct the string's neighbourhood (each frame's window around the string, pasted as PLUS does:
+    nearest neighbour, MEAN, no hole filling) on ``calib`` and fit its centreline (``string_straightness``).
+
+    Returns ``rms_mm``, ``max_mm``, ``length_mm``, ``n_points``, ``dims`` and ``seconds``; ``error`` (and no
+    figures) when no string is found in the volume."""
+    import time
+
+    from usrobot.formats.convert import flange_pose_mm
+    from usrobot.formats.export import plus_image_to_probe
+    from usrobot.reconstruction.options import ReconstructionOptions
+    from usrobot.reconstruction.reconstruct import Reconstructor, output_grid
+    from usrobot.reconstruction.straightness import string_straightness
+
+    t0 = time.perf_counter()
+    image_to_probe = plus_image_to_probe(calib, center_rc)
+    ref_T_windows = []
+    for T, (r0, c0) in zip(poses, corners_rc, strict=True):
+        shift = np.eye(4)
+        shift[:2, 3] = (c0, r0)  # the window's first pixel in PLUS's Image frame (x = col, y = row)
+        ref_T_windows.append(flange_pose_mm(T) @ image_to_probe @ shift)
+    opts = ReconstructionOptions(OutputSpacing=(voxel_size_m * 1e3,) * 3)
+    shape = windows[0].shape
+    origin, extent = output_grid(ref_T_windows, shape, opts)
+    rec = Reconstructor(opts, shape, origin, extent)
+    for w, M in zip(windows, ref_T_windows, strict=True):
+        rec.add(w, M)
+    vol = rec.result()
+    out: dict[str, Any] = {"dims": list(vol.data.shape[::-1])}
+    try:
+        fit = string_straightness(vol)
+    except ValueError as exc:
+        out["error"] = str(exc)
+    else:
+        out.update({k: fit[k] for k in ("rms_mm", "max_mm", "length_mm", "n_points")})
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
 def run_validation_sweep(
     cfg: RunConfig, dev: Devices, out: Path, start: np.ndarray, calibrated: SpatialCalibration
 ) -> dict[str, Any]:
     """Sweep the probe over a straight string (constant z translation, sinusoidal lateral motions and
     rotations, sec. V.C), reconstruct the string with the initial and the calibrated parameters and report
-    the RMS distance to a fitted 3-D line (straightness) for both."""
+    the RMS distance to a fitted 3-D line (straightness) for both: from the string's section in each frame
+    mapped through eq. (1), and (``volume.enabled``) from a volume reconstructed from the frames."""
     v = cfg.campaign.validation
-    robot, clock, source = dev.robot, dev.clock, dev.source
     sweep_start = start.copy()
     sweep_start[:3, 3] += np.asarray(v.start_offset_m)
     move_to(dev, sweep_start)
-    ee_T_probe = calibrated.ee_T_probe()
-    W = geo.twist_transform(ee_T_probe)
-    w = 2 * math.pi / v.period_s
-    amp_rot = math.radians(v.rotation_amplitude_deg)
-    pixels, poses = [], []
-    t0 = clock.now()
-    try:
-        while clock.now() - t0 < v.duration_s:
-            robot.check_enabled()
-            frame = source.grab(timeout_s=2.5 * source.frame_period_s)
-            T = robot.pose()
-            res = extract_points(frame.image, None, cfg.vision)
-            if res.n_found >= 1:
-                pixels.append(np.asarray(res.points_px, dtype=float)[0])
-                poses.append(T)
-            t = frame.timestamp_s - t0
-            c = math.cos(w * t)
-            twist_probe = np.array(
-                [
-                    v.lateral_amplitude_m * w * c,
-                    v.lateral_amplitude_m * w * math.cos(w * t + 1.0),
-                    v.forward_speed_m_s,
-                    amp_rot * w * c,
-                    amp_rot * w * math.cos(w * t + 2.0),
-                    amp_rot * w * math.cos(w * t + 0.5),
-                ]
-            )
-            robot.command(W @ twist_probe, "ee")  # saturated (and ramped from rest) by the guard
-    finally:
-        robot.stop()
+    window = v.volume.window_px if v.volume.enabled else 0
+    pixels, poses, windows, corners = [], [], [], []
+
+    def on_frame(frame: Frame, T: np.ndarray) -> None:
+        res = extract_points(frame.image, None, cfg.vision)
+        if res.n_found >= 1:
+            px = np.asarray(res.points_px, dtype=float)[0]
+            pixels.append(px)
+            poses.append(T)
+            if window:
+                w, rc0 = _window(frame.image, px, window)
+                windows.append(w)
+                corners.append(rc0)
+
+    stats = run_motion(dev, Trajectory(v.duration_s, v.twist_probe, "validation"), calibrated.ee_T_probe(), on_frame)
     if len(pixels) < MIN_SWEEP_FRAMES:
         raise RobotFault(f"validation sweep saw the string in only {len(pixels)} frames")
     px = np.asarray(pixels)
     Ts = np.asarray(poses)
     center = cfg.probe.center_rc()
-    out_pts: dict[str, Any] = {"n_frames": len(px)}
+    out_pts: dict[str, Any] = {"n_frames": len(px), "stale_frames_dropped": stats.stale_frames}
     for label, calib in (("initial", cfg.probe.initial_calibration), ("calibrated", calibrated)):
         P = reconstruct(px, Ts, calib, center)
         _, _, dist = fit_line(P)
         out_pts[f"rms_{label}_mm"] = float(np.sqrt(np.mean(dist**2)) * 1e3)
         out_pts[f"_points_{label}"] = P
+        if window:
+            out_pts[f"volume_{label}"] = volume_straightness(windows, corners, Ts, calib, center, v.volume.voxel_size_m)
     out_pts["improvement"] = out_pts["rms_initial_mm"] / max(out_pts["rms_calibrated_mm"], 1e-12)
+    if window:
+        out_pts["volume_voxel_mm"] = v.volume.voxel_size_m * 1e3
+        out_pts["volume_window_px"] = window
     np.savez(
         out / "validation_points.npz",
         pixels=px,

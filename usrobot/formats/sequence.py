@@ -21,11 +21,13 @@ column 0 the marked side; pixel ``(row, col)`` is the point ``(x=col, y=row, 0)`
 
 from __future__ import annotations
 
+import errno
 import math
 import os
 import shutil
+import time
 import zlib
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import IO
 
@@ -114,9 +116,20 @@ class SequenceReader:
     def _read_meta_header(self, fh: IO[bytes]) -> None:
         self.header: dict[str, str] = {}
         self._frame_fields: dict[int, dict[str, str]] = {}
+        data_file = self._read_meta_lines(fh)
+        self._data_offset = fh.tell()
+        self._set_data_file(data_file)
+        h = {k.lower(): v for k, v in self.header.items()}
+        for parse in _META_PARSERS:
+            parse(self, h, str(self.path))
+        self._wbits = zlib.MAX_WBITS
+        self.orientation = self.header.get("UltrasoundImageOrientation", "MF")
+        self.image_type = self.header.get("UltrasoundImageType", "BRIGHTNESS")
+
+    def _read_meta_lines(self, fh: IO[bytes]) -> str:
+        """Every ``name = value`` line up to ``ElementDataFile`` (returned: its value) into the fields."""
         p = str(self.path)
         lineno = 0
-        data_file = None
         while True:
             raw = fh.readline(MAX_HEADER_LINE)
             lineno += 1
@@ -135,53 +148,18 @@ class SequenceReader:
                 raise FormatError("ObjectType", "must be the first header field (not a MetaImage file?)", p)
             self._add_field(name, value, lineno)
             if name.lower() == "elementdatafile":
-                data_file = value
-                break
-        self._data_offset = fh.tell()
+                return value
+
+    def _set_data_file(self, data_file: str) -> None:
+        """Where the pixels are: after the header (``LOCAL``) or in one file beside it."""
         if data_file.upper() == "LOCAL":
             self.data_path = self.path
         elif data_file.upper() == "LIST" or "%" in data_file or " " in data_file:
-            raise FormatError("ElementDataFile", f"{data_file!r}: only LOCAL or one data file is supported", p)
+            raise FormatError("ElementDataFile", f"{data_file!r}: only LOCAL or one data file is supported",
+                              str(self.path))
         else:
             self.data_path = self.path.parent / data_file
             self._data_offset = 0
-        h = {k.lower(): v for k, v in self.header.items()}
-        try:
-            ndims = int(h.get("ndims", "3"))
-            dims = [int(x) for x in h["dimsize"].split()]
-        except KeyError:
-            raise FormatError("DimSize", "missing", p) from None
-        except ValueError:
-            raise FormatError("DimSize", "NDims and DimSize must be integers", p) from None
-        if not 2 <= ndims <= 4 or len(dims) != ndims or min(dims) < 0:
-            raise FormatError("DimSize", f"{h['dimsize']!r} does not match NDims = {ndims} (2 to 4 axes)", p)
-        kinds = h.get("kinds", "").split()
-        if not kinds:  # PLUS: "Kinds not found ... Treating the last dimension as time"
-            kinds = ["domain"] * (ndims - 1) + ["list"] if ndims > 2 else ["domain", "domain"]
-        if len(kinds) != ndims:
-            raise FormatError("Kinds", f"{h['kinds']!r} has {len(kinds)} entries for NDims = {ndims}", p)
-        self._set_geometry(dims, kinds, "DimSize")
-        etype = h.get("elementtype", "")
-        if etype not in MET_TYPES:
-            raise FormatError("ElementType", f"{etype!r} is not one of {', '.join(MET_TYPES)}", p)
-        msb = h.get("binarydatabyteordermsb", h.get("elementbyteordermsb", "False")).lower() == "true"
-        self.dtype = np.dtype(("<", ">")[msb] + MET_TYPES[etype])
-        if h.get("binarydata", "True").lower() != "true":
-            raise FormatError("BinaryData", "only binary pixel data is supported (as in PLUS)", p)
-        try:
-            self.channels = int(h.get("elementnumberofchannels", "1"))
-        except ValueError:
-            raise FormatError("ElementNumberOfChannels", "must be an integer", p) from None
-        self.compressed = h.get("compresseddata", "False").lower() == "true"
-        self._compressed_size: int | None = None
-        if self.compressed and h.get("compresseddatasize", "").strip():
-            try:
-                self._compressed_size = int(h["compresseddatasize"])
-            except ValueError:
-                raise FormatError("CompressedDataSize", "must be an integer", p) from None
-        self._wbits = zlib.MAX_WBITS
-        self.orientation = self.header.get("UltrasoundImageOrientation", "MF")
-        self.image_type = self.header.get("UltrasoundImageType", "BRIGHTNESS")
 
     def _read_nrrd_header(self, fh: IO[bytes]) -> None:
         import nrrd
@@ -372,6 +350,70 @@ class SequenceReader:
                 del pending[:fb]
 
 
+def _meta_geometry(reader: SequenceReader, h: dict[str, str], p: str) -> None:
+    """``NDims``, ``DimSize`` and ``Kinds`` (missing: the last axis is the frame axis, as in PLUS)."""
+    try:
+        ndims = int(h.get("ndims", "3"))
+        dims = [int(x) for x in h["dimsize"].split()]
+    except KeyError:
+        raise FormatError("DimSize", "missing", p) from None
+    except ValueError:
+        raise FormatError("DimSize", "NDims and DimSize must be integers", p) from None
+    if not 2 <= ndims <= 4 or len(dims) != ndims or min(dims) < 0:
+        raise FormatError("DimSize", f"{h['dimsize']!r} does not match NDims = {ndims} (2 to 4 axes)", p)
+    kinds = h.get("kinds", "").split()
+    if not kinds:  # PLUS: "Kinds not found ... Treating the last dimension as time"
+        kinds = ["domain"] * (ndims - 1) + ["list"] if ndims > 2 else ["domain", "domain"]
+    if len(kinds) != ndims:
+        raise FormatError("Kinds", f"{h['kinds']!r} has {len(kinds)} entries for NDims = {ndims}", p)
+    reader._set_geometry(dims, kinds, "DimSize")
+
+
+def _meta_pixel_type(reader: SequenceReader, h: dict[str, str], p: str) -> None:
+    """``ElementType`` and its byte order."""
+    etype = h.get("elementtype", "")
+    if etype not in MET_TYPES:
+        raise FormatError("ElementType", f"{etype!r} is not one of {', '.join(MET_TYPES)}", p)
+    msb = h.get("binarydatabyteordermsb", h.get("elementbyteordermsb", "False")).lower() == "true"
+    reader.dtype = np.dtype(("<", ">")[msb] + MET_TYPES[etype])
+
+
+def _meta_binary(reader: SequenceReader, h: dict[str, str], p: str) -> None:
+    if h.get("binarydata", "True").lower() != "true":
+        raise FormatError("BinaryData", "only binary pixel data is supported (as in PLUS)", p)
+
+
+def _meta_int(field: str, attribute: str, default: int | None) -> Callable[[SequenceReader, dict[str, str], str], None]:
+    """A handler setting ``attribute`` from an integer field (``default`` when the field is absent or empty)."""
+
+    def parse(reader: SequenceReader, h: dict[str, str], p: str) -> None:
+        text = h.get(field.lower(), "").strip()
+        try:
+            setattr(reader, attribute, int(text) if text else default)
+        except ValueError:
+            raise FormatError(field, "must be an integer", p) from None
+
+    return parse
+
+
+def _meta_compression(reader: SequenceReader, h: dict[str, str], p: str) -> None:
+    """``CompressedData`` and, when compressed, ``CompressedDataSize`` (may be absent: read to the end)."""
+    reader.compressed = h.get("compresseddata", "False").lower() == "true"
+    reader._compressed_size = None
+    if reader.compressed:
+        _meta_int("CompressedDataSize", "_compressed_size", None)(reader, h, p)
+
+
+#: The MetaImage header fields a reader understands, one handler each (after the geometry, in this order).
+_META_PARSERS: tuple[Callable[[SequenceReader, dict[str, str], str], None], ...] = (
+    _meta_geometry,
+    _meta_pixel_type,
+    _meta_binary,
+    _meta_int("ElementNumberOfChannels", "channels", 1),
+    _meta_compression,
+)
+
+
 class SequenceWriter:
     """Writes a PLUS sequence file (``.mha`` or ``.mhd`` + ``.raw``/``.zraw``) frame by frame.
 
@@ -379,6 +421,12 @@ class SequenceWriter:
     fields are kept (small) and the header is written on ``close``, then the file is renamed into place, so a
     half-written file never carries the final name. Leaving a ``with`` block through an exception still
     closes the file with the frames written so far: nothing recorded is lost.
+
+    ``durable=True`` (a ``.mhd`` with raw pixels: a recording that must survive a crash, ``kill -9`` or a power
+    cut) writes the pixels under their final name and rewrites the header in place (written beside it,
+    fsync'ed, renamed over it) at the first frame, every ``checkpoint_s`` and on ``close``, after the pixels
+    it lists are fsync'ed: at every instant the ``.mhd`` on disk is a valid sequence of the frames up to its
+    last checkpoint (the ``.raw`` may hold a few frames more, which readers ignore).
     """
 
     def __init__(
@@ -389,16 +437,25 @@ class SequenceWriter:
         orientation: str = "MF",
         image_type: str = "BRIGHTNESS",
         fields: Mapping[str, str] | None = None,
+        durable: bool = False,
+        checkpoint_s: float = 1.0,
     ) -> None:
         self.path = Path(path)
         suffix = self.path.suffix.lower()
         if suffix not in (".mha", ".mhd"):
             raise FormatError("", "a sequence file to write must end in .mha or .mhd (e.g. sweep.igs.mha)", str(path))
+        if durable and (suffix != ".mhd" or compress):
+            raise ValueError("a durable sequence is a .mhd with raw pixels (compress=False)")
         _flip_axes(orientation, "orientation", str(path))
         self.compress = compress
         self.orientation = orientation
         self.image_type = image_type
         self.fields = dict(fields or {})
+        self.durable = durable
+        self.checkpoint_s = float(checkpoint_s)
+        #: frames the header on disk lists (durable mode)
+        self.frames_on_disk = 0
+        self._last_checkpoint = -math.inf
         self._frames: list[list[tuple[str, str]]] = []
         self._image_ok: list[bool] = []
         self._shape: tuple[int, ...] | None = None
@@ -410,10 +467,12 @@ class SequenceWriter:
         else:
             stem = self.path.name[: -len(self.path.suffix)]
             self._data_name = stem + (".zraw" if compress else ".raw")
-            self._data_path = self.path.with_name(self._data_name + ".partial")
+            self._data_path = self.path.with_name(self._data_name + ("" if durable else ".partial"))
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._data = self._data_path.open("wb")
+            if durable and self.path.exists():
+                raise FileExistsError(errno.EEXIST, "already exists", str(self.path))
+            self._data = self._data_path.open("xb" if durable else "wb")
         except OSError as exc:
             raise FormatError("", f"cannot create: {exc.strerror or exc}", str(self.path)) from None
         self._zip = zlib.compressobj(6) if compress else None
@@ -434,15 +493,6 @@ class SequenceWriter:
     ) -> None:
         """Append one frame (MF orientation, 2-D) with its transforms (4x4 in mm; None or status False ->
         written as INVALID), timestamp (s), frame number and extra frame fields."""
-        if self._closed:
-            raise ValueError(f"{self.path} is closed")
-        img = np.asarray(image)
-        if img.ndim not in (2, 3) or img.dtype.str[1:] not in _DTYPE_TO_MET:
-            raise ValueError("a frame must be a 2-D (or rows x cols x channels) array of a MetaImage pixel type")
-        if self._shape is None:
-            self._shape, self._dtype = img.shape, img.dtype
-        elif img.shape != self._shape or img.dtype != self._dtype:
-            raise ValueError(f"frame {len(self._frames)} is {img.shape} {img.dtype}, not {self._shape} {self._dtype}")
         if not math.isfinite(timestamp_s):
             raise ValueError("timestamp_s must be finite")
         ff: list[tuple[str, str]] = []
@@ -458,10 +508,24 @@ class SequenceWriter:
         ff.append(("Timestamp", f"{timestamp_s:.6f}"))
         if frame_number is not None:
             ff.append(("FrameNumber", str(int(frame_number))))
-        for k, v in (fields or {}).items():
-            if "\n" in str(v) or "=" in k:
-                raise ValueError(f"frame field {k!r} must be one line without '=' in its name")
-            ff.append((k, str(v)))
+        self.write_fields(image, [*ff, *(fields or {}).items()], image_ok)
+
+    def write_fields(self, image: np.ndarray, frame_fields: Iterable[tuple[str, str]], image_ok: bool = True) -> None:
+        """Append one frame with its fields as they are to be written (``Name``, ``value``: the ``Seq_FrameNNNN_``
+        lines but ``ImageStatus``), e.g. copied from another sequence."""
+        if self._closed:
+            raise ValueError(f"{self.path} is closed")
+        img = np.asarray(image)
+        if img.ndim not in (2, 3) or img.dtype.str[1:] not in _DTYPE_TO_MET:
+            raise ValueError("a frame must be a 2-D (or rows x cols x channels) array of a MetaImage pixel type")
+        if self._shape is None:
+            self._shape, self._dtype = img.shape, img.dtype
+        elif img.shape != self._shape or img.dtype != self._dtype:
+            raise ValueError(f"frame {len(self._frames)} is {img.shape} {img.dtype}, not {self._shape} {self._dtype}")
+        ff = [(str(k), str(v)) for k, v in frame_fields]
+        for k, v in ff:
+            if "\n" in v or "=" in k or k == "ImageStatus":
+                raise ValueError(f"frame field {k!r} must be one line without '=' in its name (not ImageStatus)")
         data = np.ascontiguousarray(img, dtype=img.dtype.newbyteorder("<")).tobytes()
         try:
             if self._zip is not None:
@@ -474,6 +538,8 @@ class SequenceWriter:
             raise FormatError("", f"cannot write pixels: {exc.strerror or exc}", str(self.path)) from None
         self._frames.append(ff)
         self._image_ok.append(bool(image_ok))
+        if self.durable and time.monotonic() - self._last_checkpoint >= self.checkpoint_s:
+            self.checkpoint()
 
     def _header(self) -> str:
         rows, cols = (self._shape or (0, 0))[:2]
@@ -511,11 +577,36 @@ class SequenceWriter:
         lines.append(f"ElementDataFile = {self._data_name}")
         return "\n".join(lines) + "\n"
 
+    def checkpoint(self) -> None:
+        """Durable mode: fsync the pixels, then replace the header on disk by one listing every frame so far."""
+        if not self.durable:
+            raise ValueError("checkpoint() is for durable sequences")
+        try:
+            self._data.flush()
+            os.fsync(self._data.fileno())
+            tmp = self.path.with_name(self.path.name + ".partial")
+            with tmp.open("wb") as out:
+                out.write(self._header().encode("latin-1"))
+                out.flush()
+                os.fsync(out.fileno())
+            os.replace(tmp, self.path)
+            _fsync_dir(self.path.parent)
+        except OSError as exc:
+            raise FormatError("", f"cannot write: {exc.strerror or exc}", str(self.path)) from None
+        self.frames_on_disk = len(self._frames)
+        self._last_checkpoint = time.monotonic()
+
     def close(self) -> None:
         """Finish the pixel stream, write the header, move the file(s) into place (idempotent)."""
         if self._closed:
             return
         self._closed = True
+        if self.durable:
+            try:
+                self.checkpoint()
+            finally:
+                self._data.close()
+            return
         p = str(self.path)
         try:
             if self._zip is not None:
@@ -540,11 +631,50 @@ class SequenceWriter:
         except OSError as exc:
             raise FormatError("", f"cannot write: {exc.strerror or exc}", p) from None
 
+    @property
+    def data_path(self) -> Path:
+        """Where the pixels are being written."""
+        return self._data_path
+
     def __enter__(self) -> SequenceWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Make a rename in ``directory`` durable (where the platform allows opening a folder)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def copy_sequence(
+    source: SequenceReader,
+    out: str | Path,
+    *,
+    compress: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Write ``source`` again as ``out`` (e.g. a durable ``.igs.mhd`` packed into one ``.igs.mha``), frame by
+    frame, with every header and frame field it holds; returns ``out``."""
+    skip = {"imagestatus"}
+    with SequenceWriter(out, compress=compress, image_type=source.image_type, fields=source.header) as w:
+        n = len(source)
+        for k, image in source.frames():
+            ff = [(name, value) for name, value in source.frame_fields[k].items() if name.lower() not in skip]
+            w.write_fields(image, ff, source.image_ok(k))
+            if progress is not None:
+                progress(k + 1, n)
+    return Path(out)
 
 
 def open_sequence(path: str | Path) -> SequenceReader:

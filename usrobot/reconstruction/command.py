@@ -62,7 +62,8 @@ def run_reconstruct(
     """The command: reconstruct, write the volume (and accumulation), print a summary line."""
     from usrobot.formats.sequence import open_sequence
     from usrobot.formats.volume import write_volume
-    from usrobot.reconstruction.reconstruct import ProgressLine, reconstruct_sequence
+    from usrobot.progress import ProgressLine
+    from usrobot.reconstruction.reconstruct import reconstruct_sequence
 
     for path, what in ((out, "--out"), (accumulation_out, "--accumulation")):
         if path is not None and Path(path).suffix.lower() not in VOLUME_SUFFIXES:

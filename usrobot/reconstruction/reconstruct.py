@@ -16,7 +16,6 @@ sequence. The grid needs every frame's pose first; sequence files hold the poses
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -277,29 +276,3 @@ def reconstruct_sequence(
     vol = rec.result(invalid)
     vol.stats["total_s"] = time.perf_counter() - t0
     return vol
-
-
-class ProgressLine:
-    """``reconstruct: 120/10000 frames 1.2 %, 85 frames/s`` on stderr, only when stderr is a terminal."""
-
-    def __init__(self, label: str, stream=None, min_interval_s: float = 0.2) -> None:
-        self.stream = stream if stream is not None else sys.stderr
-        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.label = label
-        self.t0 = time.perf_counter()
-        self._last = 0.0
-        self.min_interval_s = min_interval_s
-
-    def __call__(self, done: int, total: int) -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if done < total and now - self._last < self.min_interval_s:
-            return
-        self._last = now
-        rate = done / max(now - self.t0, 1e-9)
-        pct = 100.0 * done / max(total, 1)
-        self.stream.write(f"\r{self.label}: {done}/{total} frames {pct:5.1f} %, {rate:.0f} frames/s")
-        if done >= total:
-            self.stream.write("\n")
-        self.stream.flush()

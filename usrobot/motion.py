@@ -1,0 +1,300 @@
+"""Probe trajectories for sweeps and the guarded loop that drives them, frame by frame.
+
+Two users: ``usrobot sweep`` (the ``sweep:`` block: a linear scan, a tilt (fan) sweep, the paper's sec. V.C
+motion) and the campaign's validation sweep (``campaign.validation``: the V.C motion over the string). A
+trajectory is a twist of the probe (image-plane) frame as a function of the time since the sweep started;
+``run_motion`` sends it through the safety guard once per frame, reads the pose after each grab and hands
+each frame over with the flange pose at the frame's capture time (interpolated between the pose readings
+around it, see ``PoseHistory``), and stops the arm on every way out.
+
+This module reads no config file and opens no device: ``usrobot.config`` imports its models.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from usrobot import geometry as geo
+from usrobot.interfaces import Frame
+from usrobot.spatial import PixelRC, SpatialCalibration
+
+if TYPE_CHECKING:
+    from usrobot.runtime import Devices
+
+_STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+Vec3 = tuple[float, float, float]
+#: Poses kept for the interpolation at a frame's capture time (a few frame periods are enough).
+POSE_HISTORY = 32
+
+
+class StringMotion(BaseModel):
+    """The paper's sec. V.C motion: constant speed along the probe's z (the image normal), sinusoidal lateral
+    translations and rotations about all three axes (keys shared by ``campaign.validation`` and ``sweep:``)."""
+
+    model_config = _STRICT
+    duration_s: float = Field(default=16.0, gt=0, le=600)
+    forward_speed_m_s: float = Field(default=0.002, gt=0, le=0.05)
+    lateral_amplitude_m: float = Field(default=0.003, ge=0, le=0.05)
+    rotation_amplitude_deg: float = Field(default=4.0, ge=0, le=30)
+    period_s: float = Field(default=8.0, gt=0, le=600)
+
+    def twist_probe(self, t: float) -> np.ndarray:
+        """Probe-frame twist ``(v, w)`` at ``t`` s into the sweep."""
+        w = 2 * math.pi / self.period_s
+        amp_rot = math.radians(self.rotation_amplitude_deg)
+        c = math.cos(w * t)
+        return np.array(
+            [
+                self.lateral_amplitude_m * w * c,
+                self.lateral_amplitude_m * w * math.cos(w * t + 1.0),
+                self.forward_speed_m_s,
+                amp_rot * w * c,
+                amp_rot * w * math.cos(w * t + 2.0),
+                amp_rot * w * math.cos(w * t + 0.5),
+            ]
+        )
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """What ``run_motion`` drives: a probe-frame twist (at the probe origin) over ``duration_s``;
+    ``lead_in``, if any, is driven first without recording (a tilt sweep tilting to its first angle)."""
+
+    duration_s: float
+    twist_probe: Callable[[float], np.ndarray]
+    description: str
+    lead_in: Trajectory | None = None
+
+
+def trapezoid(t: float, duration_s: float, ramp_s: float) -> float:
+    """Speed profile in [0, 1]: up over ``ramp_s``, flat, down over the last ``ramp_s`` (1 throughout when
+    ``ramp_s`` is 0). Its integral over ``duration_s`` is ``duration_s - ramp_s``."""
+    if not 0.0 <= t <= duration_s:
+        return 0.0
+    if ramp_s <= 0.0:
+        return 1.0
+    return min(1.0, t / ramp_s, (duration_s - t) / ramp_s)
+
+
+class _SweepBase(BaseModel):
+    model_config = _STRICT
+    start_offset_m: Vec3 = Field(
+        default=(0.0, 0.0, 0.0),
+        description="base-frame offset of the sweep's start from where the probe is when the command starts",
+    )
+
+
+class LinearSweep(_SweepBase):
+    """A straight scan of ``length_m`` at ``speed_m_s`` along ``direction_probe`` (probe frame; default z, the
+    image plane's normal: the elevation direction), ramped up and down over ``ramp_s``."""
+
+    kind: Literal["linear"]
+    length_m: float = Field(gt=0, le=0.5)
+    speed_m_s: float = Field(gt=0, le=0.5)
+    direction_probe: Vec3 = (0.0, 0.0, 1.0)
+    ramp_s: float = Field(default=0.5, ge=0, le=30)
+
+    @field_validator("direction_probe")
+    @classmethod
+    def _nonzero(cls, v: Vec3) -> Vec3:
+        if math.hypot(*v) < 1e-9:
+            raise ValueError("direction_probe must be a non-zero vector")
+        return v
+
+    def trajectory(self, calib: SpatialCalibration, center_rc: tuple[float, float]) -> Trajectory:
+        d = np.asarray(self.direction_probe, float) / math.hypot(*self.direction_probe)
+        ramp = min(self.ramp_s, self.length_m / self.speed_m_s)
+        duration = self.length_m / self.speed_m_s + ramp
+
+        def twist(t: float) -> np.ndarray:
+            return np.concatenate([d * (self.speed_m_s * trapezoid(t, duration, ramp)), np.zeros(3)])
+
+        text = f"linear scan of {self.length_m * 1e3:g} mm at {self.speed_m_s * 1e3:g} mm/s along {d.round(3).tolist()}"
+        return Trajectory(duration, twist, text)
+
+
+class TiltSweep(_SweepBase):
+    """A fan sweep: the probe rotates about its lateral axis (y, along the image columns) through the pivot
+    pixel (default: the first row of the centre column, where the transducer meets the skin), from
+    ``from_deg`` to ``to_deg`` (relative to where it starts; it tilts to ``from_deg`` first, unrecorded) at
+    ``speed_deg_s``, ramped over ``ramp_s``."""
+
+    kind: Literal["tilt"]
+    from_deg: float = Field(default=-10.0, ge=-60, le=60)
+    to_deg: float = Field(default=10.0, ge=-60, le=60)
+    speed_deg_s: float = Field(default=2.0, gt=0, le=90)
+    pivot_px: PixelRC | None = None
+    ramp_s: float = Field(default=0.5, ge=0, le=30)
+
+    @model_validator(mode="after")
+    def _range(self) -> TiltSweep:
+        if self.from_deg == self.to_deg:
+            raise ValueError("from_deg and to_deg must differ")
+        return self
+
+    def trajectory(self, calib: SpatialCalibration, center_rc: tuple[float, float]) -> Trajectory:
+        pivot_rc = (0.0, center_rc[1]) if self.pivot_px is None else (self.pivot_px.row, self.pivot_px.col)
+        xy = calib.pixels_to_probe(np.array([pivot_rc]), np.asarray(center_rc))[0]
+        pivot = np.array([xy[0], xy[1], 0.0])
+        where = f"about the lateral axis through pixel ({pivot_rc[0]:g}, {pivot_rc[1]:g})"
+        main = self._about(pivot, self.from_deg, self.to_deg, f"tilt sweep {self.from_deg:g} -> {self.to_deg:g} "
+                           f"deg at {self.speed_deg_s:g} deg/s {where}")
+        if not self.from_deg:
+            return main
+        lead = self._about(pivot, 0.0, self.from_deg, f"tilt to {self.from_deg:g} deg {where}")
+        return Trajectory(main.duration_s, main.twist_probe, main.description, lead)
+
+    def _about(self, pivot: np.ndarray, a_deg: float, b_deg: float, text: str) -> Trajectory:
+        """From ``a_deg`` to ``b_deg`` about the probe's y axis through ``pivot`` (probe frame, m)."""
+        span = math.radians(b_deg - a_deg)
+        speed = math.radians(self.speed_deg_s)
+        ramp = min(self.ramp_s, abs(span) / speed)
+        duration = abs(span) / speed + ramp
+        axis = np.array([0.0, math.copysign(1.0, span), 0.0])
+
+        def twist(t: float) -> np.ndarray:
+            w = axis * (speed * trapezoid(t, duration, ramp))
+            return np.concatenate([np.cross(w, -pivot), w])  # the pivot stays still: v(origin) = w x (0 - p)
+
+        return Trajectory(duration, twist, text)
+
+
+class StringSweep(_SweepBase, StringMotion):
+    """The paper's sec. V.C motion (the campaign's validation sweep) as a recorded sweep."""
+
+    kind: Literal["validation"]
+
+    def trajectory(self, calib: SpatialCalibration, center_rc: tuple[float, float]) -> Trajectory:
+        text = (f"sec. V.C sweep for {self.duration_s:g} s: {self.forward_speed_m_s * 1e3:g} mm/s forward, "
+                f"+-{self.lateral_amplitude_m * 1e3:g} mm, +-{self.rotation_amplitude_deg:g} deg every "
+                f"{self.period_s:g} s")
+        return Trajectory(self.duration_s, self.twist_probe, text)
+
+
+#: The ``sweep:`` block: one of the trajectories, chosen by ``kind``.
+SweepConfig = Annotated[LinearSweep | TiltSweep | StringSweep, Field(discriminator="kind")]
+
+
+# -- the pose at a frame's capture time --------------------------------------------------------------------
+def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    """The pose ``s`` of the way from ``a`` to ``b`` (linear in position, along the geodesic in rotation)."""
+    if s <= 0.0:
+        return a
+    if s >= 1.0:
+        return b
+    R = a[:3, :3] @ geo.rotation_from_theta_u(s * geo.theta_u_fast(a[:3, :3].T @ b[:3, :3]))
+    return geo.make_T(R, (1.0 - s) * a[:3, 3] + s * b[:3, 3])
+
+
+class PoseHistory:
+    """The last poses read, with the clock time they were read at; ``at(t)`` interpolates between the two
+    readings around ``t`` (a frame is stamped when it was captured, which on a grabber is before ``grab``
+    returns and the pose after it is read). Outside the history: the nearest reading."""
+
+    def __init__(self, keep: int = POSE_HISTORY) -> None:
+        self._t: deque[float] = deque(maxlen=keep)
+        self._T: deque[np.ndarray] = deque(maxlen=keep)
+
+    def add(self, t_s: float, base_T_ee: np.ndarray) -> None:
+        if self._t and t_s < self._t[-1]:
+            raise ValueError(f"pose readings must come in time order ({t_s} after {self._t[-1]})")
+        self._t.append(t_s)
+        self._T.append(base_T_ee)
+
+    def at(self, t_s: float) -> np.ndarray:
+        if not self._t:
+            raise ValueError("no pose read yet")
+        if t_s >= self._t[-1]:
+            return self._T[-1]
+        for i in range(len(self._t) - 2, -1, -1):
+            t0 = self._t[i]
+            if t_s >= t0:
+                t1 = self._t[i + 1]
+                return interpolate_pose(self._T[i], self._T[i + 1], (t_s - t0) / (t1 - t0) if t1 > t0 else 1.0)
+        return self._T[0]
+
+
+@dataclass
+class MotionStats:
+    """What ``run_motion`` did: frames handed over, frames dropped as stale, when it started and ended."""
+
+    frames: int = 0
+    stale_frames: int = 0
+    start_s: float = math.nan
+    end_s: float = math.nan
+
+
+def run_motion(
+    dev: Devices,
+    trajectory: Trajectory,
+    ee_T_probe: np.ndarray,
+    on_frame: Callable[[Frame, np.ndarray], None],
+    stats: MotionStats | None = None,
+) -> MotionStats:
+    """Drive ``trajectory`` (probe frame on ``ee_T_probe``) through the guard, one twist per frame, from now for
+    its duration; ``on_frame(frame, base_T_ee at the frame's capture time)`` for every frame captured since the
+    start (a frame stamped more than one period before it, left in a source's queue, is dropped and counted).
+    The arm is stopped on every way out; ``stats`` (given or new) is filled as the sweep goes."""
+    robot, clock, source = dev.robot, dev.clock, dev.source
+    W = geo.twist_transform(ee_T_probe)
+    period = source.frame_period_s
+    poses = PoseHistory()
+    st = stats if stats is not None else MotionStats()
+    t0 = st.start_s = clock.now()
+    try:
+        while clock.now() - t0 < trajectory.duration_s:
+            robot.check_enabled()
+            frame = source.grab(timeout_s=2.5 * period)
+            poses.add(clock.now(), robot.pose())
+            if frame.timestamp_s < t0 - period:
+                st.stale_frames += 1
+                continue
+            on_frame(frame, poses.at(frame.timestamp_s))
+            st.frames += 1
+            robot.command(W @ trajectory.twist_probe(clock.now() - t0), "ee")  # saturated and ramped by the guard
+    finally:
+        robot.stop()
+        st.end_s = clock.now()
+    return st
+
+
+# -- before anything moves ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PlannedPath:
+    """The nominal motion of a trajectory (the guard's ramps aside), in the flange frame of the sweep's start."""
+
+    peak_linear_m_s: float  #: flange origin speed
+    peak_angular_rad_s: float
+    max_distance_m: float  #: of the envelope's probe origin from where it starts
+    max_tilt_rad: float  #: from the start orientation
+    end_ee0_T_ee: np.ndarray  #: where the flange ends, in the start flange frame
+
+
+def plan_path(trajectory: Trajectory, ee_T_probe: np.ndarray, envelope_ee_T_probe: np.ndarray,
+              steps: int = 2000) -> PlannedPath:
+    """Integrate the trajectory's twist (lead-in first; flange frame) from the identity: its speeds, and how far
+    the envelope's probe origin (``envelope_ee_T_probe``: ``probe.initial_calibration``) and orientation go."""
+    W = geo.twist_transform(ee_T_probe)
+    origin0 = envelope_ee_T_probe[:3, 3]
+    T = np.eye(4)
+    lin = ang = dist = tilt = 0.0
+    for part in (trajectory.lead_in, trajectory):
+        if part is None:
+            continue
+        dt = part.duration_s / steps
+        for k in range(steps + 1):
+            tw = W @ part.twist_probe(k * dt)
+            lin = max(lin, float(np.linalg.norm(tw[:3])))
+            ang = max(ang, float(np.linalg.norm(tw[3:])))
+            dist = max(dist, float(np.linalg.norm((T @ envelope_ee_T_probe)[:3, 3] - origin0)))
+            tilt = max(tilt, float(np.linalg.norm(geo.theta_u_fast(T[:3, :3]))))
+            if k < steps:
+                T = geo.integrate_body_twist(T, tw, dt)
+    return PlannedPath(lin, ang, dist, tilt, T)
