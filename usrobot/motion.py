@@ -278,9 +278,10 @@ class PlannedPath:
 
 
 def plan_path(trajectory: Trajectory, ee_T_probe: np.ndarray, envelope_ee_T_probe: np.ndarray,
-              steps: int = 2000) -> PlannedPath:
-    """Integrate the trajectory's twist (lead-in first; flange frame) from the identity: its speeds, and how far
-    the envelope's probe origin (``envelope_ee_T_probe``: ``probe.initial_calibration``) and orientation go."""
+              steps: int = 400) -> PlannedPath:
+    """Integrate the trajectory's twist (lead-in first; flange frame; midpoint rule) from the identity: its
+    speeds, and how far the envelope's probe origin (``envelope_ee_T_probe``: ``probe.initial_calibration``)
+    and orientation go from the start."""
     W = geo.twist_transform(ee_T_probe)
     origin0 = envelope_ee_T_probe[:3, 3]
     T = np.eye(4)
@@ -289,12 +290,12 @@ def plan_path(trajectory: Trajectory, ee_T_probe: np.ndarray, envelope_ee_T_prob
         if part is None:
             continue
         dt = part.duration_s / steps
-        for k in range(steps + 1):
-            tw = W @ part.twist_probe(k * dt)
+        for k in range(2 * steps + 1):  # the twist at every half step: peaks there, motion at the midpoints
+            tw = W @ part.twist_probe(0.5 * k * dt)
             lin = max(lin, float(np.linalg.norm(tw[:3])))
             ang = max(ang, float(np.linalg.norm(tw[3:])))
-            dist = max(dist, float(np.linalg.norm((T @ envelope_ee_T_probe)[:3, 3] - origin0)))
-            tilt = max(tilt, float(np.linalg.norm(geo.theta_u_fast(T[:3, :3]))))
-            if k < steps:
+            if k % 2:
                 T = geo.integrate_body_twist(T, tw, dt)
+                dist = max(dist, float(np.linalg.norm((T @ envelope_ee_T_probe)[:3, 3] - origin0)))
+                tilt = max(tilt, float(np.linalg.norm(geo.theta_u_fast(T[:3, :3]))))
     return PlannedPath(lin, ang, dist, tilt, T)

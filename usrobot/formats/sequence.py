@@ -631,6 +631,15 @@ class SequenceWriter:
         except OSError as exc:
             raise FormatError("", f"cannot write: {exc.strerror or exc}", p) from None
 
+    def abort(self) -> None:
+        """Give up a (non-durable) file: its partial files are removed, nothing appears under its name."""
+        if self._closed:
+            return
+        self._closed = True
+        self._data.close()
+        if not self.durable:
+            self._data_path.unlink(missing_ok=True)
+
     @property
     def data_path(self) -> Path:
         """Where the pixels are being written."""
@@ -666,14 +675,18 @@ def copy_sequence(
 ) -> Path:
     """Write ``source`` again as ``out`` (e.g. a durable ``.igs.mhd`` packed into one ``.igs.mha``), frame by
     frame, with every header and frame field it holds; returns ``out``."""
-    skip = {"imagestatus"}
-    with SequenceWriter(out, compress=compress, image_type=source.image_type, fields=source.header) as w:
+    w = SequenceWriter(out, compress=compress, image_type=source.image_type, fields=source.header)
+    try:
         n = len(source)
         for k, image in source.frames():
-            ff = [(name, value) for name, value in source.frame_fields[k].items() if name.lower() not in skip]
+            ff = [(name, value) for name, value in source.frame_fields[k].items() if name.lower() != "imagestatus"]
             w.write_fields(image, ff, source.image_ok(k))
             if progress is not None:
                 progress(k + 1, n)
+    except BaseException:
+        w.abort()  # an incomplete copy never carries the final name
+        raise
+    w.close()
     return Path(out)
 
 
