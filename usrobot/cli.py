@@ -160,13 +160,13 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
-    from usrobot.reconstruction.command import run_reconstruct
+    from usrobot.reconstruction.command import ReconstructJob, run_reconstruct
 
-    return run_reconstruct(
+    return run_reconstruct(ReconstructJob(
         args.sequence, args.out, config=args.config, calibration=args.calibration, spacing_mm=args.spacing_mm,
         image_to_reference=args.image_to_reference, accumulation_out=args.accumulation,
         straightness=args.straightness, progress=not args.quiet,
-    )
+    ))
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:

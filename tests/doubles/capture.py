@@ -24,7 +24,9 @@ from __future__ import annotations
 import os
 import threading
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -47,31 +49,31 @@ def frame_number(image: np.ndarray) -> int:
     return int.from_bytes(row.astype(np.uint8).tobytes(), "little")
 
 
-class FakeGrabber:
-    """A V4L2 capture device at ``path`` (a file the test creates: the device node)."""
+@dataclass(frozen=True)
+class GrabberSpec:
+    """What the device is: picture size (rows, cols), frame rate, pixel formats and rates it offers, the buffers
+    the driver grants at least, the transfer latency, OpenCV's select() timeout, and whether VIDIOC_REQBUFS
+    refuses any buffer count but its own (``set`` then says False)."""
 
-    def __init__(
-        self,
-        path: Path,
-        shape: tuple[int, int] = (48, 64),
-        fps: float = 50.0,
-        formats: tuple[str, ...] = ("GREY", "YUYV", "Y12 "),
-        rates: tuple[float, ...] = (25.0, 30.0, 50.0),
-        min_buffers: int = 4,
-        latency_s: float = 0.004,
-        select_timeout_s: float = 1.0,
-        fixed_buffer_count: bool = False,
-    ) -> None:
+    shape: tuple[int, int] = (48, 64)
+    fps: float = 50.0
+    formats: tuple[str, ...] = ("GREY", "YUYV", "Y12 ")
+    rates: tuple[float, ...] = (25.0, 30.0, 50.0)
+    min_buffers: int = 4
+    latency_s: float = 0.004
+    select_timeout_s: float = 1.0
+    fixed_buffer_count: bool = False
+
+
+class FakeGrabber:
+    """A V4L2 capture device at ``path`` (a file the test creates: the device node), as ``spec`` describes it
+    (keyword arguments replace the spec's fields: ``FakeGrabber(path, fps=25.0)``)."""
+
+    def __init__(self, path: Path, spec: GrabberSpec | None = None, **changes: Any) -> None:
         self.path = Path(path)
         self.path.write_text("fake V4L2 device node")
-        self.shape = shape
-        self.fps = fps
-        self.formats = formats
-        self.rates = rates
-        self.min_buffers = min_buffers
-        self.latency_s = latency_s
-        self.select_timeout_s = select_timeout_s
-        self.fixed_buffer_count = fixed_buffer_count  #: VIDIOC_REQBUFS fails for any other count: set() says False
+        self.spec = replace(spec or GrabberSpec(), **changes)
+        self.fps = self.spec.fps  #: the nominal frame rate (a capture keeps its own, VIDIOC_S_PARM may change it)
         self.lock = threading.Lock()
         self.stalls: list[list[float | None]] = []  #: [start, end] of each stall (end None: still stalled)
         self.lost: set[int] = set()
@@ -129,7 +131,7 @@ class FakeGrabber:
         return int((time.monotonic() - cap.t0) * cap.fps)
 
     def image(self, k: int) -> np.ndarray:
-        img = np.full(self.shape, (17 * k) % 256, np.uint8)
+        img = np.full(self.spec.shape, (17 * k) % 256, np.uint8)
         img[0, :4] = np.frombuffer(int(k).to_bytes(4, "little"), np.uint8)
         return img
 
@@ -141,8 +143,8 @@ class FakeCapture:
         self._dev = dev
         self._open = opened
         self._generation = dev.generation
-        self._fourcc = dev.formats[0]
-        self._size = dev.shape
+        self._fourcc = dev.spec.formats[0]
+        self._size = dev.spec.shape
         self._size_set: list[int | None] = [None, None]
         self.fps = dev.fps
         self._requested = 4  # OpenCV's DEFAULT_V4L_BUFFERS
@@ -160,12 +162,12 @@ class FakeCapture:
         return self.t0 + k / self.fps
 
     def _granted(self) -> int:
-        return max(self._requested, self._dev.min_buffers)
+        return max(self._requested, self._dev.spec.min_buffers)
 
     def _arrivals(self, now: float) -> None:
         """Frames whose transfer ended by ``now`` go to free buffers, or are dropped when none is free."""
         dev = self._dev
-        while self._capture_time(self._next) + dev.latency_s <= now:
+        while self._capture_time(self._next) + dev.spec.latency_s <= now:
             k, t = self._next, self._capture_time(self._next)
             stalled = dev.stalled_at(t)
             if stalled:
@@ -199,7 +201,7 @@ class FakeCapture:
         dev = self._dev
         if prop == cv2.CAP_PROP_FOURCC:
             code = int(value).to_bytes(4, "little").decode("ascii", "replace")
-            if code not in dev.formats:
+            if code not in dev.spec.formats:
                 return False
             self._fourcc = code
             return True
@@ -207,14 +209,14 @@ class FakeCapture:
             self._size_set[prop == cv2.CAP_PROP_FRAME_HEIGHT] = round(value)
             w, h = self._size_set
             if w is not None and h is not None:  # both given: VIDIOC_S_FMT adjusts to what the device has
-                self._size = (h, w) if (h, w) == dev.shape else dev.shape
+                self._size = (h, w) if (h, w) == dev.spec.shape else dev.spec.shape
                 self._size_set = [None, None]
             return True
         if prop == cv2.CAP_PROP_FPS:
-            self.fps = min(dev.rates, key=lambda r: abs(r - value))  # VIDIOC_S_PARM picks a supported rate
+            self.fps = min(dev.spec.rates, key=lambda r: abs(r - value))  # VIDIOC_S_PARM picks a supported rate
             return True
         if prop == cv2.CAP_PROP_BUFFERSIZE:
-            if not 1 <= round(value) <= MAX_V4L_BUFFERS or dev.fixed_buffer_count:
+            if not 1 <= round(value) <= MAX_V4L_BUFFERS or dev.spec.fixed_buffer_count:
                 return False
             self._requested = round(value)
             return True
@@ -260,7 +262,7 @@ class FakeCapture:
     def _dequeue(self) -> int | None:
         """QBUF the held buffer, then DQBUF the oldest filled one, waiting in select() up to its timeout."""
         self._held = None
-        deadline = time.monotonic() + self._dev.select_timeout_s
+        deadline = time.monotonic() + self._dev.spec.select_timeout_s
         while True:
             with self._dev.lock:
                 if not self._alive():

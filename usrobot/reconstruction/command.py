@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from usrobot.formats.plus_xml import CoordinateTransform, PlusConfig, read_plus_config
@@ -47,31 +48,36 @@ def build_options(
     return opts, static
 
 
-def run_reconstruct(
-    sequence: str,
-    out: str,
-    *,
-    config: str | None = None,
-    calibration: str | None = None,
-    spacing_mm: float | None = None,
-    image_to_reference: str | None = None,
-    accumulation_out: str | None = None,
-    straightness: bool = False,
-    progress: bool = True,
-) -> int:
+@dataclass(frozen=True)
+class ReconstructJob:
+    """What ``usrobot reconstruct`` is asked: the sequence, the volume to write and the command's options."""
+
+    sequence: str
+    out: str
+    config: str | None = None  #: PLUS device set or YAML (VolumeReconstruction, CoordinateDefinitions)
+    calibration: str | None = None  #: usrobot calibration.json: ImageToProbe
+    spacing_mm: float | None = None  #: isotropic OutputSpacing, overrides the config's
+    image_to_reference: str | None = None  #: the transform to reconstruct in (PLUS's name)
+    accumulation_out: str | None = None  #: also write the accumulation buffer here
+    straightness: bool = False  #: fit the string in the volume and print its straightness
+    progress: bool = True  #: progress bar on a terminal
+
+
+def run_reconstruct(job: ReconstructJob) -> int:
     """The command: reconstruct, write the volume (and accumulation), print a summary line."""
     from usrobot.formats.sequence import open_sequence
     from usrobot.formats.volume import write_volume
     from usrobot.progress import ProgressLine
     from usrobot.reconstruction.reconstruct import reconstruct_sequence
 
+    out, accumulation_out = job.out, job.accumulation_out
     for path, what in ((out, "--out"), (accumulation_out, "--accumulation")):
         if path is not None and Path(path).suffix.lower() not in VOLUME_SUFFIXES:
             raise ConfigError(what, f"{path}: a volume file ends in {', '.join(VOLUME_SUFFIXES)}", "command line")
-    opts, static = build_options(config, calibration, spacing_mm, image_to_reference)
-    seq = open_sequence(sequence)
+    opts, static = build_options(job.config, job.calibration, job.spacing_mm, job.image_to_reference)
+    seq = open_sequence(job.sequence)
     t0 = time.perf_counter()
-    vol = reconstruct_sequence(seq, opts, static, ProgressLine("reconstruct") if progress else None)
+    vol = reconstruct_sequence(seq, opts, static, ProgressLine("reconstruct") if job.progress else None)
     elapsed = time.perf_counter() - t0
     write_volume(out, vol.data, vol.origin_mm, vol.spacing_mm)
     if accumulation_out:
@@ -86,7 +92,7 @@ def run_reconstruct(
     if vol.accumulation_overflows:
         print(f"warning: {vol.accumulation_overflows} voxels received more than 255 pixels; use a finer "
               "OutputSpacing", file=sys.stderr)
-    if straightness:
+    if job.straightness:
         from usrobot.reconstruction.straightness import string_straightness
 
         try:

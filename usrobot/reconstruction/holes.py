@@ -64,9 +64,37 @@ def inverse_distance_kernel(size: int) -> np.ndarray:
     return k
 
 
+@numba.njit(cache=True, inline="always")
+def _shortest_mean(weights, values, nuse) -> tuple[bool, float]:
+    """The weighted mean of the ``nuse`` heaviest (shortest) sticks, ties all used; (False, 0) without one."""
+    used = 0
+    sw = 0.0
+    swv = 0.0
+    while used < nuse:
+        wmax = 0.0
+        for w in weights:
+            if w > wmax:
+                wmax = w
+        if wmax == 0:
+            break
+        for i in range(weights.size):
+            if weights[i] == wmax:
+                swv += values[i] * weights[i]
+                sw += weights[i]
+                used += 1
+                weights[i] = 0.0
+    if sw != 0:
+        return True, swv / sw
+    return False, 0.0
+
+
 @numba.njit(cache=True)
-def _sticks(vol, acc, x, y, z, limit, nuse, is_float) -> tuple[bool, float]:
+def _sticks(vol, acc, pos, limit, nuse, is_float) -> tuple[bool, float]:
+    """PLUS's STICK filler at ``pos``: per direction the nearest filled voxel ahead and behind within the limit
+    (probed inline: as a helper the filler ran 20 % slower), the value interpolated between them, weighted by
+    1 / length; the shortest sticks averaged."""
     nz, ny, nx = vol.shape
+    x, y, z = pos
     weights = np.zeros(13)
     values = np.zeros(13)
     for i in range(13):
@@ -107,30 +135,14 @@ def _sticks(vol, acc, x, y, z, limit, nuse, is_float) -> tuple[bool, float]:
         weights[i] = 1.0 / (total * math.sqrt(float(dx * dx + dy * dy + dz * dz)))
         v = wr * rval + wf * fval
         values[i] = v if is_float else math.floor(v)  # stored in the voxel type: truncated
-    used = 0
-    sw = 0.0
-    swv = 0.0
-    while used < nuse:
-        wmax = 0.0
-        for i in range(13):
-            if weights[i] > wmax:
-                wmax = weights[i]
-        if wmax == 0:
-            break
-        for i in range(13):
-            if weights[i] == wmax:
-                swv += values[i] * weights[i]
-                sw += weights[i]
-                used += 1
-                weights[i] = 0.0
-    if sw != 0:
-        return True, swv / sw
-    return False, 0.0
+    return _shortest_mean(weights, values, nuse)
 
 
 @numba.njit(cache=True)
-def _cube(vol, acc, x, y, z, size, kernel, kind, min_ratio) -> tuple[bool, float]:
+def _cube(vol, acc, pos, size, kernel, kind, min_ratio) -> tuple[bool, float]:
+    """A weighted kernel (Gaussian, accumulation-weighted Gaussian, inverse distance) over the cube at ``pos``."""
     nz, ny, nx = vol.shape
+    x, y, z = pos
     r = (size - 1) // 2
     si = 0.0
     sa = 0.0
@@ -155,8 +167,10 @@ def _cube(vol, acc, x, y, z, size, kernel, kind, min_ratio) -> tuple[bool, float
 
 
 @numba.njit(cache=True)
-def _nearest(vol, acc, x, y, z, size, min_ratio) -> tuple[bool, float]:
+def _nearest(vol, acc, pos, size, min_ratio) -> tuple[bool, float]:
+    """The mean of the filled voxels of the smallest cube around ``pos`` that holds any."""
     nz, ny, nx = vol.shape
+    x, y, z = pos
     s = 0.0
     count = 0
     found = False
@@ -190,12 +204,13 @@ def _fill(vol, acc, out, kinds, params, kernels, is_float) -> int:
                 out[z, y, x] = 0
                 for k in range(kinds.shape[0]):
                     kind = kinds[k]
+                    pos = (x, y, z)
                     if kind == STICK:
-                        ok, v = _sticks(vol, acc, x, y, z, np.int64(params[k, 0]), np.int64(params[k, 1]), is_float)
+                        ok, v = _sticks(vol, acc, pos, np.int64(params[k, 0]), np.int64(params[k, 1]), is_float)
                     elif kind == NEAREST_NEIGHBOR:
-                        ok, v = _nearest(vol, acc, x, y, z, np.int64(params[k, 0]), params[k, 2])
+                        ok, v = _nearest(vol, acc, pos, np.int64(params[k, 0]), params[k, 2])
                     else:
-                        ok, v = _cube(vol, acc, x, y, z, np.int64(params[k, 0]), kernels[k], kind, params[k, 2])
+                        ok, v = _cube(vol, acc, pos, np.int64(params[k, 0]), kernels[k], kind, params[k, 2])
                     if ok:
                         out[z, y, x] = v if is_float else math.floor(v)
                         filled += 1

@@ -134,24 +134,31 @@ def _mean_nn(vol, acc, z, y, x, value, is_float):
 
 
 @numba.njit(cache=True)
-def paste_nearest(
-    image, vol, acc, matrix, spans, optimization, compounding, reject, is_float
-) -> int:
+def fixed_matrix(matrix: np.ndarray) -> np.ndarray:
+    """The 3x4 pixel -> voxel matrix in PLUS's fixed type, row-major (12 int64; once per frame)."""
+    mx = np.empty(12, dtype=np.int64)
+    for i in range(3):
+        for j in range(4):
+            mx[4 * i + j] = _fix(matrix[i, j])
+    return mx
+
+
+@numba.njit(cache=True)
+def paste_nearest(image, vol, acc, matrix, spans, mode) -> int:
     """Nearest-neighbour pasting of one frame; returns the number of accumulation overflows.
 
     ``matrix``: 3x4 image pixel (x=col, y=row, z=0) -> volume index (x, y, z), double; ``vol``/``acc``
-    indexed ``[z, y, x]``; ``reject`` = PixelRejectionThreshold (-inf: off); ``is_float``: float voxels (no
-    integer truncation).
+    indexed ``[z, y, x]``; ``spans``: :func:`row_spans`; ``mode`` = (optimization, compounding, reject,
+    is_float): ``reject`` = PixelRejectionThreshold (-inf: off), ``is_float``: float voxels (no integer
+    truncation). One loop with the compounding written inline: measured, a helper taking the arrays made it 5x
+    slower (numba keeps the reference counts of inlined array arguments there) and a scalar helper 15-20 %.
     """
+    optimization, compounding, reject, is_float = mode
     nz, ny, nx = vol.shape
     rows = image.shape[0]
     overflows = 0
     fixed = optimization == OPT_FULL
-    mx = np.empty(12, dtype=np.int64)
-    if fixed:
-        for i in range(3):
-            for j in range(4):
-                mx[4 * i + j] = _fix(matrix[i, j])
+    mx = fixed_matrix(matrix)
     for idy in range(rows):
         xs, xe, s0, s1 = spans[idy, 0], spans[idy, 1], spans[idy, 2], spans[idy, 3]
         if xs > xe:
@@ -201,7 +208,7 @@ def paste_nearest(
 
 
 @numba.njit(cache=True)
-def _splat_fixed(vol, acc, p0, p1, p2, value, compounding, is_float) -> int:
+def _splat_fixed(vol, acc, p0, p1, p2, value, compounding, is_float) -> int:  # noqa: C901 (one unrolled block: split, LINEAR ran 40 % slower)
     """PLUS's reverse trilinear interpolation in fixed point (``vtkTrilinearInterpolation<fixed, T>``)."""
     nz, ny, nx = vol.shape
     x0 = p0 >> FIX_BITS
@@ -270,7 +277,7 @@ def _splat_fixed(vol, acc, p0, p1, p2, value, compounding, is_float) -> int:
 
 
 @numba.njit(cache=True)
-def _splat_float(vol, acc, p0, p1, p2, value, compounding, is_float) -> int:
+def _splat_float(vol, acc, p0, p1, p2, value, compounding, is_float) -> int:  # noqa: C901 (one unrolled block: split, LINEAR ran 40 % slower)
     """The same in doubles (``vtkTrilinearInterpolation<double, T>``, Optimization PARTIAL / NONE)."""
     nz, ny, nx = vol.shape
     x0 = plus_floor(p0)
@@ -337,18 +344,13 @@ def _splat_float(vol, acc, p0, p1, p2, value, compounding, is_float) -> int:
 
 
 @numba.njit(cache=True)
-def paste_linear(
-    image, vol, acc, matrix, spans, optimization, compounding, reject, is_float
-) -> int:
+def paste_linear(image, vol, acc, matrix, spans, mode) -> int:
     """Trilinear ("LINEAR") pasting of one frame; arguments as :func:`paste_nearest`."""
+    optimization, compounding, reject, is_float = mode
     rows = image.shape[0]
     overflows = 0
     fixed = optimization == OPT_FULL
-    mx = np.empty(12, dtype=np.int64)
-    if fixed:
-        for i in range(3):
-            for j in range(4):
-                mx[4 * i + j] = _fix(matrix[i, j])
+    mx = fixed_matrix(matrix)
     for idy in range(rows):
         xs, xe, s0, s1 = spans[idy, 0], spans[idy, 1], spans[idy, 2], spans[idy, 3]
         if xs > xe:

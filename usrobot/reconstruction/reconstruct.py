@@ -165,6 +165,8 @@ class Reconstructor:
         inv[:3, 3] = -self.origin_mm / self.spacing_mm - np.array(self.extent[::2], float)
         self._vol_from_ref = inv
         self._is_float = self.dtype.kind == "f"
+        #: the kernels' mode: (optimization, compounding, PixelRejectionThreshold, float voxels)
+        self._mode = (self._opt, self._comp, self._reject, self._is_float)
         self.frames_pasted = 0
         self.overflows = 0
         self.paste_s = 0.0
@@ -185,9 +187,7 @@ class Reconstructor:
         M = self.voxel_matrix(ref_T_image)
         t0 = time.perf_counter()
         kernel = K.paste_nearest if self._interp == K.NEAREST else K.paste_linear
-        self.overflows += kernel(
-            img, self.data, self.accumulation, M, self._spans, self._opt, self._comp, self._reject, self._is_float
-        )
+        self.overflows += kernel(img, self.data, self.accumulation, M, self._spans, self._mode)
         self.paste_s += time.perf_counter() - t0
         self.frames_pasted += 1
 
