@@ -67,6 +67,24 @@ def test_campaign_outputs(campaign_dir):
     assert summary["verification"]["calibrated"]["converged"]
 
 
+def test_campaign_reports_the_volume_straightness_and_exports_the_calibration(campaign_dir):
+    from usrobot.formats.export import load_calibration, plus_image_to_probe
+    from usrobot.formats.plus_xml import read_plus_config
+
+    calib = json.loads((campaign_dir / "calibration.json").read_text())
+    s = calib["straightness"]
+    assert s["volume_rms_calibrated_mm"] < 0.1 and s["volume_rms_initial_mm"] > 5 * s["volume_rms_calibrated_mm"]
+    assert s["points_rms_calibrated_mm"] < 0.1 and s["volume_voxel_mm"] == 0.25
+    summary = json.loads((campaign_dir / "campaign_summary.json").read_text())
+    assert summary["validation"]["volume_calibrated"]["rms_mm"] == s["volume_rms_calibrated_mm"]
+    assert "reconstructed volume (0.25 mm voxels)" in (campaign_dir / "report.html").read_text()
+    assert summary["export"] == ["export/PlusDeviceSet_usrobot_ImageToProbe.xml", "export/ImageToProbe.h5",
+                                 "export/ImageToProbe.tfm"]
+    info = load_calibration(campaign_dir)
+    (t,) = read_plus_config(campaign_dir / summary["export"][0]).transforms
+    assert np.allclose(t.matrix, plus_image_to_probe(info["calibration"], info["center_rc"]), atol=1e-6)
+
+
 def test_run_refuses_an_existing_campaign(campaign_dir, capsys):
     assert main(["run", str(campaign_dir / "campaign.yaml"), "--out", str(campaign_dir)]) == 2
     assert "already holds a campaign" in capsys.readouterr().err

@@ -496,3 +496,27 @@ def test_planned_paths() -> None:
     assert np.allclose(end[:3, :3] @ pivot + end[:3, 3], pivot, atol=1e-6)  # the pivot did not move
     assert np.allclose(geo.theta_u(end[:3, :3]), [0, math.radians(10), 0], atol=1e-4)
     assert math.degrees(plan.max_tilt_rad) == pytest.approx(10.0, abs=0.01)
+
+
+# -- the campaign's validation sweep: straightness from the reconstructed volume too ------------------------------
+@pytest.mark.slow  # two 6 s validation sweeps on the simulated world
+@pytest.mark.parametrize("seed", [0, 41])
+def test_validation_sweep_measures_the_straightness_in_a_volume_too(tmp_path: Path, seed: int) -> None:
+    """The true calibration gives a straight string in the volume as in the points; the rough one bends it."""
+    from usrobot.validation import run_validation_sweep
+
+    edits = {"campaign.validation": {"duration_s": 6, "start_offset_m": [0.0, 0.12, 0.0]}}
+    # seed 0: configs/sim.yaml's world; else another truth and the string elsewhere under the sweep
+    base = _varied_world(tmp_path, SHORT, seed)[0] if seed else REPO / "configs" / "sim.yaml"
+    data = apply_edits(read_yaml(base), edits)
+    cfg_path = tmp_path / "v.yaml"
+    cfg_path.write_text(yaml.safe_dump(data))
+    cfg = load_config(cfg_path)
+    with open_devices(cfg) as dev:
+        v = run_validation_sweep(cfg, dev, tmp_path, dev.robot.pose(), cfg.sim.truth)
+    vc, vi = v["volume_calibrated"], v["volume_initial"]
+    # measured, volume (points): true 0.042 (0.017) mm, rough 1.83 (1.67) mm; seed 41: 0.037 (0.019), 0.71 (0.71)
+    assert vc["rms_mm"] < 0.06 and vc["length_mm"] > 10, (vc, v["rms_calibrated_mm"])
+    assert vi["rms_mm"] > 10 * vc["rms_mm"], (vi, vc)
+    assert v["rms_calibrated_mm"] < 0.05 and v["stale_frames_dropped"] > 0
+    assert v["n_frames"] == pytest.approx(6 / PERIOD, abs=2)  # every frame of the sweep, none from the queue

@@ -154,12 +154,29 @@ def _verification(out: Path, verification: dict) -> list[str]:
     return [*parts, _png(fig)]
 
 
+def _volume_fit(fit: dict) -> tuple[str, str, str]:
+    if "rms_mm" not in fit:
+        return (f"no string found ({fit.get('error')})", "", "")
+    return (f"{fit['rms_mm']:.3f}", f"{fit['max_mm']:.3f}", f"{fit['length_mm']:.1f}")
+
+
 def _validation(validation: dict) -> list[str]:
     parts = [
         f"<h2>Validation sweep (sec. V.C)</h2><p>{validation['n_frames']} frames; straightness "
         f"RMS initial {validation['rms_initial_mm']:.3f} mm, calibrated "
         f"{validation['rms_calibrated_mm']:.3f} mm ({validation['improvement']:.1f}x better)</p>"
     ]
+    if "volume_calibrated" in validation:
+        rows = [("string sections (eq. 1)", "initial", f"{validation['rms_initial_mm']:.3f}", "", ""),
+                ("string sections (eq. 1)", "calibrated", f"{validation['rms_calibrated_mm']:.3f}", "", "")]
+        rows += [(f"reconstructed volume ({validation['volume_voxel_mm']:g} mm voxels)", label,
+                  *_volume_fit(validation[f"volume_{label}"])) for label in ("initial", "calibrated")]
+        parts += [
+            "<p>Straightness from the points and from the volume reconstructed from the sweep's frames (each "
+            f"frame's {validation['volume_window_px']} px window around the string pasted as PLUS does: nearest "
+            "neighbour, MEAN; the centreline fitted in the volume):</p>",
+            _table(rows, ("from", "parameters", "RMS (mm)", "max (mm)", "length (mm)")),
+        ]
     fig = plt.figure(figsize=(10, 4.5))
     for k, label in enumerate(("initial", "calibrated")):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")

@@ -233,3 +233,22 @@ def run_validation_sweep(
         calibrated=out_pts["_points_calibrated"],
     )
     return out_pts
+
+
+def straightness_record(validation: dict[str, Any]) -> dict[str, Any]:
+    """The validation's straightness figures for calibration.json: the points' and the volume's, side by side."""
+    rec: dict[str, Any] = {
+        "n_frames": validation["n_frames"],
+        "points_rms_initial_mm": validation["rms_initial_mm"],
+        "points_rms_calibrated_mm": validation["rms_calibrated_mm"],
+    }
+    for label in ("initial", "calibrated"):
+        vol = validation.get(f"volume_{label}")
+        if vol is not None:
+            rec[f"volume_rms_{label}_mm"] = vol.get("rms_mm")
+            rec[f"volume_max_{label}_mm"] = vol.get("max_mm")
+            if "error" in vol:
+                rec[f"volume_error_{label}"] = vol["error"]
+    if "volume_voxel_mm" in validation:
+        rec["volume_voxel_mm"] = validation["volume_voxel_mm"]
+    return rec

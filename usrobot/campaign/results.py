@@ -56,4 +56,13 @@ def result_text(result: Any, extras: dict[str, Any]) -> str:
             f"straightness RMS: initial {v['rms_initial_mm']:.3f} mm, calibrated "
             f"{v['rms_calibrated_mm']:.3f} mm ({v['improvement']:.1f}x better)"
         )
+        vi, vc = v.get("volume_initial"), v.get("volume_calibrated")
+        if vi is not None and vc is not None:
+            lines.append(f"straightness RMS from the volume ({v['volume_voxel_mm']:g} mm voxels): initial "
+                         f"{_mm(vi)}, calibrated {_mm(vc)}")
     return "\n".join(lines)
+
+
+def _mm(fit: dict[str, Any]) -> str:
+    """A volume fit's RMS, or why there is none."""
+    return f"{fit['rms_mm']:.3f} mm" if "rms_mm" in fit else f"no string found ({fit.get('error')})"

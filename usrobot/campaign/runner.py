@@ -30,7 +30,7 @@ from usrobot.campaign.state import (
     start_pose,
 )
 from usrobot.config import RunConfig, ServoConfig, parse_config, read_yaml
-from usrobot.formats.export import probe_record
+from usrobot.formats.export import export_calibration, probe_record
 from usrobot.interfaces import ConfigError, Interrupted
 from usrobot.journal import Journal, JournalError
 from usrobot.observer import NULL_OBSERVER, Observer
@@ -318,7 +318,7 @@ def finish_campaign(
 ) -> tuple[dict[str, Any], str]:
     """Solve, verify, validate, report: the summary figures and the result lines."""
     from usrobot.report import write_report
-    from usrobot.validation import run_validation_sweep, run_verification
+    from usrobot.validation import run_validation_sweep, run_verification, straightness_record
 
     result = solve_samples(samples, cfg)
     calib_json = result.to_json_dict()
@@ -338,5 +338,21 @@ def finish_campaign(
     if cfg.campaign.validation.enabled:
         validation = run_validation_sweep(cfg, dev, out, start, result.calibration)
         extras["validation"] = {k: v for k, v in validation.items() if not k.startswith("_")}
+        calib_json["straightness"] = straightness_record(validation)
+        _replace_text(out / "calibration.json", json.dumps(calib_json, indent=2) + "\n")
     write_report(out, cfg, result, samples, verification, validation, extras)
-    return extras, result_text(result, extras)
+    t0 = time.monotonic()
+    try:
+        exported = export_calibration(out)  # PLUS device set and Slicer transforms, from calibration.json
+    except ConfigError as exc:
+        raise JournalError(f"export: {exc}") from None
+    extras["export"] = [str(p.relative_to(out)) for p in exported]
+    extras["export_wall_time_s"] = time.monotonic() - t0
+    return extras, result_text(result, extras) + "\nexported: " + ", ".join(extras["export"])
+
+
+def _replace_text(path: Path, text: str) -> None:
+    """Write ``path`` anew without ever leaving it half-written (beside it, then renamed over it)."""
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(text)
+    tmp.replace(path)
