@@ -6,9 +6,10 @@ it lives in the checkout, not in the installed package; ``usrobot bench`` and ``
 - servo convergence (simulated seconds) for the constant and adaptive gains, rough and true parameters;
 - the default campaign of ``configs/sim.yaml``: robot (simulated) time, wall time, peak RSS (a subprocess);
 - the point-phantom solver for 20, 200 and 2000 samples;
-- RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time).
+- RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time);
+- volume reconstruction (``benchmarks/bench_reconstruct.py``'s ``run()``): pasting frames/s, streamed RSS.
 
-    usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N]
+    usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N] [--only SECTION ...]
 """
 
 from __future__ import annotations
@@ -611,10 +612,15 @@ def report(res: dict[str, Any]) -> str:
             f"  iteration median {soak['loop']['median_ms']:.3f} ms, p99 {soak['loop']['p99_ms']:.3f} ms, "
             f"max {soak['loop']['max_ms']:.1f} ms",
         ]
+    rec = res.get("reconstruct")
+    if rec:
+        from benchmarks import bench_reconstruct
+
+        lines += ["", bench_reconstruct.table(rec)]
     return "\n".join(lines)
 
 
-SECTIONS = ("latency", "convergence", "campaign", "solver", "soak")
+SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "reconstruct")
 
 
 def main(argv: list[str]) -> int:
@@ -663,6 +669,10 @@ def main(argv: list[str]) -> int:
             res["solver"] = bench_solver((20, 200, 2000), repeats=1 if args.quick else 7)
         if "soak" in args.only:
             res["soak"] = bench_soak(args.config, soak_frames, tmp)
+        if "reconstruct" in args.only:
+            from benchmarks import bench_reconstruct
+
+            res["reconstruct"] = bench_reconstruct.run(quick=args.quick)
     res["load_end"] = loadavg()
     print(report(res))
     if args.json_path is not None:

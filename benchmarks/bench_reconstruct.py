@@ -211,7 +211,8 @@ def bench_file(n_frames: int) -> dict[str, Any]:
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    """Every figure of this benchmark (``quick``: fewer frames, seconds instead of minutes)."""
+    """Every figure of this benchmark (``quick``: a smoke run of a few frames, seconds instead of minutes; its
+    rates are not figures to quote)."""
     import numba
 
     load_before = os.getloadavg()
@@ -219,13 +220,18 @@ def run(quick: bool = False) -> dict[str, Any]:
     res: dict[str, Any] = {
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
                     "numba": numba.__version__, "load_average_before": [round(x, 2) for x in load_before]},
-        "paste": bench_paste(30 if quick else 200),
-        "stream": bench_stream(1500 if quick else 10_000),
-        "file": bench_file(100 if quick else 1000),
+        "paste": bench_paste(10 if quick else 200),
+        "stream": bench_stream(300 if quick else 10_000),
+        "file": bench_file(20 if quick else 1000),
     }
     res["machine"]["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
     res["seconds"] = round(time.perf_counter() - t0, 1)
     return res
+
+
+def table(r: dict[str, Any]) -> str:
+    """The printed lines of ``run()``'s figures (``usrobot bench`` prints them in its report)."""
+    return _table(r)
 
 
 def _table(r: dict[str, Any]) -> str:
@@ -240,7 +246,8 @@ def _table(r: dict[str, Any]) -> str:
         f"  LINEAR MEAN {p['linear_mean_fps']} frames/s, MAXIMUM {p['linear_maximum_fps']} (target "
         f"{TARGET_LINEAR_FPS:g})",
         f"  stream {s['frames']} frames: {s['fps']} frames/s, RSS {s['rss_mb']} MB, peak {s['peak_rss_mb']} MB, "
-        f"growth after frame 1000 {s['growth_mb_from_1000']} MB (volume {s['volume_mb']} MB)",
+        f"growth after {'frame 1000' if s['frames'] >= 1000 else 'warm-up'} {s['growth_mb_from_1000']} MB (volume "
+        f"{s['volume_mb']} MB)",
         f"  file {f['frames']} frames ({f['file_mb']} MB compressed, {f['pixels_mb']} MB of pixels): peak RSS "
         f"{f['peak_rss_mb']} MB (before reading {f['peak_rss_mb_before']} MB), {f['seconds']} s",
     ]

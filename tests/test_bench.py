@@ -17,7 +17,7 @@ def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
     out = tmp_path / "bench.json"
     assert cli.main(["bench", "--quick", "--frames", "60", "--soak-frames", "200", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
-    for key in ("machine", "latency", "convergence", "campaign", "solver", "soak"):
+    for key in ("machine", "latency", "convergence", "campaign", "solver", "soak", "reconstruct"):
         assert key in res, key
     lat = res["latency"]
     assert lat["frames"] == 60 and lat["floor_frames"] >= 60
@@ -35,7 +35,11 @@ def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
     soak = res["soak"]
     assert soak["completed"] and soak["frames"] == 200 and soak["iterations"] > 150
     assert list(soak["rss_mb"]) == ["22", "100", "200"]
-    assert "per-frame latency" in capsys.readouterr().out
+    rec = res["reconstruct"]  # benchmarks/bench_reconstruct.py's run(quick=True)
+    assert rec["paste"]["frames"] == 10 and rec["paste"]["nn_mean_fps"] > 0 and rec["paste"]["linear_mean_fps"] > 0
+    assert rec["stream"]["frames"] == 300 and rec["file"]["frames"] == 20
+    out_text = capsys.readouterr().out
+    assert "per-frame latency" in out_text and "volume reconstruction, 820x616 frames" in out_text
 
 
 def test_error_rise_is_the_overshoot_above_the_running_minimum(tmp_path: Path) -> None:
