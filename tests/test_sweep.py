@@ -312,8 +312,10 @@ def test_a_step_into_the_guards_limits_is_ramped(tmp_path: Path) -> None:
         ({"robot.faults": [{"kind": "protective_stop", "at_s": 1.2}]}, 3, "robot_fault"),
         ({"image_source.faults": [{"kind": "source_dies", "at_s": 1.2}]}, 4, "image_source"),
         ({"enable_switch": {"driver": "sim", "faults": [{"kind": "release", "at_s": 1.2}]}}, 3, "switch_released"),
+        # the probe origin (rough calibration) starts at z = 0.2 m and crosses 0.20475 m 1.2 s into the scan
+        ({"safety.workspace": {"min_m": [0.3, -0.2, 0.1], "max_m": [0.6, 0.2, 0.20475]}}, 5, "safety"),
     ],
-    ids=["protective_stop", "source_dies", "switch_released"],
+    ids=["protective_stop", "source_dies", "switch_released", "leaves_the_box"],
 )
 def test_a_fault_mid_sweep_stops_the_arm_and_keeps_the_frames(tmp_path: Path, capsys, edits, code, outcome) -> None:
     cfg_path = _config(tmp_path, SHORT, **edits)
@@ -332,7 +334,9 @@ def test_a_fault_mid_sweep_stops_the_arm_and_keeps_the_frames(tmp_path: Path, ca
     assert np.allclose(world.true_base_T_ee(), T1, atol=1e-12)  # at rest
     assert np.linalg.norm(T1[:3, 3] - T0[:3, 3]) < 5e-5
     seq = open_sequence(out / "sweep.igs.mha")
-    assert 25 <= len(seq) <= 31 and f"{len(seq)} frames kept" in err[0]  # 1.2 s of 25 fps
+    stop_t = dev.robot.driver.stop_times[-1]
+    assert stop_t < 1.5 and abs(len(seq) - stop_t / PERIOD) <= 2  # every frame up to the stop
+    assert f"{len(seq)} frames kept" in err[0]
     for k, image in seq.frames():
         assert image.shape == (576, 768) and seq.transform(k, "ProbeToReference")[1]
     assert json.loads((out / "sweep.json").read_text())["outcome"] == outcome

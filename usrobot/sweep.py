@@ -143,6 +143,16 @@ class _Recorder:
             n = len(self.writer)
             self.bar(n, max(self.expected, n + 1), f"{self.writer.frames_on_disk} on disk")
 
+    def done(self) -> None:
+        """The progress line's last state (however the sweep ended)."""
+        if self.bar is None:
+            return
+        n = len(self.writer)
+        if n:
+            self.bar(n, n, "recorded")
+        else:
+            self.bar.finish()
+
 
 def _go_to_start(dev: Devices, cfg: RunConfig, trajectory: Trajectory, ee_T_probe: np.ndarray) -> np.ndarray:
     """Move (guarded transfer) to the sweep's start, declare it to the guard, drive the lead-in; the start pose."""
@@ -220,8 +230,7 @@ def run_sweep(
             if outcome is Outcome.EXCEPTION:
                 log.debug("sweep exception", exc_info=True)
         finally:
-            if record.bar is not None:
-                record.bar.finish()
+            record.done()
             problem = _close(writer)
         simulated = dev.clock.simulated
     if problem is not None and outcome is Outcome.COMPLETED:
