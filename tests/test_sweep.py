@@ -37,6 +37,10 @@ from usrobot.wrappers import SourceWrapper
 
 PERIOD = 0.04
 SHORT = {"kind": "linear", "length_m": 0.01, "speed_m_s": 0.005}  # 2.5 s, about 63 frames
+#: 240x320 frames (cheaper to render and record) where the test needs no string in view
+SMALL = {"probe.image_size_px": {"rows": 240, "cols": 320}, "probe.image_center_px": {"row": 120, "col": 160},
+         "servo.target_px": {"row": 60, "col": 160},
+         "campaign.generate.region_px": {"row_min": 30, "row_max": 200, "col_min": 40, "col_max": 280}}
 
 
 def _config(tmp_path: Path, sweep: dict[str, Any], name: str = "sweep.yaml", **edits: Any) -> Path:
@@ -159,7 +163,7 @@ def test_recorded_pose_is_the_pose_at_capture_even_when_frames_arrive_late(tmp_p
     for lag in (0.0, 0.025):
         out = tmp_path / f"lag{lag}"
         devices, seen = _watching(lag_s=lag)
-        cfg = load_config(_config(tmp_path, SHORT))
+        cfg = load_config(_config(tmp_path, SHORT, **SMALL))
         from usrobot.sweep import run_sweep
 
         res = run_sweep(cfg, out, progress=False, devices=devices)
@@ -225,8 +229,9 @@ def test_linear_sweep_of_the_validation_string(tmp_path: Path, capsys: pytest.Ca
     assert summary["outcome"] == "completed" and summary["frames"] == len(seq)
     assert summary["stale_frames_dropped"] > 0  # the synthetic source's frames queued during the transfer
 
-    rough = tmp_path / "rough"  # default: probe.initial_calibration, the paper's rough guess
-    assert main(["sweep", str(cfg_path), "--out", str(rough), "--quiet"]) == 0
+    rough = tmp_path / "rough"  # default: probe.initial_calibration, the paper's rough guess; 10 mm of the scan
+    short = _config(tmp_path, {**SHORT, "start_offset_m": [0.0, 0.12, 0.0]}, "short.yaml")
+    assert main(["sweep", str(short), "--out", str(rough), "--quiet"]) == 0
     fit_rough = _line_vs_world(_string_points(rough / "sweep.igs.mha", load_config(cfg_path).vision)[0], point,
                                direction)
     assert fit_rough["line_offset_mm"] > 20 and fit_rough["angle_deg"] > 3, fit_rough  # 40.5 mm, 6.2 deg
@@ -287,7 +292,7 @@ def test_a_step_into_the_guards_limits_is_ramped(tmp_path: Path) -> None:
     """No ramp asked (ramp_s 0) and a low acceleration limit: the step to 15 mm/s reaches the arm as a ramp of
     at most max_linear_acc * period per command."""
     cfg = load_config(_config(tmp_path, {**SHORT, "speed_m_s": 0.015, "length_m": 0.03, "ramp_s": 0.0},
-                              **{"safety.max_linear_acc_m_s2": 0.05}))
+                              **{"safety.max_linear_acc_m_s2": 0.05}, **SMALL))
     devices, seen = _watching()
     from usrobot.sweep import run_sweep
 
@@ -318,7 +323,7 @@ def test_a_step_into_the_guards_limits_is_ramped(tmp_path: Path) -> None:
     ids=["protective_stop", "source_dies", "switch_released", "leaves_the_box"],
 )
 def test_a_fault_mid_sweep_stops_the_arm_and_keeps_the_frames(tmp_path: Path, capsys, edits, code, outcome) -> None:
-    cfg_path = _config(tmp_path, SHORT, **edits)
+    cfg_path = _config(tmp_path, SHORT, **edits, **SMALL)
     devices, seen = _watching()
     out = tmp_path / "out"
     assert main(["sweep", str(cfg_path), "--out", str(out), "--quiet"], devices=devices) == code
@@ -338,7 +343,7 @@ def test_a_fault_mid_sweep_stops_the_arm_and_keeps_the_frames(tmp_path: Path, ca
     assert stop_t < 1.5 and abs(len(seq) - stop_t / PERIOD) <= 2  # every frame up to the stop
     assert f"{len(seq)} frames kept" in err[0]
     for k, image in seq.frames():
-        assert image.shape == (576, 768) and seq.transform(k, "ProbeToReference")[1]
+        assert image.shape == (240, 320) and seq.transform(k, "ProbeToReference")[1]
     assert json.loads((out / "sweep.json").read_text())["outcome"] == outcome
 
 
@@ -346,7 +351,8 @@ def test_a_fault_mid_sweep_stops_the_arm_and_keeps_the_frames(tmp_path: Path, ca
 def test_ctrl_c_stops_the_arm_and_keeps_the_frames(tmp_path: Path, capsys) -> None:
     devices, seen = _watching(interrupt_at=20)
     out = tmp_path / "out"
-    assert main(["sweep", str(_config(tmp_path, SHORT)), "--out", str(out), "--quiet"], devices=devices) == 130
+    assert main(["sweep", str(_config(tmp_path, SHORT, **SMALL)), "--out", str(out), "--quiet"],
+                devices=devices) == 130
     assert "sweep stopped: interrupted: interrupted by SIGINT" in capsys.readouterr().err
     assert seen["dev"].robot.driver.stop_times and not seen["dev"].robot.moving
     assert len(open_sequence(out / "sweep.igs.mha")) == 19
@@ -412,7 +418,7 @@ run_sweep(load_config(sys.argv[1]), Path(sys.argv[2]), progress=False)
 
 @pytest.mark.slow  # a subprocess killed with SIGKILL in the middle of its sweep
 def test_kill_9_mid_sweep_leaves_a_valid_durable_sequence(tmp_path: Path) -> None:
-    cfg = _config(tmp_path, {"kind": "linear", "length_m": 0.06, "speed_m_s": 0.0005})  # 2 min of 25 fps
+    cfg = _config(tmp_path, {"kind": "linear", "length_m": 0.06, "speed_m_s": 0.0005}, **SMALL)  # 2 min of 25 fps
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-c", _CRASH_CHILD, str(cfg), str(out)], stderr=subprocess.PIPE)
     mhd = out / "sweep.igs.mhd"
@@ -434,7 +440,7 @@ def test_kill_9_mid_sweep_leaves_a_valid_durable_sequence(tmp_path: Path) -> Non
     seq = open_sequence(mhd)  # whatever instant it died at
     assert len(seq) >= 3
     for k, image in seq.frames():
-        assert image.shape == (576, 768) and seq.transform(k, "ImageToReference")[1] and seq.timestamp(k) is not None
+        assert image.shape == (240, 320) and seq.transform(k, "ImageToReference")[1] and seq.timestamp(k) is not None
     assert not (out / "sweep.igs.mha").exists()
 
 
