@@ -112,3 +112,9 @@ campaign:
   max_failures: 5
   verification: {enabled: true}
   validation: {enabled: true, duration_s: 16, start_offset_m: [0.0, 0.12, 0.0]}   # sweep over the string
+
+sweep:                        # usrobot sweep: a linear scan over the validation string, recorded as a PLUS sequence
+  kind: linear                # linear | tilt (fan sweep about the probe's lateral axis) | validation (sec. V.C motion)
+  length_m: 0.03
+  speed_m_s: 0.005
+  start_offset_m: [0.0, 0.12, 0.0]   # from the start pose to above the string (moved there first, guarded)

@@ -8,6 +8,7 @@ drives too) on the V.C motion.
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -149,8 +150,6 @@ def volume_straightness(
 
     Returns ``rms_mm``, ``max_mm``, ``length_mm``, ``n_points``, ``dims`` and ``seconds``; ``error`` (and no
     figures) when no string is found in the volume."""
-    import time
-
     from usrobot.formats.convert import flange_pose_mm
     from usrobot.formats.export import plus_image_to_probe
     from usrobot.reconstruction.options import ReconstructionOptions
