@@ -7,6 +7,7 @@ it lives in the checkout, not in the installed package; ``usrobot bench`` and ``
 - the default campaign of ``configs/sim.yaml``: robot (simulated) time, wall time, peak RSS (a subprocess);
 - the point-phantom solver for 20, 200 and 2000 samples;
 - RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time);
+- volume reconstruction (``benchmarks/bench_reconstruct.py``'s ``run()``): pasting frames/s, streamed RSS;
 - the servo iteration with the live monitor off / on with headless Chromium on the page / on with a Python client,
   and monitor off with a process taking a third of a core (the control: CPU contention alone)
   (``benchmarks/bench_monitor.py``; Chromium where it is installed; ``--quick``: one round, the Python client).
@@ -614,6 +615,11 @@ def report(res: dict[str, Any]) -> str:
             f"  iteration median {soak['loop']['median_ms']:.3f} ms, p99 {soak['loop']['p99_ms']:.3f} ms, "
             f"max {soak['loop']['max_ms']:.1f} ms",
         ]
+    rec = res.get("reconstruct")
+    if rec:
+        from benchmarks import bench_reconstruct
+
+        lines += ["", bench_reconstruct.table(rec)]
     if res.get("monitor"):
         from benchmarks.bench_monitor import report as monitor_report
 
@@ -621,7 +627,7 @@ def report(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "monitor")
+SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "reconstruct", "monitor")
 
 
 def main(argv: list[str]) -> int:
@@ -676,6 +682,10 @@ def main(argv: list[str]) -> int:
             res["solver"] = bench_solver((20, 200, 2000), repeats=1 if args.quick else 7)
         if "soak" in args.only:
             res["soak"] = bench_soak(args.config, soak_frames, tmp)
+        if "reconstruct" in args.only:
+            from benchmarks import bench_reconstruct
+
+            res["reconstruct"] = bench_reconstruct.run(quick=args.quick)
         if "monitor" in args.only:
             from benchmarks.bench_monitor import ClientOptions, bench_monitor
 

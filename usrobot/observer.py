@@ -23,11 +23,11 @@ class Observer:
         "rough" or "calibrated"; the sweep: "calibrated")."""
 
     def frame(self, image: np.ndarray, row: np.ndarray, features: Mapping[str, Any]) -> None:
-        """One servo iteration: the grabbed frame, its telemetry row (names in ``servo.telemetry.COLUMNS``), and
-        ``features``: ``points_px`` (2, 2) (row, col), ``n_found``, ``fused``, ``target_px`` (2,) or None, ``roi``
-        (row0, row1, col0, col1), ``state`` ("separated", "fused", "joined", "lost"; "" in the validation sweep),
-        ``u_probe`` (2, 3) the estimated wire directions in the probe frame (None when lost) and
-        ``scales_m_per_px`` (Sx, Sy) the servo uses (the servo task's frames only)."""
+        """One iteration, after its command (the validation sweep: before it): the grabbed frame, its telemetry row
+        (names in ``servo.telemetry.COLUMNS``), and ``features``: ``points_px`` (2, 2) (row, col), ``n_found``,
+        ``fused``, ``target_px`` (2,) or None, ``roi`` (row0, row1, col0, col1), ``state`` ("separated", "fused",
+        "joined", "lost"; "" in the validation sweep), ``u_probe`` (2, 3) the estimated wire directions in the
+        probe frame (None when lost) and ``scales_m_per_px`` (Sx, Sy) the servo uses (servo tasks only)."""
 
     def task_ended(self, info: Mapping[str, Any]) -> None:
         """The task ended: ``reason``, ``message`` and, for a servo task, ``converged`` and the summary figures

@@ -16,7 +16,6 @@ sequence. The grid needs every frame's pose first; sequence files hold the poses
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -166,6 +165,8 @@ class Reconstructor:
         inv[:3, 3] = -self.origin_mm / self.spacing_mm - np.array(self.extent[::2], float)
         self._vol_from_ref = inv
         self._is_float = self.dtype.kind == "f"
+        #: the kernels' mode: (optimization, compounding, PixelRejectionThreshold, float voxels)
+        self._mode = (self._opt, self._comp, self._reject, self._is_float)
         self.frames_pasted = 0
         self.overflows = 0
         self.paste_s = 0.0
@@ -186,9 +187,7 @@ class Reconstructor:
         M = self.voxel_matrix(ref_T_image)
         t0 = time.perf_counter()
         kernel = K.paste_nearest if self._interp == K.NEAREST else K.paste_linear
-        self.overflows += kernel(
-            img, self.data, self.accumulation, M, self._spans, self._opt, self._comp, self._reject, self._is_float
-        )
+        self.overflows += kernel(img, self.data, self.accumulation, M, self._spans, self._mode)
         self.paste_s += time.perf_counter() - t0
         self.frames_pasted += 1
 
@@ -277,29 +276,3 @@ def reconstruct_sequence(
     vol = rec.result(invalid)
     vol.stats["total_s"] = time.perf_counter() - t0
     return vol
-
-
-class ProgressLine:
-    """``reconstruct: 120/10000 frames 1.2 %, 85 frames/s`` on stderr, only when stderr is a terminal."""
-
-    def __init__(self, label: str, stream=None, min_interval_s: float = 0.2) -> None:
-        self.stream = stream if stream is not None else sys.stderr
-        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.label = label
-        self.t0 = time.perf_counter()
-        self._last = 0.0
-        self.min_interval_s = min_interval_s
-
-    def __call__(self, done: int, total: int) -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if done < total and now - self._last < self.min_interval_s:
-            return
-        self._last = now
-        rate = done / max(now - self.t0, 1e-9)
-        pct = 100.0 * done / max(total, 1)
-        self.stream.write(f"\r{self.label}: {done}/{total} frames {pct:5.1f} %, {rate:.0f} frames/s")
-        if done >= total:
-            self.stream.write("\n")
-        self.stream.flush()
