@@ -7,9 +7,12 @@ it lives in the checkout, not in the installed package; ``usrobot bench`` and ``
 - the default campaign of ``configs/sim.yaml``: robot (simulated) time, wall time, peak RSS (a subprocess);
 - the point-phantom solver for 20, 200 and 2000 samples;
 - RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time);
-- volume reconstruction (``benchmarks/bench_reconstruct.py``'s ``run()``): pasting frames/s, streamed RSS.
+- volume reconstruction (``benchmarks/bench_reconstruct.py``'s ``run()``): pasting frames/s, streamed RSS;
+- the servo iteration with the live monitor off / on with headless Chromium on the page / on with a Python client,
+  and monitor off with a process taking a third of a core (the control: CPU contention alone)
+  (``benchmarks/bench_monitor.py``; Chromium where it is installed; ``--quick``: one round, the Python client).
 
-    usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N] [--only SECTION ...]
+    usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N] [--monitor-rounds N] [--only SECTION ...]
 """
 
 from __future__ import annotations
@@ -617,10 +620,14 @@ def report(res: dict[str, Any]) -> str:
         from benchmarks import bench_reconstruct
 
         lines += ["", bench_reconstruct.table(rec)]
+    if res.get("monitor"):
+        from benchmarks.bench_monitor import report as monitor_report
+
+        lines += ["", monitor_report(res["monitor"])]
     return "\n".join(lines)
 
 
-SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "reconstruct")
+SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "reconstruct", "monitor")
 
 
 def main(argv: list[str]) -> int:
@@ -645,11 +652,17 @@ def main(argv: list[str]) -> int:
         help="sim config, true parameters",
     )
     ap.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="run only these sections")
+    ap.add_argument(
+        "--monitor-rounds", type=int, metavar="N", help="rounds of the monitor section, one block of 400 frames per "
+        "mode each (default 10; quick: 1 round of 100 frames, Python client only)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     frames = args.frames or (300 if args.quick else 5000)
     soak_frames = args.soak_frames or (2000 if args.quick else 90000)
     if frames < 10 or soak_frames < 10:
         ap.error("--frames and --soak-frames must be >= 10")
+    if args.monitor_rounds is not None and args.monitor_rounds < 1:
+        ap.error("--monitor-rounds must be >= 1")
     for p in (args.config, args.true_config):
         if not p.is_file():
             ap.error(f"config not found: {p} (pass --config / --true-config)")
@@ -673,6 +686,13 @@ def main(argv: list[str]) -> int:
             from benchmarks import bench_reconstruct
 
             res["reconstruct"] = bench_reconstruct.run(quick=args.quick)
+        if "monitor" in args.only:
+            from benchmarks.bench_monitor import ClientOptions, bench_monitor
+
+            block = min(frames, 100) if args.quick else 400
+            rounds = args.monitor_rounds or (1 if args.quick else 10)
+            clients = ClientOptions(browser=False) if args.quick else ClientOptions(burn=0.35)  # burn: the control
+            res["monitor"] = bench_monitor(args.config, block, rounds, clients=clients)
     res["load_end"] = loadavg()
     print(report(res))
     if args.json_path is not None:

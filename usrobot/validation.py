@@ -17,12 +17,12 @@ import numpy as np
 from usrobot import geometry as geo
 from usrobot.config import RunConfig
 from usrobot.interfaces import Frame, RobotFault, UsrobotError
-from usrobot.motion import Trajectory, run_motion
+from usrobot.motion import MotionStats, Trajectory, run_motion
 from usrobot.observer import NULL_OBSERVER, Observer
-from usrobot.outcome import Outcome
+from usrobot.outcome import Outcome, reason_of
 from usrobot.runtime import Devices
 from usrobot.servo.task import ServoTask, make_estimators
-from usrobot.servo.telemetry import Telemetry
+from usrobot.servo.telemetry import COLUMNS, INDEX, Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.vision.extract import extract_points
 
@@ -182,18 +182,28 @@ def volume_straightness(
 
 
 def run_validation_sweep(
-    cfg: RunConfig, dev: Devices, out: Path, start: np.ndarray, calibrated: SpatialCalibration
+    cfg: RunConfig,
+    dev: Devices,
+    out: Path,
+    start: np.ndarray,
+    calibrated: SpatialCalibration,
+    observer: Observer = NULL_OBSERVER,
 ) -> dict[str, Any]:
     """Sweep the probe over a straight string (constant z translation, sinusoidal lateral motions and
     rotations, sec. V.C), reconstruct the string with the initial and the calibrated parameters and report
     the RMS distance to a fitted 3-D line (straightness) for both: from the string's section in each frame
-    mapped through eq. (1), and (``volume.enabled``) from a volume reconstructed from the frames."""
+    mapped through eq. (1), and (``volume.enabled``) from a volume reconstructed from the frames. ``observer``
+    sees the sweep as a task of kind "validation sweep": each frame with a telemetry row of time, frame and the
+    section found (handed over before its command: ``run_motion`` commands after ``on_frame``)."""
     v = cfg.campaign.validation
     sweep_start = start.copy()
     sweep_start[:3, 3] += np.asarray(v.start_offset_m)
     move_to(dev, sweep_start)
     window = v.volume.window_px if v.volume.enabled else 0
     pixels, poses, windows, corners = [], [], [], []
+    row = np.full(len(COLUMNS), np.nan)  # the observer's row, reused (observers copy what they keep)
+    head = [INDEX[c] for c in ("t_s", "frame", "n_found", "fused")]
+    stats = MotionStats()
 
     def on_frame(frame: Frame, T: np.ndarray) -> None:
         res = extract_points(frame.image, None, cfg.vision)
@@ -205,8 +215,25 @@ def run_validation_sweep(
                 w, rc0 = _window(frame.image, px, window)
                 windows.append(w)
                 corners.append(rc0)
+        row[head] = frame.timestamp_s - stats.start_s, frame.index, res.n_found, res.fused
+        row[INDEX["u1"] : INDEX["v2"] + 1] = np.ravel(res.points_px)
+        observer.frame(frame.image, row, {
+            "points_px": res.points_px, "n_found": res.n_found, "fused": res.fused, "target_px": None,
+            "roi": res.diagnostics.roi, "state": "" if res.n_found else "lost",
+        })  # fmt: skip
 
-    stats = run_motion(dev, Trajectory(v.duration_s, v.twist_probe, "validation"), calibrated.ee_T_probe(), on_frame)
+    outcome, message = Outcome.COMPLETED, ""
+    observer.task_started({"kind": "validation sweep", "pose_index": None, "n_poses": None,
+                           "servo_model": "calibrated", "target_px": None, "theta_u_deg": None})  # fmt: skip
+    try:
+        run_motion(dev, Trajectory(v.duration_s, v.twist_probe, "validation"), calibrated.ee_T_probe(), on_frame,
+                   stats)  # fmt: skip
+    except (Exception, KeyboardInterrupt) as exc:
+        outcome, message = reason_of(exc)
+        raise
+    finally:
+        observer.task_ended({"reason": outcome, "message": message or f"string seen in {len(pixels)} frames",
+                             "iterations": len(pixels)})  # fmt: skip
     if len(pixels) < MIN_SWEEP_FRAMES:
         raise RobotFault(f"validation sweep saw the string in only {len(pixels)} frames")
     px = np.asarray(pixels)
