@@ -29,6 +29,7 @@ from usrobot.formats.sequence import SequenceWriter, copy_sequence, open_sequenc
 from usrobot.interfaces import Frame
 from usrobot.motion import LinearSweep, PoseHistory, TiltSweep, interpolate_pose, plan_path
 from usrobot.runtime import open_devices
+from usrobot.sim.world import World
 from usrobot.spatial import PAPER_TRUE, SpatialCalibration
 from usrobot.validation import fit_line
 from usrobot.vision.extract import extract_points
@@ -89,7 +90,7 @@ def _watching(lag_s: float = 0.0, interrupt_at: int | None = None):
     def devices(cfg):
         def wrap(robot, source, switch):
             ctx = source.context
-            seen["source"] = Watched(source, ctx.shared["world"], ctx.clock, lag_s, interrupt_at)
+            seen["source"] = Watched(source, ctx.service(World), ctx.clock, lag_s, interrupt_at)
             return robot, seen["source"], switch
 
         with open_devices(cfg, wrap=wrap) as dev:
@@ -330,7 +331,7 @@ def test_a_fault_mid_sweep_stops_the_arm_and_keeps_the_frames(tmp_path: Path, ca
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"sweep stopped: {outcome}:") and "robot stopped" in err[0]
     dev = seen["dev"]
-    world = dev.context.shared["world"]
+    world = dev.context.service(World)
     assert dev.robot.driver.stop_times and dev.robot.driver.stop_times[-1] >= 1.2 - PERIOD - 1e-9
     T0 = world.true_base_T_ee().copy()
     dev.clock.advance(1.0)  # the arm decelerates at its own limit (1 m/s^2): 5 mm/s stop in 5 ms
