@@ -531,3 +531,32 @@ def test_validation_sweep_measures_the_straightness_in_a_volume_too(tmp_path: Pa
     assert vi["rms_mm"] > 10 * vc["rms_mm"], (vi, vc)
     assert v["rms_calibrated_mm"] < 0.05 and v["stale_frames_dropped"] > 0
     assert v["n_frames"] == pytest.approx(6 / PERIOD, abs=2)  # every frame of the sweep, none from the queue
+
+
+def test_an_observer_sees_the_sweep_as_a_task_with_every_recorded_frame(tmp_path: Path) -> None:
+    """What ``usrobot sweep --monitor`` shows: one task of kind "sweep", each recorded frame, the end reason."""
+    from usrobot.observer import Observer
+
+    class Seen(Observer):
+        def __init__(self) -> None:
+            self.started: list[dict] = []
+            self.ended: list[dict] = []
+            self.frames: list[float] = []
+
+        def task_started(self, info) -> None:
+            self.started.append(dict(info))
+
+        def frame(self, image, row, features) -> None:
+            assert image.shape == (240, 320) and np.isnan(features["points_px"]).all()
+            self.frames.append(float(row[0]))
+
+        def task_ended(self, info) -> None:
+            self.ended.append(dict(info))
+
+    seen = Seen()
+    out = tmp_path / "out"
+    assert main(["sweep", str(_config(tmp_path, SHORT, **SMALL)), "--out", str(out), "--quiet"], observer=seen) == 0
+    n = len(open_sequence(out / "sweep.igs.mha"))
+    assert [s["kind"] for s in seen.started] == ["sweep"] and len(seen.ended) == 1
+    assert seen.ended[0]["reason"] == "completed" and seen.ended[0]["iterations"] == n
+    assert len(seen.frames) == n and seen.frames[0] == 0.0 and np.all(np.diff(seen.frames) > 0)

@@ -211,13 +211,18 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     from usrobot.sweep import run_sweep
 
     cfg = _load(args.config)
-    res = run_sweep(cfg, Path(args.out), calibration=args.calibration, compress=args.compress,
-                    progress=not args.quiet, **{k: v for k, v in args.inject.items() if k == "devices"})
-    if res.completed:
-        print(res.text())
-    else:
-        print(res.stop_line(), file=sys.stderr)
-    return EXIT_CODES[res.outcome]
+
+    def body(observer: Observer) -> int:
+        res = run_sweep(cfg, Path(args.out), calibration=args.calibration, compress=args.compress,
+                        progress=not args.quiet, **_inject(args, observer))
+        if res.completed:
+            print(res.text())
+        else:
+            print(res.stop_line(), file=sys.stderr)
+        return EXIT_CODES[res.outcome]
+
+    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.sim is not None,
+                         title=f"usrobot sweep {args.config}")  # fmt: skip
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -301,6 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "the config's probe.initial_calibration")
     s.add_argument("--compress", action="store_true", help="zlib-compress the pixels of sweep.igs.mha (slower)")
     s.add_argument("--quiet", action="store_true", help="no progress line")
+    add_monitor_arguments(s)
     s.set_defaults(func=_cmd_sweep)
     s = sub.add_parser("inspect", help="play a recording through the feature extractor (overlays, diagnostics)")
     s.add_argument("path", help="folder of images, video file, recorded session or PLUS sequence (what the files "

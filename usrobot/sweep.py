@@ -37,9 +37,11 @@ from usrobot.formats.sequence import SequenceWriter, copy_sequence, open_sequenc
 from usrobot.interfaces import ConfigError, Frame
 from usrobot.journal import JournalError
 from usrobot.motion import MotionStats, PlannedPath, Trajectory, plan_path, run_motion
+from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.outcome import Outcome, reason_of
 from usrobot.progress import ProgressLine
 from usrobot.runtime import DeviceFactory, Devices, open_devices
+from usrobot.servo.telemetry import COLUMNS, INDEX
 from usrobot.spatial import SpatialCalibration
 from usrobot.validation import move_to
 
@@ -121,15 +123,21 @@ def preflight(cfg: RunConfig, trajectory: Trajectory, calib: SpatialCalibration)
     return plan
 
 
+_NO_POINTS = np.full((2, 2), np.nan)  # a sweep does not look for wire sections
+
+
 class _Recorder:
     """Writes each frame of the sweep with its poses into the durable sequence; shows the progress line."""
 
     def __init__(self, writer: SequenceWriter, image_to_probe_mm: np.ndarray, expected_frames: int,
-                 progress: bool) -> None:
+                 progress: bool, observer: Observer = NULL_OBSERVER) -> None:
         self.writer = writer
         self.image_to_probe_mm = image_to_probe_mm
         self.expected = max(expected_frames, 1)
         self.bar = ProgressLine("sweep") if progress else None
+        self.observer = observer
+        self.row = np.full(len(COLUMNS), np.nan)  # the observer's row, reused (observers copy what they keep)
+        self.t0: float | None = None
 
     def __call__(self, frame: Frame, base_T_ee: np.ndarray) -> None:
         probe = flange_pose_mm(base_T_ee)
@@ -142,6 +150,11 @@ class _Recorder:
         if self.bar is not None:
             n = len(self.writer)
             self.bar(n, max(self.expected, n + 1), f"{self.writer.frames_on_disk} on disk")
+        if self.t0 is None:
+            self.t0 = frame.timestamp_s
+        self.row[INDEX["t_s"]], self.row[INDEX["frame"]] = frame.timestamp_s - self.t0, frame.index
+        self.observer.frame(frame.image, self.row, {"points_px": _NO_POINTS, "n_found": 0, "fused": False,
+                                                    "target_px": None, "roi": None, "state": ""})
 
     def done(self) -> None:
         """The progress line's last state (however the sweep ended)."""
@@ -202,8 +215,10 @@ def run_sweep(
     compress: bool = False,
     progress: bool = True,
     devices: DeviceFactory = open_devices,
+    observer: Observer = NULL_OBSERVER,
 ) -> SweepOutcome:
-    """Check, move to the start, sweep while recording, stop, pack: see the module docstring."""
+    """Check, move to the start, sweep while recording, stop, pack: see the module docstring. ``observer`` (a live
+    view) sees the sweep as a task of kind "sweep" with every recorded frame."""
     if cfg.sweep is None:
         raise ConfigError("sweep", "the config has no sweep: block (the trajectory: README, usrobot sweep)", cfg.path)
     cal = sweep_calibration(cfg, calibration)
@@ -220,7 +235,9 @@ def run_sweep(
     with devices(cfg) as dev:
         writer = SequenceWriter(out / JOURNAL_FILE, compress=False, durable=True, fields=fields)
         expected = round(trajectory.duration_s / dev.source.frame_period_s)
-        record = _Recorder(writer, plus_image_to_probe(cal.calibration, cal.center_rc), expected, progress)
+        record = _Recorder(writer, plus_image_to_probe(cal.calibration, cal.center_rc), expected, progress, observer)
+        observer.task_started({"kind": "sweep", "pose_index": None, "n_poses": None, "servo_model": cal.source,
+                               "target_px": None, "theta_u_deg": None})
         try:
             _go_to_start(dev, cfg, trajectory, ee_T_probe)
             run_motion(dev, trajectory, ee_T_probe, record, stats)
@@ -232,6 +249,8 @@ def run_sweep(
         finally:
             record.done()
             problem = _close(writer)
+            observer.task_ended({"reason": outcome, "message": message or f"{len(writer)} frames recorded",
+                                 "iterations": len(writer)})
         simulated = dev.clock.simulated
     if problem is not None and outcome is Outcome.COMPLETED:
         outcome, message = Outcome.JOURNAL, problem
