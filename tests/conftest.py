@@ -17,9 +17,10 @@ settings.load_profile("usrobot")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
-# the checkout's developer tools (benchmarks/) are not installed: the tests import them from here
+# the checkout's developer tools (benchmarks/) are not installed: the tests import them from here. Appended, not
+# prepended: the checkout's usrobot/ has no drivers/ (setuptools maps it in), so it must not shadow the installed one
 if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+    sys.path.append(str(REPO))
 
 
 @pytest.fixture
