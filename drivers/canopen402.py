@@ -21,6 +21,7 @@ the bus, started by the simulated world.
 from __future__ import annotations
 
 import logging
+import queue
 import struct
 import threading
 import time
@@ -49,6 +50,7 @@ from usrobot.cia402 import (
     next_controlword,
 )
 from usrobot.interfaces import (
+    Clock,
     DriverContext,
     DriverError,
     DriverOptions,
@@ -166,6 +168,64 @@ class CANopen402Options(DriverOptions):
         return self
 
 
+class _Handled(can.Listener):
+    """The last listener of the master's bus: counts each received frame as handled once canopen has dispatched
+    it, for a simulated clock (``Clock.hold_while``) to hold time while frames sent to the master are unhandled.
+
+    Only an in-process interface can tell what it has received and not yet delivered: python-can's ``virtual``
+    bus puts each frame in a ``queue.Queue``, whose unfinished tasks are then the frames in flight to the master
+    (the simulated drives count theirs the same way). On any other interface nothing is ever pending, and on the
+    wall clock ``hold_while`` is a no-op."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        q = getattr(bus, "queue", None)
+        self._queue = q if isinstance(q, queue.Queue) else None
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if self._queue is not None:
+            self._queue.task_done()
+
+    def pending(self) -> bool:
+        """A frame was put in the bus's receive queue and not yet handled."""
+        return self._queue is not None and self._queue.unfinished_tasks > 0
+
+
+class _SdoClient(canopen.sdo.SdoClient):
+    """canopen's SDO client, each answer awaited through the run's clock (``Clock.wait_for``): within
+    ``RESPONSE_TIMEOUT`` of wall time on hardware, as canopen itself waits; on a simulated clock until the
+    simulated drive has answered or has nothing left to answer."""
+
+    def __init__(self, rx_cobid: int, tx_cobid: int, od: Any, clock: Clock) -> None:
+        super().__init__(rx_cobid, tx_cobid, od)
+        self._clock = clock
+        self._answered = threading.Event()
+
+    def on_response(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        super().on_response(can_id, data, timestamp)
+        self._answered.set()
+
+    def read_response(self) -> bytes:
+        self._answered.clear()
+        if self.responses.empty() and not self._clock.wait_for(self._answered, self.RESPONSE_TIMEOUT):
+            raise SdoCommunicationError("No SDO response received")
+        return super().read_response()  # the answer is there: canopen decodes it (aborts included)
+
+
+class _RemoteNode(canopen.RemoteNode):
+    """canopen's remote node with the SDO client above."""
+
+    def __init__(self, node_id: int, od: Any, clock: Clock) -> None:
+        self._clock = clock  # before canopen's __init__, which adds the default SDO channel
+        super().__init__(node_id, od)
+
+    def add_sdo(self, rx_cobid: int, tx_cobid: int) -> _SdoClient:
+        client = _SdoClient(rx_cobid, tx_cobid, self.object_dictionary, self._clock)
+        self.sdo_channels.append(client)
+        if self.has_network():
+            self.network.subscribe(client.tx_cobid, client.on_response)
+        return client
+
+
 class _ErrorFrames(can.Listener):
     """Reports CAN error frames (bus errors seen by the controller) to the driver."""
 
@@ -217,6 +277,8 @@ class CANopen402Robot(Robot):
         self._last_cw = [0] * n
         self._hb_time = np.zeros(n)
         self._hb_state = [0] * n
+        self._hb_expect = c4.NMT_OPERATIONAL  #: the NMT state every node's heartbeat should confirm
+        self._hb_event = threading.Event()  #: set when every node's heartbeat reported it
         self._awaiting: set[int] = set()
         self._tpdo_event = threading.Event()
         self._tpdo_lock = threading.Lock()
@@ -231,6 +293,7 @@ class CANopen402Robot(Robot):
         self._cmd_t = self.clock.now()
         self._next_heartbeat_t = -np.inf
         self._history: deque[np.ndarray] = deque(maxlen=self.STANDSTILL_SAMPLES)
+        self._release_rx_hold: Callable[[], None] = lambda: None
         self._thread: threading.Thread | None = None
         self._stop_thread = threading.Event()
         self._cycling = threading.Event()  #: set once the cycle thread has done its first cycle
@@ -290,14 +353,16 @@ class CANopen402Robot(Robot):
             raise DriverError(f"canopen402: cannot open CAN interface {o.interface}:{o.channel}: {exc}") from exc
         net = canopen.Network(bus)
         net.NOTIFIER_CYCLE = 0.05  # quick close: the notifier thread polls the bus at this period
-        net.listeners.append(_ErrorFrames(self._on_error_frame))
+        handled = _Handled(bus)
+        net.listeners += [_ErrorFrames(self._on_error_frame), handled]  # before connect: the notifier copies them
         net.connect()
+        self._release_rx_hold = self.clock.hold_while(handled.pending)
         self.network = net
         od_source = None
         if o.eds_file is not None:
             od_source = str(Path(self.context.config_dir) / o.eds_file)
         for i, nid in enumerate(self.node_ids):
-            node = canopen.RemoteNode(nid, od_source or c4.object_dictionary(nid))
+            node = _RemoteNode(nid, od_source or c4.object_dictionary(nid), self.clock)
             node.sdo.RESPONSE_TIMEOUT = o.sdo_timeout_s
             net.add_node(node)
             node.nmt.add_heartbeat_callback(lambda state, i=i: self._on_heartbeat(i, state))
@@ -465,15 +530,23 @@ class CANopen402Robot(Robot):
     def _start_nodes(self) -> None:
         """NMT start, confirmed by a heartbeat reporting OPERATIONAL from every node."""
         o = self.options
-        self._hb_state = [0] * len(self._nodes)
+        self._expect_nmt(c4.NMT_OPERATIONAL)
         for node in self._nodes:
             node.nmt.state = "OPERATIONAL"
-        deadline = time.monotonic() + o.state_timeout_s + o.heartbeat_timeout_s
-        while any(s != c4.NMT_OPERATIONAL for s in self._hb_state):
-            if time.monotonic() > deadline:
-                bad = [self.node_ids[i] for i, s in enumerate(self._hb_state) if s != c4.NMT_OPERATIONAL]
-                raise DriverError(f"canopen402: node(s) {bad}: no heartbeat reporting OPERATIONAL after NMT start")
-            time.sleep(0.002)
+        if bad := self._confirm_nmt(o.state_timeout_s + o.heartbeat_timeout_s):
+            raise DriverError(f"canopen402: node(s) {bad}: no heartbeat reporting OPERATIONAL after NMT start")
+
+    def _expect_nmt(self, state: int) -> None:
+        """Before an NMT command to every node: forget the states heard so far, wait for ``state``."""
+        self._hb_state = [0] * len(self._nodes)
+        self._hb_expect = state
+        self._hb_event.clear()
+
+    def _confirm_nmt(self, timeout_s: float) -> list[int]:
+        """Wait (``Clock.wait_for``) until a heartbeat of every node reported the expected NMT state; the ids of
+        the nodes whose heartbeat did not."""
+        self.clock.wait_for(self._hb_event, timeout_s)
+        return [self.node_ids[i] for i, s in enumerate(self._hb_state) if s != self._hb_expect]
 
     def _enable(self) -> None:
         """Shutdown -> switch on -> enable operation (fault reset first where needed), by RPDO, each step
@@ -487,8 +560,7 @@ class CANopen402Robot(Robot):
             if all(cw is None for cw in cws):
                 return
             self._send_rpdos([(ENABLE_OPERATION if cw is None else cw, 0) for cw in cws], allow_faulted=True)
-            if not self._sync(o.pdo_timeout_s):
-                missing = sorted(self.node_ids[i] for i in self._awaiting)
+            if missing := self._sync(o.pdo_timeout_s):
                 raise DriverError(f"canopen402: no TPDO from node(s) {missing} after SYNC while enabling")
             now = time.monotonic()
             for i, sw in enumerate(self._statusword):
@@ -524,7 +596,7 @@ class CANopen402Robot(Robot):
             deadline = time.monotonic() + self.options.state_timeout_s
             while time.monotonic() < deadline and not disabled:
                 self._send_rpdos([(SHUTDOWN, 0)] * n, allow_faulted=True)
-                if not self._sync(self.options.pdo_timeout_s):
+                if self._sync(self.options.pdo_timeout_s):
                     break
                 disabled = all(decode_statusword(sw) != OPERATION_ENABLED for sw in self._statusword)
         except Exception as exc:
@@ -535,17 +607,14 @@ class CANopen402Robot(Robot):
                     self._sdo_write(node, c4.CONSUMER_HEARTBEAT_TIME, 0, 1)
                 except DriverError as exc:
                     log.warning("canopen402: close: %s", exc)
-        self._hb_state = [0] * len(self._nodes)
+        self._expect_nmt(c4.NMT_STOPPED)
         for node in self._nodes:
             try:
                 node.nmt.state = "STOPPED"
             except Exception as exc:
                 log.warning("canopen402: close: NMT stop of node %d failed: %s", node.id, exc)
-        deadline = time.monotonic() + self.options.heartbeat_timeout_s
-        while any(s != c4.NMT_STOPPED for s in self._hb_state) and time.monotonic() < deadline:
-            time.sleep(0.002)  # confirmation: a heartbeat reporting STOPPED from each node
-        if any(s != c4.NMT_STOPPED for s in self._hb_state):
-            log.warning("canopen402: close: not every node confirmed NMT STOPPED by heartbeat")
+        if bad := self._confirm_nmt(self.options.heartbeat_timeout_s):
+            log.warning("canopen402: close: node(s) %s did not confirm NMT STOPPED by heartbeat", bad)
         self._teardown()
 
     def _standstill(self) -> bool:
@@ -573,6 +642,7 @@ class CANopen402Robot(Robot):
             except Exception as exc:
                 log.warning("canopen402: closing the bus failed: %s", exc)
             self.network = None
+        self._release_rx_hold()
         self._nodes = []
         self._rpdo = []
 
@@ -625,8 +695,10 @@ class CANopen402Robot(Robot):
                 self._tpdo_event.set()
 
     def _on_heartbeat(self, i: int, state: int) -> None:
-        self._hb_time[i] = time.monotonic()
+        self._hb_time[i] = self.clock.now()
         self._hb_state[i] = state
+        if all(s == self._hb_expect for s in self._hb_state):
+            self._hb_event.set()
         if self._armed and state != c4.NMT_OPERATIONAL:
             name = canopen.nmt.NMT_STATES.get(state, f"0x{state:02X}")
             self._set_fault(
@@ -672,11 +744,11 @@ class CANopen402Robot(Robot):
             log.warning("canopen402: sending quick stop failed: %s", exc)
 
     def _check_links(self) -> None:
-        """Heartbeat ages (wall time: bus traffic is real even on a simulated clock)."""
+        """Heartbeat ages, on the run's clock (a simulated drive's heartbeat producer runs on it too)."""
         if not self._armed:
             return
         timeout = self.options.heartbeat_timeout_s
-        for i in np.flatnonzero(time.monotonic() - self._hb_time > timeout):
+        for i in np.flatnonzero(self.clock.now() - self._hb_time > timeout):
             self._set_fault(f"canopen402: node {self.node_ids[i]}: heartbeat lost (none within {timeout} s)")
 
     def _check_states(self) -> None:
@@ -710,7 +782,7 @@ class CANopen402Robot(Robot):
             self._cmd = (np.zeros(6), "base")
             try:
                 self._send_rpdos([(DISABLE_VOLTAGE, 0)] * len(self._nodes), allow_faulted=True)
-                self._sync(self.options.pdo_timeout_s)
+                self._sync(self.options.pdo_timeout_s)  # a drive that does not answer: _enable says which
                 self._enable()
             except Exception:
                 self._halt()  # drives already re-enabled must not stay so while another is faulted
@@ -723,9 +795,11 @@ class CANopen402Robot(Robot):
                 self._drive_faults.clear()
 
     # -- control cycle ---------------------------------------------------------------------------------
-    def _sync(self, wait_s: float) -> bool:
-        """The master's heartbeat when due, SYNC, then wait for every TPDO (sampled at this SYNC); whether
-        every drive answered in time."""
+    def _sync(self, wait_s: float) -> list[int]:
+        """The master's heartbeat when due, SYNC, then wait for every TPDO (sampled at this SYNC): at most ``wait_s``
+        of wall time on hardware; on a simulated clock until the simulated bus has nothing left in flight
+        (``Clock.wait_for``: a simulated drive answers at the instant of the SYNC, whatever the machine's load).
+        The ids of the nodes that did not answer (every node after a send error)."""
         assert self.network is not None
         with self._tpdo_lock:
             self._awaiting = set(range(len(self._nodes)))
@@ -739,12 +813,13 @@ class CANopen402Robot(Robot):
                 self.network.sync.transmit()
         except can.CanError as exc:
             self._set_fault(f"canopen402: bus error: {type(exc).__name__}: {exc}")
-            return False
-        if not self._tpdo_event.wait(wait_s):
-            return False
-        with self._tpdo_lock:
-            self._history.append(self._counts.copy())
-        return True
+            return list(self.node_ids)
+        self.clock.wait_for(self._tpdo_event, wait_s)
+        with self._tpdo_lock:  # the answers that came, in one look (one may come just as the wait ends)
+            missing = sorted(self.node_ids[i] for i in self._awaiting)
+            if not missing:
+                self._history.append(self._counts.copy())
+        return missing
 
     def _send_rpdos(self, cmds: list[tuple[int, int]], allow_faulted: bool = False) -> None:
         """RPDO (controlword, target velocity) to every drive, acted on at the next SYNC (synchronous RPDOs:
@@ -784,10 +859,9 @@ class CANopen402Robot(Robot):
         at the positions just measured -> RPDOs (acted on at the next SYNC); faulted: the quick stop again."""
         with self._cycle_lock:
             self._check_links()
-            answered = self._sync(self.options.pdo_timeout_s if self._fault is None else self._period)
-            if not answered and self._fault is None:
-                nodes = sorted(self.node_ids[i] for i in self._awaiting)
-                self._set_fault(f"canopen402: node(s) {nodes}: no TPDO within {self.options.pdo_timeout_s} s of SYNC")
+            missing = self._sync(self.options.pdo_timeout_s if self._fault is None else self._period)
+            if missing and self._fault is None:
+                self._set_fault(f"canopen402: node(s) {missing}: no TPDO within {self.options.pdo_timeout_s} s of SYNC")
             self._check_states()
             if self._fault is not None:
                 self._halt()

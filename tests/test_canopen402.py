@@ -372,21 +372,24 @@ def test_fault_of_the_hardware_stops_every_drive(rig, fault: dict[str, Any], exp
     robot = r.robot
     robot.open()
     twist = np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.05])
-    deadline = time.monotonic() + 5.0
-    while robot.fault() is None and time.monotonic() < deadline:
+    while robot.fault() is None and r.clock.now() < 2.0:
         try:
             robot.send_velocity(twist, "ee")
         except RobotFault:
             break
-        if r.clock.now() < 0.3:
-            r.clock.advance(FRAME_S)
-        else:
-            time.sleep(0.01)  # the heartbeat timeout runs on wall time
+        r.clock.advance(FRAME_S)
     msg = robot.fault()
     assert msg is not None and expect in msg, msg
     # zero velocity + quick stop went out at the run-clock time the fault was seen
     assert robot.stop_times and robot.stop_times[0] == pytest.approx(robot.fault_log[0][0])
-    assert r.clock.now() <= fault["at_s"] + FRAME_S + 1e-9 or fault["kind"] == "heartbeat_loss"
+    seen_after = robot.fault_log[0][0] - fault["at_s"]
+    if fault["kind"] == "heartbeat_loss":
+        # the heartbeat timeout on the run's clock, counted from the last heartbeat (at most a period before the
+        # onset); the cycle looks every control period
+        timeout, period = robot.options.heartbeat_timeout_s, robot.options.heartbeat_period_ms / 1000
+        assert timeout - period - 1e-9 <= seen_after <= timeout + robot.control_period_s + 1e-9, seen_after
+    else:  # seen within a control period of the onset
+        assert 0 <= seen_after <= robot.control_period_s + 1e-9, seen_after
     with pytest.raises(RobotFault, match="canopen402"):
         robot.send_velocity(twist, "ee")
     with pytest.raises(RobotFault):

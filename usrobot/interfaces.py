@@ -109,6 +109,11 @@ class Clock(abc.ABC):
         returns what removes the hold. Real time does not wait: a no-op here."""
         return lambda: None
 
+    def wait_for(self, answered: threading.Event, timeout_s: float) -> bool:
+        """Wait for hardware to answer (``answered`` set), at most ``timeout_s`` of wall time: a device that does
+        not answer in time is a fault. Whether it answered."""
+        return answered.wait(timeout_s)
+
     def every(self, period_s: float, stop: threading.Event) -> Iterator[float]:
         """For a periodic thread (a driver's control cycle): yield this clock's time once per period, the first
         time at once, until ``stop`` is set. A period that starts late is not made up for (no bursts)."""
@@ -161,7 +166,8 @@ class SimClock(Clock):
     due time in turn, earliest first, ties in registration order), so a driver's control cycle runs at its
     rate of simulated time whatever the speed of the machine. Time also holds while a ``hold_while`` predicate
     is true (simulated hardware still handling frames sent at this instant). Only the run's own thread moves
-    time.
+    time. Simulated hardware answers at the instant it is asked, and ``wait_for`` waits for the answer by that
+    rule, not by the wall clock: a loaded machine makes a simulated run slower, never different.
     """
 
     simulated: ClassVar[bool] = True
@@ -209,15 +215,39 @@ class SimClock(Clock):
             busy = [tk.thread.name for tk in self._tickers if tk.running]
             if busy:
                 self._idle.wait(self.STALL_WARNING_S)
-            elif any(hold() for hold in self._holds):
+            elif not self._settled():
                 busy = ["hold_while"]
                 self._idle.wait(self.HOLD_POLL_S)
             else:
                 return
-            waited = time.monotonic() - t0
-            if waited > self.STALL_WARNING_S * (warned + 1):
-                warned += 1
-                log.warning("SimClock: %s busy for %.0f s of wall time at t = %.3f s", busy, waited, self._t)
+            warned = self._stall_warning(busy, t0, warned)
+
+    def _stall_warning(self, busy: list[str], t0: float, warned: int) -> int:
+        """Log each ``STALL_WARNING_S`` of wall time spent waiting for ``busy``; the count of warnings so far."""
+        waited = time.monotonic() - t0
+        if waited > self.STALL_WARNING_S * (warned + 1):
+            warned += 1
+            log.warning("SimClock: %s busy for %.0f s of wall time at t = %.3f s", busy, waited, self._t)
+        return warned
+
+    def _settled(self) -> bool:
+        """Nothing holds time: every ``hold_while`` predicate false, twice in a row (a frame handled by one
+        holder between the two looks may have been sent to another, which the first look had found idle)."""
+        holds = tuple(self._holds)
+        return not any(hold() for hold in holds) and not any(hold() for hold in holds)
+
+    def wait_for(self, answered: threading.Event, timeout_s: float) -> bool:
+        """Simulated hardware answers at the instant it is asked: wait until ``answered`` is set or nothing is
+        left in flight (no ``hold_while`` predicate true), however long that takes on the wall clock. Called by
+        a periodic thread or the run's own thread, so no simulated time passes meanwhile and ``timeout_s`` (of
+        simulated time) cannot run out first. Whether it answered."""
+        t0 = time.monotonic()
+        warned = 0
+        while not answered.wait(self.HOLD_POLL_S):
+            if self._settled():
+                return answered.is_set()
+            warned = self._stall_warning(["wait_for"], t0, warned)
+        return True
 
     def hold_while(self, busy: Callable[[], bool]) -> Callable[[], None]:
         with self._lock:

@@ -87,6 +87,68 @@ class _DrivesBus(can.BusABC):
         self._inner.shutdown()
 
 
+class _Periodic:
+    """A periodic message of the drives' network (a heartbeat producer) on the run's clock: sent when due by the
+    drives' own work, at once when started, and at once when its content changes (a new NMT state), as CANopenNode
+    does; then again a period later."""
+
+    def __init__(self, network: _ClockedNetwork, can_id: int, data: bytes, period_s: float) -> None:
+        self.network = network
+        self.can_id = can_id
+        self.data = data
+        self.period_s = period_s
+        self.next_t = -math.inf
+        self.stopped = False
+
+    def send(self, t: float) -> None:
+        self.network.send_message(self.can_id, self.data)
+        self.next_t = t + self.period_s
+
+    def send_due(self, t: float) -> None:
+        """Send if due at run-clock time ``t`` (a late one is sent once, not made up for)."""
+        if not self.stopped and t >= self.next_t - 1e-9:
+            self.send(self.next_t if t - self.next_t < self.period_s else t)  # on its schedule unless far behind
+
+    def update(self, data: bytes) -> None:
+        """canopen's ``PeriodicMessageTask.update``: new content, announced at once."""
+        with self.network.periodic_lock:
+            data = bytes(data)
+            if data != self.data and not self.stopped:
+                self.data = data
+                self.send(self.network.clock.now())
+
+    def stop(self) -> None:
+        with self.network.periodic_lock:
+            self.stopped = True
+            if self in self.network.periodic:
+                self.network.periodic.remove(self)
+
+
+class _ClockedNetwork(canopen.Network):
+    """The drives' canopen network, whose periodic messages (canopen's ``NmtSlave`` heartbeat producer) run on the
+    run's clock, sent from the drives' own work (``send_due``) rather than by a wall-time thread: heartbeats are
+    then timed in simulated time like everything else on the bus, and a loaded machine cannot delay them."""
+
+    def __init__(self, clock: Clock) -> None:
+        super().__init__()
+        self.clock = clock
+        self.periodic: list[_Periodic] = []
+        self.periodic_lock = threading.RLock()
+
+    def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> Any:
+        with self.periodic_lock:
+            task = _Periodic(self, can_id, bytes(data), period)
+            self.periodic.append(task)
+            task.send(self.clock.now())
+            return task
+
+    def send_due(self, t: float) -> None:
+        """Send the periodic messages due at run-clock time ``t``."""
+        with self.periodic_lock:
+            for task in list(self.periodic):
+                task.send_due(t)
+
+
 class _Drive:
     """One simulated CiA 402 drive: state machine, velocity loop and encoder behind a canopen LocalNode."""
 
@@ -428,7 +490,7 @@ class SimulatedCiA402Drives:
         )
         self._cpr = np.array([km.counts_per_rad(j.counts_per_rev, j.gear_ratio, j.direction) for j in o.joints])
         self._lock = threading.RLock()
-        self.network = canopen.Network()
+        self.network = _ClockedNetwork(clock)
         self.network.NOTIFIER_CYCLE = self.NOTIFIER_CYCLE_S
         q0 = np.deg2rad(o.initial_joints_deg) * self._cpr
         self.drives = [_Drive(j, float(c), self) for j, c in zip(o.joints, q0, strict=True)]
@@ -467,9 +529,10 @@ class SimulatedCiA402Drives:
         self._thread.start()
 
     def _run(self) -> None:
-        for _ in self.clock.every(TICK_S, self._stop):
+        for t in self.clock.every(TICK_S, self._stop):
             try:
-                self.sync()
+                with self._lock:
+                    self._advance(t)
             except Exception:
                 log.exception("simulated drives: periodic work failed")
 
@@ -488,7 +551,8 @@ class SimulatedCiA402Drives:
 
     # -- the run's clock -------------------------------------------------------------------------------
     def _advance(self, t: float) -> None:
-        """Integrate every drive up to ``t``, stopping at each heartbeat consumer timeout to react exactly then."""
+        """Integrate every drive up to ``t``, stopping at each heartbeat consumer timeout to react exactly then;
+        the injected faults and the heartbeats due by then."""
         while True:
             deadlines = [dl for d in self.drives if (dl := d.consumer_deadline()) is not None and dl <= t]
             step_to = max(min(deadlines), self._t) if deadlines else t
@@ -504,6 +568,7 @@ class SimulatedCiA402Drives:
                 if dl is not None and dl <= step_to:
                     d.consumer_timeout(step_to)
         self._apply_faults(t - self._t0)
+        self.network.send_due(t)
 
     def _apply_faults(self, t_rel: float) -> None:
         for i, f in enumerate(self.options.faults):
@@ -533,7 +598,8 @@ class SimulatedCiA402Drives:
         return any(f.kind == "bus_error" and f.active(t_rel) for f in self.options.faults)
 
     def sync(self) -> None:
-        """Integrate the drives up to the clock's time and publish the true pose (``World.attach_robot``)."""
+        """Integrate the drives up to the clock's time and publish the true pose (``World.attach_robot``: the
+        world asks for it whenever it reads the pose)."""
         with self._lock:
             self._advance(self.clock.now())
             self._publish()
@@ -555,7 +621,6 @@ class SimulatedCiA402Drives:
             self._arrivals.clear()
             for d in self.drives:
                 d.on_sync(arrived[d], overtaken[d])
-            self._publish()
 
     def _listen_heartbeat(self, producer: int) -> None:
         if producer not in self._listening:
