@@ -234,6 +234,11 @@ def test_frames_follow_cia402(rig) -> None:
 
 
 def _check_cycles(f: list[can.Message], ids: list[int], transitions: int = 2) -> None:
+    """Between two SYNCs, what CiA 301 and the driver's cycle demand and no more (on a real bus the TPDOs of
+    different nodes come in any order, among other frames): exactly one TPDO of every node (transmission type 1);
+    whole sets of RPDOs (as many to every node, in any order: synchronous, they act at the next SYNC), each node's
+    last one after the TPDOs (the cycle commands from the positions just measured); one set per cycle but at most
+    ``transitions`` cycles (the ends of opening and closing)."""
     syncs = _positions(f, lambda m: m.arbitration_id == 0x80)
     assert syncs and all(len(f[k].data) == 0 for k in syncs)
     odd = 0
@@ -242,9 +247,11 @@ def _check_cycles(f: list[can.Message], ids: list[int], transitions: int = 2) ->
         tpdo = [(k, c) for k, c in between if 0x180 < c < 0x200]
         rpdo = [(k, c) for k, c in between if 0x200 < c < 0x280]
         assert sorted(c for _, c in tpdo) == [0x180 + n for n in ids]
+        counts = {n: sum(c == 0x200 + n for _, c in rpdo) for n in ids}
+        assert len(set(counts.values())) == 1, counts
         if rpdo:
-            assert max(k for k, _ in tpdo) < min(k for k, _ in rpdo)
-        odd += sorted(c for _, c in rpdo) != [0x200 + n for n in ids]
+            assert all(max(k for k, c in rpdo if c == 0x200 + n) > max(k for k, _ in tpdo) for n in ids)
+        odd += counts[ids[0]] != 1
     assert odd <= transitions
 
 

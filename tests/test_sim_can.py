@@ -135,17 +135,23 @@ def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[s
     nmt = [bytes(m.data) for m in frames if m.arbitration_id == 0]
     assert sorted(d for d in nmt if d[0] == 0x01) == [bytes([0x01, n]) for n in ids]
     assert sorted(d for d in nmt if d[0] == 0x02) == [bytes([0x02, n]) for n in ids]
-    # the process data, heartbeats (0x700+id) and SDO set-up left aside: every SYNC answered by the TPDO of every
-    # node, then the RPDOs to every node (in node order), acted on at the next SYNC; opening (enable steps) and
-    # closing (shutdown) send theirs just before a SYNC
+    # the process data between two SYNCs, as CiA 301 and the driver's cycle demand it and no more (on a real bus the
+    # TPDOs of different nodes come in any order, among other frames, by arbitration and by when each is ready)
     pdo = [m for m in frames if m.arbitration_id in (0x80, *rpdo_ids, *tpdo_ids)]
     syncs = [k for k, m in enumerate(pdo) if m.arbitration_id == 0x80]
     assert all(len(pdo[k].data) == 0 for k in syncs)
-    n = len(ids)
-    cycles = [pdo[a + 1 : b] for a, b in itertools.pairwise(syncs)]
-    assert all(sorted(m.arbitration_id for m in c[:n]) == tpdo_ids for c in cycles)
-    sets = [len(c[n:]) // n for c in cycles]
-    assert all([m.arbitration_id for m in c[n:]] == rpdo_ids * k for c, k in zip(cycles, sets, strict=True))
+    sets = []
+    for a, b in itertools.pairwise(syncs):
+        cycle = [m.arbitration_id for m in pdo[a + 1 : b]]
+        # transmission type 1: every node answers every SYNC with exactly one TPDO, before the next SYNC
+        assert sorted(c for c in cycle if c in tpdo_ids) == tpdo_ids
+        # synchronous RPDOs act at the next SYNC whatever their order: whole sets, as many to every node
+        counts = {c: cycle.count(c) for c in rpdo_ids}
+        assert len(set(counts.values())) == 1, counts
+        sets.append(counts[rpdo_ids[0]])
+        if sets[-1]:  # the cycle commands from the positions just measured: each node's last RPDO after the TPDOs
+            last_tpdo = max(k for k, c in enumerate(cycle) if c in tpdo_ids)
+            assert all(max(k for k, c in enumerate(cycle) if c == r) > last_tpdo for r in rpdo_ids)
     # one set per cycle, but none at the end of enabling, one more for each stop() (zero velocity sent at once:
     # at the end of the task and when the run closes) and for the shutdown at close
     assert sum(k != 1 for k in sets) <= 4 and set(sets) <= {0, 1, 2, 3}
