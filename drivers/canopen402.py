@@ -270,12 +270,12 @@ class CANopen402Robot(Robot):
         self._period = 1.0 / o.control_rate_hz
         self.network: canopen.Network | None = None
         self._nodes: list[canopen.RemoteNode] = []
-        self._rpdo: list[Any] = []
+        self._rpdo_cob: list[int] = []  #: RPDO1 COB-ID of each drive
         n = len(js)
         self._counts = np.zeros(n)
         self._statusword = [0] * n
         self._last_cw = [0] * n
-        self._hb_time = np.zeros(n)
+        self._hb_time = [0.0] * n  #: run-clock time of each node's last heartbeat
         self._hb_state = [0] * n
         self._hb_expect = c4.NMT_OPERATIONAL  #: the NMT state every node's heartbeat should confirm
         self._hb_event = threading.Event()  #: set when every node's heartbeat reported it
@@ -351,7 +351,7 @@ class CANopen402Robot(Robot):
             bus = can.Bus(**kwargs)
         except Exception as exc:
             raise DriverError(f"canopen402: cannot open CAN interface {o.interface}:{o.channel}: {exc}") from exc
-        net = canopen.Network(bus)
+        net = c4.FrameNetwork(bus)
         net.NOTIFIER_CYCLE = 0.05  # quick close: the notifier thread polls the bus at this period
         handled = _Handled(bus)
         net.listeners += [_ErrorFrames(self._on_error_frame), handled]  # before connect: the notifier copies them
@@ -497,11 +497,10 @@ class CANopen402Robot(Robot):
         """RPDO1 = controlword + target velocity, TPDO1 = statusword + position actual, both synchronous
         (type 1: the drive actuates the RPDO and samples the TPDO at each SYNC); TPDO COB-IDs with bit 30 set
         (no RTR: drives without it refuse the other). PDOs 2-4 are disabled where the drive has them. Written
-        by SDO (canopen ``PdoMap.save``) in pre-operational."""
-        for pdo, objects, cob in (
-            (node.rpdo, (c4.CONTROLWORD, c4.TARGET_VELOCITY), 0x200),
-            (node.tpdo, (c4.STATUSWORD, c4.POSITION_ACTUAL), 0x180),
-        ):
+        by SDO (canopen ``PdoMap.save``) in pre-operational. The cycle then packs and unpacks these two frames
+        itself (``c4.PDO1_LAYOUT``: canopen's per-variable PDO access costs more than the rest of the cycle)."""
+        assert self.network is not None
+        for pdo, objects, cob in ((node.rpdo, c4.RPDO1_OBJECTS, 0x200), (node.tpdo, c4.TPDO1_OBJECTS, 0x180)):
             m = pdo[1]
             m.clear()
             m.cob_id = cob + node.id
@@ -510,13 +509,18 @@ class CANopen402Robot(Robot):
             m.trans_type = c4.SYNCHRONOUS_EVERY_SYNC
             for obj in objects:
                 m.add_variable(obj)
+            if [v.length for v in m.map] != [16, 32]:  # an EDS that types them otherwise than CiA 402
+                raise DriverError(f"canopen402: node {node.id}: the object dictionary does not type 0x{objects[0]:04X} "
+                                  f"as 16 bit and 0x{objects[1]:04X} as 32 bit")  # fmt: skip
             m.save()
         for k in (1, 2, 3):
             self._disable_pdo(node, c4.RPDO_COMMUNICATION + k, (0x200 + 0x100 * k + node.id) | c4.PDO_INVALID)
             cob = (0x180 + 0x100 * k + node.id) | c4.PDO_INVALID | c4.RTR_NOT_ALLOWED
             self._disable_pdo(node, c4.TPDO_COMMUNICATION + k, cob)
-        node.tpdo[1].add_callback(lambda m, i=i: self._on_tpdo(i, m))
-        self._rpdo.append(node.rpdo[1])
+        tpdo = node.tpdo[1]
+        self.network.unsubscribe(tpdo.cob_id, tpdo.on_message)
+        self.network.subscribe(tpdo.cob_id, lambda _id, data, _ts, i=i: self._on_tpdo(i, data))
+        self._rpdo_cob.append(node.rpdo[1].cob_id)
 
     def _disable_pdo(self, node: canopen.RemoteNode, com_index: int, cob_id: int) -> None:
         try:
@@ -644,7 +648,7 @@ class CANopen402Robot(Robot):
             self.network = None
         self._release_rx_hold()
         self._nodes = []
-        self._rpdo = []
+        self._rpdo_cob = []
 
     # -- SDO helpers -----------------------------------------------------------------------------------
     def _sdo_read(self, node: canopen.RemoteNode, index: int, subindex: int | None = None) -> int:
@@ -684,9 +688,12 @@ class CANopen402Robot(Robot):
             return 0
 
     # -- bus callbacks (notifier thread: never wait for the bus here) -----------------------------------
-    def _on_tpdo(self, i: int, m: Any) -> None:
-        sw = int(m[c4.STATUSWORD].raw)
-        counts = int(m[c4.POSITION_ACTUAL].raw)
+    def _on_tpdo(self, i: int, data: bytearray) -> None:
+        if len(data) != c4.PDO1_LAYOUT.size:
+            self._set_fault(f"canopen402: node {self.node_ids[i]}: TPDO1 of {len(data)} bytes, not the "
+                            f"{c4.PDO1_LAYOUT.size} of statusword + position actual")  # fmt: skip
+            return
+        sw, counts = c4.PDO1_LAYOUT.unpack(data)
         with self._tpdo_lock:
             self._statusword[i] = sw
             self._counts[i] = counts
@@ -739,7 +746,7 @@ class CANopen402Robot(Robot):
     def _halt(self) -> None:
         """Zero target velocity and quick stop to every drive (RPDOs, acted on at the next SYNC); never raises."""
         try:
-            self._send_rpdos([(QUICK_STOP, 0)] * len(self._rpdo), allow_faulted=True)
+            self._send_rpdos([(QUICK_STOP, 0)] * len(self._rpdo_cob), allow_faulted=True)
         except Exception as exc:
             log.warning("canopen402: sending quick stop failed: %s", exc)
 
@@ -748,8 +755,10 @@ class CANopen402Robot(Robot):
         if not self._armed:
             return
         timeout = self.options.heartbeat_timeout_s
-        for i in np.flatnonzero(self.clock.now() - self._hb_time > timeout):
-            self._set_fault(f"canopen402: node {self.node_ids[i]}: heartbeat lost (none within {timeout} s)")
+        now = self.clock.now()
+        for i, t in enumerate(self._hb_time):
+            if now - t > timeout:
+                self._set_fault(f"canopen402: node {self.node_ids[i]}: heartbeat lost (none within {timeout} s)")
 
     def _check_states(self) -> None:
         """A drive fault is always logged (once, with 0x603F); any other state than OPERATION ENABLED is a fault
@@ -829,10 +838,9 @@ class CANopen402Robot(Robot):
             with self._tx_lock:
                 if self._fault is not None and not allow_faulted:
                     cmds = [(QUICK_STOP, 0)] * len(cmds)
-                for m, (cw, vel) in zip(self._rpdo, cmds, strict=True):
-                    m[c4.CONTROLWORD].raw = cw
-                    m[c4.TARGET_VELOCITY].raw = vel
-                    m.transmit()
+                assert self.network is not None or not cmds
+                for cob, (cw, vel) in zip(self._rpdo_cob, cmds, strict=True):
+                    self.network.send_message(cob, c4.PDO1_LAYOUT.pack(cw, vel))
                 self._last_cw = [cw for cw, _ in cmds]
         except can.CanError as exc:
             self._set_fault(f"canopen402: bus error: {type(exc).__name__}: {exc}")

@@ -2,14 +2,59 @@
 
 Used by the ``canopen402`` driver (master side) and by the simulated drives (``usrobot.sim.can_drives``): power
 states and statusword patterns, controlwords and the drive's state machine, object indices, option codes,
-SI unit codes (CiA DR-303-2 as 0x60A8-0x60AA use them), EMCY severity and the object dictionary of a standard
-velocity drive. Hardware-free: it imports canopen's object dictionary classes only.
+SI unit codes (CiA DR-303-2 as 0x60A8-0x60AA use them), EMCY severity, the object dictionary of a standard
+velocity drive, and the canopen network both sides send their frames through (``FrameNetwork``). Hardware-free:
+it opens no bus.
 """
 
 from __future__ import annotations
 
+import struct
+from copy import deepcopy
+from typing import Any
+
+import can
 import canopen
 from canopen import objectdictionary as odl
+
+
+class Frame(can.Message):
+    """A CAN frame whose deep copy copies its fields, not ``copy.deepcopy`` of its data: python-can's virtual bus
+    deep-copies every frame for every other bus on the channel, and the generic deep copy of the data bytearray
+    costs eight times the frame itself. The copy is the plain ``can.Message`` python-can's own would be."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any] | None) -> can.Message:
+        channel = self.channel if isinstance(self.channel, str | int | None) else deepcopy(self.channel, memo)
+        return can.Message(
+            timestamp=self.timestamp,
+            arbitration_id=self.arbitration_id,
+            is_extended_id=self.is_extended_id,
+            is_remote_frame=self.is_remote_frame,
+            is_error_frame=self.is_error_frame,
+            channel=channel,
+            dlc=self.dlc,
+            data=bytearray(self.data),
+            is_fd=self.is_fd,
+            is_rx=self.is_rx,
+            bitrate_switch=self.bitrate_switch,
+            error_state_indicator=self.error_state_indicator,
+        )
+
+
+class FrameNetwork(canopen.Network):
+    """canopen's network, sending ``Frame``s (canopen's ``send_message``, which its docs invite to override for
+    another backend, with the frame class changed: on any interface a ``Frame`` is just a ``can.Message``)."""
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        if not self.bus:
+            raise RuntimeError("Not connected to CAN bus")
+        msg = Frame(is_extended_id=can_id > 0x7FF, arbitration_id=can_id, data=data, is_remote_frame=remote)
+        with self.send_lock:
+            self.bus.send(msg)
+        self.check()
+
 
 # -- object indices --------------------------------------------------------------------------------------
 DEVICE_TYPE = 0x1000
@@ -50,6 +95,11 @@ PDO_INVALID = 1 << 31  #: COB-ID bit 31: the PDO does not exist / is not valid
 RTR_NOT_ALLOWED = 1 << 30  #: TPDO COB-ID bit 30: no remote transmission request
 NMT_OPERATIONAL, NMT_STOPPED, NMT_PRE_OPERATIONAL = 5, 4, 0x7F
 SYNC_COB_ID = 0x80
+#: the process data the canopen402 master maps, PDO 1 each way: RPDO1 = controlword (U16) + target velocity (I32),
+#: TPDO1 = statusword (U16) + position actual (I32); both frames are ``PDO1_LAYOUT`` (CAN data is little-endian)
+RPDO1_OBJECTS = (0x6040, 0x60FF)
+TPDO1_OBJECTS = (0x6041, 0x6064)
+PDO1_LAYOUT = struct.Struct("<Hi")
 SYNCHRONOUS_ACYCLIC, SYNCHRONOUS_EVERY_SYNC, SYNCHRONOUS_MAX = 0, 1, 240
 #: SDO abort codes
 ABORT_OBJECT_DOES_NOT_EXIST = 0x06020000

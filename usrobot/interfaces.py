@@ -179,6 +179,9 @@ class SimClock(Clock):
     EPS_S: ClassVar[float] = 1e-9
     #: wall seconds between two looks at the ``hold_while`` predicates
     HOLD_POLL_S: ClassVar[float] = 0.0002
+    #: wall seconds ``wait_for`` waits before it starts looking at them (an answer ends the wait at once; only one
+    #: that never comes costs this)
+    ANSWER_WAIT_S: ClassVar[float] = 0.002
 
     def __init__(self, start_s: float = 0.0) -> None:
         self._t = float(start_s)
@@ -241,6 +244,8 @@ class SimClock(Clock):
         left in flight (no ``hold_while`` predicate true), however long that takes on the wall clock. Called by
         a periodic thread or the run's own thread, so no simulated time passes meanwhile and ``timeout_s`` (of
         simulated time) cannot run out first. Whether it answered."""
+        if answered.wait(self.ANSWER_WAIT_S):
+            return True
         t0 = time.monotonic()
         warned = 0
         while not answered.wait(self.HOLD_POLL_S):

@@ -30,14 +30,10 @@ class DHLink:
         th = q_rad + self.theta_offset_rad
         ct, st = math.cos(th), math.sin(th)
         ca, sa = math.cos(self.alpha_rad), math.sin(self.alpha_rad)
-        return np.array(
-            [
-                [ct, -st * ca, st * sa, self.a_m * ct],
-                [st, ct * ca, -ct * sa, self.a_m * st],
-                [0.0, sa, ca, self.d_m],
-                [0.0, 0.0, 0.0, 1.0],
-            ]
-        )
+        return np.array(  # from a flat tuple: a third of the cost of nested lists (run 250 times a second x 6)
+            (ct, -st * ca, st * sa, self.a_m * ct, st, ct * ca, -ct * sa, self.a_m * st, 0.0, sa, ca, self.d_m,
+             0.0, 0.0, 0.0, 1.0)
+        ).reshape(4, 4)  # fmt: skip
 
 
 #: Universal Robots UR5e, standard DH (Universal Robots' published DH parameters).
@@ -98,19 +94,22 @@ class ArmKinematics:
 
         ``frame="base"``: both expressed in the base frame; ``"ee"``: both expressed in the ee frame.
         """
+        if frame not in ("base", "ee"):
+            raise ValueError(f"frame must be 'ee' or 'base', not {frame!r}")
         frames = self.link_frames(q_rad)
         base_T_ee = frames[-1] @ self.flange_T_ee
         z = frames[:-1, :3, 2]
-        o = frames[:-1, :3, 3]
+        d = base_T_ee[:3, 3] - frames[:-1, :3, 3]
         J = np.empty((6, self.n_joints))
-        J[:3] = np.cross(z, base_T_ee[:3, 3] - o).T
+        # z x d written out: np.cross's own formula, without its overhead on small arrays
+        J[0] = z[:, 1] * d[:, 2] - z[:, 2] * d[:, 1]
+        J[1] = z[:, 2] * d[:, 0] - z[:, 0] * d[:, 2]
+        J[2] = z[:, 0] * d[:, 1] - z[:, 1] * d[:, 0]
         J[3:] = z.T
-        if frame == "base":
-            return J
-        if frame != "ee":
-            raise ValueError(f"frame must be 'ee' or 'base', not {frame!r}")
-        Rt = base_T_ee[:3, :3].T
-        return np.vstack([Rt @ J[:3], Rt @ J[3:]])
+        if frame == "ee":
+            Rt = base_T_ee[:3, :3].T
+            J[:3], J[3:] = Rt @ J[:3], Rt @ J[3:]
+        return J
 
 
 def counts_per_rad(counts_per_rev: float, gear_ratio: float, direction: int) -> float:
@@ -130,8 +129,7 @@ def dls_solve(J: np.ndarray, x: np.ndarray, damping: float, threshold: float) ->
     s_min = float(s[-1])
     lam2 = damping**2 * (1.0 - (s_min / threshold) ** 2) if s_min < threshold else 0.0
     denom = s**2 + lam2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        gain = np.where(denom > 1e-24, s / denom, 0.0)
+    gain = np.divide(s, denom, out=np.zeros_like(s), where=denom > 1e-24)
     return Vt.T @ (gain * (U.T @ x))
 
 
@@ -185,7 +183,6 @@ def twist_to_joint_velocities(
             break
         free &= ~out
     speed = np.abs(qd)
-    with np.errstate(divide="ignore"):
-        ratio = np.where(speed > 0, limits.max_velocity_rad_s / np.maximum(speed, 1e-300), np.inf)
+    ratio = np.where(speed > 0, limits.max_velocity_rad_s / np.maximum(speed, 1e-300), np.inf)
     scale = float(min(1.0, ratio.min()))
     return JointVelocityCommand(qd * scale, scale, ~free)

@@ -124,7 +124,7 @@ class _Periodic:
                 self.network.periodic.remove(self)
 
 
-class _ClockedNetwork(canopen.Network):
+class _ClockedNetwork(c4.FrameNetwork):
     """The drives' canopen network, whose periodic messages (canopen's ``NmtSlave`` heartbeat producer) run on the
     run's clock, sent from the drives' own work (``send_due``) rather than by a wall-time thread: heartbeats are
     then timed in simulated time like everything else on the bus, and a loaded machine cannot delay them."""
@@ -179,11 +179,13 @@ class _Drive:
         self.internal_limit = False
         self.warning = False
         self._rng = np.random.default_rng(o.seed * 1000 + joint.node_id)
+        self._noise: list[int] = []  #: encoder jitter drawn ahead, next one last
         self._sync_counts = [0] * o.pdos
         self._rx_cobs: dict[int, int] = {}
         self._config: dict[tuple[int, int], int] = {}
         self._carry: dict[int, bytes] = {}  # RPDOs a SYNC overtook: in the drive from just after that SYNC
         self._mapped: dict[int, list[tuple[int, int, int, odl.ODVariable]]] = {}
+        self._tpdos: list[tuple[int, int, int, list[tuple[int, int, odl.ODVariable]]]] | None = None
         #: heartbeat consumer (0x1016): (producer id, time s); the run-clock time of its last heartbeat heard
         self.consumer: tuple[int, float] | None = None
         self.consumer_last: float | None = None
@@ -222,7 +224,11 @@ class _Drive:
 
     def _reported_position(self) -> int:
         n = self.chain.options.position_noise_counts
-        return round(self.position) + (int(self._rng.integers(-n, n + 1)) if n else 0)
+        if not n:
+            return round(self.position)
+        if not self._noise:  # drawn in batches (the same sequence as one at a time, a tenth of the cost)
+            self._noise = self._rng.integers(-n, n + 1, size=256).tolist()[::-1]
+        return round(self.position) + self._noise.pop()
 
     def _on_read(self, index: int, subindex: int, od: odl.ODVariable) -> int | None:
         """An SDO upload: the drive integrated up to now first."""
@@ -255,6 +261,7 @@ class _Drive:
             self._check_write(index, subindex, value)
             self._config[(index, subindex)] = value
             self._mapped.clear()
+            self._tpdos = None
 
     def _check_write(self, index: int, subindex: int, value: int) -> None:
         """Act on an SDO (or RPDO) write; refusals raise the SDO abort a strict drive gives."""
@@ -448,21 +455,29 @@ class _Drive:
         the next one), then sample and send the synchronous TPDOs."""
         if self.node.nmt.state != "OPERATIONAL":
             return
-        for k in sorted(set(self._carry) | set(arrived)):
+        for k in sorted(self._carry.keys() | arrived.keys()):
             for data in (self._carry.pop(k, None), arrived.get(k)):
                 if data is not None:
                     self.apply_rpdo(k, data)
         self._carry.update(overtaken)
-        for k in range(len(self._sync_counts)):
-            cob = self.raw(c4.TPDO_COMMUNICATION + k, 1)
-            trans = self.raw(c4.TPDO_COMMUNICATION + k, 2)
-            if cob & c4.PDO_INVALID or not 1 <= trans <= c4.SYNCHRONOUS_MAX:
-                continue
+        for k, cob, trans, entries in self._tpdo_plan():
             self._sync_counts[k] += 1
             if self._sync_counts[k] % trans:
                 continue
-            payload = b"".join(self._encoded(i, s, var) for i, s, _, var in self._mapping(c4.TPDO_MAPPING + k))
-            self.node.network.send_message(cob & 0x7FF, payload)
+            self.node.network.send_message(cob, b"".join(self._encoded(i, s, var) for i, s, var in entries))
+
+    def _tpdo_plan(self) -> list[tuple[int, int, int, list[tuple[int, int, odl.ODVariable]]]]:
+        """(PDO number, CAN id, transmission type, mapped objects) of each valid synchronous TPDO, cached until
+        an SDO write (the per-SYNC work then only samples and encodes)."""
+        if self._tpdos is None:
+            self._tpdos = []
+            for k in range(len(self._sync_counts)):
+                cob = self.raw(c4.TPDO_COMMUNICATION + k, 1)
+                trans = self.raw(c4.TPDO_COMMUNICATION + k, 2)
+                if not cob & c4.PDO_INVALID and 1 <= trans <= c4.SYNCHRONOUS_MAX:
+                    entries = [(i, sub, var) for i, sub, _, var in self._mapping(c4.TPDO_MAPPING + k)]
+                    self._tpdos.append((k, cob & 0x7FF, trans, entries))
+        return self._tpdos
 
     def _encoded(self, index: int, subindex: int, var: odl.ODVariable) -> bytes:
         value = self._value(index)
