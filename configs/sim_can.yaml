@@ -13,8 +13,8 @@ robot:
   control_rate_hz: 250        # SYNC / RPDO rate
   mode: 9                     # 9 cyclic synchronous velocity, 3 profile velocity
   heartbeat_period_ms: 50     # producer time written to each drive (0x1017)
-  heartbeat_timeout_s: 1.0    # wall time, like pdo_timeout_s: generous for a loaded machine running the
-  pdo_timeout_s: 0.5          # simulation (on a real bus the defaults 0.25 s and 0.1 s are right)
+  heartbeat_timeout_s: 0.25   # as on a real bus: on the simulated clock heartbeats age in simulated time, and
+  pdo_timeout_s: 0.1          # a missing TPDO is one the simulated bus did not bring (a loaded machine is slower, not different)
   master_heartbeat_period_ms: 20    # the master's heartbeat, sent by the control cycle
   master_heartbeat_timeout_ms: 100  # each drive quick-stops without it for this long (0x1016, 0x6007 = 3)
   quick_stop_option: 6        # 0x605A: quick-stop ramp (quick_stop_deceleration_deg_s2), then powered at rest

@@ -14,8 +14,10 @@ and quick stop at once. Close: zero velocity, shutdown, NMT stop, bus shut down.
 One code path for hardware and CI: a thread runs the cycle at ``control_rate_hz`` of the run's clock
 (``Clock.every``: wall time on hardware; in lockstep with a simulated clock, which waits for each cycle), and the
 public calls only read what the cycle measured or hand it the next command (``stop`` sends zero velocity at
-once). The driver knows nothing of simulators: simulated drives (``usrobot.sim.can_drives``) are other nodes on
-the bus, started by the simulated world.
+once). Every wait for the drives' answers goes through the clock (``Clock.wait_for``): within its timeout of wall
+time on hardware; on a simulated clock until the answer came or nothing is left in flight on the simulated bus.
+The driver knows nothing of simulators: simulated drives (``usrobot.sim.can_drives``) are other nodes on the bus,
+started by the simulated world.
 """
 
 from __future__ import annotations

@@ -61,8 +61,8 @@ def _options(channel: str, **over: Any) -> CANopen402Options:
         "joints": _joints(),
         "dh": DH,
         "heartbeat_period_ms": 20,
-        # wall time on a wall clock: generous, the test machine may be loaded (on a simulated clock the drives'
-        # consumer of the master heartbeat runs on it, and only pdo and heartbeat timeouts are wall time)
+        # wall time on a wall clock: generous, the test machine may be loaded (on a simulated clock the simulated
+        # bus decides when an answer is missing, and heartbeats age on the simulated clock)
         "heartbeat_timeout_s": 0.5,
         "pdo_timeout_s": 0.5,
         "master_heartbeat_timeout_ms": 500,
@@ -310,7 +310,7 @@ def test_the_cycle_runs_at_its_rate_of_the_run_clock(rig) -> None:
     r.clock.advance(1.0)
     syncs = len([m for m in r.drain() if m.arbitration_id == 0x80]) - start
     assert syncs == 200
-    def process_data() -> int:  # SYNC, TPDOs, RPDOs (heartbeats go on in wall time)
+    def process_data() -> int:  # SYNC, TPDOs, RPDOs
         return len([m for m in r.drain() if m.arbitration_id == 0x80 or 0x180 < m.arbitration_id < 0x280])
 
     before = process_data()
@@ -627,7 +627,9 @@ def test_the_drives_watch_the_master(rig) -> None:
     state OPERATIONAL) comes from the control cycle, at its period of the run's clock."""
     r = rig(quick_stop_option=5, master_heartbeat_period_ms=20, master_heartbeat_timeout_ms=80)
     r.robot.open()
-    k0 = len(r.drain())
+    assert r.clock.now() == 0.0  # opening takes no simulated time: each drive confirmed NMT start by a heartbeat
+    k0 = len(r.drain())  # sent at once on the state change (as CANopenNode does), not a period later
+    assert all(any(m.arbitration_id == 0x700 + n and m.data[0] == 5 for m in r.frames) for n in r.robot.node_ids)
     r.clock.advance(1.0)
     f = r.drain()
     for nid in r.robot.node_ids:
@@ -638,6 +640,52 @@ def test_the_drives_watch_the_master(rig) -> None:
     hb = [m for m in f[k0:] if m.arbitration_id == 0x77F]
     assert {bytes(m.data) for m in hb} == {b"\x05"}
     assert abs(len(hb) - 50) <= 1  # every 20 ms of the run's clock
+    for nid in r.robot.node_ids:  # and the drives' heartbeats every heartbeat_period_ms (20) of it too
+        assert abs(sum(m.arbitration_id == 0x700 + nid for m in f[k0:]) - 50) <= 1
+
+
+@pytest.mark.parametrize("clock", ["simulated", "wall"])
+def test_a_late_answer_is_a_fault_on_the_wall_clock_only(rig, clock: str) -> None:
+    """Drive 4 takes 4 x pdo_timeout_s of wall time to answer one SYNC (its thread starved, as on a loaded
+    machine). On the wall clock that is a late drive: the master faults (the hardware's safety check). On a
+    simulated clock the simulated bus decides: the drive answered before simulated time moved on, so no fault
+    (before the fix the wall-time timeout fired there too: the CAN tests failed under load)."""
+    r = rig(clock=SimClock() if clock == "simulated" else WallClock(), pdo_timeout_s=0.25)
+    r.robot.open()
+    drive = r.sim.drive(4)
+    answer = drive.on_sync
+    stalled: list[float] = []
+
+    def late(arrived: dict[int, bytes], overtaken: dict[int, bytes]) -> None:
+        if not stalled:
+            stalled.append(r.clock.now())
+            time.sleep(1.0)
+        answer(arrived, overtaken)
+
+    drive.on_sync = late  # type: ignore[method-assign]
+    if clock == "simulated":
+        r.robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+        r.clock.advance(0.1)
+        assert stalled and r.robot.fault() is None
+        assert len({d.position for d in r.sim.drives}) > 1 and r.sim.drive(4).velocity != 0.0  # it went on moving
+    else:
+        deadline = time.monotonic() + 5.0
+        while r.robot.fault() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert stalled and "no TPDO within 0.25 s of SYNC" in (r.robot.fault() or "")
+
+
+def test_a_drive_that_stops_answering_is_named_at_the_next_sync(rig) -> None:
+    """On a simulated clock a missing TPDO is found when the simulated bus has nothing left in flight: the first
+    SYNC drive 3 does not answer is a fault naming it (and only it), at that SYNC's simulated time."""
+    r = rig()
+    r.robot.open()
+    r.clock.advance(0.05)
+    r.sim.drive(3).on_sync = lambda arrived, overtaken: None  # type: ignore[method-assign]
+    t0 = r.clock.now()
+    r.clock.advance(0.05)
+    assert "canopen402: node(s) [3]: no TPDO within" in (r.robot.fault() or "")
+    assert t0 < r.robot.fault_log[0][0] <= t0 + r.robot.control_period_s + 1e-9
 
 
 def _moving_rig(rig, **over: Any) -> Any:

@@ -10,9 +10,11 @@ limits, the heartbeat consumer (0x1016) with the abort connection option (0x6007
 the run's clock. A strict drive refuses what demanding hardware refuses, with its SDO abort code (a TPDO COB-ID
 that allows RTR: 0x06090030; PDO 3/4 it lacks: 0x06020000).
 
-Bus traffic, SDO configuration and the drives' heartbeats are real (threads, wall time); motion, the heartbeat
-consumer and the injected faults run on the run's clock, driven by a periodic thread (``Clock.every``, in
-lockstep with a ``SimClock``). Faults (``CanFaultSpec``) are timed from ``start()``.
+Bus traffic is real (python-can's virtual bus, a notifier thread); motion, the heartbeat producer and consumer
+and the injected faults run on the run's clock, driven by a periodic thread (``Clock.every``, in lockstep with a
+``SimClock``), and simulated time holds while frames sent to the drives are unhandled (``Clock.hold_while``), so
+the drives answer at the simulated instant they are asked, however loaded the machine. Faults
+(``CanFaultSpec``) are timed from ``start()``.
 """
 
 from __future__ import annotations
