@@ -10,9 +10,11 @@ limits, the heartbeat consumer (0x1016) with the abort connection option (0x6007
 the run's clock. A strict drive refuses what demanding hardware refuses, with its SDO abort code (a TPDO COB-ID
 that allows RTR: 0x06090030; PDO 3/4 it lacks: 0x06020000).
 
-Bus traffic, SDO configuration and the drives' heartbeats are real (threads, wall time); motion, the heartbeat
-consumer and the injected faults run on the run's clock, driven by a periodic thread (``Clock.every``, in
-lockstep with a ``SimClock``). Faults (``CanFaultSpec``) are timed from ``start()``.
+Bus traffic is real (python-can's virtual bus, a notifier thread); motion, the heartbeat producer and consumer
+and the injected faults run on the run's clock, driven by a periodic thread (``Clock.every``, in lockstep with a
+``SimClock``), and simulated time holds while frames sent to the drives are unhandled (``Clock.hold_while``), so
+the drives answer at the simulated instant they are asked, however loaded the machine. Faults
+(``CanFaultSpec``) are timed from ``start()``.
 """
 
 from __future__ import annotations
@@ -87,6 +89,68 @@ class _DrivesBus(can.BusABC):
         self._inner.shutdown()
 
 
+class _Periodic:
+    """A periodic message of the drives' network (a heartbeat producer) on the run's clock: sent when due by the
+    drives' own work, at once when started, and at once when its content changes (a new NMT state), as CANopenNode
+    does; then again a period later."""
+
+    def __init__(self, network: _ClockedNetwork, can_id: int, data: bytes, period_s: float) -> None:
+        self.network = network
+        self.can_id = can_id
+        self.data = data
+        self.period_s = period_s
+        self.next_t = -math.inf
+        self.stopped = False
+
+    def send(self, t: float) -> None:
+        self.network.send_message(self.can_id, self.data)
+        self.next_t = t + self.period_s
+
+    def send_due(self, t: float) -> None:
+        """Send if due at run-clock time ``t`` (a late one is sent once, not made up for)."""
+        if not self.stopped and t >= self.next_t - 1e-9:
+            self.send(self.next_t if t - self.next_t < self.period_s else t)  # on its schedule unless far behind
+
+    def update(self, data: bytes) -> None:
+        """canopen's ``PeriodicMessageTask.update``: new content, announced at once."""
+        with self.network.periodic_lock:
+            data = bytes(data)
+            if data != self.data and not self.stopped:
+                self.data = data
+                self.send(self.network.clock.now())
+
+    def stop(self) -> None:
+        with self.network.periodic_lock:
+            self.stopped = True
+            if self in self.network.periodic:
+                self.network.periodic.remove(self)
+
+
+class _ClockedNetwork(c4.FrameNetwork):
+    """The drives' canopen network, whose periodic messages (canopen's ``NmtSlave`` heartbeat producer) run on the
+    run's clock, sent from the drives' own work (``send_due``) rather than by a wall-time thread: heartbeats are
+    then timed in simulated time like everything else on the bus, and a loaded machine cannot delay them."""
+
+    def __init__(self, clock: Clock) -> None:
+        super().__init__()
+        self.clock = clock
+        self.periodic: list[_Periodic] = []
+        self.periodic_lock = threading.RLock()
+
+    def send_periodic(self, can_id: int, data: bytes, period: float, remote: bool = False) -> Any:
+        with self.periodic_lock:
+            task = _Periodic(self, can_id, bytes(data), period)
+            self.periodic.append(task)
+            task.send(self.clock.now())
+            return task
+
+    def send_due(self, t: float) -> None:
+        """Send the periodic messages due at run-clock time ``t``."""
+        with self.periodic_lock:
+            for task in list(self.periodic):
+                task.send_due(t)
+
+
 class _Drive:
     """One simulated CiA 402 drive: state machine, velocity loop and encoder behind a canopen LocalNode."""
 
@@ -117,11 +181,13 @@ class _Drive:
         self.internal_limit = False
         self.warning = False
         self._rng = np.random.default_rng(o.seed * 1000 + joint.node_id)
+        self._noise: list[int] = []  #: encoder jitter drawn ahead, next one last
         self._sync_counts = [0] * o.pdos
         self._rx_cobs: dict[int, int] = {}
         self._config: dict[tuple[int, int], int] = {}
         self._carry: dict[int, bytes] = {}  # RPDOs a SYNC overtook: in the drive from just after that SYNC
         self._mapped: dict[int, list[tuple[int, int, int, odl.ODVariable]]] = {}
+        self._tpdos: list[tuple[int, int, int, list[tuple[int, int, odl.ODVariable]]]] | None = None
         #: heartbeat consumer (0x1016): (producer id, time s); the run-clock time of its last heartbeat heard
         self.consumer: tuple[int, float] | None = None
         self.consumer_last: float | None = None
@@ -160,7 +226,11 @@ class _Drive:
 
     def _reported_position(self) -> int:
         n = self.chain.options.position_noise_counts
-        return round(self.position) + (int(self._rng.integers(-n, n + 1)) if n else 0)
+        if not n:
+            return round(self.position)
+        if not self._noise:  # drawn in batches (the same sequence as one at a time, a tenth of the cost)
+            self._noise = self._rng.integers(-n, n + 1, size=256).tolist()[::-1]
+        return round(self.position) + self._noise.pop()
 
     def _on_read(self, index: int, subindex: int, od: odl.ODVariable) -> int | None:
         """An SDO upload: the drive integrated up to now first."""
@@ -193,6 +263,7 @@ class _Drive:
             self._check_write(index, subindex, value)
             self._config[(index, subindex)] = value
             self._mapped.clear()
+            self._tpdos = None
 
     def _check_write(self, index: int, subindex: int, value: int) -> None:
         """Act on an SDO (or RPDO) write; refusals raise the SDO abort a strict drive gives."""
@@ -386,21 +457,29 @@ class _Drive:
         the next one), then sample and send the synchronous TPDOs."""
         if self.node.nmt.state != "OPERATIONAL":
             return
-        for k in sorted(set(self._carry) | set(arrived)):
+        for k in sorted(self._carry.keys() | arrived.keys()):
             for data in (self._carry.pop(k, None), arrived.get(k)):
                 if data is not None:
                     self.apply_rpdo(k, data)
         self._carry.update(overtaken)
-        for k in range(len(self._sync_counts)):
-            cob = self.raw(c4.TPDO_COMMUNICATION + k, 1)
-            trans = self.raw(c4.TPDO_COMMUNICATION + k, 2)
-            if cob & c4.PDO_INVALID or not 1 <= trans <= c4.SYNCHRONOUS_MAX:
-                continue
+        for k, cob, trans, entries in self._tpdo_plan():
             self._sync_counts[k] += 1
             if self._sync_counts[k] % trans:
                 continue
-            payload = b"".join(self._encoded(i, s, var) for i, s, _, var in self._mapping(c4.TPDO_MAPPING + k))
-            self.node.network.send_message(cob & 0x7FF, payload)
+            self.node.network.send_message(cob, b"".join(self._encoded(i, s, var) for i, s, var in entries))
+
+    def _tpdo_plan(self) -> list[tuple[int, int, int, list[tuple[int, int, odl.ODVariable]]]]:
+        """(PDO number, CAN id, transmission type, mapped objects) of each valid synchronous TPDO, cached until
+        an SDO write (the per-SYNC work then only samples and encodes)."""
+        if self._tpdos is None:
+            self._tpdos = []
+            for k in range(len(self._sync_counts)):
+                cob = self.raw(c4.TPDO_COMMUNICATION + k, 1)
+                trans = self.raw(c4.TPDO_COMMUNICATION + k, 2)
+                if not cob & c4.PDO_INVALID and 1 <= trans <= c4.SYNCHRONOUS_MAX:
+                    entries = [(i, sub, var) for i, sub, _, var in self._mapping(c4.TPDO_MAPPING + k)]
+                    self._tpdos.append((k, cob & 0x7FF, trans, entries))
+        return self._tpdos
 
     def _encoded(self, index: int, subindex: int, var: odl.ODVariable) -> bytes:
         value = self._value(index)
@@ -428,7 +507,7 @@ class SimulatedCiA402Drives:
         )
         self._cpr = np.array([km.counts_per_rad(j.counts_per_rev, j.gear_ratio, j.direction) for j in o.joints])
         self._lock = threading.RLock()
-        self.network = canopen.Network()
+        self.network = _ClockedNetwork(clock)
         self.network.NOTIFIER_CYCLE = self.NOTIFIER_CYCLE_S
         q0 = np.deg2rad(o.initial_joints_deg) * self._cpr
         self.drives = [_Drive(j, float(c), self) for j, c in zip(o.joints, q0, strict=True)]
@@ -467,9 +546,10 @@ class SimulatedCiA402Drives:
         self._thread.start()
 
     def _run(self) -> None:
-        for _ in self.clock.every(TICK_S, self._stop):
+        for t in self.clock.every(TICK_S, self._stop):
             try:
-                self.sync()
+                with self._lock:
+                    self._advance(t)
             except Exception:
                 log.exception("simulated drives: periodic work failed")
 
@@ -488,7 +568,8 @@ class SimulatedCiA402Drives:
 
     # -- the run's clock -------------------------------------------------------------------------------
     def _advance(self, t: float) -> None:
-        """Integrate every drive up to ``t``, stopping at each heartbeat consumer timeout to react exactly then."""
+        """Integrate every drive up to ``t``, stopping at each heartbeat consumer timeout to react exactly then;
+        the injected faults and the heartbeats due by then."""
         while True:
             deadlines = [dl for d in self.drives if (dl := d.consumer_deadline()) is not None and dl <= t]
             step_to = max(min(deadlines), self._t) if deadlines else t
@@ -504,6 +585,7 @@ class SimulatedCiA402Drives:
                 if dl is not None and dl <= step_to:
                     d.consumer_timeout(step_to)
         self._apply_faults(t - self._t0)
+        self.network.send_due(t)
 
     def _apply_faults(self, t_rel: float) -> None:
         for i, f in enumerate(self.options.faults):
@@ -533,7 +615,8 @@ class SimulatedCiA402Drives:
         return any(f.kind == "bus_error" and f.active(t_rel) for f in self.options.faults)
 
     def sync(self) -> None:
-        """Integrate the drives up to the clock's time and publish the true pose (``World.attach_robot``)."""
+        """Integrate the drives up to the clock's time and publish the true pose (``World.attach_robot``: the
+        world asks for it whenever it reads the pose)."""
         with self._lock:
             self._advance(self.clock.now())
             self._publish()
@@ -555,7 +638,6 @@ class SimulatedCiA402Drives:
             self._arrivals.clear()
             for d in self.drives:
                 d.on_sync(arrived[d], overtaken[d])
-            self._publish()
 
     def _listen_heartbeat(self, producer: int) -> None:
         if producer not in self._listening:
