@@ -6,9 +6,12 @@ it lives in the checkout, not in the installed package; ``usrobot bench`` and ``
 - servo convergence (simulated seconds) for the constant and adaptive gains, rough and true parameters;
 - the default campaign of ``configs/sim.yaml``: robot (simulated) time, wall time, peak RSS (a subprocess);
 - the point-phantom solver for 20, 200 and 2000 samples;
-- RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time).
+- RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time);
+- on request only (``--only worlds``): the worlds benchmark (``benchmarks/worlds.py``), the default campaign in
+  ``--count`` simulated labs it has never seen, ``--jobs`` at a time; its JSON and markdown in ``--worlds-out``.
 
     usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N]
+    usrobot bench --only worlds [--count N] [--jobs J] [--seed S] [--worlds-out DIR]
 """
 
 from __future__ import annotations
@@ -611,10 +614,47 @@ def report(res: dict[str, Any]) -> str:
             f"  iteration median {soak['loop']['median_ms']:.3f} ms, p99 {soak['loop']['p99_ms']:.3f} ms, "
             f"max {soak['loop']['max_ms']:.1f} ms",
         ]
+    if res.get("worlds"):
+        lines += _worlds_lines(res["worlds"])
     return "\n".join(lines)
 
 
 SECTIONS = ("latency", "convergence", "campaign", "solver", "soak")
+#: sections run only when named in ``--only`` (minutes to tens of minutes)
+ON_REQUEST = ("worlds",)
+
+
+def bench_worlds(count: int, jobs: int, seed: int, out: Path) -> dict[str, Any]:
+    """The worlds benchmark (``benchmarks/worlds.py``): its summary, the named labs, where its files are."""
+    from benchmarks.worlds import run_worlds
+
+    result = run_worlds(count, seed, jobs, out)
+    return {k: result[k] for k in ("seed", "count", "jobs", "wall_s", "load_average", "summary", "named")} | {
+        "out": str(out)
+    }
+
+
+def _worlds_lines(w: dict[str, Any]) -> list[str]:
+    s = w["summary"]
+    t, both = s["tally"], s["by_start_view"]["both_in_view"]
+    worst = s["worst_error_accurate"]
+    z = s["z_accurate"]
+    lines = [
+        "",
+        f"worlds ({w['count']} labs, seed {w['seed']}, {w['jobs']} processes, {w['wall_s']:.0f} s wall, load "
+        f"{w['load_average']}): accurate {t['accurate']}, refused {t['refused']}, crashed {t['crashed']}, "
+        f"silently wrong {t['silently_wrong']} (target 0: {_verdict(t['silently_wrong'] == 0)})",
+        f"  both sections in view at the start: {both['accurate']}/{both['labs']} accurate (target >= 98 %: "
+        f"{_verdict(both['labs'] > 0 and both['accurate'] >= 0.98 * both['labs'])}); exit 0 on a solve that "
+        f"warned: {len(s['exit0_with_solver_warnings'])}",
+        f"  worst error of the accurate labs: {_f(worst['translation_mm'])} mm, {_f(worst['rotation_deg'])} deg, "
+        f"Sx {_f(worst['sx_percent'])} %, Sy {_f(worst['sy_percent'])} %; error / sigma |mean| max "
+        f"{_f(max(abs(v['mean']) for v in z.values()), '.2f')}, RMS max {_f(max(v['rms'] for v in z.values()), '.2f')}"
+        f" (point 6: {_verdict(s['point6_met'])})",
+    ]
+    lines += [f"  named lab {k}: {r['outcome']}, exit {r['exit_code']}: {r['message'] or 'ok'}"
+              for k, r in w["named"].items()]  # fmt: skip
+    return [*lines, f"  per-lab table: {w['out']}/worlds.md"]
 
 
 def main(argv: list[str]) -> int:
@@ -638,8 +678,15 @@ def main(argv: list[str]) -> int:
         default=CONFIGS / "sim_true.yaml",
         help="sim config, true parameters",
     )
-    ap.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="run only these sections")
+    ap.add_argument("--only", nargs="+", choices=SECTIONS + ON_REQUEST, default=list(SECTIONS),
+                    help="run only these sections (worlds: only when named)")  # fmt: skip
+    ap.add_argument("--count", type=int, default=50, help="worlds: number of simulated labs (default 50)")
+    ap.add_argument("--jobs", type=int, default=2, help="worlds: labs run at a time (default 2)")
+    ap.add_argument("--seed", type=int, default=1, help="worlds: seed of the lab distribution (default 1)")
+    ap.add_argument("--worlds-out", type=Path, default=Path("out/worlds"), help="worlds: output folder")
     args = ap.parse_args(argv)
+    if args.count < 1 or args.jobs < 1:
+        ap.error("--count and --jobs must be >= 1")
     frames = args.frames or (300 if args.quick else 5000)
     soak_frames = args.soak_frames or (2000 if args.quick else 90000)
     if frames < 10 or soak_frames < 10:
@@ -663,9 +710,14 @@ def main(argv: list[str]) -> int:
             res["solver"] = bench_solver((20, 200, 2000), repeats=1 if args.quick else 7)
         if "soak" in args.only:
             res["soak"] = bench_soak(args.config, soak_frames, tmp)
+        if "worlds" in args.only:
+            res["worlds"] = bench_worlds(args.count, args.jobs, args.seed, args.worlds_out)
     res["load_end"] = loadavg()
     print(report(res))
     if args.json_path is not None:
         args.json_path.write_text(json.dumps(res, indent=2, default=float) + "\n")
         print(f"wrote {args.json_path}")
+    w = res.get("worlds")
+    if w and (w["summary"]["tally"]["silently_wrong"] or w["summary"]["tally"]["crashed"]):
+        return 1  # a lab ended wrong with exit 0, or crashed
     return 0

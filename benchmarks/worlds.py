@@ -220,6 +220,14 @@ def run_lab(index: int | str, cfg: dict[str, Any], lab_dir: Path, timeout_s: flo
         rec.update(compare(calib, truth))
         rec["solver_warnings"] = calib.get("warnings", [])
         rec["rms_residual_mm"] = calib.get("rms_residual_mm")
+        rec["trusted"] = calib.get("trusted")
+        rec["accuracy"] = {k: (calib.get("accuracy") or {}).get(k) for k in ("pra_mean_mm", "pra_max_mm", "cr_mm")}
+        rec["outlier_actions"] = calib.get("outlier_actions", [])
+    summary_path = out / "campaign_summary.json"
+    if summary_path.exists():
+        summ = json.loads(summary_path.read_text())
+        rec["poses_robot_s"] = summ.get("campaign_simulated_time_s")
+        rec["crossing_check"] = summ.get("crossing_check")
     rec["outcome"] = classify(rec)
     return rec
 

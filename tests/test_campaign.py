@@ -17,8 +17,11 @@ SHORT = {
     "campaign.generate": {"count": 8, "seed": 3, "max_tilt_deg": 15,
                           "region_px": {"row_min": 120, "row_max": 460, "col_min": 160, "col_max": 610}},
     "campaign.hold_frames": 5,
+    "campaign.holdout_poses": 2,
     "campaign.validation": {"enabled": True, "duration_s": 6, "period_s": 3, "start_offset_m": [0.0, 0.12, 0.0]},
 }
+#: the same without the verification run and the sweep (the tests that resume or re-solve a copy)
+BARE = {**SHORT, "campaign.verification": {"enabled": False}, "campaign.validation": {"enabled": False}}
 
 
 def _write(repo, tmp_path, edits, name="short.yaml"):
@@ -49,6 +52,10 @@ def test_campaign_recovers_the_true_calibration(campaign_dir):
     for key in ("sx_m_per_px", "sy_m_per_px", "translation_m", "euler_xyz_deg", "ee_T_probe", "point_base_m",
                 "rms_residual_mm", "std", "condition_number"):
         assert key in calib
+    assert calib["trusted"] is True and calib["trust_reason"] is None and calib["outlier_actions"] == []
+    acc = calib["accuracy"]  # the validation poses were not solved on; they reconstruct the point
+    assert acc["n_validation_poses"] == 2 and 0 < acc["pra_mean_mm"] <= acc["pra_max_mm"] < 0.1
+    assert 0 < acc["cr_mm"] < 0.2 and calib["sample_poses"] == list(range(8))
 
 
 def test_campaign_outputs(campaign_dir):
@@ -58,10 +65,20 @@ def test_campaign_outputs(campaign_dir):
     for r in recs:
         assert np.asarray(r["base_T_ee"]).shape == (4, 4)
         assert set(r["pixel"]) == {"row", "col"}
-    assert len(list((campaign_dir / "poses").glob("*_telemetry.csv"))) == 8
+        c = r["crossing_check"]  # every sample verified, and moved onto the crossing the check measured
+        assert c["corrected"] and c["held_separation_px"] < 2.0 and min(c["separation_px"]) > 10
+        assert set(r["held"]) == {"base_T_ee", "pixel"}
+    holdout = [json.loads(x) for x in (campaign_dir / "holdout.jsonl").read_text().splitlines()]
+    assert [r["pose_index"] for r in holdout] == [8, 9] and all(r["holdout"] for r in holdout)
+    assert len(list((campaign_dir / "poses").glob("*_telemetry.csv"))) == 10
     html = (campaign_dir / "report.html").read_text()
     assert "data:image/png;base64," in html and "Validation sweep" in html and "Verification" in html
+    assert "Calibration trusted" in html and "PRA mean" in html and "CR (image corners" in html
+    assert "Per-pose verification (crossing check)" in html and html.count("sample (corrected)") == 10
     summary = json.loads((campaign_dir / "campaign_summary.json").read_text())
+    check = summary["crossing_check"]
+    assert check["verified"] == check["converged"] == 10 and check["rejected"] == 0
+    assert 0 < check["robot_time_s_per_pose"] < 1.5
     v = summary["validation"]
     assert v["rms_calibrated_mm"] * 5 <= v["rms_initial_mm"]  # straightness at least 5x better
     assert summary["verification"]["calibrated"]["converged"]
@@ -155,3 +172,79 @@ def test_resumed_campaign_servos_with_the_model_of_its_samples(repo, tmp_path):
     assert main(["resume", str(out), "--quiet"]) == 0
     recs = [json.loads(x) for x in (out / "samples.jsonl").read_text().splitlines()]
     assert [r["servo_model_samples"] for r in recs] == [0, 0, 0, 0, 0, 0, 6, 7]
+
+
+@pytest.fixture(scope="module")
+def bare_dir(tmp_path_factory):
+    """A finished campaign without verification run and sweep, for the tests that change a copy of it."""
+    tmp = tmp_path_factory.mktemp("bare")
+    out = tmp / "out"
+    assert main(["run", str(_write(REPO, tmp, BARE)), "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def _copy_with_outlier(src, dst, pose: int):
+    """A copy of a campaign folder whose sample of ``pose`` is 40 px off (as a false crossing would be)."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    recs = [json.loads(x) for x in (dst / "samples.jsonl").read_text().splitlines()]
+    for r in recs:
+        if r["pose_index"] == pose:
+            r["pixel"]["row"] += 40.0
+    (dst / "samples.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    (dst / "calibration.json").unlink()
+    return dst
+
+
+def test_an_outlier_is_re_servoed_once_and_replaced(bare_dir, tmp_path, capsys):
+    """Point 3: the solve flags the bad sample; the campaign servoes that pose again (a new pose index, with
+    ``redo_of``), solves with the new sample instead, and says so in calibration.json and the summary lines."""
+    d = _copy_with_outlier(bare_dir, tmp_path / "copy", pose=3)
+    capsys.readouterr()
+    assert main(["resume", str(d), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    recs = [json.loads(x) for x in (d / "samples.jsonl").read_text().splitlines()]
+    redo = [r for r in recs if r.get("redo_of") is not None]
+    assert [(r["pose_index"], r["redo_of"]) for r in redo] == [(10, 3)]  # after the 8 + 2 planned poses
+    calib = json.loads((d / "calibration.json").read_text())
+    assert calib["trusted"] and not calib["warnings"] and calib["n_samples"] == 8
+    assert 3 not in calib["sample_poses"] and 10 in calib["sample_poses"]
+    assert calib["outlier_actions"] == [
+        {"action": "re-servoed", "pose_index": 3, "new_pose_index": 10, "result": "sample"}
+    ]
+    assert calib["error_vs_truth"]["translation_mm"] < 0.5
+    assert "outliers: pose 3 re-servoed (new sample, pose 10)" in out and "calibration trusted" in out
+
+
+def test_an_outlier_left_is_dropped_offline_and_said(bare_dir, tmp_path, capsys):
+    """``usrobot solve`` applies the campaign's policy without the robot: the flagged sample dropped, recorded."""
+    d = _copy_with_outlier(bare_dir, tmp_path / "copy", pose=5)
+    assert main(["solve", str(d)]) == 0
+    calib = json.loads((d / "calibration.json").read_text())
+    assert calib["trusted"] and calib["n_samples"] == 7 and 5 not in calib["sample_poses"]
+    (act,) = calib["outlier_actions"]
+    assert act["action"] == "dropped" and act["pose_index"] == 5 and act["held_out_distance_mm"] > 2.0
+    assert calib["accuracy"]["n_validation_poses"] == 2
+    assert "outliers: pose 5 dropped" in capsys.readouterr().out
+
+
+def test_a_residual_over_the_limit_is_not_trusted_exit_1_files_written(bare_dir, tmp_path, capsys):
+    import shutil
+
+    import yaml
+
+    d = tmp_path / "copy"
+    shutil.copytree(bare_dir, d)
+    cfg = yaml.safe_load((d / "campaign.yaml").read_text())
+    cfg["campaign"]["max_residual_rms_m"] = 1e-6  # 1 um: no real campaign fits that well
+    (d / "campaign.yaml").write_text(yaml.safe_dump(cfg))
+    (d / "calibration.json").unlink()
+    capsys.readouterr()
+    assert main(["resume", str(d), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "calibration not trusted: RMS residual" in err and "campaign.max_residual_rms_m (0.001 mm)" in err
+    calib = json.loads((d / "calibration.json").read_text())
+    assert calib["trusted"] is False and "RMS residual" in calib["trust_reason"]
+    assert "Calibration NOT TRUSTED" in (d / "report.html").read_text()
+    assert (d / "campaign_summary.json").exists()

@@ -62,7 +62,9 @@ def test_reason_of_every_error(exc: BaseException, outcome: Outcome, message: st
 def test_outcomes_are_strings_with_an_exit_code_each() -> None:
     assert set(EXIT_CODES) == set(Outcome)
     assert Outcome.TIMEOUT == "timeout" and f"{Outcome.SAFETY}" == "safety" and str(Outcome.JOURNAL) == "journal"
-    assert {o for o in Outcome if o.recoverable} == RECOVERABLE == {"timeout", "features_lost", "not_converged"}
+    assert {o for o in Outcome if o.recoverable} == RECOVERABLE == {
+        "timeout", "features_lost", "not_converged", "sample_rejected"
+    }
     assert [o for o in Outcome if o.succeeded] == [Outcome.CONVERGED, Outcome.COMPLETED]
     assert all(EXIT_CODES[o] == 0 for o in Outcome if o.succeeded)
     assert all(EXIT_CODES[o] > 0 for o in Outcome if not o.succeeded)

@@ -33,6 +33,7 @@ EXIT_CODES: dict[Outcome, int] = {
     Outcome.COMPLETED: 0,
     Outcome.NOT_CONVERGED: 1,
     Outcome.TIMEOUT: 1,
+    Outcome.SAMPLE_REJECTED: 1,
     Outcome.CAMPAIGN_FAILED: 1,
     Outcome.FEATURES_LOST: 4,
     Outcome.IMAGE_SOURCE: 4,
@@ -109,10 +110,11 @@ def _inject(args: argparse.Namespace, monitor: Observer) -> dict:
 
 
 def _campaign_ended(outcome: CampaignOutcome) -> int:
-    """Print how a campaign ended (result lines on stdout, or the stop line on stderr); its exit code."""
-    if outcome.completed:
+    """Print how a campaign ended (its result lines on stdout, if it got that far; the stop line on stderr when
+    it did not complete, or its calibration is not trusted); its exit code."""
+    if outcome.text:
         print(outcome.text)
-    else:
+    if not outcome.completed:
         print(outcome.stop_line(), file=sys.stderr)
     return EXIT_CODES[outcome.outcome]
 
@@ -157,6 +159,9 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     print(solved.text)
     for w in solved.warnings:
         print(f"warning: {w}", file=sys.stderr)
+    if solved.untrusted is not None:
+        print(f"calibration not trusted: {solved.untrusted}", file=sys.stderr)
+        return EXIT_CODES[Outcome.CAMPAIGN_FAILED]
     return 0
 
 

@@ -170,6 +170,9 @@ class PoseTarget(BaseModel):
     model_config = _STRICT
     target_px: PixelRC
     theta_u_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    holdout: bool = Field(
+        default=False, description="a validation pose: recorded like the others, not used in the solve (PRA)"
+    )
 
 
 class PixelRegion(BaseModel):
@@ -203,6 +206,30 @@ class VerificationConfig(BaseModel):
 
     model_config = _STRICT
     enabled: bool = True
+
+
+class CrossingCheckConfig(BaseModel):
+    """Every converged pose verified before it is recorded: a step along the image normal either way must split
+    the blob into two sections that move apart as the estimated wires predict (``usrobot/campaign/crossing.py``)."""
+
+    model_config = _STRICT
+    enabled: bool = True
+    separation_px: float = Field(
+        default=15.0, gt=0, le=500,
+        description="the step aims at this section separation at either end (px; the sections must be apart)",
+    )
+    min_step_m: float = Field(default=0.001, gt=0, le=0.02, description="smallest step along the normal, either way")
+    max_step_m: float = Field(default=0.004, gt=0, le=0.02, description="largest step along the normal, either way")
+    correct: bool = Field(
+        default=True,
+        description="record the crossing measured by the step (plane on the crossing) instead of the held midpoint",
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> CrossingCheckConfig:
+        if self.min_step_m > self.max_step_m:
+            raise ValueError("crossing_check: min_step_m must not exceed max_step_m")
+        return self
 
 
 class ModelRefinementConfig(BaseModel):
@@ -251,6 +278,16 @@ class CampaignConfig(BaseModel):
         "verification run keeps servo:",
     )
     refine_model: ModelRefinementConfig = Field(default_factory=ModelRefinementConfig)
+    crossing_check: CrossingCheckConfig = Field(default_factory=CrossingCheckConfig)
+    holdout_poses: int = Field(
+        default=5, ge=0, le=100,
+        description="validation poses generated like the others, not used in the solve (PRA); listed poses: "
+        "those with holdout: true",
+    )
+    max_residual_rms_m: float = Field(
+        default=0.0005, gt=0, le=0.1,
+        description="a final solve (or the validation poses' PRA) with a larger RMS is not trusted: exit 1",
+    )
 
     def servo_for_poses(self, servo: ServoConfig) -> ServoConfig:
         """The ``servo:`` block with this campaign's ``servo:`` keys replacing its own (pydantic-validated)."""
@@ -263,6 +300,9 @@ class CampaignConfig(BaseModel):
     def _enough(cls, v: list[PoseTarget] | None) -> list[PoseTarget] | None:
         if v is not None and len(v) < 6:
             raise ValueError(f"at least 6 poses are needed to calibrate, {len(v)} given")
+        if v is not None and sum(not p.holdout for p in v) < 6:
+            raise ValueError(f"at least 6 poses without holdout are needed to calibrate, "
+                             f"{sum(not p.holdout for p in v)} given")
         return v
 
     @model_validator(mode="after")

@@ -19,6 +19,7 @@ class Outcome(str, Enum):
     COMPLETED = "completed"  #: campaign finished: calibration solved, verified, reported
     NOT_CONVERGED = "not_converged"
     TIMEOUT = "timeout"  #: servo task not converged within ``servo.timeout_s``
+    SAMPLE_REJECTED = "sample_rejected"  #: a converged pose failed the crossing check: not a sample
     CAMPAIGN_FAILED = "campaign_failed"  #: too many failed poses, or no calibration from the samples
     FEATURES_LOST = "features_lost"  #: wire sections not found for more than ``servo.max_lost_frames`` frames
     IMAGE_SOURCE = "image_source"  #: no frame, or the image source died
@@ -46,7 +47,7 @@ class Outcome(str, Enum):
 
 
 #: Servo outcomes after which a campaign may go on with the next pose.
-RECOVERABLE = frozenset({Outcome.TIMEOUT, Outcome.FEATURES_LOST, Outcome.NOT_CONVERGED})
+RECOVERABLE = frozenset({Outcome.TIMEOUT, Outcome.FEATURES_LOST, Outcome.NOT_CONVERGED, Outcome.SAMPLE_REJECTED})
 
 
 def reason_of(exc: BaseException) -> tuple[Outcome, str]:

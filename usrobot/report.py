@@ -66,14 +66,99 @@ def _result_rows(result, truth: dict[str, Any] | None) -> list[tuple[str, ...]]:
     return rows
 
 
+def _trust(calib: dict[str, Any] | None) -> list[str]:
+    """The verdict first: trusted, or not and why."""
+    if not calib:
+        return []
+    if calib.get("trusted"):
+        return ["<p class='ok'><b>Calibration trusted</b>: the final solve raised no warning and its residuals "
+                "and the validation poses are within <code>campaign.max_residual_rms_m</code>.</p>"]
+    return [f"<p class='bad'><b>Calibration NOT TRUSTED</b>: {html.escape(str(calib.get('trust_reason')))}</p>"]
+
+
+def _mm(x: Any) -> str:
+    return "-" if x is None else f"{x:.4f}"
+
+
+def _accuracy(calib: dict[str, Any] | None) -> list[str]:
+    """PRA (validation poses held out of the solve), CR (jackknife re-solves), what was done with outliers."""
+    if not calib:
+        return []
+    a = calib.get("accuracy") or {}
+    rows = [
+        ("PRA mean (validation poses)", _mm(a.get("pra_mean_mm")), "mm"),
+        ("PRA max", _mm(a.get("pra_max_mm")), "mm"),
+        ("validation poses", str(a.get("n_validation_poses", 0)), ""),
+        ("CR (image corners, flange frame)", _mm(a.get("cr_mm")), "mm"),
+        ("CR, worst corner", _mm(a.get("cr_max_mm")), "mm"),
+    ]
+    parts = [
+        "<h2>Accuracy</h2><p>PRA: distance of the phantom point reconstructed from each validation pose (recorded "
+        "like the samples, not used in the solve) to the solved point. CR: "
+        f"{html.escape(str(a.get('cr_method', 'jackknife')))} standard error of the image corners' positions in the "
+        "flange frame over re-solves.</p>",
+        _table(rows, ("figure", "value", "unit")),
+    ]
+    parts += [f"<p>{html.escape(n)}</p>" for n in a.get("notes", [])]
+    acts = calib.get("outlier_actions") or []
+    if acts:
+        rows = [
+            (a.get("action", ""), a.get("pose_index", ""), a.get("new_pose_index", ""),
+             a.get("result", ""), f"{a['distance_mm']:.3f}" if "distance_mm" in a else "", a.get("message", ""))
+            for a in acts
+        ]  # fmt: skip
+        parts += [
+            "<h3>Outliers acted on</h3>",
+            _table(rows, ("action", "pose", "re-servoed as", "result", "distance (mm)", "message")),
+        ]
+    return parts
+
+
+def _num(x: Any, f: str) -> str:
+    return "" if x is None else format(x, f)
+
+
+def _pose_checks(records: list[dict[str, Any]]) -> list[str]:
+    """The per-pose verification (crossing check): every pose, sample or failure, with what the check measured."""
+    if not records:
+        return []
+    rows = []
+    for r in sorted(records, key=lambda r: int(r["pose_index"])):
+        c = r.get("crossing_check") or {}
+        role = "validation" if r.get("holdout") else "solve"
+        if r.get("redo_of") is not None:
+            role += f" (re-servo of {r['redo_of']})"
+        if "pixel" in r:
+            verdict = "sample" + (" (corrected)" if c.get("corrected") else "")
+        else:
+            verdict = f"failed: {r.get('reason')}: {r.get('message', '')}"
+        rows.append((
+            r["pose_index"], role, _num(c.get("step_mm"), ".2f"),
+            " / ".join(f"{x:.1f}" for x in c.get("separation_px", [])),
+            _num(None if c.get("plane_offset_mm") is None else c["plane_offset_mm"] * 1e3, "+.1f"),
+            _num(c.get("direction_error_deg"), ".1f"), _num(c.get("rate_ratio"), ".2f"),
+            _num(c.get("held_midpoint_gap_px"), ".3f"), verdict,
+        ))  # fmt: skip
+    head = ("pose", "role", "step (mm)", "separation -/+ (px)", "plane offset (um)", "direction error (deg)",
+            "rate ratio", "held midpoint gap (px)", "result")  # fmt: skip
+    return [
+        "<h2>Per-pose verification (crossing check)</h2><p>After convergence the probe steps along the image normal "
+        "either way: the blob must split into two sections that change sides through the held pose and move apart as "
+        "the estimated wires predict; the sample is then the crossing itself (where the separation vanishes).</p>",
+        _table(rows, head),
+    ]
+
+
 def _head(cfg, result, extras: dict[str, Any]) -> list[str]:
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>usrobot calibration report</title>",
         "<style>body{font-family:sans-serif;max-width:1000px;margin:auto}table{border-collapse:collapse}"
-        "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}img{max-width:100%}</style></head><body>",
+        "td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}img{max-width:100%}"
+        ".ok{color:#060}.bad{color:#a00;font-size:120%}</style></head><body>",
         f"<h1>usrobot calibration report</h1><p>config: {html.escape(str(cfg.path))}; samples: "
         f"{result.n_samples}; RMS residual {result.rms_residual_m * 1e3:.4f} mm; condition number "
         f"{result.condition_number:.3g}</p>",
+        *_trust(extras.get("calibration")),
         "<h2>Result</h2>",
         _table(_result_rows(result, extras.get("truth")), ("parameter", "estimate", "1-sigma", "truth (sim)", "unit")),
     ]
@@ -197,9 +282,12 @@ def write_report(
     verification: dict | None,
     validation: dict | None,
     extras: dict[str, Any],
+    records: list[dict[str, Any]] | None = None,
 ) -> Path:
-    """Write ``out/report.html`` and return its path."""
-    parts = _head(cfg, result, extras) + _convergence(out, samples) + _residuals(result, samples)
+    """Write ``out/report.html`` and return its path; ``samples``: those solved on (in ``result``'s order),
+    ``records``: every pose's journal record (samples, validation samples, failures) for the per-pose table."""
+    parts = _head(cfg, result, extras) + _accuracy(extras.get("calibration"))
+    parts += _convergence(out, samples) + _residuals(result, samples) + _pose_checks(records or [])
     if verification:
         parts += _verification(out, verification)
     if validation:

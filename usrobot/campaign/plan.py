@@ -1,4 +1,5 @@
-"""The campaign's poses: as listed in the config, or generated (deterministic from the seed, visited nearest-first)."""
+"""The campaign's poses: as listed in the config, or generated (deterministic from the seed, visited nearest-first);
+validation poses (held out of the solve) generated like the others and visited after them."""
 
 from __future__ import annotations
 
@@ -24,6 +25,9 @@ SPIN_FRACTION = 0.6
 MAX_ROTATION_FRACTION = 1.2
 #: The short tour weighs one region size of image distance like this many degrees of rotation.
 TOUR_DEG_PER_REGION = 15.0
+#: The generator's second stream (seeded with ``(seed, HOLDOUT_STREAM)``) draws the validation poses, so the
+#: solve poses are the same with or without them.
+HOLDOUT_STREAM = 1
 
 
 @dataclass
@@ -33,10 +37,13 @@ class PlannedPose:
     index: int
     target_px: np.ndarray
     theta_u_deg: np.ndarray
+    holdout: bool = False  #: a validation pose: recorded, not used in the solve
 
 
-def plan_poses(spec: GeneratedPoses | list[PoseTarget]) -> list[PlannedPose]:
-    """The campaign's poses: as listed, or generated (deterministic from the seed, visited nearest-first).
+def plan_poses(spec: GeneratedPoses | list[PoseTarget], holdout: int = 0) -> list[PlannedPose]:
+    """The campaign's poses: as listed (``holdout: true`` marks the validation poses), or generated
+    (deterministic from the seed, visited nearest-first) followed by ``holdout`` validation poses drawn the
+    same way from the generator's second stream and visited nearest-first after them.
 
     Generated orientations spread the tilt axis over a full turn (golden angle) with magnitudes from a
     fraction of ``max_tilt_deg`` up to it, plus a rotation about the beam axis, so rotations about at least
@@ -44,11 +51,20 @@ def plan_poses(spec: GeneratedPoses | list[PoseTarget]) -> list[PlannedPose]:
     """
     if isinstance(spec, list):
         return [
-            PlannedPose(i, p.target_px.as_array(), np.asarray(p.theta_u_deg, dtype=float))
+            PlannedPose(i, p.target_px.as_array(), np.asarray(p.theta_u_deg, dtype=float), p.holdout)
             for i, p in enumerate(spec)
         ]
-    rng = np.random.default_rng(spec.seed)
-    n = spec.count
+    tour = _short_tour(_draw(spec, spec.count, np.random.default_rng(spec.seed)), spec.region_px)
+    if holdout <= 0:
+        return tour
+    extra = _draw(spec, holdout, np.random.default_rng((spec.seed, HOLDOUT_STREAM)))
+    last = tour[-1]
+    more = _short_tour(extra, spec.region_px, (last.target_px, last.theta_u_deg))
+    return tour + [PlannedPose(len(tour) + p.index, p.target_px, p.theta_u_deg, True) for p in more]
+
+
+def _draw(spec: GeneratedPoses, n: int, rng: np.random.Generator) -> list[PlannedPose]:
+    """``n`` poses of the generator (cells of a grid over the region, golden-angle tilt axes)."""
     r = spec.region_px
     side = math.ceil(math.sqrt(n))
     cells = rng.permutation(side * side)[:n]
@@ -67,12 +83,15 @@ def plan_poses(spec: GeneratedPoses | list[PoseTarget]) -> list[PlannedPose]:
         if norm > limit:
             tu *= limit / norm
         poses.append(PlannedPose(i, np.array([row, col]), tu))
-    return _short_tour(poses, r)
+    return poses
 
 
-def _short_tour(poses: list[PlannedPose], region: PixelRegion) -> list[PlannedPose]:
+def _short_tour(
+    poses: list[PlannedPose], region: PixelRegion, start: tuple[np.ndarray, np.ndarray] | None = None
+) -> list[PlannedPose]:
     """Visit generated poses nearest-first (image distance over the region's size plus rotation over 15 deg),
-    starting from the unrotated pose nearest the region's middle: less robot travel between poses."""
+    starting from ``start`` (target pixel, theta-u), by default the unrotated pose at the region's middle: less
+    robot travel between poses."""
     size = max(region.row_max - region.row_min, region.col_max - region.col_min)
 
     def cost(a_px: np.ndarray, a_tu: np.ndarray, b: PlannedPose) -> float:
@@ -82,6 +101,8 @@ def _short_tour(poses: list[PlannedPose], region: PixelRegion) -> list[PlannedPo
 
     here_px = np.array([(region.row_min + region.row_max) / 2, (region.col_min + region.col_max) / 2])
     here_tu = np.zeros(3)
+    if start is not None:
+        here_px, here_tu = start
     left = list(poses)
     tour = []
     while left:

@@ -56,4 +56,45 @@ def result_text(result: Any, extras: dict[str, Any]) -> str:
             f"straightness RMS: initial {v['rms_initial_mm']:.3f} mm, calibrated "
             f"{v['rms_calibrated_mm']:.3f} mm ({v['improvement']:.1f}x better)"
         )
+    lines += _trust_lines(extras.get("calibration"), extras.get("crossing_check"))
     return "\n".join(lines)
+
+
+def _mm(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f} mm"
+
+
+def _trust_lines(calib: dict[str, Any] | None, check: dict[str, Any] | None) -> list[str]:
+    """Accuracy (PRA, CR), the crossing checks, what was done with outliers, and whether the result is trusted."""
+    if not calib:
+        return []
+    lines = []
+    if check:
+        lines.append(
+            f"crossing check: {check['verified']} of {check['converged']} converged poses verified, plane offset "
+            f"from the crossing median {check['plane_offset_um_median']:.1f} um, max "
+            f"{check['plane_offset_um_max']:.1f} um "
+            f"({'samples corrected onto the crossing' if check['corrected'] else 'held samples recorded'}), "
+            f"{check['robot_time_s']:.1f} s of robot time"
+        )
+    a = calib.get("accuracy") or {}
+    lines.append(
+        f"accuracy: PRA mean {_mm(a.get('pra_mean_mm'))}, max {_mm(a.get('pra_max_mm'))} over "
+        f"{a.get('n_validation_poses', 0)} validation poses; CR {_mm(a.get('cr_mm'))}"
+    )
+    acts = calib.get("outlier_actions") or []
+    if acts:
+        lines.append("outliers: " + "; ".join(_action_text(x) for x in acts))
+    if calib.get("trusted"):
+        lines.append("calibration trusted")
+    else:
+        lines.append(f"calibration NOT TRUSTED: {calib.get('trust_reason')}")
+    return lines
+
+
+def _action_text(a: dict[str, Any]) -> str:
+    if a.get("action") == "dropped":
+        return f"pose {a['pose_index']} dropped ({a['distance_mm']:.3f} mm from the point, {a['score']:.1f}x)"
+    if a.get("result") == "sample":
+        return f"pose {a['pose_index']} re-servoed (new sample, pose {a['new_pose_index']})"
+    return f"pose {a['pose_index']} re-servoed, failed ({a.get('message', '')})"

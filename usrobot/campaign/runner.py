@@ -1,14 +1,17 @@
-"""Running a campaign, fresh or resumed: pose after pose through the servo task (each sample journaled and
-fsync'ed as its pose ends), then solve, verification run, straightness sweep and report. The robot is stopped on
-every way out; how the campaign ended is a ``CampaignOutcome`` the command line prints."""
+"""Running a campaign, fresh or resumed: both wire sections checked in view at the start, then pose after pose
+through the servo task and the crossing check (each sample journaled and fsync'ed as its pose ends), then solve
+(outliers re-servoed once, then dropped), verification run, straightness sweep, accuracy (PRA, CR) and report. The
+robot is stopped on every way out; how the campaign ended is a ``CampaignOutcome`` the command line prints: a
+calibration that is not trusted (the solve warns, a residual too large) ends it with exit 1, files written."""
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -16,21 +19,24 @@ import numpy as np
 import yaml
 
 from usrobot.calibration import CalibrationError
+from usrobot.campaign.crossing import CrossingCheck, CrossingChecker
 from usrobot.campaign.plan import PlannedPose, plan_poses
 from usrobot.campaign.results import CampaignOutcome, result_text
-from usrobot.campaign.solve import ServoModel, calibration_error, solve_samples
+from usrobot.campaign.solve import CampaignSolve, ServoModel, calibration_error, calibration_json, solve_campaign
 from usrobot.campaign.state import (
     FAILURES,
+    HOLDOUT,
     SAMPLES,
     CampaignState,
+    active_samples,
     failure_record,
     load_state,
     records_on_disk,
+    reservo_actions,
     sample_record,
     start_pose,
 )
 from usrobot.config import RunConfig, ServoConfig, parse_config, read_yaml
-from usrobot.formats.export import probe_record
 from usrobot.interfaces import ConfigError, Interrupted
 from usrobot.journal import Journal, JournalError
 from usrobot.observer import NULL_OBSERVER, Observer
@@ -40,8 +46,18 @@ from usrobot.servo.estimator import LineEstimator
 from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
+from usrobot.vision.extract import extract_points
 
 log = logging.getLogger(__name__)
+
+#: Frames read at the start (no tracking history); most of them must show two separate sections.
+START_FRAMES = 3
+#: Which ``safety:`` key each envelope violation comes from (by its message).
+ENVELOPE_KEYS = (
+    ("from its start", "safety.max_workspace_radius_m"),
+    ("tilt", "safety.max_tilt_deg"),
+    ("workspace box", "safety.workspace"),
+)
 
 
 class Progress:
@@ -135,16 +151,24 @@ class CampaignRun:
 
     def __init__(self, cfg: RunConfig, out: Path, state: CampaignState, progress: bool, observer: Observer) -> None:
         self.cfg, self.out, self.observer = cfg, out, observer
-        self.poses = plan_poses(cfg.campaign.pose_list())
+        self.poses = plan_poses(cfg.campaign.pose_list(), cfg.campaign.holdout_poses)
         done = state.done()
         self.todo = [p for p in self.poses if p.index not in done]
         self.samples = list(state.samples)
+        self.holdout = list(state.holdout)
+        self.failure_records = list(state.failures)
         self.failures = len(state.failures)
         self.bar = Progress(progress)
         self.outcome, self.message = Outcome.COMPLETED, ""
         self.text = ""
         self.summary: dict[str, Any] = {}
         self.wall0 = time.monotonic()
+        #: P1, P2 where the last task or check left them, tracked apart (the next task's history)
+        self.tracked: np.ndarray | None = None
+        #: the sections at the start (row, col), for the messages
+        self.start_px: np.ndarray | None = None
+        self.check_time_s = 0.0
+        self.checker = CrossingChecker(cfg.campaign.crossing_check, cfg.vision, cfg.probe.center_rc())
 
     def execute(self, devices: DeviceFactory) -> CampaignOutcome:
         """Open the devices and journals, run what is left, and say how it ended."""
@@ -154,19 +178,29 @@ class CampaignRun:
             devices(self.cfg) as dev,
             Journal(self.out / SAMPLES) as jr,
             Journal(self.out / FAILURES) as jf,
+            Journal(self.out / HOLDOUT) as jh,
             StopOnInterrupt(dev) as interrupt,
         ):
+            self.journals = {"samples": jr, "failures": jf, "holdout": jh}
             start = start_pose(self.out, dev.robot.pose)
             dev.robot.set_reference(start)  # the safety envelope's sphere and tilt: around the campaign's start
-            model = self.run_poses(dev, start, jr, jf)
+            pose_servo = self.cfg.campaign.servo_for_poses(self.cfg.servo)
+            estimators = make_estimators(pose_servo)
+            model = ServoModel(self.cfg.probe.initial_calibration)
+            self._refine(model)  # a resumed campaign servos with what its samples already tell
+            if self.todo:
+                self.check_start(dev)
+            if self.outcome is Outcome.COMPLETED:
+                self.run_poses(dev, start, pose_servo, estimators, model)
             timing = {
                 "campaign_simulated_time_s": dev.clock.now() if dev.clock.simulated else None,
                 "campaign_wall_time_s": time.monotonic() - self.wall0,
+                "crossing_check_time_s": self.check_time_s,
                 "servo_model_updates": model.history,
             }
             self.bar.done()
             if self.outcome is Outcome.COMPLETED:
-                self.finish(dev, start, timing)
+                self.finish(dev, start, timing, pose_servo, estimators, model)
         if interrupt.by is not None:
             self.outcome, self.message = Outcome.INTERRUPTED, f"interrupted by {interrupt.by}"
         result = CampaignOutcome(
@@ -184,18 +218,82 @@ class CampaignRun:
         )
         return result
 
+    # -- the start --------------------------------------------------------------------------------------
+    def check_start(self, dev: Devices) -> None:
+        """Before any pose: both wire sections in the image, apart (read without tracking history: one blob is
+        one section, or both fused, which nothing tells apart); else the campaign stops, nothing moved."""
+        where = "at the start pose" if not (self.samples or self.failure_records) else "where the campaign resumes"
+        found = []
+        try:
+            for _ in range(START_FRAMES):
+                frame = dev.source.grab(timeout_s=max(2.5 * dev.source.frame_period_s, 0.05))
+                found.append(extract_points(frame.image, None, self.cfg.vision))
+        except (Exception, KeyboardInterrupt) as exc:
+            dev.robot.stop()
+            self.outcome, self.message = reason_of(exc)
+            self.message = f"{where}: {self.message}"
+            return
+        apart = [r for r in found if r.n_found >= 2 and not r.fused]
+        if 2 * len(apart) > len(found):
+            self.start_px = np.mean([r.points_px for r in apart], axis=0)
+            self.tracked = apart[-1].points_px
+            return
+        blobs = [r for r in found if r.n_found >= 1]
+        self.outcome = Outcome.CAMPAIGN_FAILED
+        if blobs:
+            r, c = np.nanmean(np.asarray(blobs[-1].points_px, dtype=float), axis=0).tolist()
+            self.message = (
+                f"only one wire section is visible {where} (row {r:.0f}, col {c:.0f}; one blob: a single section, "
+                "or both fused at the crossing): move the probe so that both wire sections are in the image, apart"
+            )
+        else:
+            self.message = (
+                f"no wire section is visible {where}: move the probe over the phantom so that both wire sections "
+                "are in the image (or check the imaging depth and gain)"
+            )
+
     # -- the poses --------------------------------------------------------------------------------------
-    def run_poses(self, dev: Devices, start: np.ndarray, jr: Journal, jf: Journal) -> ServoModel:
-        """Servo each pose still to do and journal it, until done or a stop cause; returns the servo model."""
-        pose_servo = self.cfg.campaign.servo_for_poses(self.cfg.servo)
-        estimators = make_estimators(pose_servo)
-        model = ServoModel(self.cfg.probe.initial_calibration)
-        self._refine(model)  # a resumed campaign servos with what its samples already tell
+    def run_poses(
+        self, dev: Devices, start: np.ndarray, servo: ServoConfig, estimators: list[LineEstimator], model: ServoModel
+    ) -> None:
+        """Servo, check and journal each pose still to do, until done or a stop cause."""
         for pose in self.todo:
-            res = self.servo_pose(dev, pose, start, pose_servo, estimators, model)
-            if not self.record(dev, pose, res, jr, jf, model):
+            res, check = self.servo_and_check(dev, pose, start, servo, estimators, model)
+            if not self.record(dev, pose, res, check, model):
                 break
-        return model
+
+    def servo_and_check(
+        self,
+        dev: Devices,
+        pose: PlannedPose,
+        start: np.ndarray,
+        servo: ServoConfig,
+        estimators: list[LineEstimator],
+        model: ServoModel,
+    ) -> tuple[ServoResult, CrossingCheck | None]:
+        """One pose's servo task, then (converged) its crossing check; a failed check makes the result a
+        ``sample_rejected`` failure, a stop cause during the check ends it with that cause."""
+        res = self.servo_pose(dev, pose, start, servo, estimators, model)
+        self.tracked = res.tracked_px
+        cc = self.cfg.campaign.crossing_check
+        if not (res.converged and res.held_pixel_rc is not None and cc.enabled):
+            return res, None
+        t0 = dev.clock.now()
+        try:
+            check = self.checker.check(dev, model.calibration, estimators, res, servo)
+        except (Exception, KeyboardInterrupt) as exc:
+            dev.robot.stop()
+            outcome, msg = reason_of(exc)
+            if outcome is Outcome.EXCEPTION:
+                log.debug("crossing check exception", exc_info=True)
+            self.tracked = None
+            return replace(res, reason=outcome, message=f"crossing check: {msg}", converged=False), None
+        finally:
+            self.check_time_s += dev.clock.now() - t0
+        self.tracked = res.tracked_px if check.returned else check.end_points_px
+        if not check.ok:
+            res = replace(res, reason=Outcome.SAMPLE_REJECTED, message=check.message, converged=False)
+        return res, check
 
     def servo_pose(
         self,
@@ -225,6 +323,7 @@ class CampaignRun:
                 telemetry=tel,
                 hold_frames=self.cfg.campaign.hold_frames,
                 observer=self.observer,
+                tracked_px=self.tracked,
                 info={
                     "kind": "pose",
                     "pose_index": pose.index,
@@ -237,23 +336,37 @@ class CampaignRun:
             tel.close()
 
     def record(
-        self, dev: Devices, pose: PlannedPose, res: ServoResult, jr: Journal, jf: Journal, model: ServoModel
+        self,
+        dev: Devices,
+        pose: PlannedPose,
+        res: ServoResult,
+        check: CrossingCheck | None,
+        model: ServoModel,
+        redo_of: int | None = None,
     ) -> bool:
-        """Journal a pose's sample (and refine the servo model) or its failure; False when the campaign ends."""
+        """Journal a pose's sample (a validation pose's in ``holdout.jsonl``; a solve pose's refines the servo
+        model) or its failure; False when the campaign ends."""
         sample = None
         try:
             if res.converged and res.held_pixel_rc is not None:
-                sample = sample_record(pose, res, dev.clock.now(), model.n_samples)
-                jr.append(sample)
-                self.samples.append(sample)
-                self._refine(model)
+                sample = sample_record(pose, res, dev.clock.now(), model.n_samples, check, redo_of)
+                if pose.holdout:
+                    self.journals["holdout"].append(sample)
+                    self.holdout.append(sample)
+                else:
+                    self.journals["samples"].append(sample)
+                    self.samples.append(sample)
+                    if redo_of is None:
+                        self._refine(model)
                 self.bar.show(
                     f"pose {pose.index + 1}/{len(self.poses)}: converged in {res.time_to_converge_s:.2f} s, "
                     f"error {res.final_error_px:.2f} px"
                 )
             else:
-                jf.append(failure_record(pose, res, dev.clock.now()))
-                self.failures += 1
+                rec = failure_record(pose, res, dev.clock.now(), check, redo_of)
+                self.journals["failures"].append(rec)
+                self.failure_records.append(rec)
+                self.failures += redo_of is None
                 log.warning("pose %d failed: %s", pose.index, res.message)
         except JournalError as exc:
             dev.robot.stop()
@@ -266,12 +379,38 @@ class CampaignRun:
         if res.converged:
             return True
         if not res.reason.recoverable:
-            self.outcome, self.message = res.reason, f"pose {pose.index}: {res.message}"
+            self.outcome, self.message = res.reason, self._stop_message(pose, res)
             return False
-        if self.cfg.campaign.on_failure == "abort" or self.failures > self.cfg.campaign.max_failures:
-            self.outcome, self.message = Outcome.CAMPAIGN_FAILED, f"pose {pose.index}: {res.message}; aborting"
+        c = self.cfg.campaign
+        if redo_of is None and (c.on_failure == "abort" or self.failures > c.max_failures):
+            why = "campaign.on_failure is abort" if c.on_failure == "abort" else (
+                f"{self.failures} poses failed, campaign.max_failures is {c.max_failures}"
+            )
+            self.outcome = Outcome.CAMPAIGN_FAILED
+            self.message = f"pose {pose.index}: {res.message}; aborting ({why}; each failure's reason: {FAILURES})"
             return False
         return True
+
+    def _stop_message(self, pose: PlannedPose, res: ServoResult) -> str:
+        """The campaign's last line for a stop cause during a pose; for the envelope: what to do."""
+        msg = f"pose {pose.index}: {res.message}"
+        if res.reason is not Outcome.SAFETY:
+            return msg
+        key = next((k for text, k in ENVELOPE_KEYS if text in res.message), "safety:")
+        tilt = float(np.linalg.norm(pose.theta_u_deg))
+        msg += (
+            f": bringing the crossing to the target (row {pose.target_px[0]:.0f}, col {pose.target_px[1]:.0f}) at "
+            f"{tilt:.0f} deg of tilt needed the probe beyond {key}"
+        )
+        if self.start_px is not None:
+            r, c = self.start_px.mean(axis=0).tolist()
+            cr, cc = self.cfg.probe.center_rc()
+            far = math.hypot(r - cr, c - cc)
+            msg += f"; at the start the crossing was imaged at (row {r:.0f}, col {c:.0f}), {far:.0f} px from the centre"
+        return msg + (
+            f": start with the crossing near the middle of the image and close to the image plane, or (if the "
+            f"workspace is clear) raise {key}; {len(self.samples)} samples are kept, 'usrobot resume' goes on"
+        )
 
     def _refine(self, model: ServoModel) -> None:
         entry = model.update(self.cfg, self.samples)
@@ -280,10 +419,25 @@ class CampaignRun:
             self.observer.campaign("model", {"n_samples": model.n_samples, "rms_residual_mm": rms, "solve": entry})
 
     # -- after the poses --------------------------------------------------------------------------------
-    def finish(self, dev: Devices, start: np.ndarray, timing: dict[str, Any]) -> None:
-        """Solve, verify, validate, report, write ``campaign_summary.json``; a stop cause ends the campaign."""
+    def finish(
+        self,
+        dev: Devices,
+        start: np.ndarray,
+        timing: dict[str, Any],
+        servo: ServoConfig,
+        estimators: list[LineEstimator],
+        model: ServoModel,
+    ) -> None:
+        """Solve (outliers re-servoed once, then dropped), verify, validate, report, write
+        ``campaign_summary.json``; a stop cause ends the campaign; a calibration not trusted ends it as failed."""
         try:
-            extras, self.text = finish_campaign(self.cfg, dev, self.out, self.samples, start, timing, self.observer)
+            t0 = dev.clock.now()
+            cs = self.solve_acting_on_outliers(dev, start, servo, estimators, model)
+            if cs is None:
+                return  # a stop cause while re-servoing (self.outcome says which)
+            timing["outlier_reservo_time_s"] = dev.clock.now() - t0
+            timing["crossing_check_time_s"] = self.check_time_s
+            extras, self.text, untrusted = self.write_results(dev, cs, start, timing)
         except ConfigError:
             raise
         except (Exception, KeyboardInterrupt) as exc:
@@ -296,6 +450,88 @@ class CampaignRun:
         extras["total_wall_time_s"] = time.monotonic() - self.wall0
         (self.out / "campaign_summary.json").write_text(json.dumps(extras, indent=2, default=float) + "\n")
         self.summary = extras
+        if untrusted is not None:
+            self.outcome = Outcome.CAMPAIGN_FAILED
+            self.message = (
+                f"calibration not trusted: {untrusted} (calibration.json and report.html are written, "
+                '"trusted": false)'
+            )
+
+    def solve_acting_on_outliers(
+        self, dev: Devices, start: np.ndarray, servo: ServoConfig, estimators: list[LineEstimator], model: ServoModel
+    ) -> CampaignSolve | None:
+        """Solve; each sample the solve flags (``CampaignSolve.suspects``, at most a quarter of them) is re-servoed
+        once, its new sample replacing it; then solved again, the outliers still flagged dropped (``solve_campaign``).
+        None when a stop cause ended the campaign during a re-servo."""
+        cs = solve_campaign(self.samples, self.cfg)
+        active = active_samples(self.samples)
+        redone = {int(r["redo_of"]) for r in (*self.samples, *self.failure_records) if r.get("redo_of") is not None}
+        flagged = [s for s in cs.suspects if s.get("redo_of") is None and int(s["pose_index"]) not in redone]
+        by_index = {p.index: p for p in self.poses}
+        for s in flagged[: max(1, len(active) // 4)]:
+            orig = by_index[int(s["pose_index"])]
+            n_redo = sum(r.get("redo_of") is not None for r in (*self.samples, *self.failure_records))
+            again = PlannedPose(len(self.poses) + n_redo, orig.target_px, orig.theta_u_deg)
+            log.warning("pose %d: its sample is an outlier of the solve; re-servoing it as pose %d", orig.index,
+                        again.index)  # fmt: skip
+            res, check = self.servo_and_check(dev, again, start, servo, estimators, model)
+            if not self.record(dev, again, res, check, model, redo_of=orig.index):
+                return None
+        return solve_campaign(self.samples, self.cfg) if flagged else cs
+
+    def write_results(
+        self, dev: Devices, cs: CampaignSolve, start: np.ndarray, timing: dict[str, Any]
+    ) -> tuple[dict[str, Any], str, str | None]:
+        """``calibration.json`` (trusted or not, accuracy), verification, validation sweep, report: the summary
+        figures, the result lines, and why the calibration is not trusted (None: trusted)."""
+        from usrobot.report import write_report
+        from usrobot.validation import run_validation_sweep, run_verification
+
+        cfg, out, result = self.cfg, self.out, cs.result
+        actions = reservo_actions(self.samples, self.failure_records)
+        calib_json, untrusted = calibration_json(cs, cfg, self.holdout, actions)
+        truth = dev.context.truth
+        extras: dict[str, Any] = {"n_samples": result.n_samples, **timing}
+        if truth is not None:
+            extras["truth"] = truth.calibration.model_dump()
+            extras["error_vs_truth"] = calibration_error(result.calibration, truth.calibration)
+            calib_json["error_vs_truth"] = extras["error_vs_truth"]
+        (out / "calibration.json").write_text(json.dumps(calib_json, indent=2) + "\n")
+        extras["calibration"] = {k: calib_json[k] for k in ("trusted", "trust_reason", "accuracy", "outlier_actions")}
+        extras["crossing_check"] = crossing_summary(cfg, [*self.samples, *self.holdout], self.failure_records)
+        verification = None
+        if cfg.campaign.verification.enabled:
+            verification = run_verification(cfg, dev, out, start, result.calibration, self.observer)
+            extras["verification"] = verification
+        validation = None
+        if cfg.campaign.validation.enabled:
+            validation = run_validation_sweep(cfg, dev, out, start, result.calibration)
+            extras["validation"] = {k: v for k, v in validation.items() if not k.startswith("_")}
+        records = [*self.samples, *self.holdout, *self.failure_records]
+        write_report(out, cfg, result, cs.used, verification, validation, extras, records)
+        return extras, result_text(result, extras), untrusted
+
+
+def crossing_summary(
+    cfg: RunConfig, samples: list[dict[str, Any]], failures: list[dict[str, Any]]
+) -> dict[str, Any] | None:
+    """The crossing checks of a campaign in figures (None when disabled or none ran)."""
+    checks = [s["crossing_check"] for s in samples if "crossing_check" in s]
+    rejected = [f for f in failures if f.get("reason") == Outcome.SAMPLE_REJECTED]
+    if not cfg.campaign.crossing_check.enabled or not (checks or rejected):
+        return None
+    offsets = np.abs([c["plane_offset_mm"] for c in checks]) * 1e3 if checks else np.array([math.nan])
+    times = [c["time_s"] for c in checks] + [f["crossing_check"]["time_s"] for f in rejected if "crossing_check" in f]
+    return {
+        "converged": len(checks) + len(rejected),
+        "verified": len(checks),
+        "rejected": len(rejected),
+        "corrected": cfg.campaign.crossing_check.correct,
+        "plane_offset_um_median": float(np.median(offsets)),
+        "plane_offset_um_max": float(np.max(offsets)),
+        "robot_time_s": float(sum(times)),
+        "robot_time_s_per_pose": float(np.mean(times)) if times else math.nan,
+    }
 
 
 def _finish_failure(exc: BaseException, n_samples: int) -> tuple[Outcome, str]:
@@ -307,36 +543,3 @@ def _finish_failure(exc: BaseException, n_samples: int) -> tuple[Outcome, str]:
     return reason_of(exc)
 
 
-def finish_campaign(
-    cfg: RunConfig,
-    dev: Devices,
-    out: Path,
-    samples: list[dict[str, Any]],
-    start: np.ndarray,
-    timing: dict[str, Any],
-    observer: Observer = NULL_OBSERVER,
-) -> tuple[dict[str, Any], str]:
-    """Solve, verify, validate, report: the summary figures and the result lines."""
-    from usrobot.report import write_report
-    from usrobot.validation import run_validation_sweep, run_verification
-
-    result = solve_samples(samples, cfg)
-    calib_json = result.to_json_dict()
-    calib_json["probe"] = probe_record(cfg.probe)  # image centre and imaging settings, for the exports
-    truth = dev.context.truth
-    extras: dict[str, Any] = {"n_samples": len(samples), **timing}
-    if truth is not None:
-        extras["truth"] = truth.calibration.model_dump()
-        extras["error_vs_truth"] = calibration_error(result.calibration, truth.calibration)
-        calib_json["error_vs_truth"] = extras["error_vs_truth"]
-    (out / "calibration.json").write_text(json.dumps(calib_json, indent=2) + "\n")
-    verification = None
-    if cfg.campaign.verification.enabled:
-        verification = run_verification(cfg, dev, out, start, result.calibration, observer)
-        extras["verification"] = verification
-    validation = None
-    if cfg.campaign.validation.enabled:
-        validation = run_validation_sweep(cfg, dev, out, start, result.calibration)
-        extras["validation"] = {k: v for k, v in validation.items() if not k.startswith("_")}
-    write_report(out, cfg, result, samples, verification, validation, extras)
-    return extras, result_text(result, extras)

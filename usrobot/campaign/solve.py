@@ -1,5 +1,6 @@
 """Solving the calibration from journal records: after the poses, offline (``usrobot solve``), and for the servo
-model the campaign refines from the samples so far."""
+model the campaign refines from the samples so far; whether a campaign's calibration is trusted, and its
+accuracy from the validation poses (PRA) and re-solves (CR)."""
 
 from __future__ import annotations
 
@@ -14,12 +15,29 @@ from typing import Any
 import numpy as np
 
 from usrobot import geometry as geo
-from usrobot.calibration import CalibrationError, CalibrationWarning, solve_point_phantom
+from usrobot.calibration import (
+    MIN_SAMPLES,
+    CalibrationError,
+    CalibrationWarning,
+    Outlier,
+    OutlierSolve,
+    PointPhantomResult,
+    PointReconstruction,
+    Reproducibility,
+    accuracy_summary,
+    calibration_reproducibility,
+    drop_outliers,
+    point_reconstruction_accuracy,
+    reconstruct_points,
+    solve_point_phantom,
+)
+from usrobot.calibration.solver import MIN_SAMPLES_ANISOTROPIC
 from usrobot.campaign.results import result_text
-from usrobot.campaign.state import SAMPLES
+from usrobot.campaign.state import FAILURES, HOLDOUT, SAMPLES, active_samples, reservo_actions
 from usrobot.config import RunConfig, parse_config, read_yaml
 from usrobot.formats.export import probe_record
 from usrobot.interfaces import ConfigError
+from usrobot.journal import read_journal
 from usrobot.spatial import SpatialCalibration
 
 log = logging.getLogger(__name__)
@@ -33,10 +51,10 @@ BOTTOM_ROW_TOL = 1e-9
 
 def solve_samples(samples: list[dict[str, Any]], cfg: RunConfig, where: str = SAMPLES):
     """Solve eq. (2) on journal records (poses, pixels), from the config's initial calibration."""
+    samples = active_samples(samples)
     if not samples:
         raise ConfigError(where, "no samples recorded", where)
-    T = np.array([s["base_T_ee"] for s in samples], dtype=float)
-    px = np.array([[s["pixel"]["row"], s["pixel"]["col"]] for s in samples], dtype=float)
+    T, px = _arrays(samples)
     return solve_point_phantom(
         T,
         px,
@@ -45,6 +63,167 @@ def solve_samples(samples: list[dict[str, Any]], cfg: RunConfig, where: str = SA
         loss=cfg.campaign.robust_loss,
         rigidity_tol=RIGIDITY_TOL,
     )
+
+
+def _arrays(samples: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    T = np.array([s["base_T_ee"] for s in samples], dtype=float).reshape(-1, 4, 4)
+    px = np.array([[s["pixel"]["row"], s["pixel"]["col"]] for s in samples], dtype=float).reshape(-1, 2)
+    return T, px
+
+
+#: Below the anisotropic model's sample count the solver's outlier test is the isotropic one, and least squares
+#: spreads one bad sample over the others until none stands out (8 samples, one 40 px off: none flagged, RMS
+#: 1 mm). Leave-one-out finds it then: a sample whose leaving out divides the RMS residual by more than this,
+#: while leaving out any other does not, is a suspect.
+LOO_FACTOR = 3.0
+#: ... when the RMS residual is over this (m): below it no single sample can move a calibration that matters.
+LOO_MIN_RMS_M = 1e-5
+
+
+@dataclass
+class CampaignSolve:
+    """The campaign's calibration: solved on the active samples (a re-servoed pose's newest), the outliers the
+    solve still flagged dropped one at a time (``drop_outliers``), then a leave-one-out suspect (``LOO_FACTOR``);
+    ``used`` / ``dropped``: the journal records; ``suspects``: the records the first solve flagged (or the
+    leave-one-out suspect), which a live campaign re-servoes."""
+
+    solve: OutlierSolve
+    used: list[dict[str, Any]]
+    dropped: list[dict[str, Any]]
+    suspects: list[dict[str, Any]]
+
+    @property
+    def result(self) -> PointPhantomResult:
+        return self.solve.result
+
+    def dropped_json(self) -> list[dict[str, Any]]:
+        """What was dropped: pose, distance and score when flagged, distance from the final solve's point."""
+        return [
+            {"pose_index": int(rec["pose_index"]), **o.to_json_dict(), "held_out_distance_mm": h * 1e3}
+            for rec, o, h in zip(self.dropped, self.solve.dropped, self.solve.held_out_distance_m, strict=True)
+        ]
+
+
+def solve_campaign(samples: list[dict[str, Any]], cfg: RunConfig, where: str = SAMPLES) -> CampaignSolve:
+    """The campaign's solve policy, the same live and offline: active samples, outliers dropped; the solver's
+    warnings are in ``result.warnings`` (not re-emitted)."""
+    active = active_samples(samples)
+    if not active:
+        raise ConfigError(where, "no samples recorded", where)
+    T, px = _arrays(active)
+    kw = {"loss": cfg.campaign.robust_loss, "rigidity_tol": RIGIDITY_TOL}
+    center, initial = np.asarray(cfg.probe.center_rc()), cfg.probe.initial_calibration
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CalibrationWarning)
+        solved = drop_outliers(T, px, center, initial, **kw)
+        suspects = [active[o.index] for o in solved.first.outliers]
+        if not solved.dropped and solved.result.n_samples < MIN_SAMPLES_ANISOTROPIC:
+            k = _leave_one_out_suspect(T, px, solved.result, center, initial, kw)
+            if k is not None:
+                suspects = [active[k.index]]
+                solved = _without(solved, k, T, px, center, initial, kw)
+    return CampaignSolve(
+        solved, [active[i] for i in solved.kept], [active[o.index] for o in solved.dropped], suspects
+    )
+
+
+def _leave_one_out_suspect(
+    T: np.ndarray, px: np.ndarray, full: PointPhantomResult, center: np.ndarray, initial: SpatialCalibration,
+    kw: dict[str, Any],
+) -> Outlier | None:
+    """The one sample whose leaving out divides the RMS residual by ``LOO_FACTOR`` while no other's does."""
+    n = len(T)
+    if n - 1 < MIN_SAMPLES or full.rms_residual_m <= LOO_MIN_RMS_M:
+        return None
+    rms = np.full(n, np.inf)
+    for k in range(n):
+        keep = np.delete(np.arange(n), k)
+        try:
+            rms[k] = solve_point_phantom(T[keep], px[keep], center, initial, **kw).rms_residual_m
+        except CalibrationError:
+            continue
+    order = np.argsort(rms)
+    best, second = float(rms[order[0]]), float(rms[order[1]])
+    if not (best * LOO_FACTOR < full.rms_residual_m and best * LOO_FACTOR < second):
+        return None
+    k = int(order[0])
+    return Outlier(k, float(full.distances_m[k]), full.rms_residual_m / max(best, 1e-12))
+
+
+def _without(
+    solved: OutlierSolve, o: Outlier, T: np.ndarray, px: np.ndarray, center: np.ndarray,
+    initial: SpatialCalibration, kw: dict[str, Any],
+) -> OutlierSolve:
+    """``solved`` with one more sample (``o``, an index into the inputs) dropped and solved again."""
+    kept = np.delete(np.arange(len(T)), o.index)
+    result = solve_point_phantom(T[kept], px[kept], center, initial, **kw)
+    point = reconstruct_points(result.calibration, T[o.index], px[o.index], center)[0]
+    held = float(np.linalg.norm(point - result.point_base_m))
+    return OutlierSolve(solved.first, result, kept, (o,), (held,))
+
+
+def accuracy(
+    cs: CampaignSolve, holdout: list[dict[str, Any]], cfg: RunConfig
+) -> tuple[dict[str, Any], PointReconstruction | None]:
+    """The ``calibration.json`` ``accuracy`` block: PRA of the validation poses (``holdout``) against the
+    solved point, CR of the solve (delete-d jackknife re-solves); each None (with a note) where not measurable."""
+    r = cs.result
+    center = np.asarray(cfg.probe.center_rc())
+    notes = []
+    pra = None
+    if holdout:
+        T, px = _arrays(holdout)
+        pra = point_reconstruction_accuracy(r.calibration, r.point_base_m, T, px, center)
+    else:
+        notes.append("no validation pose recorded: no PRA")
+    cr: Reproducibility | None = None
+    T, px = _arrays(cs.used)
+    size = cfg.probe.image_size_px
+    try:
+        cr = calibration_reproducibility(
+            T, px, center, cfg.probe.initial_calibration, (size.rows, size.cols),
+            loss=cfg.campaign.robust_loss, rigidity_tol=RIGIDITY_TOL,
+        )  # fmt: skip
+    except CalibrationError as exc:
+        notes.append(f"no CR: {exc}")
+    block = accuracy_summary(pra, cr)
+    if notes:
+        block["notes"] = notes
+    return block, pra
+
+
+def trust(cs: CampaignSolve, pra: PointReconstruction | None, cfg: RunConfig) -> str | None:
+    """Why the campaign's calibration is not to be trusted (None: trusted): the final solve warns (weak pose
+    set, outliers left), its RMS residual or the validation poses' PRA RMS is over ``campaign.max_residual_rms_m``."""
+    r, limit = cs.result, cfg.campaign.max_residual_rms_m
+    why = [f"the solve warns: {w}" for w in r.warnings]
+    if r.rms_residual_m > limit:
+        why.append(
+            f"RMS residual {r.rms_residual_m * 1e3:.3f} mm over campaign.max_residual_rms_m ({limit * 1e3:.3g} mm)"
+        )
+    if pra is not None and pra.rms_m > limit:
+        why.append(
+            f"the {pra.n} validation poses reconstruct the point {pra.rms_m * 1e3:.3f} mm (RMS) from the solved one, "
+            f"over campaign.max_residual_rms_m ({limit * 1e3:.3g} mm)"
+        )
+    return "; ".join(why) or None
+
+
+def calibration_json(
+    cs: CampaignSolve, cfg: RunConfig, holdout: list[dict[str, Any]], actions: list[dict[str, Any]] | None = None
+) -> tuple[dict[str, Any], str | None]:
+    """``calibration.json``: the solve, ``trusted`` (and ``trust_reason``), ``accuracy``, what was done with
+    outliers (``outlier_actions``: re-servoed poses, dropped samples); and the reason it is not trusted."""
+    out = cs.result.to_json_dict()
+    out["probe"] = probe_record(cfg.probe)  # image centre and imaging settings, for the exports
+    block, pra = accuracy(cs, holdout, cfg)
+    reason = trust(cs, pra, cfg)
+    out["trusted"] = reason is None
+    out["trust_reason"] = reason
+    out["accuracy"] = block
+    out["outlier_actions"] = [*(actions or []), *({"action": "dropped", **d} for d in cs.dropped_json())]
+    out["sample_poses"] = [int(s["pose_index"]) for s in cs.used]
+    return out, reason
 
 
 def calibration_error(est: SpatialCalibration, truth: SpatialCalibration) -> dict[str, float]:
@@ -103,6 +282,7 @@ class OfflineSolve:
 
     text: str
     warnings: list[str]
+    untrusted: str | None = None  #: why the calibration is not trusted (None: trusted)
 
 
 def solve_offline(out: Path) -> OfflineSolve:
@@ -113,13 +293,19 @@ def solve_offline(out: Path) -> OfflineSolve:
     cfg = parse_config(read_yaml(cfg_path), str(cfg_path))
     path = out / SAMPLES
     samples = read_samples_strict(path)
+    holdout = read_samples_strict(out / HOLDOUT) if (out / HOLDOUT).exists() else []
     try:
-        result = solve_samples(samples, cfg, str(path))
+        cs = solve_campaign(samples, cfg, str(path))
+        calib_json, reason = calibration_json(cs, cfg, holdout, reservo_actions(samples, _failures(out)))
     except CalibrationError as exc:
         raise ConfigError("samples", str(exc), str(path)) from None
-    calib_json = {**result.to_json_dict(), "probe": probe_record(cfg.probe)}
     (out / "calibration.json").write_text(json.dumps(calib_json, indent=2) + "\n")
-    return OfflineSolve(result_text(result, {}), list(result.warnings))
+    return OfflineSolve(result_text(cs.result, {"calibration": calib_json}), list(cs.result.warnings), reason)
+
+
+def _failures(out: Path) -> list[dict[str, Any]]:
+    p = out / FAILURES
+    return read_journal(p)[0] if p.exists() else []
 
 
 def read_samples_strict(path: Path) -> list[dict[str, Any]]:

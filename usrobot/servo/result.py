@@ -37,6 +37,8 @@ class ServoResult:
     held_spread_px: float | None = None
     path_ratio: float | None = None
     extras: dict = field(default_factory=dict)
+    #: P1, P2 of the last frame, when tracked from two separate sections (a next task's ``tracked_px``)
+    tracked_px: np.ndarray | None = None
 
     def summary(self) -> dict:
         """The ``summary.json`` fields."""

@@ -55,13 +55,22 @@ class FeaturesLost(UsrobotError):
     outcome = Outcome.FEATURES_LOST
 
 
+class NumericalFailure(UsrobotError):
+    """The wire estimate or the interaction matrix failed numerically: the task gives up (its pose fails)."""
+
+    outcome = Outcome.NOT_CONVERGED
+    prefix = "numerical failure: "
+
+
 @dataclass(frozen=True)
 class TaskSetup:
     """What one servo task is: the configured law and limits, the calibration it servos with, and its goal.
 
     ``reference_base_R_ee``: the flange orientation the desired rotation is relative to (default: the one at
     the start of the task); ``hold_frames``: frames held after convergence, averaged into the task's sample;
-    ``info``: what the observer is told the task is (``kind``, ``pose_index``, ``n_poses``, ``servo_model``).
+    ``info``: what the observer is told the task is (``kind``, ``pose_index``, ``n_poses``, ``servo_model``);
+    ``tracked_px``: P1, P2 where a previous task left them, tracked from two separate sections, the arm not moved
+    since (without it a single blob at the start is one section, not two fused ones: no servo on it).
     """
 
     servo: ServoConfig
@@ -74,6 +83,7 @@ class TaskSetup:
     reference_base_R_ee: np.ndarray | None = None
     hold_frames: int = 0
     info: Mapping[str, Any] = field(default_factory=dict)
+    tracked_px: np.ndarray | None = None
 
 
 @dataclass
@@ -114,6 +124,8 @@ class LoopState:
     outcome: Outcome | None = None
     message: str = ""
     fault_seen: float | None = None
+    #: the two sections were seen apart (or handed over tracked): only then is one blob two fused sections
+    seen_apart: bool = False
 
 
 def make_estimators(cfg: ServoConfig) -> list[LineEstimator]:
@@ -197,6 +209,9 @@ class ServoTask:
     def run(self) -> ServoResult:
         """Run until converged (and held), or until a stop cause; the robot is stopped on every exit."""
         st = LoopState(t_start=self.clock.now())
+        if self.setup.tracked_px is not None:
+            st.previous = st.last_pts = np.asarray(self.setup.tracked_px, dtype=float)
+            st.seen_apart = True
         self._new_run_state()
         swaps0 = self.identity.swaps
         self.observer.task_started(self._info())
@@ -277,6 +292,12 @@ class ServoTask:
         cfg = self.cfg
         pts_px = np.asarray(res.points_px, dtype=float)
         state = "fused" if res.fused else "separated"
+        if res.n_found >= 2 and not res.fused:
+            st.seen_apart = True
+        elif res.n_found >= 1 and not st.seen_apart:
+            # one blob and the sections never seen apart: one section (the other out of the image or the plane)
+            # for all anyone knows, whatever the extractor calls it; servoing on it makes a false crossing
+            return self._lost(st, res, single=True)
         joined = (
             res.n_found == 1
             and st.last_pts is not None
@@ -286,12 +307,7 @@ class ServoTask:
         if joined:  # one section where two were about to join: full overlap, P1 = P2
             pts_px, state = np.tile(np.nanmean(pts_px, axis=0), (2, 1)), "joined"
         elif res.n_found < 2 and not res.fused:
-            self.identity.reset()
-            st.lost += 1
-            self.robot.stop()
-            if st.lost > cfg.max_lost_frames:
-                raise FeaturesLost(f"wire sections lost for {st.lost} frames (found {res.n_found})")
-            return None
+            return self._lost(st, res)
         st.lost = 0
         base_T_ee = self.robot.pose()
         base_T_probe = base_T_ee @ self.ee_T_probe
@@ -299,10 +315,13 @@ class ServoTask:
         st.previous = st.last_pts = pts_px  # nearest-previous matching (a bounce); crossings: the identity
         pts_m = self.calibration.pixels_to_probe(pts_px, self.center)
         sep_px = float(np.hypot(*(pts_px[0] - pts_px[1])))
-        if sep_px >= ESTIMATE_MIN_SEP_PX:
-            for est, p in zip(self.estimators, points_to_base(pts_m, base_T_probe), strict=True):
-                est.update(p)
-        u_probe = np.stack([est.direction_probe(base_T_probe[:3, :3]) for est in self.estimators])
+        try:
+            if sep_px >= ESTIMATE_MIN_SEP_PX:
+                for est, p in zip(self.estimators, points_to_base(pts_m, base_T_probe), strict=True):
+                    est.update(p)
+            u_probe = np.stack([est.direction_probe(base_T_probe[:3, :3]) for est in self.estimators])
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise NumericalFailure(f"wire estimate: {exc}") from exc
         d = pts_px - self.target_px
         st.err_px = float(np.max(np.hypot(d[:, 0], d[:, 1])))
         return Measurement(
@@ -319,6 +338,23 @@ class ServoTask:
             sep_px=sep_px,
         )
 
+    def _lost(self, st: LoopState, res: PointsResult, single: bool = False) -> None:
+        """A frame without both sections: the arm stopped, the frame counted; ``FeaturesLost`` after
+        ``max_lost_frames`` of them in a row (``single``: one blob, the sections never seen apart)."""
+        self.identity.reset()
+        st.lost += 1
+        self.robot.stop()
+        if st.lost > self.cfg.max_lost_frames:
+            if single:
+                r, c = np.nanmean(np.asarray(res.points_px, dtype=float), axis=0).tolist()
+                raise FeaturesLost(
+                    f"only one wire section is visible (row {r:.0f}, col {c:.0f}) and the two were never seen "
+                    f"apart in {st.lost} frames: not servoing on it; move the probe so that both wire sections "
+                    "are in the image"
+                )
+            raise FeaturesLost(f"wire sections lost for {st.lost} frames (found {res.n_found})")
+        return None
+
     def command(self, m: Measurement, goal: Goal, row: np.ndarray) -> tuple[ServoOutput, np.ndarray]:
         """The law of the frame (translation-only phase or not), its twist through the safety guard, and the
         identity tracker told what was sent. Returns the law's output and the twist sent."""
@@ -329,9 +365,15 @@ class ServoTask:
             # sections this close: which is which is a coin toss and the depth is within tolerance; steer their
             # midpoint only, so a wrong label cannot drive the plane off the crossing
             ctrl_m = np.tile(m.pts_m.mean(axis=0), (2, 1))
-        out = law.step(ctrl_m, goal.desired_m, m.u_probe, m.tu, m.rank)
+        try:
+            out = law.step(ctrl_m, goal.desired_m, m.u_probe, m.tu, m.rank)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise NumericalFailure(f"control law: {exc}") from exc
         cmd = self.robot.command(out.twist_ee, "ee")
-        L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
+        try:
+            L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise NumericalFailure(f"interaction matrix: {exc}") from exc
         self.identity.predict(L, self._W_inv @ cmd, self.period, self.calibration.scales)
         return out, cmd
 
@@ -393,6 +435,7 @@ class ServoTask:
             fault_seen_time_s=st.fault_seen,
             path_ratio=self.stats.path_ratio(),
             extras={"identity_swaps": self.identity.swaps - swaps0},
+            tracked_px=st.last_pts.copy() if st.seen_apart and st.last_pts is not None else None,
         )
         self.hold.fill(result)
         return result

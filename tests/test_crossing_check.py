@@ -1,0 +1,181 @@
+"""Issue 13 points 1 and 2 on fixed simulated labs: no servo and no campaign on a single blob without history
+(with today's extractor, which calls it two fused sections, and with one that calls it one section), and the
+crossing check: a true crossing passes and its sample is moved onto the crossing, a plane off the crossing and a
+single section (the issue's false-crossing lab) fail, the probe goes back where it was."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+from conftest import REPO, apply_edits
+
+from usrobot import geometry as geo
+from usrobot.campaign import runner as runner_mod
+from usrobot.campaign.crossing import CrossingChecker
+from usrobot.cli import main
+from usrobot.config import parse_config, read_yaml
+from usrobot.outcome import Outcome
+from usrobot.runtime import open_devices
+from usrobot.servo import task as task_mod
+from usrobot.servo.result import ServoResult
+from usrobot.servo.task import ServoTask, make_estimators
+from usrobot.sim.world import SimWorldOptions, World
+from usrobot.vision.extract import PointsResult, extract_points
+
+pytestmark = pytest.mark.slow  # fixed simulated labs (about 6 s in all)
+
+#: issue 13's lab: the default world with only the truth changed; one section is below the image at the start
+ISSUE13_TRUTH = {
+    "sx_m_per_px": 9.1e-5,
+    "sy_m_per_px": 1.05e-4,
+    "translation_m": [0.183, 0.012, -0.004],
+    "euler_xyz_deg": [-2.2, 3.1, 1.4],
+}
+
+
+def _data(**edits: Any) -> dict:
+    return apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), edits)
+
+
+def _cfg(data: dict):
+    return parse_config(data, str(REPO / "configs" / "sim.yaml"))
+
+
+def _world(data: dict) -> World:
+    size, c = data["probe"]["image_size_px"], data["probe"]["image_center_px"]
+    return World(SimWorldOptions(**data["sim"]), (size["rows"], size["cols"]), (c["row"], c["col"]))
+
+
+def _held(T: np.ndarray, px: np.ndarray) -> ServoResult:
+    """A servo task's result as if it had converged and held at ``T`` on pixel ``px``."""
+    return ServoResult(Outcome.CONVERGED, "held", True, 1.0, 0.1, 0.1, 10, 0, 0, np.zeros(0), None, None,
+                       held_pixel_rc=np.asarray(px, float), held_base_T_ee=np.asarray(T, float))  # fmt: skip
+
+
+def _at_crossing(data: dict, offset_m: float) -> dict:
+    """``data`` with the start pose moved along the true image normal to ``offset_m`` from the crossing."""
+    w = _world(data)
+    T = w.true_base_T_ee()
+    base_T_probe = w.true_base_T_probe()
+    q = geo.transform_points(geo.inv(base_T_probe), w.crossing_base_m)
+    T[:3, 3] += (q[2] - offset_m) * base_T_probe[:3, 2]
+    data["sim"]["start_pose"]["translation_m"] = T[:3, 3].tolist()
+    return data
+
+
+def _one_section_is_one_section(real):
+    """An extractor as the ``vision`` branch makes it: without history a single blob is one section."""
+
+    def extract(image, previous=None, params=None) -> PointsResult:
+        res = real(image, previous, params)
+        if previous is None and res.fused:
+            pts = np.full((2, 2), np.nan)
+            pts[0] = np.nanmean(res.points_px, axis=0)
+            return dataclasses.replace(res, points_px=pts, n_found=1, fused=False, method="single")
+        return res
+
+    return extract
+
+
+EXTRACTORS = {"fused": extract_points, "single": _one_section_is_one_section(extract_points)}
+
+
+# -- point 1: a single blob without history ----------------------------------------------------------------
+@pytest.mark.parametrize("kind", sorted(EXTRACTORS))
+def test_the_servo_task_does_not_servo_on_a_single_blob_without_history(kind, monkeypatch) -> None:
+    monkeypatch.setattr(task_mod, "extract_points", EXTRACTORS[kind])
+    cfg = _cfg(_data(**{"sim.truth": ISSUE13_TRUTH}))
+    with open_devices(cfg) as dev:
+        res = ServoTask.from_config(cfg, dev).run()
+        sent = [tw for _, tw, _ in dev.robot.driver.command_log]
+    assert res.reason is Outcome.FEATURES_LOST and not res.converged
+    assert "only one wire section is visible (row" in res.message and "never seen apart" in res.message
+    assert not any(np.any(tw) for tw in sent)  # the arm was never commanded to move
+
+
+@pytest.mark.parametrize("kind", sorted(EXTRACTORS))
+def test_a_campaign_with_one_section_in_view_stops_before_any_pose(kind, tmp_path, monkeypatch, capsys) -> None:
+    """The issue's lab: exit 1, one line saying what is wrong and what to do, nothing moved, nothing recorded."""
+    monkeypatch.setattr(runner_mod, "extract_points", EXTRACTORS[kind])
+    path = tmp_path / "lab.yaml"
+    path.write_text(yaml.safe_dump(_data(**{"sim.truth": ISSUE13_TRUTH})))
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "only one wire section is visible at the start pose (row " in err
+    assert "move the probe so that both wire sections are in the image" in err
+    assert not (tmp_path / "out" / "samples.jsonl").read_text().strip()
+
+
+def test_a_campaign_with_no_section_in_view_says_so(tmp_path, capsys) -> None:
+    data = _data()
+    data["sim"]["phantom"]["crossing_m"][1] += 0.2  # 20 cm to the side: no wire in the image
+    path = tmp_path / "lab.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "no wire section is visible at the start pose: move the probe over the phantom" in err
+
+
+# -- point 2: the crossing check ---------------------------------------------------------------------------
+def _check(data: dict, held_px: np.ndarray | None = None):
+    """Run the check at the sim's start pose (held there, on ``held_px``; default the sections' true midpoint)
+    with the true calibration and the config's wire priors; returns the check, the world and the poses."""
+    cfg = _cfg(data)
+    truth = cfg.sim.truth
+    servo = cfg.campaign.servo_for_poses(cfg.servo)
+    with open_devices(cfg) as dev:
+        world = dev.context.service(World)
+        T0 = dev.robot.pose()
+        px = world.line_pixels()[:2].mean(axis=0) if held_px is None else held_px
+        checker = CrossingChecker(cfg.campaign.crossing_check, cfg.vision, cfg.probe.center_rc())
+        check = checker.check(dev, truth, make_estimators(servo), _held(T0, px), servo)
+        T_end = dev.robot.pose()
+    return check, world, T0, T_end
+
+
+@pytest.mark.parametrize("offset_um", [0.0, 40.0, -70.0])
+def test_a_true_crossing_passes_and_its_sample_is_moved_onto_the_crossing(offset_um) -> None:
+    """Held like the servo holds it (the plane a few tens of um off the crossing inside the fusion deadband, the
+    pixel on the sections' midpoint): the check passes, and its sample has the plane through the crossing and
+    the crossing's own pixel, where eq. (2) wants them."""
+    check, world, T0, _ = _check(_at_crossing(_data(), offset_um * 1e-6))
+    assert check.ok, check.message
+    rec = check.record
+    assert rec["plane_offset_mm"] * 1e3 == pytest.approx(offset_um, abs=5.0)
+    assert rec["held_separation_px"] < 1.0 and rec["held_midpoint_gap_px"] < 0.2
+    assert rec["direction_error_deg"] < 45 and 0.2 < rec["rate_ratio"] < 5
+    assert min(rec["separation_px"]) > 12  # the sections were apart at both ends
+    assert 1.0 <= rec["step_mm"] <= 4.0
+    json.dumps(rec)  # journaled as is
+    q = geo.transform_points(geo.inv(check.base_T_ee @ world.ee_T_probe), world.crossing_base_m)
+    assert abs(q[2]) < 15e-6  # the corrected pose: the plane holds the crossing (held: up to 70 um off)
+    crossing_px = world.truth.probe_to_pixels(q[None, :2], world.image_center_rc)[0]
+    assert np.linalg.norm(check.pixel_rc - crossing_px) < 0.08  # the extractor's noise (0.03 px per section)
+    # the pose moved only along the normal, its orientation the held one
+    assert np.linalg.norm(geo.theta_u(T0[:3, :3].T @ check.base_T_ee[:3, :3])) < 1e-6
+
+
+def test_a_plane_off_the_crossing_fails_and_the_probe_goes_back() -> None:
+    """1 mm off the crossing the sections are apart; holding their midpoint is not a sample."""
+    check, _, T0, T_end = _check(_at_crossing(_data(), 1e-3))
+    assert not check.ok and check.returned
+    assert "at the held pose the sections are" in check.message or "do not change sides" in check.message
+    assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-4
+
+
+def test_the_issue_false_crossing_fails_the_check() -> None:
+    """Issue 13's pose 0: one section in view, the plane 8 mm from the crossing, the servo 'converged' on it
+    (as it did before point 1): the step either way never splits the blob."""
+    data = _data(**{"sim.truth": ISSUE13_TRUTH})
+    world = _world(data)
+    px = world.line_pixels()[:2]
+    visible = px[np.flatnonzero(np.all(np.isfinite(px), axis=1) & (px[:, 0] < 575))[0]]
+    check, _, T0, T_end = _check(data, held_px=visible)
+    assert not check.ok and check.returned
+    assert "one blob, not two separate sections" in check.message and "+4.00 mm" in check.message
+    assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-4
