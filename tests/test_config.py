@@ -323,3 +323,23 @@ def test_worlds_are_found_by_name_like_drivers() -> None:
     assert cfg.sim.can_drives is not None and cfg.sim.can_drives.channel == cfg.drivers["robot"].options.channel
     hw = load_config(REPO / "configs" / "can_arm_v4l2.yaml")
     assert hw.world is None and hw.sim is None
+
+
+def test_campaign_trust_keys() -> None:
+    """Issue 13's keys: defaults, and the errors that name them."""
+    cfg = parse_config(minimal(), "lab.yaml")
+    c = cfg.campaign
+    assert c.holdout_poses == 5 and c.max_residual_rms_m == 0.0005 and c.crossing_check.enabled
+    assert c.crossing_check.min_step_m <= c.crossing_check.max_step_m and c.crossing_check.correct
+    listed = [{"target_px": {"row": 100 + i, "col": 100}, "holdout": i < 3} for i in range(8)]
+    for campaign, key in (
+        ({"poses": listed}, "campaign.poses"),  # 5 poses left to solve on
+        ({"crossing_check": {"min_step_m": 0.003, "max_step_m": 0.002}}, "campaign.crossing_check"),
+        ({"max_residual_rms_m": 0}, "campaign.max_residual_rms_m"),
+        ({"holdout_poses": -1}, "campaign.holdout_poses"),
+    ):
+        data = minimal()
+        data["campaign"] = campaign
+        with pytest.raises(ConfigError) as info:
+            parse_config(data, "lab.yaml")
+        assert info.value.key_path.startswith(key), info.value.key_path

@@ -143,7 +143,7 @@ def test_a_true_crossing_passes_and_its_sample_is_moved_onto_the_crossing(offset
     """Held like the servo holds it (the plane a few tens of um off the crossing inside the fusion deadband, the
     pixel on the sections' midpoint): the check passes, and its sample has the plane through the crossing and
     the crossing's own pixel, where eq. (2) wants them."""
-    check, world, T0, _ = _check(_at_crossing(_data(), offset_um * 1e-6))
+    check, world, T0, T_end = _check(_at_crossing(_data(), offset_um * 1e-6))
     assert check.ok, check.message
     rec = check.record
     assert rec["plane_offset_mm"] * 1e3 == pytest.approx(offset_um, abs=5.0)
@@ -156,16 +156,17 @@ def test_a_true_crossing_passes_and_its_sample_is_moved_onto_the_crossing(offset
     assert abs(q[2]) < 15e-6  # the corrected pose: the plane holds the crossing (held: up to 70 um off)
     crossing_px = world.truth.probe_to_pixels(q[None, :2], world.image_center_rc)[0]
     assert np.linalg.norm(check.pixel_rc - crossing_px) < 0.08  # the extractor's noise (0.03 px per section)
-    # the pose moved only along the normal, its orientation the held one
+    # the pose moved only along the normal, its orientation the held one; the probe ended there
     assert np.linalg.norm(geo.theta_u(T0[:3, :3].T @ check.base_T_ee[:3, :3])) < 1e-6
+    assert np.linalg.norm(T_end[:3, 3] - check.base_T_ee[:3, 3]) < 3e-5
 
 
 def test_a_plane_off_the_crossing_fails_and_the_probe_goes_back() -> None:
     """1 mm off the crossing the sections are apart; holding their midpoint is not a sample."""
     check, _, T0, T_end = _check(_at_crossing(_data(), 1e-3))
-    assert not check.ok and check.returned
+    assert not check.ok
     assert "at the held pose the sections are" in check.message or "do not change sides" in check.message
-    assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-4
+    assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-5
 
 
 def test_the_issue_false_crossing_fails_the_check() -> None:
@@ -176,6 +177,6 @@ def test_the_issue_false_crossing_fails_the_check() -> None:
     px = world.line_pixels()[:2]
     visible = px[np.flatnonzero(np.all(np.isfinite(px), axis=1) & (px[:, 0] < 575))[0]]
     check, _, T0, T_end = _check(data, held_px=visible)
-    assert not check.ok and check.returned
+    assert not check.ok
     assert "one blob, not two separate sections" in check.message and "+4.00 mm" in check.message
-    assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-4
+    assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-5

@@ -65,3 +65,16 @@ def test_compare_and_classify() -> None:
     stats = worlds.z_stats([ok, ok])
     assert stats["tx_m"]["mean"] == pytest.approx(3.0) and stats["tx_m"]["rms"] == pytest.approx(3.0)
     assert math.isnan(worlds.z_stats([])["tx_m"]["mean"])
+
+
+@pytest.mark.slow
+def test_a_drawn_lab_with_a_hidden_section_is_refused_with_what_to_do(base, tmp_path) -> None:
+    """Lab 2 of seed 1 (a section outside the image at the start pose), run as the benchmark runs it (its own
+    ``usrobot run`` process): refused before any pose with a message a user can act on, nothing recorded."""
+    rng = np.random.default_rng(1)
+    labs = [worlds.lab_config(base, worlds.draw_lab(rng, base)) for _ in range(3)]
+    assert worlds.start_view(labs[2])["sections_in_view"] == 1
+    rec = worlds.run_lab(2, labs[2], tmp_path / "lab", timeout_s=120)
+    assert rec["outcome"] == "refused" and rec["exit_code"] == 1 and rec["n_samples"] == 0
+    assert "only one wire section is visible at the start pose" in rec["message"]
+    assert "move the probe so that both wire sections are in the image" in rec["message"]

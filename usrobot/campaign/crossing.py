@@ -24,8 +24,10 @@ The check (``check_crossing``), after the servo task has converged and held:
    else the held pose and pixel.
 
 Every motion goes through the safety guard (``dev.robot.command`` per frame, ``stop`` on every way out); the
-envelope is the campaign's (no new reference is declared). The probe ends at ``-h``, where the sections are
-apart: the next pose's servo task starts from two separate sections.
+envelope is the campaign's (no new reference is declared). The probe ends on the crossing (passed, corrected) or
+at the held pose: the sections fused as the servo task left them tracked, and the next pose's task starts from
+there with that history (starting from two separate sections made the next approach fuse them in fast motion,
+where the tracking lost one).
 """
 
 from __future__ import annotations
@@ -56,6 +58,8 @@ MEASURE_FRAMES = 2
 #: or ``STEP_TIMEOUT_S``.
 STEP_GAIN_PER_PERIOD = 0.8
 STEP_TOLERANCE_M = 2e-4
+#: The way back (onto the crossing, or to the held pose) ends this close (m): the sections one blob again.
+RETURN_TOLERANCE_M = 2e-5
 STEP_TIMEOUT_S = 3.0
 #: At ``+h`` still one blob: the step grows by this factor (up to ``max_step_m``) before that counts as a failure.
 STEP_GROWTH = 1.6
@@ -76,17 +80,13 @@ MIN_UZ = 1e-3
 @dataclass
 class CrossingCheck:
     """What the check found: ``ok`` and why not (``message``), the sample to record (``base_T_ee``,
-    ``pixel_rc``), the figures journaled with it (``record``), where the sections were at the last end
-    (``end_points_px``, ordered P1, P2: the next task's history), and whether the probe went back to the held
-    pose (``returned``, after a failure)."""
+    ``pixel_rc``) and the figures journaled with it (``record``)."""
 
     ok: bool
     message: str
     record: dict[str, Any] = field(default_factory=dict)
     base_T_ee: np.ndarray | None = None
     pixel_rc: np.ndarray | None = None
-    end_points_px: np.ndarray | None = None
-    returned: bool = False
 
 
 @dataclass(frozen=True)
@@ -183,8 +183,9 @@ class CrossingChecker:
     ) -> CrossingCheck:
         """Step along the image normal either way from the pose ``res`` held (servoed with ``calibration`` and
         ``servo``'s tolerance) and judge. At ``+h`` a single blob makes the step grow (``STEP_GROWTH``, up to
-        ``max_step_m``) before it counts as a failure. A failed check brings the probe back to the held pose
-        (``CrossingCheck.returned``); a passed one is kept (class docstring)."""
+        ``max_step_m``) before it counts as a failure. The probe then goes back: onto the crossing the check
+        measured (passed) or to the held pose (failed), where the sections are one blob again, as the servo task
+        left them tracked (the next task starts from there). A passed check is kept (class docstring)."""
         cfg, clock = self.cfg, dev.clock
         t0 = clock.now()
         T0 = np.asarray(res.held_base_T_ee, dtype=float)
@@ -203,7 +204,7 @@ class CrossingChecker:
         problem = ""
         for sign in (1.0, -1.0):
             while True:
-                reached = _step(dev, frames, T0, R_probe[:, 2], sign * h)
+                reached = _step(dev, frames, T0, T0[:3, 3] + sign * h * R_probe[:, 2])
                 end = _measure(dev, frames, self.vision, m0, m0 + sign * h * rates)
                 if not reached and not end.problem:
                     end.problem = f"the step did not reach {sign * h * 1e3:+.2f} mm within {STEP_TIMEOUT_S:g} s"
@@ -222,9 +223,8 @@ class CrossingChecker:
             check = CrossingCheck(False, problem, record)
         if check.ok:
             self._learn(ends, calibration, estimators)
-        else:
-            _step(dev, frames, T0, R_probe[:, 2], 0.0)  # back where the servo task left the sections tracked
-            check.returned, check.end_points_px = True, None
+        back = check.base_T_ee if check.ok and cfg.correct else T0
+        _step(dev, frames, T0, back[:3, 3], RETURN_TOLERANCE_M)
         record["time_s"] = clock.now() - t0
         return check
 
@@ -237,12 +237,13 @@ class CrossingChecker:
                 est.update(p)
 
 
-def _step(dev: Devices, frames: _Frames, T0: np.ndarray, normal: np.ndarray, z: float) -> bool:
-    """Translate the flange to ``z`` along ``normal`` from ``T0`` (orientation held), one command per frame
-    through the guard; stopped on every way out. False when not there within ``STEP_TIMEOUT_S``."""
+def _step(
+    dev: Devices, frames: _Frames, T0: np.ndarray, target: np.ndarray, tolerance_m: float = STEP_TOLERANCE_M
+) -> bool:
+    """Translate the flange to ``target`` (base frame) with ``T0``'s orientation, one command per frame through
+    the guard; stopped on every way out. False when not there within ``STEP_TIMEOUT_S``."""
     robot, clock = dev.robot, dev.clock
     gain = STEP_GAIN_PER_PERIOD / dev.source.frame_period_s
-    target = T0[:3, 3] + z * normal
     t_end = clock.now() + STEP_TIMEOUT_S
     try:
         while True:
@@ -250,7 +251,7 @@ def _step(dev: Devices, frames: _Frames, T0: np.ndarray, normal: np.ndarray, z: 
                 continue
             T = robot.pose()
             err = target - T[:3, 3]
-            if float(np.linalg.norm(err)) < STEP_TOLERANCE_M:
+            if float(np.linalg.norm(err)) < tolerance_m:
                 return True
             if clock.now() > t_end:
                 return False
@@ -343,7 +344,7 @@ def _judge(
         fail = (f"the held pixel is {held_gap:.2f} px from the sections' midpoint interpolated there (limit "
                 f"{tolerance_px:g} px): the blob held is not the two sections")
     if fail:
-        return CrossingCheck(False, f"crossing check: {fail}", record, end_points_px=Pm)
+        return CrossingCheck(False, f"crossing check: {fail}", record)
     if correct:
         pixel = mid_m + lam * (mid_p - mid_m)
         T = average_pose([plus.base_T_ee, minus.base_T_ee])
@@ -351,4 +352,4 @@ def _judge(
     else:
         pixel, T = m0, T0
     record["corrected"] = correct
-    return CrossingCheck(True, "", record, T, pixel, Pm)
+    return CrossingCheck(True, "", record, T, pixel)

@@ -290,7 +290,7 @@ class CampaignRun:
             return replace(res, reason=outcome, message=f"crossing check: {msg}", converged=False), None
         finally:
             self.check_time_s += dev.clock.now() - t0
-        self.tracked = res.tracked_px if check.returned else check.end_points_px
+        self.tracked = res.tracked_px  # the check ends where the task left the sections (or on the crossing)
         if not check.ok:
             res = replace(res, reason=Outcome.SAMPLE_REJECTED, message=check.message, converged=False)
         return res, check

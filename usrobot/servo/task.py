@@ -302,7 +302,7 @@ class ServoTask:
             res.n_found == 1
             and st.last_pts is not None
             and float(np.hypot(*(st.last_pts[0] - st.last_pts[1]))) <= JOINED_THRESHOLDS * cfg.rank3_threshold_px
-            and np.all(np.isfinite(pts_px[0]))
+            and bool(np.isfinite(pts_px).all(axis=1).any())  # the extractor puts a lone section in either row
         )
         if joined:  # one section where two were about to join: full overlap, P1 = P2
             pts_px, state = np.tile(np.nanmean(pts_px, axis=0), (2, 1)), "joined"
