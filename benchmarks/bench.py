@@ -379,6 +379,7 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
     process_wall = time.perf_counter() - t0
     child = json.loads(res_path.read_text()) if res_path.exists() else {}
     samples, failures = _journal(out / "samples.jsonl"), _journal(out / "failures.jsonl")
+    samples += _journal(out / "holdout.jsonl")  # the validation poses are poses too
     summary_path = out / "campaign_summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     stderr_tail = [ln for ln in proc.stderr.splitlines() if ln.strip()][-3:]
@@ -405,6 +406,8 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
         "pose_error_rise_px_median": statistics.median(rises) if rises else None,
         "pose_error_rise_px_max": max(rises) if rises else None,
         "error_vs_truth": summary.get("error_vs_truth"),
+        "crossing_check": summary.get("crossing_check"),
+        "trusted": (summary.get("calibration") or {}).get("trusted"),
         "peak_rss_mb": child.get("peak_rss_mb", resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024),
         "rss_after_imports_mb": child.get("rss_after_imports_mb"),
         "stderr_tail": stderr_tail if proc.returncode else [],
@@ -579,6 +582,9 @@ def report(res: dict[str, Any]) -> str:
                 f"max {_f(camp['pose_converge_s_max'], '.1f')} s robot time (target each <= {TARGET_CONVERGE_S:g} s: "
                 f"{_verdict(camp['poses_over_target_s'] == 0 and camp['poses_failed'] == 0)}, "
                 f"{camp['poses_over_target_s']} over)",
+                f"  crossing check per pose (in the robot time below): "
+                f"{_f((camp.get('crossing_check') or {}).get('robot_time_s_per_pose'), '.2f')} s; calibration "
+                f"trusted: {camp.get('trusted')}",
                 f"  overshoot: visual error rise above its running minimum, per pose median "
                 f"{_f(camp['pose_error_rise_px_median'], '.1f')} px, "
                 f"max {_f(camp['pose_error_rise_px_max'], '.1f')} px",

@@ -228,8 +228,28 @@ def run_lab(index: int | str, cfg: dict[str, Any], lab_dir: Path, timeout_s: flo
         summ = json.loads(summary_path.read_text())
         rec["poses_robot_s"] = summ.get("campaign_simulated_time_s")
         rec["crossing_check"] = summ.get("crossing_check")
+    rec["held_solve"] = held_solve(cfg, samples)
     rec["outcome"] = classify(rec)
     return rec
+
+
+def held_solve(cfg: dict[str, Any], samples: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The same campaign solved on the samples as the servo held them (``held``: the sections' midpoint, the
+    plane a few tens of um off the crossing) instead of the crossing the check measured: what the correction
+    of the samples is worth, on the same poses (None when the samples were not corrected)."""
+    if not samples or not all("held" in s for s in samples):
+        return None
+    from usrobot.campaign.solve import solve_campaign
+    from usrobot.config import parse_config
+
+    held = [{**s, "base_T_ee": s["held"]["base_T_ee"], "pixel": s["held"]["pixel"]} for s in samples]
+    try:
+        res = solve_campaign(held, parse_config(cfg, "lab.yaml")).result
+    except Exception as exc:  # a figure of the benchmark, never its end
+        return {"failed": f"{type(exc).__name__}: {exc}"}
+    out = compare(res.to_json_dict(), SpatialCalibration(**cfg["sim"]["truth"]))
+    out["warnings"] = list(res.warnings)
+    return out
 
 
 def _message(code: int | None, stderr: str, timeout_s: float) -> str:
@@ -353,6 +373,7 @@ def summarize(labs: list[dict[str, Any]]) -> dict[str, Any]:
     exit0 = [r for r in labs if r["exit_code"] == 0 and r.get("z")]
     worst = {k: max((r["error"][k] for r in ok), default=math.nan) for k in TOLERANCE}
     warned = [r["lab"] for r in labs if r["exit_code"] == 0 and r.get("solver_warnings")]
+    held = [r["held_solve"] for r in ok if r.get("held_solve") and "error" in r["held_solve"]]
     return {
         "labs": len(labs),
         "tally": tally,
@@ -361,6 +382,11 @@ def summarize(labs: list[dict[str, Any]]) -> dict[str, Any]:
         "z_accurate": z_stats(ok),
         "z_exit0": z_stats(exit0),
         "worst_error_accurate": worst,
+        "held_samples": {  # the same accurate labs solved on the held samples (not corrected onto the crossing)
+            "labs": len(held),
+            "z": z_stats(held),
+            "worst_error": {k: max((h["error"][k] for h in held), default=math.nan) for k in TOLERANCE},
+        },
         "point6_met": bool(
             ok
             and all(abs(s["mean"]) <= Z_MEAN_MAX and s["rms"] <= Z_RMS_MAX for s in z_stats(ok).values())
@@ -408,6 +434,22 @@ def markdown(result: dict[str, Any]) -> str:
             f"| {k} | {a['n']} | {_fmt(a['mean'], '+.2f')} | {_fmt(a['rms'], '.2f')} | {_fmt(a['max_abs'], '.2f')} "
             f"| {e['n']} | {_fmt(e['mean'], '+.2f')} | {_fmt(e['rms'], '.2f')} |"
         )
+    h = s.get("held_samples") or {}
+    if h.get("labs"):
+        hz, hw = h["z"], h["worst_error"]
+        lines += [
+            "",
+            f"the same {h['labs']} labs solved on the held samples (the sections' midpoint where the servo held "
+            "them) instead of the crossing the check measured:",
+            "",
+            "| parameter | mean | RMS | max abs |",
+            "|---|---|---|---|",
+            *(f"| {k} | {_fmt(hz[k]['mean'], '+.2f')} | {_fmt(hz[k]['rms'], '.2f')} | {_fmt(hz[k]['max_abs'], '.2f')} |"
+              for k in PARAMS),
+            "",
+            f"worst error, held samples: translation {_fmt(hw['translation_mm'])} mm, rotation "
+            f"{_fmt(hw['rotation_deg'])} deg, Sx {_fmt(hw['sx_percent'])} %, Sy {_fmt(hw['sy_percent'])} %",
+        ]  # fmt: skip
     w = s["worst_error_accurate"]
     for name, r in result.get("named", {}).items():
         e = r.get("error") or {}
@@ -483,6 +525,19 @@ def run_worlds(
     return result
 
 
+def rescore(out: Path) -> dict[str, Any]:
+    """Recompute the held-sample solves and the summary of a finished run's ``worlds.json`` (nothing is run)."""
+    result = json.loads((out / "worlds.json").read_text())
+    for r in result["labs"]:
+        d = out / (f"lab_{r['lab']:03d}" if isinstance(r["lab"], int) else f"lab_{r['lab']}")
+        cfg = yaml.safe_load((d / "lab.yaml").read_text())
+        r["held_solve"] = held_solve(cfg, _journal(d / "run" / "samples.jsonl"))
+    result["summary"] = summarize([r for r in result["labs"] if isinstance(r["lab"], int)])
+    (out / "worlds.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
+    (out / "worlds.md").write_text(markdown(result))
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line: run the benchmark, print the markdown; exit 1 when a lab is silently wrong or crashed."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -493,7 +548,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds before a lab's process is killed")
     ap.add_argument("--only", type=int, nargs="+", help="run only these lab indices (of the same draw)")
     ap.add_argument("--no-named", action="store_true", help="skip the named labs (NAMED_LABS)")
+    ap.add_argument("--rescore", action="store_true", help="recompute the figures of --out's labs without running")
     args = ap.parse_args(argv)
+    if args.rescore:
+        result = rescore(args.out)
+        print(markdown(result))
+        return 0
     if args.count < 1 or args.jobs < 1:
         ap.error("--count and --jobs must be >= 1")
     result = run_worlds(

@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import yaml
 
-from usrobot.calibration import CalibrationError
+from usrobot import geometry as geo
+from usrobot.calibration import CalibrationError, reconstruct_points
 from usrobot.campaign.crossing import CrossingCheck, CrossingChecker
 from usrobot.campaign.plan import PlannedPose, plan_poses
 from usrobot.campaign.results import CampaignOutcome, result_text
@@ -52,6 +53,10 @@ log = logging.getLogger(__name__)
 
 #: Frames read at the start (no tracking history); most of them must show two separate sections.
 START_FRAMES = 3
+#: A pose whose servoed end would put the probe origin farther than this fraction of the envelope's sphere from
+#: the start is not servoed (the servo's path to it may overshoot the end; measured on the worlds benchmark: the
+#: poses that reached 72 mm of an 80 mm sphere got there, one predicted beyond it ended a campaign at exit 5).
+REACH_FRACTION = 0.95
 #: Which ``safety:`` key each envelope violation comes from (by its message).
 ENVELOPE_KEYS = (
     ("from its start", "safety.max_workspace_radius_m"),
@@ -272,7 +277,11 @@ class CampaignRun:
         model: ServoModel,
     ) -> tuple[ServoResult, CrossingCheck | None]:
         """One pose's servo task, then (converged) its crossing check; a failed check makes the result a
-        ``sample_rejected`` failure, a stop cause during the check ends it with that cause."""
+        ``sample_rejected`` failure, a stop cause during the check ends it with that cause. A pose out of the
+        envelope's reach (``out_of_reach``) is not servoed."""
+        far = self.out_of_reach(pose, start, model)
+        if far is not None:
+            return _not_servoed(far), None
         res = self.servo_pose(dev, pose, start, servo, estimators, model)
         self.tracked = res.tracked_px
         cc = self.cfg.campaign.crossing_check
@@ -294,6 +303,33 @@ class CampaignRun:
         if not check.ok:
             res = replace(res, reason=Outcome.SAMPLE_REJECTED, message=check.message, converged=False)
         return res, check
+
+    def out_of_reach(self, pose: PlannedPose, start: np.ndarray, model: ServoModel) -> str | None:
+        """Why the pose is not to be servoed, or None: with the crossing where the last sample puts it (through
+        the servo's calibration), the pose's target pixel and orientation put the probe origin the envelope
+        checks farther than ``REACH_FRACTION`` of ``safety.max_workspace_radius_m`` from the campaign's start.
+        Servoing it would end the campaign at the envelope (exit 5); skipped, it is one failed pose."""
+        radius = self.cfg.safety.max_workspace_radius_m
+        if radius is None or not self.samples:
+            return None
+        cal, center = model.calibration, np.asarray(self.cfg.probe.center_rc())
+        last = self.samples[-1]
+        px = np.array([[last["pixel"]["row"], last["pixel"]["col"]]])
+        crossing = reconstruct_points(cal, np.asarray(last["base_T_ee"]), px, center)[0]
+        ee_T_probe = cal.ee_T_probe()
+        R = start[:3, :3] @ ee_T_probe[:3, :3] @ geo.rotation_from_theta_u(np.deg2rad(pose.theta_u_deg)).T
+        xy = cal.pixels_to_probe(pose.target_px[None, :], center)[0]
+        base_T_ee = geo.make_T(R, crossing - R @ np.array([xy[0], xy[1], 0.0])) @ geo.inv(ee_T_probe)
+        envelope = self.cfg.probe.initial_calibration.ee_T_probe()
+        d = float(np.linalg.norm((base_T_ee @ envelope)[:3, 3] - (start @ envelope)[:3, 3]))
+        if d <= REACH_FRACTION * radius:
+            return None
+        return (
+            f"out of reach: at its target (row {pose.target_px[0]:.0f}, col {pose.target_px[1]:.0f}) and tilt the "
+            f"probe would be {d * 1e3:.0f} mm from the campaign's start, over {REACH_FRACTION:.0%} of "
+            f"safety.max_workspace_radius_m ({radius * 1e3:.0f} mm); not servoed (start with the crossing nearer "
+            "the middle of the image to reach every pose)"
+        )
 
     def servo_pose(
         self,
@@ -510,6 +546,12 @@ class CampaignRun:
         records = [*self.samples, *self.holdout, *self.failure_records]
         write_report(out, cfg, result, cs.used, verification, validation, extras, records)
         return extras, result_text(result, extras), untrusted
+
+
+def _not_servoed(message: str) -> ServoResult:
+    """The result of a pose skipped before any motion."""
+    return ServoResult(Outcome.NOT_CONVERGED, message, False, None, math.inf, math.inf, 0, 0, 0, np.zeros(0),
+                       None, None)  # fmt: skip
 
 
 def crossing_summary(
