@@ -306,12 +306,13 @@ class CampaignRun:
 
     def out_of_reach(self, pose: PlannedPose, start: np.ndarray, model: ServoModel) -> str | None:
         """Why the pose is not to be servoed, or None: with the crossing where the last sample puts it (through
-        the servo's calibration), the pose's target pixel and orientation put the probe origin the envelope
-        checks farther than ``REACH_FRACTION`` of ``safety.max_workspace_radius_m`` from the campaign's start.
-        Servoing it would end the campaign at the envelope (exit 5); skipped, it is one failed pose."""
+        the servo's calibration, once it is a solved one), the pose's target pixel and orientation put the probe
+        origin the envelope checks farther than ``REACH_FRACTION`` of ``safety.max_workspace_radius_m`` from the
+        campaign's start. Servoing it would end the campaign at the envelope (exit 5); skipped, it is one failed
+        pose."""
         radius = self.cfg.safety.max_workspace_radius_m
-        if radius is None or not self.samples:
-            return None
+        if radius is None or not self.samples or model.n_samples == 0:
+            return None  # on the configured (rough) calibration the prediction is off by up to 25 mm
         cal, center = model.calibration, np.asarray(self.cfg.probe.center_rc())
         last = self.samples[-1]
         px = np.array([[last["pixel"]["row"], last["pixel"]["col"]]])
