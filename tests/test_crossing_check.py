@@ -109,6 +109,7 @@ def test_a_campaign_with_one_section_in_view_stops_before_any_pose(kind, tmp_pat
     assert "only one wire section is visible at the start pose (row " in err
     assert "move the probe so that both wire sections are in the image" in err
     assert not (tmp_path / "out" / "samples.jsonl").read_text().strip()
+    assert not (tmp_path / "out" / "start.json").exists()  # a resume after moving the probe starts from there
 
 
 def test_a_campaign_with_no_section_in_view_says_so(tmp_path, capsys) -> None:

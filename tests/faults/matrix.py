@@ -177,9 +177,15 @@ def run_campaign(fault: Fault | None, out: Path, at_s: float = 0.0, d: dict[str,
     return measure(row, fault, run)
 
 
+#: Simulated s between the first pose's convergence and the start of the second: its hold and its crossing
+#: check (about 1.2 s on the base config; ``usrobot/campaign/crossing.py``), rounded up.
+FIRST_POSE_AFTER_CONVERGED_S = 1.5
+
+
 def campaign_fault_time(servo_baseline: Row) -> float:
-    """During the campaign's second pose: 1 simulated s after its first pose (the servo task) converged."""
-    return float(servo_baseline.extra["summary"]["time_to_converge_s"]) + 1.0
+    """During the campaign's second pose: 1 simulated s into it, after the first pose (the servo task)
+    converged, held and passed its crossing check."""
+    return float(servo_baseline.extra["summary"]["time_to_converge_s"]) + FIRST_POSE_AFTER_CONVERGED_S + 1.0
 
 
 def recovered_campaign(out: Path) -> tuple[Row, dict[str, Row]]:

@@ -126,7 +126,7 @@ class _Frames:
             self.lost += 1
             self.dev.robot.stop()
             if self.lost > self.max_lost:
-                raise ImageSourceError(f"image lost for {self.lost} frames during the crossing check: {exc}") from exc
+                raise ImageSourceError(f"image lost for {self.lost} frames: {exc}") from exc
             return None
         self.lost = 0
         return frame.image

@@ -187,15 +187,15 @@ class CampaignRun:
             StopOnInterrupt(dev) as interrupt,
         ):
             self.journals = {"samples": jr, "failures": jf, "holdout": jh}
-            start = start_pose(self.out, dev.robot.pose)
-            dev.robot.set_reference(start)  # the safety envelope's sphere and tilt: around the campaign's start
             pose_servo = self.cfg.campaign.servo_for_poses(self.cfg.servo)
             estimators = make_estimators(pose_servo)
             model = ServoModel(self.cfg.probe.initial_calibration)
             self._refine(model)  # a resumed campaign servos with what its samples already tell
             if self.todo:
-                self.check_start(dev)
+                self.check_start(dev)  # before start.json: a refused start leaves no reference behind
             if self.outcome is Outcome.COMPLETED:
+                start = start_pose(self.out, dev.robot.pose)
+                dev.robot.set_reference(start)  # the safety envelope's sphere and tilt: around the campaign's start
                 self.run_poses(dev, start, pose_servo, estimators, model)
             timing = {
                 "campaign_simulated_time_s": dev.clock.now() if dev.clock.simulated else None,
