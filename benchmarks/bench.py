@@ -12,7 +12,11 @@ it lives in the checkout, not in the installed package; ``usrobot bench`` and ``
   and monitor off with a process taking a third of a core (the control: CPU contention alone)
   (``benchmarks/bench_monitor.py``; Chromium where it is installed; ``--quick``: one round, the Python client).
 
+- on request only (``--only worlds``): the worlds benchmark (``benchmarks/worlds.py``), the default campaign in
+  ``--count`` simulated labs it has never seen, ``--jobs`` at a time; its JSON and markdown in ``--worlds-out``.
+
     usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N] [--monitor-rounds N] [--only SECTION ...]
+    usrobot bench --only worlds [--count N] [--jobs J] [--seed S] [--worlds-out DIR]
 """
 
 from __future__ import annotations
@@ -380,6 +384,7 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
     process_wall = time.perf_counter() - t0
     child = json.loads(res_path.read_text()) if res_path.exists() else {}
     samples, failures = _journal(out / "samples.jsonl"), _journal(out / "failures.jsonl")
+    samples += _journal(out / "holdout.jsonl")  # the validation poses are poses too
     summary_path = out / "campaign_summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     stderr_tail = [ln for ln in proc.stderr.splitlines() if ln.strip()][-3:]
@@ -406,6 +411,8 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
         "pose_error_rise_px_median": statistics.median(rises) if rises else None,
         "pose_error_rise_px_max": max(rises) if rises else None,
         "error_vs_truth": summary.get("error_vs_truth"),
+        "crossing_check": summary.get("crossing_check"),
+        "trusted": (summary.get("calibration") or {}).get("trusted"),
         "peak_rss_mb": child.get("peak_rss_mb", resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024),
         "rss_after_imports_mb": child.get("rss_after_imports_mb"),
         "stderr_tail": stderr_tail if proc.returncode else [],
@@ -580,6 +587,9 @@ def report(res: dict[str, Any]) -> str:
                 f"max {_f(camp['pose_converge_s_max'], '.1f')} s robot time (target each <= {TARGET_CONVERGE_S:g} s: "
                 f"{_verdict(camp['poses_over_target_s'] == 0 and camp['poses_failed'] == 0)}, "
                 f"{camp['poses_over_target_s']} over)",
+                f"  crossing check per pose (in the robot time below): "
+                f"{_f((camp.get('crossing_check') or {}).get('robot_time_s_per_pose'), '.2f')} s; calibration "
+                f"trusted: {camp.get('trusted')}",
                 f"  overshoot: visual error rise above its running minimum, per pose median "
                 f"{_f(camp['pose_error_rise_px_median'], '.1f')} px, "
                 f"max {_f(camp['pose_error_rise_px_max'], '.1f')} px",
@@ -624,51 +634,51 @@ def report(res: dict[str, Any]) -> str:
         from benchmarks.bench_monitor import report as monitor_report
 
         lines += ["", monitor_report(res["monitor"])]
+    if res.get("worlds"):
+        lines += _worlds_lines(res["worlds"])
     return "\n".join(lines)
 
 
 SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "reconstruct", "monitor")
+#: sections run only when named in ``--only`` (minutes to tens of minutes)
+ON_REQUEST = ("worlds",)
 
 
-def main(argv: list[str]) -> int:
-    """Run the benchmark sections, print the table, write JSON if asked."""
-    ap = argparse.ArgumentParser(prog="usrobot bench", description=__doc__.split("\n\n", 1)[0])
-    ap.add_argument("--quick", action="store_true", help="small sizes for a smoke test; campaign skipped")
-    ap.add_argument("--json", dest="json_path", type=Path, metavar="PATH", help="write every figure to this JSON file")
-    ap.add_argument(
-        "--frames", type=int, metavar="N", help="servo iterations timed for the latency (default 5000, quick 300)"
-    )
-    ap.add_argument(
-        "--soak-frames", type=int, metavar="N", help="frames of the memory soak (default 90000, quick 2000)"
-    )
-    ap.add_argument(
-        "--config", type=Path, metavar="YAML", default=CONFIGS / "sim.yaml", help="sim config (rough parameters)"
-    )
-    ap.add_argument(
-        "--true-config",
-        type=Path,
-        metavar="YAML",
-        default=CONFIGS / "sim_true.yaml",
-        help="sim config, true parameters",
-    )
-    ap.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="run only these sections")
-    ap.add_argument(
-        "--monitor-rounds", type=int, metavar="N", help="rounds of the monitor section, one block of 400 frames per "
-        "mode each (default 10; quick: 1 round of 100 frames, Python client only)",
-    )  # fmt: skip
-    args = ap.parse_args(argv)
-    frames = args.frames or (300 if args.quick else 5000)
-    soak_frames = args.soak_frames or (2000 if args.quick else 90000)
-    if frames < 10 or soak_frames < 10:
-        ap.error("--frames and --soak-frames must be >= 10")
-    if args.monitor_rounds is not None and args.monitor_rounds < 1:
-        ap.error("--monitor-rounds must be >= 1")
-    for p in (args.config, args.true_config):
-        if not p.is_file():
-            ap.error(f"config not found: {p} (pass --config / --true-config)")
+def bench_worlds(count: int, jobs: int, seed: int, out: Path) -> dict[str, Any]:
+    """The worlds benchmark (``benchmarks/worlds.py``): its summary, the named labs, where its files are."""
+    from benchmarks.worlds import run_worlds
 
-    res: dict[str, Any] = {"machine": machine(), "quick": args.quick, "config": str(args.config)}
-    res["load_start"] = loadavg()
+    result = run_worlds(count, seed, jobs, out)
+    return {k: result[k] for k in ("seed", "count", "jobs", "wall_s", "load_average", "summary", "named")} | {
+        "out": str(out)
+    }
+
+
+def _worlds_lines(w: dict[str, Any]) -> list[str]:
+    s = w["summary"]
+    t, both = s["tally"], s["by_start_view"]["both_in_view"]
+    worst = s["worst_error_accurate"]
+    z = s["z_accurate"]
+    lines = [
+        "",
+        f"worlds ({w['count']} labs, seed {w['seed']}, {w['jobs']} processes, {w['wall_s']:.0f} s wall, load "
+        f"{w['load_average']}): accurate {t['accurate']}, refused {t['refused']}, crashed {t['crashed']}, "
+        f"silently wrong {t['silently_wrong']} (target 0: {_verdict(t['silently_wrong'] == 0)})",
+        f"  both sections in view at the start: {both['accurate']}/{both['labs']} accurate (target >= 98 %: "
+        f"{_verdict(both['labs'] > 0 and both['accurate'] >= 0.98 * both['labs'])}); exit 0 on a solve that "
+        f"warned: {len(s['exit0_with_solver_warnings'])}",
+        f"  worst error of the accurate labs: {_f(worst['translation_mm'])} mm, {_f(worst['rotation_deg'])} deg, "
+        f"Sx {_f(worst['sx_percent'])} %, Sy {_f(worst['sy_percent'])} %; error / sigma |mean| max "
+        f"{_f(max(abs(v['mean']) for v in z.values()), '.2f')}, RMS max {_f(max(v['rms'] for v in z.values()), '.2f')}"
+        f" (point 6: {_verdict(s['point6_met'])})",
+    ]
+    lines += [f"  named lab {k}: {r['outcome']}, exit {r['exit_code']}: {r['message'] or 'ok'}"
+              for k, r in w["named"].items()]  # fmt: skip
+    return [*lines, f"  per-lab table: {w['out']}/worlds.md"]
+
+
+def run_sections(args: argparse.Namespace, frames: int, soak_frames: int, res: dict[str, Any]) -> None:
+    """Run the sections named in ``args.only`` into ``res``."""
     with tempfile.TemporaryDirectory(prefix="usrobot-bench-") as tmp_dir:
         tmp = Path(tmp_dir)
         if "latency" in args.only:
@@ -693,9 +703,63 @@ def main(argv: list[str]) -> int:
             rounds = args.monitor_rounds or (1 if args.quick else 10)
             clients = ClientOptions(browser=False) if args.quick else ClientOptions(burn=0.35)  # burn: the control
             res["monitor"] = bench_monitor(args.config, block, rounds, clients=clients)
+        if "worlds" in args.only:
+            res["worlds"] = bench_worlds(args.count, args.jobs, args.seed, args.worlds_out)
+
+
+def main(argv: list[str]) -> int:
+    """Run the benchmark sections, print the table, write JSON if asked."""
+    ap = argparse.ArgumentParser(prog="usrobot bench", description=__doc__.split("\n\n", 1)[0])
+    ap.add_argument("--quick", action="store_true", help="small sizes for a smoke test; campaign skipped")
+    ap.add_argument("--json", dest="json_path", type=Path, metavar="PATH", help="write every figure to this JSON file")
+    ap.add_argument(
+        "--frames", type=int, metavar="N", help="servo iterations timed for the latency (default 5000, quick 300)"
+    )
+    ap.add_argument(
+        "--soak-frames", type=int, metavar="N", help="frames of the memory soak (default 90000, quick 2000)"
+    )
+    ap.add_argument(
+        "--config", type=Path, metavar="YAML", default=CONFIGS / "sim.yaml", help="sim config (rough parameters)"
+    )
+    ap.add_argument(
+        "--true-config",
+        type=Path,
+        metavar="YAML",
+        default=CONFIGS / "sim_true.yaml",
+        help="sim config, true parameters",
+    )
+    ap.add_argument("--only", nargs="+", choices=SECTIONS + ON_REQUEST, default=list(SECTIONS),
+                    help="run only these sections (worlds: only when named)")  # fmt: skip
+    ap.add_argument(
+        "--monitor-rounds", type=int, metavar="N", help="rounds of the monitor section, one block of 400 frames per "
+        "mode each (default 10; quick: 1 round of 100 frames, Python client only)",
+    )  # fmt: skip
+    ap.add_argument("--count", type=int, default=50, help="worlds: number of simulated labs (default 50)")
+    ap.add_argument("--jobs", type=int, default=2, help="worlds: labs run at a time (default 2)")
+    ap.add_argument("--seed", type=int, default=1, help="worlds: seed of the lab distribution (default 1)")
+    ap.add_argument("--worlds-out", type=Path, default=Path("out/worlds"), help="worlds: output folder")
+    args = ap.parse_args(argv)
+    if args.count < 1 or args.jobs < 1:
+        ap.error("--count and --jobs must be >= 1")
+    frames = args.frames or (300 if args.quick else 5000)
+    soak_frames = args.soak_frames or (2000 if args.quick else 90000)
+    if frames < 10 or soak_frames < 10:
+        ap.error("--frames and --soak-frames must be >= 10")
+    if args.monitor_rounds is not None and args.monitor_rounds < 1:
+        ap.error("--monitor-rounds must be >= 1")
+    for p in (args.config, args.true_config):
+        if not p.is_file():
+            ap.error(f"config not found: {p} (pass --config / --true-config)")
+
+    res: dict[str, Any] = {"machine": machine(), "quick": args.quick, "config": str(args.config)}
+    res["load_start"] = loadavg()
+    run_sections(args, frames, soak_frames, res)
     res["load_end"] = loadavg()
     print(report(res))
     if args.json_path is not None:
         args.json_path.write_text(json.dumps(res, indent=2, default=float) + "\n")
         print(f"wrote {args.json_path}")
+    w = res.get("worlds")
+    if w and (w["summary"]["tally"]["silently_wrong"] or w["summary"]["tally"]["crashed"]):
+        return 1  # a lab ended wrong with exit 0, or crashed
     return 0
