@@ -121,3 +121,20 @@ def test_world_truth_is_consistent():
     for k in range(len(pb)):
         d = pb[k] - world.line_points[k]
         assert np.linalg.norm(np.cross(d, world.line_dirs[k])) < 1e-12
+
+
+def test_synthetic_source_serves_the_newest_frame_after_the_caller_fell_behind():
+    """Like a grabber keeping the newest frame: after a 1 s gap the next frame is stamped within one period of
+    now (not a second in the past while drawn at the present pose), the frames passed over count as dropped,
+    and then frames come at the frame rate again."""
+    ctx = _ctx()
+    src = SyntheticImageSource(SyntheticOptions(fps_hz=25.0), ctx)
+    with src:
+        f0 = src.grab()
+        ctx.clock.sleep(1.0)
+        f1 = src.grab()
+        assert 0.0 <= ctx.clock.now() - f1.timestamp_s < src.frame_period_s
+        assert f1.index - f0.index - 1 == src.dropped_frames == 24
+        f2 = src.grab()
+        assert f2.index == f1.index + 1 and f2.timestamp_s == pytest.approx(f1.timestamp_s + 0.04)
+        assert src.dropped_frames == 24

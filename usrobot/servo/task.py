@@ -181,6 +181,7 @@ class ServoTask:
 
     def _new_run_state(self) -> None:
         self.stats = IterationStats(self.period)
+        self._dropped0 = self.source.dropped_frames  # the source counts over its life; a task reports its own
         c = self.cfg.convergence
         self.hold = ConvergenceHold(c.tolerance_px, c.theta_u_tolerance_deg, c.hold_frames, self.setup.hold_frames)
 
@@ -436,7 +437,7 @@ class ServoTask:
             final_theta_u_deg=st.tu_deg,
             iterations=len(self.stats.compute_ms),
             late_iterations=self.stats.late,
-            skipped_frames=max(self.stats.skipped, self.source.dropped_frames),
+            skipped_frames=max(self.stats.skipped, self.source.dropped_frames - self._dropped0),
             compute_ms=np.asarray(self.stats.compute_ms),
             stop_time_s=stop_time,
             fault_seen_time_s=st.fault_seen,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import NoReturn
 
 import numpy as np
@@ -65,7 +66,7 @@ class SyntheticImageSource(ImageSource):
     def grab(self, timeout_s: float = 1.0) -> Frame:
         if not self.is_open:
             raise ImageSourceError("synthetic source: grab() before open()")
-        self._index += 1
+        self._catch_up()
         t = self._t0 + self._index * self._period
         rel = t - self._t0
         faults = active_faults(self.options.faults, rel)
@@ -100,6 +101,17 @@ class SyntheticImageSource(ImageSource):
             image = image.copy()
             image[mask] = 255
         return Frame(image=image, timestamp_s=t + delay, index=self._index)
+
+    def _catch_up(self) -> None:
+        """Index of the frame to serve: the next one, or the newest already captured when the caller fell behind
+        (like a grabber that keeps the newest frame: a frame is never served stamped in the past yet drawn at the
+        present pose); the frames passed over count as dropped."""
+        newest = math.floor((self.clock.now() - self._t0) / self._period + 1e-9)
+        if newest > self._index + 1:
+            self._dropped += newest - self._index - 1
+            self._index = newest
+        else:
+            self._index += 1
 
     def _timeout(self, deadline: float, timeout_s: float, why: str) -> NoReturn:
         """Wait out the grab's timeout like a real grabber; the pending frame stays the next one."""
