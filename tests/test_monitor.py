@@ -537,11 +537,13 @@ def test_a_campaign_reaches_the_page_state(tmp_path: Path) -> None:
         assert outcome.completed, outcome.message
         st = _wait_for(lambda: (s := json.loads(get(mon.url + "state.json")[2]))["campaign"].get("finished") and s)
     kinds = [t["kind"] for t in rec.tasks]
-    assert kinds == ["pose"] * 7 + ["verification"] * 2 + ["validation sweep"]
-    assert [t["pose_index"] for t in rec.tasks[:7]] == list(range(7))
-    assert [t["servo_model"] for t in rec.tasks[7:]] == ["rough", "calibrated", "calibrated"]
+    n = 7 + cfg.campaign.holdout_poses  # the solve's poses, then the validation (holdout) poses
+    assert cfg.campaign.holdout_poses == 5
+    assert kinds == ["pose"] * n + ["verification"] * 2 + ["validation sweep"]
+    assert [t["pose_index"] for t in rec.tasks[:n]] == list(range(n))
+    assert [t["servo_model"] for t in rec.tasks[n:]] == ["rough", "calibrated", "calibrated"]
     assert rec.tasks[6]["servo_model"] == 6  # the 7th pose servoes on the solve of the first six samples
-    assert len(rec.ended) == 10 and rec.ended[-1]["reason"] == "completed"
+    assert len(rec.ended) == n + 3 and rec.ended[-1]["reason"] == "completed"
     pose_frames = [f for f in rec.frames["pose"] if f["state"] != "lost"]
     assert pose_frames and all(f["u_probe"].shape == (2, 3) and f["scales_m_per_px"].shape == (2,)
                                for f in pose_frames)  # fmt: skip
@@ -551,8 +553,9 @@ def test_a_campaign_reaches_the_page_state(tmp_path: Path) -> None:
     assert np.all(np.diff([f["t_s"] for f in sweep]) > 0)
     # the page's state
     c = st["campaign"]
-    assert c["n_poses"] == 7 and c["todo"] == 7
-    assert [p["outcome"] for p in c["poses"]] == ["sample"] * 7 and all(p["pixel"] for p in c["poses"])
+    assert c["n_poses"] == n and c["todo"] == n
+    assert [p["outcome"] for p in c["poses"]] == ["sample"] * n and all(p["pixel"] for p in c["poses"])
+    assert [p["holdout"] for p in c["poses"]] == [False] * 7 + [True] * 5
     m = c["model"]
     assert m["n_samples"] == 7 and m["solve"]["used"] and m["rms_residual_mm"] == m["solve"]["rms_residual_mm"]
     truth = json.loads((out / "calibration.json").read_text())["error_vs_truth"]

@@ -147,12 +147,14 @@ def test_page_in_headless_chromium_during_a_campaign(browser, tmp_path: Path) ->
                         "--monitor-speed", "20", "--monitor-linger", "60"])  # fmt: skip
     try:
         browser.get(url)
-        _until(lambda: "pose 7 / 7 done" in browser.find_element("id", "pose-k").text, 120, "all poses done")
+        # 7 poses for the solve, then campaign.holdout_poses (5) validation poses
+        _until(lambda: "pose 12 / 12 done" in browser.find_element("id", "pose-k").text, 120, "all poses done")
         _until(lambda: "exit code 0" in browser.find_element("id", "run-status").text, 60, "the run's end")
         rows = browser.find_elements("css selector", "#poses tbody tr")
-        cells = [r.find_elements("css selector", "td") for r in rows]
-        assert sorted(int(c[0].text) for c in cells) == list(range(1, 8))
-        assert all(c[1].text == "sample" for c in cells) and "failed" not in browser.find_element("id", "pose-k").text
+        cells = sorted((int(c[0].text), c[1].text) for c in (r.find_elements("css selector", "td") for r in rows))
+        assert [k for k, _ in cells] == list(range(1, 13))
+        assert [t for _, t in cells] == ["sample"] * 7 + ["validation sample (not solved on)"] * 5
+        assert "failed" not in browser.find_element("id", "pose-k").text
         model = browser.find_element("id", "model").text
         assert "solved on 7 samples" in model and "in use" in model and "RMS residual mm" in model
         assert "Sx, Sy mm/px" in model and "translation mm" in model

@@ -160,9 +160,14 @@ def test_full_disk_stops_the_robot_and_says_so(tmp_path, monkeypatch, partial) -
     assert f"campaign stopped: journal: cannot write {path}: No space left on device; robot stopped" in row.message
     robot = row.extra["run"].robot
     assert not np.any(robot.command_log[-1][1])
-    # the stop came right when the write failed: nothing commanded after the second pose converged
-    t_fail = max(t for t, tw, _ in robot.command_log if np.any(tw))
-    assert all(t - t_fail <= robot.control_period_s for t in robot.stop_times[-2:])
+    # the stop came right when the write failed: after the second pose converged, its crossing check moved the
+    # probe back onto the crossing (ending on a zero twist), the sample's write failed, and the arm was stopped
+    # there and then: no time passed and nothing moved after the motion's end
+    log = list(robot.command_log)
+    t_fail = max(t for t, tw, _ in log if np.any(tw))
+    t_end = min(t for t, _, _ in log if t > t_fail)
+    assert t_end - t_fail <= 0.04 + 1e-9  # the crossing check's last twist, then its zero one a frame later
+    assert all(0 <= t - t_end <= robot.control_period_s for t in robot.stop_times[-2:])
     # the first sample is there, whole; the failed one left nothing behind (half a line is cut off again)
     assert row.samples_kept == 1 and row.samples_intact
     assert _lines(path)[0]["pose_index"] == 0

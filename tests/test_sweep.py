@@ -184,6 +184,37 @@ def test_recorded_pose_is_the_pose_at_capture_even_when_frames_arrive_late(tmp_p
     assert errors[0.025][0] < 0.005, errors  # interpolated between the readings around the capture
 
 
+class Queued(SourceWrapper):
+    """A grabber that kept ``backlog`` old buffers in its queue (a V4L2 device read without a newest-frame thread):
+    the first grabs hand them out, stamped when they were captured, long before the motion started."""
+
+    def __init__(self, inner: Any, backlog: int) -> None:
+        super().__init__(inner)
+        self.backlog = backlog
+
+    def grab(self, timeout_s: float = 1.0) -> Frame:
+        frame = self.inner.grab(timeout_s)
+        if self.backlog:
+            self.backlog -= 1
+            return Frame(image=frame.image, timestamp_s=frame.timestamp_s - 1.0 - 0.04 * self.backlog, index=-1)
+        return frame
+
+
+def test_frames_left_in_a_queue_before_the_motion_are_dropped_and_counted() -> None:
+    """run_motion never records a frame captured before the motion began (its pose would be a guess)."""
+    from usrobot.motion import MotionStats, run_motion
+
+    cfg = load_config(REPO / "configs" / "sim.yaml")
+    traj = LinearSweep(kind="linear", length_m=0.002, speed_m_s=0.005, ramp_s=0.1).trajectory(
+        cfg.probe.initial_calibration, (288.0, 384.0)
+    )
+    seen: list[int] = []
+    with open_devices(cfg, wrap=lambda r, s, w: (r, Queued(s, 3), w)) as dev:
+        st = run_motion(dev, traj, cfg.probe.initial_calibration.ee_T_probe(),
+                        lambda f, T: seen.append(f.index), MotionStats())  # fmt: skip
+    assert st.stale_frames == 3 and -1 not in seen and st.frames == len(seen) > 0
+
+
 # -- the sweep on the simulated world: frames, poses, timestamps -----------------------------------------------------
 @pytest.mark.slow  # a guarded transfer and a 6.5 s sweep of 576x768 frames
 def test_linear_sweep_of_the_validation_string(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -228,7 +259,7 @@ def test_linear_sweep_of_the_validation_string(tmp_path: Path, capsys: pytest.Ca
     assert fit["line_offset_mm"] < 0.05 and fit["angle_deg"] < 0.1 and fit["length_mm"] > 29, fit
     summary = json.loads((out / "sweep.json").read_text())
     assert summary["outcome"] == "completed" and summary["frames"] == len(seq)
-    assert summary["stale_frames_dropped"] > 0  # the synthetic source's frames queued during the transfer
+    assert summary["stale_frames_dropped"] == 0  # the synthetic source hands out its newest frame: no queue
 
     rough = tmp_path / "rough"  # default: probe.initial_calibration, the paper's rough guess; 10 mm of the scan
     short = _config(tmp_path, {**SHORT, "start_offset_m": [0.0, 0.12, 0.0]}, "short.yaml")
@@ -529,8 +560,8 @@ def test_validation_sweep_measures_the_straightness_in_a_volume_too(tmp_path: Pa
     # measured, volume (points): true 0.042 (0.017) mm, rough 1.83 (1.67) mm; seed 41: 0.037 (0.019), 0.71 (0.71)
     assert vc["rms_mm"] < 0.06 and vc["length_mm"] > 10, (vc, v["rms_calibrated_mm"])
     assert vi["rms_mm"] > 10 * vc["rms_mm"], (vi, vc)
-    assert v["rms_calibrated_mm"] < 0.05 and v["stale_frames_dropped"] > 0
-    assert v["n_frames"] == pytest.approx(6 / PERIOD, abs=2)  # every frame of the sweep, none from the queue
+    assert v["rms_calibrated_mm"] < 0.05 and v["stale_frames_dropped"] == 0  # a newest-frame source: no queue
+    assert v["n_frames"] == pytest.approx(6 / PERIOD, abs=2)  # every frame of the sweep
 
 
 def test_an_observer_sees_the_sweep_as_a_task_with_every_recorded_frame(tmp_path: Path) -> None:

@@ -200,21 +200,11 @@ class CrossingChecker:
         m0 = np.asarray(res.held_pixel_rc, dtype=float)
         frames = _Frames(dev, servo.max_lost_frames)
         record: dict[str, Any] = {"prediction": "measured chords" if learned is not None else "wire estimates"}
-        ends: list[_End] = []
-        problem = ""
-        for sign in (1.0, -1.0):
-            while True:
-                reached = _step(dev, frames, T0, T0[:3, 3] + sign * h * R_probe[:, 2])
-                end = _measure(dev, frames, self.vision, m0, m0 + sign * h * rates)
-                if not reached and not end.problem:
-                    end.problem = f"the step did not reach {sign * h * 1e3:+.2f} mm within {STEP_TIMEOUT_S:g} s"
-                if not (end.single and sign > 0 and h < cfg.max_step_m):
-                    break
-                h = min(h * STEP_GROWTH, cfg.max_step_m)  # still one blob: the sections may not be apart yet
-            if end.problem:
-                problem = f"crossing check at {sign * h * 1e3:+.2f} mm along the image normal: {end.problem}"
+        while True:
+            ends, problem, single = self._ends(dev, frames, T0, R_probe[:, 2], m0, rates, h)
+            if not (single and h < cfg.max_step_m):
                 break
-            ends.append(end)
+            h = min(h * STEP_GROWTH, cfg.max_step_m)  # still one blob at an end: the sections may not be apart yet
         record["step_mm"] = h * 1e3
         if not problem:
             step = _Step(T0, m0, R_probe[:, 2], rates, h, learned is not None)
@@ -227,6 +217,31 @@ class CrossingChecker:
         _step(dev, frames, T0, back[:3, 3], RETURN_TOLERANCE_M)
         record["time_s"] = clock.now() - t0
         return check
+
+    def _ends(
+        self,
+        dev: Devices,
+        frames: _Frames,
+        T0: np.ndarray,
+        normal: np.ndarray,
+        m0: np.ndarray,
+        rates: np.ndarray,
+        h: float,
+    ) -> tuple[list[_End], str, bool]:
+        """Both ends of a step of ``h`` (+h first); at the first end with a problem: the ends so far, the problem,
+        and whether it was one blob (on either side: which side the sections part first depends on their shape,
+        the speckle and how far the held plane rests from the crossing)."""
+        ends: list[_End] = []
+        for sign in (1.0, -1.0):
+            reached = _step(dev, frames, T0, T0[:3, 3] + sign * h * normal)
+            end = _measure(dev, frames, self.vision, m0, m0 + sign * h * rates)
+            if not reached and not end.problem:
+                end.problem = f"the step did not reach {sign * h * 1e3:+.2f} mm within {STEP_TIMEOUT_S:g} s"
+            if end.problem:
+                where = f"crossing check at {sign * h * 1e3:+.2f} mm along the image normal"
+                return ends, f"{where}: {end.problem}", end.single
+            ends.append(end)
+        return ends, "", False
 
     def _learn(self, ends: list[_End], calibration: SpatialCalibration, estimators: list[LineEstimator]) -> None:
         """Keep the passed check's ends; feed their sections to the wire estimators (eqs. 13-14)."""

@@ -411,7 +411,7 @@ class CampaignRun:
             self.outcome, self.message = reason_of(exc)
             return False
         self.observer.campaign("pose_done", {
-            "pose_index": pose.index, "outcome": "sample" if sample is not None else "failed",
+            "pose_index": pose.index, "outcome": "sample" if sample is not None else "failed", "holdout": pose.holdout,
             "time_s": res.time_to_converge_s, "reason": res.reason, "message": res.message, "sample": sample,
         })  # fmt: skip
         if res.converged:

@@ -217,7 +217,7 @@ class LiveMonitor(Observer):
         if event == "started":
             c.update(info, status="running")
         elif event == "pose_done":  # what the page shows of it (the journaled sample: only its pixel)
-            pose = {k: info.get(k) for k in ("pose_index", "outcome", "time_s", "reason", "message")}
+            pose = {k: info.get(k) for k in ("pose_index", "outcome", "holdout", "time_s", "reason", "message")}
             sample = info.get("sample")
             if sample:
                 pose["pixel"] = sample.get("pixel")
