@@ -761,6 +761,20 @@ def test_a_velocity_unit_mismatch_is_refused_at_open(rig) -> None:
     assert not any(0x200 < m.arbitration_id < 0x280 for m in r.drain())  # no RPDO: nothing was enabled
 
 
+def test_an_acceleration_unit_mismatch_is_refused_at_open(rig) -> None:
+    """Drive 2 reports its ramps' unit 0x60AA as something else than the counts/s^2 usrobot writes 0x6083-0x6085
+    in: refused before anything moves (a quick-stop ramp in the wrong unit can be far too soft or too hard)."""
+    other = 0x00B40300  # not the counts/s^2 of the config's counts_per_s
+    r = rig(sim={"joints": _joints({1: {"acceleration_unit_code": other}})})
+    with pytest.raises(DriverError) as info:
+        r.robot.open()
+    msg = str(info.value)
+    assert f"node 2: acceleration unit mismatch: the drive's 0x60AA is 0x{other:08X} (drive)" in msg
+    assert "0x6083-0x6085" in msg and "\n" not in msg
+    assert not r.robot.is_open
+    assert not any(0x200 < m.arbitration_id < 0x280 for m in r.drain())  # no RPDO: nothing was enabled
+
+
 def test_rpm_drives_get_rpm_and_their_ramps_in_rpm_per_s(rig) -> None:
     """Drives in 0.001 rpm: target velocities and the ramps go out in that unit, and the arm moves as commanded."""
     joints = _joints({i: {"velocity_unit": "rpm", "velocity_unit_exponent": -3} for i in range(6)})
