@@ -450,6 +450,40 @@ def test_a_stalled_command_stream_stops_the_arm_and_keeps_the_script(made) -> No
     assert c.speeding
 
 
+def test_through_the_guard_a_stalled_loop_stops_the_arm_before_the_drivers_deadline(made) -> None:
+    """The chain a campaign runs: the safety guard around the UR driver at 25 fps. The loop stalls mid-motion:
+    the guard's watchdog thread stops the arm 3 command periods after the last twist (2 periods after the first
+    one that did not come), well before the driver's own deadline (here 0.6 s, so that scheduling noise on a
+    loaded machine cannot decide which comes first); the script keeps running."""
+    from usrobot.config import SafetyConfig
+    from usrobot.safety import SafetyGuard
+    from usrobot.spatial import PAPER_ROUGH
+
+    r, c = made(command_timeout_s=0.6, watchdog_min_hz=1.0)
+    r.open()
+    period = 0.04
+    safety = SafetyConfig(max_linear_m_s=0.05, max_angular_deg_s=10.0, max_linear_acc_m_s2=2.0,
+                          max_angular_acc_deg_s2=200.0, max_workspace_radius_m=0.08, max_tilt_deg=45.0)  # fmt: skip
+    guard = SafetyGuard(r, safety, PAPER_ROUGH, WallClock(), period)
+    try:
+        for _ in range(5):
+            guard.pose()
+            guard.command(np.array([0.0, 0.02, 0, 0, 0, 0]), "base")
+            t_cmd = time.monotonic()
+            time.sleep(period)
+        assert c.speeding
+        assert wait_for(lambda: c.stopped_after(t_cmd) is not None, 1.0)  # the loop has stalled
+    finally:
+        guard.close()
+    t_stop = c.stopped_after(t_cmd)
+    assert guard.watchdog_stops and r.deadline_stops == []  # the guard stopped it, not the driver's deadline
+    # 3 periods, then a watchdog poll (0.25 period), the stop call and the double's 500 Hz cycle (measured
+    # median 0.133 s, max 0.285 s over 10 runs at load average 3); the margin is for scheduling on a loaded machine
+    assert 3 * period - 0.005 <= t_stop - t_cmd < 3 * period + 0.25, t_stop - t_cmd
+    c.advance()
+    assert c.runtime == 2 and r.fault() is None
+
+
 def test_stop_from_another_thread_is_serialised_and_fast(made) -> None:
     """The safety guard's watchdog calls stop() from its own thread while the servo thread commands."""
     r, c = made()
