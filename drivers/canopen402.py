@@ -155,12 +155,8 @@ class CANopen402Options(DriverOptions):
 
     @model_validator(mode="after")
     def _consistent(self) -> CANopen402Options:
-        n = len(self.joints)
-        if len(self.dh) != n:
-            raise ValueError(f"dh has {len(self.dh)} rows but there are {n} joints")
         ids = [j.node_id for j in self.joints]
-        if len(set(ids)) != n:
-            raise ValueError(f"joint node ids must be distinct (got {ids})")
+        km.check_arm(self.dh, ids)
         if self.master_node_id in ids:
             raise ValueError(f"master_node_id {self.master_node_id} is also a joint's node id")
         if self.heartbeat_timeout_s <= 1.5e-3 * self.heartbeat_period_ms:

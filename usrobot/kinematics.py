@@ -186,3 +186,13 @@ def twist_to_joint_velocities(
     ratio = np.where(speed > 0, limits.max_velocity_rad_s / np.maximum(speed, 1e-300), np.inf)
     scale = float(min(1.0, ratio.min()))
     return JointVelocityCommand(qd * scale, scale, ~free)
+
+
+def check_arm(dh: Sequence[object], node_ids: Sequence[int]) -> None:
+    """An arm's description as the CANopen driver and the simulated drives take it: one DH row per joint,
+    distinct node ids (ValueError naming what is wrong, for the options' validators)."""
+    n = len(node_ids)
+    if len(dh) != n:
+        raise ValueError(f"dh has {len(dh)} rows but there are {n} joints")
+    if len(set(node_ids)) != n:
+        raise ValueError(f"joint node ids must be distinct (got {node_ids})")

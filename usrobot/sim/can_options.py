@@ -10,6 +10,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from usrobot import kinematics as km
 from usrobot.spatial import PoseModel
 
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
@@ -113,11 +114,8 @@ class SimCanDrivesOptions(BaseModel):
     @model_validator(mode="after")
     def _consistent(self) -> SimCanDrivesOptions:
         n = len(self.joints)
-        if len(self.dh) != n:
-            raise ValueError(f"dh has {len(self.dh)} rows but there are {n} joints")
         ids = [j.node_id for j in self.joints]
-        if len(set(ids)) != n:
-            raise ValueError(f"joint node ids must be distinct (got {ids})")
+        km.check_arm(self.dh, ids)
         if len(self.initial_joints_deg) != n:
             raise ValueError(f"initial_joints_deg needs {n} values")
         for j, q in zip(self.joints, self.initial_joints_deg, strict=True):
