@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 from pydantic import ValidationError
@@ -17,16 +20,34 @@ def intensity_centroid(img: np.ndarray, center: np.ndarray, half: int) -> np.nda
     return np.array([(win * rr).sum(), (win * cc).sum()]) / win.sum()
 
 
+def threshold_centroid(img: np.ndarray, center: np.ndarray, half: int, share: float) -> np.ndarray:
+    """Centroid (row, col) of the part above ``share`` of the peak in a window around ``center``, with
+    sub-pixel edges (pixels weighted by a ramp of +-5 % of the peak around the level)."""
+    r0, c0 = int(center[0]) - half, int(center[1]) - half
+    win = img[r0 : r0 + 2 * half + 1, c0 : c0 + 2 * half + 1].astype(float)
+    rr, cc = np.mgrid[r0 : r0 + win.shape[0], c0 : c0 + win.shape[1]]
+    w = np.clip((win / win.max() - share) / 0.1 + 0.5, 0.0, 1.0)
+    return np.array([(w * rr).sum(), (w * cc).sum()]) / w.sum()
+
+
 @pytest.mark.parametrize("style", ["disk", "bmode"])
-def test_section_centroid_is_subpixel_accurate(style: str) -> None:
-    renderer = Renderer(params=RenderParams(style=style, speckle_mean=0.0, tail_count=0))
+def test_section_position_is_subpixel_accurate(style: str) -> None:
+    """Disks: the intensity centroid is the center. B-mode sections are skewed (slower decay below), so their
+    center is defined where a thresholding extractor finds it: the centroid above 20 % of the peak (the
+    profile is sampled at pixel centers, without the disks' pixel-footprint smoothing: 0.1 px)."""
+    params = RenderParams(style=style, speckle_mean=0.0, tail_count=0, texture_cv=0.0, section_level=250.0)
+    renderer = Renderer(params=params)
     rng = np.random.default_rng(7)
     errors = []
     for _ in range(60):
         center = rng.uniform([40.0, 60.0], [530.0, 700.0])
         img = renderer.render(center[None])
-        errors.append(intensity_centroid(img, center, 24) - center)
-    assert np.abs(errors).max() < 0.05
+        if style == "disk":
+            errors.append(intensity_centroid(img, center, 24) - center)
+        else:
+            errors.append(threshold_centroid(img, center, 30, 0.2) - center)
+            assert abs(intensity_centroid(img, center, 30)[0] - center[0]) > 0.1  # skewed: the two differ
+    assert np.abs(errors).max() < (0.05 if style == "disk" else 0.1)
 
 
 def test_disk_radius_and_level() -> None:
@@ -38,18 +59,64 @@ def test_disk_radius_and_level() -> None:
     assert half_level_area == pytest.approx(np.pi * 6.0**2, rel=0.05)
 
 
-def test_bmode_sections_are_wider_than_tall_with_tails_below() -> None:
-    params = RenderParams(style="bmode", speckle_mean=0.0)
-    img = Renderer(params=params).render(np.array([[100.0, 200.0]])).astype(float)
-    core = img > params.section_level / 2
-    rows, cols = np.nonzero(core)
-    width, height = np.ptp(cols) + 1, np.ptp(rows) + 1
-    assert 1.6 < width / height < 2.4
-    below = img[int(rows.max()) + 3 : int(rows.max()) + 12, 195:206]  # past the section's own edge
-    above = img[int(rows.min()) - 12 : int(rows.min()) - 2, 195:206]
-    assert below.max() > 0.05 * params.section_level  # faint echo tail below...
-    assert below.max() < 0.5 * params.section_level
-    assert above.max() < below.max()  # ...and nothing comparable above
+def half_max_extent(profile: np.ndarray, i0: int) -> tuple[float, float]:
+    """Distances from ``i0`` to the half-maximum crossings on both sides (linear interpolation)."""
+    half = 0.5 * profile[i0]
+    out = []
+    for step in (-1, 1):
+        i = i0
+        while profile[i + step] > half:
+            i += step
+        j = i + step
+        out.append(abs(i - i0) + (profile[i] - half) / (profile[i] - profile[j]))
+    return out[0], out[1]
+
+
+@pytest.mark.parametrize(("radius", "aspect", "skew"), [(5.0, 1.75, 2.2), (4.0, 2.5, 1.0), (7.0, 1.3, 3.0)])
+def test_bmode_section_shape(radius: float, aspect: float, skew: float) -> None:
+    """Lateral FWHM / axial FWHM = aspect, axial FWHM = 2 r, half-max below / above the peak = skew."""
+    params = RenderParams(
+        style="bmode", radius_px=radius, bmode_aspect=aspect, bmode_axial_skew=skew, speckle_mean=0.0,
+        texture_cv=0.0, tail_count=0, section_level=200.0,
+    )
+    img = Renderer(params=params).render(np.array([[200.0, 300.0]])).astype(float)
+    pc = 300  # the section's column; its peak is above the center (the section decays slowly below)
+    pr = int(np.argmax(img[:, pc]))
+    up, down = half_max_extent(img[:, pc], pr)
+    left, right = half_max_extent(img[pr], pc)
+    assert up + down == pytest.approx(2 * radius, rel=0.08)
+    assert down / up == pytest.approx(skew, rel=0.12)
+    assert (left + right) / (up + down) == pytest.approx(aspect, rel=0.08)
+    assert left == pytest.approx(right, abs=0.3)
+
+
+def test_bmode_echo_below_and_nothing_above() -> None:
+    params = RenderParams(style="bmode", speckle_mean=0.0, texture_cv=0.0, tail_level=0.2, tail_spacing=2.6)
+    img = Renderer(params=params).render(np.array([[200.0, 300.0]])).astype(float)
+    pc = 300
+    pr = int(np.argmax(img[:, pc]))
+    column = img[:, pc]
+    depth = 2.6 * params.radius_px
+    echo_row = pr + round(depth)
+    assert column[echo_row] == pytest.approx(0.2 * column[pr], rel=0.15)
+    assert column[echo_row] > column[echo_row - 3] and column[echo_row] > column[echo_row + 3]  # a bump
+    assert column[pr - round(depth)] < 0.01 * column[pr]  # nothing comparable above
+    no_echo = Renderer(params=params.model_copy(update={"tail_count": 0})).render(np.array([[200.0, 300.0]]))
+    assert no_echo[echo_row, pc] < 0.02 * column[pr]
+
+
+def test_bmode_texture_spread_and_per_frame_draw() -> None:
+    base = dict(style="bmode", speckle_mean=0.0, tail_count=0, section_level=100.0)
+    plain = Renderer(params=RenderParams(**base, texture_cv=0.0)).render(np.array([[200.0, 300.0]])).astype(float)
+    textured = Renderer(params=RenderParams(**base, texture_cv=0.2, seed=4))
+    a = textured.render(np.array([[200.0, 300.0]]), frame=3).astype(float)
+    b = textured.render(np.array([[200.0, 300.0]]), frame=4).astype(float)
+    core = plain > 0.5 * plain.max()
+    ratio = a[core] / plain[core]
+    assert ratio.mean() == pytest.approx(1.0, abs=0.05)
+    assert ratio.std() == pytest.approx(0.2, rel=0.25)
+    assert not np.array_equal(a, b)  # a fresh texture each frame
+    assert np.array_equal(a, textured.render(np.array([[200.0, 300.0]]), frame=3))  # and reproducible
 
 
 def test_frames_are_reproducible_per_seed_and_index() -> None:
@@ -95,3 +162,32 @@ def test_params_reject_unknown_keys_and_bad_values() -> None:
         RenderParams(radius_px=-1.0)
     with pytest.raises(ValueError, match="shape"):
         Renderer(shape=(0, 10))
+
+
+@pytest.fixture(scope="module")
+def calibration_tool():
+    """``tools/bmode_calibration.py`` (the measurements the bmode style is calibrated with)."""
+    path = Path(__file__).resolve().parents[1] / "tools" / "bmode_calibration.py"
+    spec = importlib.util.spec_from_file_location("bmode_calibration", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not (module.DATA / "truth.json").is_file():
+        pytest.skip(f"../shared not found: {module.DATA / 'truth.json'}")
+    return module
+
+
+def test_bmode_default_look_matches_the_real_crops(calibration_tool) -> None:
+    """The bmode defaults (with the real crops' black background, speckle_mean 0) measured like the real
+    PLUS crops, every 8th crop: section size, shape, texture and axial profile (echo region aside)."""
+    tool = calibration_tool
+    crops = tool.load_crops()[::8]
+    real = tool.measure(crops)
+    rendered = tool.measure(tool.render_like(crops, RenderParams(style="bmode", speckle_mean=0.0)))
+    for key, rel in (("fwhm_lateral_px", 0.12), ("fwhm_axial_px", 0.12), ("elongation", 0.12), ("width_px", 0.15)):
+        assert rendered[key][1] == pytest.approx(real[key][1], rel=rel), key
+    assert rendered["core_cv"][1] == pytest.approx(real["core_cv"][1], abs=0.04)
+    assert rendered["peak"][1] == pytest.approx(real["peak"][1], abs=15.0)
+    rows = (tool.ROWS >= -10) & (tool.ROWS <= 8)  # the echo (rows 9-15) is drawn on every section, real: 28 %
+    assert np.abs(np.subtract(rendered["axial_profile"], real["axial_profile"])[rows]).mean() < 0.06
+    assert np.abs(np.subtract(rendered["lateral_profile"], real["lateral_profile"])).mean() < 0.06
+    assert rendered["background"]["zero_share"] > 0.95 and real["background"]["zero_share"] > 0.95
