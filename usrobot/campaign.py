@@ -255,6 +255,7 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
         estimators = make_estimators(pose_servo)
         model = _ServoModel(cfg.probe.initial_calibration)
         model.update(cfg, samples)  # a resumed campaign servos with what its samples already tell
+        features = None  # the extractor's history, handed from pose to pose (the probe stays where it converged)
         for pose in todo:
             bar.show(
                 f"pose {pose.index + 1}/{len(poses)}: servo to ({pose.target_px[0]:.0f}, "
@@ -280,8 +281,10 @@ def _execute(cfg: RunConfig, out: Path, state: CampaignState, progress: bool) ->
                     hold_frames=cfg.campaign.hold_frames,
                     world=dev.world,
                     envelope_calibration=cfg.probe.initial_calibration,
+                    features=features,
                 )
                 res = task.run()
+                features = res.features
             finally:
                 tel.close()
             try:

@@ -32,7 +32,7 @@ from usrobot.servo.identity import SectionIdentity
 from usrobot.servo.interaction import choose_rank, interaction_matrix
 from usrobot.servo.telemetry import INDEX, Telemetry
 from usrobot.spatial import SpatialCalibration
-from usrobot.vision.extract import extract_points
+from usrobot.vision.extract import PointsResult, extract_points
 from usrobot.vision.params import VisionParams
 
 log = logging.getLogger(__name__)
@@ -92,6 +92,7 @@ class ServoResult:
     held_spread_px: float | None = None
     path_ratio: float | None = None
     extras: dict = field(default_factory=dict)
+    features: PointsResult | np.ndarray | None = None  # the extractor's history at the end: next task's ``features``
 
     def summary(self) -> dict:
         """The ``summary.json`` fields."""
@@ -135,6 +136,8 @@ class ServoTask:
     campaign). ``estimators`` may be carried over from a previous task (the wires do not move).
     ``envelope_calibration``: where the workspace envelope checks the probe origin (default: ``calibration``);
     a campaign servoing with a refined estimate keeps its envelope on the configured calibration.
+    ``features``: the extractor's history to start from (``ServoResult.features`` of the task before, when
+    the probe has not moved since): without one, a single blob is one section, never two fused ones.
     """
 
     def __init__(
@@ -158,6 +161,7 @@ class ServoTask:
         hold_frames: int = 0,
         world=None,
         envelope_calibration: SpatialCalibration | None = None,
+        features: PointsResult | np.ndarray | None = None,
     ) -> None:
         self.robot, self.source, self.switch = robot, source, switch
         self.cfg, self.safety, self.vision = servo, safety, vision
@@ -176,6 +180,7 @@ class ServoTask:
         self.telemetry = telemetry if telemetry is not None else Telemetry()
         self.hold_frames = hold_frames
         self.world = world
+        self.features = features
         self.ee_T_probe = calibration.ee_T_probe()
         self._envelope_ee_T_probe = (envelope_calibration or calibration).ee_T_probe()
         self._W_inv = np.linalg.inv(geo.twist_transform(self.ee_T_probe))
@@ -209,7 +214,7 @@ class ServoTask:
         translation_only = cfg.secondary_task_gate_px > 0
         in_tol = 0
         converged_at: float | None = None
-        previous = None
+        previous = self.features
         last_index: int | None = None
         err_px = math.inf
         tu_deg = math.inf
@@ -399,6 +404,7 @@ class ServoTask:
             fault_seen_time_s=fault_seen,
             path_ratio=_path_ratio(path_first, path_last, path_len),
             extras={"identity_swaps": self.identity.swaps - swaps0},
+            features=previous,
         )
         if held_px:
             res_.held_pixel_rc = np.mean(held_px, axis=0)
