@@ -79,7 +79,9 @@ def test_separated_sections_within_half_pixel(gain: float) -> None:
 
 
 def test_separated_bmode_sections_within_half_pixel() -> None:
-    renderer = Renderer(params=RenderParams(style="bmode", seed=5))
+    """The calibrated B-mode shape (skewed, flat-topped) without texture and echo; the full look (whose echo at
+    the threshold level and texture add noise) is measured statistically in test_vision_bmode.py."""
+    renderer = Renderer(params=RenderParams(style="bmode", texture_cv=0.0, tail_count=0, seed=5))
     rng = np.random.default_rng(2)
     for k in range(20):
         truth = pair(rng.uniform([60.0, 80.0], [516.0, 688.0]), rng.uniform(28.0, 90.0), rng.uniform(0, math.pi))
@@ -108,23 +110,31 @@ def test_fused_sections_accurate_and_continuous(seed: int, angle: float) -> None
     assert measured[-1] < 0.5
 
 
-def test_full_overlap_distance_below_half_pixel() -> None:
+@pytest.mark.parametrize("model", ["template", "kmeans_dc"])
+def test_full_overlap_distance_below_half_pixel(model: str) -> None:
+    """Sections seen apart and tracked into full overlap: fused, both points on the common center."""
     renderer = Renderer(params=RenderParams(seed=9))
     rng = np.random.default_rng(3)
-    for k in range(20):
+    params = VisionParams(fused_model=model)
+    for _ in range(8):
         center = rng.uniform([60.0, 60.0], [516.0, 708.0])
-        res = extract_points(renderer.render(np.stack([center, center]), frame=k))
-        assert res.n_found == 2 and res.fused and res.method == "kmeans_dc"
+        angle = rng.uniform(0, math.pi)
+        runs = approach(renderer, center, angle, np.concatenate([np.arange(24.0, 0.0, -2.0), [0.0]]), params)
+        truth, res = runs[-1]
+        assert res.n_found == 2 and res.fused and res.method == model
         assert res.distance_px < 0.5
-        assert np.isfinite(res.points_px).all() and point_errors(np.stack([center, center]), res).max() < 0.5
+        assert np.isfinite(res.points_px).all() and point_errors(truth, res).max() < 0.5
 
 
 def test_kmeans_dc_beats_kmeans_and_centroid_when_fused() -> None:
     renderer = Renderer(params=RenderParams(seed=4))
     truth = pair(np.array([300.2, 350.7]), 6.0, 0.3)
     img = renderer.render(truth, frame=0)
-    dist = {m: extract_points(img, params=VisionParams(fused_model=m)).distance_px for m in ("centroid", "kmeans")}
-    res = extract_points(img)
+    history = pair(np.array([300.0, 350.5]), 7.0, 0.3)  # two sections tracked up to the last frame
+    dist = {
+        m: extract_points(img, history, VisionParams(fused_model=m)).distance_px for m in ("centroid", "kmeans")
+    }
+    res = extract_points(img, history, VisionParams(fused_model="kmeans_dc"))
     assert dist["centroid"] == pytest.approx(0.0)
     assert abs(res.distance_px - 6.0) < 0.5 < abs(dist["kmeans"] - 6.0)  # 2 d_m overestimates
     assert res.diagnostics.d_m_px > res.diagnostics.d_c_px > 0
@@ -132,12 +142,16 @@ def test_kmeans_dc_beats_kmeans_and_centroid_when_fused() -> None:
 
 
 def test_fused_elliptic_sections_use_the_learnt_aspect() -> None:
-    renderer = Renderer(params=RenderParams(style="bmode", tail_count=0, seed=6))
-    runs = approach(renderer, np.array([260.4, 380.3]), 0.4, np.arange(40.0, -1e-9, -0.5))
+    """The paper's k-means + d_c with the aspect learnt while apart, on elliptic sections."""
+    elliptic = dict(bmode_aspect=2.0, bmode_axial_skew=1.0, bmode_power=3.0, texture_cv=0.0, tail_count=0)
+    renderer = Renderer(params=RenderParams(style="bmode", seed=6, **elliptic))
+    kdc = VisionParams(fused_model="kmeans_dc")
+    runs = approach(renderer, np.array([260.4, 380.3]), 0.4, np.arange(40.0, -1e-9, -0.5), kdc)
     errors = np.array([point_errors(t, res).max() for t, res in runs])
     assert runs[-1][1].diagnostics.aspect == pytest.approx(2.0, abs=0.15)
     assert errors.max() < 1.0
-    fixed = approach(renderer, np.array([260.4, 380.3]), 0.4, [40.0, 4.0], VisionParams(section_aspect=1.0))
+    disks = kdc.model_copy(update={"section_aspect": 1.0})
+    fixed = approach(renderer, np.array([260.4, 380.3]), 0.4, [40.0, 4.0], disks)
     assert point_errors(*fixed[-1]).max() > 1.0  # treating ellipses as disks is wrong: the aspect matters
 
 

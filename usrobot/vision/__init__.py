@@ -3,14 +3,19 @@
 from usrobot.vision.extract import Diagnostics, PointExtractor, PointsResult, extract_points
 from usrobot.vision.fusion import FusedSolution, solve_fused, truncated_disks
 from usrobot.vision.params import VisionParams
+from usrobot.vision.shape import SectionTemplate
+from usrobot.vision.tracking import SectionPrediction, separation_direction
 
 __all__ = [
     "Diagnostics",
     "FusedSolution",
     "PointExtractor",
     "PointsResult",
+    "SectionPrediction",
+    "SectionTemplate",
     "VisionParams",
     "extract_points",
+    "separation_direction",
     "solve_fused",
     "truncated_disks",
 ]

@@ -1,28 +1,47 @@
 """Cross-wire feature extraction of paper section IV: the two wire-section points P1, P2 of a B-mode frame.
 
-Threshold -> binary closing -> connected components -> two blobs give their centers of mass; one blob
-(the sections have fused) is split by k-means and corrected with the truncated-disk model (``fusion``).
-Points are ``(row, col)`` pixels, pixel centers on integer coordinates. Identity is kept across frames by
-chaining results: ``res = extract_points(img, previous=res)``.
+Threshold -> binary closing -> connected components -> two blobs give their centers of mass. One blob is
+two fused sections only when two sections were seen apart and tracked into it (``previous`` holds both);
+without that history one blob is one section (``n_found`` 1). Fused sections are fitted with the templates
+of the two sections learnt while they were apart (``shape``), or, before any template is learnt, split by
+k-means and corrected with the truncated-disk model of the paper (``fusion``). Points are ``(row, col)``
+pixels, pixel centers on integer coordinates. Identity and the learnt shapes are kept across frames by
+chaining results: ``res = extract_points(img, previous=res)``; a servo adds what it predicts for the frame
+(``prediction``: eq. (3) motion of the points, direction of the separation from the wire estimates).
 """
 
 from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
+from usrobot.vision import shape
 from usrobot.vision.fusion import solve_fused
 from usrobot.vision.params import VisionParams
+from usrobot.vision.shape import FitSetup, SectionTemplate
+from usrobot.vision.tracking import (
+    LEARN_SEP_PX,
+    SectionPrediction,
+    Tracking,
+    fit_direction,
+    start_tracking,
+    update_direction,
+    update_track,
+)
 
 _NAN2 = np.full((2, 2), np.nan)
 _ZERO2 = np.zeros((2, 2))
 _DEGENERATE_SEP_PX = 0.25  # below this the two points are one: the velocity memory is carried over
 _ASPECT_EMA = 0.3  # weight of a new separated-frame observation in the learnt section aspect
 _VELOCITY_EMA = 0.3  # weight of the newest displacement in the velocity: a noisy fused frame must not fake a crossing
+_LEARN_GAP_PX = 5  # templates are learnt while the two blobs are at least this far apart
+_RHO_START_PX = 1.0  # template fit: |P2 - P1| starts at least here (from ~0 it can stay on the kink at 0)
+_RHO_PRIOR_SIGMA_PX = 2.0  # template fit: how far the image must pull |P2 - P1| from the tracker's prediction
+_Templates = tuple[SectionTemplate | None, SectionTemplate | None]
 _RING = np.ones((3, 3), np.uint8)
 
 
@@ -39,7 +58,9 @@ class Diagnostics:
     d_c_px: float = math.nan
     d_m_px: float = math.nan
     aspect: float = 1.0  # section width / height used for the fused model
-    solver: str = ""
+    solver: str = ""  # fused: "template" or the k-means + d_c solver's status
+    fit_rms: float = math.nan  # template fit: RMS of the soft-mask residual
+    fit_iterations: int = 0
     full_frame_retry: bool = False
     note: str = ""
 
@@ -48,22 +69,37 @@ class Diagnostics:
 class PointsResult:
     """Extracted P1, P2 (rows of ``points_px``, each ``(row, col)``; NaN when not found) and diagnostics.
 
-    ``velocity_px`` (per frame) and ``learnt_aspect`` are tracking state for the next call: pass the whole
-    result as ``previous``.
+    ``velocity_px`` (per frame), ``learnt_aspect``, ``templates`` (the learnt look of wire 1 and wire 2),
+    ``direction`` (unit row, col direction of P2 - P1 seen while apart, sign free) and ``track`` (filtered
+    P2 - P1 and its per-frame drift, rows) are tracking state for the next call: pass the whole result as
+    ``previous`` (``swapped()`` if the caller relabels P1 and P2).
     """
 
     points_px: np.ndarray
     n_found: int
     fused: bool
-    method: str  # "components", "kmeans_dc" / "kmeans" / "centroid" (fused), "single", "none", "rejected"
+    method: str  # "components", "template" / "kmeans_dc" / "kmeans" / "centroid" (fused), "single", "none", ...
     diagnostics: Diagnostics
     velocity_px: np.ndarray
     learnt_aspect: float = math.nan
+    templates: _Templates = (None, None)
+    direction: np.ndarray | None = None
+    track: np.ndarray | None = None
 
     @property
     def distance_px(self) -> float:
         """Distance between P1 and P2 in pixels (NaN unless both are found)."""
         return float(np.hypot(*(self.points_px[1] - self.points_px[0]))) if self.n_found == 2 else math.nan
+
+    def swapped(self) -> PointsResult:
+        """The same result with P1 and P2 (and their tracking state) exchanged."""
+        return replace(
+            self,
+            points_px=self.points_px[::-1].copy(),
+            velocity_px=self.velocity_px[::-1].copy(),
+            templates=(self.templates[1], self.templates[0]),
+            track=None if self.track is None else -self.track,
+        )
 
 
 @dataclass(slots=True)
@@ -77,11 +113,13 @@ class _Blob:
 @dataclass(slots=True)
 class _Previous:
     points: np.ndarray  # (2, 2), NaN rows for unknown
-    predicted: np.ndarray
+    predicted: np.ndarray  # the caller's prediction when given, else constant velocity
     velocity: np.ndarray
     learnt_aspect: float
     valid: np.ndarray  # (2,) bool: which previous points are known
     both: bool
+    templates: _Templates
+    tracking: Tracking
 
 
 @dataclass(slots=True)
@@ -90,6 +128,7 @@ class _Region:
 
     image: np.ndarray
     labels: np.ndarray
+    binary: np.ndarray  # the closed threshold mask the labels come from (0/1)
     origin: tuple[int, int]
     frame_shape: tuple[int, int]
     level: float
@@ -107,6 +146,11 @@ class _Region:
         )
 
 
+def _gap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> int:
+    """Pixels between two boxes (row0, row1, col0, col1) along the axis they are apart on; 0 if they overlap."""
+    return max(b[0] - a[1], a[0] - b[1], b[2] - a[3], a[2] - b[3], 0)
+
+
 def _check_image(image: object) -> np.ndarray:
     """Reject what OpenCV would choke on, with a message that says what to pass instead."""
     if not isinstance(image, np.ndarray):
@@ -121,12 +165,38 @@ def _check_image(image: object) -> np.ndarray:
     return image
 
 
-def _unpack_previous(previous: PointsResult | np.ndarray | None, predict: bool) -> _Previous | None:
+def _check_prediction(prediction: SectionPrediction | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The caller's predicted points ((2, 2) or None) and unit separation direction ((2,) or None)."""
+    if prediction is None:
+        return None, None
+    points = direction = None
+    if prediction.points_px is not None:
+        points = np.asarray(prediction.points_px, dtype=np.float64)
+        if points.shape != (2, 2):
+            raise ValueError(f"prediction.points_px must be a (2, 2) array of (row, col), got {points.shape}")
+    if prediction.separation_dir_px is not None:
+        d = np.asarray(prediction.separation_dir_px, dtype=np.float64).reshape(-1)
+        n = float(np.hypot(*d)) if d.shape == (2,) else math.nan
+        if not (n > 0.0 and math.isfinite(n)):
+            raise ValueError(f"prediction.separation_dir_px must be a finite nonzero (2,) vector, got {d.tolist()}")
+        direction = d / n
+    return points, direction
+
+
+def _unpack_previous(
+    previous: PointsResult | np.ndarray | None,
+    predict: bool,
+    pred_points: np.ndarray | None,
+    pred_direction: np.ndarray | None,
+) -> _Previous | None:
     """Normalize ``previous`` (a result, a (2, 2) array or None) and predict this frame's points."""
     if previous is None:
         return None
+    templates: _Templates = (None, None)
+    direction = track = None
     if isinstance(previous, PointsResult):
         pts, vel, aspect = previous.points_px, previous.velocity_px, previous.learnt_aspect
+        templates, direction, track = previous.templates, previous.direction, previous.track
     else:
         pts = np.asarray(previous, dtype=np.float64)
         if pts.shape != (2, 2):
@@ -140,7 +210,17 @@ def _unpack_previous(previous: PointsResult | np.ndarray | None, predict: bool) 
             return None
         pts = np.where(valid[:, None], pts, np.nan)
     vel = vel if predict and np.isfinite(vel).all() else _ZERO2
-    return _Previous(pts, pts + vel, vel, aspect, valid, both)
+    predicted = pts + vel
+    control = None
+    if pred_points is not None:
+        use = valid & np.isfinite(pred_points).all(axis=1)
+        predicted = np.where(use[:, None], pred_points, predicted)
+        if both and use.all():
+            control = (pred_points[1] - pred_points[0]) - (pts[1] - pts[0])
+    state = Tracking(direction=direction, prior_direction=pred_direction)
+    if both:
+        state = start_tracking(state, track, pts[1] - pts[0], vel[1] - vel[0], control)
+    return _Previous(pts, predicted, vel, aspect, valid, both, templates, state)
 
 
 class PointExtractor:
@@ -162,10 +242,16 @@ class PointExtractor:
             self._labels = np.empty(n, np.int32)
             self._capacity = n
 
-    def __call__(self, image: np.ndarray, previous: PointsResult | np.ndarray | None = None) -> PointsResult:
-        """Extract P1, P2 from ``image`` (2-D uint8); ``previous`` keeps identity and places the ROI."""
+    def __call__(
+        self,
+        image: np.ndarray,
+        previous: PointsResult | np.ndarray | None = None,
+        prediction: SectionPrediction | None = None,
+    ) -> PointsResult:
+        """Extract P1, P2 from ``image`` (2-D uint8); ``previous`` keeps identity and the learnt shapes and
+        places the ROI; ``prediction`` (optional) is what the servo expects of this frame."""
         image = _check_image(image)
-        prev = _unpack_previous(previous, self.params.identity_predict)
+        prev = _unpack_previous(previous, self.params.identity_predict, *_check_prediction(prediction))
         roi = self._roi(image.shape, prev)
         res = self._extract(image, roi, prev)
         if roi is not None and (res.n_found < 2 or res.diagnostics.note.startswith("edge")):
@@ -238,7 +324,7 @@ class PointExtractor:
         if not blobs:
             note = f"{n_big} blob(s) above max_area_px" if n_big else "no blob of min_area_px"
             return self._empty(prev, info, "none", note)
-        region = _Region(sub, labels, (r0, c0), (image.shape[0], image.shape[1]), level)
+        region = _Region(sub, labels, work, (r0, c0), (image.shape[0], image.shape[1]), level)
         return self._interpret(blobs, n_blobs, region, prev, info)
 
     def _components(
@@ -274,8 +360,13 @@ class PointExtractor:
 
     @staticmethod
     def _empty(prev: _Previous | None, info: dict, method: str, note: str) -> PointsResult:
-        aspect = prev.learnt_aspect if prev is not None else math.nan
-        return PointsResult(_NAN2.copy(), 0, False, method, Diagnostics(**info, note=note), _ZERO2.copy(), aspect)
+        diag = Diagnostics(**info, note=note)
+        if prev is None:
+            return PointsResult(_NAN2.copy(), 0, False, method, diag, _ZERO2.copy())
+        return PointsResult(
+            _NAN2.copy(), 0, False, method, diag, _ZERO2.copy(), prev.learnt_aspect, prev.templates,
+            prev.tracking.direction, prev.tracking.track,
+        )
 
     def _interpret(
         self, blobs: list[_Blob], n_blobs: int, region: _Region, prev: _Previous | None, info: dict
@@ -283,29 +374,139 @@ class PointExtractor:
         """Decide between two separated sections, two fused ones and a single section."""
         p = self.params
         largest = blobs[0]
-        fused_by_prev = prev is not None and prev.both and self._covers(largest, region, prev.predicted)
+        tracked = prev is not None and prev.both  # two sections seen and followed up to the last frame
+        fused_by_prev = tracked and self._covers(largest, region, prev.predicted)
         learnt = prev.learnt_aspect if prev is not None else math.nan
+        keep_order = False
+        note = ""
         if len(blobs) > 1 and blobs[1].area >= p.min_area_ratio * largest.area and not fused_by_prev:
             kept = blobs[:2]
             pts, learnt = self._centers(kept, region, learnt)
             n_found, fused, method = 2, False, "components"
             info["areas_px"] = tuple(float(b.area) for b in kept)
-        elif prev is not None and not fused_by_prev and not (prev.both and self._near_both(largest, region, prev)):
-            kept = [largest]  # the other section left the plane or the frame: not a fusion
+        elif tracked and (fused_by_prev or self._near_both(largest, region, prev)):
+            kept = [largest]
+            pts, method, keep_order = self._fused(largest, region, prev, learnt, info)
+            n_found, fused = 2, True
+        else:
+            kept = [largest]  # one section: the other left the plane or the frame, or it was never seen apart
             pts = np.repeat(self._centers(kept, region, learnt)[0], 2, axis=0)
             n_found, fused, method = 1, False, "single"
             info["areas_px"] = (float(largest.area),)
-        else:
-            kept = [largest]
-            aspect = p.section_aspect if p.section_aspect != "auto" else (learnt if math.isfinite(learnt) else 1.0)
-            pts = self._split_fused(largest, region, prev, aspect, info)
-            n_found, fused, method = 2, True, p.fused_model
+            if prev is None:
+                note = "one blob and no history of two sections: one section"
         dropped = n_blobs - len(kept)
-        note = f"kept {len(kept)} largest of {n_blobs} blobs" if dropped else ""
+        if dropped:
+            note = f"kept {len(kept)} largest of {n_blobs} blobs" + (f"; {note}" if note else "")
         if any(region.touches_cut_edge(b) for b in kept):
             note = "edge: a kept blob touches the ROI edge" + (f"; {note}" if note else "")
         diag = Diagnostics(**info, dropped=dropped, note=note)
-        return self._identify(pts, n_found, fused, method, diag, prev, learnt)
+        out, vel, swap = self._order(pts, n_found, prev, keep_order)
+        templates = prev.templates if prev is not None else (None, None)
+        state = prev.tracking if prev is not None else None
+        direction = state.direction if state is not None else None
+        track = update_track(state, out) if n_found == 2 else (state.track if state is not None else None)
+        if method == "components":
+            ordered = kept[::-1] if swap else kept
+            templates = self._learn(ordered, out, region, templates)
+        if n_found == 2 and (method == "components" or float(np.hypot(*(out[1] - out[0]))) >= LEARN_SEP_PX):
+            direction = update_direction(direction, out[1] - out[0])
+        return PointsResult(out, n_found, fused, method, diag, vel, learnt, templates, direction, track)
+
+    def _fused(
+        self, blob: _Blob, region: _Region, prev: _Previous, learnt: float, info: dict
+    ) -> tuple[np.ndarray, str, bool]:
+        """Points of two fused sections, the method used, and whether they are already labelled."""
+        p = self.params
+        if p.fused_model == "template" and prev.templates[0] is not None and prev.templates[1] is not None:
+            pts = self._fit_templates(blob, region, prev, info)
+            if pts is not None:
+                return pts, "template", True
+        aspect = p.section_aspect if p.section_aspect != "auto" else (learnt if math.isfinite(learnt) else 1.0)
+        method = p.fused_model if p.fused_model != "template" else "kmeans_dc"
+        return self._split_fused(blob, region, prev, aspect, info, method), method, False
+
+    @staticmethod
+    def _peak(blob: _Blob, region: _Region) -> float:
+        """Highest gray level on the blob's pixels."""
+        r0, r1, c0, c1 = blob.box
+        mask = (region.labels[r0:r1, c0:c1] == blob.label).view(np.uint8)
+        return float(cv2.minMaxLoc(region.image[r0:r1, c0:c1], mask)[1])
+
+    def _learn(self, ordered: list[_Blob], points: np.ndarray, region: _Region, old: _Templates) -> _Templates:
+        """Update each wire's template from a separated frame (sections wholly in view, apart)."""
+        out = list(old)
+        h, w = region.labels.shape
+        o_r, o_c = region.origin
+        peak = 0.5 * (self._peak(ordered[0], region) + self._peak(ordered[1], region))
+        ramp = self.params.subpixel_edge * max(peak - region.level, 1.0)
+        for i, blob in enumerate(ordered):
+            r0, r1, c0, c1 = blob.box
+            size = shape.template_size((r1 - r0, c1 - c0), points[i] - (o_r + r0, o_c + c0))
+            prior = old[i]
+            if prior is not None and not shape.fits_template(prior, size):
+                kept = shape.misfit(prior)
+                if kept is not None:
+                    out[i] = kept
+                    continue
+                prior = None  # a young template, or one that has not fitted for a while: start again
+            win = shape.window(points[i], prior.shape if prior is not None else size)
+            wr0, wr1, wc0, wc1 = win[0] - o_r, win[1] - o_r, win[2] - o_c, win[3] - o_c
+            inside = wr0 >= 0 and wc0 >= 0 and wr1 <= h and wc1 <= w
+            if inside and _gap(blob.box, ordered[1 - i].box) > _LEARN_GAP_PX and not region.touches_cut_edge(blob):
+                ref = shape.reference(old[1 - i] if prior is None else prior, region.level, ramp)
+                gray = self._without(region, (wr0, wr1, wc0, wc1), ordered[1 - i])
+                out[i] = shape.learn(prior, gray, (win[0], win[2]), points[i], ref)
+        return out[0], out[1]
+
+    @staticmethod
+    def _without(region: _Region, box: tuple[int, int, int, int], other: _Blob) -> np.ndarray:
+        """The gray window ``box`` with the other section's pixels (and a ring of MARGIN_PX) blacked out."""
+        r0, r1, c0, c1 = box
+        gray = region.image[r0:r1, c0:c1]
+        o = other.box
+        if o[0] >= r1 + shape.MARGIN_PX or o[1] + shape.MARGIN_PX <= r0 or o[2] >= c1 + shape.MARGIN_PX or (
+            o[3] + shape.MARGIN_PX <= c0
+        ):
+            return gray  # the other section is not near this window
+        mask = (region.labels[r0:r1, c0:c1] == other.label).view(np.uint8)
+        k = 2 * shape.MARGIN_PX + 1
+        mask = cv2.dilate(mask, np.ones((k, k), np.uint8))
+        return np.where(mask > 0, np.uint8(0), gray)
+
+    def _fit_templates(self, blob: _Blob, region: _Region, prev: _Previous, info: dict) -> np.ndarray | None:
+        """Fit the two learnt templates to the fused blob; None when the fit does not hold."""
+        p = self.params
+        t1, t2 = prev.templates
+        assert t1 is not None and t2 is not None
+        pred_s = prev.tracking.sep_predicted
+        e, sigma = fit_direction(prev.tracking, p.fused_direction_sigma_px)
+        along = float(e @ pred_s)
+        sign = 1.0 if along >= 0.0 else -1.0
+        h, w = region.labels.shape
+        o_r, o_c = region.origin
+        m = shape.MARGIN_PX
+        box = [blob.box[0] - m, blob.box[1] + m, blob.box[2] - m, blob.box[3] + m]
+        mid = prev.predicted.mean(axis=0)
+        for t, point in ((t1, mid - 0.5 * along * e), (t2, mid + 0.5 * along * e)):
+            # the templates where they are expected: their echoes and wings are in the window too
+            wr0, wr1, wc0, wc1 = shape.window(point, t.shape)
+            box = [min(box[0], wr0 - o_r), max(box[1], wr1 - o_r), min(box[2], wc0 - o_c), max(box[3], wc1 - o_c)]
+        r0, r1, c0, c1 = max(box[0], 0), min(box[1], h), max(box[2], 0), min(box[3], w)
+        obs = shape.soft_weights(region.image[r0:r1, c0:c1], 0.5 * (t1.level + t2.level), 0.5 * (t1.ramp + t2.ramp))
+        total = float(obs.sum())
+        if total <= 0.0:
+            return None
+        rows = float(obs.sum(axis=1) @ np.arange(r0, r1)) / total + o_r
+        cols = float(obs.sum(axis=0) @ np.arange(c0, c1)) / total + o_c
+        mid = np.array([rows, cols]) - 0.5 * (t1.mass_offset + t2.mass_offset)
+        # start |s| at least _RHO_START_PX: from ~0 the fit can stay on the kink of max(T1, T2) at s = 0
+        setup = FitSetup((t1, t2), mid, max(abs(along), _RHO_START_PX), sign, e, sigma, _RHO_PRIOR_SIGMA_PX, abs(along))
+        fit = shape.fit_pair(obs, (r0 + o_r, c0 + o_c), setup)
+        info.update(areas_px=(total,), solver="template", fit_rms=fit.rms, fit_iterations=fit.iterations)
+        if not np.isfinite(fit.points).all():
+            return None
+        return fit.points
 
     @staticmethod
     def _covers(blob: _Blob, region: _Region, pts: np.ndarray) -> bool:
@@ -370,14 +571,13 @@ class PointExtractor:
         return np.stack(centers), learnt
 
     def _split_fused(
-        self, blob: _Blob, region: _Region, prev: _Previous | None, aspect: float, info: dict
+        self, blob: _Blob, region: _Region, prev: _Previous | None, aspect: float, info: dict, method: str
     ) -> np.ndarray:
         """k-means split of a fused blob (columns scaled by 1/aspect) and the d_c correction of section IV.
 
         k-means runs on the binary pixel list; area A and the half centroids M1, M2 are then measured on
         both sides of the k-means bisector with the (sub-pixel) weights of ``_pixels``.
         """
-        p = self.params
         scale = np.array([1.0, 1.0 / aspect])
         xy, wts, on = self._pixels(blob, region)
         xy *= scale
@@ -386,7 +586,7 @@ class PointExtractor:
         mid = moment / total
         info["aspect"] = aspect
         samples = xy[on].astype(np.float32)
-        init = self._initial_labels(samples, prev, scale) if p.fused_model != "centroid" else None
+        init = self._initial_labels(samples, prev, scale) if method != "centroid" else None
         if init is None:
             info.update(areas_px=(total,), solver="centroid")
             return self._both_at(mid, scale)
@@ -404,7 +604,7 @@ class PointExtractor:
         m_neg = (moment - moment_pos) / halves[0]
         m_pos = moment_pos / halves[1]
         d_m = max(0.5 * float((m_pos - m_neg) @ u), 0.0)
-        if p.fused_model == "kmeans":
+        if method == "kmeans":
             r, d_c, solver = math.nan, d_m, "kmeans"
         else:
             sol = solve_fused(0.5 * sum(halves) / aspect, d_m)
@@ -437,19 +637,14 @@ class PointExtractor:
         return lab.reshape(-1, 1)
 
     @staticmethod
-    def _identify(
-        pts: np.ndarray,
-        n_found: int,
-        fused: bool,
-        method: str,
-        diag: Diagnostics,
-        prev: _Previous | None,
-        learnt: float,
-    ) -> PointsResult:
-        """Order the points so P1 stays wire 1 (nearest its predicted position) and update tracking state.
+    def _order(
+        pts: np.ndarray, n_found: int, prev: _Previous | None, keep_order: bool
+    ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Order the points so P1 stays wire 1 (nearest its predicted position); the new velocity; swapped?
 
         For two points only the sign of (P2 - P1) . (predicted P2 - predicted P1) matters, so a constant
-        velocity prediction carries the identity through a crossing where both points coincide.
+        velocity (or the caller's) prediction carries the identity through a crossing where both coincide.
+        ``keep_order``: the points come labelled already (the template fit takes the side from the prediction).
         """
         vel = _ZERO2.copy()
         if n_found == 1:
@@ -461,10 +656,12 @@ class PointExtractor:
             out[k] = pts[0]
             if prev is not None and prev.valid[k]:
                 vel[k] = _VELOCITY_EMA * (out[k] - prev.points[k]) + (1 - _VELOCITY_EMA) * prev.velocity[k]
-            return PointsResult(out, 1, fused, method, diag, vel, learnt)
+            return out, vel, False
         a, b = pts
-        if prev is not None and prev.both:
-            swap = float(np.dot(b - a, prev.predicted[1] - prev.predicted[0])) < 0.0
+        if keep_order:
+            swap = False
+        elif prev is not None and prev.both:
+            swap = float(np.dot(b - a, prev.tracking.sep_predicted)) < 0.0
         elif prev is not None:
             k = int(np.flatnonzero(prev.valid)[0])
             b_closer = np.hypot(*(b - prev.points[k])) < np.hypot(*(a - prev.points[k]))
@@ -479,19 +676,24 @@ class PointExtractor:
                 vel = prev.velocity.copy()  # both frames fully overlapped: keep the motion memory
             else:
                 vel = _VELOCITY_EMA * (out - prev.points) + (1 - _VELOCITY_EMA) * prev.velocity
-        return PointsResult(out, 2, fused, method, diag, vel, learnt)
+        return out, vel, swap
 
 
 _local = threading.local()
 
 
 def extract_points(
-    image: np.ndarray, previous: PointsResult | np.ndarray | None = None, params: VisionParams | None = None
+    image: np.ndarray,
+    previous: PointsResult | np.ndarray | None = None,
+    params: VisionParams | None = None,
+    prediction: SectionPrediction | None = None,
 ) -> PointsResult:
     """Extract P1, P2 of the cross-wire phantom from one 2-D uint8 frame (paper section IV).
 
-    ``previous`` (the last result, or a (2, 2) array of (row, col) points) keeps P1/P2 identity, seeds the
-    k-means split of fused sections and places the ROI. Work buffers are cached per thread and params.
+    ``previous`` (the last result, or a (2, 2) array of (row, col) points) keeps P1/P2 identity, tells that
+    two sections were being tracked (without it one blob is one section), carries the learnt section
+    templates (a result only) and places the ROI. ``prediction`` is the servo's knowledge of this frame
+    (``SectionPrediction``). Work buffers are cached per thread and params.
     """
     params = params or VisionParams()
     cache = getattr(_local, "extractors", None)
@@ -502,4 +704,4 @@ def extract_points(
         if len(cache) >= 8:
             cache.clear()
         extractor = cache[params] = PointExtractor(params)
-    return extractor(image, previous)
+    return extractor(image, previous, prediction)

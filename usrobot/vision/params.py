@@ -34,8 +34,15 @@ class VisionParams(BaseModel):
     max_foreground_fraction: float = Field(
         0.25, gt=0.0, le=1.0, description="More 'on' pixels than this share of the region: frame rejected."
     )
-    fused_model: Literal["kmeans_dc", "kmeans", "centroid"] = Field(
-        "kmeans_dc", description="One blob: k-means + d_c (paper), k-means centroids only, or blob centroid."
+    fused_model: Literal["template", "kmeans_dc", "kmeans", "centroid"] = Field(
+        "template",
+        description="Fused sections: fit of the section templates learnt while apart (k-means + d_c until "
+        "they are learnt), k-means + d_c (paper), k-means centroids only, or blob centroid.",
+    )
+    fused_direction_sigma_px: float = Field(
+        0.5,
+        gt=0.0,
+        description="template fit: prior std (px) of the fused separation across its expected direction.",
     )
     subpixel_edge: float = Field(
         0.25,

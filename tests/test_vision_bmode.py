@@ -1,0 +1,250 @@
+"""Fused B-mode sections (issue 18) and no false crossing without history (issue 13), on rendered frames.
+
+The Fig. 3b sweep (two sections approaching to full overlap) in the calibrated B-mode look at several
+approach directions; crossings and bounces with and without the servo's prediction; the prediction input;
+one blob without history is one section; real PLUS sections composed into fused frames.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import REPO, apply_edits
+
+from usrobot.config import parse_config, read_yaml
+from usrobot.runtime import open_devices
+from usrobot.servo.loop import ServoTask
+from usrobot.sim.render import Renderer, RenderParams
+from usrobot.vision import PointsResult, SectionPrediction, VisionParams, extract_points, separation_direction
+
+
+@pytest.fixture(scope="module")
+def fig3b():
+    """``tools/fig3b.py``: the sweeps the figures are made of."""
+    spec = importlib.util.spec_from_file_location("fig3b", REPO / "tools" / "fig3b.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# ---------------------------------------------------------------- Fig. 3b in B-mode
+
+
+@pytest.mark.parametrize("speckle", [0.0, 12.0])
+@pytest.mark.parametrize("angle", [0.0, 45.0, 90.0, 135.0])
+def test_fig3b_bmode_sweep_fused_within_one_pixel(fig3b, angle: float, speckle: float) -> None:
+    """Each section within 1 px over the whole fused regime, no label flip, the distance following the
+    truth down to full overlap (calibrated look: black background as the real crops, and on speckle)."""
+    render = RenderParams(style="bmode", speckle_mean=speckle, seed=int(angle) + 1)
+    s = fig3b.run_sweep(*fig3b.render_approach(render, angle, step_px=0.5), VisionParams())
+    f = s.fused
+    assert f.sum() >= 25 and f[-1] and s.true_d[f].max() > 12.0  # a long fused regime, down to d = 0
+    assert s.errors[f].max() <= 1.0, s.summary()
+    assert s.flipped.sum() == 0
+    assert np.abs(s.measured[f] - s.true_d[f]).max() <= 1.2
+    assert s.measured[-1] <= 1.0
+    smooth = np.convolve(s.measured[f], np.ones(5) / 5, mode="valid")  # the separation shrinks steadily
+    assert np.diff(smooth).max() < 0.3
+
+
+def test_fig3b_bmode_sweep_fails_as_the_loop_chained_it(fig3b) -> None:
+    """The sweep can fail: chained by points only (what the servo loop passes today), nothing learnt while
+    apart reaches the fused frames, and the elongated sections are split as disks."""
+    s = fig3b.run_sweep(*fig3b.render_approach(RenderParams(style="bmode"), 0.0, step_px=0.5), VisionParams(), "points")
+    assert s.errors[s.fused].max() > 3.0 and s.measured[-1] > 5.0
+
+
+@pytest.mark.parametrize("speckle", [0.0, 12.0])
+def test_separated_bmode_sections_statistics(speckle: float) -> None:
+    """The full calibrated look (texture, an echo at the threshold level): small bias, bounded spread."""
+    renderer = Renderer(params=RenderParams(style="bmode", speckle_mean=speckle, seed=5))
+    rng = np.random.default_rng(2)
+    errors = []
+    for k in range(40):
+        c, a, d = rng.uniform([60.0, 80.0], [516.0, 688.0]), rng.uniform(0, math.pi), rng.uniform(40.0, 90.0)
+        u = np.array([math.sin(a), math.cos(a)])
+        truth = np.stack([c - 0.5 * d * u, c + 0.5 * d * u])
+        res = extract_points(renderer.render(truth, frame=k))
+        assert res.n_found == 2 and not res.fused
+        direct, flipped = res.points_px - truth, res.points_px[::-1] - truth
+        errors.append(direct if np.hypot(*direct.T).sum() < np.hypot(*flipped.T).sum() else flipped)
+    errors = np.concatenate(errors)
+    assert np.abs(errors.mean(axis=0)).max() < 0.1
+    norms = np.hypot(*errors.T)
+    assert np.percentile(norms, 95) < 0.7 and norms.max() < 1.0
+
+
+# ---------------------------------------------------------------- labels through crossings and bounces
+
+
+def pass_by(kind: str, angle: float, seed: int, prediction_rate: float | None) -> tuple[int, float]:
+    """Two sections along ``angle``: "cross" (through each other at constant speed) or "touch" (down to
+    exactly 0 and back, as a servo reversing). With ``prediction_rate`` the caller predicts the points'
+    motion (scaled by that factor, direction 5 deg off). Returns label flips (|s| > 1 px), worst error."""
+    renderer = Renderer(params=RenderParams(style="bmode", seed=seed))
+    mid = np.array([288.37, 384.21])
+    a = math.radians(angle)
+    u = np.array([math.sin(a), math.cos(a)])
+    t = np.arange(120)
+    ds = np.linspace(28.0, -28.0, 120) if kind == "cross" else 28.0 * (0.5 + 0.5 * np.cos(2 * np.pi * t / 120))
+    first = extract_points(renderer.render(np.stack([mid - 14 * u, mid + 14 * u]), frame=0))
+    if first.points_px[0] @ u > first.points_px[1] @ u:
+        u = -u  # follow the extractor's own first labels (P1 left-most)
+    rot = math.radians(5.0)
+    off = np.array([[math.cos(rot), -math.sin(rot)], [math.sin(rot), math.cos(rot)]]) @ u
+    res, flips, worst = None, 0, 0.0
+    for k, d in enumerate(ds):
+        truth = np.stack([mid - 0.5 * d * u, mid + 0.5 * d * u])
+        prediction = None
+        if prediction_rate is not None and res is not None:
+            step = 0.5 * (ds[k] - ds[k - 1]) * np.stack([-u, u])
+            prediction = SectionPrediction(res.points_px + prediction_rate * step, off)
+        res = extract_points(renderer.render(truth, frame=k), previous=res, prediction=prediction)
+        err = np.hypot(*(res.points_px - truth).T).max()
+        swapped = np.hypot(*(res.points_px[::-1] - truth).T).max()
+        flips += int(abs(d) > 1.0 and swapped < err)
+        worst = max(worst, err if abs(d) > 1.0 else min(err, swapped))
+    return flips, worst
+
+
+@pytest.mark.parametrize(("angle", "seed"), [(0.0, 1), (135.0, 3)])
+def test_crossing_keeps_the_labels_without_and_with_a_prediction(angle: float, seed: int) -> None:
+    for rate in (None, 1.0, 0.5):  # no prediction, an exact one, one that is half the truth
+        flips, worst = pass_by("cross", angle, seed, rate)
+        assert flips == 0 and worst < 1.5, (rate, flips, worst)
+
+
+def test_a_touch_and_back_needs_the_prediction() -> None:
+    """Down to exactly 0 and back is, in the image, a crossing: only the predicted motion tells them apart."""
+    assert pass_by("touch", 45.0, 4, 1.0)[0] == 0
+    assert pass_by("touch", 45.0, 4, 0.8)[0] == 0
+    assert pass_by("touch", 45.0, 4, None)[0] > 30  # the extractor alone goes through: labels swapped after
+
+
+# ---------------------------------------------------------------- the prediction input
+
+
+def test_separation_direction_is_that_of_a_plane_cutting_the_wires() -> None:
+    rng = np.random.default_rng(0)
+    scales = np.array([1.22e-4, 1.27e-4])
+    for _ in range(20):
+        u1, u2 = rng.normal(size=3), rng.normal(size=3)
+        u1[2], u2[2] = abs(u1[2]) + 0.3, -(abs(u2[2]) + 0.3)
+        e = separation_direction(u1, u2, scales)
+        for depth in (-3e-3, 2e-3):  # the plane z = depth cuts wire i (through the origin) at depth / u_iz * u_i
+            p1, p2 = depth / u1[2] * u1[:2], depth / u2[2] * u2[:2]
+            s = (p2 - p1) / scales
+            assert abs(float(e @ s)) == pytest.approx(np.hypot(*s), rel=1e-9)
+        assert np.hypot(*e) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="separation direction"):
+        separation_direction(np.array([0.1, 0.2, 1.0]), np.array([0.2, 0.4, 2.0]), scales)  # parallel wires
+
+
+def test_bad_predictions_are_refused_clearly() -> None:
+    img = np.zeros((50, 60), np.uint8)
+    for bad, match in [
+        (SectionPrediction(points_px=np.zeros(3)), "points_px"),
+        (SectionPrediction(separation_dir_px=np.zeros(2)), "separation_dir_px"),
+        (SectionPrediction(separation_dir_px=np.array([np.nan, 1.0])), "separation_dir_px"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            extract_points(img, prediction=bad)
+
+
+def test_the_prediction_places_the_labels_and_never_replaces_the_history() -> None:
+    renderer = Renderer(params=RenderParams(style="bmode", seed=7))
+    mid, u = np.array([300.0, 383.0]), np.array([0.3, 0.95])
+    res = None
+    for k, d in enumerate(np.arange(40.0, 3.0, -1.5)):  # seen apart, tracked into fusion
+        res = extract_points(renderer.render(np.stack([mid - d / 2 * u, mid + d / 2 * u]), frame=k), res)
+    assert res.fused and all(t is not None for t in res.templates)
+    truth = np.stack([mid - 1.5 * u, mid + 1.5 * u])
+    img = renderer.render(truth, frame=99)
+    # the caller predicts the sections crossed within this frame (P2 - P1 reversed): the labels follow it
+    crossed = extract_points(img, res, prediction=SectionPrediction(truth[::-1], u))
+    stayed = extract_points(img, res, prediction=SectionPrediction(truth, u))
+    assert np.hypot(*(crossed.points_px - truth[::-1]).T).max() < 1.0
+    assert np.hypot(*(stayed.points_px - truth).T).max() < 1.0
+    alone = extract_points(img, prediction=SectionPrediction(truth, u))
+    assert alone.n_found == 1 and not alone.fused  # no history: one section, whatever the caller predicts
+
+
+def test_swapped_result_exchanges_points_and_tracking_state() -> None:
+    renderer = Renderer(params=RenderParams(style="bmode", seed=8))
+    res = None
+    for k, d in enumerate(np.arange(40.0, 30.0, -1.0)):
+        res = extract_points(renderer.render(np.array([[300.0, 380.0 - d / 2], [300.0, 380.0 + d / 2]]), frame=k), res)
+    assert all(t is not None and t.frames >= 5 for t in res.templates)
+    s = res.swapped()
+    assert np.array_equal(s.points_px, res.points_px[::-1]) and np.array_equal(s.track, -res.track)
+    assert s.templates[0] is res.templates[1] and s.swapped().templates == res.templates
+    assert np.array_equal(s.swapped().points_px, res.points_px) and isinstance(s, PointsResult)
+
+
+# ---------------------------------------------------------------- no false crossing (issue 13)
+
+
+@pytest.mark.parametrize("style", ["disk", "bmode"])
+def test_one_blob_without_history_is_one_section(style: str) -> None:
+    renderer = Renderer(params=RenderParams(style=style, seed=9))
+    one = np.array([[296.0, 397.0], [np.nan, np.nan]])  # the other section is out of view
+    overlapped = np.array([[296.0, 397.0], [296.3, 397.4]])  # or both are there, fully overlapped
+    for k, truth in enumerate((one, overlapped)):
+        res = extract_points(renderer.render(truth, frame=k))
+        assert res.n_found == 1 and not res.fused and res.method == "single"
+        assert "no history" in res.diagnostics.note
+        assert np.hypot(*(res.points_px[0] - truth[0])) < 1.0 and np.isnan(res.points_px[1]).all()
+    # the same overlapped blob after the two were seen apart and tracked into it: two fused sections
+    res = None
+    for k, d in enumerate([*np.arange(30.0, 0.0, -2.0), 0.0]):
+        res = extract_points(renderer.render(np.array([[296.0, 397.0 - d / 2], [296.0, 397.0 + d / 2]]), frame=k), res)
+    assert res.n_found == 2 and res.fused
+
+
+def test_start_pose_with_one_section_out_of_view_is_not_servoed() -> None:
+    """The lab of issue 13 (truth Sx 9.1e-5, Sy 1.05e-4, t (0.183, 0.012, -0.004) m, Euler (-2.2, 3.1, 1.4)
+    deg, rough guess of configs/sim.yaml) whose start pose shows one section: main took the blob for two
+    fused sections and servoed the plane 11.7 mm off the crossing. Now the task stops, the probe unmoved."""
+    data = read_yaml(REPO / "configs" / "sim.yaml")
+    truth = {"sx_m_per_px": 9.1e-5, "sy_m_per_px": 1.05e-4, "translation_m": [0.183, 0.012, -0.004],
+             "euler_xyz_deg": [-2.2, 3.1, 1.4]}
+    cfg = parse_config(apply_edits(data, {"sim.truth": truth, "servo.timeout_s": 5.0}), "sim.yaml")
+    with open_devices(cfg) as dev:
+        visible = dev.world.line_pixels()[:2]
+        rows, cols = cfg.probe.image_size_px.rows, cfg.probe.image_size_px.cols
+        inside = (visible[:, 0] >= 0) & (visible[:, 0] < rows) & (visible[:, 1] >= 0) & (visible[:, 1] < cols)
+        assert inside.sum() == 1  # the lab really has one section out of view at the start
+        res = extract_points(dev.source.grab().image, None, cfg.vision)
+        assert res.n_found == 1 and not res.fused
+        start = dev.robot.pose()
+        task = ServoTask(dev.robot, dev.source, cfg.servo, cfg.safety, cfg.vision, cfg.probe.initial_calibration,
+                         cfg.probe.center_rc(), switch=dev.switch, world=dev.world)
+        out = task.run()
+        assert not out.converged and out.reason == "features_lost" and "found 1" in out.message
+        assert np.abs(dev.robot.pose() - start).max() < 1e-9
+
+
+# ---------------------------------------------------------------- real sections
+
+
+def test_real_sections_composed_into_fused_frames(fig3b) -> None:
+    """Two real sections of PLUS crops (various sizes, wings, tails), max-composited at known offsets: the
+    error the fusion adds to where each section is found alone (every 60th crop, 2 directions)."""
+    truth_file = fig3b.DATA / "truth.json"
+    if not truth_file.is_file():
+        pytest.skip(f"../shared not found: {truth_file}")
+    recs = json.loads(truth_file.read_text())[::60]
+    errors, flips = [], 0
+    for rec in recs:
+        for angle in (0.0, 90.0):
+            s = fig3b.real_composite_sweep(rec, angle, VisionParams(), step_px=1.0)
+            assert s.fused.sum() > 10
+            errors.append(s.errors[s.fused])
+            flips += int(s.flipped.sum())
+    errors = np.concatenate(errors)
+    assert flips == 0
+    assert np.median(errors) < 0.3 and np.percentile(errors, 95) < 1.0 and errors.max() < 3.0
