@@ -120,6 +120,7 @@ class _Previous:
     both: bool
     templates: _Templates
     tracking: Tracking
+    chained: bool = True  # the caller passes whole results (a (2, 2) array cannot carry templates)
 
 
 @dataclass(slots=True)
@@ -220,7 +221,7 @@ def _unpack_previous(
     state = Tracking(direction=direction, prior_direction=pred_direction)
     if both:
         state = start_tracking(state, track, pts[1] - pts[0], vel[1] - vel[0], control)
-    return _Previous(pts, predicted, vel, aspect, valid, both, templates, state)
+    return _Previous(pts, predicted, vel, aspect, valid, both, templates, state, isinstance(previous, PointsResult))
 
 
 class PointExtractor:
@@ -406,7 +407,7 @@ class PointExtractor:
         state = prev.tracking if prev is not None else None
         direction = state.direction if state is not None else None
         track = update_track(state, out) if n_found == 2 else (state.track if state is not None else None)
-        if method == "components":
+        if method == "components" and (prev is None or prev.chained):  # points-only callers would drop them
             ordered = kept[::-1] if swap else kept
             templates = self._learn(ordered, out, region, templates)
         if n_found == 2 and (method == "components" or float(np.hypot(*(out[1] - out[0]))) >= LEARN_SEP_PX):
@@ -568,7 +569,7 @@ class PointExtractor:
         if self.params.section_aspect == "auto" and obs:
             value = sum(obs) / len(obs)
             learnt = value if not math.isfinite(learnt) else (1 - _ASPECT_EMA) * learnt + _ASPECT_EMA * value
-        return np.stack(centers), learnt
+        return np.array(centers), learnt
 
     def _split_fused(
         self, blob: _Blob, region: _Region, prev: _Previous | None, aspect: float, info: dict, method: str
@@ -609,14 +610,14 @@ class PointExtractor:
         else:
             sol = solve_fused(0.5 * sum(halves) / aspect, d_m)
             r, d_c, solver = sol.r_px, sol.d_c_px, sol.status
-        pts = np.stack([mid - d_c * u, mid + d_c * u]) / scale
+        pts = np.array([mid - d_c * u, mid + d_c * u]) / scale
         info.update(areas_px=halves, r_px=r, d_c_px=d_c, d_m_px=d_m, solver=solver)
         return pts
 
     @staticmethod
     def _both_at(mid: np.ndarray, scale: np.ndarray) -> np.ndarray:
         """Both points at ``mid`` (given in aspect-scaled coordinates)."""
-        return np.stack([mid, mid]) / scale
+        return np.array([mid, mid]) / scale
 
     @staticmethod
     def _initial_labels(xy: np.ndarray, prev: _Previous | None, scale: np.ndarray) -> np.ndarray | None:
@@ -668,7 +669,7 @@ class PointExtractor:
             swap = b_closer if k == 0 else not b_closer
         else:
             swap = (b[1], b[0]) < (a[1], a[0])  # no history: P1 is the left-most (then upper) section
-        out = np.stack([b, a]) if swap else np.stack([a, b])
+        out = np.array([b, a]) if swap else np.array([a, b])
         if prev is not None and prev.both:
             s_old = math.hypot(*(prev.points[1] - prev.points[0]).tolist())
             s_new = math.hypot(*(out[1] - out[0]).tolist())

@@ -215,7 +215,7 @@ def fit_pair(obs: np.ndarray, origin: tuple[int, int], setup: FitSetup) -> PairF
         if n < _STEP_TOL_PX:
             break
     s = setup.sign * theta[2] * np.asarray(e) + theta[3] * np.asarray(f)
-    return PairFit(np.stack([theta[:2] - 0.5 * s, theta[:2] + 0.5 * s]), rms, done)
+    return PairFit(np.array([theta[:2] - 0.5 * s, theta[:2] + 0.5 * s]), rms, done)
 
 
 def _normal_equations(

@@ -12,7 +12,7 @@ given by the caller from the wire estimates (``separation_direction``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -76,10 +76,10 @@ def start_tracking(
 ) -> Tracking:
     """``state`` with this frame's prediction of P2 - P1, from the last ``track`` (or, first, from the last
     points' separation ``sep`` and its velocity) and the caller's predicted change ``control``."""
-    u = np.zeros(2) if control is None else control
     if track is None:
-        track = np.stack([sep, sep_velocity - u])
-    return replace(state, track=track, sep_predicted=track[0] + track[1] + u, controlled=control is not None)
+        track = np.array([sep, sep_velocity if control is None else sep_velocity - control])
+    predicted = track[0] + track[1] if control is None else track[0] + track[1] + control
+    return Tracking(track, predicted, control is not None, state.direction, state.prior_direction)
 
 
 def fit_direction(prev: Tracking, sigma_px: float) -> tuple[np.ndarray, float]:
@@ -105,34 +105,35 @@ def update_track(prev: Tracking | None, points: np.ndarray) -> np.ndarray:
     then dead-reckons with its drift (and the caller's predicted change), so it goes through a crossing at
     the speed it came with, or follows the caller's prediction, instead of bouncing off 0.
     """
-    sep = points[1] - points[0]
+    sr, sc = float(points[1, 0] - points[0, 0]), float(points[1, 1] - points[0, 1])
     if prev is None or prev.track is None or prev.sep_predicted is None:
-        return np.stack([sep, np.zeros(2)])
-    predicted = prev.sep_predicted
-    dist = float(np.hypot(*predicted))
-    if dist < COAST_SEP_PX and float(np.hypot(*sep)) < 2.0 * COAST_SEP_PX:
-        drift = _COAST_DRIFT_DECAY * prev.track[1] if prev.controlled else prev.track[1]
-        return np.stack([predicted, drift])
-    innovation = sep - predicted
-    near = (dist - COAST_SEP_PX) / (LEARN_SEP_PX - COAST_SEP_PX)
-    step = _TRACK_BETA * min(max(near, 0.0), 1.0) * innovation
-    n = float(np.hypot(*step))
-    if n > _MAX_DRIFT_STEP_PX:
-        step *= _MAX_DRIFT_STEP_PX / n
-    return np.stack([predicted + _TRACK_ALPHA * innovation, prev.track[1] + step])
+        return np.array([[sr, sc], [0.0, 0.0]])
+    pr, pc = prev.sep_predicted.tolist()
+    (_, _), (dr, dc) = prev.track.tolist()
+    dist = math.hypot(pr, pc)
+    if dist < COAST_SEP_PX and math.hypot(sr, sc) < 2.0 * COAST_SEP_PX:
+        k = _COAST_DRIFT_DECAY if prev.controlled else 1.0
+        return np.array([[pr, pc], [k * dr, k * dc]])
+    ir, ic = sr - pr, sc - pc
+    gain = _TRACK_BETA * min(max((dist - COAST_SEP_PX) / (LEARN_SEP_PX - COAST_SEP_PX), 0.0), 1.0)
+    step = gain * math.hypot(ir, ic)
+    if step > _MAX_DRIFT_STEP_PX:
+        gain *= _MAX_DRIFT_STEP_PX / step
+    return np.array([[pr + _TRACK_ALPHA * ir, pc + _TRACK_ALPHA * ic], [dr + gain * ir, dc + gain * ic]])
 
 
 def update_direction(old: np.ndarray | None, sep: np.ndarray) -> np.ndarray | None:
     """Exponential mean of the unit P2 - P1 direction (sign free: aligned with the old one first)."""
-    n = float(np.hypot(*sep))
+    r, c = float(sep[0]), float(sep[1])
+    n = math.hypot(r, c)
     if not n > 0.0:
         return old
-    u = sep / n
+    r, c = r / n, c / n
     if old is None:
-        return u
-    if float(u @ old) < 0.0:
-        u = -u
-    d = (1.0 - _DIRECTION_EMA) * old + _DIRECTION_EMA * u
-    return d / float(np.hypot(*d))
-
-
+        return np.array([r, c])
+    o_r, o_c = old.tolist()
+    if r * o_r + c * o_c < 0.0:
+        r, c = -r, -c
+    r, c = (1.0 - _DIRECTION_EMA) * o_r + _DIRECTION_EMA * r, (1.0 - _DIRECTION_EMA) * o_c + _DIRECTION_EMA * c
+    n = math.hypot(r, c)
+    return np.array([r / n, c / n])
