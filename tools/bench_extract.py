@@ -7,7 +7,7 @@ extractor of another git revision (``--ref``, default main: the before figures) 
 timings of every frame are interleaved so that machine load hits all variants alike. ``--style bmode``
 renders the calibrated B-mode sections instead of disks (about 40 % of the frames have fused sections).
 
-    .venv/bin/python tools/bench_extract.py --frames 1000 [--style bmode] [--ref main] --json bench.json
+    .venv/bin/python tools/bench_extract.py --frames 1000 [--style bmode] [--ref main] [--repeat 3] --json bench.json
 """
 
 from __future__ import annotations
@@ -56,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", dest="json_path", default=None, help="write the numbers to this JSON file")
     ap.add_argument("--style", choices=["disk", "bmode"], default="disk", help="section look (default disk)")
     ap.add_argument("--ref", default="main", help="git revision of the before extractor ('' to skip)")
+    ap.add_argument(
+        "--repeat", type=int, default=1, help="passes over the frames; each frame keeps its quickest (loaded machine)"
+    )
     args = ap.parse_args(argv)
     if args.frames < 10:
         ap.error("--frames must be >= 10")
@@ -101,11 +104,18 @@ def main(argv: list[str] | None = None) -> int:
         state[key] = None
     gc.disable()
     try:
-        for img in frames:
-            for name, fn in variants.items():
-                t0 = time.perf_counter_ns()
-                fn(img)
-                times[name].append(time.perf_counter_ns() - t0)
+        for rep in range(args.repeat):
+            for key in state:
+                state[key] = None
+            for k, img in enumerate(frames):
+                for name, fn in variants.items():
+                    t0 = time.perf_counter_ns()
+                    fn(img)
+                    dt = time.perf_counter_ns() - t0
+                    if rep == 0:
+                        times[name].append(dt)
+                    else:  # the same frame of the same chain: keep its quickest pass (load spikes out)
+                        times[name][k] = min(times[name][k], dt)
     finally:
         gc.enable()
 
@@ -113,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     floor_name = next(iter(results))
     fused = _fused_share(frames, params)
     print(f"{args.frames} {args.style} frames {shape[0]}x{shape[1]} ({fused:.0%} fused), OpenCV {cv2.__version__}, "
-          f"{cv2.getNumThreads()} threads")
+          f"{cv2.getNumThreads()} threads, quickest of {args.repeat} pass(es) per frame")
     print(f"{'variant':55s} {'median ms':>10s} {'p99 ms':>8s} {'max ms':>8s} {'x floor (med)':>14s}")
     for name, r in results.items():
         ratio = r["median_ms"] / results[floor_name]["median_ms"]
@@ -124,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         meta = {
             "frames": args.frames,
             "style": args.style,
+            "repeat": args.repeat,
             "ref": args.ref,
             "shape": list(shape),
             "opencv": cv2.__version__,
