@@ -39,8 +39,8 @@ _DEGENERATE_SEP_PX = 0.25  # below this the two points are one: the velocity mem
 _ASPECT_EMA = 0.3  # weight of a new separated-frame observation in the learnt section aspect
 _VELOCITY_EMA = 0.3  # weight of the newest displacement in the velocity: a noisy fused frame must not fake a crossing
 _LEARN_GAP_PX = 5  # templates are learnt while the two blobs are at least this far apart
-_RHO_START_PX = 1.0  # template fit: |P2 - P1| starts at least here (from ~0 it can stay on the kink at 0)
-_RHO_PRIOR_SIGMA_PX = 2.0  # template fit: how far the image must pull |P2 - P1| from the tracker's prediction
+_RHO_START_PX = 0.3  # template fit: |P2 - P1| starts at least here (from ~0 it can stay on the kink at 0)
+_RHO_PRIOR_SIGMA_PX = 5.0  # template fit: weak prior of |P2 - P1| at the tracker's prediction (a hidden section)
 _Templates = tuple[SectionTemplate | None, SectionTemplate | None]
 _RING = np.ones((3, 3), np.uint8)
 
