@@ -1,4 +1,5 @@
-"""Smoke test of ``usrobot bench --quick``: every section runs and lands in the JSON (no timing asserted)."""
+"""Smoke test of ``usrobot bench --quick`` (``benchmarks/bench.py`` through the command line's entry point): every
+section runs and lands in the JSON (no timing asserted)."""
 
 from __future__ import annotations
 
@@ -6,14 +7,17 @@ import json
 import math
 from pathlib import Path
 
-from usrobot.bench import main
+import pytest
+
+from usrobot import cli
 
 
+@pytest.mark.slow
 def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
     out = tmp_path / "bench.json"
-    assert main(["--quick", "--frames", "60", "--soak-frames", "200", "--json", str(out)]) == 0
+    assert cli.main(["bench", "--quick", "--frames", "60", "--soak-frames", "200", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
-    for key in ("machine", "latency", "convergence", "campaign", "solver", "soak"):
+    for key in ("machine", "latency", "convergence", "campaign", "solver", "soak", "reconstruct", "monitor"):
         assert key in res, key
     lat = res["latency"]
     assert lat["frames"] == 60 and lat["floor_frames"] >= 60
@@ -31,11 +35,21 @@ def test_quick_bench_writes_every_section(tmp_path: Path, capsys) -> None:
     soak = res["soak"]
     assert soak["completed"] and soak["frames"] == 200 and soak["iterations"] > 150
     assert list(soak["rss_mb"]) == ["22", "100", "200"]
-    assert "per-frame latency" in capsys.readouterr().out
+    rec = res["reconstruct"]  # benchmarks/bench_reconstruct.py's run(quick=True)
+    assert rec["paste"]["frames"] == 10 and rec["paste"]["nn_mean_fps"] > 0 and rec["paste"]["linear_mean_fps"] > 0
+    assert rec["stream"]["frames"] == 300 and rec["file"]["frames"] == 20
+    mon = res["monitor"]  # quick: one round of 60 frames per mode, the Python client (no browser)
+    assert mon["modes"] == ["off", "python"] and mon["rounds"] == 1
+    assert mon["off"]["frames"] == mon["python"]["frames"] == 60
+    assert 0 < mon["frames_handed_over"] < mon["frames_offered"] and mon["console_errors"] == []
+    assert mon["python"]["page_images_per_s"] > 0
+    out_text = capsys.readouterr().out
+    assert "per-frame latency" in out_text and "volume reconstruction, 820x616 frames" in out_text
+    assert "monitor benchmark" in out_text
 
 
 def test_error_rise_is_the_overshoot_above_the_running_minimum(tmp_path: Path) -> None:
-    from usrobot.bench import _error_rise_px
+    from benchmarks.bench import _error_rise_px
     from usrobot.servo.telemetry import INDEX, Telemetry
 
     def telemetry(errors: list[float]) -> Path:

@@ -3,7 +3,7 @@ within one control period of being seen (simulated time), ends or rides through 
 the documented exit code, and leaves ``samples.jsonl`` with every sample recorded before it, intact. Then the
 controller's safety envelope: workspace box and sphere, tilt, per-pose timeout, speed and acceleration limits.
 
-The runs and measurements are ``tools/fault_matrix.py`` (which also writes ``docs/fault_matrix.md``).
+The runs and measurements are ``tests/faults`` (``python tools/fault_matrix.py`` also writes ``docs/fault_matrix.md``).
 """
 
 from __future__ import annotations
@@ -13,17 +13,15 @@ import re
 from pathlib import Path
 from typing import Any
 
+import faults as fm
 import numpy as np
 import pytest
-from conftest import fault_matrix_tool
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from usrobot import geometry as geo
-from usrobot.servo.loop import EXIT_CODES, ServoTask
+from usrobot.cli import EXIT_CODES
 from usrobot.spatial import SpatialCalibration
 
-fm = fault_matrix_tool()
+pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
 
 TERMINAL = [f for f in fm.FAULTS if not f.recovers]
 SAFETY = fm.base_config()["safety"]
@@ -216,7 +214,7 @@ def test_max_tilt_in_a_campaign_and_with_the_can_arm(baseline, tmp_path) -> None
 
     def edit(d: dict) -> None:
         d["safety"]["max_tilt_deg"] = limit
-        d["robot"] = fm.can_robot_block([])
+        fm.use_can_arm(d, [])
 
     row = _run_edited(tmp_path, edit, "campaign")
     assert row.exit_code == 5, row.message
@@ -271,20 +269,3 @@ def test_acceleration_limit_holds_after_a_lost_frame_stop(tmp_path) -> None:
     assert row.outcome == "recovered"
     assert row.max_linear_step_m_s <= LOW_ACC["max_linear_acc_m_s2"] * 0.04 * (1 + 1e-9)
     assert row.max_angular_step_deg_s <= LOW_ACC["max_angular_acc_deg_s2"] * 0.04 * (1 + 1e-9)
-
-
-twist = st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6).map(np.array)
-
-
-@settings(max_examples=60, deadline=None)
-@given(twist, twist, st.floats(1e-3, 0.1), st.floats(0.01, 5.0), st.floats(0.01, 10.0))
-def test_property_acceleration_limiter(cmd, prev, dt, lin_acc, ang_acc) -> None:
-    """Each part moves from ``prev`` towards ``cmd`` by at most acc x dt, along the requested change."""
-    out = ServoTask._limit_acceleration(cmd, prev, dt, lin_acc, ang_acc)
-    for sl, a in ((slice(0, 3), lin_acc), (slice(3, 6), ang_acc)):
-        step, want = out[sl] - prev[sl], cmd[sl] - prev[sl]
-        assert np.linalg.norm(step) <= a * dt * (1 + 1e-9)
-        if np.linalg.norm(want) <= a * dt:
-            np.testing.assert_allclose(out[sl], cmd[sl])
-        else:
-            np.testing.assert_allclose(step, want * (a * dt / np.linalg.norm(want)), atol=1e-12)

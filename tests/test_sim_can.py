@@ -1,8 +1,10 @@
 """``configs/sim_can.yaml``: the default simulated task run through the ``canopen402`` arm over CAN frames.
 
 The config is loaded as a lab would use it (only the virtual channel name is made unique per test), then run
-by the same code paths as ``usrobot servo`` / ``usrobot run``. A bus monitor (a second ``can.Bus`` on that
-channel) records every frame of the servo run; the frames are decoded by hand, independently of canopen.
+by the same code paths as ``usrobot servo`` / ``usrobot run``: the ``sim`` world starts the simulated drives
+(``sim.can_drives``), the ``canopen402`` driver talks to them as to hardware. A bus monitor (a second
+``can.Bus`` on that channel) records every frame of the servo run; the frames are decoded by hand,
+independently of canopen.
 """
 
 from __future__ import annotations
@@ -19,14 +21,17 @@ import can
 import numpy as np
 import pytest
 import yaml
-from usrobot.drivers.canopen402 import CANopen402Robot, decode_statusword
+from usrobot.drivers.canopen402 import CANopen402Robot
 
 from usrobot import cli
+from usrobot.cia402 import decode_statusword
 from usrobot.config import RunConfig, parse_config
 from usrobot.interfaces import DriverContext, SimClock
-from usrobot.servo.loop import ServoResult
-from usrobot.servo.task import run_servo_command
-from usrobot.sim.world import SimWorldConfig
+from usrobot.servo.result import ServoResult
+from usrobot.servo.run import run_servo_command
+from usrobot.sim.world import SimWorldOptions
+
+pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
 
 REPO = Path(__file__).resolve().parents[1]
 SIM_YAML = REPO / "configs" / "sim.yaml"
@@ -51,7 +56,8 @@ def _yaml(path: Path) -> dict[str, Any]:
 def _can_data(**top: Any) -> dict[str, Any]:
     """configs/sim_can.yaml as a mapping, on a fresh virtual channel, with top-level blocks replaced."""
     data = _yaml(SIM_CAN_YAML)
-    data["robot"]["channel"] = f"usrobot-sim-can-test-{uuid.uuid4().hex[:10]}"
+    channel = f"usrobot-sim-can-test-{uuid.uuid4().hex[:10]}"
+    data["robot"]["channel"] = data["sim"]["can_drives"]["channel"] = channel
     data.update(top)
     return data
 
@@ -63,13 +69,19 @@ def _config(data: dict[str, Any], path: Path) -> RunConfig:
 def test_sim_can_is_sim_yaml_with_the_can_arm_at_the_same_start() -> None:
     can_data, sim_data = _yaml(SIM_CAN_YAML), _yaml(SIM_YAML)
     assert can_data["robot"]["driver"] == "canopen402" and sim_data["robot"]["driver"] == "sim"
+    drives = can_data["sim"].pop("can_drives")
     assert {k: v for k, v in can_data.items() if k != "robot"} == {k: v for k, v in sim_data.items() if k != "robot"}
+    # the simulated hardware is the arm the robot block describes, on its channel (YAML anchors)
+    robot_block = can_data["robot"]
+    assert (drives["channel"], drives["joints"], drives["dh"]) == (
+        robot_block["channel"], robot_block["joints"], robot_block["dh"]
+    )
     cfg = _config(_can_data(), SIM_CAN_YAML)
     spec = cfg.drivers["robot"]
-    assert spec.options.interface == "virtual" and spec.options.simulate_drives
+    assert spec.options.interface == "virtual"
     robot = CANopen402Robot(spec.options, DriverContext(clock=SimClock(), config_dir=str(REPO / "configs")))
-    T0 = robot.kin.forward(np.deg2rad(spec.options.sim_initial_joints_deg))
-    for start in (cfg.sim.start_pose.matrix(), SimWorldConfig().start_pose.matrix()):
+    T0 = robot.kin.forward(np.deg2rad(cfg.sim.can_drives.initial_joints_deg))
+    for start in (cfg.sim.start_pose.matrix(), SimWorldOptions().start_pose.matrix()):
         np.testing.assert_allclose(T0[:3, 3], start[:3, 3], atol=5e-6)
         np.testing.assert_allclose(T0[:3, :3], start[:3, :3], atol=1e-9)
 
@@ -96,6 +108,7 @@ def servo_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"sim": sim, "can": res, "cfg": cfg, "frames": frames, "out": out}
 
 
+@pytest.mark.slow
 def test_servo_over_can_converges_like_the_sim_robot(servo_runs: dict[str, Any]) -> None:
     sim: ServoResult = servo_runs["sim"]
     res: ServoResult = servo_runs["can"]
@@ -110,6 +123,7 @@ def test_servo_over_can_converges_like_the_sim_robot(servo_runs: dict[str, Any])
     assert summary["converged"] and summary["simulated_time_s"] == pytest.approx(res.stop_time_s, abs=0.1)
 
 
+@pytest.mark.slow
 def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[str, Any]) -> None:
     opts = servo_runs["cfg"].drivers["robot"].options
     ids = [j.node_id for j in opts.joints]
@@ -121,28 +135,39 @@ def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[s
     nmt = [bytes(m.data) for m in frames if m.arbitration_id == 0]
     assert sorted(d for d in nmt if d[0] == 0x01) == [bytes([0x01, n]) for n in ids]
     assert sorted(d for d in nmt if d[0] == 0x02) == [bytes([0x02, n]) for n in ids]
-    # the process data, heartbeats (0x700+id) and SDO set-up left aside: RPDO to every node, SYNC, TPDO of every
-    # node, cycle after cycle, from the first SYNC to the last
+    # the process data between two SYNCs, as CiA 301 and the driver's cycle demand it and no more (on a real bus the
+    # TPDOs of different nodes come in any order, among other frames, by arbitration and by when each is ready)
     pdo = [m for m in frames if m.arbitration_id in (0x80, *rpdo_ids, *tpdo_ids)]
     syncs = [k for k, m in enumerate(pdo) if m.arbitration_id == 0x80]
     assert all(len(pdo[k].data) == 0 for k in syncs)
-    n = len(ids)
-    assert syncs[0] == n and len(pdo) == len(syncs) * (2 * n + 1)
-    cycles = [pdo[k : k + 2 * n + 1] for k in range(0, len(pdo), 2 * n + 1)]
-    for cycle in cycles:
-        assert [m.arbitration_id for m in cycle[:n]] == rpdo_ids
-        assert cycle[n].arbitration_id == 0x80
-        assert sorted(m.arbitration_id for m in cycle[n + 1 :]) == tpdo_ids
-    # one control cycle per servo frame at least (sample + command)
+    sets = []
+    for a, b in itertools.pairwise(syncs):
+        cycle = [m.arbitration_id for m in pdo[a + 1 : b]]
+        # transmission type 1: every node answers every SYNC with exactly one TPDO, before the next SYNC
+        assert sorted(c for c in cycle if c in tpdo_ids) == tpdo_ids
+        # synchronous RPDOs act at the next SYNC whatever their order: whole sets, as many to every node
+        counts = {c: cycle.count(c) for c in rpdo_ids}
+        assert len(set(counts.values())) == 1, counts
+        sets.append(counts[rpdo_ids[0]])
+        if sets[-1]:  # the cycle commands from the positions just measured: each node's last RPDO after the TPDOs
+            last_tpdo = max(k for k, c in enumerate(cycle) if c in tpdo_ids)
+            assert all(max(k for k, c in enumerate(cycle) if c == r) > last_tpdo for r in rpdo_ids)
+    # one set per cycle, but none at the end of enabling, one more for each stop() (zero velocity sent at once:
+    # at the end of the task and when the run closes) and for the shutdown at close
+    assert sum(k != 1 for k in sets) <= 4 and set(sets) <= {0, 1, 2, 3}
+    # the cycle ran at control_rate_hz of the simulated clock for the whole task, whatever the machine's speed
+    # (plus the SYNCs of the enable steps at open and of the standstill wait and shutdown at close)
     res: ServoResult = servo_runs["can"]
-    assert len(cycles) >= res.iterations
+    assert 0 <= len(syncs) - res.stop_time_s * opts.control_rate_hz <= 20
     rpdo = {i: [struct.unpack("<Hi", bytes(m.data)) for m in pdo if m.arbitration_id == 0x200 + i] for i in ids}
     tpdo = {i: [struct.unpack("<Hi", bytes(m.data)) for m in pdo if m.arbitration_id == 0x180 + i] for i in ids}
-    for joint, q0_deg in zip(opts.joints, opts.sim_initial_joints_deg, strict=True):
+    for joint, q0_deg in zip(opts.joints, servo_runs["cfg"].sim.can_drives.initial_joints_deg, strict=True):
         nid = joint.node_id
         # controlwords: shutdown -> switch on -> enable operation, held through the run, shutdown at close
         assert [cw for cw, _ in itertools.groupby(cw for cw, _ in rpdo[nid])] == [0x06, 0x07, 0x0F, 0x06]
         states = [s for s, _ in itertools.groupby(decode_statusword(sw) for sw, _ in tpdo[nid])]
+        if states[0] == "SWITCH ON DISABLED":  # this drive's first step came a SYNC later: the SYNC overtook it
+            states = states[1:]
         assert states == ["READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED", "READY TO SWITCH ON"]
         # the run moved the joint by target velocities, and ended at zero velocity before the shutdown
         velocities = [v for cw, v in rpdo[nid] if cw == 0x0F]
@@ -158,6 +183,7 @@ def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[s
         assert [s for s, _ in itertools.groupby(hb)] == [0x00, 0x7F, 0x05, 0x04]
 
 
+@pytest.mark.slow
 def test_campaign_over_can(tmp_path: Path) -> None:
     """``usrobot run`` on configs/sim_can.yaml with a short campaign: every pose converges over CAN and the
     calibration is recovered from the paper's rough guess."""

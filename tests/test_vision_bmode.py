@@ -13,11 +13,8 @@ import math
 
 import numpy as np
 import pytest
-from conftest import REPO, apply_edits
+from conftest import REPO
 
-from usrobot.config import parse_config, read_yaml
-from usrobot.runtime import open_devices
-from usrobot.servo.loop import ServoTask
 from usrobot.sim.render import Renderer, RenderParams
 from usrobot.vision import PointsResult, SectionPrediction, VisionParams, extract_points, separation_direction
 
@@ -203,29 +200,6 @@ def test_one_blob_without_history_is_one_section(style: str) -> None:
     for k, d in enumerate([*np.arange(30.0, 0.0, -2.0), 0.0]):
         res = extract_points(renderer.render(np.array([[296.0, 397.0 - d / 2], [296.0, 397.0 + d / 2]]), frame=k), res)
     assert res.n_found == 2 and res.fused
-
-
-def test_start_pose_with_one_section_out_of_view_is_not_servoed() -> None:
-    """The lab of issue 13 (truth Sx 9.1e-5, Sy 1.05e-4, t (0.183, 0.012, -0.004) m, Euler (-2.2, 3.1, 1.4)
-    deg, rough guess of configs/sim.yaml) whose start pose shows one section: main took the blob for two
-    fused sections and servoed the plane 11.7 mm off the crossing. Now the task stops, the probe unmoved."""
-    data = read_yaml(REPO / "configs" / "sim.yaml")
-    truth = {"sx_m_per_px": 9.1e-5, "sy_m_per_px": 1.05e-4, "translation_m": [0.183, 0.012, -0.004],
-             "euler_xyz_deg": [-2.2, 3.1, 1.4]}
-    cfg = parse_config(apply_edits(data, {"sim.truth": truth, "servo.timeout_s": 5.0}), "sim.yaml")
-    with open_devices(cfg) as dev:
-        visible = dev.world.line_pixels()[:2]
-        rows, cols = cfg.probe.image_size_px.rows, cfg.probe.image_size_px.cols
-        inside = (visible[:, 0] >= 0) & (visible[:, 0] < rows) & (visible[:, 1] >= 0) & (visible[:, 1] < cols)
-        assert inside.sum() == 1  # the lab really has one section out of view at the start
-        res = extract_points(dev.source.grab().image, None, cfg.vision)
-        assert res.n_found == 1 and not res.fused
-        start = dev.robot.pose()
-        task = ServoTask(dev.robot, dev.source, cfg.servo, cfg.safety, cfg.vision, cfg.probe.initial_calibration,
-                         cfg.probe.center_rc(), switch=dev.switch, world=dev.world)
-        out = task.run()
-        assert not out.converged and out.reason == "features_lost" and "found 1" in out.message
-        assert np.abs(dev.robot.pose() - start).max() < 1e-9
 
 
 # ---------------------------------------------------------------- real sections

@@ -1,4 +1,5 @@
-"""``usrobot`` command line: drivers, check, servo, run, resume, solve, bench.
+"""``usrobot`` command line: drivers, check, servo, run, resume, solve, export, convert, reconstruct, sweep,
+inspect, bench.
 
 Exit codes: 0 success; 1 task or campaign not achieved; 2 usage or config error; 3 robot fault or enable
 switch released; 4 image source lost or features lost; 5 safety envelope; 6 journal (disk) error;
@@ -12,11 +13,40 @@ import logging
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from usrobot import __version__, registry
-from usrobot.interfaces import ConfigError, UsrobotError
+from usrobot.interfaces import ConfigError, Interrupted, UsrobotError
+from usrobot.monitor.cli import add_arguments as add_monitor_arguments
+from usrobot.monitor.cli import parse_address, run_monitored, seconds
+from usrobot.outcome import Outcome, reason_of
+
+if TYPE_CHECKING:
+    from usrobot.campaign import CampaignOutcome
+    from usrobot.observer import Observer
+    from usrobot.runtime import DeviceFactory
 
 log = logging.getLogger("usrobot")
+
+#: How a task or a campaign ended -> process exit code (the module doc, and README "Safety and faults").
+EXIT_CODES: dict[Outcome, int] = {
+    Outcome.CONVERGED: 0,
+    Outcome.COMPLETED: 0,
+    Outcome.NOT_CONVERGED: 1,
+    Outcome.TIMEOUT: 1,
+    Outcome.SAMPLE_REJECTED: 1,
+    Outcome.CAMPAIGN_FAILED: 1,
+    Outcome.FEATURES_LOST: 4,
+    Outcome.IMAGE_SOURCE: 4,
+    Outcome.ROBOT_FAULT: 3,
+    Outcome.SWITCH_RELEASED: 3,
+    Outcome.SAFETY: 5,
+    Outcome.JOURNAL: 6,
+    Outcome.EXCEPTION: 7,
+    Outcome.INTERRUPTED: 130,
+}
+#: usage or config error (nothing opened)
+EXIT_USAGE = 2
 
 
 def _cmd_drivers(args: argparse.Namespace) -> int:
@@ -24,6 +54,7 @@ def _cmd_drivers(args: argparse.Namespace) -> int:
         ("robot", "robots"),
         ("image_source", "image sources"),
         ("enable_switch", "enable switches"),
+        ("world", "simulated worlds"),
     ):
         print(f"{title} (entry point group {registry.GROUPS[kind]}):")
         for name, desc in registry.describe(kind):
@@ -42,48 +73,170 @@ def _cmd_check(args: argparse.Namespace) -> int:
     print(f"{args.config}: OK")
     for spec in cfg.drivers.values():
         print(f"  would open {spec.key}: {spec.name} ({spec.cls.description})")
-    clock = "simulated" if cfg.sim is not None else "wall-clock"
+    clock = f"simulated ({cfg.world.name} world)" if cfg.world is not None else "wall-clock"
     print(f"  clock: {clock}; initial calibration: {cfg.probe.initial_calibration.model_dump()}")
     return 0
 
 
 def _cmd_servo(args: argparse.Namespace) -> int:
-    from usrobot.servo.loop import EXIT_CODES
-    from usrobot.servo.task import run_servo_command
+    from usrobot.servo.run import run_servo_command
 
     cfg = _load(args.config)
-    res = run_servo_command(cfg, Path(args.out), plots=not args.no_plots)
-    s = res.summary()
-    print(
-        f"servo: {res.reason}: {res.message}; final error {res.final_error_px:.2f} px, "
-        f"theta-u {res.final_theta_u_deg:.2f} deg, {res.iterations} frames, "
-        f"compute median {s['compute_ms_median'] or 0:.3f} ms p99 {s['compute_ms_p99'] or 0:.3f} ms"
-    )
-    print(f"wrote {args.out}/telemetry.csv, summary.json, fig4-6 PNGs")
-    return EXIT_CODES.get(res.reason, 7)
+
+    def body(observer: Observer) -> int:
+        res = run_servo_command(cfg, Path(args.out), plots=not args.no_plots, **_inject(args, observer))
+        s = res.summary()
+        print(
+            f"servo: {res.reason}: {res.message}; final error {res.final_error_px:.2f} px, "
+            f"theta-u {res.final_theta_u_deg:.2f} deg, {res.iterations} frames, "
+            f"compute median {s['compute_ms_median'] or 0:.3f} ms p99 {s['compute_ms_p99'] or 0:.3f} ms"
+        )
+        print(f"wrote {args.out}/telemetry.csv, summary.json, fig4-6 PNGs")
+        return EXIT_CODES[res.reason]
+
+    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.sim is not None,
+                         title=f"usrobot servo {args.config}")  # fmt: skip
+
+
+def _inject(args: argparse.Namespace, monitor: Observer) -> dict:
+    """The in-process injections (``main(devices=, observer=)``) with the monitor's observer added."""
+    from usrobot.observer import NULL_OBSERVER
+
+    inject = dict(args.inject)
+    if monitor is not NULL_OBSERVER:
+        from usrobot.monitor.observers import Tee
+
+        inject["observer"] = Tee(monitor, inject["observer"]) if "observer" in inject else monitor
+    return inject
+
+
+def _campaign_ended(outcome: CampaignOutcome) -> int:
+    """Print how a campaign ended (its result lines on stdout, if it got that far; the stop line on stderr when
+    it did not complete, or its calibration is not trusted); its exit code."""
+    if outcome.text:
+        print(outcome.text)
+    if not outcome.completed:
+        print(outcome.stop_line(), file=sys.stderr)
+    return EXIT_CODES[outcome.outcome]
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from usrobot.campaign import run_campaign
 
     cfg = _load(args.config)
-    return run_campaign(cfg, Path(args.out), progress=not args.quiet)
+    return run_monitored(
+        args,
+        lambda obs: _campaign_ended(run_campaign(cfg, Path(args.out), progress=not args.quiet, **_inject(args, obs))),
+        run_dir=Path(args.out), simulated=cfg.sim is not None, title=f"usrobot run {args.config}",
+    )  # fmt: skip
 
 
 def _cmd_resume(args: argparse.Namespace) -> int:
-    from usrobot.campaign import resume_campaign
+    from usrobot.campaign import prepare_resume, resume_campaign
 
-    return resume_campaign(Path(args.dir), progress=not args.quiet)
+    resumption = prepare_resume(Path(args.dir))
+    for note in resumption.notes:
+        print(f"resume: {note}", file=sys.stderr)
+    return run_monitored(
+        args,
+        lambda obs: _campaign_ended(resume_campaign(resumption, progress=not args.quiet, **_inject(args, obs))),
+        run_dir=Path(args.dir), simulated=resumption.cfg.sim is not None, title=f"usrobot resume {args.dir}",
+    )  # fmt: skip
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from usrobot.monitor.inspect import run_inspect
+
+    return run_inspect(
+        Path(args.path), Path(args.config) if args.config else None, args.monitor, args.monitor_linger,
+        Path(args.csv) if args.csv else None, args.kind,
+    )  # fmt: skip
 
 
 def _cmd_solve(args: argparse.Namespace) -> int:
     from usrobot.campaign import solve_offline
 
-    return solve_offline(Path(args.dir))
+    solved = solve_offline(Path(args.dir))
+    print(solved.text)
+    for w in solved.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if solved.untrusted is not None:
+        print(f"calibration not trusted: {solved.untrusted}", file=sys.stderr)
+        return EXIT_CODES[Outcome.CAMPAIGN_FAILED]
+    return 0
+
+
+def checkout_benchmarks() -> Path | None:
+    """The checkout's ``benchmarks/`` (an editable install's, else the current folder's), or None."""
+    for root in (Path(__file__).resolve().parents[1], Path.cwd()):
+        if (root / "benchmarks" / "bench.py").is_file():
+            return root / "benchmarks"
+    return None
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from usrobot.formats.export import export_calibration
+
+    for path in export_calibration(Path(args.dir), args.format, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from usrobot.formats.convert import convert_session
+    from usrobot.progress import ProgressLine
+
+    M = None
+    if args.calibration:
+        from usrobot.formats.export import load_calibration, plus_image_to_probe
+
+        cal = Path(args.calibration)
+        info = load_calibration(cal.parent if cal.name == "calibration.json" else cal)
+        M = plus_image_to_probe(info["calibration"], info["center_rc"])
+    res = convert_session(args.session, args.out, image_to_probe_mm=M, compress=not args.no_compression,
+                          progress=None if args.quiet else ProgressLine("convert"))
+    extra = f", {res['without_pose']} without a pose (INVALID)" if res["without_pose"] else ""
+    with_ir = " and ImageToReference" if M is not None else ""
+    print(f"wrote {args.out}: {res['frames']} frames {res['shape_rc'][1]} x {res['shape_rc'][0]} px with "
+          f"ProbeToReference{with_ir}{extra}")
+    return 0
+
+
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    from usrobot.reconstruction.command import ReconstructJob, run_reconstruct
+
+    return run_reconstruct(ReconstructJob(
+        args.sequence, args.out, config=args.config, calibration=args.calibration, spacing_mm=args.spacing_mm,
+        image_to_reference=args.image_to_reference, accumulation_out=args.accumulation,
+        straightness=args.straightness, progress=not args.quiet,
+    ))
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from usrobot.sweep import run_sweep
+
+    cfg = _load(args.config)
+
+    def body(observer: Observer) -> int:
+        res = run_sweep(cfg, Path(args.out), calibration=args.calibration, compress=args.compress,
+                        progress=not args.quiet, **_inject(args, observer))
+        if res.completed:
+            print(res.text())
+        else:
+            print(res.stop_line(), file=sys.stderr)
+        return EXIT_CODES[res.outcome]
+
+    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.sim is not None,
+                         title=f"usrobot sweep {args.config}")  # fmt: skip
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from usrobot.bench import main as bench_main
+    bench_dir = checkout_benchmarks()
+    if bench_dir is None:
+        print("usrobot bench: benchmarks/bench.py not found; run it from a checkout of usrobot", file=sys.stderr)
+        return EXIT_USAGE
+    sys.path.insert(0, str(bench_dir.parent))
+    from benchmarks.bench import main as bench_main
 
     return bench_main(args.bench_args)
 
@@ -109,35 +262,86 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("config")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    add_monitor_arguments(s)
     s.set_defaults(func=_cmd_servo)
     s = sub.add_parser("run", help="run the whole calibration campaign of a config")
     s.add_argument("config")
     s.add_argument("--out", required=True, help="output folder (must not hold another campaign)")
     s.add_argument("--quiet", action="store_true", help="no live progress line")
+    add_monitor_arguments(s)
     s.set_defaults(func=_cmd_run)
     s = sub.add_parser("resume", help="continue a crashed or interrupted campaign from its folder")
     s.add_argument("dir")
     s.add_argument("--quiet", action="store_true", help="no live progress line")
+    add_monitor_arguments(s)
     s.set_defaults(func=_cmd_resume)
     s = sub.add_parser("solve", help="re-solve the calibration offline from DIR/samples.jsonl")
     s.add_argument("dir")
     s.set_defaults(func=_cmd_solve)
-    s = sub.add_parser("bench", help="performance benchmark (same as tools/bench.py; see usrobot bench --help)",
-                       add_help=False)
+    s = sub.add_parser("export", help="write DIR's calibration for PLUS (device-set XML) and 3D Slicer (.h5, .tfm)")
+    s.add_argument("dir", help="campaign folder holding calibration.json")
+    s.add_argument("--format", default="all", choices=["plus", "slicer", "all"])
+    s.add_argument("--out", default=None, help="output folder (default DIR/export)")
+    s.set_defaults(func=_cmd_export)
+    s = sub.add_parser("convert", help="convert a recorded session to a PLUS sequence file (.igs.mha)")
+    s.add_argument("session", help="session folder (session.json, frames.jsonl, PNGs)")
+    s.add_argument("--out", required=True, help="sequence file to write (.igs.mha or .igs.mhd)")
+    s.add_argument("--calibration", help="calibration.json: also write ImageToReference per frame")
+    s.add_argument("--no-compression", action="store_true", help="raw pixels (default: zlib, as PLUS)")
+    s.add_argument("--quiet", action="store_true", help="no progress line")
+    s.set_defaults(func=_cmd_convert)
+    s = sub.add_parser("reconstruct", help="reconstruct a volume from a PLUS sequence file (PLUS's algorithm)")
+    s.add_argument("sequence", help="PLUS sequence file (.igs.mha, .igs.mhd, .igs.nrrd)")
+    s.add_argument("--out", required=True, help="volume to write (.mha, .mhd, .nrrd, .nhdr)")
+    s.add_argument("--config", help="PLUS device set (.xml) or YAML with VolumeReconstruction (and "
+                   "CoordinateDefinitions)")
+    s.add_argument("--calibration", help="usrobot calibration.json: ImageToProbe (Probe = the flange)")
+    s.add_argument("--spacing-mm", type=float, default=None, help="isotropic OutputSpacing (overrides the config)")
+    s.add_argument("--image-to-reference", default=None,
+                   help="transform to reconstruct in, as PLUS's --image-to-reference-transform (ImageToReference)")
+    s.add_argument("--accumulation", default=None, help="also write the accumulation buffer to this volume file")
+    s.add_argument("--straightness", action="store_true", help="fit the string in the volume, print its straightness")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_reconstruct)
+    s = sub.add_parser("sweep", help="move the probe along the config's sweep: trajectory, recording every frame with "
+                       "its pose into DIR/sweep.igs.mha")
+    s.add_argument("config")
+    s.add_argument("--out", required=True, help="output folder (must not hold another sweep)")
+    s.add_argument("--calibration", help="calibration.json (or its campaign folder) for ImageToReference; default "
+                   "the config's probe.initial_calibration")
+    s.add_argument("--compress", action="store_true", help="zlib-compress the pixels of sweep.igs.mha (slower)")
+    s.add_argument("--quiet", action="store_true", help="no progress line")
+    add_monitor_arguments(s)
+    s.set_defaults(func=_cmd_sweep)
+    s = sub.add_parser("inspect", help="play a recording through the feature extractor (overlays, diagnostics)")
+    s.add_argument("path", help="folder of images, video file, recorded session or PLUS sequence (what the files "
+                   "source reads)")
+    s.add_argument("--config", help="take the vision: block from this config (re-read when the file changes)")
+    s.add_argument("--kind", default="auto", help="what PATH is: the files source's 'kind' (default auto)")
+    s.add_argument("--csv", help="write the per-frame diagnostics to this CSV file (without --monitor)")
+    s.add_argument("--monitor", metavar="[HOST:]PORT", type=parse_address,
+                   help="step through the recording on http://HOST:PORT/ instead of printing a summary")
+    s.add_argument("--monitor-linger", metavar="S", type=seconds,
+                   help="serve S seconds, then exit (default: until Ctrl-C)")  # fmt: skip
+    s.set_defaults(func=_cmd_inspect)
+    s = sub.add_parser("bench", help="performance benchmark from the checkout (benchmarks/bench.py; see usrobot bench "
+                       "--help)", add_help=False)
     s.set_defaults(func=_cmd_bench, bench_args=[])
     return p
 
 
 def _on_sigterm(signum: int, frame: object) -> None:
-    from usrobot.servo.loop import Interrupted
-
     raise Interrupted("SIGTERM")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``usrobot`` console script."""
+def main(
+    argv: list[str] | None = None, *, devices: DeviceFactory | None = None, observer: Observer | None = None
+) -> int:
+    """Entry point of the ``usrobot`` console script; ``devices`` (how drivers are opened) and ``observer`` (who
+    watches the tasks) are for in-process callers: the fault matrix, a live view."""
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
+    args.inject = {k: v for k, v in (("devices", devices), ("observer", observer)) if v is not None}
     if args.command == "bench":
         args.bench_args = extra
     elif extra:
@@ -148,18 +352,13 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args))
     except ConfigError as exc:
         print(exc.one_line(), file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted by SIGINT", file=sys.stderr)
-        return 130
+        return EXIT_USAGE
+    except (KeyboardInterrupt, Interrupted) as exc:
+        print(reason_of(exc)[1], file=sys.stderr)
+        return EXIT_CODES[Outcome.INTERRUPTED]
     except UsrobotError as exc:
-        from usrobot.servo.loop import Interrupted
-
-        if isinstance(exc, Interrupted):
-            print(str(exc), file=sys.stderr)
-            return 130
         print(f"error: {exc}", file=sys.stderr)
-        return 7
+        return EXIT_CODES[Outcome.EXCEPTION]
     except Exception as exc:
         if args.log_level == "debug":
             raise
@@ -167,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
             f"internal error: {type(exc).__name__}: {exc} (rerun with --log-level debug for details)",
             file=sys.stderr,
         )
-        return 7
+        return EXIT_CODES[Outcome.EXCEPTION]
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from usrobot import registry
 from usrobot.interfaces import ConfigError, DriverOptions
-from usrobot.sim.world import SimWorldConfig
+from usrobot.motion import StringMotion, SweepConfig
 from usrobot.spatial import PAPER_ROUGH, PixelRC, SpatialCalibration
 
 MAX_CONFIG_BYTES = 1 << 20
@@ -38,6 +38,12 @@ class ProbeConfig(BaseModel):
         default=None, description="(u0, v0); default: middle of the image"
     )
     initial_calibration: SpatialCalibration = PAPER_ROUGH
+    # imaging settings the calibration is valid for (a calibration is specific to a depth); free text where
+    # the scanner's own names are the best description; copied into calibration.json and the exports
+    depth_m: float | None = Field(default=None, gt=0, le=0.5, description="imaging depth set on the scanner, m")
+    model: str | None = Field(default=None, min_length=1, max_length=200, description="probe model (free text)")
+    preset: str | None = Field(default=None, min_length=1, max_length=200, description="scanner preset (free text)")
+    notes: str | None = Field(default=None, max_length=2000, description="other imaging settings (free text)")
 
     def center_rc(self) -> tuple[float, float]:
         if self.image_center_px is not None:
@@ -165,6 +171,9 @@ class PoseTarget(BaseModel):
     model_config = _STRICT
     target_px: PixelRC
     theta_u_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    holdout: bool = Field(
+        default=False, description="a validation pose: recorded like the others, not used in the solve (PRA)"
+    )
 
 
 class PixelRegion(BaseModel):
@@ -200,6 +209,30 @@ class VerificationConfig(BaseModel):
     enabled: bool = True
 
 
+class CrossingCheckConfig(BaseModel):
+    """Every converged pose verified before it is recorded: a step along the image normal either way must split
+    the blob into two sections that move apart as the estimated wires predict (``usrobot/campaign/crossing.py``)."""
+
+    model_config = _STRICT
+    enabled: bool = True
+    separation_px: float = Field(
+        default=15.0, gt=0, le=500,
+        description="the step aims at this section separation at either end (px; the sections must be apart)",
+    )
+    min_step_m: float = Field(default=0.001, gt=0, le=0.02, description="smallest step along the normal, either way")
+    max_step_m: float = Field(default=0.004, gt=0, le=0.02, description="largest step along the normal, either way")
+    correct: bool = Field(
+        default=True,
+        description="record the crossing measured by the step (plane on the crossing) instead of the held midpoint",
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> CrossingCheckConfig:
+        if self.min_step_m > self.max_step_m:
+            raise ValueError("crossing_check: min_step_m must not exceed max_step_m")
+        return self
+
+
 class ModelRefinementConfig(BaseModel):
     """Solve eq. (2) on the samples so far and servo the next poses with that calibration (L_s, eq. 9)."""
 
@@ -213,19 +246,25 @@ class ModelRefinementConfig(BaseModel):
     )
 
 
-class ValidationSweepConfig(BaseModel):
-    """Sweep over a straight string and measure its reconstructed straightness (sec. V.C)."""
+class VolumeStraightnessConfig(BaseModel):
+    """Straightness of the validation string also from a reconstructed volume (issue 16): each frame's window
+    around the string's section is pasted (PLUS's nearest-neighbour MEAN) and the string's centreline fitted."""
 
     model_config = _STRICT
     enabled: bool = True
-    duration_s: float = Field(default=16.0, gt=0, le=600)
-    forward_speed_m_s: float = Field(default=0.002, gt=0, le=0.05)
-    lateral_amplitude_m: float = Field(default=0.003, ge=0, le=0.05)
-    rotation_amplitude_deg: float = Field(default=4.0, ge=0, le=30)
-    period_s: float = Field(default=8.0, gt=0, le=600)
+    voxel_size_m: float = Field(default=2.5e-4, ge=5e-5, le=0.005, description="isotropic voxel size, m")
+    window_px: int = Field(default=48, ge=8, le=512, description="side of the square pasted around the string, px")
+
+
+class ValidationSweepConfig(StringMotion):
+    """Sweep over a straight string and measure its reconstructed straightness (sec. V.C); the motion's keys
+    are ``usrobot.motion.StringMotion``'s."""
+
+    enabled: bool = True
     start_offset_m: tuple[float, float, float] = Field(
         default=(0.0, 0.12, 0.0), description="base-frame offset of the sweep's start from the campaign start pose"
     )
+    volume: VolumeStraightnessConfig = Field(default_factory=VolumeStraightnessConfig)
 
 
 class CampaignConfig(BaseModel):
@@ -246,6 +285,16 @@ class CampaignConfig(BaseModel):
         "verification run keeps servo:",
     )
     refine_model: ModelRefinementConfig = Field(default_factory=ModelRefinementConfig)
+    crossing_check: CrossingCheckConfig = Field(default_factory=CrossingCheckConfig)
+    holdout_poses: int = Field(
+        default=5, ge=0, le=100,
+        description="validation poses generated like the others, not used in the solve (PRA); listed poses: "
+        "those with holdout: true",
+    )
+    max_residual_rms_m: float = Field(
+        default=0.0005, gt=0, le=0.1,
+        description="a final solve (or the validation poses' PRA) with a larger RMS is not trusted: exit 1",
+    )
 
     def servo_for_poses(self, servo: ServoConfig) -> ServoConfig:
         """The ``servo:`` block with this campaign's ``servo:`` keys replacing its own (pydantic-validated)."""
@@ -258,6 +307,9 @@ class CampaignConfig(BaseModel):
     def _enough(cls, v: list[PoseTarget] | None) -> list[PoseTarget] | None:
         if v is not None and len(v) < 6:
             raise ValueError(f"at least 6 poses are needed to calibrate, {len(v)} given")
+        if v is not None and sum(not p.holdout for p in v) < 6:
+            raise ValueError(f"at least 6 poses without holdout are needed to calibrate, "
+                             f"{sum(not p.holdout for p in v)} given")
         return v
 
     @model_validator(mode="after")
@@ -288,16 +340,19 @@ class RawConfig(BaseModel):
     image_source: DriverBlock
     enable_switch: DriverBlock | None = None
     probe: ProbeConfig = Field(default_factory=ProbeConfig)
-    sim: SimWorldConfig | None = None
     vision: dict[str, Any] = Field(default_factory=dict)
     servo: ServoConfig = Field(default_factory=ServoConfig)
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
     campaign: CampaignConfig = Field(default_factory=CampaignConfig)
+    sweep: SweepConfig | None = Field(default=None, description="the trajectory of usrobot sweep")
     recording_dir: str | None = Field(
         default=None,
         min_length=1,
         description="record every grabbed frame with its robot pose into this new folder (relative to the config)",
     )
+
+
+_RAW_FIELDS = frozenset(RawConfig.model_fields)
 
 
 class DriverSpec:
@@ -310,20 +365,44 @@ class DriverSpec:
         return f"{self.key}: {self.name} ({self.cls.__module__}.{self.cls.__qualname__})"
 
 
+class WorldSpec:
+    """A validated simulated world: its top-level block (= entry point name), plug-in class and options."""
+
+    def __init__(self, name: str, cls: type, options: DriverOptions) -> None:
+        self.name, self.cls, self.options = name, cls, options
+
+    def __repr__(self) -> str:
+        return f"{self.name}: ({self.cls.__module__}.{self.cls.__qualname__})"
+
+
 class RunConfig:
-    """A fully validated run configuration."""
+    """A fully validated run configuration; ``cfg.<world block>`` (e.g. ``cfg.sim``) is the world's options."""
 
     def __init__(
-        self, raw: RawConfig, data: dict[str, Any], path: str, drivers: dict[str, DriverSpec], vision: Any
+        self,
+        raw: RawConfig,
+        data: dict[str, Any],
+        path: str,
+        drivers: dict[str, DriverSpec],
+        vision: Any,
+        world: WorldSpec | None = None,
     ) -> None:
         self.raw = raw
         self.data = data
         self.path = path
         self.drivers = drivers
         self.vision = vision
+        self.world = world
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(self.raw, name)
+        if name in _RAW_FIELDS:
+            return getattr(self.__dict__["raw"], name)
+        world = self.__dict__.get("world")
+        if world is not None and name == world.name:
+            return world.options
+        if name in registry.available("world"):
+            return None  # a world block the config does not have
+        raise AttributeError(name)
 
 
 def _loc(err: dict[str, Any], prefix: str = "") -> str:
@@ -462,13 +541,37 @@ _StrictLoader.add_constructor("tag:yaml.org,2002:int", _StrictLoader.construct_y
 _StrictLoader.add_constructor("tag:yaml.org,2002:map", _StrictLoader.construct_mapping)
 
 
+def _world_spec(data: dict[str, Any], file: str) -> tuple[dict[str, Any], WorldSpec | None]:
+    """The config without its world block (a top-level key naming a ``usrobot.worlds`` plug-in), and that
+    world validated by its own options model; two world blocks or a block that is not a mapping are errors."""
+    worlds = registry.available("world")
+    keys = [k for k in data if k in worlds]
+    if len(keys) > 1:
+        raise ConfigError(keys[1], f"one simulated world per run (also {keys[0]!r})", file)
+    if not keys or data[keys[0]] is None:
+        return {k: v for k, v in data.items() if k not in keys}, None
+    name = keys[0]
+    block = data[name]
+    if not isinstance(block, dict):
+        raise ConfigError(name, f"must be a mapping of the world's keys, not a {type(block).__name__}", file)
+    try:
+        cls = registry.resolve("world", name, name)
+        options = cls.Options(**block)
+    except ConfigError as exc:
+        raise ConfigError(exc.key_path, exc.reason, file) from None
+    except ValidationError as exc:
+        raise validation_to_config_error(exc, file, name) from None
+    return {k: v for k, v in data.items() if k != name}, WorldSpec(name, cls, options)
+
+
 def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
     """Validate a config mapping: sections, driver names, driver options, cross-field checks."""
     bad = _non_finite(data, "", set())
     if bad:
         raise ConfigError(bad, "must be a finite number (got NaN or inf)", file)
+    rest, world = _world_spec(data, file)
     try:
-        raw = RawConfig.model_validate(data)
+        raw = RawConfig.model_validate(rest)
     except ValidationError as exc:
         raise validation_to_config_error(exc, file) from None
     drivers = {
@@ -489,6 +592,9 @@ def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
     _check_target(raw.servo.target_px, size, "servo.target_px", file)
     for i, pose in enumerate(raw.campaign.poses or []):
         _check_target(pose.target_px, size, f"campaign.poses.{i}.target_px", file)
+    pivot = getattr(raw.sweep, "pivot_px", None)
+    if pivot is not None:
+        _check_target(pivot, size, "sweep.pivot_px", file)
     gen = raw.campaign.generate
     if gen is not None:
         r = gen.region_px
@@ -498,10 +604,14 @@ def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
         raw.campaign.servo_for_poses(raw.servo)
     except ValidationError as exc:
         raise validation_to_config_error(exc, file, "campaign.servo") from None
-    uses_sim = any(spec.cls.__module__.startswith("usrobot.sim") for spec in drivers.values())
-    if uses_sim and raw.sim is None:
-        raise ConfigError("sim", "a simulated driver is selected but the config has no 'sim:' block", file)
-    return RunConfig(raw, data, file, drivers, vision)
+    for spec in drivers.values():
+        need = getattr(spec.cls, "requires_world", None)
+        if need is not None and (world is None or world.name != need):
+            raise ConfigError(
+                need, f"the simulated {spec.key} driver {spec.name!r} needs a simulated world: add a '{need}:' block",
+                file,
+            )
+    return RunConfig(raw, data, file, drivers, vision, world)
 
 
 def load_config(path: str | Path) -> RunConfig:

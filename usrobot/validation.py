@@ -1,8 +1,14 @@
-"""After a campaign: the verification run (sec. V.B second experiment) and the straightness sweep (sec. V.C)."""
+"""After a campaign: the verification run (sec. V.B second experiment) and the straightness sweep (sec. V.C).
+
+Both move the arm through the safety guard (``Devices.robot``): ``move_to`` declares each transfer to it
+(``set_reference`` with ``path_from``), the sweep is ``usrobot.motion.run_motion`` (the loop ``usrobot sweep``
+drives too) on the V.C motion.
+"""
 
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -10,75 +16,86 @@ import numpy as np
 
 from usrobot import geometry as geo
 from usrobot.config import RunConfig
-from usrobot.interfaces import RobotFault, UsrobotError
+from usrobot.interfaces import Frame, RobotFault, UsrobotError
+from usrobot.motion import MotionStats, Trajectory, run_motion
+from usrobot.observer import NULL_OBSERVER, Observer
+from usrobot.outcome import Outcome, reason_of
 from usrobot.runtime import Devices
-from usrobot.servo.control import saturate
-from usrobot.servo.loop import RECOVERABLE, ServoTask, make_estimators
-from usrobot.servo.telemetry import Telemetry
+from usrobot.servo.task import ServoTask, make_estimators
+from usrobot.servo.telemetry import COLUMNS, INDEX, Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.vision.extract import extract_points
+
+#: ``move_to`` is there when the flange is this close to the target (m, deg)
+MOVE_TOLERANCE_M = 5e-5
+MOVE_TOLERANCE_DEG = 0.02
+#: ``move_to``'s proportional gain (1/s) on the position and orientation errors
+MOVE_GAIN_PER_S = 2.0
+#: the sweep stops seeing the string before this many frames: no line to fit
+MIN_SWEEP_FRAMES = 10
 
 
 class TaskAborted(UsrobotError):
     """A servo task after the poses (verification) ended by a stop cause that must end the campaign."""
 
-    def __init__(self, reason: str, message: str) -> None:
-        self.reason = reason
+    def __init__(self, outcome: Outcome, message: str) -> None:
+        self.outcome = outcome
         super().__init__(message)
 
 
-def move_to(dev: Devices, target_base_T_ee: np.ndarray, cfg: RunConfig, timeout_s: float = 30.0) -> None:
-    """Closed-loop Cartesian move of the flange to a pose, at frame rate, within the safety limits."""
+def move_to(dev: Devices, target_base_T_ee: np.ndarray, timeout_s: float = 30.0) -> None:
+    """Closed-loop Cartesian move of the flange to a pose, at frame rate, through the safety guard (which ramps
+    and saturates the twists and checks the envelope around the segment from here to the target)."""
     robot, clock = dev.robot, dev.clock
     period = dev.source.frame_period_s
-    vmax = cfg.safety.max_linear_m_s
-    wmax = math.radians(cfg.safety.max_angular_deg_s)
     t_end = clock.now() + timeout_s
+    declared = False
     try:
         while clock.now() < t_end:
-            if dev.switch is not None:
-                dev.switch.check()
             T = robot.pose()
+            if not declared:  # the transfer's envelope: around the segment from here to the target
+                robot.set_reference(target_base_T_ee, path_from=T)
+                declared = True
             dp = target_base_T_ee[:3, 3] - T[:3, 3]
             dw = geo.theta_u(target_base_T_ee[:3, :3] @ T[:3, :3].T)
-            if np.linalg.norm(dp) < 5e-5 and np.linalg.norm(dw) < math.radians(0.02):
+            if np.linalg.norm(dp) < MOVE_TOLERANCE_M and np.linalg.norm(dw) < math.radians(MOVE_TOLERANCE_DEG):
                 return
-            twist = saturate(np.concatenate([dp, dw]) * 2.0, vmax, wmax)
-            robot.send_velocity(twist, "base")
+            robot.command(np.concatenate([dp, dw]) * MOVE_GAIN_PER_S, "base")  # saturated, ramped by the guard
             clock.sleep(period)
         raise RobotFault(f"move to the start pose did not finish within {timeout_s:g} s")
     finally:
         robot.stop()
+        robot.set_reference(target_base_T_ee)
 
 
 def run_verification(
-    cfg: RunConfig, dev: Devices, out: Path, start: np.ndarray, calibrated: SpatialCalibration
+    cfg: RunConfig,
+    dev: Devices,
+    out: Path,
+    start: np.ndarray,
+    calibrated: SpatialCalibration,
+    observer: Observer = NULL_OBSERVER,
 ) -> dict[str, Any]:
     """Run the ``servo:`` task from the start pose with the rough and with the calibrated parameters."""
     results: dict[str, Any] = {}
     for label, calib in (("rough", cfg.probe.initial_calibration), ("calibrated", calibrated)):
-        move_to(dev, start, cfg)
+        move_to(dev, start)
         tel = Telemetry(out / f"verification_{label}_telemetry.csv")
         try:
-            task = ServoTask(
-                dev.robot,
-                dev.source,
-                cfg.servo,
-                cfg.safety,
-                cfg.vision,
-                calib,
-                cfg.probe.center_rc(),
-                switch=dev.switch,
+            task = ServoTask.from_config(
+                cfg,
+                dev,
+                calibration=calib,
                 reference_base_R_ee=start[:3, :3],
-                safety_origin_base_T_ee=start,
                 estimators=make_estimators(cfg.servo),
                 telemetry=tel,
-                world=dev.world,
+                observer=observer,
+                info={"kind": "verification", "servo_model": label},
             )
             res = task.run()
         finally:
             tel.close()
-        if not res.converged and res.reason not in RECOVERABLE:
+        if not res.converged and not res.reason.recoverable:
             raise TaskAborted(res.reason, f"verification ({label} parameters): {res.message}")
         results[label] = {
             "converged": res.converged,
@@ -111,63 +128,129 @@ def reconstruct(
     return np.einsum("nij,nj->ni", T[:, :3, :3], p_probe) + T[:, :3, 3]
 
 
+def _window(image: np.ndarray, center_rc: np.ndarray, size: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """The ``size`` x ``size`` square of ``image`` around a pixel (moved inside the image at its borders) and
+    the (row, col) of its first pixel."""
+    rows, cols = image.shape[:2]
+    r0 = int(min(max(round(center_rc[0]) - size // 2, 0), max(rows - size, 0)))
+    c0 = int(min(max(round(center_rc[1]) - size // 2, 0), max(cols - size, 0)))
+    return image[r0 : r0 + size, c0 : c0 + size].copy(), (r0, c0)
+
+
+def volume_straightness(
+    windows: list[np.ndarray],
+    corners_rc: list[tuple[int, int]],
+    poses: np.ndarray,
+    calib: SpatialCalibration,
+    center_rc: tuple[float, float],
+    voxel_size_m: float,
+) -> dict[str, Any]:
+    """Reconstruct the string's neighbourhood (each frame's window around the string, pasted as PLUS does:
+    nearest neighbour, MEAN, no hole filling) on ``calib`` and fit its centreline (``string_straightness``).
+
+    Returns ``rms_mm``, ``max_mm``, ``length_mm``, ``n_points``, ``dims`` and ``seconds``; ``error`` (and no
+    figures) when no string is found in the volume."""
+    from usrobot.formats.convert import flange_pose_mm
+    from usrobot.formats.export import plus_image_to_probe
+    from usrobot.reconstruction.options import ReconstructionOptions
+    from usrobot.reconstruction.reconstruct import Reconstructor, output_grid
+    from usrobot.reconstruction.straightness import string_straightness
+
+    t0 = time.perf_counter()
+    image_to_probe = plus_image_to_probe(calib, center_rc)
+    ref_T_windows = []
+    for T, (r0, c0) in zip(poses, corners_rc, strict=True):
+        shift = np.eye(4)
+        shift[:2, 3] = (c0, r0)  # the window's first pixel in PLUS's Image frame (x = col, y = row)
+        ref_T_windows.append(flange_pose_mm(T) @ image_to_probe @ shift)
+    opts = ReconstructionOptions(OutputSpacing=(voxel_size_m * 1e3,) * 3)
+    shape = windows[0].shape
+    origin, extent = output_grid(ref_T_windows, shape, opts)
+    rec = Reconstructor(opts, shape, origin, extent)
+    for w, M in zip(windows, ref_T_windows, strict=True):
+        rec.add(w, M)
+    vol = rec.result()
+    out: dict[str, Any] = {"dims": list(vol.data.shape[::-1])}
+    try:
+        fit = string_straightness(vol)
+    except ValueError as exc:
+        out["error"] = str(exc)
+    else:
+        out.update({k: fit[k] for k in ("rms_mm", "max_mm", "length_mm", "n_points")})
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
 def run_validation_sweep(
-    cfg: RunConfig, dev: Devices, out: Path, start: np.ndarray, calibrated: SpatialCalibration
+    cfg: RunConfig,
+    dev: Devices,
+    out: Path,
+    start: np.ndarray,
+    calibrated: SpatialCalibration,
+    observer: Observer = NULL_OBSERVER,
 ) -> dict[str, Any]:
     """Sweep the probe over a straight string (constant z translation, sinusoidal lateral motions and
     rotations, sec. V.C), reconstruct the string with the initial and the calibrated parameters and report
-    the RMS distance to a fitted 3-D line (straightness) for both."""
+    the RMS distance to a fitted 3-D line (straightness) for both: from the string's section in each frame
+    mapped through eq. (1), and (``volume.enabled``) from a volume reconstructed from the frames. ``observer``
+    sees the sweep as a task of kind "validation sweep": each frame with a telemetry row of time, frame and the
+    section found (handed over before its command: ``run_motion`` commands after ``on_frame``)."""
     v = cfg.campaign.validation
-    robot, clock, source = dev.robot, dev.clock, dev.source
     sweep_start = start.copy()
     sweep_start[:3, 3] += np.asarray(v.start_offset_m)
-    move_to(dev, sweep_start, cfg)
-    ee_T_probe = calibrated.ee_T_probe()
-    W = geo.twist_transform(ee_T_probe)
-    w = 2 * math.pi / v.period_s
-    amp_rot = math.radians(v.rotation_amplitude_deg)
-    pixels, poses = [], []
-    t0 = clock.now()
+    move_to(dev, sweep_start)
+    window = v.volume.window_px if v.volume.enabled else 0
+    pixels, poses, windows, corners = [], [], [], []
+    row = np.full(len(COLUMNS), np.nan)  # the observer's row, reused (observers copy what they keep)
+    head = [INDEX[c] for c in ("t_s", "frame", "n_found", "fused")]
+    stats = MotionStats()
+
+    def on_frame(frame: Frame, T: np.ndarray) -> None:
+        res = extract_points(frame.image, None, cfg.vision)
+        if res.n_found >= 1:
+            px = np.asarray(res.points_px, dtype=float)[0]
+            pixels.append(px)
+            poses.append(T)
+            if window:
+                w, rc0 = _window(frame.image, px, window)
+                windows.append(w)
+                corners.append(rc0)
+        row[head] = frame.timestamp_s - stats.start_s, frame.index, res.n_found, res.fused
+        row[INDEX["u1"] : INDEX["v2"] + 1] = np.ravel(res.points_px)
+        observer.frame(frame.image, row, {
+            "points_px": res.points_px, "n_found": res.n_found, "fused": res.fused, "target_px": None,
+            "roi": res.diagnostics.roi, "state": "" if res.n_found else "lost",
+        })  # fmt: skip
+
+    outcome, message = Outcome.COMPLETED, ""
+    observer.task_started({"kind": "validation sweep", "pose_index": None, "n_poses": None,
+                           "servo_model": "calibrated", "target_px": None, "theta_u_deg": None})  # fmt: skip
     try:
-        while clock.now() - t0 < v.duration_s:
-            if dev.switch is not None:
-                dev.switch.check()
-            frame = source.grab(timeout_s=2.5 * source.frame_period_s)
-            T = robot.pose()
-            res = extract_points(frame.image, None, cfg.vision)
-            if res.n_found >= 1:
-                pixels.append(np.asarray(res.points_px, dtype=float)[0])
-                poses.append(T)
-            t = frame.timestamp_s - t0
-            c = math.cos(w * t)
-            twist_probe = np.array(
-                [
-                    v.lateral_amplitude_m * w * c,
-                    v.lateral_amplitude_m * w * math.cos(w * t + 1.0),
-                    v.forward_speed_m_s,
-                    amp_rot * w * c,
-                    amp_rot * w * math.cos(w * t + 2.0),
-                    amp_rot * w * math.cos(w * t + 0.5),
-                ]
-            )
-            twist_ee = saturate(
-                W @ twist_probe, cfg.safety.max_linear_m_s, math.radians(cfg.safety.max_angular_deg_s)
-            )
-            robot.send_velocity(twist_ee, "ee")
+        run_motion(dev, Trajectory(v.duration_s, v.twist_probe, "validation"), calibrated.ee_T_probe(), on_frame,
+                   stats)  # fmt: skip
+    except (Exception, KeyboardInterrupt) as exc:
+        outcome, message = reason_of(exc)
+        raise
     finally:
-        robot.stop()
-    if len(pixels) < 10:
+        observer.task_ended({"reason": outcome, "message": message or f"string seen in {len(pixels)} frames",
+                             "iterations": len(pixels)})  # fmt: skip
+    if len(pixels) < MIN_SWEEP_FRAMES:
         raise RobotFault(f"validation sweep saw the string in only {len(pixels)} frames")
     px = np.asarray(pixels)
     Ts = np.asarray(poses)
     center = cfg.probe.center_rc()
-    out_pts: dict[str, Any] = {"n_frames": len(px)}
+    out_pts: dict[str, Any] = {"n_frames": len(px), "stale_frames_dropped": stats.stale_frames}
     for label, calib in (("initial", cfg.probe.initial_calibration), ("calibrated", calibrated)):
         P = reconstruct(px, Ts, calib, center)
         _, _, dist = fit_line(P)
         out_pts[f"rms_{label}_mm"] = float(np.sqrt(np.mean(dist**2)) * 1e3)
         out_pts[f"_points_{label}"] = P
+        if window:
+            out_pts[f"volume_{label}"] = volume_straightness(windows, corners, Ts, calib, center, v.volume.voxel_size_m)
     out_pts["improvement"] = out_pts["rms_initial_mm"] / max(out_pts["rms_calibrated_mm"], 1e-12)
+    if window:
+        out_pts["volume_voxel_mm"] = v.volume.voxel_size_m * 1e3
+        out_pts["volume_window_px"] = window
     np.savez(
         out / "validation_points.npz",
         pixels=px,
@@ -176,3 +259,22 @@ def run_validation_sweep(
         calibrated=out_pts["_points_calibrated"],
     )
     return out_pts
+
+
+def straightness_record(validation: dict[str, Any]) -> dict[str, Any]:
+    """The validation's straightness figures for calibration.json: the points' and the volume's, side by side."""
+    rec: dict[str, Any] = {
+        "n_frames": validation["n_frames"],
+        "points_rms_initial_mm": validation["rms_initial_mm"],
+        "points_rms_calibrated_mm": validation["rms_calibrated_mm"],
+    }
+    for label in ("initial", "calibrated"):
+        vol = validation.get(f"volume_{label}")
+        if vol is not None:
+            rec[f"volume_rms_{label}_mm"] = vol.get("rms_mm")
+            rec[f"volume_max_{label}_mm"] = vol.get("max_mm")
+            if "error" in vol:
+                rec[f"volume_error_{label}"] = vol["error"]
+    if "volume_voxel_mm" in validation:
+        rec["volume_voxel_mm"] = validation["volume_voxel_mm"]
+    return rec

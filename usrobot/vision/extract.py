@@ -91,6 +91,11 @@ class PointsResult:
         """Distance between P1 and P2 in pixels (NaN unless both are found)."""
         return float(np.hypot(*(self.points_px[1] - self.points_px[0]))) if self.n_found == 2 else math.nan
 
+    def at_rest(self) -> PointsResult:
+        """The same result with its motion memory cleared (the probe stopped, or moved away and back)."""
+        track = None if self.track is None else np.stack([self.track[0], np.zeros(2)])
+        return replace(self, velocity_px=np.zeros((2, 2)), track=track)
+
     def swapped(self) -> PointsResult:
         """The same result with P1 and P2 (and their tracking state) exchanged."""
         return replace(

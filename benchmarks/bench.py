@@ -1,13 +1,22 @@
-"""``usrobot bench``: the performance figures of the project, measured side by side in one run.
+"""``usrobot bench``: the performance figures of the project, measured side by side in one run (a developer tool:
+it lives in the checkout, not in the installed package; ``usrobot bench`` and ``python tools/bench.py`` run it).
 
 - latency of the whole servo iteration (extract + estimate + control law + command, ``ServoResult.compute_ms``)
   on 576x768 synthetic frames, against the bare OpenCV floor timed on the same frames in the same run;
 - servo convergence (simulated seconds) for the constant and adaptive gains, rough and true parameters;
 - the default campaign of ``configs/sim.yaml``: robot (simulated) time, wall time, peak RSS (a subprocess);
 - the point-phantom solver for 20, 200 and 2000 samples;
-- RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time).
+- RSS growth over a long servo soak (90,000 frames: one hour of 25 fps video in simulated time);
+- volume reconstruction (``benchmarks/bench_reconstruct.py``'s ``run()``): pasting frames/s, streamed RSS;
+- the servo iteration with the live monitor off / on with headless Chromium on the page / on with a Python client,
+  and monitor off with a process taking a third of a core (the control: CPU contention alone)
+  (``benchmarks/bench_monitor.py``; Chromium where it is installed; ``--quick``: one round, the Python client).
 
-    usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N]
+- on request only (``--only worlds``): the worlds benchmark (``benchmarks/worlds.py``), the default campaign in
+  ``--count`` simulated labs it has never seen, ``--jobs`` at a time; its JSON and markdown in ``--worlds-out``.
+
+    usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N] [--monitor-rounds N] [--only SECTION ...]
+    usrobot bench --only worlds [--count N] [--jobs J] [--seed S] [--worlds-out DIR]
 """
 
 from __future__ import annotations
@@ -35,19 +44,20 @@ from scipy.spatial.transform import Rotation
 from usrobot import geometry as geo
 from usrobot.calibration import solve_point_phantom
 from usrobot.campaign import plan_poses, run_campaign
+from usrobot.cli import EXIT_CODES
 from usrobot.config import RunConfig, load_config, parse_config, read_yaml
 from usrobot.interfaces import Frame, ImageSource, ImageSourceError, Robot, TwistFrame
-from usrobot.runtime import Devices, open_devices
-from usrobot.servo.loop import ServoResult, ServoTask
+from usrobot.runtime import DriverWrap, open_devices
+from usrobot.servo.result import ServoResult
+from usrobot.servo.task import ServoTask
 from usrobot.servo.telemetry import Telemetry, read_csv
 from usrobot.spatial import PAPER_ROUGH, SpatialCalibration
 from usrobot.vision.params import VisionParams
+from usrobot.wrappers import RobotWrapper, SourceWrapper
 
-#: the checkout's configs/ (editable install), else ./configs (run from the checkout after a regular install)
-CONFIGS = next(
-    (p for p in (Path(__file__).resolve().parents[1] / "configs", Path.cwd() / "configs") if p.is_dir()),
-    Path("configs"),
-)
+#: the checkout this file is in, and its configs/
+CHECKOUT = Path(__file__).resolve().parents[1]
+CONFIGS = CHECKOUT / "configs"
 #: Fixed level of the floor's threshold: about the extractor's own (auto) level on these frames (55-57).
 FLOOR_LEVEL = 60
 #: Frame periods the headroom is given for (s).
@@ -147,7 +157,7 @@ class OpenCvFloor:
         self.components(self.closed, labels=self.labels, connectivity=self.connectivity, ltype=cv2.CV_32S)
 
 
-class InstrumentedSource:
+class InstrumentedSource(SourceWrapper):
     """An image source as the servo loop sees it, plus: OpenCV floors timed (wall and CPU) on every frame
     handed out, RSS samples at given frame counts, and an end (``ImageSourceError``) after ``max_frames``.
 
@@ -162,7 +172,7 @@ class InstrumentedSource:
         max_frames: int | None = None,
         rss_at: tuple[int, ...] = (),
     ) -> None:
-        self._inner = inner
+        super().__init__(inner)
         self._floors = floors or {}
         self.max_frames = max_frames
         self._rss_at = set(rss_at)
@@ -173,14 +183,11 @@ class InstrumentedSource:
         self._cpu_mark: float | None = None
         self.rss_mb: dict[int, float] = {}
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
-
     def grab(self, timeout_s: float = 1.0) -> Frame:
         """The inner source's next frame (the floors' time is spent here, outside the loop's timing)."""
         if self.max_frames is not None and self.frames >= self.max_frames:
             raise ImageSourceError(f"benchmark: {self.frames} frames done")
-        frame = self._inner.grab(timeout_s)
+        frame = self.inner.grab(timeout_s)
         self.frames += 1
         for name, floor in self._floors.items():
             c0, t0 = time.process_time(), time.perf_counter()
@@ -199,36 +206,29 @@ class InstrumentedSource:
             self._cpu_mark = None
 
 
-class InstrumentedRobot:
-    """The robot as the servo loop sees it; tells ``source`` when a command has gone out."""
+class InstrumentedRobot(RobotWrapper):
+    """The robot driver as the guard sees it; tells ``source`` when a command has gone out."""
 
     def __init__(self, inner: Robot, source: InstrumentedSource) -> None:
-        self._inner = inner
+        super().__init__(inner)
         self._source = source
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._inner, name)
 
     def send_velocity(self, twist: np.ndarray, frame: TwistFrame = "ee") -> None:
         """Forward the command, then mark the end of the iteration's CPU timing."""
-        self._inner.send_velocity(twist, frame)
+        super().send_velocity(twist, frame)
         self._source.command_sent()
 
 
-def make_task(cfg: RunConfig, dev: Devices, source: ImageSource, robot: Robot | None = None, **kw: Any) -> ServoTask:
-    """A ``ServoTask`` of ``cfg`` on the opened devices, reading frames from ``source``."""
-    kw.setdefault("world", dev.world)
-    return ServoTask(
-        robot if robot is not None else dev.robot,
-        source,
-        kw.pop("servo", cfg.servo),
-        kw.pop("safety", cfg.safety),
-        cfg.vision,
-        cfg.probe.initial_calibration,
-        cfg.probe.center_rc(),
-        switch=dev.switch,
-        **kw,
-    )
+def instrumented(source_kw: dict[str, Any], robot_too: bool = False) -> tuple[DriverWrap, dict[str, Any]]:
+    """An ``open_devices`` wrap putting an ``InstrumentedSource`` (and ``InstrumentedRobot``) under the guard;
+    the dict gets the source as ``"source"`` once the devices are open."""
+    made: dict[str, Any] = {}
+
+    def wrap(robot: Robot, source: ImageSource, switch: Any) -> tuple[Any, Any, Any]:
+        src = made["source"] = InstrumentedSource(source, **source_kw)
+        return (InstrumentedRobot(robot, src) if robot_too else robot), src, switch
+
+    return wrap, made
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -259,13 +259,14 @@ def bench_latency(cfg_path: Path, n_frames: int, hold_frames: int = 100, episode
         pose = poses[k % len(poses)]
         k += 1
         tel = Telemetry()
-        with open_devices(cfg) as dev:
-            src = InstrumentedSource(dev.source, floors, max_frames=n_frames - done + servo.max_lost_frames + 1)
-            task = make_task(
+        wrap, made = instrumented(
+            {"floors": floors, "max_frames": n_frames - done + servo.max_lost_frames + 1}, robot_too=True
+        )
+        with open_devices(cfg, wrap=wrap) as dev:
+            src = made["source"]
+            task = ServoTask.from_config(
                 cfg,
                 dev,
-                src,
-                robot=InstrumentedRobot(dev.robot, src),
                 servo=servo,
                 target_px=pose.target_px,
                 theta_u_deg=pose.theta_u_deg,
@@ -322,7 +323,7 @@ def bench_convergence(paths: dict[str, Path], timeout_s: float | None = None) ->
 
             cfg = load(path, edit)
             with open_devices(cfg) as dev:
-                task = make_task(cfg, dev, dev.source)
+                task = ServoTask.from_config(cfg, dev)
                 t0 = time.perf_counter()
                 res: ServoResult = task.run()
                 wall = time.perf_counter() - t0
@@ -347,7 +348,7 @@ def campaign_child(cfg_path: str, out_dir: str, result_path: str) -> int:
     rss0 = rss_mb()
     cfg = load_config(cfg_path)
     t0 = time.perf_counter()
-    code = run_campaign(cfg, Path(out_dir), progress=False)
+    code = EXIT_CODES[run_campaign(cfg, Path(out_dir), progress=False).outcome]
     wall = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
     info = {"exit_code": code, "wall_s": wall, "rss_after_imports_mb": rss0, "peak_rss_mb": peak}
@@ -371,7 +372,7 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
     """The config's campaign in a subprocess: robot time, wall time, their ratio, peak RSS; failures as such."""
     out, res_path = tmp / "campaign", tmp / "campaign_child.json"
     code = (
-        "import sys\nfrom usrobot.bench import campaign_child\n"
+        f"import sys\nsys.path.insert(0, {str(CHECKOUT)!r})\nfrom benchmarks.bench import campaign_child\n"
         "sys.exit(campaign_child(sys.argv[1], sys.argv[2], sys.argv[3]))"
     )
     cmd = [sys.executable, "-c", code, str(cfg_path), str(out), str(res_path)]
@@ -383,6 +384,7 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
     process_wall = time.perf_counter() - t0
     child = json.loads(res_path.read_text()) if res_path.exists() else {}
     samples, failures = _journal(out / "samples.jsonl"), _journal(out / "failures.jsonl")
+    samples += _journal(out / "holdout.jsonl")  # the validation poses are poses too
     summary_path = out / "campaign_summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     stderr_tail = [ln for ln in proc.stderr.splitlines() if ln.strip()][-3:]
@@ -409,6 +411,8 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
         "pose_error_rise_px_median": statistics.median(rises) if rises else None,
         "pose_error_rise_px_max": max(rises) if rises else None,
         "error_vs_truth": summary.get("error_vs_truth"),
+        "crossing_check": summary.get("crossing_check"),
+        "trusted": (summary.get("calibration") or {}).get("trusted"),
         "peak_rss_mb": child.get("peak_rss_mb", resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024),
         "rss_after_imports_mb": child.get("rss_after_imports_mb"),
         "stderr_tail": stderr_tail if proc.returncode else [],
@@ -486,17 +490,18 @@ def bench_soak(cfg_path: Path, n_frames: int, tmp: Path) -> dict[str, Any]:
     def edit(data: dict[str, Any]) -> None:
         if isinstance(data.get("robot"), dict) and data["robot"].get("driver") == "sim":
             data["robot"]["command_log_len"] = 1000
+        data.setdefault("safety", {}).update(max_linear_m_s=1e-9, max_angular_deg_s=1e-7)
 
     cfg = load(cfg_path, edit)
     marks = tuple(sorted({max(n_frames // 9, 1), max(n_frames // 2, 1), n_frames}))
     servo = cfg.servo.model_copy(update={"timeout_s": 2.0 * n_frames + 60.0})  # beyond any frame period
-    safety = cfg.safety.model_copy(update={"max_linear_m_s": 1e-9, "max_angular_deg_s": 1e-7})
     tel = Telemetry(tmp / "soak_telemetry.csv")
     t0 = time.perf_counter()
+    wrap, made = instrumented({"max_frames": n_frames, "rss_at": marks})
     try:
-        with open_devices(cfg) as dev:
-            src = InstrumentedSource(dev.source, max_frames=n_frames, rss_at=marks)
-            res = make_task(cfg, dev, src, servo=servo, safety=safety, telemetry=tel).run()
+        with open_devices(cfg, wrap=wrap) as dev:
+            src = made["source"]
+            res = ServoTask.from_config(cfg, dev, servo=servo, telemetry=tel).run()
             sim_s = dev.clock.now()
     finally:
         tel.close()
@@ -582,6 +587,9 @@ def report(res: dict[str, Any]) -> str:
                 f"max {_f(camp['pose_converge_s_max'], '.1f')} s robot time (target each <= {TARGET_CONVERGE_S:g} s: "
                 f"{_verdict(camp['poses_over_target_s'] == 0 and camp['poses_failed'] == 0)}, "
                 f"{camp['poses_over_target_s']} over)",
+                f"  crossing check per pose (in the robot time below): "
+                f"{_f((camp.get('crossing_check') or {}).get('robot_time_s_per_pose'), '.2f')} s; calibration "
+                f"trusted: {camp.get('trusted')}",
                 f"  overshoot: visual error rise above its running minimum, per pose median "
                 f"{_f(camp['pose_error_rise_px_median'], '.1f')} px, "
                 f"max {_f(camp['pose_error_rise_px_max'], '.1f')} px",
@@ -617,10 +625,86 @@ def report(res: dict[str, Any]) -> str:
             f"  iteration median {soak['loop']['median_ms']:.3f} ms, p99 {soak['loop']['p99_ms']:.3f} ms, "
             f"max {soak['loop']['max_ms']:.1f} ms",
         ]
+    rec = res.get("reconstruct")
+    if rec:
+        from benchmarks import bench_reconstruct
+
+        lines += ["", bench_reconstruct.table(rec)]
+    if res.get("monitor"):
+        from benchmarks.bench_monitor import report as monitor_report
+
+        lines += ["", monitor_report(res["monitor"])]
+    if res.get("worlds"):
+        lines += _worlds_lines(res["worlds"])
     return "\n".join(lines)
 
 
-SECTIONS = ("latency", "convergence", "campaign", "solver", "soak")
+SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "reconstruct", "monitor")
+#: sections run only when named in ``--only`` (minutes to tens of minutes)
+ON_REQUEST = ("worlds",)
+
+
+def bench_worlds(count: int, jobs: int, seed: int, out: Path) -> dict[str, Any]:
+    """The worlds benchmark (``benchmarks/worlds.py``): its summary, the named labs, where its files are."""
+    from benchmarks.worlds import run_worlds
+
+    result = run_worlds(count, seed, jobs, out)
+    return {k: result[k] for k in ("seed", "count", "jobs", "wall_s", "load_average", "summary", "named")} | {
+        "out": str(out)
+    }
+
+
+def _worlds_lines(w: dict[str, Any]) -> list[str]:
+    s = w["summary"]
+    t, both = s["tally"], s["by_start_view"]["both_in_view"]
+    worst = s["worst_error_accurate"]
+    z = s["z_accurate"]
+    lines = [
+        "",
+        f"worlds ({w['count']} labs, seed {w['seed']}, {w['jobs']} processes, {w['wall_s']:.0f} s wall, load "
+        f"{w['load_average']}): accurate {t['accurate']}, refused {t['refused']}, crashed {t['crashed']}, "
+        f"silently wrong {t['silently_wrong']} (target 0: {_verdict(t['silently_wrong'] == 0)})",
+        f"  both sections in view at the start: {both['accurate']}/{both['labs']} accurate (target >= 98 %: "
+        f"{_verdict(both['labs'] > 0 and both['accurate'] >= 0.98 * both['labs'])}); exit 0 on a solve that "
+        f"warned: {len(s['exit0_with_solver_warnings'])}",
+        f"  worst error of the accurate labs: {_f(worst['translation_mm'])} mm, {_f(worst['rotation_deg'])} deg, "
+        f"Sx {_f(worst['sx_percent'])} %, Sy {_f(worst['sy_percent'])} %; error / sigma |mean| max "
+        f"{_f(max(abs(v['mean']) for v in z.values()), '.2f')}, RMS max {_f(max(v['rms'] for v in z.values()), '.2f')}"
+        f" (point 6: {_verdict(s['point6_met'])})",
+    ]
+    lines += [f"  named lab {k}: {r['outcome']}, exit {r['exit_code']}: {r['message'] or 'ok'}"
+              for k, r in w["named"].items()]  # fmt: skip
+    return [*lines, f"  per-lab table: {w['out']}/worlds.md"]
+
+
+def run_sections(args: argparse.Namespace, frames: int, soak_frames: int, res: dict[str, Any]) -> None:
+    """Run the sections named in ``args.only`` into ``res``."""
+    with tempfile.TemporaryDirectory(prefix="usrobot-bench-") as tmp_dir:
+        tmp = Path(tmp_dir)
+        if "latency" in args.only:
+            res["latency"] = bench_latency(args.config, frames)
+        if "convergence" in args.only:
+            paths = {"rough": args.config, "true": args.true_config}
+            res["convergence"] = bench_convergence(paths, timeout_s=1.0 if args.quick else None)
+        if "campaign" in args.only:
+            res["campaign"] = {"status": "skipped (--quick)"} if args.quick else bench_campaign(args.config, tmp)
+        if "solver" in args.only:
+            res["solver"] = bench_solver((20, 200, 2000), repeats=1 if args.quick else 7)
+        if "soak" in args.only:
+            res["soak"] = bench_soak(args.config, soak_frames, tmp)
+        if "reconstruct" in args.only:
+            from benchmarks import bench_reconstruct
+
+            res["reconstruct"] = bench_reconstruct.run(quick=args.quick)
+        if "monitor" in args.only:
+            from benchmarks.bench_monitor import ClientOptions, bench_monitor
+
+            block = min(frames, 100) if args.quick else 400
+            rounds = args.monitor_rounds or (1 if args.quick else 10)
+            clients = ClientOptions(browser=False) if args.quick else ClientOptions(burn=0.35)  # burn: the control
+            res["monitor"] = bench_monitor(args.config, block, rounds, clients=clients)
+        if "worlds" in args.only:
+            res["worlds"] = bench_worlds(args.count, args.jobs, args.seed, args.worlds_out)
 
 
 def main(argv: list[str]) -> int:
@@ -644,34 +728,38 @@ def main(argv: list[str]) -> int:
         default=CONFIGS / "sim_true.yaml",
         help="sim config, true parameters",
     )
-    ap.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS), help="run only these sections")
+    ap.add_argument("--only", nargs="+", choices=SECTIONS + ON_REQUEST, default=list(SECTIONS),
+                    help="run only these sections (worlds: only when named)")  # fmt: skip
+    ap.add_argument(
+        "--monitor-rounds", type=int, metavar="N", help="rounds of the monitor section, one block of 400 frames per "
+        "mode each (default 10; quick: 1 round of 100 frames, Python client only)",
+    )  # fmt: skip
+    ap.add_argument("--count", type=int, default=50, help="worlds: number of simulated labs (default 50)")
+    ap.add_argument("--jobs", type=int, default=2, help="worlds: labs run at a time (default 2)")
+    ap.add_argument("--seed", type=int, default=1, help="worlds: seed of the lab distribution (default 1)")
+    ap.add_argument("--worlds-out", type=Path, default=Path("out/worlds"), help="worlds: output folder")
     args = ap.parse_args(argv)
+    if args.count < 1 or args.jobs < 1:
+        ap.error("--count and --jobs must be >= 1")
     frames = args.frames or (300 if args.quick else 5000)
     soak_frames = args.soak_frames or (2000 if args.quick else 90000)
     if frames < 10 or soak_frames < 10:
         ap.error("--frames and --soak-frames must be >= 10")
+    if args.monitor_rounds is not None and args.monitor_rounds < 1:
+        ap.error("--monitor-rounds must be >= 1")
     for p in (args.config, args.true_config):
         if not p.is_file():
             ap.error(f"config not found: {p} (pass --config / --true-config)")
 
     res: dict[str, Any] = {"machine": machine(), "quick": args.quick, "config": str(args.config)}
     res["load_start"] = loadavg()
-    with tempfile.TemporaryDirectory(prefix="usrobot-bench-") as tmp_dir:
-        tmp = Path(tmp_dir)
-        if "latency" in args.only:
-            res["latency"] = bench_latency(args.config, frames)
-        if "convergence" in args.only:
-            paths = {"rough": args.config, "true": args.true_config}
-            res["convergence"] = bench_convergence(paths, timeout_s=1.0 if args.quick else None)
-        if "campaign" in args.only:
-            res["campaign"] = {"status": "skipped (--quick)"} if args.quick else bench_campaign(args.config, tmp)
-        if "solver" in args.only:
-            res["solver"] = bench_solver((20, 200, 2000), repeats=1 if args.quick else 7)
-        if "soak" in args.only:
-            res["soak"] = bench_soak(args.config, soak_frames, tmp)
+    run_sections(args, frames, soak_frames, res)
     res["load_end"] = loadavg()
     print(report(res))
     if args.json_path is not None:
         args.json_path.write_text(json.dumps(res, indent=2, default=float) + "\n")
         print(f"wrote {args.json_path}")
+    w = res.get("worlds")
+    if w and (w["summary"]["tally"]["silently_wrong"] or w["summary"]["tally"]["crashed"]):
+        return 1  # a lab ended wrong with exit 0, or crashed
     return 0
