@@ -31,6 +31,7 @@ from usrobot.servo.telemetry import INDEX, Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.vision.extract import PointsResult, extract_points
 from usrobot.vision.params import VisionParams
+from usrobot.vision.tracking import SectionPrediction, separation_direction
 
 if TYPE_CHECKING:
     from usrobot.config import RunConfig
@@ -110,6 +111,7 @@ class Measurement:
     d: np.ndarray  #: (2, 2) pts_px - target_px
     err_px: float  #: max over P1, P2 of |d|
     sep_px: float  #: |P1 - P2|
+    L: np.ndarray | None = None  #: (4, 6) eq. (3) interaction matrix of the frame, once the command is computed
 
 
 @dataclass
@@ -122,6 +124,8 @@ class LoopState:
     #: lost and joined frames). Only with it is one blob two fused sections (the extractor decides that)
     history: PointsResult | None = None
     last_pts: np.ndarray | None = None
+    #: what the last command makes of the points in this frame (eq. (3)), for the extractor; None after a stop
+    prediction: SectionPrediction | None = None
     err_px: float = math.inf
     tu_deg: float = math.inf
     outcome: Outcome | None = None
@@ -242,7 +246,8 @@ class ServoTask:
         """One frame: measure, command, statistics, telemetry, observer, convergence."""
         t0 = time.perf_counter()
         self.stats.frame_seen(frame.index)
-        res = extract_points(frame.image, st.history, self.setup.vision)
+        res = extract_points(frame.image, st.history, self.setup.vision, st.prediction)
+        st.prediction = None  # a lost frame stops the arm: nothing moves until the next command
         row = self.telemetry.new_row()
         row[INDEX["t_s"]] = frame.timestamp_s - st.t_start
         row[INDEX["frame"]] = frame.index
@@ -252,6 +257,7 @@ class ServoTask:
             self.observer.frame(frame.image, row, self._features(res, res.points_px, "lost", None))
             return
         out, cmd = self.command(m, goal, row)
+        st.prediction = self.predict(m, cmd)
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.iteration(ms)
         st.tu_deg = math.degrees(float(np.linalg.norm(m.tu)))
@@ -373,11 +379,23 @@ class ServoTask:
             raise NumericalFailure(f"control law: {exc}") from exc
         cmd = self.robot.command(out.twist_ee, "ee")
         try:
-            L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
+            m.L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise NumericalFailure(f"interaction matrix: {exc}") from exc
-        self.identity.predict(L, self._W_inv @ cmd, self.period, self.scales)
+        self.identity.predict(m.L, self._W_inv @ cmd, self.period, self.scales)
         return out, cmd
+
+    def predict(self, m: Measurement, cmd: np.ndarray) -> SectionPrediction:
+        """What the extractor is told of the next frame: the points moved by the twist sent, through eq. (3)
+        (``L_s`` of this frame, one frame period), and the direction of P2 - P1 near the crossing from the wire
+        estimates (none while they lie in the image plane)."""
+        assert m.L is not None
+        motion_px = (m.L @ (self._W_inv @ cmd) * self.period).reshape(2, 2) / self.scales
+        try:
+            direction = separation_direction(m.u_probe[0], m.u_probe[1], self.scales)
+        except ValueError:
+            direction = None
+        return SectionPrediction(m.pts_px + motion_px, direction)
 
     # -- records ----------------------------------------------------------------------------------------
     def _fill_row(
