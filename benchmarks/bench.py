@@ -649,7 +649,8 @@ def bench_worlds(count: int, jobs: int, seed: int, out: Path) -> dict[str, Any]:
     from benchmarks.worlds import run_worlds
 
     result = run_worlds(count, seed, jobs, out)
-    return {k: result[k] for k in ("seed", "count", "jobs", "wall_s", "load_average", "summary", "named")} | {
+    keys = ("seed", "count", "jobs", "style", "wall_s", "load_average", "summary", "named")
+    return {k: result[k] for k in keys} | {
         "out": str(out)
     }
 

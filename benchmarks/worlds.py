@@ -24,7 +24,11 @@ Distribution (``draw_lab``; one ``numpy`` generator seeded by ``--seed`` draws e
   deg from the base z axis, wire 1 at azimuth ``U(0, 360)`` deg and wire 2 ``U(140, 220)`` deg further round;
   the validation string keeps its offset from the crossing;
 - start pose: the default flange pose + ``U(-5, 5)`` mm on each axis, ``U(-2, 2)`` deg on each Euler angle;
-- seeds: ``sim.seed``, ``image_source.render.seed`` and ``campaign.generate.seed`` each ``U{1, 10000}``.
+- seeds: ``sim.seed``, ``image_source.render.seed`` and ``campaign.generate.seed`` each ``U{1, 10000}``;
+- image look (issue 18): the base config's ``render.style`` (``bmode`` in ``configs/sim.yaml``: sections like the
+  real B-mode crops) with ``render.speckle_mean ~ U(10, 30)`` and ``render.gain ~ U(0.8, 1.2)``, drawn from a
+  generator seeded by the lab's render seed, so the worlds above are the same draws as before the look was
+  added (a disk run of the same labs: ``--style disk``).
 
 About a quarter of these labs have one wire section outside the image at the start pose (the truth moves the
 image plane away from where the rough guess expects it): ``start_view`` says which.
@@ -74,6 +78,9 @@ PLACEMENT_DEPTH_M = (0.003, 0.016)
 #: starts 12 cm beside the start pose).
 STRING_POINT_PROBE_M = np.array([-0.0174, 0.1085, 0.0054])
 STRING_DIRECTION_PROBE = np.array([0.1977, -0.0577, 0.9950])
+#: The labs' image look: mean speckle level and gain of the synthetic frames (``render``), uniform in these.
+SPECKLE_MEAN = (10.0, 30.0)
+GAIN = (0.8, 1.2)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -123,11 +130,17 @@ def draw_lab(rng: np.random.Generator, base: dict[str, Any]) -> dict[str, Any]:
         }
     ]
     sim["seed"] = int(rng.integers(1, 10001))
+    render_seed = int(rng.integers(1, 10001))
+    look = np.random.default_rng(render_seed)  # its own generator: the worlds stay the draws they were
     return {
         "sim": sim,
         "placement": {"pixel_rc": np.round(pixel, 1).tolist(), "depth_mm": round(float(depth) * 1e3, 3)},
-        "render_seed": int(rng.integers(1, 10001)),
+        "render_seed": render_seed,
         "generate_seed": int(rng.integers(1, 10001)),
+        "render": {
+            "speckle_mean": round(float(look.uniform(*SPECKLE_MEAN)), 2),
+            "gain": round(float(look.uniform(*GAIN)), 3),
+        },
     }
 
 
@@ -135,7 +148,8 @@ def lab_config(base: dict[str, Any], lab: dict[str, Any]) -> dict[str, Any]:
     """The campaign config of a lab: the base config with the lab's world and seeds; nothing else changed."""
     cfg = copy.deepcopy(base)
     cfg["sim"] = lab["sim"]
-    cfg["image_source"].setdefault("render", {})["seed"] = lab["render_seed"]
+    render = cfg["image_source"].setdefault("render", {})
+    render.update(lab["render"], seed=lab["render_seed"])
     cfg["campaign"]["generate"]["seed"] = lab["generate_seed"]
     return cfg
 
@@ -403,8 +417,8 @@ def markdown(result: dict[str, Any]) -> str:
     """The per-lab table, the tally and the error / sigma statistics as markdown."""
     s = result["summary"]
     lines = [
-        f"# Worlds benchmark: {s['labs']} labs (seed {result['seed']}, {result['jobs']} processes, "
-        f"{result['wall_s']:.0f} s wall)",
+        f"# Worlds benchmark: {s['labs']} labs (seed {result['seed']}, {result.get('style', 'disk')} frames, "
+        f"{result['jobs']} processes, {result['wall_s']:.0f} s wall)",
         "",
         "| outcome | labs | both sections in view | one hidden | none in view |",
         "|---|---|---|---|---|",
@@ -479,11 +493,14 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def run_worlds(
-    count: int, seed: int, jobs: int, out: Path, timeout_s: float = 900.0, base_config: Path = BASE_CONFIG,
-    only: list[int] | None = None, named: bool = True,
+    count: int, seed: int, jobs: int, out: Path, timeout_s: float = 900.0, only: list[int] | None = None,
+    named: bool = True, style: str | None = None,
 ) -> dict[str, Any]:
-    """Draw ``count`` labs from ``seed``, run them ``jobs`` at a time, write ``worlds.json`` and ``worlds.md``."""
-    base = yaml.safe_load(base_config.read_text())
+    """Draw ``count`` labs from ``seed``, run them ``jobs`` at a time, write ``worlds.json`` and ``worlds.md``;
+    ``style``: the render style of every lab (default: the base config's)."""
+    base = yaml.safe_load(BASE_CONFIG.read_text())
+    if style is not None:
+        base["image_source"].setdefault("render", {})["style"] = style
     rng = np.random.default_rng(seed)
     labs = [lab_config(base, draw_lab(rng, base)) for _ in range(count)]
     jobs_list: list[tuple[int | str, dict[str, Any]]] = [
@@ -512,6 +529,7 @@ def run_worlds(
         "seed": seed,
         "count": count,
         "jobs": jobs,
+        "style": base["image_source"].get("render", {}).get("style", "disk"),
         "tolerance": TOLERANCE,
         "wall_s": time.perf_counter() - t0,
         "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
@@ -549,6 +567,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", type=int, nargs="+", help="run only these lab indices (of the same draw)")
     ap.add_argument("--no-named", action="store_true", help="skip the named labs (NAMED_LABS)")
     ap.add_argument("--rescore", action="store_true", help="recompute the figures of --out's labs without running")
+    ap.add_argument("--style", choices=("bmode", "disk"), help="render style of the labs (default: configs/sim.yaml's)")
     args = ap.parse_args(argv)
     if args.rescore:
         result = rescore(args.out)
@@ -557,7 +576,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.count < 1 or args.jobs < 1:
         ap.error("--count and --jobs must be >= 1")
     result = run_worlds(
-        args.count, args.seed, args.jobs, args.out, args.timeout, only=args.only, named=not args.no_named
+        args.count, args.seed, args.jobs, args.out, args.timeout, only=args.only, named=not args.no_named,
+        style=args.style,
     )
     print(markdown(result))
     print(f"wrote {args.out / 'worlds.json'} and {args.out / 'worlds.md'}")

@@ -13,7 +13,8 @@ image_source:
   driver: synthetic           # B-mode-like frames of the simulated phantom
   fps_hz: 25                  # the paper's frame grabber
   render:
-    radius_px: 5              # wire section radius
+    style: bmode              # sections as the real B-mode crops (laterally elongated, an echo below); disk: round
+    radius_px: 5              # wire section size (bmode: half the axial FWHM; lateral x bmode_aspect)
     seed: 3
 
 probe:

@@ -35,6 +35,8 @@ def test_labs_are_deterministic_valid_configs_with_the_rough_guess_unchanged(bas
         assert cfg["probe"] == base["probe"] and cfg["servo"] == base["servo"]
         assert cfg["campaign"]["generate"]["count"] == base["campaign"]["generate"]["count"]
         parse_config(cfg, "lab.yaml")  # every lab is a valid campaign config
+        look = cfg["image_source"]["render"]  # B-mode sections (the default), speckle and gain drawn per lab
+        assert look["style"] == "bmode" and 10.0 <= look["speckle_mean"] <= 30.0 and 0.8 <= look["gain"] <= 1.2
         v = worlds.start_view(cfg)
         views.append(v["sections_in_view"])
         assert 3.0 - 1e-6 <= abs(v["crossing_plane_distance_mm"]) <= 16.0 + 1e-6  # PLACEMENT_DEPTH_M
