@@ -37,4 +37,5 @@ servo:
   target_px: {row: 144, col: 384}
   theta_u_deg: [0, 5, 15]
   convergence: {tolerance_px: 1.0, theta_u_tolerance_deg: 0.5, hold_frames: 5}
+  predict_features: false     # the stand-in arm does not move the recorded frames: the extractor on the images alone
   timeout_s: 60

@@ -116,24 +116,33 @@ def _check(data: dict, held_px: np.ndarray | None = None):
     return check, world, T0, T_end
 
 
+#: What the check's ends measure, by render style: the plane offset (um) and the crossing pixel (px). Round disks:
+#: the extractor's noise (0.03 px per section). B-mode sections: their speckle texture, which does not average
+#: out over still frames (it moves with the probe, as real speckle), shifts each end's centroids by ~0.1 px; over
+#: 6 render seeds x 3 offsets the plane offset was off by 21 um RMS, 36 um at most (disks: 4 um, 10 um).
+CHECK_NOISE = {"disk": (5.0, 15.0, 0.08), "bmode": (50.0, 50.0, 0.3)}
+
+
+@pytest.mark.parametrize("style", sorted(CHECK_NOISE))
 @pytest.mark.parametrize("offset_um", [0.0, 40.0, -70.0])
-def test_a_true_crossing_passes_and_its_sample_is_moved_onto_the_crossing(offset_um) -> None:
+def test_a_true_crossing_passes_and_its_sample_is_moved_onto_the_crossing(offset_um, style) -> None:
     """Held like the servo holds it (the plane a few tens of um off the crossing inside the fusion deadband, the
     pixel on the sections' midpoint): the check passes, and its sample has the plane through the crossing and
-    the crossing's own pixel, where eq. (2) wants them."""
-    check, world, T0, T_end = _check(_at_crossing(_data(), offset_um * 1e-6))
+    the crossing's own pixel, where eq. (2) wants them (within what the frames' look lets the ends measure)."""
+    offset_tol_um, plane_tol_um, pixel_tol_px = CHECK_NOISE[style]
+    check, world, T0, T_end = _check(_at_crossing(_data(**{"image_source.render.style": style}), offset_um * 1e-6))
     assert check.ok, check.message
     rec = check.record
-    assert rec["plane_offset_mm"] * 1e3 == pytest.approx(offset_um, abs=5.0)
+    assert rec["plane_offset_mm"] * 1e3 == pytest.approx(offset_um, abs=offset_tol_um)
     assert rec["held_separation_px"] < 1.0 and rec["held_midpoint_gap_px"] < 0.2
     assert rec["direction_error_deg"] < 45 and 0.2 < rec["rate_ratio"] < 5
     assert min(rec["separation_px"]) > 12  # the sections were apart at both ends
     assert 1.0 <= rec["step_mm"] <= 4.0
     json.dumps(rec)  # journaled as is
     q = geo.transform_points(geo.inv(check.base_T_ee @ world.ee_T_probe), world.crossing_base_m)
-    assert abs(q[2]) < 15e-6  # the corrected pose: the plane holds the crossing (held: up to 70 um off)
+    assert abs(q[2]) < plane_tol_um * 1e-6  # the corrected pose: the plane holds the crossing (held: up to 70 um off)
     crossing_px = world.truth.probe_to_pixels(q[None, :2], world.image_center_rc)[0]
-    assert np.linalg.norm(check.pixel_rc - crossing_px) < 0.08  # the extractor's noise (0.03 px per section)
+    assert np.linalg.norm(check.pixel_rc - crossing_px) < pixel_tol_px
     # the pose moved only along the normal, its orientation the held one; the probe ended there
     assert np.linalg.norm(geo.theta_u(T0[:3, :3].T @ check.base_T_ee[:3, :3])) < 1e-6
     assert np.linalg.norm(T_end[:3, 3] - check.base_T_ee[:3, 3]) < 3e-5

@@ -29,6 +29,9 @@ def _short_sim(folder: Path, recording_dir: str) -> Path:
     """configs/sim.yaml cut to 2 s of servoing, recording into ``recording_dir``, written into ``folder``."""
     data = yaml.safe_load(SIM_YAML.read_text())
     data["servo"]["timeout_s"] = 2.0
+    # the extractor on the images alone, as configs/replay.yaml runs it (the stand-in arm's motion does not move
+    # recorded frames): then the replay can find the very pixels the recorded run found
+    data["servo"]["predict_features"] = False
     data["recording_dir"] = recording_dir
     path = folder / "short.yaml"
     path.write_text(yaml.safe_dump(data))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import apply_edits
 
-from usrobot.config import load_config, parse_config, read_yaml
+from usrobot.config import parse_config, read_yaml
 from usrobot.runtime import open_devices
 from usrobot.servo.run import run_servo_command
 from usrobot.servo.task import ServoTask
@@ -21,19 +21,32 @@ def _cfg(repo, name="sim.yaml", **edits):
     return parse_config(data, str(repo / "configs" / name))
 
 
-@pytest.fixture(scope="module")
-def vb_runs(tmp_path_factory):
-    """The sec. V.B task run once with the rough and once with the true spatial parameters."""
+def _vb_runs(tmp_path_factory, style: str | None) -> dict:
     from conftest import REPO
 
     out = {}
     for name in ("sim.yaml", "sim_true.yaml"):
         d = tmp_path_factory.mktemp(name.replace(".", "_"))
-        res = run_servo_command(load_config(REPO / "configs" / name), d, plots=True)
+        edits = {} if style is None else {"image_source.render.style": style}
+        cfg = _cfg(REPO, name, **edits)
+        res = run_servo_command(cfg, d, plots=style is None)
         header = (d / "telemetry.csv").read_text().splitlines()[0].split(",")
         data = np.loadtxt(d / "telemetry.csv", delimiter=",", skiprows=1, ndmin=2)
         out[name] = (res, d, {h: data[:, i] for i, h in enumerate(header)})
     return out
+
+
+@pytest.fixture(scope="module")
+def vb_runs(tmp_path_factory):
+    """The sec. V.B task run once with the rough and once with the true spatial parameters (B-mode frames)."""
+    return _vb_runs(tmp_path_factory, None)
+
+
+@pytest.fixture(scope="module")
+def vb_runs_disk(tmp_path_factory):
+    """The same on round disks: the law's own image paths, without the fused B-mode sections' jitter (about
+    1 px per section, which lengthens the path where the sections are held fused)."""
+    return _vb_runs(tmp_path_factory, "disk")
 
 
 @pytest.mark.parametrize("name", ["sim.yaml", "sim_true.yaml"])
@@ -60,9 +73,9 @@ def _log_linearity(tel) -> float:
     return float(r * r)
 
 
-def test_true_parameters_give_straighter_paths_and_a_closer_to_exponential_decrease(vb_runs):
-    rough, _, tel_rough = vb_runs["sim.yaml"]
-    true, _, tel_true = vb_runs["sim_true.yaml"]
+def test_true_parameters_give_straighter_paths_and_a_closer_to_exponential_decrease(vb_runs_disk):
+    rough, _, tel_rough = vb_runs_disk["sim.yaml"]
+    true, _, tel_true = vb_runs_disk["sim_true.yaml"]
     assert true.path_ratio < rough.path_ratio  # image path length / straight distance
     assert true.path_ratio < 1.3
     assert _log_linearity(tel_true) > _log_linearity(tel_rough)

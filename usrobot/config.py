@@ -117,6 +117,11 @@ class ServoConfig(BaseModel):
         default=0, ge=0, le=1000,
         description="frames after a P1/P2 label swap before the next may happen (servo/identity.py); 0 = none",
     )
+    predict_features: bool = Field(
+        default=True,
+        description="tell the extractor where the twist sent moves the sections (eq. (3)) and the wires' separation "
+        "direction; off for a replay, where the stand-in arm's motion does not move the recorded frames",
+    )
     convergence: ConvergenceConfig = Field(default_factory=ConvergenceConfig)
     timeout_s: float = Field(default=60.0, gt=0, le=3600)
     max_lost_frames: int = Field(default=5, ge=0, le=1000)

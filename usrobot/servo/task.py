@@ -258,7 +258,7 @@ class ServoTask:
             self.observer.frame(frame.image, row, self._features(res, res.points_px, "lost", None))
             return
         out, cmd = self.command(m, goal, row)
-        st.prediction = self.predict(m, cmd)
+        st.prediction = self.predict(m, cmd) if self.cfg.predict_features else None
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.iteration(ms)
         st.tu_deg = math.degrees(float(np.linalg.norm(m.tu)))
