@@ -222,3 +222,65 @@ def test_real_sections_composed_into_fused_frames(fig3b) -> None:
     errors = np.concatenate(errors)
     assert flips == 0
     assert np.median(errors) < 0.3 and np.percentile(errors, 95) < 1.0 and errors.max() < 3.0
+
+
+# ---------------------------------------------------------------- end to end on B-mode frames
+
+
+def _worlds():
+    """``benchmarks/worlds.py``: its lab distribution (truths, placements, wires, seeds, B-mode looks)."""
+    spec = importlib.util.spec_from_file_location("worlds_bench", REPO / "benchmarks" / "worlds.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.slow  # one V.B task (about 500 frames)
+@pytest.mark.parametrize(("speckle", "gain"), [(30.0, 0.8), (10.0, 1.2)])
+def test_bmode_servo_task_ends_with_the_plane_on_the_crossing(speckle: float, gain: float) -> None:
+    """The sec. V.B task of configs/sim.yaml on B-mode frames at both ends of the worlds' looks: converged, and
+    the true sections (not just the extracted blob) on the target, the plane through the crossing."""
+    from usrobot.config import parse_config, read_yaml
+    from usrobot.runtime import open_devices
+    from usrobot.servo.task import ServoTask
+    from usrobot.sim.world import World
+
+    data = read_yaml(REPO / "configs" / "sim.yaml")
+    data["image_source"]["render"].update(style="bmode", speckle_mean=speckle, gain=gain)
+    cfg = parse_config(data, str(REPO / "configs" / "sim.yaml"))
+    with open_devices(cfg) as dev:
+        res = ServoTask.from_config(cfg, dev).run()
+        true_px = dev.context.service(World).line_pixels()[:2]
+    assert res.converged, res.message
+    target = cfg.servo.target_px.as_array()
+    assert np.hypot(*(true_px[1] - true_px[0])) < 1.5  # the true sections fused: the plane at the crossing
+    assert np.hypot(*(true_px.mean(axis=0) - target)) < 1.5
+
+
+@pytest.mark.slow  # a 6-pose campaign (and its crossing checks) in a lab of the worlds benchmark
+def test_short_bmode_campaign_in_an_unseen_lab_is_accurate_and_trusted(tmp_path) -> None:
+    """Lab 3 of the worlds benchmark's draw (seed 1: another truth, phantom placement, wire directions, start
+    pose, speckle and gain), 6 poses and 1 validation pose on B-mode frames: exit 0, trusted, accurate."""
+    import yaml
+
+    from usrobot.cli import main
+
+    worlds = _worlds()
+    base = yaml.safe_load((REPO / "configs" / "sim.yaml").read_text())
+    rng = np.random.default_rng(1)
+    labs = [worlds.lab_config(base, worlds.draw_lab(rng, base)) for _ in range(4)]
+    cfg = labs[3]
+    assert cfg["image_source"]["render"]["style"] == "bmode" and worlds.start_view(cfg)["sections_in_view"] == 2
+    cfg["campaign"]["generate"]["count"] = 6
+    cfg["campaign"].update(holdout_poses=1, hold_frames=5, verification={"enabled": False},
+                           validation={"enabled": False})  # fmt: skip
+    path = tmp_path / "lab.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
+    calib = json.loads((out / "calibration.json").read_text())
+    err = calib["error_vs_truth"]
+    assert calib["trusted"] and calib["n_samples"] == 6
+    assert err["translation_mm"] < 0.1 and err["rotation_deg"] < 0.1, err
+    assert err["sx_percent"] < 0.1 and err["sy_percent"] < 0.1, err
+    assert calib["accuracy"]["pra_max_mm"] < 0.1
