@@ -13,7 +13,11 @@ from usrobot.config import read_yaml
 
 pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
 
+#: On round disks: the figures here (the volume's straightness < 0.1 mm above all) were taken on them. On the default
+#: B-mode sections this short campaign's volume straightness measured 0.108 mm (the 20-pose one: 0.045 mm); the
+#: campaign on B-mode frames: tests/test_vision_bmode.py
 SHORT = {
+    "image_source.render.style": "disk",
     "campaign.generate": {"count": 8, "seed": 3, "max_tilt_deg": 15,
                           "region_px": {"row_min": 120, "row_max": 460, "col_min": 160, "col_max": 610}},
     "campaign.hold_frames": 5,

@@ -225,7 +225,11 @@ class CrossingCheckConfig(BaseModel):
         description="the step aims at this section separation at either end (px; the sections must be apart)",
     )
     min_step_m: float = Field(default=0.001, gt=0, le=0.02, description="smallest step along the normal, either way")
-    max_step_m: float = Field(default=0.004, gt=0, le=0.02, description="largest step along the normal, either way")
+    max_step_m: float = Field(
+        default=0.006, gt=0, le=0.02,
+        description="largest step along the normal, either way (B-mode sections, wide and with an echo below, are "
+        "apart only some 25 px from each other: on slowly parting wires 4 mm left them one blob)",
+    )
     correct: bool = Field(
         default=True,
         description="record the crossing measured by the step (plane on the crossing) instead of the held midpoint",

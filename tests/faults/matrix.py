@@ -178,8 +178,9 @@ def run_campaign(fault: Fault | None, out: Path, at_s: float = 0.0, d: dict[str,
 
 
 #: Simulated s between the first pose's convergence and the start of the second: its hold and its crossing
-#: check (about 1.2 s on the base config; ``usrobot/campaign/crossing.py``), rounded up.
-FIRST_POSE_AFTER_CONVERGED_S = 1.5
+#: check (``usrobot/campaign/crossing.py``; on the base config's B-mode frames about 2.5 s: its first step grows
+#: once before the sections part, on disks 1.2 s), rounded up.
+FIRST_POSE_AFTER_CONVERGED_S = 3.0
 
 
 def campaign_fault_time(servo_baseline: Row) -> float:
