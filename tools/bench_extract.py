@@ -87,10 +87,10 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "floor, labels only (connectedComponents)": lambda img: floor(img, cv2.connectedComponents),
         "extractor, full frame": lambda img: state.__setitem__("full", full(img, state["full"])),
-        "extractor, ROI, chained by points (the loop today)": lambda img: state.__setitem__(
+        "extractor, ROI, chained by points (main's servo loop)": lambda img: state.__setitem__(
             "points", by_points(img, None if state["points"] is None else state["points"].points_px)
         ),
-        "extractor, ROI, chained by results (templates)": lambda img: state.__setitem__(
+        "extractor, ROI, chained by results (templates; the servo task)": lambda img: state.__setitem__(
             "roi", tracked(img, state["roi"])
         ),
     }

@@ -43,10 +43,10 @@ METHODS = {
 #: bmode comparison: label -> (extractor revision, chaining); "points" is what the servo loop passes today
 #: (a (2, 2) array: nothing learnt while apart reaches the fused frames), "result" the whole PointsResult
 BMODE_VARIANTS = {
-    "before: main, chained by points (the loop today)": ("main", "points"),
+    "before: main, chained by points (its servo loop)": ("main", "points"),
     "before: main, chained by results": ("main", "result"),
-    "this branch, chained by points (loop not yet wired)": ("new", "points"),
-    "after: this branch, chained by results (templates)": ("new", "result"),
+    "this branch, chained by points (a points-only caller)": ("new", "points"),
+    "after: this branch, chained by results (templates; the servo task)": ("new", "result"),
 }
 
 
