@@ -165,5 +165,7 @@ def test_the_issue_false_crossing_fails_the_check() -> None:
     visible = px[np.flatnonzero(np.all(np.isfinite(px), axis=1) & (px[:, 0] < 575))[0]]
     check, _, T0, T_end = _check(data, held_px=visible)
     assert not check.ok
-    assert "one blob, not two separate sections" in check.message and "+4.00 mm" in check.message
+    max_step_mm = _cfg(data).campaign.crossing_check.max_step_m * 1e3  # grown to the largest step, still one blob
+    assert "one blob, not two separate sections" in check.message and f"{max_step_mm:.2f} mm" in check.message
+    assert check.record["step_mm"] == pytest.approx(max_step_mm)
     assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-5
