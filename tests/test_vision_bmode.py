@@ -235,11 +235,11 @@ def _worlds():
     return module
 
 
-@pytest.mark.slow  # one V.B task (about 500 frames)
-@pytest.mark.parametrize(("speckle", "gain"), [(30.0, 0.8), (10.0, 1.2)])
-def test_bmode_servo_task_ends_with_the_plane_on_the_crossing(speckle: float, gain: float) -> None:
-    """The sec. V.B task of configs/sim.yaml on B-mode frames at both ends of the worlds' looks: converged, and
-    the true sections (not just the extracted blob) on the target, the plane through the crossing."""
+@pytest.mark.slow  # one V.B task (about 500 frames); the default look runs in test_servo_run.py
+def test_bmode_servo_task_ends_with_the_plane_on_the_crossing() -> None:
+    """The sec. V.B task of configs/sim.yaml on B-mode frames at the worlds' hardest look (speckle 30, gain 0.8):
+    converged, and the true sections (not just the extracted blob) on the target, the plane through the crossing."""
+    speckle, gain = 30.0, 0.8
     from usrobot.config import parse_config, read_yaml
     from usrobot.runtime import open_devices
     from usrobot.servo.task import ServoTask
