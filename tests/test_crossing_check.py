@@ -5,7 +5,6 @@ single section (the issue's false-crossing lab) fail, the probe goes back where 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from typing import Any
 
@@ -15,17 +14,14 @@ import yaml
 from conftest import REPO, apply_edits
 
 from usrobot import geometry as geo
-from usrobot.campaign import runner as runner_mod
 from usrobot.campaign.crossing import CrossingChecker
 from usrobot.cli import main
 from usrobot.config import parse_config, read_yaml
 from usrobot.outcome import Outcome
 from usrobot.runtime import open_devices
-from usrobot.servo import task as task_mod
 from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask, make_estimators
 from usrobot.sim.world import SimWorldOptions, World
-from usrobot.vision.extract import PointsResult, extract_points
 
 pytestmark = pytest.mark.slow  # fixed simulated labs (about 6 s in all)
 
@@ -68,27 +64,10 @@ def _at_crossing(data: dict, offset_m: float) -> dict:
     return data
 
 
-def _one_section_is_one_section(real):
-    """An extractor as the ``vision`` branch makes it: without history a single blob is one section."""
-
-    def extract(image, previous=None, params=None) -> PointsResult:
-        res = real(image, previous, params)
-        if previous is None and res.fused:
-            pts = np.full((2, 2), np.nan)
-            pts[0] = np.nanmean(res.points_px, axis=0)
-            return dataclasses.replace(res, points_px=pts, n_found=1, fused=False, method="single")
-        return res
-
-    return extract
-
-
-EXTRACTORS = {"fused": extract_points, "single": _one_section_is_one_section(extract_points)}
-
-
 # -- point 1: a single blob without history ----------------------------------------------------------------
-@pytest.mark.parametrize("kind", sorted(EXTRACTORS))
-def test_the_servo_task_does_not_servo_on_a_single_blob_without_history(kind, monkeypatch) -> None:
-    monkeypatch.setattr(task_mod, "extract_points", EXTRACTORS[kind])
+def test_the_servo_task_does_not_servo_on_a_single_blob_without_history() -> None:
+    """The extractor calls one blob without a history of two sections one section; the task does not servo
+    on it (one mechanism: the extractor's history decides, the task stops)."""
     cfg = _cfg(_data(**{"sim.truth": ISSUE13_TRUTH}))
     with open_devices(cfg) as dev:
         res = ServoTask.from_config(cfg, dev).run()
@@ -98,10 +77,8 @@ def test_the_servo_task_does_not_servo_on_a_single_blob_without_history(kind, mo
     assert not any(np.any(tw) for tw in sent)  # the arm was never commanded to move
 
 
-@pytest.mark.parametrize("kind", sorted(EXTRACTORS))
-def test_a_campaign_with_one_section_in_view_stops_before_any_pose(kind, tmp_path, monkeypatch, capsys) -> None:
+def test_a_campaign_with_one_section_in_view_stops_before_any_pose(tmp_path, capsys) -> None:
     """The issue's lab: exit 1, one line saying what is wrong and what to do, nothing moved, nothing recorded."""
-    monkeypatch.setattr(runner_mod, "extract_points", EXTRACTORS[kind])
     path = tmp_path / "lab.yaml"
     path.write_text(yaml.safe_dump(_data(**{"sim.truth": ISSUE13_TRUTH})))
     assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 1
@@ -139,24 +116,33 @@ def _check(data: dict, held_px: np.ndarray | None = None):
     return check, world, T0, T_end
 
 
+#: What the check's ends measure, by render style: the plane offset (um) and the crossing pixel (px). Round disks:
+#: the extractor's noise (0.03 px per section). B-mode sections: their speckle texture, which does not average
+#: out over still frames (it moves with the probe, as real speckle), shifts each end's centroids by ~0.1 px; over
+#: 6 render seeds x 3 offsets the plane offset was off by 21 um RMS, 36 um at most (disks: 4 um, 10 um).
+CHECK_NOISE = {"disk": (5.0, 15.0, 0.08), "bmode": (50.0, 50.0, 0.3)}
+
+
+@pytest.mark.parametrize("style", sorted(CHECK_NOISE))
 @pytest.mark.parametrize("offset_um", [0.0, 40.0, -70.0])
-def test_a_true_crossing_passes_and_its_sample_is_moved_onto_the_crossing(offset_um) -> None:
+def test_a_true_crossing_passes_and_its_sample_is_moved_onto_the_crossing(offset_um, style) -> None:
     """Held like the servo holds it (the plane a few tens of um off the crossing inside the fusion deadband, the
     pixel on the sections' midpoint): the check passes, and its sample has the plane through the crossing and
-    the crossing's own pixel, where eq. (2) wants them."""
-    check, world, T0, T_end = _check(_at_crossing(_data(), offset_um * 1e-6))
+    the crossing's own pixel, where eq. (2) wants them (within what the frames' look lets the ends measure)."""
+    offset_tol_um, plane_tol_um, pixel_tol_px = CHECK_NOISE[style]
+    check, world, T0, T_end = _check(_at_crossing(_data(**{"image_source.render.style": style}), offset_um * 1e-6))
     assert check.ok, check.message
     rec = check.record
-    assert rec["plane_offset_mm"] * 1e3 == pytest.approx(offset_um, abs=5.0)
+    assert rec["plane_offset_mm"] * 1e3 == pytest.approx(offset_um, abs=offset_tol_um)
     assert rec["held_separation_px"] < 1.0 and rec["held_midpoint_gap_px"] < 0.2
     assert rec["direction_error_deg"] < 45 and 0.2 < rec["rate_ratio"] < 5
     assert min(rec["separation_px"]) > 12  # the sections were apart at both ends
     assert 1.0 <= rec["step_mm"] <= 4.0
     json.dumps(rec)  # journaled as is
     q = geo.transform_points(geo.inv(check.base_T_ee @ world.ee_T_probe), world.crossing_base_m)
-    assert abs(q[2]) < 15e-6  # the corrected pose: the plane holds the crossing (held: up to 70 um off)
+    assert abs(q[2]) < plane_tol_um * 1e-6  # the corrected pose: the plane holds the crossing (held: up to 70 um off)
     crossing_px = world.truth.probe_to_pixels(q[None, :2], world.image_center_rc)[0]
-    assert np.linalg.norm(check.pixel_rc - crossing_px) < 0.08  # the extractor's noise (0.03 px per section)
+    assert np.linalg.norm(check.pixel_rc - crossing_px) < pixel_tol_px
     # the pose moved only along the normal, its orientation the held one; the probe ended there
     assert np.linalg.norm(geo.theta_u(T0[:3, :3].T @ check.base_T_ee[:3, :3])) < 1e-6
     assert np.linalg.norm(T_end[:3, 3] - check.base_T_ee[:3, 3]) < 3e-5
@@ -179,5 +165,7 @@ def test_the_issue_false_crossing_fails_the_check() -> None:
     visible = px[np.flatnonzero(np.all(np.isfinite(px), axis=1) & (px[:, 0] < 575))[0]]
     check, _, T0, T_end = _check(data, held_px=visible)
     assert not check.ok
-    assert "one blob, not two separate sections" in check.message and "+4.00 mm" in check.message
+    max_step_mm = _cfg(data).campaign.crossing_check.max_step_m * 1e3  # grown to the largest step, still one blob
+    assert "one blob, not two separate sections" in check.message and f"{max_step_mm:.2f} mm" in check.message
+    assert check.record["step_mm"] == pytest.approx(max_step_mm)
     assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-5

@@ -117,6 +117,11 @@ class ServoConfig(BaseModel):
         default=0, ge=0, le=1000,
         description="frames after a P1/P2 label swap before the next may happen (servo/identity.py); 0 = none",
     )
+    predict_features: bool = Field(
+        default=True,
+        description="tell the extractor where the twist sent moves the sections (eq. (3)) and the wires' separation "
+        "direction; off for a replay, where the stand-in arm's motion does not move the recorded frames",
+    )
     convergence: ConvergenceConfig = Field(default_factory=ConvergenceConfig)
     timeout_s: float = Field(default=60.0, gt=0, le=3600)
     max_lost_frames: int = Field(default=5, ge=0, le=1000)
@@ -220,7 +225,11 @@ class CrossingCheckConfig(BaseModel):
         description="the step aims at this section separation at either end (px; the sections must be apart)",
     )
     min_step_m: float = Field(default=0.001, gt=0, le=0.02, description="smallest step along the normal, either way")
-    max_step_m: float = Field(default=0.004, gt=0, le=0.02, description="largest step along the normal, either way")
+    max_step_m: float = Field(
+        default=0.006, gt=0, le=0.02,
+        description="largest step along the normal, either way (B-mode sections, wide and with an echo below, are "
+        "apart only some 25 px from each other: on slowly parting wires 4 mm left them one blob)",
+    )
     correct: bool = Field(
         default=True,
         description="record the crossing measured by the step (plane on the crossing) instead of the held midpoint",

@@ -48,7 +48,7 @@ from usrobot.servo.estimator import LineEstimator
 from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
-from usrobot.vision.extract import extract_points
+from usrobot.vision.extract import PointsResult, extract_points
 
 log = logging.getLogger(__name__)
 
@@ -169,8 +169,8 @@ class CampaignRun:
         self.text = ""
         self.summary: dict[str, Any] = {}
         self.wall0 = time.monotonic()
-        #: P1, P2 where the last task or check left them, tracked apart (the next task's history)
-        self.tracked: np.ndarray | None = None
+        #: the extractor's history where the last task or check left the two sections (the next task's start)
+        self.tracked: PointsResult | None = None
         #: the sections at the start (row, col), for the messages
         self.start_px: np.ndarray | None = None
         self.check_time_s = 0.0
@@ -242,7 +242,7 @@ class CampaignRun:
         apart = [r for r in found if r.n_found >= 2 and not r.fused]
         if 2 * len(apart) > len(found):
             self.start_px = np.mean([r.points_px for r in apart], axis=0)
-            self.tracked = apart[-1].points_px
+            self.tracked = apart[-1]  # learnt apart: the sections' look, their separation's direction
             return
         blobs = [r for r in found if r.n_found >= 1]
         self.outcome = Outcome.CAMPAIGN_FAILED
@@ -284,7 +284,7 @@ class CampaignRun:
         if far is not None:
             return _not_servoed(far), None
         res = self.servo_pose(dev, pose, start, servo, estimators, model)
-        self.tracked = res.tracked_px
+        self.tracked = res.features
         cc = self.cfg.campaign.crossing_check
         if not (res.converged and res.held_pixel_rc is not None and cc.enabled):
             return res, None
@@ -300,7 +300,7 @@ class CampaignRun:
             return replace(res, reason=outcome, message=f"crossing check: {msg}", converged=False), None
         finally:
             self.check_time_s += dev.clock.now() - t0
-        self.tracked = res.tracked_px  # the check ends where the task left the sections (or on the crossing)
+        self.tracked = res.features  # the check ends where the task left the sections (or on the crossing)
         if not check.ok:
             res = replace(res, reason=Outcome.SAMPLE_REJECTED, message=check.message, converged=False)
         return res, check
@@ -361,7 +361,7 @@ class CampaignRun:
                 telemetry=tel,
                 hold_frames=self.cfg.campaign.hold_frames,
                 observer=self.observer,
-                tracked_px=self.tracked,
+                features=self.tracked,
                 info={
                     "kind": "pose",
                     "pose_index": pose.index,

@@ -31,6 +31,7 @@ from usrobot.servo.telemetry import INDEX, Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.vision.extract import PointsResult, extract_points
 from usrobot.vision.params import VisionParams
+from usrobot.vision.tracking import SectionPrediction, separation_direction
 
 if TYPE_CHECKING:
     from usrobot.config import RunConfig
@@ -69,8 +70,9 @@ class TaskSetup:
     ``reference_base_R_ee``: the flange orientation the desired rotation is relative to (default: the one at
     the start of the task); ``hold_frames``: frames held after convergence, averaged into the task's sample;
     ``info``: what the observer is told the task is (``kind``, ``pose_index``, ``n_poses``, ``servo_model``);
-    ``tracked_px``: P1, P2 where a previous task left them, tracked from two separate sections, the arm not moved
-    since (without it a single blob at the start is one section, not two fused ones: no servo on it).
+    ``features``: the extractor's history where a previous task (or the campaign's start check) left it, two
+    sections tracked, the arm not moved since (without it a single blob at the start is one section, not two
+    fused ones: no servo on it).
     """
 
     servo: ServoConfig
@@ -83,7 +85,7 @@ class TaskSetup:
     reference_base_R_ee: np.ndarray | None = None
     hold_frames: int = 0
     info: Mapping[str, Any] = field(default_factory=dict)
-    tracked_px: np.ndarray | None = None
+    features: PointsResult | None = None
 
 
 @dataclass
@@ -109,6 +111,7 @@ class Measurement:
     d: np.ndarray  #: (2, 2) pts_px - target_px
     err_px: float  #: max over P1, P2 of |d|
     sep_px: float  #: |P1 - P2|
+    L: np.ndarray | None = None  #: (4, 6) eq. (3) interaction matrix of the frame, once the command is computed
 
 
 @dataclass
@@ -117,15 +120,17 @@ class LoopState:
 
     t_start: float
     lost: int = 0  #: frames in a row without an image or without both sections
-    previous: np.ndarray | None = None  #: the last ordered points (the extractor's tracking seed)
+    #: the extractor's history: the last result that held both sections, in the task's labels (kept through
+    #: lost and joined frames). Only with it is one blob two fused sections (the extractor decides that)
+    history: PointsResult | None = None
     last_pts: np.ndarray | None = None
+    #: what the last command makes of the points in this frame (eq. (3)), for the extractor; None after a stop
+    prediction: SectionPrediction | None = None
     err_px: float = math.inf
     tu_deg: float = math.inf
     outcome: Outcome | None = None
     message: str = ""
     fault_seen: float | None = None
-    #: the two sections were seen apart (or handed over tracked): only then is one blob two fused sections
-    seen_apart: bool = False
 
 
 def make_estimators(cfg: ServoConfig) -> list[LineEstimator]:
@@ -211,9 +216,9 @@ class ServoTask:
     def run(self) -> ServoResult:
         """Run until converged (and held), or until a stop cause; the robot is stopped on every exit."""
         st = LoopState(t_start=self.clock.now())
-        if self.setup.tracked_px is not None:
-            st.previous = st.last_pts = np.asarray(self.setup.tracked_px, dtype=float)
-            st.seen_apart = True
+        if self.setup.features is not None and self.setup.features.n_found == 2:
+            st.history = self.setup.features
+            st.last_pts = np.asarray(st.history.points_px, dtype=float)
         self._new_run_state()
         swaps0 = self.identity.swaps
         self.observer.task_started(self._info())
@@ -242,7 +247,8 @@ class ServoTask:
         """One frame: measure, command, statistics, telemetry, observer, convergence."""
         t0 = time.perf_counter()
         self.stats.frame_seen(frame.index)
-        res = extract_points(frame.image, st.previous, self.setup.vision)
+        res = extract_points(frame.image, st.history, self.setup.vision, st.prediction)
+        st.prediction = None  # a lost frame stops the arm: nothing moves until the next command
         row = self.telemetry.new_row()
         row[INDEX["t_s"]] = frame.timestamp_s - st.t_start
         row[INDEX["frame"]] = frame.index
@@ -252,6 +258,7 @@ class ServoTask:
             self.observer.frame(frame.image, row, self._features(res, res.points_px, "lost", None))
             return
         out, cmd = self.command(m, goal, row)
+        st.prediction = self.predict(m, cmd) if self.cfg.predict_features else None
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.iteration(ms)
         st.tu_deg = math.degrees(float(np.linalg.norm(m.tu)))
@@ -294,27 +301,27 @@ class ServoTask:
         cfg = self.cfg
         pts_px = np.asarray(res.points_px, dtype=float)
         state = "fused" if res.fused else "separated"
-        if res.n_found >= 2 and not res.fused:
-            st.seen_apart = True
-        elif res.n_found >= 1 and not st.seen_apart:
-            # one blob and the sections never seen apart: one section (the other out of the image or the plane)
-            # for all anyone knows, whatever the extractor calls it; servoing on it makes a false crossing
-            return self._lost(st, res, single=True)
-        joined = (
-            res.n_found == 1
-            and st.last_pts is not None
-            and float(np.hypot(*(st.last_pts[0] - st.last_pts[1]))) <= JOINED_THRESHOLDS * cfg.rank3_threshold_px
-            and bool(np.isfinite(pts_px).all(axis=1).any())  # the extractor puts a lone section in either row
-        )
-        if joined:  # one section where two were about to join: full overlap, P1 = P2
+        if res.n_found == 1:
+            # one blob the extractor did not take for two fused sections: without a history of two sections it is
+            # one section (the other out of the image or the plane) for all anyone knows: servoing on it makes a
+            # false crossing. With one, and the two about to join: full overlap, P1 = P2 (the lone point is in
+            # either row); else the other section was lost
+            if st.history is None:
+                return self._lost(st, res, single=True)
+            assert st.last_pts is not None
+            if float(np.hypot(*(st.last_pts[0] - st.last_pts[1]))) > JOINED_THRESHOLDS * cfg.rank3_threshold_px:
+                return self._lost(st, res)
             pts_px, state = np.tile(np.nanmean(pts_px, axis=0), (2, 1)), "joined"
-        elif res.n_found < 2 and not res.fused:
+        elif res.n_found < 2:
             return self._lost(st, res)
         st.lost = 0
         base_T_ee = self.robot.pose()
         base_T_probe = base_T_ee @ self.ee_T_probe
+        swaps = self.identity.swaps
         pts_px = self.identity.order(pts_px)
-        st.previous = st.last_pts = pts_px  # nearest-previous matching (a bounce); crossings: the identity
+        if state != "joined":  # a joined frame keeps the history of the two sections it joined
+            st.history = res.swapped() if self.identity.swaps != swaps else res
+        st.last_pts = pts_px  # nearest-previous matching (a bounce); crossings: the identity
         pts_m = self.calibration.pixels_to_probe(pts_px, self.center)
         sep_px = float(np.hypot(*(pts_px[0] - pts_px[1])))
         try:
@@ -373,11 +380,23 @@ class ServoTask:
             raise NumericalFailure(f"control law: {exc}") from exc
         cmd = self.robot.command(out.twist_ee, "ee")
         try:
-            L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
+            m.L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise NumericalFailure(f"interaction matrix: {exc}") from exc
-        self.identity.predict(L, self._W_inv @ cmd, self.period, self.scales)
+        self.identity.predict(m.L, self._W_inv @ cmd, self.period, self.scales)
         return out, cmd
+
+    def predict(self, m: Measurement, cmd: np.ndarray) -> SectionPrediction:
+        """What the extractor is told of the next frame: the points moved by the twist sent, through eq. (3)
+        (``L_s`` of this frame, one frame period), and the direction of P2 - P1 near the crossing from the wire
+        estimates (none while they lie in the image plane)."""
+        assert m.L is not None
+        motion_px = (m.L @ (self._W_inv @ cmd) * self.period).reshape(2, 2) / self.scales
+        try:
+            direction = separation_direction(m.u_probe[0], m.u_probe[1], self.scales)
+        except ValueError:
+            direction = None
+        return SectionPrediction(m.pts_px + motion_px, direction)
 
     # -- records ----------------------------------------------------------------------------------------
     def _fill_row(
@@ -443,7 +462,7 @@ class ServoTask:
             fault_seen_time_s=st.fault_seen,
             path_ratio=self.stats.path_ratio(),
             extras={"identity_swaps": self.identity.swaps - swaps0},
-            tracked_px=st.last_pts.copy() if st.seen_apart and st.last_pts is not None else None,
+            features=None if st.history is None else st.history.at_rest(),
         )
         self.hold.fill(result)
         return result
