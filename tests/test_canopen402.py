@@ -582,10 +582,13 @@ def test_wall_clock_cycle_thread_and_command_watchdog(rig) -> None:
 
 
 def test_wall_clock_fault_keeps_the_drives_stopped(rig) -> None:
-    r = rig(clock=WallClock(), pdo_timeout_s=0.5, sim={"faults": [{"kind": "emcy", "at_s": 0.3, "node_id": 6}]})
+    # the EMCY comes 1 s after the drives started (an EMCY sent while the master is still opening is not seen:
+    # under the full suite's load an open took more than the 0.3 s this test used to give it)
+    r = rig(clock=WallClock(), pdo_timeout_s=0.5, sim={"faults": [{"kind": "emcy", "at_s": 1.0, "node_id": 6}]})
     robot = r.robot
     robot.open()
-    deadline = time.monotonic() + 3.0
+    assert r.clock.now() - r.sim._t0 < 1.0, "the open took longer than the fault's delay"
+    deadline = time.monotonic() + 4.0
     with pytest.raises(RobotFault):  # the loop commands until the fault stops it
         while time.monotonic() < deadline:
             robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
