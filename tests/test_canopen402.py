@@ -796,6 +796,18 @@ def test_rpm_drives_get_rpm_and_their_ramps_in_rpm_per_s(rig) -> None:
     np.testing.assert_allclose(sent, np.rint(qd * robot._cpr * 60 / CPR * 1000), atol=0.5)
 
 
+def test_profile_velocity_ramps_go_out_in_the_drives_unit(rig) -> None:
+    """In profile velocity mode the profile acceleration and deceleration (0x6083, 0x6084) are written in the
+    drive's unit too (before the fix: counts/s^2 whatever the drive's unit)."""
+    joints = _joints({i: {"velocity_unit": "rpm", "velocity_unit_exponent": -3} for i in range(6)})
+    r = rig(joints=joints, sim={"joints": joints}, mode=3, profile_acceleration_deg_s2=360.0)
+    r.robot.open()
+    writes = {(i, s): v for _, i, s, v in _sdo_downloads(r.drain(), 1)}
+    want = round(360 / 360 * GEAR * 60 * 1000)  # joint 1 rev/s^2 = motor GEAR * 60 rpm/s, in 0.001 rpm/s
+    assert writes[(0x6083, 0)] == want and writes[(0x6084, 0)] == want
+    assert writes[(0x6060, 0)] == 3
+
+
 def test_units_the_drive_does_not_report_cannot_be_assumed(rig) -> None:
     """A drive without 0x60A9 (nor an EDS saying it): only counts/s can be assumed; rpm is refused."""
     joints = _joints({0: {"velocity_unit": "rpm"}})
