@@ -523,6 +523,27 @@ def test_vendor_eds_file_describes_the_drives(tmp_path) -> None:
         bad.close()
 
 
+def test_units_from_the_eds_where_the_drive_lacks_the_unit_objects(tmp_path) -> None:
+    """Drives without 0x60A8-0x60AA (``si_units`` off): the EDS's defaults are the units. An EDS saying rpm with a
+    config in rpm opens; the same EDS with a config in counts/s is refused, naming the EDS as the source."""
+    rpm = cia402.velocity_unit_code("rpm", 0)
+    si = (cia402.POSITION_UNIT_INCREMENTS, rpm, cia402.acceleration_unit_code("rpm", 0))
+    canopen.export_od(cia402.object_dictionary(1, si_units=si), str(tmp_path / "drive.eds"), doc_type="eds")
+    joints = _joints({i: {"velocity_unit": "rpm"} for i in range(6)})
+    ok = Rig(eds_file="drive.eds", config_dir=str(tmp_path), joints=joints, sim={"si_units": False, "joints": joints})
+    try:
+        ok.robot.open()
+        assert ok.robot.fault() is None
+    finally:
+        ok.close()
+    bad = Rig(eds_file="drive.eds", config_dir=str(tmp_path), sim={"si_units": False, "joints": joints})
+    try:
+        with pytest.raises(DriverError, match=r"node 1: velocity unit mismatch: the drive's 0x60A9 is rpm .*EDS"):
+            bad.robot.open()
+    finally:
+        bad.close()
+
+
 def test_emcy_while_opening_is_a_fault_once_armed(rig) -> None:
     """An EMCY sent during open (here right after the NMT start, never reset) latches the fault as soon as the
     driver is armed."""
