@@ -61,7 +61,7 @@ STEP_TOLERANCE_M = 2e-4
 #: The way back (onto the crossing, or to the held pose) ends this close (m): the sections one blob again.
 RETURN_TOLERANCE_M = 2e-5
 STEP_TIMEOUT_S = 3.0
-#: At ``+h`` still one blob: the step grows by this factor (up to ``max_step_m``) before that counts as a failure.
+#: Still one blob at an end: the step grows by this factor (up to ``max_step_m``) before that counts as a failure.
 STEP_GROWTH = 1.6
 #: Largest angle between the measured and the predicted change of separation, and largest ratio of their
 #: lengths (either way), when predicted from the wire estimates (until a check passed: the estimates and the
@@ -182,10 +182,11 @@ class CrossingChecker:
         servo: ServoConfig,
     ) -> CrossingCheck:
         """Step along the image normal either way from the pose ``res`` held (servoed with ``calibration`` and
-        ``servo``'s tolerance) and judge. At ``+h`` a single blob makes the step grow (``STEP_GROWTH``, up to
-        ``max_step_m``) before it counts as a failure. The probe then goes back: onto the crossing the check
-        measured (passed) or to the held pose (failed), where the sections are one blob again, as the servo task
-        left them tracked (the next task starts from there). A passed check is kept (class docstring)."""
+        ``servo``'s tolerance) and judge. A single blob at either end makes the step grow (``STEP_GROWTH``, up to
+        ``max_step_m``) and both ends be measured again before it counts as a failure. The probe then goes back:
+        onto the crossing the check measured (passed) or to the held pose (failed), where the sections are one blob
+        again, as the servo task left them tracked (the next task starts from there). A passed check is kept (class
+        docstring)."""
         cfg, clock = self.cfg, dev.clock
         t0 = clock.now()
         T0 = np.asarray(res.held_base_T_ee, dtype=float)
