@@ -222,3 +222,21 @@ def test_non_finite_point_is_skipped_and_numerical_failure_resets() -> None:
 def test_invalid_min_elevation(value: float) -> None:
     with pytest.raises(ValueError, match="min_elevation_deg"):
         LineEstimator(np.zeros(4), 1.0, min_elevation_deg=value)
+
+
+def test_plane_point_is_where_the_line_cuts_the_image_plane() -> None:
+    """``plane_point``: the learnt line cut by the plane z = 0 of a tilted probe pose, in probe (x, y)."""
+    a, b, c, d = 0.3, -0.2, 0.01, 0.02
+    est = LineEstimator(np.array([a, b, c, d]), 1.0)  # before any update: the line theta0
+    R = geo.euler_xyz_to_matrix(np.deg2rad([10.0, -20.0, 30.0]))
+    base_T_probe = geo.make_T(R, np.array([0.02, 0.01, 0.05]))
+    xy = est.plane_point(base_T_probe)
+    assert xy is not None
+    p = geo.transform_points(base_T_probe, np.r_[xy, 0.0][None, :])[0]
+    np.testing.assert_allclose([p[0] - (a * p[2] + c), p[1] - (b * p[2] + d)], 0.0, atol=1e-12)
+    # a plane that contains the line's direction has no single point of it
+    u = np.array([a, b, 1.0]) / np.linalg.norm([a, b, 1.0])
+    x_axis = np.cross(u, [0.0, 1.0, 0.0])
+    x_axis /= np.linalg.norm(x_axis)
+    flat = geo.make_T(np.column_stack([x_axis, u, np.cross(x_axis, u)]), np.zeros(3))
+    assert est.plane_point(flat) is None

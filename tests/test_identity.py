@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from usrobot.servo.identity import SectionIdentity
+from usrobot.servo.identity import SectionIdentity, wire_labels
 
 #: eq. (3) stand-in: P1 moves with (vx, vy), P2 does not, so (L1 - L2) v dt = (vx, vy) dt; px = m here
 L_SEP = np.zeros((4, 6))
@@ -89,3 +89,18 @@ def test_reset_forgets_history_and_dwell() -> None:
     # right after a reset the first frame only sets the reference: no swap on it
     out = det.order(np.array([[5.0, 5.0], [0.0, 0.0]]))
     np.testing.assert_array_equal(out, [[5.0, 5.0], [0.0, 0.0]])
+
+
+def test_wire_lines_relabel_decisive_frames_only() -> None:
+    """P1 is the section next to where wire 1's estimated line cuts the plane, when the lines say so clearly."""
+    q = (np.array([0.0, 0.0]), np.array([0.004, 0.0]))  # where the lines cut the plane (m)
+    apart = np.array([[0.0002, 0.0001], [0.0041, -0.0002]])
+    assert not wire_labels(apart, q)
+    assert wire_labels(apart[::-1], q)
+    # the lines place neither labelling within a quarter of the separation: they say nothing
+    off = np.array([[0.0, 0.003], [0.004, 0.003]])
+    assert not wire_labels(off[::-1], q)
+    # near the crossing both labellings fit as well: nothing is swapped
+    near = (np.array([0.0, 0.0]), np.array([0.0001, 0.0]))
+    assert not wire_labels(np.array([[0.00015, 0.0], [0.0, 0.0]]), near)
+    assert not wire_labels(apart[::-1], (None, q[1]))

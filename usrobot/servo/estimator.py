@@ -124,6 +124,19 @@ class LineEstimator:
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(F))):
             self._reset_after(f"numerical failure at update {self.n_updates} (non-finite estimate)")
 
+    def plane_point(self, base_T_probe: np.ndarray) -> np.ndarray | None:
+        """Where the estimated line cuts the image plane ``z = 0`` of ``base_T_probe``: probe-frame ``(x, y)``
+        (m); None for a line parallel to the plane."""
+        a, b, c, d = self._theta.tolist()
+        u = np.array([a, b, 1.0])
+        n, o = base_T_probe[:3, 2], base_T_probe[:3, 3]
+        den = float(n @ u)
+        if abs(den) < 1e-9:
+            return None
+        p0 = np.array([c, d, 0.0])
+        p = p0 + (float(n @ (o - p0)) / den) * u
+        return base_T_probe[:3, :2].T @ (p - o)
+
     def direction_base(self) -> np.ndarray:
         """Eq. (15): unit direction ``(a, b, 1) / ||(a, b, 1)||`` of the wire in the base frame (+z sense)."""
         d = np.array([self._theta[0], self._theta[1], 1.0])

@@ -8,6 +8,11 @@ the change predicted by ``L_s`` for the twist actually commanded. The detector a
 measured and predicted changes (an exponentially weighted correlation) and swaps the labels back when they
 clearly disagree. It relies on the same model accuracy as the servo's own convergence, and nothing here
 depends on the calibration being right.
+
+A second, geometric vote (``wire_labels``): once the wire lines are learnt, the section next to where wire
+1's estimated line cuts the image plane is P1, on every frame where the lines say so clearly. It keeps the
+estimators consistent (a swap through fusion not undone fed wire 2's points to wire 1's estimator) and ends a
+crossing taken for a bounce, which otherwise drove the sections apart until a pose timed out.
 """
 
 from __future__ import annotations
@@ -67,7 +72,42 @@ class SectionIdentity:
         self._pred = None
         return pts
 
+    def relabelled(self) -> None:
+        """The caller swapped this frame's labels after ``order`` (``wire_labels``): counted as a swap, the
+        stored separation turned round, the evidence started again."""
+        if self._prev_sep is not None:
+            self._prev_sep = -self._prev_sep
+        self.swaps += 1
+        self._since_swap = 0
+        self._corr = self._energy = 0.0
+
     def predict(self, L: np.ndarray, twist_probe: np.ndarray, dt_s: float, scales: np.ndarray) -> None:
         """Record the change of ``P1 - P2`` (px) expected over the next frame from the commanded probe twist."""
         ds = (L[0:2] - L[2:4]) @ twist_probe * dt_s
         self._pred = ds / scales
+
+
+#: The wire lines must be learnt from this many points each before they may relabel a frame
+MIN_LINE_UPDATES = 25
+#: and must place both sections within this share of their separation (else they say nothing)
+LINE_GATE = 0.25
+
+
+def wire_labels(pts_m: np.ndarray, lines_m: tuple[np.ndarray | None, np.ndarray | None]) -> bool:
+    """Whether the labels of ``pts_m`` (2, 2 probe-frame x, y of P1, P2) should be swapped so that each point is
+    the section of the wire whose estimated line (``LineEstimator.plane_point``, in the same order) cuts the
+    image plane next to it.
+
+    This is what keeps the wire estimators consistent: a label swapped through fusion and not undone would feed
+    wire 2's points to wire 1's estimator. Only decisive frames count: the lines must place both sections within
+    ``LINE_GATE`` of their separation under one labelling; near the crossing, or with lines not learnt yet,
+    nothing is swapped.
+    """
+    q1, q2 = lines_m
+    if q1 is None or q2 is None:
+        return False
+    p1, p2 = pts_m
+    same = float(np.sum((p1 - q1) ** 2) + np.sum((p2 - q2) ** 2))
+    cross = float(np.sum((p1 - q2) ** 2) + np.sum((p2 - q1) ** 2))
+    gate = (LINE_GATE * float(np.hypot(*(p2 - p1)))) ** 2
+    return cross < same and cross <= gate

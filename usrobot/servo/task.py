@@ -24,7 +24,7 @@ from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.outcome import Outcome, reason_of
 from usrobot.servo.control import ServoOutput, make_schedule
 from usrobot.servo.estimator import LineEstimator, points_to_base
-from usrobot.servo.identity import SectionIdentity
+from usrobot.servo.identity import MIN_LINE_UPDATES, SectionIdentity, wire_labels
 from usrobot.servo.interaction import choose_rank, interaction_matrix
 from usrobot.servo.result import ConvergenceHold, IterationStats, ServoResult
 from usrobot.servo.telemetry import INDEX, Telemetry
@@ -319,11 +319,14 @@ class ServoTask:
         base_T_probe = base_T_ee @ self.ee_T_probe
         swaps = self.identity.swaps
         pts_px = self.identity.order(pts_px)
-        if state != "joined":  # a joined frame keeps the history of the two sections it joined
-            st.history = res.swapped() if self.identity.swaps != swaps else res
-        st.last_pts = pts_px  # nearest-previous matching (a bounce); crossings: the identity
         pts_m = self.calibration.pixels_to_probe(pts_px, self.center)
         sep_px = float(np.hypot(*(pts_px[0] - pts_px[1])))
+        if state != "joined" and self._lines_say_swap(pts_m, base_T_probe):
+            pts_px, pts_m = pts_px[::-1].copy(), pts_m[::-1].copy()
+            self.identity.relabelled()
+        if state != "joined":  # a joined frame keeps the history of the two sections it joined
+            st.history = res.swapped() if (self.identity.swaps - swaps) % 2 else res
+        st.last_pts = pts_px  # nearest-previous matching (a bounce); crossings: the identity
         try:
             if sep_px >= ESTIMATE_MIN_SEP_PX:
                 for est, p in zip(self.estimators, points_to_base(pts_m, base_T_probe), strict=True):
@@ -346,6 +349,13 @@ class ServoTask:
             err_px=st.err_px,
             sep_px=sep_px,
         )
+
+    def _lines_say_swap(self, pts_m: np.ndarray, base_T_probe: np.ndarray) -> bool:
+        """The estimated wire lines, once learnt, place the sections the other way round (``wire_labels``)."""
+        if min(est.n_updates for est in self.estimators) < MIN_LINE_UPDATES:
+            return False
+        q1, q2 = (est.plane_point(base_T_probe) for est in self.estimators)
+        return wire_labels(pts_m, (q1, q2))
 
     def _lost(self, st: LoopState, res: PointsResult, single: bool = False) -> None:
         """A frame without both sections: the arm stopped, the frame counted; ``FeaturesLost`` after
