@@ -91,16 +91,71 @@ def test_reset_forgets_history_and_dwell() -> None:
     np.testing.assert_array_equal(out, [[5.0, 5.0], [0.0, 0.0]])
 
 
-def test_wire_lines_relabel_decisive_frames_only() -> None:
+def test_wire_lines_decide_decisive_frames_only() -> None:
     """P1 is the section next to where wire 1's estimated line cuts the plane, when the lines say so clearly."""
     q = (np.array([0.0, 0.0]), np.array([0.004, 0.0]))  # where the lines cut the plane (m)
     apart = np.array([[0.0002, 0.0001], [0.0041, -0.0002]])
-    assert not wire_labels(apart, q)
-    assert wire_labels(apart[::-1], q)
+    assert wire_labels(apart, q) is False
+    assert wire_labels(apart[::-1], q) is True
     # the lines place neither labelling within a quarter of the separation: they say nothing
     off = np.array([[0.0, 0.003], [0.004, 0.003]])
-    assert not wire_labels(off[::-1], q)
-    # near the crossing both labellings fit as well: nothing is swapped
+    assert wire_labels(off[::-1], q) is None
+    # near the crossing both labellings fit as well: nothing is decided
     near = (np.array([0.0, 0.0]), np.array([0.0001, 0.0]))
-    assert not wire_labels(np.array([[0.00015, 0.0], [0.0, 0.0]]), near)
-    assert not wire_labels(apart[::-1], (None, q[1]))
+    assert wire_labels(np.array([[0.00015, 0.0], [0.0, 0.0]]), near) is None
+    assert wire_labels(apart[::-1], (None, q[1])) is None
+
+
+def _feed(det: SectionIdentity, seps: np.ndarray, true: np.ndarray, fused: bool) -> None:
+    """Frames of separations ``seps`` (P2 at the origin), each predicted by the true change of ``true``."""
+    for k, sep in enumerate(seps):
+        det.order(np.array([sep, [0.0, 0.0]]), fused=fused)
+        if k + 1 < len(seps):
+            det.predict(L_SEP, np.r_[true[k + 1] - true[k], 0.0, 0.0, 0.0, 0.0], 1.0, UNIT)
+
+
+def test_fused_jitter_is_no_evidence_of_a_swap() -> None:
+    """Fused B-mode sections: the fitted separation jitters ~1 px per frame while it moves ~0.03 px. Taken as
+    evidence, that jitter swapped the labels at random (worlds poses that never converged); as fused frames it
+    must stand out of the noise first, and does not."""
+    rng = np.random.default_rng(3)
+    true = np.array([[1.5 - 0.02 * k, 0.8 - 0.01 * k] for k in range(200)])
+    seps = true + rng.normal(0.0, 1.0, true.shape)
+    fused = SectionIdentity(min_dwell_frames=4)
+    _feed(fused, seps, true, fused=True)
+    apart = SectionIdentity(min_dwell_frames=4)
+    _feed(apart, seps, true, fused=False)
+    assert fused.swaps == 0
+    assert apart.swaps >= 5  # what the same jitter did when it counted as a separated frame's
+
+
+def test_a_clear_swap_in_fused_frames_is_still_undone() -> None:
+    """A crossing taken for a bounce while fused, at a motion well above the fit's noise (0.3 px std here): the
+    disagreement grows out of the noise and the labels are swapped back within a few frames."""
+    rng = np.random.default_rng(4)
+    seps = np.array([[-10.0 + 0.8 * k, 0.5 * (-10.0 + 0.8 * k)] for k in range(30)])
+    det = SectionIdentity(min_dwell_frames=4)
+    flipped, right = False, []
+    for k, sep in enumerate(seps):
+        if k == 14:
+            flipped = True  # through zero at frame 12.5: the extractor calls it a bounce
+        meas = sep + rng.normal(0.0, 0.3, 2)
+        raw = np.array([meas, [0.0, 0.0]]) if not flipped else np.array([[0.0, 0.0], meas])
+        out = det.order(raw, fused=True)
+        if not np.array_equal(out, raw):
+            flipped = not flipped
+        right.append(not flipped)
+        if k + 1 < len(seps):
+            det.predict(L_SEP, np.r_[seps[k + 1] - sep, 0.0, 0.0, 0.0, 0.0], 1.0, UNIT)
+    assert not right[14]
+    assert all(right[14 + 8 :])
+
+
+def test_the_lines_verdict_stands_and_restarts_the_evidence() -> None:
+    """Where the learnt lines decide, their labels stand (whatever the motion evidence says) and the evidence
+    starts again from that frame."""
+    det = SectionIdentity()
+    a = np.array([[4.0, 1.0], [0.0, 0.0]])
+    assert np.array_equal(det.order(a, lines=True), a[::-1]) and det.swaps == 1
+    assert np.array_equal(det.order(a, lines=False), a) and det.swaps == 1
+    assert det._corr == det._energy == det._spread == 0.0

@@ -21,6 +21,13 @@ import math
 
 import numpy as np
 
+#: Per-component variance (px^2) of a fused fit's frame-to-frame separation change about its prediction before
+#: any fused frame was seen: B-mode sections' fused fits jitter by 0.7-1.1 px (std of the separation)
+FUSED_NOISE_PX2 = 1.0
+NOISE_EMA = 0.1  # weight of a fused frame's residual in that variance
+NOISE_CLIP = 9.0  # a residual counts at most this many times the current variance (a swap is not noise)
+NOISE_SIGMAS = 3.0  # how far out of the fused frames' noise the disagreement must be to swap
+
 
 class SectionIdentity:
     """Keeps P1 = wire 1 by undoing swaps that make ``d(P1 - P2)`` oppose its prediction ``(L1 - L2) v dt``."""
@@ -41,45 +48,70 @@ class SectionIdentity:
         self._energy = 0.0
         self._prev_sep: np.ndarray | None = None
         self._pred: np.ndarray | None = None
+        self._spread = 0.0
+        self._noise = FUSED_NOISE_PX2
+        self._prev_fused = False
         self.swaps = 0
 
     def reset(self) -> None:
         """Forget the motion history (after lost frames, or when the robot was moved otherwise)."""
         self._prev_sep = None
         self._pred = None
-        self._corr = self._energy = 0.0
+        self._corr = self._energy = self._spread = 0.0
         self._since_swap = self.min_dwell_frames
 
-    def order(self, pts_px: np.ndarray) -> np.ndarray:
-        """The frame's points (2, 2), swapped back if the last frames show a label swap."""
+    def order(self, pts_px: np.ndarray, fused: bool = False, lines: bool | None = None) -> np.ndarray:
+        """The frame's points (2, 2), swapped back if the last frames show a label swap.
+
+        ``fused``: the points come from a fused fit, whose separation jitters about as much as it moves; the
+        evidence then carries that noise (``_spread``, the variance of the correlation about what agreeing
+        labels would give) and a swap needs the disagreement ``NOISE_SIGMAS`` standard deviations out of it.
+        ``lines``: the learnt wire lines' verdict on this frame (``wire_labels``: True swap, False keep, None
+        nothing). Where they give one it stands, and the motion evidence starts again: a disagreement of
+        measured and predicted motion that the geometry contradicts is the model's error (wire estimates still
+        poor), not a swap.
+        """
+        if lines is not None:
+            pts = np.asarray(pts_px, dtype=float)
+            if lines:
+                pts = pts[::-1].copy()
+                self.swaps += 1
+                self._since_swap = 0
+            self._corr = self._energy = self._spread = 0.0
+            self._prev_sep = pts[0] - pts[1]
+            self._prev_fused = fused
+            self._pred = None
+            return pts
         pts = np.asarray(pts_px, dtype=float)
         sep = pts[0] - pts[1]
         if self._prev_sep is not None and self._pred is not None:
             # the extractor keeps its own frame-to-frame order: compare with the previous (ordered) frame
             d = sep - self._prev_sep
+            pp = float(self._pred @ self._pred)
             self._corr = self.decay * self._corr + float(d @ self._pred)
-            self._energy = self.decay * self._energy + float(self._pred @ self._pred)
+            self._energy = self.decay * self._energy + pp
+            self._spread *= self.decay
+            if fused or self._prev_fused:  # a change to or from a fused frame carries its fit's noise
+                self._spread += self._noise * pp
+                r = d - self._pred
+                self._noise += NOISE_EMA * (min(0.5 * float(r @ r), NOISE_CLIP * self._noise) - self._noise)
             near = math.hypot(sep[0], sep[1]) < self.max_sep_px
             self._since_swap += 1
             dwelt = self._since_swap >= self.min_dwell_frames
-            if dwelt and near and self._energy > self.min_pred_px**2 and self._corr < self.threshold * self._energy:
+            clear = self._energy - self._corr > NOISE_SIGMAS * math.sqrt(self._spread)
+            if (
+                dwelt and near and clear and self._energy > self.min_pred_px**2
+                and self._corr < self.threshold * self._energy
+            ):
                 pts = pts[::-1].copy()
                 sep = -sep
                 self.swaps += 1
                 self._since_swap = 0
-                self._corr = self._energy = 0.0
+                self._corr = self._energy = self._spread = 0.0
         self._prev_sep = sep
+        self._prev_fused = fused
         self._pred = None
         return pts
-
-    def relabelled(self) -> None:
-        """The caller swapped this frame's labels after ``order`` (``wire_labels``): counted as a swap, the
-        stored separation turned round, the evidence started again."""
-        if self._prev_sep is not None:
-            self._prev_sep = -self._prev_sep
-        self.swaps += 1
-        self._since_swap = 0
-        self._corr = self._energy = 0.0
 
     def predict(self, L: np.ndarray, twist_probe: np.ndarray, dt_s: float, scales: np.ndarray) -> None:
         """Record the change of ``P1 - P2`` (px) expected over the next frame from the commanded probe twist."""
@@ -93,21 +125,22 @@ MIN_LINE_UPDATES = 25
 LINE_GATE = 0.25
 
 
-def wire_labels(pts_m: np.ndarray, lines_m: tuple[np.ndarray | None, np.ndarray | None]) -> bool:
-    """Whether the labels of ``pts_m`` (2, 2 probe-frame x, y of P1, P2) should be swapped so that each point is
-    the section of the wire whose estimated line (``LineEstimator.plane_point``, in the same order) cuts the
-    image plane next to it.
+def wire_labels(pts_m: np.ndarray, lines_m: tuple[np.ndarray | None, np.ndarray | None]) -> bool | None:
+    """Whether the labels of ``pts_m`` (2, 2 probe-frame x, y of P1, P2) should be swapped (True) or kept (False)
+    so that each point is the section of the wire whose estimated line (``LineEstimator.plane_point``, in the
+    same order) cuts the image plane next to it; None where the lines do not tell.
 
     This is what keeps the wire estimators consistent: a label swapped through fusion and not undone would feed
     wire 2's points to wire 1's estimator. Only decisive frames count: the lines must place both sections within
-    ``LINE_GATE`` of their separation under one labelling; near the crossing, or with lines not learnt yet,
-    nothing is swapped.
+    ``LINE_GATE`` of their separation under one labelling; near the crossing nothing is decided.
     """
     q1, q2 = lines_m
     if q1 is None or q2 is None:
-        return False
+        return None
     p1, p2 = pts_m
     same = float(np.sum((p1 - q1) ** 2) + np.sum((p2 - q2) ** 2))
     cross = float(np.sum((p1 - q2) ** 2) + np.sum((p2 - q1) ** 2))
     gate = (LINE_GATE * float(np.hypot(*(p2 - p1)))) ** 2
-    return cross < same and cross <= gate
+    if min(same, cross) > gate:
+        return None
+    return cross < same

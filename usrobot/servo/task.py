@@ -318,12 +318,12 @@ class ServoTask:
         base_T_ee = self.robot.pose()
         base_T_probe = base_T_ee @ self.ee_T_probe
         swaps = self.identity.swaps
-        pts_px = self.identity.order(pts_px)
         pts_m = self.calibration.pixels_to_probe(pts_px, self.center)
+        lines = self._lines_verdict(pts_m, base_T_probe) if state != "joined" else None
+        pts_px = self.identity.order(pts_px, fused=state != "separated", lines=lines)
+        if (self.identity.swaps - swaps) % 2:
+            pts_m = pts_m[::-1].copy()
         sep_px = float(np.hypot(*(pts_px[0] - pts_px[1])))
-        if state != "joined" and self._lines_say_swap(pts_m, base_T_probe):
-            pts_px, pts_m = pts_px[::-1].copy(), pts_m[::-1].copy()
-            self.identity.relabelled()
         if state != "joined":  # a joined frame keeps the history of the two sections it joined
             st.history = res.swapped() if (self.identity.swaps - swaps) % 2 else res
         st.last_pts = pts_px  # nearest-previous matching (a bounce); crossings: the identity
@@ -350,10 +350,11 @@ class ServoTask:
             sep_px=sep_px,
         )
 
-    def _lines_say_swap(self, pts_m: np.ndarray, base_T_probe: np.ndarray) -> bool:
-        """The estimated wire lines, once learnt, place the sections the other way round (``wire_labels``)."""
+    def _lines_verdict(self, pts_m: np.ndarray, base_T_probe: np.ndarray) -> bool | None:
+        """What the estimated wire lines, once learnt, say of the labels (``wire_labels``): swap, keep, or
+        nothing."""
         if min(est.n_updates for est in self.estimators) < MIN_LINE_UPDATES:
-            return False
+            return None
         q1, q2 = (est.plane_point(base_T_probe) for est in self.estimators)
         return wire_labels(pts_m, (q1, q2))
 
