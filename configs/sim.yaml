@@ -71,6 +71,7 @@ campaign:
   generate: {count: 20, seed: 1, region_px: {row_min: 120, row_max: 460, col_min: 160, col_max: 610},
              max_tilt_deg: 15}
   hold_frames: 10
+  start_search_m: 0.006   # one blob at the start: look for the sections apart up to 6 mm either way along the probe's normal
   servo:   # keys of the servo: block replaced for the campaign poses (the verification run keeps servo:)
     law: decoupled          # rotation from the orientation task alone; translations hold the sections on target
     gain: {kind: adaptive, gain_at_zero: 5, gain_at_infinity: 2, slope_at_zero: 2000, secondary: 2.0}

@@ -78,9 +78,10 @@ def test_the_servo_task_does_not_servo_on_a_single_blob_without_history() -> Non
 
 
 def test_a_campaign_with_one_section_in_view_stops_before_any_pose(tmp_path, capsys) -> None:
-    """The issue's lab: exit 1, one line saying what is wrong and what to do, nothing moved, nothing recorded."""
+    """The issue's lab without the start search: exit 1, one line saying what is wrong and what to do, nothing
+    moved, nothing recorded (with the search, the second section comes into view: ``test_the_start_search...``)."""
     path = tmp_path / "lab.yaml"
-    path.write_text(yaml.safe_dump(_data(**{"sim.truth": ISSUE13_TRUTH})))
+    path.write_text(yaml.safe_dump(_data(**{"sim.truth": ISSUE13_TRUTH, "campaign.start_search_m": 0.0})))
     assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 1
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "only one wire section is visible at the start pose (row " in err
@@ -169,3 +170,87 @@ def test_the_issue_false_crossing_fails_the_check() -> None:
     assert "one blob, not two separate sections" in check.message and f"{max_step_mm:.2f} mm" in check.message
     assert check.record["step_mm"] == pytest.approx(max_step_mm)
     assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-5
+
+
+# -- the start search: touching sections parted by a motion along the probe's normal -------------------------
+def _recording_devices(poses: list[np.ndarray]):
+    """``open_devices`` that keeps every measured flange pose (the last one: where the run left the arm)."""
+    from contextlib import contextmanager
+
+    @contextmanager
+    def factory(cfg):
+        with open_devices(cfg) as dev:
+            measure = dev.robot.pose
+
+            def pose() -> np.ndarray:
+                T = measure()
+                poses.append(T.copy())
+                return T
+
+            dev.robot.pose = pose
+            yield dev
+
+    return factory
+
+
+def _start_check_only(data: dict) -> dict:
+    data["campaign"]["generate"]["count"] = 6
+    data["campaign"].update(holdout_poses=0, verification={"enabled": False}, validation={"enabled": False})
+    return data
+
+
+def test_touching_sections_at_the_start_are_parted_by_a_search_along_the_normal(tmp_path, capsys) -> None:
+    """The plane 1 mm from the crossing: the two B-mode sections touch (one blob; nothing tells it from one
+    section). Without a search the campaign stops at once; with one it steps the probe along its normal, finds the
+    sections apart and runs from there: accurate, trusted, its start one step or more from where it was."""
+    data = _at_crossing(_data(), 0.001)
+    data["campaign"].update(verification={"enabled": False}, validation={"enabled": False}, start_search_m=0.0)
+    path = tmp_path / "lab.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["run", str(path), "--out", str(tmp_path / "off"), "--quiet"]) == 1
+    assert "only one wire section is visible at the start pose (row " in capsys.readouterr().err
+    data["campaign"]["start_search_m"] = 0.006
+    path.write_text(yaml.safe_dump(data))
+    assert main(["run", str(path), "--out", str(tmp_path / "on"), "--quiet"]) == 0
+    calib = json.loads((tmp_path / "on" / "calibration.json").read_text())
+    assert calib["trusted"] and calib["error_vs_truth"]["translation_mm"] < 0.1
+    start = np.array(json.loads((tmp_path / "on" / "start.json").read_text())["base_T_ee"])
+    T0 = _world(data).true_base_T_ee()
+    moved = start[:3, 3] - T0[:3, 3]
+    assert np.linalg.norm(moved) >= 0.0019  # one 2 mm step at least, along the normal of the rough calibration
+    normal = T0[:3, :3] @ _cfg(data).probe.initial_calibration.ee_T_probe()[:3, 2]
+    assert abs(abs(float(moved @ normal)) - np.linalg.norm(moved)) < 1e-4
+
+
+def test_a_search_that_finds_nothing_ends_where_it_started(tmp_path, capsys) -> None:
+    """The plane through the crossing (one blob) and a search of 2 mm, too short to part the sections there: the
+    probe goes 2 mm either way along its normal, comes back to where the user put it, and the campaign stops
+    saying what it tried; nothing recorded."""
+    data = _start_check_only(_at_crossing(_data(), 0.0))
+    data["campaign"].update(start_search_m=0.002, start_search_step_m=0.002)
+    path = tmp_path / "lab.yaml"
+    path.write_text(yaml.safe_dump(data))
+    poses: list[np.ndarray] = []
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"], devices=_recording_devices(poses)) == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "only one wire section is visible at the start pose (row " in err
+    assert "nor 2 mm either way along the probe's normal: move the probe so that both wire sections" in err
+    assert not (tmp_path / "out" / "start.json").exists()
+    reach = max(np.linalg.norm(T[:3, 3] - poses[0][:3, 3]) for T in poses)
+    assert 0.0018 < reach < 0.0025  # it went as far as configured, no farther
+    np.testing.assert_allclose(poses[-1][:3, 3], poses[0][:3, 3], atol=3e-4)  # and came back
+
+
+def test_the_start_search_brings_issue13s_hidden_section_into_view(tmp_path) -> None:
+    """Issue 13's lab (a section below the image at the start) with the default config's search: the second
+    section comes into view along the probe's normal and the campaign runs from there, accurate and trusted (before
+    the search: refused at the start; before issue 13: exit 0 and 3.7 mm off)."""
+    data = _data(**{"sim.truth": ISSUE13_TRUTH})
+    data["campaign"].update(verification={"enabled": False}, validation={"enabled": False})
+    assert data["campaign"]["start_search_m"] > 0.0
+    path = tmp_path / "lab.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    calib = json.loads((tmp_path / "out" / "calibration.json").read_text())
+    assert calib["trusted"] and calib["error_vs_truth"]["translation_mm"] < 0.1
+    assert calib["error_vs_truth"]["rotation_deg"] < 0.1

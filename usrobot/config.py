@@ -295,6 +295,12 @@ class CampaignConfig(BaseModel):
     )
     refine_model: ModelRefinementConfig = Field(default_factory=ModelRefinementConfig)
     crossing_check: CrossingCheckConfig = Field(default_factory=CrossingCheckConfig)
+    start_search_m: float = Field(
+        default=0.0, ge=0.0, le=0.02,
+        description="one blob at the start (two sections touching, or one): step the probe along its normal up to "
+        "this far each way, looking for the two sections apart; 0 = no motion, refuse at once",
+    )
+    start_search_step_m: float = Field(default=0.002, gt=0.0, le=0.01)
     holdout_poses: int = Field(
         default=5, ge=0, le=100,
         description="validation poses generated like the others, not used in the solve (PRA); listed poses: "

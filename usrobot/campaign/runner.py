@@ -48,6 +48,7 @@ from usrobot.servo.estimator import LineEstimator
 from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
+from usrobot.validation import move_to
 from usrobot.vision.extract import PointsResult, extract_points
 
 log = logging.getLogger(__name__)
@@ -227,36 +228,89 @@ class CampaignRun:
     # -- the start --------------------------------------------------------------------------------------
     def check_start(self, dev: Devices) -> None:
         """Before any pose: both wire sections in the image, apart (read without tracking history: one blob is
-        one section, or both fused, which nothing tells apart); else the campaign stops, nothing moved."""
+        one section, or both fused, which nothing tells apart). With ``campaign.start_search_m``, one blob sends
+        the probe along its normal, step by step each way (two touching sections part there, as the plane moves
+        off the crossing), and back where it was when that finds nothing. Else the campaign stops."""
         where = "at the start pose" if not (self.samples or self.failure_records) else "where the campaign resumes"
-        found = []
-        try:
-            for _ in range(START_FRAMES):
-                frame = dev.source.grab(timeout_s=max(2.5 * dev.source.frame_period_s, 0.05))
-                found.append(extract_points(frame.image, None, self.cfg.vision))
-        except (Exception, KeyboardInterrupt) as exc:
-            dev.robot.stop()
-            self.outcome, self.message = reason_of(exc)
-            self.message = f"{where}: {self.message}"
+        found = self._start_frames(dev, where)
+        if found is None or self._apart(found):
             return
-        apart = [r for r in found if r.n_found >= 2 and not r.fused]
-        if 2 * len(apart) > len(found):
-            self.start_px = np.mean([r.points_px for r in apart], axis=0)
-            self.tracked = apart[-1]  # learnt apart: the sections' look, their separation's direction
-            return
+        searched = ""
+        if any(r.n_found >= 1 for r in found) and self.cfg.campaign.start_search_m > 0.0 and not self.samples:
+            found = self._search_start(dev, where, found)
+            if found is None or self._apart(found):
+                return
+            searched = f", nor {self.cfg.campaign.start_search_m * 1e3:g} mm either way along the probe's normal"
         blobs = [r for r in found if r.n_found >= 1]
         self.outcome = Outcome.CAMPAIGN_FAILED
         if blobs:
             r, c = np.nanmean(np.asarray(blobs[-1].points_px, dtype=float), axis=0).tolist()
             self.message = (
-                f"only one wire section is visible {where} (row {r:.0f}, col {c:.0f}; one blob: a single section, "
-                "or both fused at the crossing): move the probe so that both wire sections are in the image, apart"
+                f"only one wire section is visible {where} (row {r:.0f}, col {c:.0f}; one blob: a single section, or "
+                f"both fused at the crossing){searched}: move the probe so that both wire sections are in the image, "
+                "apart"
             )
         else:
             self.message = (
                 f"no wire section is visible {where}: move the probe over the phantom so that both wire sections "
                 "are in the image (or check the imaging depth and gain)"
             )
+
+    def _start_frames(self, dev: Devices, where: str) -> list[PointsResult] | None:
+        """``START_FRAMES`` frames read without history; None (the campaign stopped) on a stop cause."""
+        try:
+            return [
+                extract_points(dev.source.grab(timeout_s=max(2.5 * dev.source.frame_period_s, 0.05)).image, None,
+                               self.cfg.vision)
+                for _ in range(START_FRAMES)
+            ]  # fmt: skip
+        except (Exception, KeyboardInterrupt) as exc:
+            dev.robot.stop()
+            self.outcome, self.message = reason_of(exc)
+            self.message = f"{where}: {self.message}"
+            return None
+
+    def _apart(self, found: list[PointsResult]) -> bool:
+        """Most frames show two separate sections: their points and look are kept for the first pose."""
+        apart = [r for r in found if r.n_found >= 2 and not r.fused]
+        if 2 * len(apart) <= len(found):
+            return False
+        self.start_px = np.mean([r.points_px for r in apart], axis=0)
+        self.tracked = apart[-1]  # learnt apart: the sections' look, their separation's direction
+        return True
+
+    def _search_start(self, dev: Devices, where: str, found: list[PointsResult]) -> list[PointsResult] | None:
+        """Step the probe along its normal (``+s, -s, +2s, -2s, ...`` up to ``start_search_m``, through the
+        guard) until the sections are apart; back to where it was when they never are. Returns the last frames
+        read (None: a stop cause ended the campaign)."""
+        cc = self.cfg.campaign
+        origin = dev.robot.pose()
+        normal = origin[:3, :3] @ self.cfg.probe.initial_calibration.ee_T_probe()[:3, 2]
+        n = round(cc.start_search_m / cc.start_search_step_m)
+        for k in range(1, n + 1):
+            for sign in (1.0, -1.0):
+                target = origin.copy()
+                target[:3, 3] += sign * k * cc.start_search_step_m * normal
+                try:
+                    move_to(dev, target)
+                except (Exception, KeyboardInterrupt) as exc:
+                    self.outcome, self.message = reason_of(exc)
+                    self.message = f"searching for both wire sections {where}: {self.message}"
+                    return None
+                found = self._start_frames(dev, where)
+                if found is None:
+                    return None
+                if sum(r.n_found >= 2 and not r.fused for r in found) * 2 > len(found):
+                    log.info("both wire sections apart %+.1f mm along the probe's normal from the start pose",
+                             sign * k * cc.start_search_step_m * 1e3)
+                    return found
+        try:
+            move_to(dev, origin)
+        except (Exception, KeyboardInterrupt) as exc:
+            self.outcome, self.message = reason_of(exc)
+            self.message = f"back to the start pose after the search: {self.message}"
+            return None
+        return found
 
     # -- the poses --------------------------------------------------------------------------------------
     def run_poses(
