@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import struct
+import threading
 import time
 import uuid
 from typing import Any
@@ -671,7 +672,8 @@ def test_the_drives_watch_the_master(rig) -> None:
 @pytest.mark.parametrize("clock", ["simulated", "wall"])
 def test_a_late_answer_is_a_fault_on_the_wall_clock_only(rig, clock: str) -> None:
     """Drive 4 takes 4 x pdo_timeout_s of wall time to answer one SYNC (its thread starved, as on a loaded
-    machine). On the wall clock that is a late drive: the master faults (the hardware's safety check). On a
+    machine). On the wall clock that is a late drive: the master faults (the hardware's safety check; the drive
+    then answers, late, without waiting out the rest of its stall). On a
     simulated clock the simulated bus decides: the drive answered before simulated time moved on, so no fault
     (before the fix the wall-time timeout fired there too: the CAN tests failed under load)."""
     r = rig(clock=SimClock() if clock == "simulated" else WallClock(), pdo_timeout_s=0.25)
@@ -679,11 +681,12 @@ def test_a_late_answer_is_a_fault_on_the_wall_clock_only(rig, clock: str) -> Non
     drive = r.sim.drive(4)
     answer = drive.on_sync
     stalled: list[float] = []
+    faulted = threading.Event()  # on the wall clock the stall ends once the master has faulted (a late answer)
 
     def late(arrived: dict[int, bytes], overtaken: dict[int, bytes]) -> None:
         if not stalled:
             stalled.append(r.clock.now())
-            time.sleep(1.0)
+            faulted.wait(1.0)
         answer(arrived, overtaken)
 
     drive.on_sync = late  # type: ignore[method-assign]
@@ -696,6 +699,7 @@ def test_a_late_answer_is_a_fault_on_the_wall_clock_only(rig, clock: str) -> Non
         deadline = time.monotonic() + 5.0
         while r.robot.fault() is None and time.monotonic() < deadline:
             time.sleep(0.01)
+        faulted.set()
         assert stalled and "no TPDO within 0.25 s of SYNC" in (r.robot.fault() or "")
 
 
@@ -852,6 +856,7 @@ def test_the_strict_drive_refuses_what_demanding_hardware_refuses(rig) -> None:
     mode switch; the driver opens on it (before the fix it wrote bit 30 clear and disabled PDO 3/4: refused)."""
     r = rig(sim={"pdos": 2, "refuse_rtr_tpdo": True, "mode_switch_s": 0.05})
     net = canopen.Network(can.Bus(interface="virtual", channel=r.channel))
+    net.NOTIFIER_CYCLE = 0.05  # the test's own SDO client: its notifier stops in 50 ms, not python-canopen's 1 s
     net.connect()
     try:
         node = net.add_node(1, cia402.object_dictionary(1))

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 import pytest
 
+from usrobot import cli
 from usrobot.geometry import make_T
 from usrobot.interfaces import ConfigError
 from usrobot.monitor import server as server_mod
@@ -233,29 +234,31 @@ def test_non_loopback_binding_is_read_only(run_dir: Path) -> None:
 
 def test_a_stalled_client_blocks_neither_the_feeder_nor_other_clients(served, monkeypatch) -> None:
     """A client that opens the stream and never reads fills its socket; the hub's writers go on, a reading
-    client keeps receiving, and the stalled one is dropped after the write timeout."""
+    client keeps receiving before and after the stalled one is dropped at the write timeout."""
     srv, hub, _ = served
     monkeypatch.setattr(server_mod._Handler, "timeout", 1.0)
+    monkeypatch.setattr(server_mod, "STREAM_HZ", 50.0)  # 5x the messages: the stalled socket fills sooner
     host, port = srv.server_address[:2]
     stalled = socket.socket()
     stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 2048)
     stalled.connect((host, port))
     stalled.sendall(b"GET /events HTTP/1.1\r\nHost: x\r\n\r\n")
-    got: list[int] = []
+    got: list[int] = []  # the rows of each message the reading client got
+    stop = threading.Event()
 
     def reader() -> None:
         with urllib.request.urlopen(srv.url + "events", timeout=10) as r:
-            while len(got) < 40:
+            while not stop.is_set():
                 line = r.readline()
+                assert line, "the reading client's stream ended"
                 if line.startswith(b"data: "):
                     got.append(len(json.loads(line[6:]).get("rows", [])))
 
     t = threading.Thread(target=reader, daemon=True)
     t.start()
-    stop = threading.Event()
     pushed = [0]
 
-    def feeder() -> None:  # rows, frames and a 100 kB state each time: the stalled socket fills in a few s
+    def feeder() -> None:  # rows, frames and a 100 kB state each time: the stalled socket fills in a second
         k = 0
         while not stop.is_set():
             hub.add_rows(1, [[float(i)] for i in range(k, k + 200)], {})
@@ -268,14 +271,16 @@ def test_a_stalled_client_blocks_neither_the_feeder_nor_other_clients(served, mo
     f = threading.Thread(target=feeder, daemon=True)
     f.start()
     try:
-        t.join(30)
-        assert not t.is_alive() and sum(got) > 0  # the reading client was served all along
-        # the stalled handler gave up (write timeout): every connection slot is free again
-        _wait_for(lambda: srv._clients._value == server_mod.MAX_CLIENTS, 30)
-        n = pushed[0]
-        _wait_for(lambda: pushed[0] > n + 10, 10)  # and the feeder never stopped
+        _wait_for(lambda: got, 30)  # both clients are being served (the stalled one was accepted first)
+        # the stalled handler gave up (write timeout): its connection slot is free again, the reader's is not
+        _wait_for(lambda: srv._clients._value == server_mod.MAX_CLIENTS - 1, 30)
+        n_got, n_pushed = len(got), pushed[0]
+        _wait_for(lambda: len(got) > n_got + 3, 10)  # the reading client was served all along and still is
+        assert t.is_alive() and sum(got) > 0
+        _wait_for(lambda: pushed[0] > n_pushed + 10, 10)  # and the feeder never stopped
     finally:
         stop.set()
+    t.join(10)
     stalled.close()
 
 
@@ -357,7 +362,9 @@ def test_a_stalled_monitor_process_never_blocks_the_hooks(tmp_path: Path) -> Non
         mon.close()
 
 
-def test_a_port_in_use_is_a_usage_error_before_anything_opens(tmp_path: Path) -> None:
+def test_a_port_in_use_is_a_usage_error_before_anything_opens(tmp_path: Path, capsys, keep_sigterm) -> None:
+    """The command's own entry point in this process (a child interpreter only added 1.8 s of imports: the CLI's
+    exit codes and one-line errors as a process are test_cli's)."""
     busy = socket.socket()
     busy.bind(("127.0.0.1", 0))
     busy.listen()
@@ -366,10 +373,11 @@ def test_a_port_in_use_is_a_usage_error_before_anything_opens(tmp_path: Path) ->
         with pytest.raises(ConfigError, match="--monitor"):
             LiveMonitor("127.0.0.1", port, tmp_path).start()
         out = tmp_path / "servo"
-        r = subprocess.run([sys.executable, "-m", "usrobot.cli", "servo", str(REPO / "configs" / "sim.yaml"),
-                            "--out", str(out), "--monitor", str(port)], capture_output=True, text=True, timeout=60)
-        assert r.returncode == 2, r.stderr
-        assert r.stderr.strip().count("\n") == 0 and "config error" in r.stderr and "Traceback" not in r.stderr
+        capsys.readouterr()
+        rc = cli.main(["servo", str(REPO / "configs" / "sim.yaml"), "--out", str(out), "--monitor", str(port)])
+        err = capsys.readouterr().err
+        assert rc == 2, err
+        assert err.strip().count("\n") == 0 and "config error" in err and "--monitor" in err and "Traceback" not in err
         assert not out.exists()  # nothing ran
     finally:
         busy.close()
