@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from usrobot.sim import render as render_mod
 from usrobot.sim.render import Renderer, RenderParams
 
 
@@ -121,7 +122,11 @@ def test_bmode_texture_spread_and_per_frame_draw() -> None:
 
 def test_frames_are_reproducible_per_seed_and_index() -> None:
     centers = np.array([[200.0, 300.0], [220.5, 340.25]])
-    a, b = Renderer(params=RenderParams(seed=3)), Renderer(params=RenderParams(seed=3))
+    a = Renderer(params=RenderParams(seed=3))
+    render_mod._speckle_bank.cache_clear()  # b computes its bank anew (renderers otherwise share one, read-only)
+    b = Renderer(params=RenderParams(seed=3))
+    assert b._bank is not a._bank and not b._bank.flags.writeable
+    assert Renderer(params=RenderParams(seed=3))._bank is b._bank
     seq_a = [a.render(centers) for _ in range(3)]
     assert np.array_equal(b.render(centers, frame=2), seq_a[2])
     assert np.array_equal(b.render(centers, frame=0), seq_a[0])

@@ -3,7 +3,9 @@
 Pixel convention: centers are ``(row, col)`` with pixel ``[r, c]`` centered on integer coordinates.
 The speckle background comes from a small bank of textures precomputed at construction; each frame
 picks one texture and a sub-window offset from a hash of ``(seed, frame)``, so frame ``k`` of seed ``s``
-is always the same and rendering costs one frame copy plus a few small patches.
+is always the same and rendering costs one frame copy plus a few small patches. The bank, the bmode texture
+tiles and the bmode placement offset depend on the parameters only: they are computed once per process for each
+set of them and shared, read-only, by every renderer that uses it (a test run or a benchmark builds hundreds).
 
 ``style: bmode`` draws what the real B-mode crops of ``../shared/data/plus-nwire-pairs`` show (measured by
 ``tools/bmode_calibration.py``): a section blurred more laterally than axially (Gaussian lateral profile,
@@ -15,6 +17,7 @@ above 20 % of its peak (what a thresholding extractor measures) is the wire's tr
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import Literal
 
 import cv2
@@ -85,8 +88,8 @@ class _BmodeShape:
         self.power = p.bmode_power
         self.tails = [(k * p.tail_spacing * r, p.tail_level**k) for k in range(1, p.tail_count + 1) if p.tail_level > 0]
         self.r_tail = 0.4 * r  # an echo is thinner than the section (measured about 4 px at r = 5)
-        self.peak_offset = 0.0
-        self.peak_offset = -self._threshold_centroid_row()  # peak above the true pixel by this much
+        # peak above the true pixel by this much
+        self.peak_offset = -_threshold_centroid_row(self.r_top, self.r_bottom, self.r_lateral, self.power)
         reach = (math.log(1.0 / 2e-3) / _LN2) ** (1.0 / self.power)  # profile below 0.2 % of the peak is left out
         self.half = (
             math.ceil(self.r_top * reach + abs(self.peak_offset)) + 1,
@@ -105,17 +108,70 @@ class _BmodeShape:
 
     def _bell(self, x: np.ndarray) -> np.ndarray:
         """exp(-ln2 |x|^power): 1 at 0, 1/2 at |x| = 1."""
-        return np.exp(np.float32(-_LN2) * np.abs(x) ** np.float32(self.power))
+        return _bell(x, self.power)
 
-    def _threshold_centroid_row(self) -> float:
-        """Row centroid of the untextured section (no echo) above ``_PLACE_LEVEL``, peak at offset 0."""
-        step = 0.02
-        dr = np.arange(-4.0 * self.r_top, 4.0 * self.r_bottom, step)[:, None]
-        dc = np.arange(-4.0 * self.r_lateral, 4.0 * self.r_lateral, step)[None, :]
-        scale = np.where(dr < 0, self.r_top, self.r_bottom)
-        prof = self._bell(dr / scale) * self._bell(dc / self.r_lateral)
-        on = prof > _PLACE_LEVEL
-        return float((on * dr).sum() / on.sum())
+
+def _bell(x: np.ndarray, power: float) -> np.ndarray:
+    """exp(-ln2 |x|^power): 1 at 0, 1/2 at |x| = 1."""
+    return np.exp(np.float32(-_LN2) * np.abs(x) ** np.float32(power))
+
+
+@lru_cache(maxsize=16)
+def _threshold_centroid_row(r_top: float, r_bottom: float, r_lateral: float, power: float) -> float:
+    """Row centroid of the untextured bmode section (no echo) above ``_PLACE_LEVEL``, peak at offset 0 (on a
+    0.02 px grid: 7 M samples at radius 5, hence computed once per shape)."""
+    step = 0.02
+    dr = np.arange(-4.0 * r_top, 4.0 * r_bottom, step)[:, None]
+    dc = np.arange(-4.0 * r_lateral, 4.0 * r_lateral, step)[None, :]
+    scale = np.where(dr < 0, r_top, r_bottom)
+    prof = _bell(dr / scale, power) * _bell(dc / r_lateral, power)
+    on = prof > _PLACE_LEVEL
+    return float((on * dr).sum() / on.sum())
+
+
+@lru_cache(maxsize=8)
+def _speckle_bank(
+    shape: tuple[int, int], seed: int, bank_size: int, speckle_mean: float, speckle_grain_px: float, gain: float
+) -> np.ndarray:
+    """``bank_size`` Rayleigh speckle textures (uint8, gain applied), ``_PAD_PX`` larger than a frame; read-only."""
+    rows, cols = shape[0] + _PAD_PX, shape[1] + _PAD_PX
+    if speckle_mean <= 0.0:
+        bank = np.zeros((1, rows, cols), np.uint8)
+    else:
+        rng = np.random.default_rng(seed)
+        bank = np.empty((bank_size, rows, cols), np.uint8)
+        for i in range(bank_size):
+            field = rng.standard_normal((2, rows, cols), dtype=np.float32)
+            if speckle_grain_px > 0:
+                for k in range(2):
+                    cv2.GaussianBlur(field[k], (0, 0), speckle_grain_px, dst=field[k])
+            amp = np.hypot(field[0], field[1])
+            amp *= gain * speckle_mean / float(amp.mean())
+            np.clip(amp, 0.0, 255.0, out=amp)
+            bank[i] = np.rint(amp).astype(np.uint8)
+    bank.flags.writeable = False
+    return bank
+
+
+@lru_cache(maxsize=8)
+def _texture_tiles(
+    half: tuple[int, int, int], seed: int, bank_size: int, texture_cv: float, texture_grain_px: float, aspect: float
+) -> np.ndarray:
+    """bmode: ``bank_size`` tiles of a log-normal multiplicative texture of mean 1 and spread ``texture_cv``, each
+    ``_TEXTURE_PAD_PX`` larger than a section's box; read-only."""
+    up, down, side = half
+    rng = np.random.default_rng(seed + 0x5EC7)
+    size = (bank_size, up + down + 2 + _TEXTURE_PAD_PX, 2 * side + 2 + _TEXTURE_PAD_PX)
+    tiles = rng.standard_normal(size, dtype=np.float32)
+    s = math.sqrt(math.log1p(texture_cv**2))
+    for t in tiles:
+        if texture_grain_px > 0:
+            cv2.GaussianBlur(t, (0, 0), sigmaX=texture_grain_px * aspect, sigmaY=texture_grain_px, dst=t)
+        t *= np.float32(s / float(t.std()))
+        t -= np.float32(0.5 * s * s)
+        np.exp(t, out=t)
+    tiles.flags.writeable = False
+    return tiles
 
 
 class Renderer:
@@ -142,40 +198,14 @@ class Renderer:
         self._layer = np.zeros(self.shape, np.float32)
 
     def _make_bank(self) -> np.ndarray:
-        """Precompute ``bank_size`` Rayleigh speckle textures (uint8, gain applied), larger than a frame."""
+        """The ``bank_size`` speckle textures of these parameters (shared, read-only)."""
         p = self.params
-        rows, cols = self.shape[0] + _PAD_PX, self.shape[1] + _PAD_PX
-        if p.speckle_mean <= 0.0:
-            return np.zeros((1, rows, cols), np.uint8)
-        rng = np.random.default_rng(p.seed)
-        bank = np.empty((p.bank_size, rows, cols), np.uint8)
-        for i in range(p.bank_size):
-            field = rng.standard_normal((2, rows, cols), dtype=np.float32)
-            if p.speckle_grain_px > 0:
-                for k in range(2):
-                    cv2.GaussianBlur(field[k], (0, 0), p.speckle_grain_px, dst=field[k])
-            amp = np.hypot(field[0], field[1])
-            amp *= p.gain * p.speckle_mean / float(amp.mean())
-            np.clip(amp, 0.0, 255.0, out=amp)
-            bank[i] = np.rint(amp).astype(np.uint8)
-        return bank
+        return _speckle_bank(self.shape, p.seed, p.bank_size, p.speckle_mean, p.speckle_grain_px, p.gain)
 
     def _make_texture(self) -> np.ndarray:
-        """bmode: ``bank_size`` tiles of a log-normal multiplicative texture of mean 1 and spread ``texture_cv``."""
+        """bmode: the texture tiles of these parameters (shared, read-only)."""
         p = self.params
-        up, down, side = self._half
-        rng = np.random.default_rng(p.seed + 0x5EC7)
-        size = (p.bank_size, up + down + 2 + _TEXTURE_PAD_PX, 2 * side + 2 + _TEXTURE_PAD_PX)
-        tiles = rng.standard_normal(size, dtype=np.float32)
-        s = math.sqrt(math.log1p(p.texture_cv**2))
-        for t in tiles:
-            if p.texture_grain_px > 0:
-                grain = p.texture_grain_px
-                cv2.GaussianBlur(t, (0, 0), sigmaX=grain * p.bmode_aspect, sigmaY=grain, dst=t)
-            t *= np.float32(s / float(t.std()))
-            t -= np.float32(0.5 * s * s)
-            np.exp(t, out=t)
-        return tiles
+        return _texture_tiles(self._half, p.seed, p.bank_size, p.texture_cv, p.texture_grain_px, p.bmode_aspect)
 
     def _window(self, frame: int) -> np.ndarray:
         """Background view for ``frame``: texture and offset picked from a hash of (seed, frame)."""
