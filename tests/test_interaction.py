@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from usrobot import geometry as geo
@@ -86,15 +86,15 @@ def vec(n: int, lo: float, hi: float) -> st.SearchStrategy[np.ndarray]:
     rotvec=vec(3, -3.0, 3.0),
     t=vec(3, -0.5, 0.5),
     xy=vec(4, -0.08, 0.08),
-    u_raw=vec(6, -2.0, 2.0),
+    u_lat=vec(4, -2.2, 2.2),
+    u_up=st.lists(st.sampled_from([-1.0, 1.0]), min_size=2, max_size=2),
     twist=vec(6, -1.0, 1.0),
 )
-def test_matches_finite_difference_random_geometry(rotvec, t, xy, u_raw, twist) -> None:
-    u = u_raw.reshape(2, 3)
-    norms = np.linalg.norm(u, axis=1)
-    assume(np.all(norms > 0.1))
-    u = u / norms[:, None]
-    assume(np.all(np.abs(u[:, 2]) > 0.3))
+def test_matches_finite_difference_random_geometry(rotvec, t, xy, u_lat, u_up, twist) -> None:
+    # wire directions (a, b, +-1) normalized: |u_z| >= 1 / sqrt(2 * 2.2^2 + 1) = 0.306 by construction (it was
+    # drawn in a cube and filtered: hypothesis' health check once failed the test for filtering too much)
+    u = np.column_stack([u_lat.reshape(2, 2), u_up])
+    u = u / np.linalg.norm(u, axis=1)[:, None]
     base_T_probe = geo.make_T(geo.rotation_from_theta_u(rotvec), t)
     xy = xy.reshape(2, 2)
     pts, dirs = scene(base_T_probe, xy, u)

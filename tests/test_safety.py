@@ -282,8 +282,11 @@ def test_watchdog_stops_a_stalled_command_stream_on_the_wall_clock(hang: bool) -
 
 
 def test_watchdog_stays_quiet_while_twists_keep_coming_and_after_a_stop() -> None:
+    """At the video rate (25 Hz: the watchdog fires after 120 ms without a twist) a twist every half period:
+    the loop here may be late by 100 ms (a loaded machine) before the watchdog rightly fires. At 50 Hz it fired
+    once in a quick loop at load 7 on 2 cores: this loop had really stalled for more than 50 ms."""
     arm = _ArmDouble()
-    period = 0.02
+    period = 0.04
     guard = SafetyGuard(arm, SAFETY, PAPER_ROUGH, WallClock(), period)
     try:
         for _ in range(15):
