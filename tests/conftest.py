@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import sys
 from pathlib import Path
@@ -22,15 +21,6 @@ SHARED = REPO.parent / "shared"
 # prepended: the checkout's usrobot/ has no drivers/ (setuptools maps it in), so it must not shadow the installed one
 if str(REPO) not in sys.path:
     sys.path.append(str(REPO))
-
-
-def pytest_xdist_auto_num_workers(config: pytest.Config) -> int | None:
-    """``-n auto`` (pyproject's addopts): one worker more than the usable cores. A third of the quick loop waits on
-    the wall clock (drivers' doubles, watchdogs, timeouts), so a spare worker fills that wait with another test's
-    work (2 cores: 3 workers). xdist's own ``PYTEST_XDIST_AUTO_NUM_WORKERS`` still decides when it is set."""
-    if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
-        return None  # xdist's own provider reads it
-    return len(os.sched_getaffinity(0)) + 1 if hasattr(os, "sched_getaffinity") else None
 
 
 @pytest.fixture

@@ -63,10 +63,13 @@ def _options(channel: str, **over: Any) -> CANopen402Options:
         "dh": DH,
         "heartbeat_period_ms": 20,
         # wall time on a wall clock: generous, the test machine may be loaded (on a simulated clock the simulated
-        # bus decides when an answer is missing, and heartbeats age on the simulated clock)
+        # bus decides when an answer is missing, and heartbeats age on the simulated clock). The drives' threads
+        # share this process with the master: at load 7 on 2 cores an open once waited 0.3 s (the SDO default) for
+        # an answer, and the master's heartbeat once reached the drives 0.5 s late right after an open
         "heartbeat_timeout_s": 0.5,
         "pdo_timeout_s": 0.5,
-        "master_heartbeat_timeout_ms": 500,
+        "sdo_timeout_s": 1.0,
+        "master_heartbeat_timeout_ms": 1000,
     }
     raw.update(over)
     return CANopen402Options.model_validate(raw)
