@@ -254,3 +254,35 @@ def test_the_start_search_brings_issue13s_hidden_section_into_view(tmp_path) -> 
     calib = json.loads((tmp_path / "out" / "calibration.json").read_text())
     assert calib["trusted"] and calib["error_vs_truth"]["translation_mm"] < 0.1
     assert calib["error_vs_truth"]["rotation_deg"] < 0.1
+
+
+def test_a_fault_during_the_start_search_stops_the_campaign_and_the_arm(tmp_path, capsys) -> None:
+    """The arm faults while the search moves it: the campaign stops naming the search and the fault, the arm is
+    commanded to stop, nothing recorded."""
+    data = _start_check_only(_at_crossing(_data(), 0.001))
+    data["robot"] = {"driver": "faulty", "wraps": data["robot"], "faults": [{"kind": "exception", "at_s": 0.25}]}
+    data["campaign"]["start_search_m"] = 0.006
+    path = tmp_path / "lab.yaml"
+    path.write_text(yaml.safe_dump(data))
+    stops: list[float] = []
+    from contextlib import contextmanager
+
+    @contextmanager
+    def devices(cfg):
+        with open_devices(cfg) as dev:
+            stop = dev.robot.stop
+
+            def counted() -> None:
+                stops.append(dev.clock.now())
+                stop()
+
+            dev.robot.stop = counted
+            yield dev
+
+    code = main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"], devices=devices)
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert code != 0
+    assert "searching for both wire sections at the start pose: " in err and "injected exception" in err
+    assert stops and min(stops) >= 0.25  # stopped when the fault hit the search motion
+    assert not (tmp_path / "out" / "start.json").exists()
+    assert not (tmp_path / "out" / "samples.jsonl").read_text().strip()

@@ -291,11 +291,7 @@ class CampaignRun:
             for sign in (1.0, -1.0):
                 target = origin.copy()
                 target[:3, 3] += sign * k * cc.start_search_step_m * normal
-                try:
-                    move_to(dev, target)
-                except (Exception, KeyboardInterrupt) as exc:
-                    self.outcome, self.message = reason_of(exc)
-                    self.message = f"searching for both wire sections {where}: {self.message}"
+                if not self._move(dev, target, f"searching for both wire sections {where}"):
                     return None
                 found = self._start_frames(dev, where)
                 if found is None:
@@ -304,13 +300,18 @@ class CampaignRun:
                     log.info("both wire sections apart %+.1f mm along the probe's normal from the start pose",
                              sign * k * cc.start_search_step_m * 1e3)
                     return found
+        return found if self._move(dev, origin, "back to the start pose after the search") else None
+
+    def _move(self, dev: Devices, target: np.ndarray, what: str) -> bool:
+        """``move_to`` (through the guard; the arm stopped at its end); False, the campaign stopped, on a stop
+        cause."""
         try:
-            move_to(dev, origin)
+            move_to(dev, target)
         except (Exception, KeyboardInterrupt) as exc:
             self.outcome, self.message = reason_of(exc)
-            self.message = f"back to the start pose after the search: {self.message}"
-            return None
-        return found
+            self.message = f"{what}: {self.message}"
+            return False
+        return True
 
     # -- the poses --------------------------------------------------------------------------------------
     def run_poses(
