@@ -35,6 +35,15 @@ def shared() -> Path:
     return SHARED
 
 
+#: A short campaign of the default world for the live monitor's tests (7 poses, a 4 s validation sweep)
+SHORT_MONITOR_CAMPAIGN = {
+    "campaign.generate": {"count": 7, "seed": 5, "max_tilt_deg": 12,
+                          "region_px": {"row_min": 140, "row_max": 440, "col_min": 180, "col_max": 590}},
+    "campaign.hold_frames": 5,
+    "campaign.validation": {"enabled": True, "duration_s": 4, "period_s": 2, "start_offset_m": [0.0, 0.12, 0.0]},
+}  # fmt: skip
+
+
 def apply_edits(data: dict, edits: dict) -> dict:
     """Set dotted keys (``"servo.timeout_s": 1.0``) in a loaded config mapping, creating sections; returns it."""
     for dotted, value in edits.items():

@@ -525,17 +525,12 @@ def test_a_campaign_reaches_the_page_state(tmp_path: Path) -> None:
     """A short simulated campaign watched by the monitor: what the core sends (poses, solves of the servo model
     with the calibration so far, verification, validation sweep, the end) is what /state.json carries, with the
     keys the page reads; pose frames carry the wire directions and scales the traces are drawn from."""
-    from conftest import apply_edits
+    from conftest import SHORT_MONITOR_CAMPAIGN, apply_edits
 
     from usrobot.campaign import run_campaign
     from usrobot.config import parse_config, read_yaml
 
-    edits = {
-        "campaign.generate": {"count": 7, "seed": 5, "max_tilt_deg": 12,
-                              "region_px": {"row_min": 140, "row_max": 440, "col_min": 180, "col_max": 590}},
-        "campaign.hold_frames": 5,
-        "campaign.validation": {"enabled": True, "duration_s": 4, "period_s": 2, "start_offset_m": [0.0, 0.12, 0.0]},
-    }  # fmt: skip
+    edits = SHORT_MONITOR_CAMPAIGN
     cfg = parse_config(apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), edits), "short.yaml")
     rec = _Recorder()
     out = tmp_path / "campaign"

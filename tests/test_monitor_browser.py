@@ -131,16 +131,11 @@ def test_page_in_headless_chromium_during_a_campaign(browser, tmp_path: Path) ->
     """A short simulated campaign (paced at 20x): the page counts the poses, lists each with its outcome, shows
     the servo model solved so far, and ends with the validation sweep, the campaign's outcome and report link."""
     import yaml
-    from conftest import apply_edits
+    from conftest import SHORT_MONITOR_CAMPAIGN, apply_edits
 
     from usrobot.config import read_yaml
 
-    edits = {
-        "campaign.generate": {"count": 7, "seed": 5, "max_tilt_deg": 12,
-                              "region_px": {"row_min": 140, "row_max": 440, "col_min": 180, "col_max": 590}},
-        "campaign.hold_frames": 5,
-        "campaign.validation": {"enabled": True, "duration_s": 4, "period_s": 2, "start_offset_m": [0.0, 0.12, 0.0]},
-    }  # fmt: skip
+    edits = SHORT_MONITOR_CAMPAIGN
     cfg = tmp_path / "short.yaml"
     cfg.write_text(yaml.safe_dump(apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), edits)))
     proc, url = _start(["run", str(cfg), "--out", str(tmp_path / "campaign"), "--quiet", "--monitor", "127.0.0.1:0",
