@@ -270,10 +270,16 @@ class CampaignRun:
             self.message = f"{where}: {self.message}"
             return None
 
+    @staticmethod
+    def _separate(found: list[PointsResult]) -> list[PointsResult]:
+        """The frames that show two separate sections, if they are most of ``found`` (else none)."""
+        apart = [r for r in found if r.n_found >= 2 and not r.fused]
+        return apart if 2 * len(apart) > len(found) else []
+
     def _apart(self, found: list[PointsResult]) -> bool:
         """Most frames show two separate sections: their points and look are kept for the first pose."""
-        apart = [r for r in found if r.n_found >= 2 and not r.fused]
-        if 2 * len(apart) <= len(found):
+        apart = self._separate(found)
+        if not apart:
             return False
         self.start_px = np.mean([r.points_px for r in apart], axis=0)
         self.tracked = apart[-1]  # learnt apart: the sections' look, their separation's direction
@@ -296,7 +302,7 @@ class CampaignRun:
                 found = self._start_frames(dev, where)
                 if found is None:
                     return None
-                if sum(r.n_found >= 2 and not r.fused for r in found) * 2 > len(found):
+                if self._separate(found):
                     log.info("both wire sections apart %+.1f mm along the probe's normal from the start pose",
                              sign * k * cc.start_search_step_m * 1e3)
                     return found

@@ -71,20 +71,15 @@ class SectionIdentity:
         measured and predicted motion that the geometry contradicts is the model's error (wire estimates still
         poor), not a swap.
         """
+        pts = np.asarray(pts_px, dtype=float)
+        sep = pts[0] - pts[1]
         if lines is not None:
-            pts = np.asarray(pts_px, dtype=float)
             if lines:
-                pts = pts[::-1].copy()
+                pts, sep = pts[::-1].copy(), -sep
                 self.swaps += 1
                 self._since_swap = 0
             self._corr = self._energy = self._spread = 0.0
-            self._prev_sep = pts[0] - pts[1]
-            self._prev_fused = fused
-            self._pred = None
-            return pts
-        pts = np.asarray(pts_px, dtype=float)
-        sep = pts[0] - pts[1]
-        if self._prev_sep is not None and self._pred is not None:
+        elif self._prev_sep is not None and self._pred is not None:
             # the extractor keeps its own frame-to-frame order: compare with the previous (ordered) frame
             d = sep - self._prev_sep
             pp = float(self._pred @ self._pred)

@@ -321,11 +321,12 @@ class ServoTask:
         pts_m = self.calibration.pixels_to_probe(pts_px, self.center)
         lines = self._lines_verdict(pts_m, base_T_probe) if state != "joined" else None
         pts_px = self.identity.order(pts_px, fused=state != "separated", lines=lines)
-        if (self.identity.swaps - swaps) % 2:
+        swapped = (self.identity.swaps - swaps) % 2 == 1
+        if swapped:
             pts_m = pts_m[::-1].copy()
         sep_px = float(np.hypot(*(pts_px[0] - pts_px[1])))
         if state != "joined":  # a joined frame keeps the history of the two sections it joined
-            st.history = res.swapped() if (self.identity.swaps - swaps) % 2 else res
+            st.history = res.swapped() if swapped else res
         st.last_pts = pts_px  # nearest-previous matching (a bounce); crossings: the identity
         try:
             if sep_px >= ESTIMATE_MIN_SEP_PX:
