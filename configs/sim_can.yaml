@@ -129,6 +129,8 @@ campaign:
     gain: {kind: adaptive, gain_at_zero: 5, gain_at_infinity: 2, slope_at_zero: 2000, secondary: 2.0}
     secondary_task_gate_px: 0   # the decoupled law rotates from the start: its rotation never comes from L_s
     identity_dwell_frames: 4    # no second label swap within 4 frames (on the rough guess labels chattered)
+    # each held frame within 1.5 px, their mean within 1 px: fused B-mode fits jitter ~1 px per frame
+    convergence: {tolerance_px: 1.0, theta_u_tolerance_deg: 0.5, hold_frames: 5, frame_tolerance_px: 1.5}
   # from 6 samples on, servo with the calibration solved so far (better L_s and eq. (9) lever arm); the
   # safety envelope stays on probe.initial_calibration
   refine_model: {enabled: true, after_samples: 6, max_residual_rms_m: 0.001}

@@ -73,6 +73,7 @@ campaign:
     secondary_task_gate_px: 0
     fusion_deadband_px: 0.5
     identity_dwell_frames: 4
+    convergence: {tolerance_px: 1.0, theta_u_tolerance_deg: 0.5, hold_frames: 5, frame_tolerance_px: 1.5}
   refine_model: {enabled: true, after_samples: 6, max_residual_rms_m: 0.001}
   on_failure: continue
   max_failures: 5

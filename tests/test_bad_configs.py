@@ -112,6 +112,7 @@ EXPECTED_KEY: dict[str, str] = {
     "campaign_servo_decoupled_without_secondary.yaml": "campaign.servo",
     "campaign_servo_bad_gain.yaml": "campaign.servo.gain.lambda",
     "campaign_refine_too_few_samples.yaml": "campaign.refine_model.after_samples",
+    "convergence_frame_tolerance_below.yaml": "servo.convergence",
 }
 
 #: Reasons that must name what is known or allowed, so the user can fix the file without reading code.

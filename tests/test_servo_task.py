@@ -109,6 +109,37 @@ def test_convergence_hold() -> None:
     np.testing.assert_allclose(hold.held_px[0], [11.0, 21.0])
 
 
+def test_a_looser_frame_tolerance_averages_the_jitter_of_fused_fits_out() -> None:
+    """Fused B-mode fits jitter ~1 px per frame: with ``frame_tolerance_px`` the frames may stray up to it while
+    their mean error stays within the tolerance (the sample is that mean); a frame beyond it starts over, and a
+    mean off the target holds nothing."""
+    T = np.eye(4)
+    pts = np.array([[10.0, 20.0], [12.0, 22.0]])
+    jitter = [np.array([[1.3, 0.0], [-1.2, 0.0]]), np.array([[-1.2, 0.0], [1.3, 0.0]])]
+    strict = ConvergenceHold(1.0, 0.5, in_tol_frames=2, hold_samples=4)
+    loose = ConvergenceHold(1.0, 0.5, in_tol_frames=2, hold_samples=4, frame_tolerance_px=1.5)
+    ends = [(h.update(0.04 * k, 1.3, 0.1, pts, T, jitter[k % 2]), h) for k in range(5) for h in (strict, loose)]
+    assert all(e is None for e, h in ends if h is strict) and strict.converged_at is None
+    assert [e for e, h in ends if h is loose] == [None] * 4 + ["converged in 0.04 s, held"]
+    # one frame past the frame tolerance starts over
+    hold = ConvergenceHold(1.0, 0.5, in_tol_frames=2, hold_samples=2, frame_tolerance_px=1.5)
+    for k, err in enumerate((1.3, 1.6, 1.3, 1.3)):
+        assert hold.update(0.04 * k, err, 0.1, pts, T, jitter[k % 2]) is None
+    assert hold.converged_at == pytest.approx(0.12)
+    # each frame within 1.5 px but the mean 1.2 px off: never converged; the held window slides until it is
+    off = np.array([[1.2, 0.0], [1.2, 0.0]])
+    hold = ConvergenceHold(1.0, 0.5, in_tol_frames=2, hold_samples=3, frame_tolerance_px=1.5)
+    assert all(hold.update(0.04 * k, 1.2, 0.1, pts, T, off) is None for k in range(10))
+    assert hold.converged_at is None
+    hold = ConvergenceHold(1.0, 0.5, in_tol_frames=1, hold_samples=4, frame_tolerance_px=1.5)
+    far = np.array([[1.45, 0.0], [1.45, 0.0]])
+    seq = [np.zeros((2, 2)), far, far, far, far / 7.25, np.zeros((2, 2))]
+    ends = [hold.update(0.04 * k, float(np.max(np.linalg.norm(d, axis=1))), 0.1, pts, T, d) for k, d in enumerate(seq)]
+    # held means: frames 0-3 1.09 px, 1-4 1.14 px (slid), 2-5 0.78 px: held
+    assert ends[:5] == [None] * 5 and ends[5] == "converged in 0.00 s, held"
+    assert len(hold.held_px) == 4
+
+
 def test_iteration_statistics() -> None:
     stats = IterationStats(frame_period_s=0.04)
     for idx in (0, 1, 4, 5):

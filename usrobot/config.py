@@ -80,6 +80,17 @@ class ConvergenceConfig(BaseModel):
     tolerance_px: float = Field(default=1.0, gt=0, le=100)
     theta_u_tolerance_deg: float = Field(default=0.5, gt=0, le=45)
     hold_frames: int = Field(default=5, ge=1, le=10000)
+    frame_tolerance_px: float | None = Field(
+        default=None, gt=0, le=100,
+        description="each frame must be within this (px; default tolerance_px) and the frames' mean within "
+        "tolerance_px: the fused fits of B-mode sections jitter by about 1 px per frame",
+    )
+
+    @model_validator(mode="after")
+    def _frame_tolerance(self) -> ConvergenceConfig:
+        if self.frame_tolerance_px is not None and self.frame_tolerance_px < self.tolerance_px:
+            raise ValueError("frame_tolerance_px must not be below tolerance_px")
+        return self
 
 
 class EstimatorConfig(BaseModel):

@@ -107,35 +107,65 @@ class IterationStats:
 
 class ConvergenceHold:
     """Convergence: ``hold_frames`` frames in tolerance in a row; then, with ``hold_samples``, that many more
-    frames whose mean pixel and pose are the task's sample (any frame out of tolerance starts over)."""
+    frames whose mean pixel and pose are the task's sample (any frame out of tolerance starts over).
 
-    def __init__(self, tolerance_px: float, tolerance_deg: float, in_tol_frames: int, hold_samples: int) -> None:
+    With a ``frame_tolerance_px`` above ``tolerance_px``, a frame is in tolerance within the former, and the
+    frames counted (the ``hold_frames``, then the held ones) must be within the latter on their mean error of
+    each section (the held window slides until it is): a fused fit's jitter averages out of the sample, and
+    held frames would otherwise not come in a row where the true sections sat still within tolerance. Equal
+    tolerances test the same as each frame within ``tolerance_px`` (a mean of errors each within it is)."""
+
+    def __init__(
+        self, tolerance_px: float, tolerance_deg: float, in_tol_frames: int, hold_samples: int,
+        frame_tolerance_px: float | None = None,
+    ) -> None:  # fmt: skip
         self.tolerance_px, self.tolerance_deg = tolerance_px, tolerance_deg
+        self.frame_tolerance_px = tolerance_px if frame_tolerance_px is None else frame_tolerance_px
         self.in_tol_frames, self.hold_samples = in_tol_frames, hold_samples
         self.in_tol = 0
         self.converged_at: float | None = None
         self.held_px: list[np.ndarray] = []
         self.held_T: list[np.ndarray] = []
+        self._errors: list[np.ndarray] = []  # the frames in tolerance in a row: each section's error (px)
+        self._held_errors: list[np.ndarray] = []
 
-    def update(self, t_s: float, err_px: float, tu_deg: float, pts_px: np.ndarray, base_T_ee: np.ndarray) -> str | None:
-        """Feed one frame; the end message when the task is done (converged, and held if asked), else None."""
-        if not (err_px <= self.tolerance_px and tu_deg <= self.tolerance_deg):
+    def update(
+        self, t_s: float, err_px: float, tu_deg: float, pts_px: np.ndarray, base_T_ee: np.ndarray,
+        d_px: np.ndarray | None = None,
+    ) -> str | None:  # fmt: skip
+        """Feed one frame (``err_px`` the larger section error, ``d_px`` the (2, 2) errors themselves: needed
+        for the mean test of a looser frame tolerance); the end message when the task is done (converged, and
+        held if asked), else None."""
+        if not (err_px <= self.frame_tolerance_px and tu_deg <= self.tolerance_deg):
             self.in_tol = 0
             self.held_px.clear()
             self.held_T.clear()
+            self._errors.clear()
+            self._held_errors.clear()
             self.converged_at = None
             return None
         self.in_tol += 1
-        if self.in_tol >= self.in_tol_frames and self.converged_at is None:
+        d = np.zeros((2, 2)) if d_px is None else np.asarray(d_px, dtype=float)
+        self._errors = [*self._errors[-(self.in_tol_frames - 1) :], d] if self.in_tol_frames > 1 else [d]
+        if self.in_tol >= self.in_tol_frames and self.converged_at is None and self._mean_ok(self._errors):
             self.converged_at = t_s
             if self.hold_samples <= 0:
                 return f"converged in {self.converged_at:.2f} s"
         if self.converged_at is not None:
             self.held_px.append(pts_px.mean(axis=0))
             self.held_T.append(base_T_ee)
+            self._held_errors.append(d)
             if len(self.held_px) >= self.hold_samples:
-                return f"converged in {self.converged_at:.2f} s, held"
+                if self._mean_ok(self._held_errors):
+                    return f"converged in {self.converged_at:.2f} s, held"
+                del self.held_px[0], self.held_T[0], self._held_errors[0]  # slide the held window
         return None
+
+    def _mean_ok(self, errors: list[np.ndarray]) -> bool:
+        """Each section's mean error over ``errors`` within ``tolerance_px`` (always so with equal tolerances)."""
+        if self.frame_tolerance_px <= self.tolerance_px:
+            return True
+        return float(np.max(np.linalg.norm(np.mean(errors, axis=0), axis=1))) <= self.tolerance_px
 
     def fill(self, result: ServoResult) -> None:
         """The held sample (mean pixel, its spread, mean pose) into ``result``, if frames were held."""

@@ -188,7 +188,9 @@ class ServoTask:
         self.stats = IterationStats(self.period)
         self._dropped0 = self.source.dropped_frames  # the source counts over its life; a task reports its own
         c = self.cfg.convergence
-        self.hold = ConvergenceHold(c.tolerance_px, c.theta_u_tolerance_deg, c.hold_frames, self.setup.hold_frames)
+        self.hold = ConvergenceHold(
+            c.tolerance_px, c.theta_u_tolerance_deg, c.hold_frames, self.setup.hold_frames, c.frame_tolerance_px
+        )
 
     @classmethod
     def from_config(cls, cfg: RunConfig, devices: Devices, **overrides: Any) -> ServoTask:
@@ -265,7 +267,7 @@ class ServoTask:
         self.stats.path(m.pts_px)
         self._fill_row(row, m, st, out, cmd, ms)
         self.observer.frame(frame.image, row, self._features(res, m.pts_px, m.state, m.u_probe))
-        done = self.hold.update(frame.timestamp_s - st.t_start, m.err_px, st.tu_deg, m.pts_px, m.base_T_ee)
+        done = self.hold.update(frame.timestamp_s - st.t_start, m.err_px, st.tu_deg, m.pts_px, m.base_T_ee, m.d)
         if done is not None:
             st.outcome, st.message = Outcome.CONVERGED, done
 
