@@ -75,6 +75,29 @@ def test_separated_bmode_sections_statistics(speckle: float) -> None:
     assert np.percentile(norms, 95) < 0.7 and norms.max() < 1.0
 
 
+@pytest.mark.parametrize("speckle", [20.0, 30.0])
+def test_separated_sections_depth_does_not_follow_the_speckle(speckle: float) -> None:
+    """Above speckle ~15 the speckle term of the auto threshold sets the detection level (0.4 of the peak at
+    speckle 30 instead of 0.2); centred at that level, the sections rose with the speckle (the echo decays
+    slower below the peak than above): -0.36 px in depth at speckle 30, which the worlds labs' calibrations
+    took as a depth offset growing with their speckle. Measured at the peak-fraction level, the depth's mean
+    error stays that of a clean frame."""
+    renderer = Renderer(params=RenderParams(style="bmode", speckle_mean=speckle, gain=0.9, seed=5))
+    rng = np.random.default_rng(2)
+    errors = []
+    for k in range(60):
+        c, a, d = rng.uniform([60.0, 80.0], [516.0, 688.0]), rng.uniform(0, math.pi), rng.uniform(25.0, 60.0)
+        u = np.array([math.sin(a), math.cos(a)])
+        truth = np.stack([c - 0.5 * d * u, c + 0.5 * d * u])
+        res = extract_points(renderer.render(truth, frame=k))
+        assert res.n_found == 2 and not res.fused
+        direct, flipped = res.points_px - truth, res.points_px[::-1] - truth
+        errors.append(direct if np.hypot(*direct.T).sum() < np.hypot(*flipped.T).sum() else flipped)
+    errors = np.concatenate(errors)
+    assert abs(errors[:, 0].mean()) < 0.1 and abs(errors[:, 1].mean()) < 0.05
+    assert np.percentile(np.hypot(*errors.T), 95) < 1.0
+
+
 # ---------------------------------------------------------------- labels through crossings and bounces
 
 

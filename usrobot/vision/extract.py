@@ -43,6 +43,12 @@ _RHO_START_PX = 0.3  # template fit: |P2 - P1| starts at least here (from ~0 it 
 _RHO_PRIOR_SIGMA_PX = 5.0  # template fit: weak prior of |P2 - P1| at the tracker's prediction (a hidden section)
 _Templates = tuple[SectionTemplate | None, SectionTemplate | None]
 _RING = np.ones((3, 3), np.uint8)
+#: A separated section's centre is measured at the peak-fraction level, this far around its blob (px), where
+#: detection needed a higher level to stay above the speckle (the echo below a section starts ~3 px beyond its
+#: blob); a centre that moves more than ``_CENTROID_MAX_SHIFT_PX`` reached something else (an echo, speckle)
+#: and is not used: the level's lift it corrects is under 0.4 px
+_CENTROID_GROW_PX = 2
+_CENTROID_MAX_SHIFT_PX = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -138,6 +144,8 @@ class _Region:
     origin: tuple[int, int]
     frame_shape: tuple[int, int]
     level: float
+    #: where separated sections' centres are measured (<= ``level``): the peak-fraction level of ``auto``
+    centroid_level: float
 
     def touches_cut_edge(self, blob: _Blob) -> bool:
         """The blob reaches an ROI edge that is not also an image edge (so it may be cut)."""
@@ -279,12 +287,20 @@ class PointExtractor:
             return None
         return r0, r1, c0, c1
 
-    def _threshold(self, region: np.ndarray, bin_img: np.ndarray) -> float:
-        """Binarize ``region`` into ``bin_img`` (0/1) and return the level used (pixels above it are on)."""
+    def _threshold(self, region: np.ndarray, bin_img: np.ndarray) -> tuple[float, float]:
+        """Binarize ``region`` into ``bin_img`` (0/1); the level used (pixels above it are on) and the level at
+        which separated sections' centres are measured.
+
+        ``auto``: the centre level is the peak-fraction term alone. Where the speckle term raised the detection
+        level (speckle means above ~15), a centroid at that level moved with the speckle: the sections' echo
+        decays slower below the peak than above, so a higher cut lifts the centroid (-0.36 px in depth at speckle
+        30, -0.05 at 10), which the calibration took as a depth offset (worlds labs: translation error along the
+        rows growing with the lab's speckle)."""
         p = self.params
         if p.threshold_mode == "otsu":
             level, _ = cv2.threshold(region, 0, 1, cv2.THRESH_BINARY | cv2.THRESH_OTSU, dst=bin_img)
-            return float(level)
+            return float(level), float(level)
+        centre = math.nan
         if p.threshold_mode == "fixed":
             level = float(p.threshold_level)
         else:
@@ -294,14 +310,11 @@ class PointExtractor:
             # median, 90th percentile, and the peak: the highest level with peak_rank_px pixels at or above it
             # (cum[peak - 1] <= n - rank < cum[peak]; counts are integers, hence the + 0.5)
             p50, p90, peak = np.searchsorted(cum, (0.5 * n, 0.9 * n, n - min(p.peak_rank_px, n) + 0.5)).tolist()
-            level = max(
-                p50 + p.threshold_peak_fraction * (peak - p50),
-                p50 + p.threshold_noise_k * (p90 - p50),
-                float(p.threshold_min_level),
-            )
-            level = float(min(math.floor(level), 255))
+            peak_term = max(p50 + p.threshold_peak_fraction * (peak - p50), float(p.threshold_min_level))
+            level = float(min(math.floor(max(peak_term, p50 + p.threshold_noise_k * (p90 - p50))), 255))
+            centre = float(min(math.floor(peak_term), 255))
         cv2.threshold(region, level, 1, cv2.THRESH_BINARY, dst=bin_img)
-        return level
+        return level, level if math.isnan(centre) else min(centre, level)
 
     def _extract(
         self,
@@ -316,7 +329,7 @@ class PointExtractor:
         h, w = sub.shape
         self._ensure(h * w)
         bin_img = self._bin[: h * w].reshape(h, w)
-        level = self._threshold(sub, bin_img)
+        level, centre_level = self._threshold(sub, bin_img)
         work = bin_img
         if self._kernel is not None:
             work = self._closed[: h * w].reshape(h, w)
@@ -330,7 +343,7 @@ class PointExtractor:
         if not blobs:
             note = f"{n_big} blob(s) above max_area_px" if n_big else "no blob of min_area_px"
             return self._empty(prev, info, "none", note)
-        region = _Region(sub, labels, work, (r0, c0), (image.shape[0], image.shape[1]), level)
+        region = _Region(sub, labels, work, (r0, c0), (image.shape[0], image.shape[1]), level, centre_level)
         return self._interpret(blobs, n_blobs, region, prev, info)
 
     def _components(
@@ -567,6 +580,8 @@ class PointExtractor:
             xy, wts, _ = self._pixels(b, region)
             total = wts.sum()
             center = (wts @ xy) / total if self.params.subpixel_edge > 0.0 else b.center
+            if self.params.subpixel_edge > 0.0 and region.centroid_level < region.level:
+                center = self._centre_at_peak_fraction(b, kept, region, center)
             var_r, var_c = (wts @ (xy - center) ** 2) / total
             centers.append(center)
             if var_r > 0.0 and var_c > 0.0:
@@ -575,6 +590,36 @@ class PointExtractor:
             value = sum(obs) / len(obs)
             learnt = value if not math.isfinite(learnt) else (1 - _ASPECT_EMA) * learnt + _ASPECT_EMA * value
         return np.array(centers), learnt
+
+    def _centre_at_peak_fraction(
+        self, blob: _Blob, kept: list[_Blob], region: _Region, center: np.ndarray
+    ) -> np.ndarray:
+        """The blob's centre of mass at ``region.centroid_level`` (ramp-weighted as in ``_pixels``): its part
+        above that level connected to it within ``_CENTROID_GROW_PX``; ``center`` (the detection level's) where
+        that part reaches another kept blob or moves the centre beyond ``_CENTROID_MAX_SHIFT_PX`` (it is then
+        not this section alone)."""
+        h, w = region.labels.shape
+        g = _CENTROID_GROW_PX
+        r0, r1 = max(blob.box[0] - g, 0), min(blob.box[1] + g, h)
+        c0, c1 = max(blob.box[2] - g, 0), min(blob.box[3] + g, w)
+        vals = region.image[r0:r1, c0:c1]
+        labels = region.labels[r0:r1, c0:c1]
+        own = labels == blob.label
+        peak = cv2.minMaxLoc(vals, own.view(np.uint8))[1]
+        ramp = self.params.subpixel_edge * max(peak - region.centroid_level, 1.0)
+        n, comp = cv2.connectedComponents((vals > region.centroid_level).view(np.uint8), connectivity=8)
+        part = np.isin(comp, np.unique(comp[own & (comp > 0)]))
+        others = [b.label for b in kept if b is not blob]
+        if n <= 1 or (others and np.isin(labels[part], others).any()):
+            return center
+        wts = (vals.astype(np.float32) - np.float32(region.centroid_level)) / np.float32(ramp) + np.float32(0.5)
+        np.clip(wts, 0.0, 1.0, out=wts)
+        wts *= cv2.dilate(part.view(np.uint8), _RING)
+        rows, cols = np.nonzero(wts)
+        wv = wts[rows, cols].astype(np.float64)
+        xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1, dtype=np.float64)
+        moved = (wv @ xy) / wv.sum()
+        return moved if float(np.hypot(*(moved - center))) <= _CENTROID_MAX_SHIFT_PX else center
 
     def _split_fused(
         self, blob: _Blob, region: _Region, prev: _Previous | None, aspect: float, info: dict, method: str
