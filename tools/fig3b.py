@@ -25,10 +25,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 from usrobot.sim.render import Renderer, RenderParams
@@ -185,7 +181,18 @@ def real_composite_sweep(
     return run_sweep(frames, [r + offset for r in refs], extract, chain)
 
 
+def _pyplot():
+    """matplotlib's pyplot on the Agg backend, imported only to plot (the tests import this module for its sweeps)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
 def _plot_bmode(path: str, results: dict, angles: list[float], render: RenderParams) -> None:
+    plt = _pyplot()
     fig, axes = plt.subplots(2, len(angles), figsize=(4.2 * len(angles), 7), squeeze=False)
     for j, angle in enumerate(angles):
         top, bottom = axes[0, j], axes[1, j]
@@ -247,6 +254,7 @@ def main_real(args: argparse.Namespace) -> int:
     angles = [float(a) for a in args.angles.split(",")]
     print(f"{len(recs)} crops x {len(angles)} directions; error the fusion adds (px), fused frames")
     print(f"{'variant':55s} {'median':>7s} {'p95':>7s} {'max':>7s} {'<=1 px':>7s} {'flips':>6s}")
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for name, (rev, chain) in BMODE_VARIANTS.items():
         sweeps = [real_composite_sweep(r, a, extractor(rev), chain) for r in recs for a in angles]
@@ -287,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     results = {
         name: sweep(model, args.radius_px, args.step_px, args.seed, args.angle_deg) for name, model in METHODS.items()
     }
+    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 5))
     true_d = next(iter(results.values()))[0]
     ax.plot(true_d, true_d, "k:", lw=1, label="truth")

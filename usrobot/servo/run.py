@@ -10,7 +10,6 @@ import numpy as np
 from usrobot.config import RunConfig
 from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.runtime import DeviceFactory, open_devices
-from usrobot.servo.plots import plot_servo
 from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask
 from usrobot.servo.telemetry import Telemetry
@@ -48,6 +47,8 @@ def run_servo_command(
         tel.close()
     (out_dir / "summary.json").write_text(json.dumps(result.summary(), indent=2) + "\n")
     if plots and result.iterations:
+        from usrobot.servo.plots import plot_servo  # matplotlib: imported only by a run that plots
+
         data = np.loadtxt(out_dir / "telemetry.csv", delimiter=",", skiprows=1, ndmin=2)
         plot_servo(data, out_dir, cfg.servo.target_px.as_array(), true_u, "")
     return result
