@@ -350,7 +350,7 @@ class CANopen402Robot(Robot):
         except Exception as exc:
             raise DriverError(f"canopen402: cannot open CAN interface {o.interface}:{o.channel}: {exc}") from exc
         net = c4.FrameNetwork(bus)
-        net.NOTIFIER_CYCLE = 0.05  # quick close: the notifier thread polls the bus at this period
+        net.NOTIFIER_CYCLE = 0.01  # quick close: the notifier thread polls the bus at this period
         handled = _Handled(bus)
         net.listeners += [_ErrorFrames(self._on_error_frame), handled]  # before connect: the notifier copies them
         net.connect()

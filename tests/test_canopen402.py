@@ -859,7 +859,7 @@ def test_the_strict_drive_refuses_what_demanding_hardware_refuses(rig) -> None:
     mode switch; the driver opens on it (before the fix it wrote bit 30 clear and disabled PDO 3/4: refused)."""
     r = rig(sim={"pdos": 2, "refuse_rtr_tpdo": True, "mode_switch_s": 0.05})
     net = canopen.Network(can.Bus(interface="virtual", channel=r.channel))
-    net.NOTIFIER_CYCLE = 0.05  # the test's own SDO client: its notifier stops in 50 ms, not python-canopen's 1 s
+    net.NOTIFIER_CYCLE = 0.01  # the test's own SDO client: its notifier stops in 10 ms, not python-canopen's 1 s
     net.connect()
     try:
         node = net.add_node(1, cia402.object_dictionary(1))

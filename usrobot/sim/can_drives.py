@@ -493,7 +493,7 @@ class SimulatedCiA402Drives:
     positions), so synthetic images follow the CAN arm. Faults are timed on ``clock`` from ``start()``.
     """
 
-    NOTIFIER_CYCLE_S = 0.05
+    NOTIFIER_CYCLE_S = 0.01
 
     def __init__(self, options: SimCanDrivesOptions, clock: Clock, world: World | None = None) -> None:
         self.options = options
