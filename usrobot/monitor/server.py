@@ -46,6 +46,8 @@ CLIENT_TIMEOUT_S = 10.0
 #: concurrent connections served; more are refused at once
 MAX_CLIENTS = 32
 HEARTBEAT_S = 2.0
+#: how often the serving loop looks at its stop flag: ``stop`` (the end of every run with a monitor) waits this long
+POLL_INTERVAL_S = 0.02
 RUN_FILE_TYPES = {
     ".html": "text/html; charset=utf-8",
     ".png": "image/png",
@@ -142,8 +144,10 @@ class MonitorHTTPServer(ThreadingHTTPServer):
         log.debug("monitor: request from %s failed", client_address, exc_info=True)
 
     def start(self) -> threading.Thread:
-        """Serve in a daemon thread."""
-        t = threading.Thread(target=self.serve_forever, kwargs={"poll_interval": 0.2}, name="monitor-http", daemon=True)
+        """Serve in a daemon thread (``stop`` returns within ``POLL_INTERVAL_S``: socketserver's shutdown waits
+        for the serving loop's next look at its flag)."""
+        t = threading.Thread(target=self.serve_forever, kwargs={"poll_interval": POLL_INTERVAL_S}, name="monitor-http",
+                             daemon=True)  # fmt: skip
         t.start()
         return t
 
