@@ -52,8 +52,10 @@ class URTiming:
     program_stop_decel: float = 3.0  #: deceleration (m/s^2, rad/s^2) when the program stops; assumed, not measured
 
 
-#: shortened timing for unit tests
-FAST = URTiming(script_start_s=0.05, kill_wait_s=0.02, disconnect_wait_s=0.0)
+#: shortened timing for unit tests: the script still starts a few control cycles after the upload (5 cycles, more
+#: than a non-real-time command's 2), so the order of events is the real one; a test about the gap between a kill
+#: or an upload and the running script (which the driver must notice) sets its own, longer ``script_start_s``
+FAST = URTiming(script_start_s=0.01, kill_wait_s=0.01, disconnect_wait_s=0.0)
 
 
 def _pose_matrix(pose: list[float] | np.ndarray) -> np.ndarray:
