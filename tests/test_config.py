@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from usrobot import registry
-from usrobot.config import MAX_CONFIG_BYTES, load_config, parse_config, read_yaml
+from usrobot.config import MAX_CONFIG_BYTES, MAX_YAML_DEPTH, load_config, parse_config, read_yaml
 from usrobot.interfaces import ConfigError
 from usrobot.sim.robot import SimRobot
 from usrobot.sim.synthetic import SyntheticImageSource
@@ -270,6 +270,21 @@ def test_read_yaml_returns_the_mapping(tmp_path: Path) -> None:
 def test_huge_integer_is_a_config_error(tmp_path: Path) -> None:
     """PyYAML raises a bare ValueError on integers above Python's 4300-digit limit; that is still bad input."""
     refused(write(tmp_path, MINIMAL + "probe: {image_size_px: {rows: 1" + "0" * 5000 + "}}\n"))
+
+
+@pytest.mark.parametrize("style", ["flow", "block"])
+def test_nesting_deeper_than_the_limit_is_refused_at_the_limit(tmp_path: Path, style: str) -> None:
+    """``MAX_YAML_DEPTH`` nodes from the root to the leaf load; one more is refused (in flow style before the scanner
+    reads the rest of the line: a file nested 1000 deep is refused in milliseconds, tests/data/bad_configs)."""
+
+    def nested(levels: int) -> str:  # the root mapping, then ``levels`` sequences, then the scalar leaf
+        if style == "flow":
+            return "x: " + "[" * levels + "1" + "]" * levels + "\n"
+        return "x:\n" + "".join("  " * i + "-\n" for i in range(1, levels)) + "  " * levels + "- 1\n"
+
+    assert read_yaml(write(tmp_path, nested(MAX_YAML_DEPTH - 2)))["x"] is not None
+    err = refused(write(tmp_path, nested(MAX_YAML_DEPTH - 1)))
+    assert err.key_path == "" and err.reason == "YAML nested too deeply"
 
 
 def test_duplicate_keys_are_refused(tmp_path: Path) -> None:

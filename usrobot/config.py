@@ -18,6 +18,10 @@ from usrobot.motion import StringMotion, SweepConfig
 from usrobot.spatial import PAPER_ROUGH, PixelRC, SpatialCalibration
 
 MAX_CONFIG_BYTES = 1 << 20
+#: deepest nesting of YAML nodes in a config (the root mapping is 1, a value in a section 3; ours reach 5): deeper is
+#: refused as soon as the parser gets there. PyYAML's scanner costs time quadratic in the flow depth (0.6 s for a
+#: file nested 500 deep, where Python's recursion limit used to stop it, at a depth set by the caller's stack)
+MAX_YAML_DEPTH = 100
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
@@ -477,7 +481,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(where, f"YAML syntax error: {problem}", f) from None
     except yaml.YAMLError as exc:
         raise ConfigError("", f"YAML error: {str(exc).splitlines()[0]}", f) from None
-    except RecursionError:
+    except (RecursionError, _NestedTooDeeply):
         raise ConfigError("", "YAML nested too deeply", f) from None
     if data is None:
         raise ConfigError("", "empty config", f)
@@ -522,8 +526,31 @@ def _non_finite(node: Any, path: str, seen: set[int]) -> str | None:
     return None
 
 
+class _NestedTooDeeply(Exception):
+    """A YAML node deeper than ``MAX_YAML_DEPTH``."""
+
+
 class _StrictLoader(yaml.SafeLoader):
-    """SafeLoader that refuses duplicate keys and reports absurd integers at their line."""
+    """SafeLoader that refuses duplicate keys, nesting deeper than ``MAX_YAML_DEPTH`` and reports absurd integers
+    at their line."""
+
+    _depth = 0
+
+    def compose_node(self, parent, index):  # type: ignore[override]
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise _NestedTooDeeply
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def fetch_flow_collection_start(self, token_class):  # type: ignore[override]
+        """The scanner reads ahead of the composer through a line of ``[[[[`` (each could start a key), at a cost
+        per token growing with the depth: refused here already."""
+        if self.flow_level >= MAX_YAML_DEPTH:
+            raise _NestedTooDeeply
+        super().fetch_flow_collection_start(token_class)
 
     def construct_mapping(self, node, deep=False):  # type: ignore[override]
         keys = set()
