@@ -456,4 +456,8 @@ def test_property_recovers_random_calibrations(
     T, px, point = make_poses(rng, cal, n, tilt_deg=tilt_deg)
     result = solve_point_phantom(T, px, CENTER, PAPER_ROUGH)
     assert_exact(result, cal, point)
-    assert result.warnings == []
+    # noise-free samples: nothing to warn about but the pose set itself; 8 random poses tilted up to 15 deg are
+    # weak now and then (condition > 100 in 1 of 300 draws), and then, only then, it says so
+    weak = [w for w in result.warnings if w.startswith("weak pose set")]
+    assert len(weak) == len(result.warnings)
+    assert bool(weak) == (result.condition_number > solver_mod.COND_WARN)
