@@ -55,21 +55,27 @@ def test_fig3b_bmode_sweep_fails_as_the_loop_chained_it(fig3b) -> None:
     assert s.errors[s.fused].max() > 3.0 and s.measured[-1] > 5.0
 
 
-@pytest.mark.parametrize("speckle", [0.0, 12.0])
-def test_separated_bmode_sections_statistics(speckle: float) -> None:
-    """The full calibrated look (texture, an echo at the threshold level): small bias, bounded spread."""
-    renderer = Renderer(params=RenderParams(style="bmode", speckle_mean=speckle, seed=5))
+def _separated_errors(render: RenderParams, frames: int, apart_px: tuple[float, float]) -> np.ndarray:
+    """(2 x frames, 2) errors of two separated sections (random place, direction and distance ``apart_px``),
+    each frame's points matched to the truth in the better order."""
+    renderer = Renderer(params=render)
     rng = np.random.default_rng(2)
     errors = []
-    for k in range(40):
-        c, a, d = rng.uniform([60.0, 80.0], [516.0, 688.0]), rng.uniform(0, math.pi), rng.uniform(40.0, 90.0)
+    for k in range(frames):
+        c, a, d = rng.uniform([60.0, 80.0], [516.0, 688.0]), rng.uniform(0, math.pi), rng.uniform(*apart_px)
         u = np.array([math.sin(a), math.cos(a)])
         truth = np.stack([c - 0.5 * d * u, c + 0.5 * d * u])
         res = extract_points(renderer.render(truth, frame=k))
         assert res.n_found == 2 and not res.fused
         direct, flipped = res.points_px - truth, res.points_px[::-1] - truth
         errors.append(direct if np.hypot(*direct.T).sum() < np.hypot(*flipped.T).sum() else flipped)
-    errors = np.concatenate(errors)
+    return np.concatenate(errors)
+
+
+@pytest.mark.parametrize("speckle", [0.0, 12.0])
+def test_separated_bmode_sections_statistics(speckle: float) -> None:
+    """The full calibrated look (texture, an echo at the threshold level): small bias, bounded spread."""
+    errors = _separated_errors(RenderParams(style="bmode", speckle_mean=speckle, seed=5), 40, (40.0, 90.0))
     assert np.abs(errors.mean(axis=0)).max() < 0.1
     norms = np.hypot(*errors.T)
     assert np.percentile(norms, 95) < 0.7 and norms.max() < 1.0
@@ -82,18 +88,7 @@ def test_separated_sections_depth_does_not_follow_the_speckle(speckle: float) ->
     slower below the peak than above): -0.36 px in depth at speckle 30, which the worlds labs' calibrations
     took as a depth offset growing with their speckle. Measured at the peak-fraction level, the depth's mean
     error stays that of a clean frame."""
-    renderer = Renderer(params=RenderParams(style="bmode", speckle_mean=speckle, gain=0.9, seed=5))
-    rng = np.random.default_rng(2)
-    errors = []
-    for k in range(60):
-        c, a, d = rng.uniform([60.0, 80.0], [516.0, 688.0]), rng.uniform(0, math.pi), rng.uniform(25.0, 60.0)
-        u = np.array([math.sin(a), math.cos(a)])
-        truth = np.stack([c - 0.5 * d * u, c + 0.5 * d * u])
-        res = extract_points(renderer.render(truth, frame=k))
-        assert res.n_found == 2 and not res.fused
-        direct, flipped = res.points_px - truth, res.points_px[::-1] - truth
-        errors.append(direct if np.hypot(*direct.T).sum() < np.hypot(*flipped.T).sum() else flipped)
-    errors = np.concatenate(errors)
+    errors = _separated_errors(RenderParams(style="bmode", speckle_mean=speckle, gain=0.9, seed=5), 60, (25.0, 60.0))
     assert abs(errors[:, 0].mean()) < 0.1 and abs(errors[:, 1].mean()) < 0.05
     assert np.percentile(np.hypot(*errors.T), 95) < 1.0
 
