@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 from array import array
+from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -126,7 +128,8 @@ class ConvergenceHold:
         self.converged_at: float | None = None
         self.held_px: list[np.ndarray] = []
         self.held_T: list[np.ndarray] = []
-        self._errors: list[np.ndarray] = []  # the frames in tolerance in a row: each section's error (px)
+        #: the last ``in_tol_frames`` frames in tolerance: each section's error (px)
+        self._errors: deque[np.ndarray] = deque(maxlen=in_tol_frames)
         self._held_errors: list[np.ndarray] = []
 
     def update(
@@ -146,7 +149,7 @@ class ConvergenceHold:
             return None
         self.in_tol += 1
         d = np.zeros((2, 2)) if d_px is None else np.asarray(d_px, dtype=float)
-        self._errors = [*self._errors[-(self.in_tol_frames - 1) :], d] if self.in_tol_frames > 1 else [d]
+        self._errors.append(d)
         if self.in_tol >= self.in_tol_frames and self.converged_at is None and self._mean_ok(self._errors):
             self.converged_at = t_s
             if self.hold_samples <= 0:
@@ -161,11 +164,11 @@ class ConvergenceHold:
                 del self.held_px[0], self.held_T[0], self._held_errors[0]  # slide the held window
         return None
 
-    def _mean_ok(self, errors: list[np.ndarray]) -> bool:
+    def _mean_ok(self, errors: Iterable[np.ndarray]) -> bool:
         """Each section's mean error over ``errors`` within ``tolerance_px`` (always so with equal tolerances)."""
         if self.frame_tolerance_px <= self.tolerance_px:
             return True
-        return float(np.max(np.linalg.norm(np.mean(errors, axis=0), axis=1))) <= self.tolerance_px
+        return float(np.max(np.linalg.norm(np.mean(list(errors), axis=0), axis=1))) <= self.tolerance_px
 
     def fill(self, result: ServoResult) -> None:
         """The held sample (mean pixel, its spread, mean pose) into ``result``, if frames were held."""

@@ -300,9 +300,8 @@ class PointExtractor:
         if p.threshold_mode == "otsu":
             level, _ = cv2.threshold(region, 0, 1, cv2.THRESH_BINARY | cv2.THRESH_OTSU, dst=bin_img)
             return float(level), float(level)
-        centre = math.nan
         if p.threshold_mode == "fixed":
-            level = float(p.threshold_level)
+            level = centre = float(p.threshold_level)
         else:
             hist = cv2.calcHist([region], [0], None, [256], [0, 256]).ravel()
             cum = np.cumsum(hist)
@@ -314,7 +313,7 @@ class PointExtractor:
             level = float(min(math.floor(max(peak_term, p50 + p.threshold_noise_k * (p90 - p50))), 255))
             centre = float(min(math.floor(peak_term), 255))
         cv2.threshold(region, level, 1, cv2.THRESH_BINARY, dst=bin_img)
-        return level, level if math.isnan(centre) else min(centre, level)
+        return level, min(centre, level)
 
     def _extract(
         self,
