@@ -557,20 +557,25 @@ class PointExtractor:
         mask = region.labels[r0:r1, c0:c1] == blob.label
         if grow:
             vals = region.image[r0:r1, c0:c1]
-            mask8 = mask.view(np.uint8)
-            peak = cv2.minMaxLoc(vals, mask8)[1]
-            ramp = self.params.subpixel_edge * max(peak - region.level, 1.0)
-            wts = vals.astype(np.float32)  # in place from here: 0.5 + (vals - level) / ramp, clipped to [0, 1]
-            wts -= region.level
-            wts /= ramp
-            wts += 0.5
-            np.clip(wts, 0.0, 1.0, out=wts)
-            wts *= cv2.dilate(mask8, _RING)
+            peak = cv2.minMaxLoc(vals, mask.view(np.uint8))[1]
+            wts = self._ramp(vals, mask, region.level, peak)
         else:
             wts = mask.astype(np.float32)
         rows, cols = np.nonzero(wts)
         xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1, dtype=np.float64)
         return xy, wts[rows, cols].astype(np.float64), mask[rows, cols]
+
+    def _ramp(self, vals: np.ndarray, mask: np.ndarray, level: float, peak: float) -> np.ndarray:
+        """Sub-pixel weights of ``mask`` grown by one pixel: ``0.5 + (vals - level) / ramp`` clipped to [0, 1],
+        the ramp ``subpixel_edge`` times the blob's height above the level."""
+        ramp = self.params.subpixel_edge * max(peak - level, 1.0)
+        wts = vals.astype(np.float32)  # in place from here
+        wts -= level
+        wts /= ramp
+        wts += 0.5
+        np.clip(wts, 0.0, 1.0, out=wts)
+        wts *= cv2.dilate(mask.view(np.uint8), _RING)
+        return wts
 
     def _centers(self, kept: list[_Blob], region: _Region, learnt: float) -> tuple[np.ndarray, float]:
         """Centers of mass of separated sections, and the learnt section aspect updated from their shape."""
@@ -604,16 +609,12 @@ class PointExtractor:
         vals = region.image[r0:r1, c0:c1]
         labels = region.labels[r0:r1, c0:c1]
         own = labels == blob.label
-        peak = cv2.minMaxLoc(vals, own.view(np.uint8))[1]
-        ramp = self.params.subpixel_edge * max(peak - region.centroid_level, 1.0)
         n, comp = cv2.connectedComponents((vals > region.centroid_level).view(np.uint8), connectivity=8)
         part = np.isin(comp, np.unique(comp[own & (comp > 0)]))
         others = [b.label for b in kept if b is not blob]
         if n <= 1 or (others and np.isin(labels[part], others).any()):
             return center
-        wts = (vals.astype(np.float32) - np.float32(region.centroid_level)) / np.float32(ramp) + np.float32(0.5)
-        np.clip(wts, 0.0, 1.0, out=wts)
-        wts *= cv2.dilate(part.view(np.uint8), _RING)
+        wts = self._ramp(vals, part, region.centroid_level, cv2.minMaxLoc(vals, own.view(np.uint8))[1])
         rows, cols = np.nonzero(wts)
         wv = wts[rows, cols].astype(np.float64)
         xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1, dtype=np.float64)
