@@ -7,8 +7,11 @@ its own package's ``pyproject.toml`` without touching usrobot.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cache
 from importlib.metadata import EntryPoint, entry_points
+from typing import Any
 
 from usrobot.interfaces import ConfigError, Driver, WorldPlugin
 
@@ -41,8 +44,14 @@ class DriverInfo:
 
 def available(kind: str) -> dict[str, DriverInfo]:
     """Registered drivers of one kind (``robot``, ``image_source``, ``enable_switch``, ``world``), by name."""
-    group = GROUPS[kind]
-    return {ep.name: DriverInfo(kind, ep.name, ep) for ep in entry_points(group=group)}
+    return {ep.name: DriverInfo(kind, ep.name, ep) for ep in _registered(entry_points, GROUPS[kind])}
+
+
+@cache
+def _registered(lookup: Callable[..., Any], group: str) -> tuple[EntryPoint, ...]:
+    """The entry points of a group, read once per process: the lookup scans every installed distribution
+    (~2 ms), and a config load asks several times. Keyed by the lookup too, so a replaced one is asked afresh."""
+    return tuple(lookup(group=group))
 
 
 def resolve(kind: str, name: str, key_path: str) -> type:
