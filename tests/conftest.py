@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import ast
 import signal
 import sys
+from functools import cache
 from pathlib import Path
 
 import pytest
@@ -21,6 +23,13 @@ SHARED = REPO.parent / "shared"
 # prepended: the checkout's usrobot/ has no drivers/ (setuptools maps it in), so it must not shadow the installed one
 if str(REPO) not in sys.path:
     sys.path.append(str(REPO))
+
+
+@cache
+def parsed_source(path: Path) -> ast.Module:
+    """The syntax tree of a source file, parsed once per test process: the architecture checks (import rules,
+    only the guard commands a driver) each read the whole checkout, much of it the same files."""
+    return ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
 
 
 @pytest.fixture

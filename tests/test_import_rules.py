@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from conftest import parsed_source
 
 REPO = Path(__file__).resolve().parents[1]
 SIM, DRIVERS = "usrobot.sim", "usrobot.drivers"
@@ -33,11 +34,11 @@ def _module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-def imported_names(source: str, module: str, is_package: bool = False) -> Iterator[tuple[int, str]]:
-    """``(line, absolute module name)`` of every import in ``source`` (the code of ``module``); for ``from a
+def imported_names(tree: ast.Module, module: str, is_package: bool = False) -> Iterator[tuple[int, str]]:
+    """``(line, absolute module name)`` of every import in ``tree`` (the code of ``module``); for ``from a
     import b`` both ``a`` and ``a.b`` (``b`` may be a submodule)."""
     package = module if is_package else module.rpartition(".")[0]
-    for node in ast.walk(ast.parse(source)):
+    for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
                 yield node.lineno, alias.name
@@ -66,7 +67,7 @@ def violations(files: list[Path], forbidden: str) -> list[str]:
     out = []
     for path in files:
         module = _module_name(path)
-        for line, name in imported_names(path.read_text(), module, path.name == "__init__.py"):
+        for line, name in imported_names(parsed_source(path), module, path.name == "__init__.py"):
             if _is(name, forbidden):
                 out.append(f"{path.relative_to(REPO)}:{line}: {name}")
     return sorted(set(out))
@@ -117,7 +118,7 @@ def test_the_core_does_not_import_a_driver() -> None:
 )
 def test_every_form_of_import_is_caught(source: str, module: str) -> None:
     """The checker sees each way of writing the import (so the rules above can fail)."""
-    names = [name for _, name in imported_names(source, module)]
+    names = [name for _, name in imported_names(ast.parse(source), module)]
     assert any(_is(n, SIM) for n in names), names
 
 
@@ -126,7 +127,7 @@ def test_every_form_of_import_is_caught(source: str, module: str) -> None:
     ["import usrobot.simulation\n", "from usrobot.spatial import PoseModel\n", "from usrobot import interfaces\n"],
 )
 def test_look_alike_names_are_not_the_simulator(source: str) -> None:
-    assert not any(_is(n, SIM) for _, n in imported_names(source, "usrobot.runtime"))
+    assert not any(_is(n, SIM) for _, n in imported_names(ast.parse(source), "usrobot.runtime"))
 
 
 def test_a_file_with_a_forbidden_import_is_reported(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import REPO, apply_edits
+from conftest import REPO, apply_edits, parsed_source
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -373,7 +373,7 @@ GUARD = Path("usrobot/safety.py")
 def _send_velocity_uses(path: Path) -> list[tuple[int, str]]:
     """Every use of ``X.send_velocity`` (or ``getattr(X, "send_velocity")``) outside a method that is itself
     named ``send_velocity`` (a driver wrapper forwarding the call one layer down, under the guard)."""
-    tree = ast.parse(path.read_text(encoding="utf-8"))
+    tree = parsed_source(path)
     hits: list[tuple[int, str]] = []
 
     def visit(node: ast.AST, in_forwarder: bool) -> None:
