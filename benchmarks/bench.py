@@ -22,6 +22,7 @@ it lives in the checkout, not in the installed package; ``usrobot bench`` and ``
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -343,15 +344,39 @@ def bench_convergence(paths: dict[str, Path], timeout_s: float | None = None) ->
     return rows
 
 
+class CollectorPauses:
+    """Every pause of the cyclic garbage collector (it stops all Python threads: drivers' cycles, watchdogs)."""
+
+    def __init__(self) -> None:
+        self.pauses: list[tuple[int, float]] = []  # (generation, s)
+        self._t0 = 0.0
+
+    def __call__(self, phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.pauses.append((info["generation"], time.perf_counter() - self._t0))
+
+    def summary(self) -> dict[str, Any]:
+        young = [s for g, s in self.pauses if g < 2]
+        full = [s for g, s in self.pauses if g == 2]
+        return {"gc_full_collections": len(full), "gc_full_max_ms": max(full, default=0.0) * 1e3,
+                "gc_young_collections": len(young), "gc_young_max_ms": max(young, default=0.0) * 1e3}  # fmt: skip
+
+
 def campaign_child(cfg_path: str, out_dir: str, result_path: str) -> int:
-    """Subprocess body of ``bench_campaign``: run the campaign, write wall time and own peak RSS as JSON."""
+    """Subprocess body of ``bench_campaign``: run the campaign, write wall time, own peak RSS and the collector's
+    pauses (all of the campaign but its config load runs with the devices open) as JSON."""
     rss0 = rss_mb()
     cfg = load_config(cfg_path)
+    pauses = CollectorPauses()
+    gc.callbacks.append(pauses)
     t0 = time.perf_counter()
     code = EXIT_CODES[run_campaign(cfg, Path(out_dir), progress=False).outcome]
     wall = time.perf_counter() - t0
+    gc.callbacks.remove(pauses)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
-    info = {"exit_code": code, "wall_s": wall, "rss_after_imports_mb": rss0, "peak_rss_mb": peak}
+    info = {"exit_code": code, "wall_s": wall, "rss_after_imports_mb": rss0, "peak_rss_mb": peak, **pauses.summary()}
     Path(result_path).write_text(json.dumps(info) + "\n")
     return code
 
@@ -415,6 +440,7 @@ def bench_campaign(cfg_path: Path, tmp: Path, timeout_s: float = 3600.0) -> dict
         "trusted": (summary.get("calibration") or {}).get("trusted"),
         "peak_rss_mb": child.get("peak_rss_mb", resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024),
         "rss_after_imports_mb": child.get("rss_after_imports_mb"),
+        **{k: v for k, v in child.items() if k.startswith("gc_")},
         "stderr_tail": stderr_tail if proc.returncode else [],
     }
 
@@ -600,6 +626,12 @@ def report(res: dict[str, Any]) -> str:
                 f"  peak RSS {_f(camp['peak_rss_mb'], '.0f')} MB "
                 f"(after imports {_f(camp['rss_after_imports_mb'], '.0f')} MB)",
             ]
+            if "gc_full_collections" in camp:
+                lines.append(
+                    f"  garbage collector pauses (every thread stopped): {camp['gc_full_collections']} full, longest "
+                    f"{camp['gc_full_max_ms']:.0f} ms; {camp['gc_young_collections']} young, longest "
+                    f"{camp['gc_young_max_ms']:.1f} ms"
+                )
             lines += [f"  stderr: {ln}" for ln in camp["stderr_tail"]]
     sol = res.get("solver")
     if sol:

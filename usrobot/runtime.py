@@ -8,8 +8,10 @@ stored with the robot pose at grab time (``usrobot.recording``), for replay by t
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
+import threading
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
@@ -100,6 +102,38 @@ def _logged(what: str, call: Callable[[], object]) -> Callable[[], None]:
     return run
 
 
+#: the oldest generation's threshold while devices run: never reached (a count of young collections)
+NO_FULL_COLLECTION = 2**31 - 1
+_collector_lock = threading.Lock()
+_collector_users = 0
+_collector_threshold: tuple[int, int, int] = gc.get_threshold()
+
+
+@contextlib.contextmanager
+def no_full_collections() -> Iterator[None]:
+    """No full collection of the cyclic garbage collector inside (nestable; the young generations still run).
+
+    A full collection stops every Python thread while it walks each tracked object: in a campaign 230-500 ms on
+    the 2-core machine (4-5 times per run, with numpy, scipy, canopen, numba and matplotlib loaded), longer than a
+    CANopen drive's master heartbeat timeout (100 ms: every drive quick-stops), the guard's command watchdog and
+    hundreds of control periods, at random times. The young collections walk only recent objects (at most ~12 ms
+    measured). What a run leaves in reference cycles is little (16-30k objects in a whole campaign, most of them
+    the report's figures) and is collected after the devices close, by the next full collection."""
+    global _collector_users, _collector_threshold
+    with _collector_lock:
+        if _collector_users == 0:
+            _collector_threshold = gc.get_threshold()
+            gc.set_threshold(*_collector_threshold[:2], NO_FULL_COLLECTION)
+        _collector_users += 1
+    try:
+        yield
+    finally:
+        with _collector_lock:
+            _collector_users -= 1
+            if _collector_users == 0:
+                gc.set_threshold(*_collector_threshold)
+
+
 @contextlib.contextmanager
 def open_devices(
     cfg: RunConfig, context: DriverContext | None = None, wrap: DriverWrap | None = None
@@ -109,6 +143,7 @@ def open_devices(
     ctx = context or make_context(cfg)
     specs = cfg.drivers
     with contextlib.ExitStack() as stack:
+        stack.enter_context(no_full_collections())
         if context is None:  # what the simulated world started (e.g. drives on a virtual bus) stops last
             stack.callback(_logged("closing the run's context", ctx.close))
         robot = specs["robot"].cls(specs["robot"].options, ctx)
