@@ -139,8 +139,7 @@ class _Region:
     """The searched part of the frame with its labels and threshold."""
 
     image: np.ndarray
-    labels: np.ndarray
-    binary: np.ndarray  # the closed threshold mask the labels come from (0/1)
+    labels: np.ndarray  # 0 away from the foreground's box, where nothing is labelled
     origin: tuple[int, int]
     frame_shape: tuple[int, int]
     level: float
@@ -246,15 +245,36 @@ class PointExtractor:
         k = p.close_kernel_px
         self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k > 1 else None
         self._criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, p.kmeans_max_iter, p.kmeans_eps_px)
+        # the closing of a mask reaches at most this far beyond the mask's box (dilation, then erosion)
+        self._close_pad = k + 2 if self._kernel is not None else 0
         self._capacity = 0
+        self._dirty: tuple[int, int, int, int, int, int] | None = None  # labels written last: (h, w, box)
         self._ensure(576 * 768)
 
     def _ensure(self, n: int) -> None:
         if n > self._capacity:
             self._bin = np.empty(n, np.uint8)
             self._closed = np.empty(n, np.uint8)
-            self._labels = np.empty(n, np.int32)
+            self._labels = np.zeros(n, np.int32)  # kept 0 outside the box last labelled (``_dirty``)
+            self._dirty = None
             self._capacity = n
+
+    def _labels_view(self, h: int, w: int) -> np.ndarray:
+        """The (h, w) label buffer, all 0: the box the previous frame labelled is cleared (not the whole frame)."""
+        if self._dirty is not None:
+            dh, dw, r0, r1, c0, c1 = self._dirty
+            self._labels[: dh * dw].reshape(dh, dw)[r0:r1, c0:c1] = 0
+            self._dirty = None
+        return self._labels[: h * w].reshape(h, w)
+
+    def _foreground_box(self, nz: np.ndarray, h: int, w: int) -> tuple[int, int, int, int]:
+        """Box (row0, row1, col0, col1) of a (h, w) mask's nonzero pixels ``nz`` (x, y) grown by what the closing
+        can add, its start on even rows and columns: labelling that box gives the labels of the whole mask
+        (OpenCV's 8-connected labelling scans 2 x 2 blocks and numbers the components in that scan order)."""
+        x, y, bw, bh = cv2.boundingRect(nz)
+        pad = self._close_pad
+        r0, c0 = max(y - pad, 0), max(x - pad, 0)
+        return r0 - r0 % 2, min(y + bh + pad, h), c0 - c0 % 2, min(x + bw + pad, w)
 
     def __call__(
         self,
@@ -329,37 +349,49 @@ class PointExtractor:
         self._ensure(h * w)
         bin_img = self._bin[: h * w].reshape(h, w)
         level, centre_level = self._threshold(sub, bin_img)
-        work = bin_img
-        if self._kernel is not None:
-            work = self._closed[: h * w].reshape(h, w)
-            cv2.morphologyEx(bin_img, cv2.MORPH_CLOSE, self._kernel, dst=work)
         info: dict = {"threshold": level, "roi": (r0, r1, c0, c1), "full_frame_retry": retry}
-        if cv2.countNonZero(work) > p.max_foreground_fraction * h * w:
-            return self._empty(prev, info, "rejected", "too many pixels above threshold (noise or saturation)")
-        labels = self._labels[: h * w].reshape(h, w)
-        blobs, n_blobs, n_big = self._components(work, labels, (r0, c0))
+        nz = cv2.findNonZero(bin_img)
+        labels = self._labels_view(h, w)
+        if nz is None:  # nothing above the threshold (nor after the closing)
+            blobs, n_blobs, n_big = [], 0, 0
+        else:
+            # the closing and the labelling need only the box of the foreground (a few percent of a frame)
+            b0, b1, b2, b3 = box = self._foreground_box(nz, h, w)
+            work = bin_img[b0:b1, b2:b3]
+            if self._kernel is not None:
+                closed = self._closed[: (b1 - b0) * (b3 - b2)].reshape(b1 - b0, b3 - b2)
+                work = cv2.morphologyEx(work, cv2.MORPH_CLOSE, self._kernel, dst=closed)
+            if cv2.countNonZero(work) > p.max_foreground_fraction * h * w:
+                return self._empty(prev, info, "rejected", "too many pixels above threshold (noise or saturation)")
+            self._dirty = (h, w, *box)
+            blobs, n_blobs, n_big = self._components(work, labels, box, (r0, c0))
         info["n_blobs"] = n_blobs
         if not blobs:
             note = f"{n_big} blob(s) above max_area_px" if n_big else "no blob of min_area_px"
             return self._empty(prev, info, "none", note)
-        region = _Region(sub, labels, work, (r0, c0), (image.shape[0], image.shape[1]), level, centre_level)
+        region = _Region(sub, labels, (r0, c0), (image.shape[0], image.shape[1]), level, centre_level)
         return self._interpret(blobs, n_blobs, region, prev, info)
 
     def _components(
-        self, work: np.ndarray, labels: np.ndarray, origin: tuple[int, int]
+        self, work: np.ndarray, labels: np.ndarray, box: tuple[int, int, int, int], origin: tuple[int, int]
     ) -> tuple[list[_Blob], int, int]:
-        """Label ``work`` and return the two largest blobs within the area limits, their count, and the
-        number of too-large blobs.
+        """Label ``work`` (the mask's ``box`` of the region, which holds all of its foreground) into ``labels``
+        (the region's) and return the two largest blobs within the area limits, their count, and the number
+        of too-large blobs.
 
-        Same labels and statistics as ``cv2.connectedComponentsWithStats``, but the statistics are
-        gathered from the (few) foreground pixels only, which is several times faster on full frames.
+        Same labels and statistics as ``cv2.connectedComponentsWithStats`` on the whole region, but the
+        statistics are gathered from the (few) foreground pixels only, which is several times faster.
         """
         p = self.params
-        n, _ = cv2.connectedComponents(work, labels=labels, connectivity=p.connectivity, ltype=cv2.CV_32S)
+        b0, b1, b2, b3 = box
+        n, _ = cv2.connectedComponents(
+            work, labels=labels[b0:b1, b2:b3], connectivity=p.connectivity, ltype=cv2.CV_32S
+        )
         nz = cv2.findNonZero(work)
         if n < 2 or nz is None:
             return [], 0, 0
         nz = nz.reshape(-1, 2)  # (x=col, y=row); OpenCV 4 adds a middle axis of 1
+        nz += (b2, b0)  # region coordinates
         lab = labels[nz[:, 1], nz[:, 0]]
         areas = np.bincount(lab, minlength=n)
         areas[0] = 0
