@@ -377,23 +377,16 @@ class PointExtractor:
     ) -> tuple[list[_Blob], int, int]:
         """Label ``work`` (the mask's ``box`` of the region, which holds all of its foreground) into ``labels``
         (the region's) and return the two largest blobs within the area limits, their count, and the number
-        of too-large blobs.
-
-        Same labels and statistics as ``cv2.connectedComponentsWithStats`` on the whole region, but the
-        statistics are gathered from the (few) foreground pixels only, which is several times faster.
-        """
+        of too-large blobs: the labels and statistics of ``cv2.connectedComponentsWithStats`` on the whole
+        region, at the cost of the box."""
         p = self.params
         b0, b1, b2, b3 = box
-        n, _ = cv2.connectedComponents(
+        n, _, stats, centroids = cv2.connectedComponentsWithStats(
             work, labels=labels[b0:b1, b2:b3], connectivity=p.connectivity, ltype=cv2.CV_32S
         )
-        nz = cv2.findNonZero(work)
-        if n < 2 or nz is None:
+        if n < 2:
             return [], 0, 0
-        nz = nz.reshape(-1, 2)  # (x=col, y=row); OpenCV 4 adds a middle axis of 1
-        nz += (b2, b0)  # region coordinates
-        lab = labels[nz[:, 1], nz[:, 0]]
-        areas = np.bincount(lab, minlength=n)
+        areas = stats[:, cv2.CC_STAT_AREA].copy()
         areas[0] = 0
         ok = (areas >= p.min_area_px) & (areas <= p.max_area_px)
         n_blobs, n_big = int(np.count_nonzero(ok)), int(np.count_nonzero(areas > p.max_area_px))
@@ -401,11 +394,13 @@ class PointExtractor:
         top = top[np.argsort(-areas[top], kind="stable")[:2]]
         blobs = []
         for i in top.tolist():
-            xy = nz[lab == i]
-            x, y, w, h = cv2.boundingRect(xy)
-            mean_c, mean_r = xy.mean(axis=0).tolist()
+            x, y, w, h, area = stats[i].tolist()
+            # OpenCV's centroid is the box coordinates' (integer) sum / area: the sum back, exactly, then the
+            # mean of the region coordinates as the pixels' own (x + b2) would give it
+            sum_c, sum_r = (round(v * area) for v in centroids[i].tolist())
+            mean_c, mean_r = (sum_c + area * b2) / area, (sum_r + area * b0) / area
             center = np.array([mean_r + origin[0], mean_c + origin[1]])
-            blobs.append(_Blob(i, int(areas[i]), center, (y, y + h, x, x + w)))
+            blobs.append(_Blob(i, area, center, (y + b0, y + b0 + h, x + b2, x + b2 + w)))
         return blobs, n_blobs, n_big
 
     @staticmethod
