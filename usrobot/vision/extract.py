@@ -159,6 +159,20 @@ class _Region:
         )
 
 
+def _frame_coords(rows: np.ndarray, cols: np.ndarray, row0: int, col0: int) -> np.ndarray:
+    """(N, 2) float64 frame coordinates (row, col) of window pixels ``rows``, ``cols`` at offset (row0, col0)."""
+    xy = np.empty((rows.size, 2))
+    np.add(rows, row0, out=xy[:, 0])
+    np.add(cols, col0, out=xy[:, 1])
+    return xy
+
+
+def _clip01(wts: np.ndarray) -> None:
+    """``np.clip(wts, 0, 1)`` in place, without its per-call overhead (no NaN here: the same values)."""
+    np.maximum(wts, 0.0, out=wts)
+    np.minimum(wts, 1.0, out=wts)
+
+
 def _gap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> int:
     """Pixels between two boxes (row0, row1, col0, col1) along the axis they are apart on; 0 if they overlap."""
     return max(b[0] - a[1], a[0] - b[1], b[2] - a[3], a[2] - b[3], 0)
@@ -589,7 +603,7 @@ class PointExtractor:
         else:
             wts = mask.astype(np.float32)
         rows, cols = np.nonzero(wts)
-        xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1, dtype=np.float64)
+        xy = _frame_coords(rows, cols, r0 + region.origin[0], c0 + region.origin[1])
         return xy, wts[rows, cols].astype(np.float64), mask[rows, cols]
 
     def _ramp(self, vals: np.ndarray, mask: np.ndarray, level: float, peak: float) -> np.ndarray:
@@ -600,7 +614,7 @@ class PointExtractor:
         wts -= level
         wts /= ramp
         wts += 0.5
-        np.clip(wts, 0.0, 1.0, out=wts)
+        _clip01(wts)
         wts *= cv2.dilate(mask.view(np.uint8), _RING)
         return wts
 
@@ -637,14 +651,17 @@ class PointExtractor:
         labels = region.labels[r0:r1, c0:c1]
         own = labels == blob.label
         n, comp = cv2.connectedComponents((vals > region.centroid_level).view(np.uint8), connectivity=8)
-        part = np.isin(comp, np.unique(comp[own & (comp > 0)]))
-        others = [b.label for b in kept if b is not blob]
-        if n <= 1 or (others and np.isin(labels[part], others).any()):
+        mine = np.zeros(n, bool)  # the components of the level's mask that overlap the blob
+        mine[comp[own]] = True
+        mine[0] = False
+        part = mine[comp]
+        on_part = labels[part]
+        if n <= 1 or any((on_part == b.label).any() for b in kept if b is not blob):
             return center
         wts = self._ramp(vals, part, region.centroid_level, cv2.minMaxLoc(vals, own.view(np.uint8))[1])
         rows, cols = np.nonzero(wts)
         wv = wts[rows, cols].astype(np.float64)
-        xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1, dtype=np.float64)
+        xy = _frame_coords(rows, cols, r0 + region.origin[0], c0 + region.origin[1])
         moved = (wv @ xy) / wv.sum()
         return moved if float(np.hypot(*(moved - center))) <= _CENTROID_MAX_SHIFT_PX else center
 

@@ -69,7 +69,8 @@ def soft_weights(gray: np.ndarray, level: float, ramp: float) -> np.ndarray:
     wts -= np.float32(level)
     wts /= np.float32(ramp)
     wts += np.float32(0.5)
-    np.clip(wts, 0.0, 1.0, out=wts)
+    np.maximum(wts, 0.0, out=wts)  # np.clip(wts, 0, 1) without its per-call overhead (no NaN here)
+    np.minimum(wts, 1.0, out=wts)
     wts *= cv2.dilate(on, _RING)
     return wts
 
@@ -237,15 +238,15 @@ def _normal_equations(
     m_rho = (sign * (hrr * er + hrc * ec), sign * (hcr * er + hcc * ec))
     m_tau = (hrr * fr + hrc * fc, hcr * fr + hcc * fc)
     rho_tau = 0.25 * sign * quad(e, f)
+    d = 1e-6  # on the diagonal: keeps the system solvable where the image does not fix a parameter
     hess = np.array(
         [
-            [qrr, qrc, m_rho[0], m_tau[0]],
-            [qrc, qcc, m_rho[1], m_tau[1]],
-            [m_rho[0], m_rho[1], 0.25 * quad(e, e), rho_tau],
-            [m_tau[0], m_tau[1], rho_tau, 0.25 * quad(f, f)],
+            [qrr + d, qrc, m_rho[0], m_tau[0]],
+            [qrc, qcc + d, m_rho[1], m_tau[1]],
+            [m_rho[0], m_rho[1], 0.25 * quad(e, e) + d, rho_tau],
+            [m_tau[0], m_tau[1], rho_tau, 0.25 * quad(f, f) + d],
         ]
     )
-    hess[np.diag_indices(4)] += 1e-6
     rhs = np.array([-rr, -rc, -sign * (er * hr + ec * hc), -(fr * hr + fc * hc)])
     return hess, rhs
 
@@ -255,10 +256,12 @@ def _model(
 ) -> None:
     """Fill ``planes`` with, per window pixel, the gradient ``q`` of the model ``max(T1, T2)``, ``h q``
     (h = -1/2 where section 1 wins, +1/2 where section 2 does) and the residual ``obs - max``."""
-    e = setup.direction
-    s = setup.sign * theta[2] * e + theta[3] * np.array([-e[1], e[0]])
-    a = _place(setup.templates[0], theta[:2] - 0.5 * s, obs.shape, origin)
-    b = _place(setup.templates[1], theta[:2] + 0.5 * s, obs.shape, origin)
+    er, ec = float(setup.direction[0]), float(setup.direction[1])
+    m_r, m_c, rho, tau = theta.tolist()
+    k = setup.sign * rho
+    s_r, s_c = k * er + tau * -ec, k * ec + tau * er  # s = sign rho e + tau f, f = (-e_col, e_row)
+    a = _place(setup.templates[0], (m_r - 0.5 * s_r, m_c - 0.5 * s_c), obs.shape, origin)
+    b = _place(setup.templates[1], (m_r + 0.5 * s_r, m_c + 0.5 * s_c), obs.shape, origin)
     model = np.maximum(a, b)
     cv2.Sobel(model, cv2.CV_32F, 0, 1, dst=planes[0], ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
     cv2.Sobel(model, cv2.CV_32F, 1, 0, dst=planes[1], ksize=3, scale=0.125, borderType=cv2.BORDER_REPLICATE)
@@ -269,7 +272,9 @@ def _model(
     np.subtract(obs, model, out=planes[4])
 
 
-def _place(t: SectionTemplate, point: np.ndarray, shape: tuple[int, int], origin: tuple[int, int]) -> np.ndarray:
+def _place(
+    t: SectionTemplate, point: tuple[float, float], shape: tuple[int, int], origin: tuple[int, int]
+) -> np.ndarray:
     """The template's weights with its reference point at frame ``point``, sampled on the window's pixels."""
     h, w = t.shape
     # window pixel (r, c) samples the template grid at (r + origin - point + center)
