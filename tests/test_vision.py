@@ -238,6 +238,35 @@ def test_component_statistics_match_opencv() -> None:
     assert sorted(res.diagnostics.areas_px) == sorted(float(stats[i, cv2.CC_STAT_AREA]) for i in big)
 
 
+def test_labels_of_the_foreground_box_are_those_of_the_whole_mask() -> None:
+    """The extractor closes and labels only the box of the foreground: the labels (their numbering decides
+    between blobs of equal area), boxes and centres OpenCV gives on the whole mask, bitwise, wherever the box
+    falls, and the label buffer all 0 again outside the box for the next frame."""
+    rng = np.random.default_rng(0)
+    variants = [{}, {"connectivity": 4, "close_kernel_px": 5}, {"close_kernel_px": 0}]
+    extractors = [PointExtractor(VisionParams(min_area_px=1, **v)) for v in variants]
+    for _ in range(200):
+        h, w = (int(v) for v in rng.integers(8, 90, 2))
+        mask = (rng.random((h, w)) < 0.02).astype(np.uint8)
+        for _ in range(int(rng.integers(1, 7))):  # equal blocks (ties in area) at odd and even offsets
+            r, c = rng.integers(0, h), rng.integers(0, w)
+            mask[r : r + 3, c : c + 4] = 1
+        for e in extractors:
+            whole = mask if e._kernel is None else cv2.morphologyEx(mask, cv2.MORPH_CLOSE, e._kernel)
+            n, expected, stats, cents = cv2.connectedComponentsWithStats(
+                whole, connectivity=e.params.connectivity, ltype=cv2.CV_32S
+            )
+            labels = e._labels_view(h, w)
+            box, work = e._closed_box(mask)
+            blobs, _, _ = e._components(work, labels, box, (0, 0))
+            assert np.array_equal(labels, expected)
+            assert [b.label for b in blobs] == sorted(range(1, n), key=lambda i: -stats[i, cv2.CC_STAT_AREA])[:2]
+            for b in blobs:
+                x, y, bw, bh, area = stats[b.label].tolist()
+                assert b.area == area and b.box == (y, y + bh, x, x + bw)
+                assert b.center.tolist() == [cents[b.label, 1], cents[b.label, 0]]
+
+
 def test_deterministic_and_reusable_extractor() -> None:
     renderer = Renderer(params=RenderParams(seed=17))
     img = renderer.render(pair(np.array([300.0, 300.0]), 5.0, 0.9), frame=0)

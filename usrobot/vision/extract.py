@@ -281,14 +281,27 @@ class PointExtractor:
             self._dirty = None
         return self._labels[: h * w].reshape(h, w)
 
-    def _foreground_box(self, nz: np.ndarray, h: int, w: int) -> tuple[int, int, int, int]:
-        """Box (row0, row1, col0, col1) of a (h, w) mask's nonzero pixels ``nz`` (x, y) grown by what the closing
-        can add, its start on even rows and columns: labelling that box gives the labels of the whole mask
-        (OpenCV's 8-connected labelling scans 2 x 2 blocks and numbers the components in that scan order)."""
+    def _closed_box(self, bin_img: np.ndarray) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+        """The box (row0, row1, col0, col1) of the 0/1 mask ``bin_img`` that holds its closed foreground, and
+        the closed mask on it; None when nothing is on.
+
+        The closing and the labelling need only that box (a few percent of a frame): the foreground's box
+        grown by what the closing can add (it dilates, then erodes) and started on even rows and columns, so
+        that labelling it gives the labels of the whole mask (OpenCV's 8-connected labelling scans 2 x 2
+        blocks and numbers the components in that scan order; 4-connected, in pixel order)."""
+        nz = cv2.findNonZero(bin_img)
+        if nz is None:
+            return None
+        h, w = bin_img.shape
         x, y, bw, bh = cv2.boundingRect(nz)
         pad = self._close_pad
         r0, c0 = max(y - pad, 0), max(x - pad, 0)
-        return r0 - r0 % 2, min(y + bh + pad, h), c0 - c0 % 2, min(x + bw + pad, w)
+        r0, r1, c0, c1 = box = r0 - r0 % 2, min(y + bh + pad, h), c0 - c0 % 2, min(x + bw + pad, w)
+        work = bin_img[r0:r1, c0:c1]
+        if self._kernel is not None:
+            closed = self._closed[: (r1 - r0) * (c1 - c0)].reshape(r1 - r0, c1 - c0)
+            work = cv2.morphologyEx(work, cv2.MORPH_CLOSE, self._kernel, dst=closed)
+        return box, work
 
     def __call__(
         self,
@@ -364,20 +377,14 @@ class PointExtractor:
         bin_img = self._bin[: h * w].reshape(h, w)
         level, centre_level = self._threshold(sub, bin_img)
         info: dict = {"threshold": level, "roi": (r0, r1, c0, c1), "full_frame_retry": retry}
-        nz = cv2.findNonZero(bin_img)
         labels = self._labels_view(h, w)
-        if nz is None:  # nothing above the threshold (nor after the closing)
+        closed = self._closed_box(bin_img)
+        if closed is None:  # nothing above the threshold
             blobs, n_blobs, n_big = [], 0, 0
         else:
-            # the closing and the labelling need only the box of the foreground (a few percent of a frame)
-            b0, b1, b2, b3 = box = self._foreground_box(nz, h, w)
-            work = bin_img[b0:b1, b2:b3]
-            if self._kernel is not None:
-                closed = self._closed[: (b1 - b0) * (b3 - b2)].reshape(b1 - b0, b3 - b2)
-                work = cv2.morphologyEx(work, cv2.MORPH_CLOSE, self._kernel, dst=closed)
+            box, work = closed
             if cv2.countNonZero(work) > p.max_foreground_fraction * h * w:
                 return self._empty(prev, info, "rejected", "too many pixels above threshold (noise or saturation)")
-            self._dirty = (h, w, *box)
             blobs, n_blobs, n_big = self._components(work, labels, box, (r0, c0))
         info["n_blobs"] = n_blobs
         if not blobs:
@@ -395,6 +402,7 @@ class PointExtractor:
         region, at the cost of the box."""
         p = self.params
         b0, b1, b2, b3 = box
+        self._dirty = (*labels.shape, *box)
         n, _, stats, centroids = cv2.connectedComponentsWithStats(
             work, labels=labels[b0:b1, b2:b3], connectivity=p.connectivity, ltype=cv2.CV_32S
         )
