@@ -124,9 +124,16 @@ def _threshold_centroid_row(r_top: float, r_bottom: float, r_lateral: float, pow
     dr = np.arange(-4.0 * r_top, 4.0 * r_bottom, step)[:, None]
     dc = np.arange(-4.0 * r_lateral, 4.0 * r_lateral, step)[None, :]
     scale = np.where(dr < 0, r_top, r_bottom)
-    prof = _bell(dr / scale, power) * _bell(dc / r_lateral, power)
-    on = prof > _PLACE_LEVEL
-    return float((on * dr).sum() / on.sum())
+    axial, lateral = _bell(dr / scale, power), _bell(dc / r_lateral, power)
+    # (on * dr) for on = axial * lateral > _PLACE_LEVEL, a block of rows at a time (in cache, no full-size
+    # profile): the same array, hence the same sum, as in one go
+    weighted = np.empty((dr.shape[0], dc.shape[1]))
+    count = 0
+    for r0 in range(0, dr.shape[0], 64):
+        on = axial[r0 : r0 + 64] * lateral > _PLACE_LEVEL
+        np.multiply(on, dr[r0 : r0 + 64], out=weighted[r0 : r0 + 64])
+        count += int(np.count_nonzero(on))
+    return float(weighted.sum() / count)
 
 
 @lru_cache(maxsize=8)
