@@ -147,15 +147,18 @@ def _speckle_bank(
     else:
         rng = np.random.default_rng(seed)
         bank = np.empty((bank_size, rows, cols), np.uint8)
+        field = np.empty((2, rows, cols), np.float32)  # work buffers, reused for every texture
+        amp = np.empty((rows, cols), np.float32)
         for i in range(bank_size):
-            field = rng.standard_normal((2, rows, cols), dtype=np.float32)
+            rng.standard_normal(dtype=np.float32, out=field)
             if speckle_grain_px > 0:
                 for k in range(2):
                     cv2.GaussianBlur(field[k], (0, 0), speckle_grain_px, dst=field[k])
-            amp = np.hypot(field[0], field[1])
+            np.hypot(field[0], field[1], out=amp)
             amp *= gain * speckle_mean / float(amp.mean())
             np.clip(amp, 0.0, 255.0, out=amp)
-            bank[i] = np.rint(amp).astype(np.uint8)
+            np.rint(amp, out=amp)
+            bank[i] = amp  # integral values in [0, 255]: the uint8 cast is exact
     bank.flags.writeable = False
     return bank
 
