@@ -124,9 +124,16 @@ def _threshold_centroid_row(r_top: float, r_bottom: float, r_lateral: float, pow
     dr = np.arange(-4.0 * r_top, 4.0 * r_bottom, step)[:, None]
     dc = np.arange(-4.0 * r_lateral, 4.0 * r_lateral, step)[None, :]
     scale = np.where(dr < 0, r_top, r_bottom)
-    prof = _bell(dr / scale, power) * _bell(dc / r_lateral, power)
-    on = prof > _PLACE_LEVEL
-    return float((on * dr).sum() / on.sum())
+    axial, lateral = _bell(dr / scale, power), _bell(dc / r_lateral, power)
+    # (on * dr) for on = axial * lateral > _PLACE_LEVEL, a block of rows at a time (in cache, no full-size
+    # profile): the same array, hence the same sum, as in one go
+    weighted = np.empty((dr.shape[0], dc.shape[1]))
+    count = 0
+    for r0 in range(0, dr.shape[0], 64):
+        on = axial[r0 : r0 + 64] * lateral > _PLACE_LEVEL
+        np.multiply(on, dr[r0 : r0 + 64], out=weighted[r0 : r0 + 64])
+        count += int(np.count_nonzero(on))
+    return float(weighted.sum() / count)
 
 
 @lru_cache(maxsize=8)
@@ -140,15 +147,18 @@ def _speckle_bank(
     else:
         rng = np.random.default_rng(seed)
         bank = np.empty((bank_size, rows, cols), np.uint8)
+        field = np.empty((2, rows, cols), np.float32)  # work buffers, reused for every texture
+        amp = np.empty((rows, cols), np.float32)
         for i in range(bank_size):
-            field = rng.standard_normal((2, rows, cols), dtype=np.float32)
+            rng.standard_normal(dtype=np.float32, out=field)
             if speckle_grain_px > 0:
                 for k in range(2):
                     cv2.GaussianBlur(field[k], (0, 0), speckle_grain_px, dst=field[k])
-            amp = np.hypot(field[0], field[1])
+            np.hypot(field[0], field[1], out=amp)
             amp *= gain * speckle_mean / float(amp.mean())
             np.clip(amp, 0.0, 255.0, out=amp)
-            bank[i] = np.rint(amp).astype(np.uint8)
+            np.rint(amp, out=amp)
+            bank[i] = amp  # integral values in [0, 255]: the uint8 cast is exact
     bank.flags.writeable = False
     return bank
 

@@ -139,8 +139,7 @@ class _Region:
     """The searched part of the frame with its labels and threshold."""
 
     image: np.ndarray
-    labels: np.ndarray
-    binary: np.ndarray  # the closed threshold mask the labels come from (0/1)
+    labels: np.ndarray  # 0 away from the foreground's box, where nothing is labelled
     origin: tuple[int, int]
     frame_shape: tuple[int, int]
     level: float
@@ -158,6 +157,20 @@ class _Region:
             or (r1 == h and o_r + h < self.frame_shape[0])
             or (c1 == w and o_c + w < self.frame_shape[1])
         )
+
+
+def _frame_coords(rows: np.ndarray, cols: np.ndarray, row0: int, col0: int) -> np.ndarray:
+    """(N, 2) float64 frame coordinates (row, col) of window pixels ``rows``, ``cols`` at offset (row0, col0)."""
+    xy = np.empty((rows.size, 2))
+    np.add(rows, row0, out=xy[:, 0])
+    np.add(cols, col0, out=xy[:, 1])
+    return xy
+
+
+def _clip01(wts: np.ndarray) -> None:
+    """``np.clip(wts, 0, 1)`` in place, without its per-call overhead (no NaN here: the same values)."""
+    np.maximum(wts, 0.0, out=wts)
+    np.minimum(wts, 1.0, out=wts)
 
 
 def _gap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> int:
@@ -246,15 +259,49 @@ class PointExtractor:
         k = p.close_kernel_px
         self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if k > 1 else None
         self._criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, p.kmeans_max_iter, p.kmeans_eps_px)
+        # the closing of a mask reaches at most this far beyond the mask's box (dilation, then erosion)
+        self._close_pad = k + 2 if self._kernel is not None else 0
         self._capacity = 0
+        self._dirty: tuple[int, int, int, int, int, int] | None = None  # labels written last: (h, w, box)
         self._ensure(576 * 768)
 
     def _ensure(self, n: int) -> None:
         if n > self._capacity:
             self._bin = np.empty(n, np.uint8)
             self._closed = np.empty(n, np.uint8)
-            self._labels = np.empty(n, np.int32)
+            self._labels = np.zeros(n, np.int32)  # kept 0 outside the box last labelled (``_dirty``)
+            self._dirty = None
             self._capacity = n
+
+    def _labels_view(self, h: int, w: int) -> np.ndarray:
+        """The (h, w) label buffer, all 0: the box the previous frame labelled is cleared (not the whole frame)."""
+        if self._dirty is not None:
+            dh, dw, r0, r1, c0, c1 = self._dirty
+            self._labels[: dh * dw].reshape(dh, dw)[r0:r1, c0:c1] = 0
+            self._dirty = None
+        return self._labels[: h * w].reshape(h, w)
+
+    def _closed_box(self, bin_img: np.ndarray) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
+        """The box (row0, row1, col0, col1) of the 0/1 mask ``bin_img`` that holds its closed foreground, and
+        the closed mask on it; None when nothing is on.
+
+        The closing and the labelling need only that box (a few percent of a frame): the foreground's box
+        grown by what the closing can add (it dilates, then erodes) and started on even rows and columns, so
+        that labelling it gives the labels of the whole mask (OpenCV's 8-connected labelling scans 2 x 2
+        blocks and numbers the components in that scan order; 4-connected, in pixel order)."""
+        nz = cv2.findNonZero(bin_img)
+        if nz is None:
+            return None
+        h, w = bin_img.shape
+        x, y, bw, bh = cv2.boundingRect(nz)
+        pad = self._close_pad
+        r0, c0 = max(y - pad, 0), max(x - pad, 0)
+        r0, r1, c0, c1 = box = r0 - r0 % 2, min(y + bh + pad, h), c0 - c0 % 2, min(x + bw + pad, w)
+        work = bin_img[r0:r1, c0:c1]
+        if self._kernel is not None:
+            closed = self._closed[: (r1 - r0) * (c1 - c0)].reshape(r1 - r0, c1 - c0)
+            work = cv2.morphologyEx(work, cv2.MORPH_CLOSE, self._kernel, dst=closed)
+        return box, work
 
     def __call__(
         self,
@@ -329,39 +376,39 @@ class PointExtractor:
         self._ensure(h * w)
         bin_img = self._bin[: h * w].reshape(h, w)
         level, centre_level = self._threshold(sub, bin_img)
-        work = bin_img
-        if self._kernel is not None:
-            work = self._closed[: h * w].reshape(h, w)
-            cv2.morphologyEx(bin_img, cv2.MORPH_CLOSE, self._kernel, dst=work)
         info: dict = {"threshold": level, "roi": (r0, r1, c0, c1), "full_frame_retry": retry}
-        if cv2.countNonZero(work) > p.max_foreground_fraction * h * w:
-            return self._empty(prev, info, "rejected", "too many pixels above threshold (noise or saturation)")
-        labels = self._labels[: h * w].reshape(h, w)
-        blobs, n_blobs, n_big = self._components(work, labels, (r0, c0))
+        labels = self._labels_view(h, w)
+        closed = self._closed_box(bin_img)
+        if closed is None:  # nothing above the threshold
+            blobs, n_blobs, n_big = [], 0, 0
+        else:
+            box, work = closed
+            if cv2.countNonZero(work) > p.max_foreground_fraction * h * w:
+                return self._empty(prev, info, "rejected", "too many pixels above threshold (noise or saturation)")
+            blobs, n_blobs, n_big = self._components(work, labels, box, (r0, c0))
         info["n_blobs"] = n_blobs
         if not blobs:
             note = f"{n_big} blob(s) above max_area_px" if n_big else "no blob of min_area_px"
             return self._empty(prev, info, "none", note)
-        region = _Region(sub, labels, work, (r0, c0), (image.shape[0], image.shape[1]), level, centre_level)
+        region = _Region(sub, labels, (r0, c0), (image.shape[0], image.shape[1]), level, centre_level)
         return self._interpret(blobs, n_blobs, region, prev, info)
 
     def _components(
-        self, work: np.ndarray, labels: np.ndarray, origin: tuple[int, int]
+        self, work: np.ndarray, labels: np.ndarray, box: tuple[int, int, int, int], origin: tuple[int, int]
     ) -> tuple[list[_Blob], int, int]:
-        """Label ``work`` and return the two largest blobs within the area limits, their count, and the
-        number of too-large blobs.
-
-        Same labels and statistics as ``cv2.connectedComponentsWithStats``, but the statistics are
-        gathered from the (few) foreground pixels only, which is several times faster on full frames.
-        """
+        """Label ``work`` (the mask's ``box`` of the region, which holds all of its foreground) into ``labels``
+        (the region's) and return the two largest blobs within the area limits, their count, and the number
+        of too-large blobs: the labels and statistics of ``cv2.connectedComponentsWithStats`` on the whole
+        region, at the cost of the box."""
         p = self.params
-        n, _ = cv2.connectedComponents(work, labels=labels, connectivity=p.connectivity, ltype=cv2.CV_32S)
-        nz = cv2.findNonZero(work)
-        if n < 2 or nz is None:
+        b0, b1, b2, b3 = box
+        self._dirty = (*labels.shape, *box)
+        n, _, stats, centroids = cv2.connectedComponentsWithStats(
+            work, labels=labels[b0:b1, b2:b3], connectivity=p.connectivity, ltype=cv2.CV_32S
+        )
+        if n < 2:
             return [], 0, 0
-        nz = nz.reshape(-1, 2)  # (x=col, y=row); OpenCV 4 adds a middle axis of 1
-        lab = labels[nz[:, 1], nz[:, 0]]
-        areas = np.bincount(lab, minlength=n)
+        areas = stats[:, cv2.CC_STAT_AREA].copy()
         areas[0] = 0
         ok = (areas >= p.min_area_px) & (areas <= p.max_area_px)
         n_blobs, n_big = int(np.count_nonzero(ok)), int(np.count_nonzero(areas > p.max_area_px))
@@ -369,11 +416,13 @@ class PointExtractor:
         top = top[np.argsort(-areas[top], kind="stable")[:2]]
         blobs = []
         for i in top.tolist():
-            xy = nz[lab == i]
-            x, y, w, h = cv2.boundingRect(xy)
-            mean_c, mean_r = xy.mean(axis=0).tolist()
+            x, y, w, h, area = stats[i].tolist()
+            # OpenCV's centroid is the box coordinates' (integer) sum / area: the sum back, exactly, then the
+            # mean of the region coordinates as the pixels' own (x + b2) would give it
+            sum_c, sum_r = (round(v * area) for v in centroids[i].tolist())
+            mean_c, mean_r = (sum_c + area * b2) / area, (sum_r + area * b0) / area
             center = np.array([mean_r + origin[0], mean_c + origin[1]])
-            blobs.append(_Blob(i, int(areas[i]), center, (y, y + h, x, x + w)))
+            blobs.append(_Blob(i, area, center, (y + b0, y + b0 + h, x + b2, x + b2 + w)))
         return blobs, n_blobs, n_big
 
     @staticmethod
@@ -562,7 +611,7 @@ class PointExtractor:
         else:
             wts = mask.astype(np.float32)
         rows, cols = np.nonzero(wts)
-        xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1, dtype=np.float64)
+        xy = _frame_coords(rows, cols, r0 + region.origin[0], c0 + region.origin[1])
         return xy, wts[rows, cols].astype(np.float64), mask[rows, cols]
 
     def _ramp(self, vals: np.ndarray, mask: np.ndarray, level: float, peak: float) -> np.ndarray:
@@ -573,7 +622,7 @@ class PointExtractor:
         wts -= level
         wts /= ramp
         wts += 0.5
-        np.clip(wts, 0.0, 1.0, out=wts)
+        _clip01(wts)
         wts *= cv2.dilate(mask.view(np.uint8), _RING)
         return wts
 
@@ -610,14 +659,17 @@ class PointExtractor:
         labels = region.labels[r0:r1, c0:c1]
         own = labels == blob.label
         n, comp = cv2.connectedComponents((vals > region.centroid_level).view(np.uint8), connectivity=8)
-        part = np.isin(comp, np.unique(comp[own & (comp > 0)]))
-        others = [b.label for b in kept if b is not blob]
-        if n <= 1 or (others and np.isin(labels[part], others).any()):
+        mine = np.zeros(n, bool)  # the components of the level's mask that overlap the blob
+        mine[comp[own]] = True
+        mine[0] = False
+        part = mine[comp]
+        on_part = labels[part]
+        if n <= 1 or any((on_part == b.label).any() for b in kept if b is not blob):
             return center
         wts = self._ramp(vals, part, region.centroid_level, cv2.minMaxLoc(vals, own.view(np.uint8))[1])
         rows, cols = np.nonzero(wts)
         wv = wts[rows, cols].astype(np.float64)
-        xy = np.stack([rows + (r0 + region.origin[0]), cols + (c0 + region.origin[1])], axis=1, dtype=np.float64)
+        xy = _frame_coords(rows, cols, r0 + region.origin[0], c0 + region.origin[1])
         moved = (wv @ xy) / wv.sum()
         return moved if float(np.hypot(*(moved - center))) <= _CENTROID_MAX_SHIFT_PX else center
 
