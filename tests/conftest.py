@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import gc
 import signal
 import sys
 from functools import cache
@@ -16,6 +17,16 @@ from hypothesis import HealthCheck, settings
 # not reproduce in 20,000 examples or 150 seeds run alone)
 settings.register_profile("usrobot", suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile("usrobot")
+
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """What collection left alive (every module of the package and its libraries, the collected tests: 250-470k
+    objects per worker) lives until the session ends: frozen out of the cyclic collector, whose full collections
+    otherwise walk it 11-14 times per worker (2-4 s of CPU each in the quick loop)."""
+    gc.collect()
+    gc.freeze()
+
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
