@@ -29,15 +29,17 @@ def _generations_collected(work: Callable[[], object]) -> list[int]:
 
 
 def _long_lived_containers() -> list[list[int]]:
-    """Enough containers kept alive to make the collector want a full collection (CPython runs one once the
-    young collections have promoted a quarter as many objects as the last full one left)."""
-    return [[i] for i in range(len(gc.get_objects()) // 2 + 100_000)]
+    """Enough containers kept alive to make the collector want a full collection: CPython runs one after ten
+    young collections of the middle generation (7000 new containers each) once they have promoted a quarter as
+    many objects as the last full collection left (the test process's are frozen, see conftest)."""
+    return [[i] for i in range(max(len(gc.get_objects()) // 2, 100_000))]
 
 
 def test_no_full_collection_while_the_devices_run() -> None:
     """A full collection stops every thread for hundreds of ms (a CANopen master's heartbeats, the guard's
     watchdog): none while the devices are open, young ones as usual, the collector's settings back after."""
     before = gc.get_threshold()
+    gc.freeze()  # what the test process holds (a full collection then walks only what is new, and finds little)
     gc.collect()
     outside = _generations_collected(_long_lived_containers)
     assert 2 in outside  # the same work makes a full collection without the devices (the check can fail)
