@@ -22,6 +22,7 @@ started by the simulated world.
 
 from __future__ import annotations
 
+import functools
 import logging
 import queue
 import struct
@@ -35,6 +36,7 @@ from typing import Any, Literal
 import can
 import canopen
 import numpy as np
+from canopen import objectdictionary as odl
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -224,6 +226,30 @@ class _RemoteNode(canopen.RemoteNode):
         return client
 
 
+def _eds_dictionary(path: str, node_id: int) -> canopen.ObjectDictionary | str:
+    """The object dictionary of node ``node_id`` from an EDS file, parsed once per version of the file (its
+    modification time and size) and node id; the path itself where it cannot be read (canopen then says why)."""
+    try:
+        st = Path(path).stat()
+    except OSError:
+        return path
+    return _parsed_eds(path, st.st_mtime_ns, st.st_size, node_id)
+
+
+@functools.lru_cache(maxsize=64)
+def _parsed_eds(path: str, mtime_ns: int, size: int, node_id: int) -> canopen.ObjectDictionary:
+    """canopen's import of an EDS for one node id (read-only afterwards, as ``c4.shared_object_dictionary``)."""
+    return canopen.import_od(path, node_id)
+
+
+def _od_variable(node: canopen.RemoteNode, index: int, subindex: int | None) -> odl.ODVariable:
+    """The dictionary's entry of ``index`` (``subindex`` of a record or array): what ``node.sdo[index][subindex]``
+    reads and writes through (``Variable.raw``: ``decode_raw`` of the upload, download of ``encode_raw``), without
+    the SDO variable objects canopen builds on each access. KeyError where the dictionary lacks it."""
+    obj = node.object_dictionary[index]
+    return obj if subindex is None else obj[subindex]
+
+
 class _ErrorFrames(can.Listener):
     """Reports CAN error frames (bus errors seen by the controller) to the driver."""
 
@@ -356,11 +382,10 @@ class CANopen402Robot(Robot):
         net.connect()
         self._release_rx_hold = self.clock.hold_while(handled.pending)
         self.network = net
-        od_source = None
-        if o.eds_file is not None:
-            od_source = str(Path(self.context.config_dir) / o.eds_file)
+        eds = None if o.eds_file is None else str(Path(self.context.config_dir) / o.eds_file)
         for i, nid in enumerate(self.node_ids):
-            node = _RemoteNode(nid, od_source or c4.object_dictionary(nid), self.clock)
+            node = _RemoteNode(nid, c4.shared_object_dictionary(nid) if eds is None else _eds_dictionary(eds, nid),
+                               self.clock)  # fmt: skip
             node.sdo.RESPONSE_TIMEOUT = o.sdo_timeout_s
             net.add_node(node)
             node.nmt.add_heartbeat_callback(lambda state, i=i: self._on_heartbeat(i, state))
@@ -652,8 +677,8 @@ class CANopen402Robot(Robot):
     def _sdo_read(self, node: canopen.RemoteNode, index: int, subindex: int | None = None) -> int:
         where = f"0x{index:04X}" + ("" if subindex is None else f":{subindex}")
         try:
-            var = node.sdo[index] if subindex is None else node.sdo[index][subindex]
-            return int(var.raw)
+            var = _od_variable(node, index, subindex)
+            return int(var.decode_raw(node.sdo.upload(var.index, var.subindex)))
         except SdoCommunicationError as exc:
             raise DriverError(f"canopen402: node {node.id}: no SDO answer reading {where}: {exc}") from exc
         except SdoAbortedError as exc:
@@ -665,8 +690,8 @@ class CANopen402Robot(Robot):
         """SDO download; a refusal of an ``optional`` object (one a CiA 402 drive may lack) is only logged."""
         where = f"0x{index:04X}" + ("" if subindex is None else f":{subindex}")
         try:
-            var = node.sdo[index] if subindex is None else node.sdo[index][subindex]
-            var.raw = value
+            var = _od_variable(node, index, subindex)
+            node.sdo.download(var.index, var.subindex, var.encode_raw(value), var.data_type == odl.DOMAIN)
         except SdoCommunicationError as exc:
             raise DriverError(f"canopen402: node {node.id}: no SDO answer writing {where}: {exc}") from exc
         except SdoAbortedError as exc:

@@ -944,3 +944,57 @@ def test_a_warning_emcy_does_not_stop_the_arm(rig) -> None:
 )  # fmt: skip
 def test_emcy_severity(code: int, register: int, error: bool) -> None:
     assert cia402.emcy_is_error(code, register) is error
+
+
+def _dictionary_snapshot(od: canopen.ObjectDictionary) -> list[tuple[Any, ...]]:
+    """Every variable of a dictionary with every attribute a node could change (its parent aside)."""
+    out = []
+    for obj in od.values():
+        members = [obj] if isinstance(obj, canopen.objectdictionary.ODVariable) else list(obj.values())
+        out += [(v.index, v.subindex, *sorted((k, repr(a)) for k, a in vars(v).items() if k != "parent"))
+                for v in members]  # fmt: skip
+    return out
+
+
+def test_shared_dictionaries_are_per_node_and_left_unchanged(rig) -> None:
+    """The driver's built-in dictionary and the simulated drives' are built once per node id and description
+    (``cia402.shared_object_dictionary``): each node has its own, the same as a fresh build, and opening, moving,
+    faulting and closing the arm changes nothing in them (a later run's nodes read the same description)."""
+    r = rig(sim={"faults": [{"kind": "drive_fault", "at_s": 0.3, "node_id": 2}]})
+    drives = {d.id: d.node.object_dictionary for d in r.sim.drives}
+    before = {nid: _dictionary_snapshot(od) for nid, od in drives.items()}
+    r.robot.open()
+    master = {n.id: n.object_dictionary for n in r.robot._nodes}
+    assert len({id(od) for od in [*master.values(), *drives.values()]}) == 12  # no two nodes share one
+    master_before = {nid: _dictionary_snapshot(od) for nid, od in master.items()}
+    assert master_before[3] == _dictionary_snapshot(cia402.object_dictionary(3))
+    assert master_before[3] != master_before[4]  # node-id relative defaults (COB-IDs)
+    r.robot.send_velocity(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0]), "base")
+    r.clock.advance(0.5)
+    assert "node 2" in (r.robot.fault() or "")
+    r.robot.close()
+    assert {nid: _dictionary_snapshot(od) for nid, od in drives.items()} == before
+    assert {nid: _dictionary_snapshot(od) for nid, od in master.items()} == master_before
+    again = rig()
+    assert again.sim.drive(3).node.object_dictionary is drives[3]
+
+
+def test_a_frame_copy_is_the_message_python_can_makes() -> None:
+    """What the virtual bus hands every other bus (``copy.deepcopy`` of a ``cia402.Frame``) is field for field the
+    ``can.Message`` python-can's constructor makes from the same values, with its own data buffer."""
+    import copy
+
+    fields = [name for name in can.Message.__slots__ if name != "__weakref__"]
+    frames = [
+        cia402.Frame(arbitration_id=0x201, is_extended_id=False, data=b"\x0f\x00\x10\x27\x00\x00"),
+        cia402.Frame(arbitration_id=0x80, is_extended_id=False, data=b""),
+        cia402.Frame(arbitration_id=0x701, is_extended_id=False, is_remote_frame=True, channel="vcan0"),
+        cia402.Frame(arbitration_id=0x1ABCDE, is_extended_id=True, data=[1, 2, 3], channel=3, timestamp=12.5,
+                     is_rx=False, is_error_frame=True),
+    ]  # fmt: skip
+    for f in frames:
+        c = copy.deepcopy(f)
+        want = can.Message(**{k: getattr(f, k) for k in fields})
+        assert type(c) is can.Message
+        assert [getattr(c, k) for k in fields] == [getattr(want, k) for k in fields]
+        assert c.data is not f.data

@@ -9,6 +9,7 @@ it opens no bus.
 
 from __future__ import annotations
 
+import functools
 import struct
 from copy import deepcopy
 from typing import Any
@@ -173,12 +174,14 @@ def decode_statusword(sw: int) -> str:
     return "UNKNOWN"
 
 
+#: bit 5 is "don't care" in these states' patterns; a drive shows it set (no quick stop)
+_QUICK_STOP_BIT_SHOWN = (SWITCH_ON_DISABLED, NOT_READY, FAULT)
+_STATE_BITS = {s: v | (SW_QUICK_STOP if s in _QUICK_STOP_BIT_SHOWN else 0) for s, _, v in STATUS_PATTERNS}
+
+
 def statusword_bits(state: str) -> int:
     """The state bits (0-3, 5, 6) a drive in ``state`` shows; the quick-stop bit is set outside quick stop."""
-    value = next(v for s, _, v in STATUS_PATTERNS if s == state)
-    if state in (SWITCH_ON_DISABLED, NOT_READY, FAULT):
-        value |= SW_QUICK_STOP  # bit 5 is "don't care" in these patterns; a drive shows it set (no quick stop)
-    return value
+    return _STATE_BITS[state]
 
 
 # -- controlwords ----------------------------------------------------------------------------------------
@@ -414,3 +417,20 @@ def object_dictionary(
     od.add_object(_var("Target velocity", TARGET_VELOCITY, 0, i32, pdo=True))
     od.add_object(_var("Supported drive modes", SUPPORTED_DRIVE_MODES, 0, u32, "ro", (1 << 2) | (1 << 8)))
     return od
+
+
+@functools.cache
+def shared_object_dictionary(
+    node_id: int,
+    pdos: int = 4,
+    si_units: tuple[int, int, int | None] | None = None,
+    counts_per_rev: int | None = None,
+) -> canopen.ObjectDictionary:
+    """``object_dictionary`` built once per argument set and then shared, for a node to describe itself with.
+
+    A canopen node only reads its dictionary (the values it is given or serves live in the node: a
+    ``LocalNode``'s data store, a ``RemoteNode``'s SDO answers), so the nodes with the same id and description
+    (one per run or test) can read the same one: building it is most of the cost of a node and of the garbage a
+    closed network leaves. Never modify the result; ``object_dictionary`` gives a fresh one."""
+    return object_dictionary(node_id, pdos, si_units, counts_per_rev)
+

@@ -162,7 +162,7 @@ class _Drive:
             acc = joint.acceleration_unit_code
             si = (c4.POSITION_UNIT_INCREMENTS, c4.velocity_unit_code(unit, exp),
                   acc if acc is not None else c4.acceleration_unit_code(unit, exp))  # fmt: skip
-        od = c4.object_dictionary(joint.node_id, o.pdos, si, joint.counts_per_rev if o.si_units else None)
+        od = c4.shared_object_dictionary(joint.node_id, o.pdos, si, joint.counts_per_rev if o.si_units else None)
         self.node = canopen.LocalNode(joint.node_id, od)
         self.id = joint.node_id
         self.chain = chain
