@@ -82,7 +82,8 @@ def apply_edits(data: dict, edits: dict) -> dict:
 
 @pytest.fixture
 def keep_sigterm():
-    """``cli.main`` installs a SIGTERM handler; give pytest its own back."""
-    old = signal.getsignal(signal.SIGTERM)
+    """``cli.main`` installs SIGTERM and SIGINT handlers; give pytest its own back."""
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
     yield
-    signal.signal(signal.SIGTERM, old)
+    for sig, handler in old.items():
+        signal.signal(sig, handler)

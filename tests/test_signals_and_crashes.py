@@ -36,7 +36,13 @@ def _lines(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in raw.splitlines()]
 
 
-def _start(tmp_path: Path, d: dict[str, Any]) -> tuple[subprocess.Popen, Path]:
+def _ignore_sigint() -> None:
+    """What a shell without job control does to a job it starts in the background (``usrobot run ... &`` from a
+    script, CI): SIGINT ignored, inherited through exec."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _start(tmp_path: Path, d: dict[str, Any], sigint_ignored: bool = False) -> tuple[subprocess.Popen, Path]:
     cfg = tmp_path / "campaign.yaml"
     cfg.write_text(yaml.safe_dump(d, sort_keys=False))
     out = tmp_path / "out"
@@ -45,6 +51,7 @@ def _start(tmp_path: Path, d: dict[str, Any]) -> tuple[subprocess.Popen, Path]:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_ignore_sigint if sigint_ignored else None,
     )
     return proc, out
 
@@ -71,9 +78,13 @@ def _long_campaign() -> dict[str, Any]:
     return d
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_signal_stops_the_robot_and_closes_the_journal(tmp_path, sig) -> None:
-    proc, out = _start(tmp_path, _long_campaign())
+@pytest.mark.parametrize(("sig", "sigint_ignored"), [(signal.SIGINT, False), (signal.SIGTERM, False),
+                                                     (signal.SIGINT, True)],
+                         ids=["SIGINT", "SIGTERM", "SIGINT-started-ignored"])  # fmt: skip
+def test_signal_stops_the_robot_and_closes_the_journal(tmp_path, sig, sigint_ignored) -> None:
+    """Ctrl-C, SIGTERM, and SIGINT too where the run was started with it ignored (a background job of a
+    script: the live page's stop button and ``kill -INT`` must still stop the robot)."""
+    proc, out = _start(tmp_path, _long_campaign(), sigint_ignored)
     _wait_for_samples(proc, out, 1)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)

@@ -348,6 +348,9 @@ def main(
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     logging.basicConfig(level=args.log_level.upper(), format="%(levelname)s %(name)s: %(message)s")
     signal.signal(signal.SIGTERM, _on_sigterm)
+    # Ctrl-C's path stops the robot even where the run inherited SIGINT ignored (a shell without job control
+    # starts its background jobs so: a script's `usrobot run ... &`, CI): the live page's stop button sends it
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(args.func(args))
     except ConfigError as exc:
