@@ -419,18 +419,9 @@ def object_dictionary(
     return od
 
 
-@functools.cache
-def shared_object_dictionary(
-    node_id: int,
-    pdos: int = 4,
-    si_units: tuple[int, int, int | None] | None = None,
-    counts_per_rev: int | None = None,
-) -> canopen.ObjectDictionary:
-    """``object_dictionary`` built once per argument set and then shared, for a node to describe itself with.
-
-    A canopen node only reads its dictionary (the values it is given or serves live in the node: a
-    ``LocalNode``'s data store, a ``RemoteNode``'s SDO answers), so the nodes with the same id and description
-    (one per run or test) can read the same one: building it is most of the cost of a node and of the garbage a
-    closed network leaves. Never modify the result; ``object_dictionary`` gives a fresh one."""
-    return object_dictionary(node_id, pdos, si_units, counts_per_rev)
-
+#: ``object_dictionary`` built once per argument set and then shared, for a node to describe itself with. A
+#: canopen node only reads its dictionary (the values it is given or serves live in the node: a ``LocalNode``'s
+#: data store, a ``RemoteNode``'s SDO answers), so the nodes with the same id and description (one per run or
+#: test) can read the same one: building it is most of the cost of a node and of the garbage a closed network
+#: leaves. Never modify the result; ``object_dictionary`` gives a fresh one.
+shared_object_dictionary = functools.cache(object_dictionary)
