@@ -10,6 +10,7 @@ from typing import Any
 import pytest
 import yaml
 
+from usrobot import config as config_module
 from usrobot import registry
 from usrobot.config import MAX_CONFIG_BYTES, MAX_YAML_DEPTH, load_config, parse_config, read_yaml
 from usrobot.interfaces import ConfigError
@@ -285,6 +286,42 @@ def test_nesting_deeper_than_the_limit_is_refused_at_the_limit(tmp_path: Path, s
     assert read_yaml(write(tmp_path, nested(MAX_YAML_DEPTH - 2)))["x"] is not None
     err = refused(write(tmp_path, nested(MAX_YAML_DEPTH - 1)))
     assert err.key_path == "" and err.reason == "YAML nested too deeply"
+
+
+YAML_FORMS = [
+    "a: &base {x: 1, y: [1, 2.5, -3e-2]}\nb:\n  <<: *base\n  y: null\n",
+    "ints: [0x1f, 0o17, 017, 1_000, +12, -0]\nfloats: [.inf, -.Inf, .nan, 1e3, 6.8523015e+5]\n",
+    "flags: [yes, No, on, OFF, true, False, ~, null, '', 'yes']\nwhen: 2026-12-15\nat: 2001-12-14t21:59:43.10-05:00\n",
+    'text: |\n  two\n  lines\nfolded: >\n  one\n  line\nq: "tab\\there \\u00e9"\n',
+    "set: !!set {a, b}\nbin: !!binary aGVsbG8=\nstr: !!str 12\nlist:\n- - 1\n  - {k: v}\n- []\n",
+    "k: v  # comment\n? complex key\n: value\n'single ''quoted''': 1\n",
+]
+
+
+@pytest.mark.parametrize(
+    "text", [*YAML_FORMS, *(p.read_text() for p in sorted((REPO / "configs").glob("*.yaml")))]
+)
+def test_libyaml_reads_what_the_pure_python_loader_reads(text: str) -> None:
+    """Configs are parsed by libyaml (10x faster) with the pure-Python loader as the reference: the same data, and
+    libyaml really used (a document it refused would silently fall back to the slow path)."""
+    reference = yaml.load(text, Loader=config_module._StrictLoader)
+    fast = yaml.load(text, Loader=config_module._CStrictLoader)
+    assert repr(fast) == repr(reference)  # repr: NaN == NaN, and int, float and bool told apart
+    assert repr(config_module._load_strict(text)) == repr(reference)
+
+
+@pytest.mark.parametrize(
+    "tail", ["probe: {image_size_px: [1, 2}\n", "robot: {driver: sim}\n", "probe:\n  a: 1\n   b: 2\n"]
+)
+def test_refusals_are_the_pure_python_loaders(tmp_path: Path, tail: str) -> None:
+    """Whatever libyaml refuses, the error reported is the pure-Python loader's, with its line and column."""
+    text = MINIMAL + tail
+    with pytest.raises(yaml.MarkedYAMLError) as reference:
+        yaml.load(text, Loader=config_module._StrictLoader)
+    err = refused(write(tmp_path, text))
+    mark = reference.value.problem_mark
+    assert err.key_path == f"line {mark.line + 1} col {mark.column + 1}"
+    assert reference.value.problem.replace("\n", " ") in err.reason
 
 
 def test_duplicate_keys_are_refused(tmp_path: Path) -> None:

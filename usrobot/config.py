@@ -484,7 +484,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     if "\x00" in text:
         raise ConfigError("", "binary data (NUL byte) in a YAML file", f)
     try:
-        data = yaml.load(text, Loader=_StrictLoader)  # SafeLoader subclass: same tags as yaml.safe_load
+        data = _load_strict(text)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f"line {mark.line + 1} col {mark.column + 1}" if mark else "yaml"
@@ -541,9 +541,37 @@ class _NestedTooDeeply(Exception):
     """A YAML node deeper than ``MAX_YAML_DEPTH``."""
 
 
-class _StrictLoader(yaml.SafeLoader):
-    """SafeLoader that refuses duplicate keys, nesting deeper than ``MAX_YAML_DEPTH`` and reports absurd integers
-    at their line."""
+class _Strict:
+    """Constructor rules of both loaders: duplicate keys refused, absurd integers reported at their line."""
+
+    def construct_mapping(self, node, deep=False):  # type: ignore[no-untyped-def]
+        keys = set()
+        for k_node, _ in node.value:
+            if k_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(k_node, deep=True)
+            try:
+                dup = key in keys
+            except TypeError:
+                dup = False
+            if dup:
+                raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", k_node.start_mark)
+            try:
+                keys.add(key)
+            except TypeError:
+                pass
+        return super().construct_mapping(node, deep=deep)
+
+    def construct_yaml_int(self, node):  # type: ignore[no-untyped-def]
+        try:
+            return super().construct_yaml_int(node)
+        except ValueError as exc:
+            raise yaml.constructor.ConstructorError(None, None, f"bad integer ({exc})", node.start_mark) from None
+
+
+class _StrictLoader(_Strict, yaml.SafeLoader):
+    """The pure-Python SafeLoader with the strict rules, refusing nesting deeper than ``MAX_YAML_DEPTH`` while it
+    reads: its errors are the ones reported."""
 
     _depth = 0
 
@@ -563,35 +591,48 @@ class _StrictLoader(yaml.SafeLoader):
             raise _NestedTooDeeply
         super().fetch_flow_collection_start(token_class)
 
-    def construct_mapping(self, node, deep=False):  # type: ignore[override]
-        keys = set()
-        for k_node, _ in node.value:
-            if k_node.tag == "tag:yaml.org,2002:merge":
-                continue
-            key = self.construct_object(k_node, deep=True)
-            try:
-                dup = key in keys
-            except TypeError:
-                dup = False
-            if dup:
-                raise yaml.constructor.ConstructorError(
-                    None, None, f"duplicate key {key!r}", k_node.start_mark
-                )
-            try:
-                keys.add(key)
-            except TypeError:
-                pass
-        return super().construct_mapping(node, deep=deep)
 
-    def construct_yaml_int(self, node):  # type: ignore[override]
+_CSAFE_LOADER = getattr(yaml, "CSafeLoader", None)  # libyaml, bundled with the wheels of PyYAML
+
+
+def _load_strict(text: str) -> Any:
+    """The document of ``text`` as the strict loader builds it. libyaml parses it first (10x faster than the
+    pure-Python parser; the same constructor and resolver, hence the same data); a document libyaml refuses, or one
+    nested too deeply (checked on its event stream, before the recursive composer), goes through the
+    pure-Python loader, whose result or error is the one returned."""
+    if _CSAFE_LOADER is not None:
         try:
-            return super().construct_yaml_int(node)
-        except ValueError as exc:
-            raise yaml.constructor.ConstructorError(None, None, f"bad integer ({exc})", node.start_mark) from None
+            if _max_depth(text) <= MAX_YAML_DEPTH:
+                return yaml.load(text, Loader=_CStrictLoader)
+        except yaml.YAMLError:
+            pass
+    return yaml.load(text, Loader=_StrictLoader)
 
 
-_StrictLoader.add_constructor("tag:yaml.org,2002:int", _StrictLoader.construct_yaml_int)
-_StrictLoader.add_constructor("tag:yaml.org,2002:map", _StrictLoader.construct_mapping)
+def _max_depth(text: str) -> int:
+    """Depth of the deepest node as the pure-Python loader counts it (the root 1, a node inside ``k`` collections
+    ``k + 1``), from libyaml's event stream (no recursion)."""
+    open_ = deepest = 0
+    for event in yaml.parse(text, Loader=_CSAFE_LOADER):
+        if isinstance(event, yaml.NodeEvent):
+            deepest = max(deepest, open_ + 1)
+            if isinstance(event, yaml.CollectionStartEvent):
+                open_ += 1
+        elif isinstance(event, yaml.CollectionEndEvent):
+            open_ -= 1
+    return deepest
+
+
+_LOADERS: list[type] = [_StrictLoader]
+if _CSAFE_LOADER is not None:
+
+    class _CStrictLoader(_Strict, _CSAFE_LOADER):
+        """libyaml's parser and composer with the strict rules."""
+
+    _LOADERS.append(_CStrictLoader)
+for _loader in _LOADERS:
+    _loader.add_constructor("tag:yaml.org,2002:int", _loader.construct_yaml_int)
+    _loader.add_constructor("tag:yaml.org,2002:map", _loader.construct_mapping)
 
 
 def _world_spec(data: dict[str, Any], file: str) -> tuple[dict[str, Any], WorldSpec | None]:
