@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import sys
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -146,11 +149,16 @@ def test_points_to_base_matches_transform_points() -> None:
     np.testing.assert_allclose(points_to_base(xy[1], base_T_probe), expected[1], atol=1e-15)
 
 
-def test_forgetting_does_not_wind_up_when_the_probe_is_held_still():
-    """Under forgetting, a point seen again and again must not blow F (and u) up: bounded over a long hold."""
-    est = LineEstimator(np.array([0.2, 0.2, 0.0, 0.0]), 1e6, forgetting=0.99)
+@pytest.mark.parametrize("forgetting", [0.9, pytest.param(0.99, marks=pytest.mark.slow)])  # 0.99: 83k updates
+def test_forgetting_does_not_wind_up_when_the_probe_is_held_still(forgetting: float) -> None:
+    """Under forgetting, a point seen again and again must not blow F (and u) up: bounded over a hold longer than
+    the one after which F, growing by 1/mu per update, would overflow without the bound (at mu = 0.99 and 25 Hz
+    about 46 min; the faster forgetting of mu = 0.9 takes the same path in 4.4 min)."""
+    f0 = 1e6
+    est = LineEstimator(np.array([0.2, 0.2, 0.0, 0.0]), f0, forgetting=forgetting)
+    overflow_after = math.log(sys.float_info.max / f0) / math.log(1.0 / forgetting)
     p = np.array([0.3, 0.1, 0.2])
-    for _ in range(80_000):
+    for _ in range(int(1.2 * overflow_after)):
         est.update(p)
     assert np.all(np.isfinite(est.F)) and np.trace(est.F) <= 4e3 * 1e6 * (1 + 1e-9)
     assert np.all(np.isfinite(est.direction_base()))
