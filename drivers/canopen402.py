@@ -3,8 +3,8 @@
 CiA 301 (NMT, SDO, PDO, SYNC, heartbeat, EMCY) comes from the ``canopen`` library; the CiA 402 power state
 machine is ours (canopen's p402 helper asserts on NMT in ``setup_pdos``, swallows refused operation modes
 and does not confirm fault resets). Open: NMT pre-operational, SDO set-up (device type checked,
-heartbeat producer 0x1017, mode 0x6060 confirmed by 0x6061, ramps, software limits 0x607D, PDO mapping),
-NMT start, then shutdown -> switch on -> enable operation by RPDO, each step confirmed by the statusword
+heartbeat producer 0x1017, mode 0x6060 confirmed by 0x6061, ramps, software limits 0x607D, PDO mapping; the
+drives at once, each in its own thread: every drive has its own SDO channel), NMT start, then shutdown -> switch on -> enable operation by RPDO, each step confirmed by the statusword
 in the TPDO. Each control cycle: joint velocities from the commanded twist (damped least squares on the
 DH Jacobian, joint limits enforced) -> RPDO (controlword 0x6040, target velocity 0x60FF) -> SYNC ->
 TPDO (statusword 0x6041, position actual 0x6064). Heartbeat loss, EMCY, a drive leaving "operation
@@ -30,6 +30,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Literal
 
@@ -344,8 +345,7 @@ class CANopen402Robot(Robot):
         self._next_heartbeat_t = -np.inf
         try:
             self._connect()
-            for i, node in enumerate(self._nodes):
-                self._configure(i, node)
+            self._configure_all()
             self._start_nodes()
             self._enable()
         except Exception as exc:
@@ -392,9 +392,17 @@ class CANopen402Robot(Robot):
             node.emcy.add_callback(lambda e, i=i: self._on_emcy(i, e))
             self._nodes.append(node)
 
-    def _configure(self, i: int, node: canopen.RemoteNode) -> None:
+    def _configure_all(self) -> None:
+        """Every drive set up at once, one thread each: the ~40 SDO transfers of a drive wait for its answers one
+        after the other, the drives do not wait for each other (each has its own SDO channel). An error is the
+        first drive's in node order, raised once every drive's set-up has ended."""
+        with ThreadPoolExecutor(len(self._nodes), thread_name_prefix="canopen402-configure") as pool:
+            cobs = list(pool.map(self._configure, range(len(self._nodes)), self._nodes))
+        self._rpdo_cob = cobs
+
+    def _configure(self, i: int, node: canopen.RemoteNode) -> int:
         """SDO set-up of one drive in pre-operational: identity, units, heartbeats and what the drive does
-        without its master, quick stop, mode, ramps, limits, PDOs."""
+        without its master, quick stop, mode, ramps, limits, PDOs; its RPDO1 COB-ID."""
         o = self.options
         nid = node.id
         node.nmt.state = "PRE-OPERATIONAL"
@@ -431,11 +439,12 @@ class CANopen402Robot(Robot):
         # software position limits: optional in CiA 402 (the driver's own limits remain without them)
         self._sdo_write(node, c4.SOFTWARE_POSITION_LIMIT, int(np.clip(np.floor(lo), *_INT32)), 1, optional=True)
         self._sdo_write(node, c4.SOFTWARE_POSITION_LIMIT, int(np.clip(np.ceil(hi), *_INT32)), 2, optional=True)
-        self._map_pdos(i, node)
+        cob = self._map_pdos(i, node)
         self._counts[i] = self._sdo_read(node, c4.POSITION_ACTUAL)
         self._statusword[i] = self._sdo_read(node, c4.STATUSWORD)
         if not self._statusword[i] & c4.SW_REMOTE:
             raise DriverError(f"canopen402: node {nid} is in local mode (statusword bit 9 'remote' clear)")
+        return cob
 
     def _check_units(self, i: int, node: canopen.RemoteNode) -> None:
         """The drive's units (0x60A8-0x60AA, 0x608F; from the EDS where the drive lacks them) must be the ones
@@ -516,12 +525,13 @@ class CANopen402Robot(Robot):
                 return
         log.warning("canopen402: node %d: control period %.6f s does not fit 0x60C2", node.id, self._period)
 
-    def _map_pdos(self, i: int, node: canopen.RemoteNode) -> None:
+    def _map_pdos(self, i: int, node: canopen.RemoteNode) -> int:
         """RPDO1 = controlword + target velocity, TPDO1 = statusword + position actual, both synchronous
         (type 1: the drive actuates the RPDO and samples the TPDO at each SYNC); TPDO COB-IDs with bit 30 set
         (no RTR: drives without it refuse the other). PDOs 2-4 are disabled where the drive has them. Written
         by SDO (canopen ``PdoMap.save``) in pre-operational. The cycle then packs and unpacks these two frames
-        itself (``c4.PDO1_LAYOUT``: canopen's per-variable PDO access costs more than the rest of the cycle)."""
+        itself (``c4.PDO1_LAYOUT``: canopen's per-variable PDO access costs more than the rest of the cycle).
+        The RPDO1 COB-ID."""
         assert self.network is not None
         for pdo, objects, cob in ((node.rpdo, c4.RPDO1_OBJECTS, 0x200), (node.tpdo, c4.TPDO1_OBJECTS, 0x180)):
             m = pdo[1]
@@ -543,7 +553,7 @@ class CANopen402Robot(Robot):
         tpdo = node.tpdo[1]
         self.network.unsubscribe(tpdo.cob_id, tpdo.on_message)
         self.network.subscribe(tpdo.cob_id, lambda _id, data, _ts, i=i: self._on_tpdo(i, data))
-        self._rpdo_cob.append(node.rpdo[1].cob_id)
+        return node.rpdo[1].cob_id
 
     def _disable_pdo(self, node: canopen.RemoteNode, com_index: int, cob_id: int) -> None:
         try:

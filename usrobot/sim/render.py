@@ -17,11 +17,13 @@ above 20 % of its peak (what a thresholding extractor measures) is the wire's tr
 from __future__ import annotations
 
 import math
+import threading
 from functools import lru_cache
 from typing import Literal
 
 import cv2
 import numpy as np
+from cachetools import LRUCache, cached
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.special import ndtr
 
@@ -136,7 +138,12 @@ def _threshold_centroid_row(r_top: float, r_bottom: float, r_lateral: float, pow
     return float(weighted.sum() / count)
 
 
-@lru_cache(maxsize=8)
+#: the speckle banks kept, by size: the 8 full-frame banks ``lru_cache(8)`` held, without the banks of small
+#: frames (crops, speckle off: a few kB) pushing them out
+_SPECKLE_CACHE_BYTES = 32 << 20
+
+
+@cached(LRUCache(maxsize=_SPECKLE_CACHE_BYTES, getsizeof=lambda bank: bank.nbytes), lock=threading.Lock())
 def _speckle_bank(
     shape: tuple[int, int], seed: int, bank_size: int, speckle_mean: float, speckle_grain_px: float, gain: float
 ) -> np.ndarray:
