@@ -606,6 +606,7 @@ def test_wall_clock_cycle_thread_and_command_watchdog(rig) -> None:
     assert robot.fault() is None
 
 
+@pytest.mark.slow  # a second of drives on the wall clock
 def test_wall_clock_fault_keeps_the_drives_stopped(rig) -> None:
     # the EMCY comes 1 s after the drives started (an EMCY sent while the master is still opening is not seen:
     # under the full suite's load an open took more than the 0.3 s this test used to give it)
@@ -672,7 +673,7 @@ def test_the_drives_watch_the_master(rig) -> None:
         assert abs(sum(m.arbitration_id == 0x700 + nid for m in f[k0:]) - 50) <= 1
 
 
-@pytest.mark.parametrize("clock", ["simulated", "wall"])
+@pytest.mark.parametrize("clock", [pytest.param("simulated", marks=pytest.mark.slow), "wall"])  # simulated: 1 s of wall time
 def test_a_late_answer_is_a_fault_on_the_wall_clock_only(rig, clock: str) -> None:
     """Drive 4 takes 4 x pdo_timeout_s of wall time to answer one SYNC (its thread starved, as on a loaded
     machine). On the wall clock that is a late drive: the master faults (the hardware's safety check; the drive
@@ -852,6 +853,28 @@ def test_an_encoder_resolution_mismatch_is_refused(rig) -> None:
     match = r"node 5: encoder resolution 0x608F is 4096/1 counts per motor turn \(drive\), but joints\.4\."
     with pytest.raises(DriverError, match=match):
         r.robot.open()
+
+
+def test_the_drives_are_set_up_at_once_and_the_first_error_is_the_lowest_node(rig) -> None:
+    """Each drive's SDO set-up waits for its own answers, not for the other drives': their transfers interleave on
+    the bus. With two drives refusing, the error is the lower node's (as when they were set up in turn), and every
+    set-up has ended before the driver gives up (nothing of it is left on the bus after open returned)."""
+    r = rig()
+    r.robot.open()
+    frames = r.drain()
+    requests = [(k, m.arbitration_id - 0x600) for k, m in enumerate(frames) if 0x601 <= m.arbitration_id <= 0x606]
+    first = {nid: min(k for k, n in requests if n == nid) for nid in range(1, 7)}
+    last = {nid: max(k for k, n in requests if n == nid) for nid in range(1, 7)}
+    assert all(first[nid] < last[1] for nid in range(2, 7))  # every drive started before node 1 was done
+    assert [n for _, n in requests].count(1) == len(requests) // 6  # the same set-up for each drive
+    r.robot.close()
+
+    bad = rig(sim={"joints": _joints({1: {"counts_per_rev": 4096}, 4: {"counts_per_rev": 4096}})})
+    with pytest.raises(DriverError, match=r"node 2: encoder resolution 0x608F is 4096/1"):
+        bad.robot.open()
+    n_frames = len(bad.drain())
+    time.sleep(0.05)
+    assert len(bad.drain()) == n_frames  # no set-up went on after open raised
 
 
 def test_the_strict_drive_refuses_what_demanding_hardware_refuses(rig) -> None:
