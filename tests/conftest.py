@@ -9,20 +9,25 @@ import sys
 from functools import cache
 from pathlib import Path
 
-import cv2
 import pytest
-from hypothesis import HealthCheck, settings
-
-# property tests check values, never speed: hypothesis' timing health check (data generation "too slow") is
-# the one check here that depends on the machine's load (a property test failed once in a full run and did
-# not reproduce in 20,000 examples or 150 seeds run alone)
-settings.register_profile("usrobot", suppress_health_check=[HealthCheck.too_slow])
-settings.load_profile("usrobot")
 
 
-# one test process per core (pytest-xdist): OpenCV's own worker threads would only compete with the other
-# process (same results: the extractor's output is bitwise the same on a 7288-frame corpus either way)
-cv2.setNumThreads(1)
+def pytest_configure(config: pytest.Config) -> None:
+    """Settings of the processes that run tests (not of pytest-xdist's controller, which runs none: it would
+    import OpenCV and hypothesis, 0.6 s, before it starts the workers)."""
+    if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
+        return
+    import cv2
+    from hypothesis import HealthCheck, settings
+
+    # property tests check values, never speed: hypothesis' timing health check (data generation "too slow") is
+    # the one check here that depends on the machine's load (a property test failed once in a full run and did
+    # not reproduce in 20,000 examples or 150 seeds run alone)
+    settings.register_profile("usrobot", suppress_health_check=[HealthCheck.too_slow])
+    settings.load_profile("usrobot")
+    # one test process per core (pytest-xdist): OpenCV's own worker threads would only compete with the other
+    # process (same results: the extractor's output is bitwise the same on a 7288-frame corpus either way)
+    cv2.setNumThreads(1)
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:
@@ -44,7 +49,8 @@ if str(REPO) not in sys.path:
 @cache
 def parsed_source(path: Path) -> ast.Module:
     """The syntax tree of a source file, parsed once per test process: the architecture checks (import rules,
-    only the guard commands a driver) each read the whole checkout, much of it the same files."""
+    only the guard commands a driver) each read the whole checkout, much of it the same files; they share the
+    xdist group ``source_trees``, hence one worker."""
     return ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
 
 

@@ -19,6 +19,9 @@ from pathlib import Path
 import pytest
 from conftest import parsed_source
 
+#: one worker runs these and parses the checkout once (conftest.parsed_source)
+pytestmark = pytest.mark.xdist_group("source_trees")
+
 REPO = Path(__file__).resolve().parents[1]
 SIM, DRIVERS = "usrobot.sim", "usrobot.drivers"
 
