@@ -6,7 +6,6 @@ import ast
 import gc
 import signal
 import sys
-from functools import cache
 from pathlib import Path
 
 import pytest
@@ -46,11 +45,9 @@ if str(REPO) not in sys.path:
     sys.path.append(str(REPO))
 
 
-@cache
 def parsed_source(path: Path) -> ast.Module:
-    """The syntax tree of a source file, parsed once per test process: the architecture checks (import rules,
-    only the guard commands a driver) each read the whole checkout, much of it the same files; they share the
-    xdist group ``source_trees``, hence one worker."""
+    """The syntax tree of a source file. Not kept: the architecture checks keep what they find in it (trees of the
+    whole checkout kept for the session are 250k objects that every full collection walks, 0.4 s each)."""
     return ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
 
 

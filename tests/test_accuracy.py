@@ -89,6 +89,7 @@ def test_corners_in_flange() -> None:
         image_corners_px((0, 5))
 
 
+@pytest.mark.slow  # statistics: 54 independent solves
 def test_cr_is_the_spread_of_independent_calibrations() -> None:
     """CR from one data set estimates how far the corners of independent calibrations (fresh poses, fresh
     noise, same lab) scatter: measured directly, 1-2 times that scatter (on the safe side)."""

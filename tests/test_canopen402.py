@@ -259,6 +259,7 @@ def _check_cycles(f: list[can.Message], ids: list[int], transitions: int = 2) ->
     assert odd <= transitions
 
 
+@pytest.mark.slow  # a motion of the rig on the bus
 def test_ee_twist_moves_the_pose_as_the_jacobian_predicts(rig) -> None:
     r = rig()
     robot = r.robot
@@ -482,6 +483,7 @@ def test_faulty_wrapper_injects_exceptions_without_touching_the_driver(rig) -> N
         FaultyRobotOptions.model_validate({"wraps": {**block, "joints": []}})
 
 
+@pytest.mark.slow  # recovery: a fault, a reset and motion again on the bus
 def test_fault_reset_is_confirmed_and_motion_resumes(rig) -> None:
     fault = {"kind": "drive_fault", "at_s": 0.1, "duration_s": 0.2, "node_id": 5}
     r = rig(sim={"faults": [fault]}, state_timeout_s=0.2)
@@ -506,6 +508,7 @@ def test_fault_reset_is_confirmed_and_motion_resumes(rig) -> None:
     assert robot.pose()[2, 3] - T0[2, 3] == pytest.approx(0.01 * (0.1 - 2 * robot.control_period_s), abs=5e-6)
 
 
+@pytest.mark.slow  # a rig with a vendor EDS, opened and moved
 def test_vendor_eds_file_describes_the_drives(tmp_path) -> None:
     """``eds_file``: the master takes the drives' object dictionary from an EDS (here the simulator's own)."""
     canopen.export_od(cia402.object_dictionary(1), str(tmp_path / "drive.eds"), doc_type="eds")
@@ -673,7 +676,8 @@ def test_the_drives_watch_the_master(rig) -> None:
         assert abs(sum(m.arbitration_id == 0x700 + nid for m in f[k0:]) - 50) <= 1
 
 
-@pytest.mark.parametrize("clock", [pytest.param("simulated", marks=pytest.mark.slow), "wall"])  # simulated: 1 s of wall time
+# simulated: slow (1 s of wall time)
+@pytest.mark.parametrize("clock", [pytest.param("simulated", marks=pytest.mark.slow), "wall"])
 def test_a_late_answer_is_a_fault_on_the_wall_clock_only(rig, clock: str) -> None:
     """Drive 4 takes 4 x pdo_timeout_s of wall time to answer one SYNC (its thread starved, as on a loaded
     machine). On the wall clock that is a late drive: the master faults (the hardware's safety check; the drive
@@ -807,6 +811,7 @@ def test_an_acceleration_unit_mismatch_is_refused_at_open(rig) -> None:
     assert not any(0x200 < m.arbitration_id < 0x280 for m in r.drain())  # no RPDO: nothing was enabled
 
 
+@pytest.mark.slow  # a rig in other units, opened and moved
 def test_rpm_drives_get_rpm_and_their_ramps_in_rpm_per_s(rig) -> None:
     """Drives in 0.001 rpm: target velocities and the ramps go out in that unit, and the arm moves as commanded."""
     joints = _joints({i: {"velocity_unit": "rpm", "velocity_unit_exponent": -3} for i in range(6)})
@@ -940,6 +945,7 @@ def test_close_finds_standstill_despite_encoder_jitter(rig) -> None:
     assert len(syncs) <= 12, len(syncs)  # 5 samples within the tolerance, and the ramp of a CSV drive is instant
 
 
+@pytest.mark.slow  # a motion of the rig on the bus
 def test_a_warning_emcy_does_not_stop_the_arm(rig) -> None:
     """An EMCY whose error register lacks the generic error bit (a temperature warning, 0x08) is logged as a
     warning; the arm goes on (before the fix every EMCY latched a fault); an error EMCY still stops it."""
@@ -979,6 +985,7 @@ def _dictionary_snapshot(od: canopen.ObjectDictionary) -> list[tuple[Any, ...]]:
     return out
 
 
+@pytest.mark.slow  # twelve rigs opened, moved, faulted and closed
 def test_shared_dictionaries_are_per_node_and_left_unchanged(rig) -> None:
     """The driver's built-in dictionary and the simulated drives' are built once per node id and description
     (``cia402.shared_object_dictionary``): each node has its own, the same as a fresh build, and opening, moving,

@@ -68,6 +68,7 @@ def simulate(base_T_probe0, desired, base_R_desired, rank, lam=1.0, dt=2e-3, t_e
     return np.array(rows), np.array(e1s)
 
 
+@pytest.mark.slow  # a 2.5 s simulation of the law at 500 Hz
 def test_visual_error_decreases_exponentially_at_rank4() -> None:
     """With the true L, L L+ = I and L (I - L+ L) = 0: de1/dt = -lambda e1 even with the secondary task on."""
     start = BASE_T_PROBE_STAR @ geo.make_T(
@@ -91,6 +92,7 @@ def test_visual_error_decreases_exponentially_at_rank4() -> None:
     assert cos.min() > 1 - 1e-5
 
 
+@pytest.mark.slow  # a simulation of the law at 500 Hz
 def test_secondary_task_reduces_theta_u_at_rank3_without_moving_points() -> None:
     """Points joined on the target: rank 3, the 3 free DOF (rotations about the crossing) cancel theta-u."""
     thetau0 = np.deg2rad([0.0, 5.0, 15.0])

@@ -14,12 +14,13 @@ from __future__ import annotations
 import ast
 import sys
 from collections.abc import Iterator
+from functools import cache
 from pathlib import Path
 
 import pytest
 from conftest import parsed_source
 
-#: one worker runs these and parses the checkout once (conftest.parsed_source)
+#: one worker runs these and reads the checkout once (``_file_imports``)
 pytestmark = pytest.mark.xdist_group("source_trees")
 
 REPO = Path(__file__).resolve().parents[1]
@@ -61,6 +62,12 @@ def imported_names(tree: ast.Module, module: str, is_package: bool = False) -> I
                 yield node.lineno, node.args[0].value
 
 
+@cache
+def _file_imports(path: Path, module: str) -> tuple[tuple[int, str], ...]:
+    """(line, name) of every import in a file, read once per test process (every check reads the whole checkout)."""
+    return tuple(imported_names(parsed_source(path), module, path.name == "__init__.py"))
+
+
 def _is(name: str, forbidden: str) -> bool:
     return name == forbidden or name.startswith(forbidden + ".")
 
@@ -70,7 +77,7 @@ def violations(files: list[Path], forbidden: str) -> list[str]:
     out = []
     for path in files:
         module = _module_name(path)
-        for line, name in imported_names(parsed_source(path), module, path.name == "__init__.py"):
+        for line, name in _file_imports(path, module):
             if _is(name, forbidden):
                 out.append(f"{path.relative_to(REPO)}:{line}: {name}")
     return sorted(set(out))

@@ -232,6 +232,7 @@ def test_non_loopback_binding_is_read_only(run_dir: Path) -> None:
         srv.stop()
 
 
+@pytest.mark.slow  # waits out the 1 s write timeout
 def test_a_stalled_client_blocks_neither_the_feeder_nor_other_clients(served, monkeypatch) -> None:
     """A client that opens the stream and never reads fills its socket; the hub's writers go on, a reading
     client keeps receiving before and after the stalled one is dropped at the write timeout."""
@@ -307,6 +308,7 @@ def _wait_for(fn, timeout: float = 20.0):
     raise AssertionError("condition not met in time")
 
 
+@pytest.mark.slow  # the monitor's child process
 def test_live_monitor_serves_frames_rows_and_state(tmp_path: Path) -> None:
     (tmp_path / "report.html").write_text("r")
     with LiveMonitor("127.0.0.1", 0, tmp_path) as mon:
@@ -333,6 +335,7 @@ def test_live_monitor_serves_frames_rows_and_state(tmp_path: Path) -> None:
         assert 0 < h[shm.H_COPIED] < h[shm.H_OFFERED] == 400  # frames in between were dropped, not queued
 
 
+@pytest.mark.slow  # the monitor's child process
 def test_a_stalled_monitor_process_never_blocks_the_hooks(tmp_path: Path) -> None:
     mon = LiveMonitor("127.0.0.1", 0, tmp_path)
     mon.start()
@@ -362,6 +365,7 @@ def test_a_stalled_monitor_process_never_blocks_the_hooks(tmp_path: Path) -> Non
         mon.close()
 
 
+@pytest.mark.slow  # two of the monitor's child processes
 def test_a_port_in_use_is_a_usage_error_before_anything_opens(tmp_path: Path, capsys, keep_sigterm) -> None:
     """The command's own entry point in this process (a child interpreter only added 1.8 s of imports: the CLI's
     exit codes and one-line errors as a process are test_cli's)."""
@@ -433,6 +437,7 @@ def test_request_stop_is_the_ctrl_c_path(tmp_path: Path) -> None:
     assert summary["reason"] == "interrupted" and summary["iterations"] > 3
 
 
+@pytest.mark.slow  # the monitor's child process
 def test_handed_over_frames_are_never_torn(tmp_path: Path) -> None:
     """Uniform frames whose gray level encodes their index, offered as fast as the loop can: every frame the
     monitor shows is whole and is the one its telemetry row names (the writer copies only when asked)."""
@@ -467,6 +472,7 @@ FAULTS = [
 ]
 
 
+@pytest.mark.slow  # three servo tasks and the monitor's child process
 def test_the_page_state_gives_the_stop_reason_of_real_servo_tasks(tmp_path: Path) -> None:
     """Simulated servo tasks with an injected fault each, watched by one monitor (paced at 10x real time): the
     state names why each stopped, and the rows of lost frames reach it."""

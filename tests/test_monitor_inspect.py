@@ -132,5 +132,6 @@ def test_stepping_page_and_config_reload(folder: Path, tmp_path: Path) -> None:
         srv.stop()
 
 
+@pytest.mark.slow  # the command end to end, serving 0.5 s
 def test_inspect_command_serves_then_exits(folder: Path) -> None:
     assert run_inspect(folder, monitor=("127.0.0.1", 0), linger_s=0.5) == 0

@@ -18,6 +18,9 @@ from usrobot.reconstruction.options import HoleFillingElement, ReconstructionOpt
 from usrobot.reconstruction.reconstruct import Reconstructor, Volume, output_grid, reconstruct_sequence
 from usrobot.reconstruction.straightness import string_straightness
 
+#: one worker loads the compiled kernels (numba's cache, per process and function)
+pytestmark = pytest.mark.xdist_group("numba_kernels")
+
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "plus-volrec"
 needs_plus_data = pytest.mark.skipif(
     not (DATA / "SpinePhantomFreehand.igs.mha").is_file(),

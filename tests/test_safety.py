@@ -396,7 +396,6 @@ def _send_velocity_uses(path: Path) -> list[tuple[int, str]]:
     return hits
 
 
-@pytest.mark.xdist_group("source_trees")  # one worker parses the checkout (conftest.parsed_source)
 def test_only_the_guard_calls_send_velocity() -> None:
     found = {}
     scanned = 0

@@ -146,6 +146,7 @@ def test_noise_recovery_within_reported_std() -> None:
     assert 1e-4 < result.rms_residual_m < 1e-3
 
 
+@pytest.mark.slow  # statistics: a Monte-Carlo of 60 solves
 def test_reported_std_matches_monte_carlo_spread() -> None:
     rng = np.random.default_rng(13)
     cal = random_calibration(rng)

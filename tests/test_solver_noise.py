@@ -61,6 +61,7 @@ def z_scores(result, cal: SpatialCalibration, point: np.ndarray) -> np.ndarray:
     return (est - param_vector(cal, point)) / sigma
 
 
+@pytest.mark.slow  # statistics: 32 solves over 16 labs
 def test_anisotropic_model_is_more_accurate_and_its_sigma_honest() -> None:
     z_iso, z_aniso, t_iso, t_aniso, axes = [], [], [], [], []
     for seed in range(16):

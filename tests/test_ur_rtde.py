@@ -199,7 +199,10 @@ def test_bad_twist_refused_before_the_controller(robot) -> None:
 
 
 # -- issue 14 point 5: one speedL acceleration for two limits ----------------------------------------------
-@pytest.mark.parametrize(("lin", "ang_deg"), [(1.0, 30.0), (0.2, 90.0), (0.5, 28.6479)])
+@pytest.mark.parametrize(  # slow: the other two pairs (a motion on the controller's wall clock each)
+    ("lin", "ang_deg"),
+    [(1.0, 30.0), *(pytest.param(*c, marks=pytest.mark.slow) for c in ((0.2, 90.0), (0.5, 28.6479)))],
+)
 def test_speedl_acceleration_keeps_both_limits(made, lin: float, ang_deg: float) -> None:
     """The controller uses speedL's one acceleration in m/s^2 and in rad/s^2: the driver sends the smaller
     limit, and the arm (the double integrates the ramp) exceeds neither."""
@@ -393,6 +396,7 @@ def test_options_refuse_unknown_keys_nan_and_a_stop_longer_than_the_watchdog() -
 
 
 # -- issue 14 point 1: gaps between commands never stop the script -----------------------------------------
+@pytest.mark.slow  # 1.2 s of the controller's wall-clock watchdog
 def test_a_gap_longer_than_the_watchdog_period_keeps_the_script_running(made) -> None:
     """Work between poses (solve, journal, a slow grab): no call for 2.4 watchdog periods, then commands work."""
     r, c = made(watchdog_min_hz=2.0)
@@ -517,6 +521,7 @@ def test_stop_from_another_thread_is_serialised_and_fast(made) -> None:
 
 
 # -- issue 14 point 2: reconnect waits for the script ------------------------------------------------------
+@pytest.mark.slow  # the controller's script start on the wall clock
 def test_reconnect_waits_for_the_script_and_rearms_watchdog_and_tcp(made) -> None:
     timing = replace(FAST, script_start_s=0.15)
     r, c = made(timing=timing, tcp_xyz_m=(0.0, 0.0, 0.1), watchdog_min_hz=8.0)
@@ -531,6 +536,7 @@ def test_reconnect_waits_for_the_script_and_rearms_watchdog_and_tcp(made) -> Non
     r.send_velocity(np.array([0.01, 0, 0, 0, 0, 0]), "base")
 
 
+@pytest.mark.slow  # waits out reconnect_timeout_s
 def test_reconnect_gives_up_when_the_script_never_runs(made) -> None:
     r, c = made(reconnect_timeout_s=0.3)
     r.open()
@@ -544,7 +550,7 @@ def test_reconnect_gives_up_when_the_script_never_runs(made) -> None:
 
 
 # -- issue 14 point 4: ur_rtde's own reconnects are detected ------------------------------------------------
-@pytest.mark.parametrize("moving", [True, False])
+@pytest.mark.parametrize("moving", [True, pytest.param(False, marks=pytest.mark.slow)])  # slow: the kill wait again
 def test_automatic_reconnect_inside_a_call_is_detected(made, caplog, moving: bool) -> None:
     """A send error makes ur_rtde reconnect inside the call (speedL, or the keep-alive's kickWatchdog) and
     re-upload a script with no watchdog and the installation's TCP: the driver stops the arm and re-arms both."""
@@ -565,6 +571,7 @@ def test_automatic_reconnect_inside_a_call_is_detected(made, caplog, moving: boo
     assert wait_for(lambda: not c.speeding and not np.any(c.speed()))  # the retried speedL was stopped
 
 
+@pytest.mark.slow  # the controller's wall-clock kill wait and script start
 def test_automatic_reconnect_from_the_receive_thread_is_detected(made) -> None:
     """The control interface's receive thread loses the link and reconnects by itself: the program is seen not
     running (for the 100 ms kill wait plus the script start) and the fault stays after it runs again."""
@@ -590,6 +597,7 @@ def test_a_motion_start_rearms_watchdog_and_tcp(made) -> None:
     assert c.watchdog_hz == WATCHDOG_HZ and c.tcp == [0.0, 0.0, 0.1, 0.0, 0.0, 0.0]
 
 
+@pytest.mark.slow  # waits out reconnect_timeout_s
 def test_receive_reconnect_that_never_gets_a_state_is_bounded(made) -> None:
     """``RTDEReceiveInterface.reconnect`` waits for a first state with no timeout."""
     r, c = made(reconnect_timeout_s=0.3)

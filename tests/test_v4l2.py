@@ -180,6 +180,7 @@ def test_grab_never_blocks_longer_than_its_timeout(grabber) -> None:
     assert frame_number(src.grab(timeout_s=1.5).image) > 0  # frames again, the timeouts forgotten
 
 
+@pytest.mark.slow  # the device's frame timing on the wall clock
 def test_grab_returns_the_newest_frame_when_the_device_queues_more_buffers(grabber) -> None:
     """Asked for 1 buffer, the driver grants 4 and hands them out oldest first: a reader that pauses would get
     frames from the start of its pause. The grabber thread drains the queue: grab() gives the newest."""
@@ -205,6 +206,7 @@ def test_timestamps_are_the_kernel_capture_times(grabber) -> None:
     assert src.timestamp_source == "driver"
 
 
+@pytest.mark.slow  # the device's frame timing on the wall clock
 def test_frames_the_device_drops_are_counted(grabber) -> None:
     dev = grabber(fps=25.0)
     dev.lose(6, 7, 11)
@@ -276,6 +278,7 @@ def test_without_reopen_an_unplugged_grabber_stays_lost(grabber) -> None:
     assert dev.opened == 1
 
 
+@pytest.mark.slow  # waits out the device's stall
 def test_close_with_a_stalled_device_is_bounded(grabber) -> None:
     dev = grabber(select_timeout_s=0.5)
     src = grabber.source(dev)
@@ -320,6 +323,7 @@ def grab_all(src: V4L2ImageSource) -> list:
             return frames
 
 
+@pytest.mark.slow  # plays the file at its 25 fps
 def test_capture_loop_on_a_video_file(video: Path) -> None:
     """Real OpenCV decoding and cropping; the file plays at its 25 fps and grab() serves the newest frame: each
     served frame is the file frame its media timestamp says, and indices count the frames read."""

@@ -66,7 +66,8 @@ def test_solver_limits_are_finite_and_continuous() -> None:
 # ---------------------------------------------------------------- accuracy on rendered frames
 
 
-@pytest.mark.parametrize("gain", [0.6, 1.0, 1.4])
+@pytest.mark.parametrize("gain", [0.6, *(pytest.param(g, marks=pytest.mark.slow) for g in (1.0, 1.4))])  # slow: the
+# other gains (a sweep of rendered frames each)
 def test_separated_sections_within_half_pixel(gain: float) -> None:
     renderer = Renderer(params=RenderParams(gain=gain, seed=11))
     rng = np.random.default_rng(1)
@@ -91,7 +92,9 @@ def test_separated_bmode_sections_within_half_pixel() -> None:
         assert err < 0.5, (k, err)
 
 
-@pytest.mark.parametrize(("seed", "angle"), [(0, 0.0), (1, 0.7), (2, 2.0)])
+@pytest.mark.parametrize(
+    ("seed", "angle"), [(0, 0.0), *(pytest.param(*c, marks=pytest.mark.slow) for c in ((1, 0.7), (2, 2.0)))]
+)  # slow: the other labs (a sweep each)
 def test_fused_sections_accurate_and_continuous(seed: int, angle: float) -> None:
     r = 5.0
     renderer = Renderer(params=RenderParams(radius_px=r, seed=seed))
@@ -141,6 +144,7 @@ def test_kmeans_dc_beats_kmeans_and_centroid_when_fused() -> None:
     assert res.diagnostics.r_px == pytest.approx(5.0, abs=1.0) and len(res.diagnostics.areas_px) == 2
 
 
+@pytest.mark.slow  # a sweep of rendered frames
 def test_fused_elliptic_sections_use_the_learnt_aspect() -> None:
     """The paper's k-means + d_c with the aspect learnt while apart, on elliptic sections."""
     elliptic = dict(bmode_aspect=2.0, bmode_axial_skew=1.0, bmode_power=3.0, texture_cv=0.0, tail_count=0)
@@ -158,7 +162,7 @@ def test_fused_elliptic_sections_use_the_learnt_aspect() -> None:
 # ---------------------------------------------------------------- identity across frames
 
 
-@pytest.mark.parametrize("offset_px", [0.0, 3.0])
+@pytest.mark.parametrize("offset_px", [0.0, pytest.param(3.0, marks=pytest.mark.slow)])  # slow: the second sweep
 def test_no_swap_when_sections_cross(offset_px: float) -> None:
     renderer = Renderer(params=RenderParams(seed=8))
     res, worst = None, 0.0

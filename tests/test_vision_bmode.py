@@ -32,7 +32,8 @@ def fig3b():
 
 
 @pytest.mark.parametrize("speckle", [0.0, 12.0])
-@pytest.mark.parametrize("angle", [0.0, 45.0, 90.0, 135.0])
+# slow: the other angles (a sweep each)
+@pytest.mark.parametrize("angle", [0.0, *(pytest.param(a, marks=pytest.mark.slow) for a in (45.0, 90.0, 135.0))])
 def test_fig3b_bmode_sweep_fused_within_one_pixel(fig3b, angle: float, speckle: float) -> None:
     """Each section within 1 px over the whole fused regime, no label flip, the distance following the
     truth down to full overlap (calibrated look: black background as the real crops, and on speckle)."""
@@ -81,7 +82,7 @@ def test_separated_bmode_sections_statistics(speckle: float) -> None:
     assert np.percentile(norms, 95) < 0.7 and norms.max() < 1.0
 
 
-@pytest.mark.parametrize("speckle", [20.0, 30.0])
+@pytest.mark.parametrize("speckle", [20.0, pytest.param(30.0, marks=pytest.mark.slow)])  # slow: the second sweep
 def test_separated_sections_depth_does_not_follow_the_speckle(speckle: float) -> None:
     """Above speckle ~15 the speckle term of the auto threshold sets the detection level (0.4 of the peak at
     speckle 30 instead of 0.2); centred at that level, the sections rose with the speckle (the echo decays
@@ -126,6 +127,7 @@ def pass_by(kind: str, angle: float, seed: int, prediction_rate: float | None) -
     return flips, worst
 
 
+@pytest.mark.slow  # crossing sweeps of rendered B-mode frames
 @pytest.mark.parametrize(("angle", "seed"), [(0.0, 1), (135.0, 3)])
 def test_crossing_keeps_the_labels_without_and_with_a_prediction(angle: float, seed: int) -> None:
     for rate in (None, 1.0, 0.5):  # no prediction, an exact one, one that is half the truth
@@ -133,6 +135,7 @@ def test_crossing_keeps_the_labels_without_and_with_a_prediction(angle: float, s
         assert flips == 0 and worst < 1.5, (rate, flips, worst)
 
 
+@pytest.mark.slow  # a sweep of rendered B-mode frames
 def test_a_touch_and_back_needs_the_prediction() -> None:
     """Down to exactly 0 and back is, in the image, a crossing: only the predicted motion tells them apart."""
     assert pass_by("touch", 45.0, 4, 1.0)[0] == 0
@@ -223,6 +226,7 @@ def test_one_blob_without_history_is_one_section(style: str) -> None:
 # ---------------------------------------------------------------- real sections
 
 
+@pytest.mark.slow  # every pair of real sections composed at many offsets
 def test_real_sections_composed_into_fused_frames(fig3b) -> None:
     """Two real sections of PLUS crops (various sizes, wings, tails), max-composited at known offsets: the
     error the fusion adds to where each section is found alone (every 60th crop, 2 directions)."""
