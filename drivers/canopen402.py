@@ -1,15 +1,15 @@
 """``canopen402`` robot: an arm of CiA 402 joint drives on any python-can interface.
 
-CiA 301 (NMT, SDO, PDO, SYNC, heartbeat, EMCY) comes from the ``canopen`` library; the CiA 402 power state
-machine is ours (canopen's p402 helper asserts on NMT in ``setup_pdos``, swallows refused operation modes
-and does not confirm fault resets). Open: NMT pre-operational, SDO set-up (device type checked,
-heartbeat producer 0x1017, mode 0x6060 confirmed by 0x6061, ramps, software limits 0x607D, PDO mapping; the
-drives at once, each in its own thread: every drive has its own SDO channel), NMT start, then shutdown -> switch on -> enable operation by RPDO, each step confirmed by the statusword
-in the TPDO. Each control cycle: joint velocities from the commanded twist (damped least squares on the
-DH Jacobian, joint limits enforced) -> RPDO (controlword 0x6040, target velocity 0x60FF) -> SYNC ->
-TPDO (statusword 0x6041, position actual 0x6064). Heartbeat loss, EMCY, a drive leaving "operation
-enabled", a bus error or an exception in a driver call latch a fault: every drive gets zero velocity
-and quick stop at once. Close: zero velocity, shutdown, NMT stop, bus shut down.
+CiA 301 (NMT, SDO, PDO, SYNC, heartbeat, EMCY) comes from the ``canopen`` library; the CiA 402 power state machine
+is ours (canopen's p402 helper asserts on NMT in ``setup_pdos``, swallows refused operation modes and does not
+confirm fault resets). Open: NMT pre-operational, SDO set-up (device type checked, heartbeat producer 0x1017, mode
+0x6060 confirmed by 0x6061, ramps, software limits 0x607D, PDO mapping; the drives at once, each in its own thread:
+every drive has its own SDO channel), NMT start, then shutdown -> switch on -> enable operation by RPDO, each step
+confirmed by the statusword in the TPDO. Each control cycle: joint velocities from the commanded twist (damped
+least squares on the DH Jacobian, joint limits enforced) -> RPDO (controlword 0x6040, target velocity 0x60FF) ->
+SYNC -> TPDO (statusword 0x6041, position actual 0x6064). Heartbeat loss, EMCY, a drive leaving "operation
+enabled", a bus error or an exception in a driver call latch a fault: every drive gets zero velocity and quick stop
+at once. Close: zero velocity, shutdown, NMT stop, bus shut down.
 
 One code path for hardware and CI: a thread runs the cycle at ``control_rate_hz`` of the run's clock
 (``Clock.every``: wall time on hardware; in lockstep with a simulated clock, which waits for each cycle), and the
