@@ -397,8 +397,7 @@ class CANopen402Robot(Robot):
         after the other, the drives do not wait for each other (each has its own SDO channel). An error is the
         first drive's in node order, raised once every drive's set-up has ended."""
         with ThreadPoolExecutor(len(self._nodes), thread_name_prefix="canopen402-configure") as pool:
-            cobs = list(pool.map(self._configure, range(len(self._nodes)), self._nodes))
-        self._rpdo_cob = cobs
+            self._rpdo_cob = list(pool.map(self._configure, range(len(self._nodes)), self._nodes))
 
     def _configure(self, i: int, node: canopen.RemoteNode) -> int:
         """SDO set-up of one drive in pre-operational: identity, units, heartbeats and what the drive does

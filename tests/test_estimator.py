@@ -160,7 +160,7 @@ def test_forgetting_does_not_wind_up_when_the_probe_is_held_still(forgetting: fl
     p = np.array([0.3, 0.1, 0.2])
     for _ in range(int(1.2 * overflow_after)):
         est.update(p)
-    assert np.all(np.isfinite(est.F)) and np.trace(est.F) <= 4e3 * 1e6 * (1 + 1e-9)
+    assert np.all(np.isfinite(est.F)) and np.trace(est.F) <= 4e3 * f0 * (1 + 1e-9)
     assert np.all(np.isfinite(est.direction_base()))
 
 
