@@ -70,6 +70,8 @@ log = logging.getLogger(__name__)
 
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 _INT32 = (-(2**31), 2**31 - 1)
+#: wall seconds the drives' set-up threads may take to start (they all start before any sends: see _configure_all)
+SETUP_START_TIMEOUT_S = 5.0
 
 # -- options ---------------------------------------------------------------------------------------------
 class JointOptions(BaseModel):
@@ -394,10 +396,22 @@ class CANopen402Robot(Robot):
 
     def _configure_all(self) -> None:
         """Every drive set up at once, one thread each: the ~40 SDO transfers of a drive wait for its answers one
-        after the other, the drives do not wait for each other (each has its own SDO channel). An error is the
-        first drive's in node order, raised once every drive's set-up has ended."""
+        after the other, the drives do not wait for each other (each has its own SDO channel). The threads start
+        together (a barrier): on a loaded machine the first one could otherwise do its whole set-up before the
+        next one is even created. An error is the first drive's in node order, raised once every drive's set-up
+        has ended."""
+        start = threading.Barrier(len(self._nodes))
+
+        def configure(i: int, node: canopen.RemoteNode) -> int:
+            try:
+                start.wait(SETUP_START_TIMEOUT_S)
+            except threading.BrokenBarrierError:
+                msg = f"canopen402: the set-up threads did not start in {SETUP_START_TIMEOUT_S} s"
+                raise DriverError(msg) from None
+            return self._configure(i, node)
+
         with ThreadPoolExecutor(len(self._nodes), thread_name_prefix="canopen402-configure") as pool:
-            self._rpdo_cob = list(pool.map(self._configure, range(len(self._nodes)), self._nodes))
+            self._rpdo_cob = list(pool.map(configure, range(len(self._nodes)), self._nodes))
 
     def _configure(self, i: int, node: canopen.RemoteNode) -> int:
         """SDO set-up of one drive in pre-operational: identity, units, heartbeats and what the drive does
