@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import ast
 import gc
+import os
 import signal
 import sys
 from pathlib import Path
 
 import pytest
+
+# hypothesis loads the plug-ins other packages register with it; trio's (installed for selenium) costs 0.12 s of
+# import in every test process and nothing here runs trio
+os.environ.setdefault("HYPOTHESIS_NO_PLUGINS", "1")
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -16,6 +21,10 @@ def pytest_configure(config: pytest.Config) -> None:
     import OpenCV and hypothesis, 0.6 s, before it starts the workers)."""
     if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
         return
+    # the cyclic collector is off while the test modules are imported: what they import (300-500k objects) lives
+    # until the session ends, and the full collections on the growing heap cost 0.3-0.4 s per worker; it is
+    # switched on again once collection has ended (pytest_collection_finish)
+    gc.disable()
     import cv2
     from hypothesis import HealthCheck, settings
 
@@ -29,12 +38,29 @@ def pytest_configure(config: pytest.Config) -> None:
     cv2.setNumThreads(1)
 
 
+#: xdist group of the tests that mostly wait on the wall clock (see pytest_xdist_auto_num_workers)
+WALL_CLOCK = pytest.mark.xdist_group("wall_clock")
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: one test process per core and one more. The tests of xdist group ``wall_clock`` (device doubles
+    that keep wall-clock time: the UR's RTDE, V4L2, the monitor's pacing, CAN and the guard on the wall clock) spend
+    most of their time waiting; they share that one process (``--dist loadgroup``) while the others compute."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return cores + 1
+
+
 def pytest_collection_finish(session: pytest.Session) -> None:
     """What collection left alive (every module of the package and its libraries, the collected tests: 250-470k
     objects per worker) lives until the session ends: frozen out of the cyclic collector, whose full collections
-    otherwise walk it 11-14 times per worker (2-4 s of CPU each in the quick loop)."""
+    otherwise walk it 11-14 times per worker (2-4 s of CPU each in the quick loop). The collector, off during
+    collection (pytest_configure), runs from here on."""
     gc.collect()
     gc.freeze()
+    gc.enable()
 
 
 REPO = Path(__file__).resolve().parents[1]

@@ -19,6 +19,7 @@ import can
 import canopen
 import numpy as np
 import pytest
+from conftest import WALL_CLOCK
 from pydantic import ValidationError
 from usrobot.drivers.canopen402 import CANopen402Options, CANopen402Robot
 
@@ -592,6 +593,7 @@ def test_no_drives_is_a_clear_error() -> None:
     robot.close()
 
 
+@WALL_CLOCK
 def test_wall_clock_cycle_thread_and_command_watchdog(rig) -> None:
     r = rig(clock=WallClock(), command_timeout_s=0.1, control_rate_hz=200.0, pdo_timeout_s=0.5)
     robot = r.robot
@@ -678,6 +680,7 @@ def test_the_drives_watch_the_master(rig) -> None:
 
 # simulated: slow (1 s of wall time)
 @pytest.mark.parametrize("clock", [pytest.param("simulated", marks=pytest.mark.slow), "wall"])
+@WALL_CLOCK
 def test_a_late_answer_is_a_fault_on_the_wall_clock_only(rig, clock: str) -> None:
     """Drive 4 takes 4 x pdo_timeout_s of wall time to answer one SYNC (its thread starved, as on a loaded
     machine). On the wall clock that is a late drive: the master faults (the hardware's safety check; the drive
@@ -770,6 +773,7 @@ def test_master_killed_every_drive_quick_stops_within_its_consumer_time(rig) -> 
     np.testing.assert_array_equal(r.sim.positions_counts(), before)
 
 
+@WALL_CLOCK
 def test_master_killed_on_the_wall_clock(rig) -> None:
     """The same with real threads and time: the drives react on their own within a firmware tick."""
     r = _moving_rig(rig, clock=WallClock(), master_heartbeat_timeout_ms=200)

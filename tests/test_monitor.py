@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import WALL_CLOCK
 
 from usrobot import cli
 from usrobot.geometry import make_T
@@ -151,6 +152,7 @@ def test_hub_cursor_rows_reset_state_and_strict_json() -> None:
     assert hub.wait_message(cur, 1.0) is None
 
 
+@WALL_CLOCK
 def test_frame_long_poll_waits_for_a_newer_frame() -> None:
     hub = Hub([])
     hub.publish_frame(b"one", {})
@@ -403,6 +405,7 @@ def test_parse_address_refuses(bad: str) -> None:
         parse_address(bad)
 
 
+@WALL_CLOCK
 def test_pacer_never_runs_faster_than_asked() -> None:
     pacer = WallClockPacer(speed=5.0)
     pacer.task_started({})

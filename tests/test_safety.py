@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import REPO, apply_edits, parsed_source
+from conftest import REPO, WALL_CLOCK, apply_edits, parsed_source
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -281,6 +281,7 @@ def test_watchdog_stops_a_stalled_command_stream_on_the_wall_clock(hang: bool) -
     assert not guard.moving and len(guard.watchdog_stops) == 1
 
 
+@WALL_CLOCK
 def test_watchdog_stays_quiet_while_twists_keep_coming_and_after_a_stop() -> None:
     """At the video rate (25 Hz: the watchdog fires after 120 ms without a twist) a twist every half period:
     the loop here may be late by 100 ms (a loaded machine) before the watchdog rightly fires. At 50 Hz it fired

@@ -18,6 +18,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import WALL_CLOCK
 from doubles.ur_rtde import FAST, URController, URTiming, connector
 from doubles.ur_rtde import RTDEControlInterface as ControlDouble
 from doubles.ur_rtde import RTDEReceiveInterface as ReceiveDouble
@@ -26,6 +27,7 @@ from scipy.spatial.transform import Rotation
 from usrobot import geometry as geo
 from usrobot.interfaces import DriverContext, DriverError, RobotFault, WallClock
 
+pytestmark = WALL_CLOCK  # the double keeps the controller's time on the wall clock
 rtde_control = pytest.importorskip("rtde_control")
 rtde_receive = pytest.importorskip("rtde_receive")
 ur = pytest.importorskip("usrobot.drivers.ur_rtde")

@@ -11,11 +11,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import WALL_CLOCK
 from doubles.capture import FakeGrabber, frame_number
 from usrobot.drivers.v4l2 import Crop, FrameTimer, V4L2ImageSource, to_gray
 
 from usrobot.interfaces import DriverContext, DriverError, FrameTimeout, ImageSourceError, SimClock, WallClock
 
+pytestmark = WALL_CLOCK  # the capture double delivers its frames on the wall clock
 RNG = np.random.default_rng(3)
 GRAY = RNG.integers(0, 256, (6, 8), dtype=np.uint8)
 
