@@ -494,9 +494,9 @@ def test_through_the_guard_a_stalled_loop_stops_the_arm_before_the_drivers_deadl
 def test_stop_from_another_thread_is_serialised_and_fast(made) -> None:
     """The safety guard's watchdog calls stop() from its own thread while the servo thread commands (a tight loop,
     holding the link as much as it can). Each of five stops returns fast: the median within 0.05 s (2x the
-    unloaded maximum of docs/drivers_io.md), so a stop that waits for the streaming thread fails here however
-    loaded the machine; the slowest within 0.3 s, which leaves room for one scheduling stall of a loaded test
-    machine (0.11-0.13 s seen at load 3 on 2 cores)."""
+    unloaded maximum of docs/drivers_io.md), so stops that are slow every time fail here even when one of them
+    meets a stall; the slowest within 0.3 s, which leaves room for one scheduling stall of a loaded test machine
+    (0.11-0.13 s seen at load 3 on 2 cores)."""
     r, c = made()
     r.open()
     done = threading.Event()
