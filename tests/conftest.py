@@ -36,6 +36,10 @@ def pytest_configure(config: pytest.Config) -> None:
     # one test process per core (pytest-xdist): OpenCV's own worker threads would only compete with the other
     # process (same results: the extractor's output is bitwise the same on a 7288-frame corpus either way)
     cv2.setNumThreads(1)
+    # USROBOT_TEST_CV_UNOPTIMIZED=1: OpenCV's SIMD paths off, which changes the extractor's last bits as another
+    # CPU would (with OPENBLAS_CORETYPE, the check that the closed-loop tests' margins hold on any machine)
+    if os.environ.get("USROBOT_TEST_CV_UNOPTIMIZED") == "1":
+        cv2.setUseOptimized(False)
 
 
 #: xdist group of the tests that mostly wait on the wall clock (see pytest_xdist_auto_num_workers)

@@ -7,11 +7,12 @@ import json
 import numpy as np
 import pytest
 from conftest import REPO, apply_edits
+from margins import assert_calibration_honest, at_least, campaign_truth, within
 
 from usrobot.cli import main
 from usrobot.config import read_yaml
 
-pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
+pytestmark = [pytest.mark.slow, pytest.mark.closed_loop]  # end to end: not in the quick loop (pytest -m 'not slow')
 
 #: On round disks: the figures here (the volume's straightness < 0.1 mm above all) were taken on them. On the default
 #: B-mode sections this short campaign's volume straightness measured 0.108 mm (the 20-pose one: 0.045 mm); the
@@ -48,18 +49,18 @@ def campaign_dir(tmp_path_factory):
 
 def test_campaign_recovers_the_true_calibration(campaign_dir):
     calib = json.loads((campaign_dir / "calibration.json").read_text())
-    err = calib["error_vs_truth"]
-    assert err["translation_mm"] < 0.5
-    assert err["rotation_deg"] < 0.3
-    assert err["sx_percent"] < 0.5 and err["sy_percent"] < 0.5
+    assert_calibration_honest(calib, campaign_truth(campaign_dir))
     assert calib["n_samples"] == 8
     for key in ("sx_m_per_px", "sy_m_per_px", "translation_m", "euler_xyz_deg", "ee_T_probe", "point_base_m",
                 "rms_residual_mm", "std", "condition_number"):
         assert key in calib
     assert calib["trusted"] is True and calib["trust_reason"] is None and calib["outlier_actions"] == []
     acc = calib["accuracy"]  # the validation poses were not solved on; they reconstruct the point
-    assert acc["n_validation_poses"] == 2 and 0 < acc["pra_mean_mm"] <= acc["pra_max_mm"] < 0.1
-    assert 0 < acc["cr_mm"] < 0.2 and calib["sample_poses"] == list(range(8))
+    assert acc["n_validation_poses"] == 2 and 0 < acc["pra_mean_mm"] <= acc["pra_max_mm"]
+    within("PRA max (mm)", acc["pra_max_mm"], 0.1)
+    assert 0 < acc["cr_mm"]
+    within("CR (mm)", acc["cr_mm"], 0.2)
+    assert calib["sample_poses"] == list(range(8))
 
 
 def test_campaign_outputs(campaign_dir):
@@ -70,7 +71,9 @@ def test_campaign_outputs(campaign_dir):
         assert np.asarray(r["base_T_ee"]).shape == (4, 4)
         assert set(r["pixel"]) == {"row", "col"}
         c = r["crossing_check"]  # every sample verified, and moved onto the crossing the check measured
-        assert c["corrected"] and c["held_separation_px"] < 2.0 and min(c["separation_px"]) > 10
+        assert c["corrected"]
+        within("held separation (px)", c["held_separation_px"], 2.0)
+        at_least("check separation (px)", min(c["separation_px"]), 10)
         assert set(r["held"]) == {"base_T_ee", "pixel"}
     holdout = [json.loads(x) for x in (campaign_dir / "holdout.jsonl").read_text().splitlines()]
     assert [r["pose_index"] for r in holdout] == [8, 9] and all(r["holdout"] for r in holdout)
@@ -82,9 +85,10 @@ def test_campaign_outputs(campaign_dir):
     summary = json.loads((campaign_dir / "campaign_summary.json").read_text())
     check = summary["crossing_check"]
     assert check["verified"] == check["converged"] == 10 and check["rejected"] == 0
-    assert 0 < check["robot_time_s_per_pose"] < 1.5
+    assert 0 < check["robot_time_s_per_pose"]
+    within("check robot time per pose (s)", check["robot_time_s_per_pose"], 1.5)
     v = summary["validation"]
-    assert v["rms_calibrated_mm"] * 5 <= v["rms_initial_mm"]  # straightness at least 5x better
+    at_least("straightness improvement", v["rms_initial_mm"] / v["rms_calibrated_mm"], 5)
     assert summary["verification"]["calibrated"]["converged"]
 
 
@@ -94,8 +98,10 @@ def test_campaign_reports_the_volume_straightness_and_exports_the_calibration(ca
 
     calib = json.loads((campaign_dir / "calibration.json").read_text())
     s = calib["straightness"]
-    assert s["volume_rms_calibrated_mm"] < 0.1 and s["volume_rms_initial_mm"] > 5 * s["volume_rms_calibrated_mm"]
-    assert s["points_rms_calibrated_mm"] < 0.1 and s["volume_voxel_mm"] == 0.25
+    within("volume straightness (mm)", s["volume_rms_calibrated_mm"], 0.1)
+    at_least("volume straightness improvement", s["volume_rms_initial_mm"] / s["volume_rms_calibrated_mm"], 5)
+    within("points straightness (mm)", s["points_rms_calibrated_mm"], 0.1)
+    assert s["volume_voxel_mm"] == 0.25
     summary = json.loads((campaign_dir / "campaign_summary.json").read_text())
     assert summary["validation"]["volume_calibrated"]["rms_mm"] == s["volume_rms_calibrated_mm"]
     assert "reconstructed volume (0.25 mm voxels)" in (campaign_dir / "report.html").read_text()
@@ -158,7 +164,9 @@ def test_servo_model_is_refined_from_the_samples(campaign_dir):
     updates = summary["servo_model_updates"]
     assert [u["n_samples"] for u in updates] == [6, 7, 8]
     assert all(u["used"] for u in updates)
-    assert all(u["rms_residual_mm"] < 1.0 and u["condition_number"] > 1 for u in updates)
+    for u in updates:
+        within("update residual RMS (mm)", u["rms_residual_mm"], 1.0)
+        assert u["condition_number"] > 1
     report = (campaign_dir / "report.html").read_text()
     assert "servoed with the solve on the samples so far from 6 samples on; 3 solves, 3 used" in report
 
@@ -235,7 +243,7 @@ def test_an_outlier_is_re_servoed_once_and_replaced(bare_dir, tmp_path, capsys):
     assert calib["outlier_actions"] == [
         {"action": "re-servoed", "pose_index": 3, "new_pose_index": 10, "result": "sample"}
     ]
-    assert calib["error_vs_truth"]["translation_mm"] < 0.5
+    assert_calibration_honest(calib, campaign_truth(d))
     assert "outliers: pose 3 re-servoed (new sample, pose 10)" in out and "calibration trusted" in out
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import yaml
 from conftest import REPO, apply_edits
+from margins import ACCURATE, assert_calibration_honest, at_least, campaign_truth, within
 
 from usrobot import geometry as geo
 from usrobot.campaign.crossing import CrossingChecker
@@ -23,7 +24,7 @@ from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask, make_estimators
 from usrobot.sim.world import SimWorldOptions, World
 
-pytestmark = pytest.mark.slow  # fixed simulated labs (about 6 s in all)
+pytestmark = [pytest.mark.slow, pytest.mark.closed_loop]  # fixed simulated labs (about 6 s in all)
 
 #: issue 13's lab: the default world with only the truth changed; one section is below the image at the start
 ISSUE13_TRUTH = {
@@ -117,11 +118,14 @@ def _check(data: dict, held_px: np.ndarray | None = None):
     return check, world, T0, T_end
 
 
-#: What the check's ends measure, by render style: the plane offset (um) and the crossing pixel (px). Round disks:
-#: the extractor's noise (0.03 px per section). B-mode sections: their speckle texture, which does not average
-#: out over still frames (it moves with the probe, as real speckle), shifts each end's centroids by ~0.1 px; over
-#: 6 render seeds x 3 offsets the plane offset was off by 21 um RMS, 36 um at most (disks: 4 um, 10 um).
-CHECK_NOISE = {"disk": (5.0, 15.0, 0.08), "bmode": (50.0, 50.0, 0.3)}
+#: How precisely the check's ends measure, by render style: the RMS of the measured plane offset's error (um) and
+#: the crossing pixel's bound (px). Round disks: the extractor's noise (0.03 px per section). B-mode sections: their
+#: speckle texture, which does not average out over still frames (it moves with the probe, as real speckle), shifts
+#: each end's centroids by ~0.1 px. Over 6 render seeds x 3 offsets the plane offset was off by 21 um RMS, 36 um at
+#: most (disks: 4 um, 10 um): one seed's error is a draw of that, bounded at 3.5 RMS (a normal draw beyond it:
+#: p < 5e-4). The check is open loop (same values under every kernel); the render seed is what varies it.
+CHECK_NOISE = {"disk": (4.0, 0.08), "bmode": (21.0, 0.3)}
+OFFSET_RMS_BOUND = 3.5
 
 
 @pytest.mark.parametrize("style", sorted(CHECK_NOISE))
@@ -130,20 +134,24 @@ def test_a_true_crossing_passes_and_its_sample_is_moved_onto_the_crossing(offset
     """Held like the servo holds it (the plane a few tens of um off the crossing inside the fusion deadband, the
     pixel on the sections' midpoint): the check passes, and its sample has the plane through the crossing and
     the crossing's own pixel, where eq. (2) wants them (within what the frames' look lets the ends measure)."""
-    offset_tol_um, plane_tol_um, pixel_tol_px = CHECK_NOISE[style]
+    offset_rms_um, pixel_tol_px = CHECK_NOISE[style]
+    offset_tol_um = OFFSET_RMS_BOUND * offset_rms_um
     check, world, T0, T_end = _check(_at_crossing(_data(**{"image_source.render.style": style}), offset_um * 1e-6))
     assert check.ok, check.message
     rec = check.record
-    assert rec["plane_offset_mm"] * 1e3 == pytest.approx(offset_um, abs=offset_tol_um)
-    assert rec["held_separation_px"] < 1.0 and rec["held_midpoint_gap_px"] < 0.2
-    assert rec["direction_error_deg"] < 45 and 0.2 < rec["rate_ratio"] < 5
-    assert min(rec["separation_px"]) > 12  # the sections were apart at both ends
+    within("plane offset error (um)", abs(rec["plane_offset_mm"] * 1e3 - offset_um), offset_tol_um)
+    within("held separation (px)", rec["held_separation_px"], 1.0)
+    within("held midpoint gap (px)", rec["held_midpoint_gap_px"], pixel_tol_px)  # the ends' pixel precision
+    within("direction error (deg)", rec["direction_error_deg"], 45)
+    assert 0.2 < rec["rate_ratio"] < 5
+    at_least("check separation (px)", min(rec["separation_px"]), 12)  # the sections were apart at both ends
     assert 1.0 <= rec["step_mm"] <= 4.0
     json.dumps(rec)  # journaled as is
     q = geo.transform_points(geo.inv(check.base_T_ee @ world.ee_T_probe), world.crossing_base_m)
-    assert abs(q[2]) < plane_tol_um * 1e-6  # the corrected pose: the plane holds the crossing (held: up to 70 um off)
+    # the corrected pose: the plane holds the crossing (held: up to 70 um off), as well as the offset was measured
+    within("corrected plane offset (um)", abs(q[2]) * 1e6, offset_tol_um)
     crossing_px = world.truth.probe_to_pixels(q[None, :2], world.image_center_rc)[0]
-    assert np.linalg.norm(check.pixel_rc - crossing_px) < pixel_tol_px
+    within("corrected pixel error (px)", np.linalg.norm(check.pixel_rc - crossing_px), pixel_tol_px)
     # the pose moved only along the normal, its orientation the held one; the probe ended there
     assert np.linalg.norm(geo.theta_u(T0[:3, :3].T @ check.base_T_ee[:3, :3])) < 1e-6
     assert np.linalg.norm(T_end[:3, 3] - check.base_T_ee[:3, 3]) < 3e-5
@@ -213,7 +221,8 @@ def test_touching_sections_at_the_start_are_parted_by_a_search_along_the_normal(
     path.write_text(yaml.safe_dump(data))
     assert main(["run", str(path), "--out", str(tmp_path / "on"), "--quiet"]) == 0
     calib = json.loads((tmp_path / "on" / "calibration.json").read_text())
-    assert calib["trusted"] and calib["error_vs_truth"]["translation_mm"] < 0.1
+    assert calib["trusted"]
+    assert_calibration_honest(calib, campaign_truth(tmp_path / "on"), ACCURATE)
     start = np.array(json.loads((tmp_path / "on" / "start.json").read_text())["base_T_ee"])
     T0 = _world(data).true_base_T_ee()
     moved = start[:3, 3] - T0[:3, 3]
@@ -252,8 +261,8 @@ def test_the_start_search_brings_issue13s_hidden_section_into_view(tmp_path) -> 
     path.write_text(yaml.safe_dump(data))
     assert main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"]) == 0
     calib = json.loads((tmp_path / "out" / "calibration.json").read_text())
-    assert calib["trusted"] and calib["error_vs_truth"]["translation_mm"] < 0.1
-    assert calib["error_vs_truth"]["rotation_deg"] < 0.1
+    assert calib["trusted"]
+    assert_calibration_honest(calib, campaign_truth(tmp_path / "out"), ACCURATE)
 
 
 def test_a_fault_during_the_start_search_stops_the_campaign_and_the_arm(tmp_path, capsys) -> None:

@@ -16,12 +16,13 @@ from typing import Any
 import faults as fm
 import numpy as np
 import pytest
+from margins import within
 
 from usrobot import geometry as geo
 from usrobot.cli import EXIT_CODES
 from usrobot.spatial import SpatialCalibration
 
-pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
+pytestmark = [pytest.mark.slow, pytest.mark.closed_loop]  # end to end: not in the quick loop (pytest -m 'not slow')
 
 TERMINAL = [f for f in fm.FAULTS if not f.recovers]
 SAFETY = fm.base_config()["safety"]
@@ -63,7 +64,8 @@ def _check(row: Any, fault: Any, exit_code: int) -> None:
 def test_fault_free_task_converges_on_the_wires(baseline) -> None:
     assert baseline.outcome == "converged" and baseline.exit_code == 0, baseline.message
     target = np.array(fm.CAMPAIGN_POSES[0][0], dtype=float)
-    assert np.max(np.linalg.norm(baseline.extra["true_px"] - target, axis=1)) < 2.0  # the true wires, not a blob
+    # each extracted section within the 1 px tolerance, each true one within the fused fit's 1 px of it (Fig. 3b)
+    within("true sections off target (px)", np.max(np.linalg.norm(baseline.extra["true_px"] - target, axis=1)), 2.0)
     assert baseline.max_linear_m_s <= SAFETY["max_linear_m_s"] * (1 + 1e-9)
 
 
@@ -73,7 +75,7 @@ def test_fault_during_a_servo_task(fault, tmp_path) -> None:
     _check(row, fault, 0 if fault.recovers else EXIT_CODES[fault.reason])
     if fault.recovers:
         target = np.array(fm.CAMPAIGN_POSES[0][0], dtype=float)
-        assert np.max(np.linalg.norm(row.extra["true_px"] - target, axis=1)) < 2.0
+        within("true sections off target (px)", np.max(np.linalg.norm(row.extra["true_px"] - target, axis=1)), 2.0)
 
 
 @pytest.mark.parametrize("fault", TERMINAL, ids=[f.name for f in TERMINAL])

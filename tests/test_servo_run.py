@@ -7,13 +7,14 @@ import json
 import numpy as np
 import pytest
 from conftest import apply_edits
+from margins import at_least, within
 
 from usrobot.config import parse_config, read_yaml
 from usrobot.runtime import open_devices
 from usrobot.servo.run import run_servo_command
 from usrobot.servo.task import ServoTask
 
-pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
+pytestmark = [pytest.mark.slow, pytest.mark.closed_loop]  # end to end: not in the quick loop (pytest -m 'not slow')
 
 
 def _cfg(repo, name="sim.yaml", **edits):
@@ -77,14 +78,16 @@ def test_true_parameters_give_straighter_paths_and_a_closer_to_exponential_decre
     rough, _, tel_rough = vb_runs_disk["sim.yaml"]
     true, _, tel_true = vb_runs_disk["sim_true.yaml"]
     assert true.path_ratio < rough.path_ratio  # image path length / straight distance
-    assert true.path_ratio < 1.3
+    # the paper's Fig. 4-6 claims, on disks: these runs are the same to the last bit under every BLAS kernel and
+    # OpenCV path (tools/margins.py: path ratio 1.092, R^2 0.966 under each), so fixed bounds are not one chaotic draw
+    within("path ratio", true.path_ratio, 1.3)
     assert _log_linearity(tel_true) > _log_linearity(tel_rough)
-    assert _log_linearity(tel_true) > 0.9
+    at_least("log-linearity", _log_linearity(tel_true), 0.9)
 
 
 def test_wire_directions_converge_with_the_true_parameters(vb_runs):
     res, _, _ = vb_runs["sim_true.yaml"]
-    assert max(res.extras["wire_direction_error_deg"]) < 1.0
+    within("wire direction error (deg)", max(res.extras["wire_direction_error_deg"]), 1.0)
 
 
 def _run_task(cfg, **task_kw):

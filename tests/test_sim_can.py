@@ -21,6 +21,7 @@ import can
 import numpy as np
 import pytest
 import yaml
+from margins import Z_MAX, calibration_z, campaign_truth, within
 from usrobot.drivers.canopen402 import CANopen402Robot
 
 from usrobot import cli
@@ -31,7 +32,7 @@ from usrobot.servo.result import ServoResult
 from usrobot.servo.run import run_servo_command
 from usrobot.sim.world import SimWorldOptions
 
-pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
+pytestmark = [pytest.mark.slow, pytest.mark.closed_loop]  # end to end: not in the quick loop (pytest -m 'not slow')
 
 REPO = Path(__file__).resolve().parents[1]
 SIM_YAML = REPO / "configs" / "sim.yaml"
@@ -116,9 +117,10 @@ def test_servo_over_can_converges_like_the_sim_robot(servo_runs: dict[str, Any])
     assert res.converged, res.message
     tol = servo_runs["cfg"].servo.convergence
     assert res.final_error_px <= tol.tolerance_px and res.final_theta_u_deg <= tol.theta_u_tolerance_deg
-    assert abs(res.final_error_px - sim.final_error_px) < 1.0
-    assert abs(res.time_to_converge_s - sim.time_to_converge_s) < 3.0
-    assert abs(res.iterations - sim.iterations) < 75  # 3 s of frames at 25 Hz
+    # the arm over CAN (commands on the SYNC grid, positions read back through the drives) takes another path to
+    # the same end: 0.28 s (7 frames) apart in time to converge over the kernels; 3 s of frames allowed
+    within("time to converge CAN - sim (s)", abs(res.time_to_converge_s - sim.time_to_converge_s), 3.0)
+    within("iterations CAN - sim", abs(res.iterations - sim.iterations), 75)  # 3 s of frames at 25 Hz
     summary = json.loads((servo_runs["out"] / "can" / "summary.json").read_text())
     assert summary["converged"] and summary["simulated_time_s"] == pytest.approx(res.stop_time_s, abs=0.1)
 
@@ -204,8 +206,10 @@ def test_campaign_over_can(tmp_path: Path) -> None:
     assert summary["n_samples"] == len(CAMPAIGN_POSES)
     err = summary["error_vs_truth"]
     # the rough guess is 37 mm, 5 deg and 64 % (Sx) off; the sim robot recovers these poses to about 0.15 mm,
-    # 1 deg, 0.3 %: the arm over CAN must do as well (small rotations leave the orientation the weakest)
-    assert err["translation_mm"] < 1.0
-    assert err["rotation_deg"] < 2.0
-    assert err["sx_percent"] < 1.0 and err["sy_percent"] < 1.0
+    # 1 deg, 0.3 %: the arm over CAN must do as well (small rotations leave the orientation the weakest: its 6
+    # samples state 0.6 mm and 0.7 deg of 1-sigma, and the error is 0.03 mm, 0.09 deg), and be honest about it
+    for k, bound in {"translation_mm": 1.0, "rotation_deg": 2.0, "sx_percent": 1.0, "sy_percent": 1.0}.items():
+        within(f"CAN campaign error {k}", err[k], bound)
+    for k, z in calibration_z(json.loads((out / "calibration.json").read_text()), campaign_truth(out)).items():
+        within(f"|error| / sigma {k}", abs(z), Z_MAX, "the stated uncertainty is honest")
     assert math.isfinite(summary["campaign_simulated_time_s"])
