@@ -26,10 +26,11 @@ from usrobot.drivers.canopen402 import CANopen402Options, CANopen402Robot
 from usrobot import cia402
 from usrobot import geometry as geo
 from usrobot.cia402 import decode_statusword, next_controlword
-from usrobot.interfaces import DriverContext, DriverError, RobotFault, SimClock, WallClock
+from usrobot.interfaces import DriverContext, DriverError, RobotFault, WallClock
 from usrobot.kinematics import UR5E_DH
 from usrobot.sim.can_drives import SimulatedCiA402Drives
 from usrobot.sim.can_options import SimCanDrivesOptions
+from usrobot.sim.clock import SimClock
 from usrobot.sim.world import SimWorldOptions, World
 
 Q0_DEG = [26.381, -131.167, -125.762, 166.929, 90.0, 63.619]  # flange at (0.30, 0, 0.20) m, z up

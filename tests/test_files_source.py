@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from usrobot.drivers.files import FilesImageSource
 
-from usrobot.interfaces import DriverContext, DriverError, Frame, FrameTimeout, ImageSourceError, SimClock
+from usrobot.interfaces import DriverContext, DriverError, Frame, FrameTimeout, ImageSourceError
 from usrobot.recording import Recorder
+from usrobot.sim.clock import SimClock
 
 RNG = np.random.default_rng(5)
 

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from usrobot import geometry as geo
-from usrobot.interfaces import DriverContext, DriverError, Frame, ImageSource, SimClock
+from usrobot.interfaces import DriverContext, DriverError, Frame, ImageSource
 from usrobot.recording import FRAMES_FILE, Recorder, RecordingSource, is_session, read_session
+from usrobot.sim.clock import SimClock
 
 RNG = np.random.default_rng(11)
 

@@ -18,9 +18,10 @@ from hypothesis import strategies as st
 
 from usrobot import geometry as geo
 from usrobot.config import SafetyConfig, parse_config, read_yaml
-from usrobot.interfaces import DriverContext, DriverOptions, Robot, SimClock, SwitchReleased, WallClock, checked_twist
+from usrobot.interfaces import DriverContext, DriverOptions, Robot, SwitchReleased, WallClock, checked_twist
 from usrobot.runtime import open_devices
 from usrobot.safety import Envelope, SafetyGuard, SafetyViolation, limit_acceleration
+from usrobot.sim.clock import SimClock
 from usrobot.sim.robot import SimRobot, SimRobotOptions
 from usrobot.sim.switch import SimEnableSwitch, SimSwitchOptions
 from usrobot.sim.world import SimWorldOptions, World

@@ -6,7 +6,8 @@ import pytest
 import serial
 from usrobot.drivers.serial_switch import SerialEnableSwitch
 
-from usrobot.interfaces import DriverContext, DriverError, SimClock, SwitchReleased
+from usrobot.interfaces import DriverContext, DriverError, SwitchReleased
+from usrobot.sim.clock import SimClock
 from usrobot.sim.faults import FaultSpec
 from usrobot.sim.switch import SimEnableSwitch
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from usrobot import geometry as geo
-from usrobot.interfaces import DriverContext, RobotFault, SimClock, checked_twist
+from usrobot.interfaces import DriverContext, RobotFault, checked_twist
+from usrobot.sim.clock import SimClock
 from usrobot.sim.robot import SimRobot, SimRobotOptions
 from usrobot.sim.synthetic import SyntheticImageSource, SyntheticOptions
 from usrobot.sim.world import SimWorldOptions, World
@@ -138,3 +139,12 @@ def test_synthetic_source_serves_the_newest_frame_after_the_caller_fell_behind()
         f2 = src.grab()
         assert f2.index == f1.index + 1 and f2.timestamp_s == pytest.approx(f1.timestamp_s + 0.04)
         assert src.dropped_frames == 24
+
+
+def test_the_simulated_clock_lives_in_the_simulator() -> None:
+    """The driver contract (``usrobot.interfaces``) holds the clock's ABC; the lockstep scheduler is the simulator's."""
+    import usrobot.interfaces as contract
+
+    assert not hasattr(contract, "SimClock") and not hasattr(contract, "_Ticker")
+    assert issubclass(SimClock, contract.Clock) and SimClock.simulated and not contract.WallClock.simulated
+    assert SimClock.__module__ == "usrobot.sim.clock"

@@ -26,9 +26,10 @@ from usrobot.drivers.canopen402 import CANopen402Robot
 from usrobot import cli
 from usrobot.cia402 import decode_statusword
 from usrobot.config import RunConfig, parse_config
-from usrobot.interfaces import DriverContext, SimClock
+from usrobot.interfaces import DriverContext
 from usrobot.servo.result import ServoResult
 from usrobot.servo.run import run_servo_command
+from usrobot.sim.clock import SimClock
 from usrobot.sim.world import SimWorldOptions
 
 pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')

@@ -15,7 +15,8 @@ from conftest import WALL_CLOCK
 from doubles.capture import FakeGrabber, frame_number
 from usrobot.drivers.v4l2 import Crop, FrameTimer, V4L2ImageSource, to_gray
 
-from usrobot.interfaces import DriverContext, DriverError, FrameTimeout, ImageSourceError, SimClock, WallClock
+from usrobot.interfaces import DriverContext, DriverError, FrameTimeout, ImageSourceError, WallClock
+from usrobot.sim.clock import SimClock
 
 pytestmark = WALL_CLOCK  # the capture double delivers its frames on the wall clock
 RNG = np.random.default_rng(3)

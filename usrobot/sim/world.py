@@ -15,8 +15,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from usrobot import geometry as geo
-from usrobot.interfaces import DriverContext, DriverOptions, GroundTruth, SimClock, WorldPlugin
+from usrobot.interfaces import DriverContext, DriverOptions, GroundTruth, WorldPlugin
 from usrobot.sim.can_options import SimCanDrivesOptions
+from usrobot.sim.clock import SimClock
 from usrobot.spatial import PAPER_TRUE, PoseModel, SpatialCalibration
 
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
