@@ -45,9 +45,9 @@ from scipy.spatial.transform import Rotation
 from usrobot import geometry as geo
 from usrobot.calibration import solve_point_phantom
 from usrobot.campaign import plan_poses, run_campaign
-from usrobot.cli import EXIT_CODES
 from usrobot.config import RunConfig, load_config, parse_config, read_yaml
 from usrobot.interfaces import Frame, ImageSource, ImageSourceError, Robot, TwistFrame
+from usrobot.outcome import EXIT_CODES
 from usrobot.runtime import DriverWrap, open_devices
 from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask
@@ -796,3 +796,7 @@ def main(argv: list[str]) -> int:
     if w and (w["summary"]["tally"]["silently_wrong"] or w["summary"]["tally"]["crashed"]):
         return 1  # a lab ended wrong with exit 0, or crashed
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,15 +1,23 @@
 """Smoke test of ``usrobot bench --quick`` (``benchmarks/bench.py`` through the command line's entry point): every
-section runs and lands in the JSON (no timing asserted)."""
+section runs and lands in the JSON (no timing asserted). How the installed command finds the checkout's
+benchmarks, and says how when there are none."""
 
 from __future__ import annotations
 
+import ast
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+from test_import_rules import imported_names
 
 from usrobot import cli
+from usrobot.outcome import EXIT_CODES, EXIT_USAGE, Outcome
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
@@ -67,3 +75,69 @@ def test_error_rise_is_the_overshoot_above_the_running_minimum(tmp_path: Path) -
     assert _error_rise_px(telemetry([10, 6, 1])) == 0.0  # monotone: no overshoot
     assert _error_rise_px(telemetry([10, float("nan"), 4, 6])) == 2.0  # a frame without sections is skipped
     assert _error_rise_px(telemetry([])) is None
+
+
+def test_exit_codes_live_beside_the_outcomes() -> None:
+    """One table, in ``usrobot.outcome``: the command line uses it, it does not own it."""
+    assert cli.EXIT_CODES is EXIT_CODES and set(EXIT_CODES) == set(Outcome) and cli.EXIT_USAGE == EXIT_USAGE == 2
+
+
+def test_the_benchmarks_do_not_import_the_command_line() -> None:
+    """No import cycle across the package boundary: the checkout's benchmarks use the library, not ``usrobot.cli``."""
+    files = sorted((REPO / "benchmarks").glob("*.py"))
+    assert any(p.name == "bench.py" for p in files)
+    for path in files:
+        names = {n for _, n in imported_names(ast.parse(path.read_text()), f"benchmarks.{path.stem}")}
+        assert not any(n == "usrobot.cli" or n.startswith("usrobot.cli.") for n in names), path.name
+
+
+def _installed_elsewhere(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, cwd: Path) -> None:
+    """``usrobot.cli`` as if installed into a site-packages outside any checkout, run from ``cwd``; no
+    ``benchmarks`` imported yet (restored afterwards)."""
+    site = tmp_path / "site-packages" / "usrobot"
+    site.mkdir(parents=True)
+    monkeypatch.setattr(cli, "__file__", str(site / "cli.py"))
+    monkeypatch.chdir(cwd)
+    for name in [m for m in sys.modules if m == "benchmarks" or m.startswith("benchmarks.")]:
+        monkeypatch.delitem(sys.modules, name)
+
+
+def test_bench_outside_a_checkout_says_how_in_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    _installed_elsewhere(monkeypatch, tmp_path, tmp_path)
+    assert cli.checkout_root() is None
+    assert cli.main(["bench", "--quick"]) == EXIT_USAGE
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err == cli.BENCH_ABSENT + "\n"
+    assert "python -m benchmarks.bench" in captured.err and "checkout" in captured.err
+
+
+def test_bench_runs_the_checkout_module_off_sys_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """From a checkout (the current folder), ``usrobot bench ARGS`` is ``benchmarks.bench.main(ARGS)`` of that
+    checkout, its exit code the command's; ``sys.path`` is the same before, during and after."""
+    checkout = tmp_path / "checkout"
+    (checkout / "benchmarks").mkdir(parents=True)
+    (checkout / "benchmarks" / "__init__.py").write_text("")
+    (checkout / "benchmarks" / "helper.py").write_text("CODE = 3\n")
+    (checkout / "benchmarks" / "bench.py").write_text(
+        "import sys\nfrom benchmarks.helper import CODE\nSEEN = []\n\n"
+        "def main(argv):\n    SEEN.append((list(argv), list(sys.path)))\n    return CODE\n"
+    )
+    _installed_elsewhere(monkeypatch, tmp_path, checkout)
+    path_before = list(sys.path)
+    assert cli.checkout_root() == checkout
+    assert cli.main(["bench", "--only", "solver"]) == 3
+    seen = sys.modules["benchmarks.bench"].SEEN
+    assert seen == [(["--only", "solver"], path_before)] and sys.path == path_before
+    assert Path(sys.modules["benchmarks.bench"].__file__) == checkout / "benchmarks" / "bench.py"
+
+
+@pytest.mark.parametrize("command", [["-m", "benchmarks.bench"], ["tools/bench.py"]])
+def test_the_benchmarks_run_from_the_checkout(command: list[str]) -> None:
+    """``python -m benchmarks.bench`` (a module of the checkout) and ``python tools/bench.py`` start the benchmark."""
+    proc = subprocess.run(
+        [sys.executable, *command, "--help"], cwd=REPO, capture_output=True, text=True, timeout=120, check=False
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("usage: usrobot bench")

@@ -1,5 +1,5 @@
-"""Performance benchmark of issue 7 (same as ``usrobot bench``; the code is ``benchmarks/bench.py``): latency vs
-the OpenCV floor, convergence, campaign, solver, memory.
+"""The project's performance benchmark from the checkout, as ``usrobot bench`` (the code is ``benchmarks/bench.py``;
+``python -m benchmarks.bench`` is the same): latency vs the OpenCV floor, convergence, campaign, solver, memory.
 
     .venv/bin/python tools/bench.py [--quick] [--json bench.json] [--frames N] [--soak-frames N]
 """

@@ -9,17 +9,20 @@ switch released; 4 image source lost or features lost; 5 safety envelope; 6 jour
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import logging
 import signal
 import sys
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING
 
 from usrobot import __version__, registry
 from usrobot.interfaces import ConfigError, Interrupted, UsrobotError
 from usrobot.monitor.cli import add_arguments as add_monitor_arguments
 from usrobot.monitor.cli import parse_address, run_monitored, seconds
-from usrobot.outcome import Outcome, reason_of
+from usrobot.outcome import EXIT_CODES, EXIT_USAGE, Outcome, reason_of
 
 if TYPE_CHECKING:
     from usrobot.campaign import CampaignOutcome
@@ -28,25 +31,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("usrobot")
 
-#: How a task or a campaign ended -> process exit code (the module doc, and README "Safety and faults").
-EXIT_CODES: dict[Outcome, int] = {
-    Outcome.CONVERGED: 0,
-    Outcome.COMPLETED: 0,
-    Outcome.NOT_CONVERGED: 1,
-    Outcome.TIMEOUT: 1,
-    Outcome.SAMPLE_REJECTED: 1,
-    Outcome.CAMPAIGN_FAILED: 1,
-    Outcome.FEATURES_LOST: 4,
-    Outcome.IMAGE_SOURCE: 4,
-    Outcome.ROBOT_FAULT: 3,
-    Outcome.SWITCH_RELEASED: 3,
-    Outcome.SAFETY: 5,
-    Outcome.JOURNAL: 6,
-    Outcome.EXCEPTION: 7,
-    Outcome.INTERRUPTED: 130,
-}
-#: usage or config error (nothing opened)
-EXIT_USAGE = 2
 
 
 def _cmd_drivers(args: argparse.Namespace) -> int:
@@ -166,14 +150,6 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     return 0
 
 
-def checkout_benchmarks() -> Path | None:
-    """The checkout's ``benchmarks/`` (an editable install's, else the current folder's), or None."""
-    for root in (Path(__file__).resolve().parents[1], Path.cwd()):
-        if (root / "benchmarks" / "bench.py").is_file():
-            return root / "benchmarks"
-    return None
-
-
 def _cmd_export(args: argparse.Namespace) -> int:
     from usrobot.formats.export import export_calibration
 
@@ -230,15 +206,47 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                          title=f"usrobot sweep {args.config}")  # fmt: skip
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    bench_dir = checkout_benchmarks()
-    if bench_dir is None:
-        print("usrobot bench: benchmarks/bench.py not found; run it from a checkout of usrobot", file=sys.stderr)
-        return EXIT_USAGE
-    sys.path.insert(0, str(bench_dir.parent))
-    from benchmarks.bench import main as bench_main
+#: what ``usrobot bench`` says outside a checkout (one line, exit 2)
+BENCH_ABSENT = (
+    "usrobot bench: the benchmarks are not part of the installed package; run `usrobot bench` (or "
+    "`python -m benchmarks.bench`) in a checkout of usrobot"
+)
 
-    return bench_main(args.bench_args)
+
+def checkout_root() -> Path | None:
+    """The checkout holding ``benchmarks/bench.py``: an editable install's, else the current folder; or None."""
+    for root in (Path(__file__).resolve().parents[1], Path.cwd()):
+        if (root / "benchmarks" / "bench.py").is_file():
+            return root
+    return None
+
+
+def checkout_benchmarks(root: Path) -> ModuleType:
+    """The checkout's ``benchmarks.bench``, imported from its folder without putting the checkout on ``sys.path``:
+    there its ``usrobot/`` would shadow the installed package (which alone has ``usrobot.drivers``). A
+    ``benchmarks`` package already imported (the tests import it) is the one used."""
+    if "benchmarks" not in sys.modules:
+        folder = root / "benchmarks"
+        spec = importlib.util.spec_from_file_location(
+            "benchmarks", folder / "__init__.py", submodule_search_locations=[str(folder)]
+        )
+        assert spec is not None and spec.loader is not None
+        package = importlib.util.module_from_spec(spec)
+        sys.modules["benchmarks"] = package
+        try:
+            spec.loader.exec_module(package)
+        except BaseException:
+            del sys.modules["benchmarks"]
+            raise
+    return importlib.import_module("benchmarks.bench")
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    root = checkout_root()
+    if root is None:
+        print(BENCH_ABSENT, file=sys.stderr)
+        return EXIT_USAGE
+    return int(checkout_benchmarks(root).main(args.bench_args))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,8 +1,10 @@
-"""How a servo task, a campaign or a command ended: one enum of outcomes, and the one mapping exception -> outcome.
+"""How a servo task, a campaign or a command ended: the outcomes, the one mapping exception -> outcome, and the
+process exit code of each outcome.
 
 Every error class usrobot raises on purpose carries its outcome (``outcome`` class attribute) and the prefix
 of its one-line message (``prefix``); ``reason_of`` reads them, so the servo loop and the campaign map a stop
-cause the same way. Exit codes are the command line's business (``usrobot.cli.EXIT_CODES``).
+cause the same way. The exit codes live here, beside the outcomes, so that the command line and the tools that
+run campaigns without it (the benchmarks) read the same table without importing ``usrobot.cli``.
 
 This module imports nothing of usrobot: ``usrobot.interfaces`` (the drivers' errors) uses it.
 """
@@ -48,6 +50,26 @@ class Outcome(str, Enum):
 
 #: Servo outcomes after which a campaign may go on with the next pose.
 RECOVERABLE = frozenset({Outcome.TIMEOUT, Outcome.FEATURES_LOST, Outcome.NOT_CONVERGED, Outcome.SAMPLE_REJECTED})
+
+#: How a task or a campaign ended -> process exit code (``usrobot --help``, README "Safety").
+EXIT_CODES: dict[Outcome, int] = {
+    Outcome.CONVERGED: 0,
+    Outcome.COMPLETED: 0,
+    Outcome.NOT_CONVERGED: 1,
+    Outcome.TIMEOUT: 1,
+    Outcome.SAMPLE_REJECTED: 1,
+    Outcome.CAMPAIGN_FAILED: 1,
+    Outcome.FEATURES_LOST: 4,
+    Outcome.IMAGE_SOURCE: 4,
+    Outcome.ROBOT_FAULT: 3,
+    Outcome.SWITCH_RELEASED: 3,
+    Outcome.SAFETY: 5,
+    Outcome.JOURNAL: 6,
+    Outcome.EXCEPTION: 7,
+    Outcome.INTERRUPTED: 130,
+}
+#: Exit code of a usage or config error (nothing opened); not an outcome of a task.
+EXIT_USAGE = 2
 
 
 def reason_of(exc: BaseException) -> tuple[Outcome, str]:
