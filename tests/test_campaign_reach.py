@@ -28,7 +28,7 @@ def _run(tmp_path, radius_m: float):
     T[:3, 3] += q[2] * world.true_base_T_probe()[:3, 2]
     px = world.truth.probe_to_pixels(q[None, :2], world.image_center_rc)[0]
     run.samples = [{"pose_index": 0, "base_T_ee": T.tolist(), "pixel": {"row": px[0], "col": px[1]}}]
-    return run, start, ServoModel(cfg.sim.truth, n_samples=6), T  # as if solved on 6 samples
+    return run, start, ServoModel(cfg.world.options.truth, n_samples=6), T  # as if solved on 6 samples
 
 
 def test_a_pose_within_reach_is_servoed_one_beyond_is_not(tmp_path) -> None:

@@ -4,15 +4,28 @@ from __future__ import annotations
 
 import os
 import subprocess
+import typing
+from importlib.metadata import EntryPoint
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
 
+from usrobot import cli, registry
 from usrobot import config as config_module
-from usrobot import registry
-from usrobot.config import MAX_CONFIG_BYTES, MAX_YAML_DEPTH, load_config, parse_config, read_yaml
+from usrobot.config import (
+    MAX_CONFIG_BYTES,
+    MAX_YAML_DEPTH,
+    ProbeConfig,
+    RawConfig,
+    RunConfig,
+    SafetyConfig,
+    ServoConfig,
+    load_config,
+    parse_config,
+    read_yaml,
+)
 from usrobot.interfaces import ConfigError
 from usrobot.sim.robot import SimRobot
 from usrobot.sim.synthetic import SyntheticImageSource
@@ -52,7 +65,7 @@ def test_default_config_loads_with_the_papers_values() -> None:
     assert cfg.drivers["robot"].cls is SimRobot
     assert cfg.drivers["image_source"].cls is SyntheticImageSource
     assert cfg.probe.initial_calibration == PAPER_ROUGH
-    assert cfg.sim is not None and cfg.sim.truth == PAPER_TRUE
+    assert cfg.simulated and cfg.world is not None and cfg.world.options.truth == PAPER_TRUE
     assert (cfg.servo.target_px.row, cfg.servo.target_px.col) == (144, 384)
     assert cfg.servo.theta_u_deg == (0.0, 5.0, 15.0)
     assert cfg.servo.gain.lambda_ == pytest.approx(0.2)
@@ -371,10 +384,101 @@ def test_the_world_and_can_blocks_are_validated(tmp_path: Path, edit: Any, key_p
 def test_worlds_are_found_by_name_like_drivers() -> None:
     assert "sim" in registry.available("world")
     cfg = parse_config(_can_config(), str(REPO / "configs" / "sim_can.yaml"))
-    assert cfg.world is not None and cfg.world.name == "sim" and cfg.sim is cfg.world.options
-    assert cfg.sim.can_drives is not None and cfg.sim.can_drives.channel == cfg.drivers["robot"].options.channel
+    assert cfg.world is not None and cfg.world.name == "sim" and cfg.simulated
+    can = cfg.world.options.can_drives
+    assert can is not None and can.channel == cfg.drivers["robot"].options.channel
     hw = load_config(REPO / "configs" / "can_arm_v4l2.yaml")
-    assert hw.world is None and hw.sim is None
+    assert hw.world is None and not hw.simulated
+
+
+def test_run_config_sections_are_typed_attributes() -> None:
+    """Every top-level section is a declared, typed attribute (no forwarding by name); a world block is reached
+    through ``cfg.world``, not as an attribute named after it."""
+    from usrobot.vision.params import VisionParams
+
+    assert "__getattr__" not in vars(RunConfig)
+    sections = [name for name in RawConfig.model_fields if name != "vision"]  # vision: validated further, a field
+    hints = {name: typing.get_type_hints(getattr(RunConfig, name).fget)["return"] for name in sections}
+    assert hints["servo"] is ServoConfig and hints["safety"] is SafetyConfig and hints["probe"] is ProbeConfig
+    assert typing.get_type_hints(RunConfig, localns={"VisionParams": VisionParams})["vision"] is VisionParams
+    cfg = load_config(REPO / "configs" / "sim.yaml")
+    for name in sections:
+        assert getattr(cfg, name) is getattr(cfg.raw, name), name
+    assert isinstance(cfg.vision, VisionParams)
+    with pytest.raises(AttributeError):
+        cfg.sim  # noqa: B018
+
+
+LAB_WORLDS = '''
+from usrobot.interfaces import DriverContext, WallClock, WorldPlugin
+
+
+class LabTwin(WorldPlugin):
+    description = "a lab's own simulated world"
+
+    def context(self, config_dir, image_size_rc, image_center_rc):
+        return DriverContext(clock=WallClock(), config_dir=config_dir)
+
+
+class LabOnTheWallClock(LabTwin):
+    description = "a lab's world that runs in real time"
+    simulated = False
+'''
+
+
+@pytest.fixture
+def lab_worlds(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """Two third-party world plug-ins registered in ``usrobot.worlds`` (as a lab's package would): ``lab_twin``
+    (simulated, the default) and ``lab_live`` (says it is not); a config on hardware drivers with a ``lab_twin:``
+    block, written in ``tmp_path``."""
+    (tmp_path / "labworlds.py").write_text(LAB_WORLDS)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    real = registry.entry_points
+    labs = [
+        EntryPoint(name="lab_twin", value="labworlds:LabTwin", group="usrobot.worlds"),
+        EntryPoint(name="lab_live", value="labworlds:LabOnTheWallClock", group="usrobot.worlds"),
+    ]
+    monkeypatch.setattr(
+        registry, "entry_points",
+        lambda group: [*real(group=group), *(labs if group == "usrobot.worlds" else [])],
+    )  # fmt: skip
+    return write(tmp_path, "robot: {driver: ur_rtde, host: 127.0.0.1}\nimage_source: {driver: files, path: rec}\n"
+                 "lab_twin: {}\n")  # fmt: skip
+
+
+def test_a_third_party_world_under_another_name_is_simulated(lab_worlds: Path) -> None:
+    """Whether a run is simulated comes from its world plug-in (``WorldPlugin.simulated``), not the block's name."""
+    cfg = load_config(lab_worlds)
+    assert cfg.world is not None and cfg.world.name == "lab_twin" and cfg.simulated
+    live = load_config(write(lab_worlds.parent, lab_worlds.read_text().replace("lab_twin:", "lab_live:"), "l.yaml"))
+    assert live.world is not None and live.world.name == "lab_live" and not live.simulated
+
+
+def test_check_names_the_clock_from_the_world_plugin(lab_worlds: Path, capsys: pytest.CaptureFixture) -> None:
+    assert cli.main(["check", str(lab_worlds)]) == 0
+    assert "  clock: simulated (lab_twin world); " in capsys.readouterr().out
+    live = write(lab_worlds.parent, lab_worlds.read_text().replace("lab_twin:", "lab_live:"), "l.yaml")
+    assert cli.main(["check", str(live)]) == 0
+    assert "  clock: wall-clock (lab_live world); " in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("command", ["servo", "run", "sweep"])
+def test_the_monitor_paces_a_third_party_simulated_world(
+    lab_worlds: Path, monkeypatch: pytest.MonkeyPatch, command: str
+) -> None:
+    """The commands tell the monitor a run is simulated (it paces those) from the config's world plug-in."""
+    seen: dict[str, Any] = {}
+
+    def monitored(args: Any, body: Any, *, run_dir: Path, simulated: bool, title: str) -> int:
+        seen.update(simulated=simulated, title=title)
+        return 0
+
+    monkeypatch.setattr(cli, "run_monitored", monitored)
+    assert cli.main([command, str(lab_worlds), "--out", str(lab_worlds.parent / "out")]) == 0
+    assert seen == {"simulated": True, "title": f"usrobot {command} {lab_worlds}"}
+    hardware = write(lab_worlds.parent, "\n".join(lab_worlds.read_text().splitlines()[:2]) + "\n", "hw.yaml")
+    assert cli.main([command, str(hardware), "--out", str(lab_worlds.parent / "out")]) == 0
+    assert seen["simulated"] is False
 
 
 def test_campaign_trust_keys() -> None:

@@ -105,7 +105,7 @@ def _check(data: dict, held_px: np.ndarray | None = None):
     """Run the check at the sim's start pose (held there, on ``held_px``; default the sections' true midpoint)
     with the true calibration and the config's wire priors; returns the check, the world and the poses."""
     cfg = _cfg(data)
-    truth = cfg.sim.truth
+    truth = cfg.world.options.truth
     servo = cfg.campaign.servo_for_poses(cfg.servo)
     with open_devices(cfg) as dev:
         world = dev.context.service(World)

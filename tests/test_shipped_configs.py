@@ -44,7 +44,8 @@ def test_config_passes_check_without_devices(path: Path, nothing_opens: None, ca
     for spec in cfg.drivers.values():
         assert f"would open {spec.key}: {spec.name} " in out
     uses_sim = any(spec.cls.__module__.startswith("usrobot.sim") for spec in cfg.drivers.values())
-    assert (cfg.sim is not None) == uses_sim, "a sim: block only with a simulated driver (it sets the sim clock)"
+    has_sim = cfg.world is not None and cfg.world.name == "sim"
+    assert has_sim == uses_sim == cfg.simulated, "a sim: block only with a simulated driver (it sets the sim clock)"
     if path.name in HARDWARE:
         robot, source, switch = HARDWARE[path.name]
         assert cfg.drivers["robot"].name == robot and cfg.drivers["image_source"].name == source

@@ -81,8 +81,8 @@ def test_sim_can_is_sim_yaml_with_the_can_arm_at_the_same_start() -> None:
     spec = cfg.drivers["robot"]
     assert spec.options.interface == "virtual"
     robot = CANopen402Robot(spec.options, DriverContext(clock=SimClock(), config_dir=str(REPO / "configs")))
-    T0 = robot.kin.forward(np.deg2rad(cfg.sim.can_drives.initial_joints_deg))
-    for start in (cfg.sim.start_pose.matrix(), SimWorldOptions().start_pose.matrix()):
+    T0 = robot.kin.forward(np.deg2rad(cfg.world.options.can_drives.initial_joints_deg))
+    for start in (cfg.world.options.start_pose.matrix(), SimWorldOptions().start_pose.matrix()):
         np.testing.assert_allclose(T0[:3, 3], start[:3, 3], atol=5e-6)
         np.testing.assert_allclose(T0[:3, :3], start[:3, :3], atol=1e-9)
 
@@ -162,7 +162,7 @@ def test_frames_on_the_bus_follow_cia402_during_the_servo_run(servo_runs: dict[s
     assert 0 <= len(syncs) - res.stop_time_s * opts.control_rate_hz <= 20
     rpdo = {i: [struct.unpack("<Hi", bytes(m.data)) for m in pdo if m.arbitration_id == 0x200 + i] for i in ids}
     tpdo = {i: [struct.unpack("<Hi", bytes(m.data)) for m in pdo if m.arbitration_id == 0x180 + i] for i in ids}
-    for joint, q0_deg in zip(opts.joints, servo_runs["cfg"].sim.can_drives.initial_joints_deg, strict=True):
+    for joint, q0_deg in zip(opts.joints, servo_runs["cfg"].world.options.can_drives.initial_joints_deg, strict=True):
         nid = joint.node_id
         # controlwords: shutdown -> switch on -> enable operation, held through the run, shutdown at close
         assert [cw for cw, _ in itertools.groupby(cw for cw, _ in rpdo[nid])] == [0x06, 0x07, 0x0F, 0x06]

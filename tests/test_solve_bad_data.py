@@ -26,7 +26,7 @@ POINT = np.array([0.507, -0.003, 0.209])
 def _samples(repo: Path, seed: int = 4) -> list[dict]:
     """Exact samples: flange poses that put the phantom point at random pixels, tilted up to ~20 deg."""
     cfg = load_config(repo / "configs" / "sim.yaml")
-    truth = cfg.sim.truth
+    truth = cfg.world.options.truth
     center = np.asarray(cfg.probe.center_rc())
     ee_T_probe = truth.ee_T_probe()
     rng = np.random.default_rng(seed)
@@ -72,7 +72,7 @@ def test_good_journal_solves(repo, tmp_path, capsys) -> None:
     code, out, err = _solve(d, capsys)
     assert code == 0, err
     cal = json.loads((d / "calibration.json").read_text())
-    truth = load_config(repo / "configs" / "sim.yaml").sim.truth
+    truth = load_config(repo / "configs" / "sim.yaml").world.options.truth
     assert "calibration from 10 samples" in out
     assert cal["n_samples"] == N
     assert abs(cal["sx_m_per_px"] / truth.sx_m_per_px - 1) < 1e-6

@@ -134,7 +134,7 @@ def _line_vs_world(P: np.ndarray, point_mm: np.ndarray, direction: np.ndarray) -
 
 
 def _world_string(cfg_path: Path) -> tuple[np.ndarray, np.ndarray]:
-    s = load_config(cfg_path).sim.phantom.strings[0]
+    s = load_config(cfg_path).world.options.phantom.strings[0]
     return np.array(s.point_m) * 1e3, np.array(s.direction, float)
 
 
@@ -228,7 +228,7 @@ def test_linear_sweep_of_the_validation_string(tmp_path: Path, capsys: pytest.Ca
     mapped through the file, on a straight line where the world puts it (true calibration); far from it
     with the rough one (on disk frames: on the default B-mode ones, measured rms 0.037 mm, max 0.144 mm)."""
     cfg_path = _config(tmp_path, read_yaml(REPO / "configs" / "sim.yaml")["sweep"])
-    cal = _calibration_dir(tmp_path, load_config(cfg_path).sim.truth)
+    cal = _calibration_dir(tmp_path, load_config(cfg_path).world.options.truth)
     devices, seen = _watching()
     out = tmp_path / "true"
     assert main(["sweep", str(cfg_path), "--out", str(out), "--calibration", str(cal / "calibration.json"),
@@ -239,7 +239,7 @@ def test_linear_sweep_of_the_validation_string(tmp_path: Path, capsys: pytest.Ca
     dev, truth = seen["dev"], seen["source"].truth
     assert seq.shape == (576, 768) and seq.orientation == "MF" and not seq.compressed
     assert 160 <= len(seq) <= 166  # 30 mm at 5 mm/s plus the 0.5 s ramp: 6.5 s of 25 fps
-    M = plus_image_to_probe(load_config(cfg_path).sim.truth, (288.0, 384.0))
+    M = plus_image_to_probe(load_config(cfg_path).world.options.truth, (288.0, 384.0))
     numbers = [int(seq.frame_fields[k]["FrameNumber"]) for k in range(len(seq))]
     stamps = np.array([seq.timestamp(k) for k in range(len(seq))])
     assert np.all(np.diff(numbers) == 1) and np.allclose(np.diff(stamps), PERIOD, atol=1e-6)
@@ -254,7 +254,7 @@ def test_linear_sweep_of_the_validation_string(tmp_path: Path, capsys: pytest.Ca
         assert np.allclose(P[:3, 3], truth[numbers[k]][:3, 3] * 1e3, atol=1e-6)
         positions.append(P[:3, 3])
     travel = positions[-1] - positions[0]
-    normal = (dev.robot.pose() @ load_config(cfg_path).sim.truth.ee_T_probe())[:3, 2]
+    normal = (dev.robot.pose() @ load_config(cfg_path).world.options.truth.ee_T_probe())[:3, 2]
     assert abs(np.linalg.norm(travel) - 30.0) < 0.3 and abs(travel @ normal / np.linalg.norm(travel)) > 0.9999
     point, direction = _world_string(cfg_path)
     P, n = _string_points(out / "sweep.igs.mha", load_config(cfg_path).vision)
@@ -561,7 +561,7 @@ def test_validation_sweep_measures_the_straightness_in_a_volume_too(tmp_path: Pa
     cfg_path.write_text(yaml.safe_dump(data))
     cfg = load_config(cfg_path)
     with open_devices(cfg) as dev:
-        v = run_validation_sweep(cfg, dev, tmp_path, dev.robot.pose(), cfg.sim.truth)
+        v = run_validation_sweep(cfg, dev, tmp_path, dev.robot.pose(), cfg.world.options.truth)
     vc, vi = v["volume_calibrated"], v["volume_initial"]
     # measured, volume (points): true 0.042 (0.017) mm, rough 1.83 (1.67) mm; seed 41: 0.037 (0.019), 0.71 (0.71)
     assert vc["rms_mm"] < 0.06 and vc["length_mm"] > 10, (vc, v["rms_calibrated_mm"])

@@ -57,7 +57,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
     print(f"{args.config}: OK")
     for spec in cfg.drivers.values():
         print(f"  would open {spec.key}: {spec.name} ({spec.cls.description})")
-    clock = f"simulated ({cfg.world.name} world)" if cfg.world is not None else "wall-clock"
+    world = f" ({cfg.world.name} world)" if cfg.world is not None else ""
+    clock = f"simulated{world}" if cfg.simulated else f"wall-clock{world}"
     print(f"  clock: {clock}; initial calibration: {cfg.probe.initial_calibration.model_dump()}")
     return 0
 
@@ -78,7 +79,7 @@ def _cmd_servo(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}/telemetry.csv, summary.json, fig4-6 PNGs")
         return EXIT_CODES[res.reason]
 
-    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.sim is not None,
+    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.simulated,
                          title=f"usrobot servo {args.config}")  # fmt: skip
 
 
@@ -111,7 +112,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return run_monitored(
         args,
         lambda obs: _campaign_ended(run_campaign(cfg, Path(args.out), progress=not args.quiet, **_inject(args, obs))),
-        run_dir=Path(args.out), simulated=cfg.sim is not None, title=f"usrobot run {args.config}",
+        run_dir=Path(args.out), simulated=cfg.simulated, title=f"usrobot run {args.config}",
     )  # fmt: skip
 
 
@@ -124,7 +125,7 @@ def _cmd_resume(args: argparse.Namespace) -> int:
     return run_monitored(
         args,
         lambda obs: _campaign_ended(resume_campaign(resumption, progress=not args.quiet, **_inject(args, obs))),
-        run_dir=Path(args.dir), simulated=resumption.cfg.sim is not None, title=f"usrobot resume {args.dir}",
+        run_dir=Path(args.dir), simulated=resumption.cfg.simulated, title=f"usrobot resume {args.dir}",
     )  # fmt: skip
 
 
@@ -202,7 +203,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             print(res.stop_line(), file=sys.stderr)
         return EXIT_CODES[res.outcome]
 
-    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.sim is not None,
+    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.simulated,
                          title=f"usrobot sweep {args.config}")  # fmt: skip
 
 

@@ -6,8 +6,9 @@ Errors are ``ConfigError`` -> ``config error: FILE: key.path: reason`` (exit cod
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -16,6 +17,9 @@ from usrobot import registry
 from usrobot.interfaces import ConfigError, DriverOptions
 from usrobot.motion import StringMotion, SweepConfig
 from usrobot.spatial import PAPER_ROUGH, PixelRC, SpatialCalibration
+
+if TYPE_CHECKING:
+    from usrobot.vision.params import VisionParams
 
 MAX_CONFIG_BYTES = 1 << 20
 #: deepest nesting of YAML nodes in a config (the root mapping is 1, a value in a section 3; ours reach 5): deeper is
@@ -382,8 +386,6 @@ class RawConfig(BaseModel):
     )
 
 
-_RAW_FIELDS = frozenset(RawConfig.model_fields)
-
 
 class DriverSpec:
     """A validated driver choice: class, options, and where it came from in the config."""
@@ -405,34 +407,61 @@ class WorldSpec:
         return f"{self.name}: ({self.cls.__module__}.{self.cls.__qualname__})"
 
 
+@dataclass(frozen=True, eq=False)
 class RunConfig:
-    """A fully validated run configuration; ``cfg.<world block>`` (e.g. ``cfg.sim``) is the world's options."""
+    """A fully validated run configuration: the sections as typed attributes, the drivers chosen, the world.
 
-    def __init__(
-        self,
-        raw: RawConfig,
-        data: dict[str, Any],
-        path: str,
-        drivers: dict[str, DriverSpec],
-        vision: Any,
-        world: WorldSpec | None = None,
-    ) -> None:
-        self.raw = raw
-        self.data = data
-        self.path = path
-        self.drivers = drivers
-        self.vision = vision
-        self.world = world
+    ``simulated`` says whether the run is on a simulated world's clock; it comes from the world plug-in
+    (``WorldPlugin.simulated``), whatever the name of its block.
+    """
 
-    def __getattr__(self, name: str) -> Any:
-        if name in _RAW_FIELDS:
-            return getattr(self.__dict__["raw"], name)
-        world = self.__dict__.get("world")
-        if world is not None and name == world.name:
-            return world.options
-        if name in registry.available("world"):
-            return None  # a world block the config does not have
-        raise AttributeError(name)
+    raw: RawConfig  #: the top-level sections, validated (driver blocks not yet by their drivers)
+    data: dict[str, Any]  #: the YAML mapping as read
+    path: str  #: the config file (relative paths in it are relative to its folder)
+    drivers: dict[str, DriverSpec]  #: ``robot``, ``image_source`` and, if configured, ``enable_switch``
+    vision: VisionParams  #: the ``vision:`` block, validated
+    world: WorldSpec | None = None  #: the world block (a ``usrobot.worlds`` plug-in), None on hardware
+
+    @property
+    def simulated(self) -> bool:
+        """Whether the run is in a simulated world (its own clock, faster than real time), e.g. for pacing."""
+        return self.world is not None and bool(self.world.cls.simulated)
+
+    @property
+    def robot(self) -> DriverBlock:
+        return self.raw.robot
+
+    @property
+    def image_source(self) -> DriverBlock:
+        return self.raw.image_source
+
+    @property
+    def enable_switch(self) -> DriverBlock | None:
+        return self.raw.enable_switch
+
+    @property
+    def probe(self) -> ProbeConfig:
+        return self.raw.probe
+
+    @property
+    def servo(self) -> ServoConfig:
+        return self.raw.servo
+
+    @property
+    def safety(self) -> SafetyConfig:
+        return self.raw.safety
+
+    @property
+    def campaign(self) -> CampaignConfig:
+        return self.raw.campaign
+
+    @property
+    def sweep(self) -> SweepConfig | None:
+        return self.raw.sweep
+
+    @property
+    def recording_dir(self) -> str | None:
+        return self.raw.recording_dir
 
 
 def _loc(err: dict[str, Any], prefix: str = "") -> str:

@@ -328,6 +328,9 @@ class WorldPlugin(abc.ABC):
 
     description: ClassVar[str] = ""
     Options: ClassVar[type[DriverOptions]] = DriverOptions
+    #: Whether a run in this world is simulated (its clock its own, faster than real time): the live monitor paces
+    #: such a run to the wall clock. True unless the world says otherwise (e.g. a twin of a lab on the wall clock).
+    simulated: ClassVar[bool] = True
 
     def __init__(self, options: DriverOptions) -> None:
         self.options = options
