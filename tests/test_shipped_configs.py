@@ -7,9 +7,10 @@ from importlib.metadata import EntryPoint
 from pathlib import Path
 
 import pytest
+import yaml
 
 from usrobot import cli, registry
-from usrobot.config import load_config
+from usrobot.config import load_config, parse_config
 from usrobot.interfaces import Driver, DriverContext, Robot, WallClock
 
 REPO = Path(__file__).resolve().parents[1]
@@ -107,3 +108,13 @@ def test_the_readme_example_driver_registers_and_validates(
     cfg_file.write_text(bad)
     assert cli.main(["check", str(cfg_file)]) == 2  # its options are validated like the built-in drivers'
     assert "robot.rate_hz: unknown key" in capsys.readouterr().err
+
+
+def test_the_readme_config_example_is_a_valid_config() -> None:
+    """The short config of README's "Configuration" passes the same validation as a config file."""
+    readme = (REPO / "README.md").read_text()
+    section = readme.split("\n## Configuration\n", 1)[1].split("\n## ", 1)[0]
+    block = re.search(r"```yaml\n(.*?)```", section, flags=re.S)
+    assert block
+    cfg = parse_config(yaml.safe_load(block.group(1)), "README.md")
+    assert cfg.simulated and cfg.drivers["robot"].name == "sim" and cfg.campaign.generate is not None

@@ -220,7 +220,9 @@ def run_sweep(
     """Check, move to the start, sweep while recording, stop, pack: see the module docstring. ``observer`` (a live
     view) sees the sweep as a task of kind "sweep" with every recorded frame."""
     if cfg.sweep is None:
-        raise ConfigError("sweep", "the config has no sweep: block (the trajectory: README, usrobot sweep)", cfg.path)
+        raise ConfigError(
+            "sweep", "the config has no sweep: block (the trajectory: docs/configuration.md, usrobot sweep)", cfg.path
+        )
     cal = sweep_calibration(cfg, calibration)
     trajectory = cfg.sweep.trajectory(cal.calibration, cal.center_rc)
     plan = preflight(cfg, trajectory, cal.calibration)
