@@ -1,10 +1,10 @@
-"""``usrobot`` command line: drivers, check, servo, run, resume, solve, export, convert, reconstruct, sweep,
-inspect, bench.
+"""The ``usrobot`` command line: one subcommand per job, each mapping how it ended to an exit code.
+
+Subcommands: drivers, check, servo, run, resume, solve, export, convert, reconstruct, sweep, inspect, bench.
 
 Exit codes: 0 success; 1 task or campaign not achieved; 2 usage or config error; 3 robot fault or enable
 switch released; 4 image source lost or features lost; 5 safety envelope; 6 journal (disk) error;
-7 unexpected internal error; 130 interrupted (SIGINT/SIGTERM).
-"""
+7 unexpected internal error; 130 interrupted (SIGINT/SIGTERM)."""
 
 from __future__ import annotations
 
@@ -96,8 +96,10 @@ def _inject(args: argparse.Namespace, monitor: Observer) -> dict:
 
 
 def _campaign_ended(outcome: CampaignOutcome) -> int:
-    """Print how a campaign ended (its result lines on stdout, if it got that far; the stop line on stderr when
-    it did not complete, or its calibration is not trusted); its exit code."""
+    """Print how a campaign ended and return its exit code.
+
+    Its result lines go to stdout (if it got that far); the stop line goes to stderr when it did not complete or its
+    calibration is not trusted."""
     if outcome.text:
         print(outcome.text)
     if not outcome.completed:
@@ -223,9 +225,10 @@ def checkout_root() -> Path | None:
 
 
 def checkout_benchmarks(root: Path) -> ModuleType:
-    """The checkout's ``benchmarks.bench``, imported from its folder without putting the checkout on ``sys.path``:
-    there its ``usrobot/`` would shadow the installed package (which alone has ``usrobot.drivers``). A
-    ``benchmarks`` package already imported (the tests import it) is the one used."""
+    """The checkout's ``benchmarks.bench`` module, imported from its folder.
+
+    The checkout is not put on ``sys.path``: there its ``usrobot/`` would shadow the installed package (which alone has
+    ``usrobot.drivers``). A ``benchmarks`` package already imported (the tests import it) is the one used."""
     if "benchmarks" not in sys.modules:
         folder = root / "benchmarks"
         spec = importlib.util.spec_from_file_location(
@@ -255,7 +258,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="usrobot",
         description="Automatic spatial calibration of a robotized 3D ultrasound probe by visual servoing.",
-        epilog=__doc__.split("\n\n", 1)[1],
+        epilog=__doc__.rsplit("\n\n", 1)[1],  # the exit codes
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--version", action="version", version=f"usrobot {__version__}")
@@ -346,8 +349,10 @@ def _on_sigterm(signum: int, frame: object) -> None:
 def main(
     argv: list[str] | None = None, *, devices: DeviceFactory | None = None, observer: Observer | None = None
 ) -> int:
-    """Entry point of the ``usrobot`` console script; ``devices`` (how drivers are opened) and ``observer`` (who
-    watches the tasks) are for in-process callers: the fault matrix, a live view."""
+    """Entry point of the ``usrobot`` console script.
+
+    ``devices`` (how drivers are opened) and ``observer`` (who watches the tasks) are for in-process callers: the fault
+    matrix, a live view."""
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     args.inject = {k: v for k, v in (("devices", devices), ("observer", observer)) if v is not None}

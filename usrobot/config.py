@@ -234,8 +234,10 @@ class VerificationConfig(BaseModel):
 
 
 class CrossingCheckConfig(BaseModel):
-    """Every converged pose verified before it is recorded: a step along the image normal either way must split
-    the blob into two sections that move apart as the estimated wires predict (``usrobot/campaign/crossing.py``)."""
+    """The ``campaign.crossing_check:`` block: how each converged pose is verified before it is recorded.
+
+    A step along the image normal either way must split the blob into two sections that move apart as the estimated
+    wires predict (``usrobot/campaign/crossing.py``)."""
 
     model_config = _STRICT
     enabled: bool = True
@@ -275,8 +277,10 @@ class ModelRefinementConfig(BaseModel):
 
 
 class VolumeStraightnessConfig(BaseModel):
-    """Straightness of the validation string also from a reconstructed volume (issue 16): each frame's window
-    around the string's section is pasted (PLUS's nearest-neighbour MEAN) and the string's centreline fitted."""
+    """The straightness of the validation string also measured in a reconstructed volume.
+
+    Each frame's window around the string's section is pasted (PLUS's nearest-neighbour MEAN) and the string's
+    centreline fitted."""
 
     model_config = _STRICT
     enabled: bool = True
@@ -285,8 +289,9 @@ class VolumeStraightnessConfig(BaseModel):
 
 
 class ValidationSweepConfig(StringMotion):
-    """Sweep over a straight string and measure its reconstructed straightness (sec. V.C); the motion's keys
-    are ``usrobot.motion.StringMotion``'s."""
+    """The validation sweep over a straight string, whose reconstructed straightness is measured (sec. V.C).
+
+    The motion's keys are ``usrobot.motion.StringMotion``'s."""
 
     enabled: bool = True
     start_offset_m: tuple[float, float, float] = Field(
@@ -599,8 +604,9 @@ class _Strict:
 
 
 class _StrictLoader(_Strict, yaml.SafeLoader):
-    """The pure-Python SafeLoader with the strict rules, refusing nesting deeper than ``MAX_YAML_DEPTH`` while it
-    reads: its errors are the ones reported."""
+    """The pure-Python SafeLoader with the strict rules and a nesting limit checked while it reads.
+
+    Its errors are the ones reported."""
 
     _depth = 0
 
@@ -614,8 +620,10 @@ class _StrictLoader(_Strict, yaml.SafeLoader):
             self._depth -= 1
 
     def fetch_flow_collection_start(self, token_class):  # type: ignore[override]
-        """The scanner reads ahead of the composer through a line of ``[[[[`` (each could start a key), at a cost
-        per token growing with the depth: refused here already."""
+        """Refuse a flow collection nested deeper than ``MAX_YAML_DEPTH``.
+
+        The scanner reads ahead of the composer through a line of ``[[[[`` (each could start a key), at a cost per token
+        growing with the depth: refused here already."""
         if self.flow_level >= MAX_YAML_DEPTH:
             raise _NestedTooDeeply
         super().fetch_flow_collection_start(token_class)
@@ -625,10 +633,11 @@ _CSAFE_LOADER = getattr(yaml, "CSafeLoader", None)  # libyaml, bundled with the 
 
 
 def _load_strict(text: str) -> Any:
-    """The document of ``text`` as the strict loader builds it. libyaml parses it first (10x faster than the
-    pure-Python parser; the same constructor and resolver, hence the same data); a document libyaml refuses, or one
-    nested too deeply (checked on its event stream, before the recursive composer), goes through the
-    pure-Python loader, whose result or error is the one returned."""
+    """The document of ``text`` as the strict loader builds it.
+
+    libyaml parses it first (10x faster than the pure-Python parser; the same constructor and resolver, hence the same
+    data); a document libyaml refuses, or one nested too deeply (checked on its event stream, before the recursive
+    composer), goes through the pure-Python loader, whose result or error is the one returned."""
     if _CSAFE_LOADER is not None:
         try:
             if _max_depth(text) <= MAX_YAML_DEPTH:
@@ -639,8 +648,9 @@ def _load_strict(text: str) -> Any:
 
 
 def _max_depth(text: str) -> int:
-    """Depth of the deepest node as the pure-Python loader counts it (the root 1, a node inside ``k`` collections
-    ``k + 1``), from libyaml's event stream (no recursion)."""
+    """Depth of the deepest node of ``text``, counted as the pure-Python loader counts it.
+
+    The root is 1, a node inside ``k`` collections ``k + 1``; read from libyaml's event stream (no recursion)."""
     open_ = deepest = 0
     for event in yaml.parse(text, Loader=_CSAFE_LOADER):
         if isinstance(event, yaml.NodeEvent):
@@ -665,8 +675,10 @@ for _loader in _LOADERS:
 
 
 def _world_spec(data: dict[str, Any], file: str) -> tuple[dict[str, Any], WorldSpec | None]:
-    """The config without its world block (a top-level key naming a ``usrobot.worlds`` plug-in), and that
-    world validated by its own options model; two world blocks or a block that is not a mapping are errors."""
+    """Split the world block off a config mapping and validate it with its plug-in's options model.
+
+    The world block is a top-level key naming a ``usrobot.worlds`` plug-in; two world blocks, or one that is not a
+    mapping, are errors."""
     worlds = registry.available("world")
     keys = [k for k in data if k in worlds]
     if len(keys) > 1:

@@ -104,18 +104,21 @@ class Clock(abc.ABC):
         self.sleep_until(self.now() + max(0.0, dt_s))
 
     def hold_while(self, busy: Callable[[], bool]) -> Callable[[], None]:
-        """Hold time while ``busy()`` is true (a simulator's work in flight, e.g. frames not yet received);
-        returns what removes the hold. Real time does not wait: a no-op here."""
+        """Hold time while ``busy()`` is true; returns what removes the hold.
+
+        For a simulator's work in flight (e.g. frames not yet received). Real time does not wait: a no-op here."""
         return lambda: None
 
     def wait_for(self, answered: threading.Event, timeout_s: float) -> bool:
-        """Wait for hardware to answer (``answered`` set), at most ``timeout_s`` of wall time: a device that does
-        not answer in time is a fault. Whether it answered."""
+        """Wait for hardware to answer (``answered`` set), at most ``timeout_s`` of wall time; whether it did.
+
+        A device that does not answer in time is a fault."""
         return answered.wait(timeout_s)
 
     def every(self, period_s: float, stop: threading.Event) -> Iterator[float]:
-        """For a periodic thread (a driver's control cycle): yield this clock's time once per period, the first
-        time at once, until ``stop`` is set. A period that starts late is not made up for (no bursts)."""
+        """Yield this clock's time once per period, the first time at once, until ``stop`` is set.
+
+        For a periodic thread (a driver's control cycle). A period that starts late is not made up for (no bursts)."""
         next_t = self.now()
         while not stop.is_set():
             yield self.now()
@@ -169,8 +172,10 @@ class GroundTruth:
 
 @dataclass
 class DriverContext:
-    """What a run gives its drivers: the clock, the config's folder, typed services of the run (such as a
-    simulated world, found by its type with ``service``) and the ground truth when the world is simulated.
+    """What a run gives its drivers: the clock, the config's folder, services and the ground truth.
+
+    Services are typed objects of the run (such as a simulated world), found by their type with ``service``; the ground
+    truth is set when the world is simulated.
 
     ``close()`` (at the end of the run, after the drivers closed) runs what was registered with ``on_close``."""
 
@@ -269,8 +274,10 @@ TwistFrame = Literal["ee", "base"]
 
 
 def checked_twist(twist: np.ndarray, frame: str) -> np.ndarray:
-    """``twist`` as a new float (6,) array, for ``Robot.send_velocity``; ``ValueError`` for a frame other than
-    "ee" / "base" or a NaN / inf component (caller bugs, refused before anything reaches the arm)."""
+    """``twist`` as a new float (6,) array for ``Robot.send_velocity``, after checking it.
+
+    ``ValueError`` for a frame other than "ee" / "base" or a NaN / inf component: caller bugs, refused before anything
+    reaches the arm."""
     if frame not in ("ee", "base"):
         raise ValueError(f"frame must be 'ee' or 'base', not {frame!r}")
     tw = np.array(twist, dtype=float).reshape(6)
@@ -321,10 +328,11 @@ class Robot(Driver):
 
 
 class WorldPlugin(abc.ABC):
-    """A simulated world, found by name like the drivers (entry-point group ``usrobot.worlds``) and configured by
-    the top-level config block of that name. It builds the run's context: its clock, the services its simulated
-    drivers find there (``DriverContext.service``), the ground truth (``DriverContext.truth``), and what it
-    starts (e.g. simulated hardware on a virtual bus), stopped by ``DriverContext.close``."""
+    """A simulated world: a plug-in found by name like the drivers, configured by its top-level block.
+
+    The entry-point group is ``usrobot.worlds``. It builds the run's context: its clock, the services its simulated
+    drivers find there (``DriverContext.service``), the ground truth (``DriverContext.truth``), and what it starts (e.g.
+    simulated hardware on a virtual bus), stopped by ``DriverContext.close``."""
 
     description: ClassVar[str] = ""
     Options: ClassVar[type[DriverOptions]] = DriverOptions
@@ -343,8 +351,10 @@ class WorldPlugin(abc.ABC):
 
 
 class ReleaseLatch:
-    """The dead-man latch of an enable switch: once the switch was seen held, a release is remembered (with
-    ``latch``, until the driver is reopened), so motion does not resume by itself when the line comes back."""
+    """The dead-man latch of an enable switch: a release is remembered until the driver is reopened.
+
+    Once the switch was seen held, a release is remembered (with ``latch``), so motion does not resume by itself when
+    the line comes back."""
 
     def __init__(self, latch: bool) -> None:
         self.latch = latch

@@ -1,13 +1,11 @@
-"""How a servo task, a campaign or a command ended: the outcomes, the one mapping exception -> outcome, and the
-process exit code of each outcome.
+"""How a servo task, a campaign or a command ended: the outcomes, their exit codes, exception -> outcome.
 
-Every error class usrobot raises on purpose carries its outcome (``outcome`` class attribute) and the prefix
-of its one-line message (``prefix``); ``reason_of`` reads them, so the servo loop and the campaign map a stop
-cause the same way. The exit codes live here, beside the outcomes, so that the command line and the tools that
-run campaigns without it (the benchmarks) read the same table without importing ``usrobot.cli``.
+Every error class usrobot raises on purpose carries its outcome (``outcome`` class attribute) and the prefix of its
+one-line message (``prefix``); ``reason_of`` reads them, so the servo loop and the campaign map a stop cause the same
+way. The exit codes live here, beside the outcomes, so that the command line and the tools that run campaigns without it
+(the benchmarks) read the same table without importing ``usrobot.cli``.
 
-This module imports nothing of usrobot: ``usrobot.interfaces`` (the drivers' errors) uses it.
-"""
+This module imports nothing of usrobot: ``usrobot.interfaces`` (the drivers' errors) uses it."""
 
 from __future__ import annotations
 

@@ -49,8 +49,10 @@ def available(kind: str) -> dict[str, DriverInfo]:
 
 @cache
 def _registered(lookup: Callable[..., Any], group: str) -> tuple[EntryPoint, ...]:
-    """The entry points of a group, read once per process: the lookup scans every installed distribution
-    (~2 ms), and a config load asks several times. Keyed by the lookup too, so a replaced one is asked afresh."""
+    """The entry points of a group, read once per process.
+
+    The lookup scans every installed distribution (about 2 ms), and a config load asks several times. Keyed by the
+    lookup too, so a replaced one is asked afresh."""
     return tuple(lookup(group=group))
 
 

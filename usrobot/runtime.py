@@ -1,9 +1,9 @@
-"""Building a run from a validated config: clock (and simulated world, a plug-in), drivers; opening them
-safely, the robot behind the safety guard.
+"""Building a run from a validated config: its context (clock, world), its drivers, opened safely.
+
+The robot is opened behind the safety guard.
 
 With ``recording_dir`` set, the image source is wrapped in a ``RecordingSource``: every grabbed frame is
-stored with the robot pose at grab time (``usrobot.recording``), for replay by the ``files`` source.
-"""
+stored with the robot pose at grab time (``usrobot.recording``), for replay by the ``files`` source."""
 
 from __future__ import annotations
 
@@ -66,8 +66,10 @@ DeviceFactory = Callable[[RunConfig], AbstractContextManager[Devices]]
 
 
 def make_context(cfg: RunConfig) -> DriverContext:
-    """The context the config's simulated world (a ``usrobot.worlds`` plug-in) builds (its clock, services,
-    truth, simulated hardware started), or the wall clock alone on hardware. ``close()`` it after the drivers."""
+    """The run's context: the one the config's world plug-in builds, or the wall clock alone on hardware.
+
+    A world (``usrobot.worlds`` plug-in) builds its clock, services and truth, and starts its simulated hardware.
+    ``close()`` the context after the drivers."""
     config_dir = str(Path(cfg.path).resolve().parent)
     if cfg.world is None:
         return DriverContext(clock=WallClock(), config_dir=config_dir)
@@ -113,12 +115,11 @@ _collector_threshold: tuple[int, int, int] = gc.get_threshold()
 def no_full_collections() -> Iterator[None]:
     """No full collection of the cyclic garbage collector inside (nestable; the young generations still run).
 
-    A full collection stops every Python thread while it walks each tracked object: in a campaign 230-500 ms on
-    the 2-core machine (4-5 times per run, with numpy, scipy, canopen, numba and matplotlib loaded), longer than a
-    CANopen drive's master heartbeat timeout (100 ms: every drive quick-stops), the guard's command watchdog and
-    hundreds of control periods, at random times. The young collections walk only recent objects (at most ~12 ms
-    measured). What a run leaves in reference cycles is little (16-30k objects in a whole campaign, most of them
-    the report's figures) and is collected after the devices close, by the next full collection."""
+    A full collection stops every Python thread while it walks each tracked object: in a campaign it lasts longer than a
+    CANopen drive's master heartbeat timeout (every drive quick-stops), the guard's command watchdog and hundreds of
+    control periods, at random times. The young collections walk only recent objects. What a run leaves in reference
+    cycles is little and is collected after the devices close, by the next full collection (figures: docs/benchmarks.md,
+    "The collector rule while devices run")."""
     global _collector_users, _collector_threshold
     with _collector_lock:
         if _collector_users == 0:
@@ -138,8 +139,10 @@ def no_full_collections() -> Iterator[None]:
 def open_devices(
     cfg: RunConfig, context: DriverContext | None = None, wrap: DriverWrap | None = None
 ) -> Iterator[Devices]:
-    """Construct and open the drivers, put the safety guard around the robot; on any exit the robot is stopped
-    and everything is closed. ``wrap`` (test spies, instrumentation) wraps the opened drivers under the guard."""
+    """Construct and open the drivers, with the safety guard around the robot; all closed on any exit.
+
+    On any exit the robot is stopped and everything is closed. ``wrap`` (test spies, instrumentation) wraps the opened
+    drivers under the guard."""
     ctx = context or make_context(cfg)
     specs = cfg.drivers
     with contextlib.ExitStack() as stack:

@@ -21,8 +21,9 @@ log = logging.getLogger(__name__)
 
 @dataclass(eq=False)
 class _Ticker:
-    """A periodic thread registered on a ``SimClock``: its next due time (``start + k period``, no drift) and
-    whether it is doing a period."""
+    """A periodic thread registered on a ``SimClock``: its next due time and whether it is doing a period.
+
+    Due times are ``start + k period`` (no drift)."""
 
     start: float
     period: float
@@ -113,16 +114,19 @@ class SimClock(Clock):
         return warned
 
     def _settled(self) -> bool:
-        """Nothing holds time: every ``hold_while`` predicate false, twice in a row (a frame handled by one
-        holder between the two looks may have been sent to another, which the first look had found idle)."""
+        """Whether nothing holds time: every ``hold_while`` predicate false, twice in a row.
+
+        Twice, because a frame handled by one holder between the two looks may have been sent to another, which the
+        first look had found idle."""
         holds = tuple(self._holds)
         return not any(hold() for hold in holds) and not any(hold() for hold in holds)
 
     def wait_for(self, answered: threading.Event, timeout_s: float) -> bool:
-        """Simulated hardware answers at the instant it is asked: wait until ``answered`` is set or nothing is
-        left in flight (no ``hold_while`` predicate true), however long that takes on the wall clock. Called by
-        a periodic thread or the run's own thread, so no simulated time passes meanwhile and ``timeout_s`` (of
-        simulated time) cannot run out first. Whether it answered."""
+        """Wait until ``answered`` is set or nothing is left in flight; whether it was answered.
+
+        Simulated hardware answers at the instant it is asked, so the wait ends when no ``hold_while`` predicate is
+        true, however long that takes on the wall clock. Called by a periodic thread or the run's own thread, so no
+        simulated time passes meanwhile and ``timeout_s`` (of simulated time) cannot run out first."""
         if answered.wait(self.ANSWER_WAIT_S):
             return True
         t0 = time.monotonic()
