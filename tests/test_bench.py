@@ -9,6 +9,7 @@ import json
 import math
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -91,17 +92,25 @@ def test_the_benchmarks_do_not_import_the_command_line() -> None:
         assert not any(n == "usrobot.cli" or n.startswith("usrobot.cli.") for n in names), path.name
 
 
+@pytest.fixture
+def no_benchmarks_imported() -> Iterator[None]:
+    """No ``benchmarks`` package imported during the test; what was imported before is back afterwards."""
+    saved = {m: sys.modules.pop(m) for m in list(sys.modules) if m == "benchmarks" or m.startswith("benchmarks.")}
+    yield
+    for m in [m for m in sys.modules if m == "benchmarks" or m.startswith("benchmarks.")]:
+        del sys.modules[m]
+    sys.modules.update(saved)
+
+
 def _installed_elsewhere(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, cwd: Path) -> None:
-    """``usrobot.cli`` as if installed into a site-packages outside any checkout, run from ``cwd``; no
-    ``benchmarks`` imported yet (restored afterwards)."""
+    """``usrobot.cli`` as if installed into a site-packages outside any checkout, run from ``cwd``."""
     site = tmp_path / "site-packages" / "usrobot"
     site.mkdir(parents=True)
     monkeypatch.setattr(cli, "__file__", str(site / "cli.py"))
     monkeypatch.chdir(cwd)
-    for name in [m for m in sys.modules if m == "benchmarks" or m.startswith("benchmarks.")]:
-        monkeypatch.delitem(sys.modules, name)
 
 
+@pytest.mark.usefixtures("no_benchmarks_imported")
 def test_bench_outside_a_checkout_says_how_in_one_line(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
 ) -> None:
@@ -113,6 +122,7 @@ def test_bench_outside_a_checkout_says_how_in_one_line(
     assert "python -m benchmarks.bench" in captured.err and "checkout" in captured.err
 
 
+@pytest.mark.usefixtures("no_benchmarks_imported")
 def test_bench_runs_the_checkout_module_off_sys_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """From a checkout (the current folder), ``usrobot bench ARGS`` is ``benchmarks.bench.main(ARGS)`` of that
     checkout, its exit code the command's; ``sys.path`` is the same before, during and after."""
