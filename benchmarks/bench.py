@@ -63,7 +63,7 @@ CONFIGS = CHECKOUT / "configs"
 FLOOR_LEVEL = 60
 #: Frame periods the headroom is given for (s).
 PERIODS = {"25fps": 1 / 25, "60fps": 1 / 60}
-#: Targets of issue 7 (2-core machine).
+#: Performance targets (2-core machine).
 TARGET_P99_MS = 2.0
 TARGET_P99_RATIO = 1.5
 TARGET_CONVERGE_S = 5.0

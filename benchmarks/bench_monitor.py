@@ -1,4 +1,4 @@
-"""The servo iteration with and without the live monitor, side by side in one run (issue 17).
+"""The servo iteration with and without the live monitor, side by side in one run.
 
 One monitor process stays up for the whole run, with two stalled connections (the stream and ``/frame.jpg``,
 never read). Blocks of servo episodes on the same planned poses take turns, round after round (the order

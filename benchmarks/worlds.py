@@ -1,4 +1,4 @@
-"""Worlds benchmark (issue 13 point 7): the default campaign in N simulated labs it has never seen.
+"""Worlds benchmark: the default campaign in N simulated labs it has never seen.
 
 Each lab is ``configs/sim.yaml`` with its ``sim:`` world redrawn from the distribution below and everything
 else unchanged (in particular the rough guess ``probe.initial_calibration`` the controller starts from). Every
@@ -25,7 +25,7 @@ Distribution (``draw_lab``; one ``numpy`` generator seeded by ``--seed`` draws e
   the validation string keeps its offset from the crossing;
 - start pose: the default flange pose + ``U(-5, 5)`` mm on each axis, ``U(-2, 2)`` deg on each Euler angle;
 - seeds: ``sim.seed``, ``image_source.render.seed`` and ``campaign.generate.seed`` each ``U{1, 10000}``;
-- image look (issue 18): the base config's ``render.style`` (``bmode`` in ``configs/sim.yaml``: sections like the
+- image look: the base config's ``render.style`` (``bmode`` in ``configs/sim.yaml``: sections like the
   real B-mode crops) with ``render.speckle_mean ~ U(10, 30)`` and ``render.gain ~ U(0.8, 1.2)``, drawn from a
   generator seeded by the lab's render seed, so the worlds above are the same draws as before the look was
   added (a disk run of the same labs: ``--style disk``).
@@ -60,7 +60,7 @@ from usrobot.spatial import SpatialCalibration
 ROOT = Path(__file__).resolve().parents[1]
 BASE_CONFIG = ROOT / "configs" / "sim.yaml"
 
-#: An exit-0 calibration farther than this from the truth is "silently wrong" (issue 13).
+#: An exit-0 calibration farther than this from the truth is "silently wrong".
 TOLERANCE = {"translation_mm": 0.5, "rotation_deg": 0.3, "sx_percent": 0.5, "sy_percent": 0.5}
 #: Parameters of the error / sigma statistics: (name in calibration.json ``std``, unit factor to the error).
 PARAMS = ("sx_m_per_px", "sy_m_per_px", "tx_m", "ty_m", "tz_m", "euler_a_deg", "euler_b_deg", "euler_c_deg")
@@ -174,7 +174,7 @@ def start_view(cfg: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-#: Fixed labs run besides the drawn ones: the default world with only the truth changed (issue 13's lab: at the
+#: Fixed labs run besides the drawn ones: the default world with only the truth changed (a lab where, at the
 #: start pose one section is below the image; it used to end exit 0 with 3.7 mm / 1.6 deg of error).
 NAMED_LABS: dict[str, dict[str, Any]] = {
     "issue13": {

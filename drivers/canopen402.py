@@ -172,8 +172,10 @@ class CANopen402Options(DriverOptions):
 
 
 class _Handled(can.Listener):
-    """The last listener of the master's bus: counts each received frame as handled once canopen has dispatched
-    it, for a simulated clock (``Clock.hold_while``) to hold time while frames sent to the master are unhandled.
+    """The last listener of the master's bus: counts each received frame as handled once dispatched.
+
+    Counted once canopen has dispatched it, for a simulated clock (``Clock.hold_while``) to hold time while frames sent
+    to the master are unhandled.
 
     Only an in-process interface can tell what it has received and not yet delivered: python-can's ``virtual``
     bus puts each frame in a ``queue.Queue``, whose unfinished tasks are then the frames in flight to the master
@@ -194,8 +196,9 @@ class _Handled(can.Listener):
 
 
 class _SdoClient(canopen.sdo.SdoClient):
-    """canopen's SDO client, each answer awaited through the run's clock (``Clock.wait_for``): within
-    ``RESPONSE_TIMEOUT`` of wall time on hardware, as canopen itself waits; on a simulated clock until the
+    """canopen's SDO client, each answer awaited through the run's clock (``Clock.wait_for``).
+
+    Within ``RESPONSE_TIMEOUT`` of wall time on hardware, as canopen itself waits; on a simulated clock until the
     simulated drive has answered or has nothing left to answer."""
 
     def __init__(self, rx_cobid: int, tx_cobid: int, od: Any, clock: Clock) -> None:
@@ -230,8 +233,10 @@ class _RemoteNode(canopen.RemoteNode):
 
 
 def _eds_dictionary(path: str, node_id: int) -> canopen.ObjectDictionary | str:
-    """The object dictionary of node ``node_id`` from an EDS file, parsed once per version of the file (its
-    modification time and size) and node id; the path itself where it cannot be read (canopen then says why)."""
+    """The object dictionary of node ``node_id`` from an EDS file, parsed once per version of the file.
+
+    A version is the file's modification time and size, with the node id. Where the file cannot be read, the path itself
+    (canopen then says why)."""
     try:
         st = Path(path).stat()
     except OSError:
@@ -246,9 +251,11 @@ def _parsed_eds(path: str, mtime_ns: int, size: int, node_id: int) -> canopen.Ob
 
 
 def _od_variable(node: canopen.RemoteNode, index: int, subindex: int | None) -> odl.ODVariable:
-    """The dictionary's entry of ``index`` (``subindex`` of a record or array): what ``node.sdo[index][subindex]``
-    reads and writes through (``Variable.raw``: ``decode_raw`` of the upload, download of ``encode_raw``), without
-    the SDO variable objects canopen builds on each access. KeyError where the dictionary lacks it."""
+    """The dictionary's entry of ``index`` (``subindex`` of a record or array), for raw SDO access.
+
+    What ``node.sdo[index][subindex]`` reads and writes through (``Variable.raw``: ``decode_raw`` of the upload,
+    download of ``encode_raw``), without the SDO variable objects canopen builds on each access. KeyError where the
+    dictionary lacks it."""
     obj = node.object_dictionary[index]
     return obj if subindex is None else obj[subindex]
 
@@ -395,10 +402,11 @@ class CANopen402Robot(Robot):
             self._nodes.append(node)
 
     def _configure_all(self) -> None:
-        """Every drive set up at once, one thread each: the ~40 SDO transfers of a drive wait for its answers one
-        after the other, the drives do not wait for each other (each has its own SDO channel). The threads start
-        together (a barrier): on a loaded machine the first one could otherwise do its whole set-up before the
-        next one is even created. An error is the first drive's in node order, raised once every drive's set-up
+        """Set every drive up at once, one thread each; an error is the first drive's in node order.
+
+        The ~40 SDO transfers of a drive wait for its answers one after the other, the drives do not wait for each other
+        (each has its own SDO channel). The threads start together (a barrier): on a loaded machine the first one could
+        otherwise do its whole set-up before the next one is even created. The error is raised once every drive's set-up
         has ended."""
         start = threading.Barrier(len(self._nodes))
 
@@ -414,8 +422,10 @@ class CANopen402Robot(Robot):
             self._rpdo_cob = list(pool.map(configure, range(len(self._nodes)), self._nodes))
 
     def _configure(self, i: int, node: canopen.RemoteNode) -> int:
-        """SDO set-up of one drive in pre-operational: identity, units, heartbeats and what the drive does
-        without its master, quick stop, mode, ramps, limits, PDOs; its RPDO1 COB-ID."""
+        """SDO set-up of one drive in pre-operational; returns its RPDO1 COB-ID.
+
+        Identity, units, heartbeats and what the drive does without its master, quick stop, mode, ramps, limits,
+        PDOs."""
         o = self.options
         nid = node.id
         node.nmt.state = "PRE-OPERATIONAL"
@@ -460,8 +470,9 @@ class CANopen402Robot(Robot):
         return cob
 
     def _check_units(self, i: int, node: canopen.RemoteNode) -> None:
-        """The drive's units (0x60A8-0x60AA, 0x608F; from the EDS where the drive lacks them) must be the ones
-        the config says; a mismatch is refused (a 30 deg/s command in the wrong unit can be full speed)."""
+        """Refuse a drive whose units (0x60A8-0x60AA, 0x608F) are not the ones the config says.
+
+        Read from the EDS where the drive lacks them. A 30 deg/s command in the wrong unit can be full speed."""
         j = self.options.joints[i]
         nid, key = node.id, f"joints.{i}"
         pos = self._optional_u32(node, c4.SI_UNIT_POSITION)
@@ -539,12 +550,12 @@ class CANopen402Robot(Robot):
         log.warning("canopen402: node %d: control period %.6f s does not fit 0x60C2", node.id, self._period)
 
     def _map_pdos(self, i: int, node: canopen.RemoteNode) -> int:
-        """RPDO1 = controlword + target velocity, TPDO1 = statusword + position actual, both synchronous
-        (type 1: the drive actuates the RPDO and samples the TPDO at each SYNC); TPDO COB-IDs with bit 30 set
-        (no RTR: drives without it refuse the other). PDOs 2-4 are disabled where the drive has them. Written
-        by SDO (canopen ``PdoMap.save``) in pre-operational. The cycle then packs and unpacks these two frames
-        itself (``c4.PDO1_LAYOUT``: canopen's per-variable PDO access costs more than the rest of the cycle).
-        The RPDO1 COB-ID."""
+        """Map RPDO1 (controlword + target velocity) and TPDO1 (statusword + position actual); the RPDO1 COB-ID.
+
+        Both synchronous (type 1: the drive actuates the RPDO and samples the TPDO at each SYNC); TPDO COB-IDs with bit
+        30 set (no RTR: drives without it refuse the other). PDOs 2-4 are disabled where the drive has them. Written by
+        SDO (canopen ``PdoMap.save``) in pre-operational. The cycle then packs and unpacks these two frames itself
+        (``c4.PDO1_LAYOUT``: canopen's per-variable PDO access costs more than the rest of the cycle)."""
         assert self.network is not None
         for pdo, objects, cob in ((node.rpdo, c4.RPDO1_OBJECTS, 0x200), (node.tpdo, c4.TPDO1_OBJECTS, 0x180)):
             m = pdo[1]
@@ -593,14 +604,17 @@ class CANopen402Robot(Robot):
         self._hb_event.clear()
 
     def _confirm_nmt(self, timeout_s: float) -> list[int]:
-        """Wait (``Clock.wait_for``) until a heartbeat of every node reported the expected NMT state; the ids of
-        the nodes whose heartbeat did not."""
+        """Wait until a heartbeat of every node reported the expected NMT state; the ids of those that did not.
+
+        The wait is ``Clock.wait_for``'s."""
         self.clock.wait_for(self._hb_event, timeout_s)
         return [self.node_ids[i] for i, s in enumerate(self._hb_state) if s != self._hb_expect]
 
     def _enable(self) -> None:
-        """Shutdown -> switch on -> enable operation (fault reset first where needed), by RPDO, each step
-        confirmed by the TPDO statusword after the next SYNC; a drive that does not progress in time is an error."""
+        """Shutdown -> switch on -> enable operation (fault reset first where needed), by RPDO.
+
+        Each step is confirmed by the TPDO statusword after the next SYNC; a drive that does not progress in time is an
+        error."""
         o = self.options
         n = len(self._nodes)
         progress = [time.monotonic()] * n
@@ -675,8 +689,10 @@ class CANopen402Robot(Robot):
         return bool(np.all(h.max(axis=0) - h.min(axis=0) <= self.options.standstill_tolerance_counts))
 
     def _wait_standstill(self) -> bool:
-        """Zero velocity (the cycle goes on) until the joints are at rest, waiting one control period of the
-        run's clock at a time, at most ``state_timeout_s`` of it; whether they came to rest."""
+        """Zero velocity until the joints are at rest; whether they came to rest.
+
+        The cycle goes on meanwhile; the wait is one control period of the run's clock at a time, at most
+        ``state_timeout_s`` of it."""
         t_end = self.clock.now() + self.options.state_timeout_s
         self._history.clear()
         while self.clock.now() < t_end and self._fault is None:
@@ -775,8 +791,9 @@ class CANopen402Robot(Robot):
 
     # -- faults ----------------------------------------------------------------------------------------
     def _set_fault(self, msg: str, from_bus: bool = False) -> None:
-        """Latch a fault (the first message is kept) and send zero velocity + quick stop to every drive at once
-        (acting at the next SYNC, at most a period away; the cycle repeats it every period from then on)."""
+        """Latch a fault (the first message is kept) and send zero velocity + quick stop to every drive at once.
+
+        The stop acts at the next SYNC, at most a period away; the cycle repeats it every period from then on."""
         with self._fault_lock:
             if msg not in self._seen:  # a condition that persists is logged once
                 self._seen.add(msg)
@@ -807,8 +824,9 @@ class CANopen402Robot(Robot):
                 self._set_fault(f"canopen402: node {self.node_ids[i]}: heartbeat lost (none within {timeout} s)")
 
     def _check_states(self) -> None:
-        """A drive fault is always logged (once, with 0x603F); any other state than OPERATION ENABLED is a fault
-        when it is the first."""
+        """Check the drives' states: a drive fault is always logged, any state but OPERATION ENABLED a fault.
+
+        The drive fault is logged once, with 0x603F; another state is a fault when it is the first."""
         for i, sw in enumerate(self._statusword):
             state = decode_statusword(sw)
             nid = self.node_ids[i]
@@ -851,10 +869,11 @@ class CANopen402Robot(Robot):
 
     # -- control cycle ---------------------------------------------------------------------------------
     def _sync(self, wait_s: float) -> list[int]:
-        """The master's heartbeat when due, SYNC, then wait for every TPDO (sampled at this SYNC): at most ``wait_s``
-        of wall time on hardware; on a simulated clock until the simulated bus has nothing left in flight
-        (``Clock.wait_for``: a simulated drive answers at the instant of the SYNC, whatever the machine's load).
-        The ids of the nodes that did not answer (every node after a send error)."""
+        """The master's heartbeat when due, SYNC, then wait for every TPDO; the ids of the nodes that did not answer.
+
+        The TPDOs are those sampled at this SYNC: waited for at most ``wait_s`` of wall time on hardware; on a simulated
+        clock until the simulated bus has nothing left in flight (``Clock.wait_for``: a simulated drive answers at the
+        instant of the SYNC, whatever the machine's load). After a send error every node counts as not answering."""
         assert self.network is not None
         with self._tpdo_lock:
             self._awaiting = set(range(len(self._nodes)))
@@ -877,9 +896,10 @@ class CANopen402Robot(Robot):
         return missing
 
     def _send_rpdos(self, cmds: list[tuple[int, int]], allow_faulted: bool = False) -> None:
-        """RPDO (controlword, target velocity) to every drive, acted on at the next SYNC (synchronous RPDOs:
-        their order on the bus, or a SYNC overtaking them, does not matter). Once faulted, only a quick stop
-        goes out, whoever sends."""
+        """Send the RPDO (controlword, target velocity) to every drive, acted on at the next SYNC.
+
+        Synchronous RPDOs: their order on the bus, or a SYNC overtaking them, does not matter. Once faulted, only a
+        quick stop goes out, whoever sends."""
         try:
             with self._tx_lock:
                 if self._fault is not None and not allow_faulted:
@@ -909,8 +929,10 @@ class CANopen402Robot(Robot):
         return np.clip(units, *_INT32).astype(np.int64)
 
     def _cycle(self) -> None:
-        """One control cycle: SYNC -> TPDOs (positions, states) -> checks -> joint velocities of the held twist
-        at the positions just measured -> RPDOs (acted on at the next SYNC); faulted: the quick stop again."""
+        """One control cycle: SYNC, TPDOs, checks, joint velocities of the held twist, RPDOs.
+
+        SYNC -> TPDOs (positions, states) -> checks -> joint velocities of the held twist at the positions just measured
+        -> RPDOs (acted on at the next SYNC); faulted: the quick stop again."""
         with self._cycle_lock:
             self._check_links()
             missing = self._sync(self.options.pdo_timeout_s if self._fault is None else self._period)
@@ -966,8 +988,9 @@ class CANopen402Robot(Robot):
         self._guarded("send_velocity", _send)
 
     def stop(self) -> None:
-        """Zero velocity (quick stop when faulted) to every drive now, acting at the next SYNC, not waiting for
-        the cycle; never raises."""
+        """Zero velocity (quick stop when faulted) to every drive now; never raises.
+
+        It acts at the next SYNC, not waiting for the cycle."""
         try:
             self._cmd = (np.zeros(6), "base")
             self._cmd_t = self.clock.now()

@@ -1,5 +1,6 @@
-"""``files`` image source: a folder of images, a video file, a recorded session or a PLUS sequence file
-(``.igs.mha``, ``.igs.mhd``, ``.igs.nrrd``), replayed on the run's clock.
+"""``files`` image source: a folder of images, a video, a recorded session or a PLUS sequence, replayed.
+
+PLUS sequence files are ``.igs.mha``, ``.igs.mhd``, ``.igs.nrrd``; every kind is replayed on the run's clock.
 
 Frames are served at their own pace (the session's or sequence's timestamps, or the folder's / video's frame
 rate) with ``realtime: true``, or as fast as they are asked for with ``realtime: false``; ``loop`` starts over
@@ -7,8 +8,7 @@ at the end, else the end is an ``ImageSourceError("end of recording")``. A recor
 holding the probe pose (``pose_transform``, default ``ProbeToReference``: the flange in the robot base, mm),
 also give the pose recorded with each frame (``pose_at``, ``base_T_ee`` in m), for offline work. Sequence
 frames are read one at a time (:mod:`usrobot.formats.sequence`); frames whose ImageStatus is not OK are
-skipped and counted as dropped.
-"""
+skipped and counted as dropped."""
 
 from __future__ import annotations
 
@@ -211,8 +211,9 @@ class FilesOptions(DriverOptions):
 
 
 class FilesImageSource(ImageSource):
-    """Replays a folder of images, a video file, a recorded session or a PLUS sequence file (with their poses)
-    on the run's clock."""
+    """Replays a folder of images, a video, a recorded session or a PLUS sequence file on the run's clock.
+
+    With their poses, where the recording has them."""
 
     description = "replays images, a video, a recorded session or a PLUS sequence file (realtime or fast, loop)"
     Options = FilesOptions
@@ -297,7 +298,8 @@ class FilesImageSource(ImageSource):
         return self._reader.session
 
     def pose_at(self, index: int) -> np.ndarray | None:
-        """Pose recorded with the frame this source served as ``Frame.index == index`` (None if none):
+        """Pose recorded with the frame served as ``Frame.index == index``, or None.
+
         ``base_T_ee`` in m, from a recorded session or from a sequence file's ``pose_transform``."""
         if index < 0:
             raise IndexError(f"frame index {index} < 0")

@@ -142,9 +142,11 @@ class URRobotOptions(DriverOptions):
 
     @model_validator(mode="after")
     def _stop_within_watchdog(self) -> URRobotOptions:
-        """``speedStop`` blocks until the arm stands and sends nothing meanwhile (no input reaches the watchdog); the
-        deceleration is m/s^2 for the linear part and rad/s^2 for the angular part. A stop from top speed must end
-        within a watchdog period, or the watchdog kills the script in the middle of every fast stop."""
+        """Refuse a stop deceleration that cannot end a stop from top speed within a watchdog period.
+
+        ``speedStop`` blocks until the arm stands and sends nothing meanwhile (no input reaches the watchdog); the
+        deceleration is m/s^2 for the linear part and rad/s^2 for the angular part. A slower stop would have the
+        watchdog kill the script in the middle of every fast stop."""
         stop_s = max(self.max_linear_m_s, math.radians(self.max_angular_deg_s)) / self.stop_deceleration_m_s2
         if stop_s > 1.0 / self.watchdog_min_hz:
             raise ValueError(
@@ -156,14 +158,17 @@ class URRobotOptions(DriverOptions):
 
     @property
     def speedl_acceleration(self) -> float:
-        """The one ``speedL`` acceleration: the controller uses it in m/s^2 for the linear part and in rad/s^2 for
-        the angular part (URScript's ``aRot`` defaults to ``a``), so it is the smaller of the two limits."""
+        """The one ``speedL`` acceleration: the smaller of the linear and angular limits.
+
+        The controller uses it in m/s^2 for the linear part and in rad/s^2 for the angular part (URScript's ``aRot``
+        defaults to ``a``)."""
         return min(self.acceleration_m_s2, math.radians(self.angular_acceleration_deg_s2))
 
 
 def connect(options: URRobotOptions) -> tuple[Any, Any]:
-    """Open the two vendor interfaces ``(control, receive)``; receive first, it only reads. The control
-    interface's constructor uploads the control script and waits until it runs."""
+    """Open the two vendor interfaces ``(control, receive)``, receive first (it only reads).
+
+    The control interface's constructor uploads the control script and waits until it runs."""
     receive = rtde_receive.RTDEReceiveInterface(options.host, options.frequency_hz)
     try:
         control = rtde_control.RTDEControlInterface(options.host, options.frequency_hz)
@@ -183,15 +188,17 @@ def pose_to_matrix(pose: list[float] | np.ndarray) -> np.ndarray:
 
 
 def ee_twist_to_base(base_R_ee: np.ndarray, twist_ee: np.ndarray) -> np.ndarray:
-    """Twist of the TCP expressed in the TCP frame -> the ``speedL`` twist: TCP-origin velocity and angular
-    velocity, both expressed in the base frame (same reference point, so only a rotation)."""
+    """Twist of the TCP expressed in the TCP frame -> the ``speedL`` twist, expressed in the base frame.
+
+    TCP-origin velocity and angular velocity (same reference point, so only a rotation)."""
     tw = np.asarray(twist_ee, dtype=float).reshape(6)
     return np.concatenate([base_R_ee @ tw[:3], base_R_ee @ tw[3:]])
 
 
 class URRobot(Robot):
-    """Universal Robots arm over ur_rtde: ``speedL`` velocity control with a command deadline, a watchdog fed
-    by a keep-alive thread, a thread-safe ``stop``, detected automatic reconnects and latched faults."""
+    """Universal Robots arm over ur_rtde: ``speedL`` velocity control with a command deadline.
+
+    A watchdog fed by a keep-alive thread, a thread-safe ``stop``, detected automatic reconnects and latched faults."""
 
     description = "Universal Robots arm over ur_rtde (speedL with deadline, kept-alive watchdog, fault latching)"
     Options = URRobotOptions
@@ -266,8 +273,10 @@ class URRobot(Robot):
             self._control = self._receive = None
 
     def _setup(self) -> None:
-        """Arm the watchdog and set or check the TCP: at open, after a reconnect and at every motion start (a
-        script ur_rtde re-uploaded by itself has no watchdog and the installation's TCP)."""
+        """Arm the watchdog and set or check the TCP: at open, after a reconnect and at every motion start.
+
+        At every motion start because a script ur_rtde re-uploaded by itself has no watchdog and the installation's
+        TCP."""
         self._checked("setWatchdog", self.options.watchdog_min_hz)
         if self.options.tcp_mode == "set":
             self._checked("setTcp", list(self._tcp_pose))
@@ -290,8 +299,10 @@ class URRobot(Robot):
             )
 
     def reconnect(self) -> None:
-        """Re-establish the links, re-upload the control script and wait (bounded) until it runs, re-arm the
-        watchdog, set or check the TCP and clear the latched fault. Only on explicit request."""
+        """Re-establish the links and clear the latched fault; only on explicit request.
+
+        Re-uploads the control script and waits (bounded) until it runs, re-arms the watchdog, sets or checks the
+        TCP."""
         if not self.is_open:
             raise DriverError("ur_rtde: reconnect() on a robot that is not open")
         with self._link:
@@ -322,8 +333,9 @@ class URRobot(Robot):
         self._wait_program_running(timeout)
 
     def _wait_program_running(self, timeout_s: float) -> None:
-        """``reuploadScript`` returns before the controller runs the new script; every command is refused until
-        then."""
+        """Wait until the controller runs the re-uploaded script.
+
+        ``reuploadScript`` returns before the controller runs the new script; every command is refused until then."""
         deadline = time.monotonic() + timeout_s
         while not self._ctl("isProgramRunning"):
             if time.monotonic() > deadline:
@@ -359,8 +371,9 @@ class URRobot(Robot):
         return RobotFault(msg)
 
     def _ctl(self, name: str, *args: Any) -> Any:
-        """A control call under the link lock; an exception latches a fault, stops and becomes ``RobotFault``; a
-        real-time call that took far too long hid one of ur_rtde's own reconnects."""
+        """A control call under the link lock; an exception latches a fault, stops and becomes ``RobotFault``.
+
+        A real-time call that took far too long hid one of ur_rtde's own reconnects."""
         with self._link:
             t0 = time.monotonic()
             try:
@@ -373,8 +386,10 @@ class URRobot(Robot):
                 self._after_call(name, t0)
 
     def _after_call(self, name: str, t0: float) -> None:
-        """After a control call (lock held): note what fed the watchdog, catch a reconnect ur_rtde hid inside a
-        real-time call, send a stop another thread asked for meanwhile."""
+        """After a control call (lock held): what fed the watchdog, a hidden reconnect, a stop asked for meanwhile.
+
+        Notes what fed the watchdog, catches a reconnect ur_rtde hid inside a real-time call, sends a stop another
+        thread asked for meanwhile."""
         t1 = time.monotonic()
         if name not in STATE_READS:
             self._last_sent_t = t1
@@ -413,8 +428,9 @@ class URRobot(Robot):
             raise RobotFault(msg)
 
     def _bounded(self, kind: str, name: str, timeout_s: float) -> Any:
-        """Run a vendor call that may block for ever (ur_rtde's ``reconnect``) in a helper thread, at most
-        ``timeout_s``; if it does not return, that interface is abandoned (never called again)."""
+        """Run a vendor call that may block for ever (ur_rtde's ``reconnect``) for at most ``timeout_s``.
+
+        It runs in a helper thread; if it does not return, that interface is abandoned (never called again)."""
         out: dict[str, Any] = {}
 
         def run() -> None:
@@ -498,8 +514,9 @@ class URRobot(Robot):
                 self._link.release()
 
     def _deadline_stop(self) -> None:
-        """No ``send_velocity`` within ``command_timeout_s``: stop (re-checked under the lock, a twist may just
-        have come)."""
+        """No ``send_velocity`` within ``command_timeout_s``: stop.
+
+        Re-checked under the lock: a twist may just have come."""
         if not self._link.acquire(timeout=STOP_LOCK_PERIODS * self._period):
             return  # its holder is talking to the controller: next tick
         try:
@@ -538,14 +555,17 @@ class URRobot(Robot):
         return p
 
     def pose(self) -> np.ndarray:
-        """``base_T_ee`` where ee is the controller's TCP (the flange unless tcp_* are set). Reading never renews
-        a twist: motion stops at ``command_timeout_s`` after the last ``send_velocity`` whatever is read."""
+        """``base_T_ee`` where ee is the controller's TCP (the flange unless tcp_* are set).
+
+        Reading never renews a twist: motion stops at ``command_timeout_s`` after the last ``send_velocity`` whatever is
+        read."""
         self._require_ok()
         return pose_to_matrix(self._tcp_pose_now())
 
     def send_velocity(self, twist: np.ndarray, frame: TwistFrame = "ee") -> None:
-        """``speedL`` of the (saturated) twist, valid for ``command_timeout_s``; at a motion start the watchdog
-        is re-armed and the TCP set or checked first."""
+        """``speedL`` of the (saturated) twist, valid for ``command_timeout_s``.
+
+        At a motion start the watchdog is re-armed and the TCP set or checked first."""
         tw = checked_twist(twist, frame)
         self._require_ok()
         if frame == "ee":
@@ -574,8 +594,9 @@ class URRobot(Robot):
 
     def stop(self) -> None:
         """``speedStop`` (blocks until the arm stands); if that fails, end the control script as a last resort.
-        Safe from any thread and never raises; waits at most a few control periods for the link, else the thread
-        holding it sends the stop as soon as its call returns."""
+
+        Safe from any thread and never raises; waits at most a few control periods for the link, else the thread holding
+        it sends the stop as soon as its call returns."""
         self._moving = False
         self._stop_pending = True
         if self._link.acquire(timeout=STOP_LOCK_PERIODS * self._period):

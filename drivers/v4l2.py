@@ -175,8 +175,10 @@ class FrameTimer:
         return self.mode != "kernel" or -1e-3 <= mono_s - driver_s <= MAX_KERNEL_AGE_S
 
     def stamp(self, driver_s: float | None, mono_s: float, now_s: float) -> float:
-        """Timestamp of a frame with driver stamp ``driver_s`` (s; None: none), read at ``time.monotonic() ==
-        mono_s`` and at ``now_s`` on the run's clock."""
+        """Timestamp of a frame on the run's clock, from its driver stamp where it has one.
+
+        ``driver_s``: the driver stamp (s; None: none), read at ``time.monotonic() == mono_s`` and at ``now_s`` on the
+        run's clock."""
         t = now_s
         if self.mode != "clock":
             if not self._usable(driver_s, mono_s):
@@ -257,8 +259,9 @@ class _CannotOpen(DriverError):
 
 
 class V4L2ImageSource(ImageSource):
-    """Frame grabber / camera by OpenCV ``VideoCapture``: a grabber thread keeps the newest frame; grayscale,
-    cropped, kernel-timestamped; bounded grab; optional reopen."""
+    """Frame grabber / camera by OpenCV ``VideoCapture``: a grabber thread keeps the newest frame.
+
+    Grayscale, cropped, kernel-timestamped; bounded grab; optional reopen."""
 
     description = "V4L2 frame grabber or camera via OpenCV (newest frame, bounded grab, kernel timestamps, reopen)"
     Options = V4L2Options
@@ -388,8 +391,9 @@ class V4L2ImageSource(ImageSource):
 
     # -- the grabber thread --------------------------------------------------------------------------
     def _grab_loop(self, cap: Any, dev: str | int) -> None:
-        """Read frames as they come (draining the kernel's queue), keep the newest; on a lost device reopen or
-        give up. Owns ``cap`` and releases it."""
+        """Read frames as they come (draining the kernel's queue), keep the newest.
+
+        On a lost device reopen or give up. Owns ``cap`` and releases it."""
         failures = 0
         pace = _Pace() if self.options.backend == "any" and isinstance(dev, str) and os.path.isfile(dev) else None
         try:

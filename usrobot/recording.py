@@ -208,8 +208,9 @@ class RecordedFrame:
 
 @dataclass(frozen=True)
 class Session:
-    """A recorded session read back: its frames in order, nominal period, and whether a torn last line
-    (a crash while writing) was dropped."""
+    """A recorded session read back: its frames in order, nominal period, and whether a torn line was dropped.
+
+    A torn last line is what a crash while writing leaves."""
 
     directory: Path
     frames: list[RecordedFrame]

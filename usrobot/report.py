@@ -301,8 +301,10 @@ def write_report(
     extras: dict[str, Any],
     records: list[dict[str, Any]] | None = None,
 ) -> Path:
-    """Write ``out/report.html`` and return its path; ``samples``: those solved on (in ``result``'s order),
-    ``records``: every pose's journal record (samples, validation samples, failures) for the per-pose table."""
+    """Write ``out/report.html`` and return its path.
+
+    ``samples``: those solved on (in ``result``'s order); ``records``: every pose's journal record (samples, validation
+    samples, failures) for the per-pose table."""
     parts = _head(cfg, result, extras) + _accuracy(extras.get("calibration"))
     parts += _convergence(out, samples) + _residuals(result, samples) + _pose_checks(records or [])
     if verification:

@@ -217,8 +217,9 @@ def run_sweep(
     devices: DeviceFactory = open_devices,
     observer: Observer = NULL_OBSERVER,
 ) -> SweepOutcome:
-    """Check, move to the start, sweep while recording, stop, pack: see the module docstring. ``observer`` (a live
-    view) sees the sweep as a task of kind "sweep" with every recorded frame."""
+    """Check, move to the start, sweep while recording, stop, pack: see the module docstring.
+
+    ``observer`` (a live view) sees the sweep as a task of kind "sweep" with every recorded frame."""
     if cfg.sweep is None:
         raise ConfigError(
             "sweep", "the config has no sweep: block (the trajectory: docs/configuration.md, usrobot sweep)", cfg.path

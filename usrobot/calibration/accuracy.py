@@ -90,8 +90,9 @@ def point_reconstruction_accuracy(
     pixels_px: np.ndarray,
     image_center_px: Sequence[float] | np.ndarray | PixelRC,
 ) -> PointReconstruction:
-    """PRA of ``calibration`` from validation poses (not used in its solve) and the point they must give:
-    the solved phantom point (``PointPhantomResult.point_base_m``) or a point known otherwise."""
+    """PRA of ``calibration`` from validation poses (not used in its solve) and the point they must give.
+
+    The point is the solved phantom point (``PointPhantomResult.point_base_m``) or a point known otherwise."""
     T = np.asarray(base_T_ee, dtype=float)
     px = np.asarray(pixels_px, dtype=float)
     point = np.asarray(point_base_m, dtype=float).reshape(3)

@@ -284,8 +284,9 @@ def solve_point_phantom(
 
 
 def _fit(x0: np.ndarray, args: tuple, W: np.ndarray, loss: str, f_scale_m: float, tol: float = 1e-14):
-    """``least_squares`` on the residuals whitened sample by sample with ``W`` (N, 3, 3): trust-region
-    reflective, or MINPACK's Levenberg-Marquardt (several times faster) for the anisotropic rounds' linear
+    """``least_squares`` on the residuals whitened sample by sample with ``W`` (N, 3, 3).
+
+    Trust-region reflective, or MINPACK's Levenberg-Marquardt (several times faster) for the anisotropic rounds' linear
     loss, which start next to the solution."""
     n = len(args[1])
 
@@ -303,10 +304,11 @@ def _fit(x0: np.ndarray, args: tuple, W: np.ndarray, loss: str, f_scale_m: float
 
 
 def _robust_refit(x0: np.ndarray, args: tuple) -> tuple[np.ndarray, np.ndarray, int]:
-    """A Cauchy-loss refit (isotropic) whose scale follows its own residuals: 2.385 robust sigma per component
-    (95 % efficiency on Gaussian data), three rounds. Returns the parameters, the residuals studentized by
-    their leverage (a sample the fit leans on has a small residual: divided by sqrt(1 - h)) and the function
-    evaluations."""
+    """A Cauchy-loss refit (isotropic) whose scale follows its own residuals, three rounds.
+
+    The scale is 2.385 robust sigma per component (95 % efficiency on Gaussian data). Returns the parameters, the
+    residuals studentized by their leverage (a sample the fit leans on has a small residual: divided by sqrt(1 - h)) and
+    the function evaluations."""
     n = len(args[1])
     W = np.tile(np.eye(3), (n, 1, 1))
     x, nfev, f_scale = x0, 0, 0.0
@@ -327,14 +329,15 @@ def _robust_refit(x0: np.ndarray, args: tuple) -> tuple[np.ndarray, np.ndarray, 
 
 
 def _fgls(x: np.ndarray, args: tuple, loss: str, f_scale_m: float, screen: np.ndarray | None = None):
-    """Anisotropic rounds from the isotropic solution ``x``: flag outliers, estimate the residual covariance
-    on the others, refit whitened with the outliers left out; until the covariance and the outlier set settle.
+    """Anisotropic rounds from the isotropic solution ``x``, until the covariance and the outlier set settle.
+
+    Each round flags outliers, estimates the residual covariance on the others and refits whitened with the outliers
+    left out.
 
     Returns the fit, the per-sample whitening (N, 3, 3), the covariance and the function evaluations. The
     first round screens with the isotropic rule on ``screen`` (the robust refit's studentized residuals, ``x``
     its parameters: a fit that outliers have bent is not trusted, a covariance estimated on it less so); the
-    later ones score under the covariance the fit was weighted with; with a robust loss nothing is left out.
-    """
+    later ones score under the covariance the fit was weighted with; with a robust loss nothing is left out."""
     n = len(args[1])
     cov: np.ndarray | None = None
     inliers: np.ndarray | None = None
@@ -371,8 +374,10 @@ def _whiten_jac(J: np.ndarray, W: np.ndarray) -> np.ndarray:
 
 
 def _whitener(cov: np.ndarray) -> np.ndarray:
-    """``W`` with ``W cov W^T = g^2 I``, g the geometric-mean standard deviation: whitened residuals stay in
-    metres (a robust loss's ``f_scale_m`` keeps its meaning) and every direction weighs by its own noise."""
+    """``W`` with ``W cov W^T = g^2 I``, g the geometric-mean standard deviation.
+
+    Whitened residuals stay in metres (a robust loss's ``f_scale_m`` keeps its meaning) and every direction weighs by
+    its own noise."""
     ev, V = np.linalg.eigh(cov)
     ev = np.maximum(ev, ev[-1] * COV_MIN_RATIO)
     g = float(np.exp(np.mean(np.log(ev)) / 2))
@@ -667,9 +672,11 @@ def _combination(v: np.ndarray) -> str:
 
 
 def _scores(res: np.ndarray, dist: np.ndarray, cov: np.ndarray | None) -> np.ndarray:
-    """Each sample's outlier score, a multiple of the RMS distance: without ``cov`` the distance over the
-    robust RMS distance (1.126 x the median, floored at 1 nm: below it the residuals are rounding noise), with
-    it the Mahalanobis distance under ``cov`` over sqrt(3) (the same for isotropic noise)."""
+    """Each sample's outlier score, a multiple of the RMS distance.
+
+    Without ``cov``: the distance over the robust RMS distance (1.126 x the median, floored at 1 nm: below it the
+    residuals are rounding noise); with it, the Mahalanobis distance under ``cov`` over sqrt(3) (the same for isotropic
+    noise)."""
     if cov is None:
         return dist / max(1.126 * float(np.median(dist)), 1e-9)
     ev, V = np.linalg.eigh(cov)
@@ -758,12 +765,12 @@ def drop_outliers(
     max_drop: int | None = None,
     **solve_kw: Any,
 ) -> OutlierSolve:
-    """Solve; while the solve flags outliers, drop the worst one and re-solve (one at a time: the worst can
-    hide others). Stops when none is flagged, after ``max_drop`` drops (default: a quarter of the samples) or
-    when another drop would leave fewer than ``MIN_SAMPLES``; ``OutlierSolve.clean`` then says whether the
-    final solve is free of outliers. Warnings of the intermediate solves are not re-emitted (they are in each
-    result); the final solve's are.
-    """
+    """Solve; while the solve flags outliers, drop the worst one and re-solve.
+
+    One at a time: the worst can hide others. Stops when none is flagged, after ``max_drop`` drops (default: a quarter
+    of the samples) or when another drop would leave fewer than ``MIN_SAMPLES``; ``OutlierSolve.clean`` then says
+    whether the final solve is free of outliers. Warnings of the intermediate solves are not re-emitted (they are in
+    each result); the final solve's are."""
     T = np.asarray(base_T_ee, dtype=float)
     px = np.asarray(pixels_px, dtype=float)
     limit = len(T) // 4 if max_drop is None else max_drop

@@ -491,8 +491,9 @@ class SequenceWriter:
         fields: Mapping[str, str] | None = None,
         image_ok: bool = True,
     ) -> None:
-        """Append one frame (MF orientation, 2-D) with its transforms (4x4 in mm; None or status False ->
-        written as INVALID), timestamp (s), frame number and extra frame fields."""
+        """Append one frame (MF orientation, 2-D) with its transforms, timestamp, number and extra fields.
+
+        Transforms are 4x4 in mm (None or status False: written as INVALID); the timestamp in s."""
         if not math.isfinite(timestamp_s):
             raise ValueError("timestamp_s must be finite")
         ff: list[tuple[str, str]] = []
@@ -511,8 +512,9 @@ class SequenceWriter:
         self.write_fields(image, [*ff, *(fields or {}).items()], image_ok)
 
     def write_fields(self, image: np.ndarray, frame_fields: Iterable[tuple[str, str]], image_ok: bool = True) -> None:
-        """Append one frame with its fields as they are to be written (``Name``, ``value``: the ``Seq_FrameNNNN_``
-        lines but ``ImageStatus``), e.g. copied from another sequence."""
+        """Append one frame with its fields as they are to be written, e.g. copied from another sequence.
+
+        Fields are (``Name``, ``value``): the ``Seq_FrameNNNN_`` lines but ``ImageStatus``."""
         if self._closed:
             raise ValueError(f"{self.path} is closed")
         img = np.asarray(image)
@@ -673,8 +675,9 @@ def copy_sequence(
     compress: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
-    """Write ``source`` again as ``out`` (e.g. a durable ``.igs.mhd`` packed into one ``.igs.mha``), frame by
-    frame, with every header and frame field it holds; returns ``out``."""
+    """Write ``source`` again as ``out``, frame by frame, with every header and frame field; returns ``out``.
+
+    E.g. a durable ``.igs.mhd`` packed into one ``.igs.mha``."""
     w = SequenceWriter(out, compress=compress, image_type=source.image_type, fields=source.header)
     try:
         n = len(source)

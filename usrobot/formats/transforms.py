@@ -1,9 +1,10 @@
-"""A small transform repository, as PLUS's ``vtkIGSIOTransformRepository``: named frames, static transforms
-(from a device set) and per-frame ones (from a sequence), any ``From -> To`` found by walking the graph.
+"""A small transform repository, as PLUS's ``vtkIGSIOTransformRepository``.
+
+Named frames, static transforms (from a device set) and per-frame ones (from a sequence); any ``From -> To`` is found by
+walking the graph.
 
 ``A_T_B`` maps points of frame B to frame A; PLUS names it ``BToATransform``. A composed transform is valid
-only if every transform on its path is.
-"""
+only if every transform on its path is."""
 
 from __future__ import annotations
 

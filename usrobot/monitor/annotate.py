@@ -31,8 +31,10 @@ def cv_point(rc: np.ndarray | tuple[float, float]) -> tuple[int, int]:
 
 @dataclass
 class Overlay:
-    """What is drawn over one frame. Pixels are ``(row, col)`` of the full-size frame; ``stride`` is the
-    decimation of the image handed over (1: full size), the overlays are scaled to it."""
+    """What is drawn over one frame.
+
+    Pixels are ``(row, col)`` of the full-size frame; ``stride`` is the decimation of the image handed over (1: full
+    size), the overlays are scaled to it."""
 
     points_px: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))
     n_found: int = 0
@@ -46,9 +48,10 @@ class Overlay:
 
 
 def wire_traces_px(points_px: np.ndarray, u_probe: np.ndarray, scales: np.ndarray, travel_m: float) -> np.ndarray:
-    """Segments ``(2, 2, 2)`` [wire][end][row, col] through each section along which it slides when the image
-    plane moves by ``+-travel_m`` along its normal (z): a wire of probe-frame direction ``u`` crosses the moved
-    plane ``dz (ux/uz, uy/uz)`` metres away, i.e. ``dz (ux/uz/Sx, uy/uz/Sy)`` pixels (x along the rows)."""
+    """Segments ``(2, 2, 2)`` [wire][end][row, col] along which each section slides as the plane moves.
+
+    The image plane moves by ``+-travel_m`` along its normal (z): a wire of probe-frame direction ``u`` crosses the
+    moved plane ``dz (ux/uz, uy/uz)`` metres away, i.e. ``dz (ux/uz/Sx, uy/uz/Sy)`` pixels (x along the rows)."""
     out = np.full((2, 2, 2), np.nan)
     for k in range(2):
         u = u_probe[k]

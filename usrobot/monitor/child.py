@@ -1,11 +1,12 @@
-"""The monitor process: drains the shared block (``usrobot.monitor.shm``), annotates and encodes the newest
-frame, serves the page. Started by ``LiveMonitor``; ends when its stdin closes (the run ended or died).
+"""The monitor process: drains the shared block, annotates and encodes the newest frame, serves the page.
+
+The shared block is ``usrobot.monitor.shm``'s. Started by ``LiveMonitor``; ends when its stdin closes (the run ended or
+died).
 
     python -m usrobot.monitor.child BLOCK HOST PORT RUN_DIR PARENT_PID MAX_FPS TITLE COLUMNS
 
 It imports neither the servo nor scipy (COLUMNS, the telemetry's column names, come on the command line): it
-listens within a fraction of a second.
-"""
+listens within a fraction of a second."""
 
 from __future__ import annotations
 

@@ -1,5 +1,7 @@
-"""The monitor's store: newest JPEG, plot rows, run state. Feeders write, HTTP handlers read, each under one
-short lock; nobody holds it while encoding or writing to a socket, so a slow client cannot hold up a feeder."""
+"""The monitor's store: newest JPEG, plot rows, run state.
+
+Feeders write, HTTP handlers read, each under one short lock; nobody holds it while encoding or writing to a socket, so
+a slow client cannot hold up a feeder."""
 
 from __future__ import annotations
 
@@ -103,8 +105,10 @@ class Hub:
 
     # readers ------------------------------------------------------------------------------------------
     def jpeg(self, after: int | None = None, timeout_s: float = 0.0) -> tuple[bytes, int]:
-        """The newest JPEG and its sequence number; with ``after``, first wait (up to ``timeout_s``) for a newer
-        one than that (a long poll: the page asks for the next frame as soon as it has shown one)."""
+        """The newest JPEG and its sequence number; with ``after``, first wait for a newer one than that.
+
+        The wait lasts up to ``timeout_s``: a long poll, the page asks for the next frame as soon as it has shown
+        one."""
         with self._cond:
             if after is not None:
                 self._cond.wait_for(lambda: self.closed or self._frame_seq > after, timeout_s)
@@ -122,8 +126,9 @@ class Hub:
             }
 
     def wait_message(self, cur: Cursor, timeout_s: float) -> dict[str, Any] | None:
-        """Wait until something ``cur`` has not seen exists (or ``timeout_s``), then return the stream message
-        for it and advance ``cur``; ``{}`` on timeout (a heartbeat); None once the hub is closed."""
+        """The stream message for the next thing ``cur`` has not seen, ``cur`` advanced.
+
+        Waits for it up to ``timeout_s``; ``{}`` on timeout (a heartbeat); None once the hub is closed."""
         with self._cond:
             self._cond.wait_for(lambda: self.closed or self._changed(cur), timeout_s)
             if self.closed:

@@ -1,12 +1,12 @@
-"""``usrobot inspect PATH``: a recording (folder, video, recorded session, or whatever else the ``files`` image
-source reads) through the feature extractor, with the live view's overlays and the extractor's diagnostics,
-frame by frame, so a lab can tune the ``vision:`` block for its probe.
+"""``usrobot inspect PATH``: a recording through the feature extractor, frame by frame, to tune ``vision:``.
+
+The recording is a folder, a video, a recorded session, or whatever else the ``files`` image source reads; it is shown
+with the live view's overlays and the extractor's diagnostics, so a lab can tune the ``vision:`` block for its probe.
 
 Frames are chained as in the servo loop (``extract_points(image, previous)``). Without ``--monitor`` it prints
 a summary (and ``--csv`` writes one line per frame); with it, the page steps through the recording and plots
 the diagnostics of every frame. With ``--config``, the ``vision:`` block is read from that file, and read again
-whenever the file changes.
-"""
+whenever the file changes."""
 
 from __future__ import annotations
 
@@ -66,8 +66,9 @@ def load_vision(config: Path | None) -> VisionParams:
 
 
 class Recording:
-    """Frames of a recording by index, read through the ``files`` image source (sequential; reopened to go
-    back past its cache)."""
+    """Frames of a recording by index, read through the ``files`` image source.
+
+    Sequential; reopened to go back past its cache."""
 
     def __init__(self, path: Path, kind: str = "auto") -> None:
         self.path = path

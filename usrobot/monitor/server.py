@@ -144,8 +144,10 @@ class MonitorHTTPServer(ThreadingHTTPServer):
         log.debug("monitor: request from %s failed", client_address, exc_info=True)
 
     def start(self) -> threading.Thread:
-        """Serve in a daemon thread (``stop`` returns within ``POLL_INTERVAL_S``: socketserver's shutdown waits
-        for the serving loop's next look at its flag)."""
+        """Serve in a daemon thread.
+
+        ``stop`` returns within ``POLL_INTERVAL_S``: socketserver's shutdown waits for the serving loop's next look at
+        its flag."""
         t = threading.Thread(target=self.serve_forever, kwargs={"poll_interval": POLL_INTERVAL_S}, name="monitor-http",
                              daemon=True)  # fmt: skip
         t.start()

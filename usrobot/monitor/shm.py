@@ -48,8 +48,10 @@ def layout(n_cols: int) -> tuple[dict[str, tuple[int, tuple[int, ...], type]], i
 
 
 class Block:
-    """Numpy views on the shared file: ``header``, ``features``, ``frame_row``, ``ring``, ``image``, ``state``
-    (telemetry rows of ``n_cols`` values: the servo's ``COLUMNS``, which the reader is told and need not import)."""
+    """Numpy views on the shared file: ``header``, ``features``, ``frame_row``, ``ring``, ``image``, ``state``.
+
+    ``ring`` holds telemetry rows of ``n_cols`` values: the servo's ``COLUMNS``, which the reader is told and need not
+    import."""
 
     def __init__(self, path: Path, create: bool, n_cols: int) -> None:
         self.path = path

@@ -90,9 +90,10 @@ def _shortest_mean(weights, values, nuse) -> tuple[bool, float]:
 
 @numba.njit(cache=True)
 def _sticks(vol, acc, pos, limit, nuse, is_float) -> tuple[bool, float]:
-    """PLUS's STICK filler at ``pos``: per direction the nearest filled voxel ahead and behind within the limit
-    (probed inline: as a helper the filler ran 20 % slower), the value interpolated between them, weighted by
-    1 / length; the shortest sticks averaged."""
+    """PLUS's STICK filler at ``pos``: the shortest sticks' values averaged.
+
+    Per direction, the nearest filled voxel ahead and behind within the limit (probed inline: as a helper the filler ran
+    20 % slower), the value interpolated between them, weighted by 1 / length."""
     nz, ny, nx = vol.shape
     x, y, z = pos
     weights = np.zeros(13)

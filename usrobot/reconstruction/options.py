@@ -1,5 +1,6 @@
-"""Volume reconstruction options: PLUS's ``<VolumeReconstruction>`` attributes, from a PLUS device-set XML or
-the same keys in YAML.
+"""Volume reconstruction options: PLUS's ``<VolumeReconstruction>`` attributes.
+
+Read from a PLUS device-set XML or from the same keys in YAML.
 
 Key names are PLUS's (``OutputSpacing``, ``CompoundingMode``, ...; lengths in mm, pixel positions in pixels of
 PLUS's Image frame, x along the columns, y down the rows), so a lab's PLUS configuration works unchanged. YAML::
@@ -11,8 +12,7 @@ PLUS's Image frame, x along the columns, y down the rows), so a lab's PLUS confi
       FillHoles: ON
       HoleFilling: [{Type: STICK, StickLengthLimit: 9, NumberOfSticksToUse: 1}]
     CoordinateDefinitions:                      # optional, as in the XML
-      - {From: Image, To: Probe, Matrix: [16 numbers, row-major, mm]}
-"""
+      - {From: Image, To: Probe, Matrix: [16 numbers, row-major, mm]}"""
 
 from __future__ import annotations
 

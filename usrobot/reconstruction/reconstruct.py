@@ -192,8 +192,9 @@ class Reconstructor:
         self.frames_pasted += 1
 
     def result(self, invalid_frames: int = 0) -> Volume:
-        """The volume (holes filled when the options say so). The position of voxel [0,0,0] is the grid
-        origin moved by the extent's minimum."""
+        """The volume, holes filled when the options say so.
+
+        The position of voxel [0,0,0] is the grid origin moved by the extent's minimum."""
         data = self.data
         if self.options.fill_holes:
             data = fill_holes(self.data, self.accumulation, self.options.hole_filling)
@@ -212,8 +213,10 @@ def sequence_poses(
     image_frame: str = "Image",
     reference_frame: str = "Reference",
 ) -> list[np.ndarray | None]:
-    """Per frame, ``Reference_T_Image`` (mm per pixel) when valid, else None: the sequence's own transforms
-    plus the device set's static ones (e.g. ImageToProbe), composed like PLUS's transform repository."""
+    """Per frame, ``Reference_T_Image`` (mm per pixel) when valid, else None.
+
+    The sequence's own transforms plus the device set's static ones (e.g. ImageToProbe), composed like PLUS's transform
+    repository."""
     static = list(static)
     names = seq.transform_names()
     out: list[np.ndarray | None] = []

@@ -90,9 +90,10 @@ class _DrivesBus(can.BusABC):
 
 
 class _Periodic:
-    """A periodic message of the drives' network (a heartbeat producer) on the run's clock: sent when due by the
-    drives' own work, at once when started, and at once when its content changes (a new NMT state), as CANopenNode
-    does; then again a period later."""
+    """A periodic message of the drives' network (a heartbeat producer), sent on the run's clock.
+
+    Sent when due by the drives' own work, at once when started, and at once when its content changes (a new NMT state),
+    as CANopenNode does; then again a period later."""
 
     def __init__(self, network: _ClockedNetwork, can_id: int, data: bytes, period_s: float) -> None:
         self.network = network
@@ -127,9 +128,11 @@ class _Periodic:
 
 
 class _ClockedNetwork(c4.FrameNetwork):
-    """The drives' canopen network, whose periodic messages (canopen's ``NmtSlave`` heartbeat producer) run on the
-    run's clock, sent from the drives' own work (``send_due``) rather than by a wall-time thread: heartbeats are
-    then timed in simulated time like everything else on the bus, and a loaded machine cannot delay them."""
+    """The drives' canopen network, its periodic messages sent on the run's clock.
+
+    canopen's ``NmtSlave`` heartbeat producer is sent from the drives' own work (``send_due``) rather than by a
+    wall-time thread: heartbeats are then timed in simulated time like everything else on the bus, and a loaded machine
+    cannot delay them."""
 
     def __init__(self, clock: Clock) -> None:
         super().__init__()
@@ -339,8 +342,9 @@ class _Drive:
             self.node.emcy.reset()
 
     def enter_fault(self, code: int, register: int, condition: bool) -> None:
-        """A fault: fault reaction (the brake holds the joint), FAULT state, EMCY; resettable once the
-        condition is gone."""
+        """Enter a fault: fault reaction (the brake holds the joint), FAULT state, EMCY.
+
+        Resettable once the condition is gone."""
         self.fault_condition = condition
         self.state = c4.FAULT
         self.velocity = 0.0
@@ -390,8 +394,9 @@ class _Drive:
 
     # -- motion ----------------------------------------------------------------------------------------
     def advance(self, dt: float, t_end: float) -> None:
-        """Integrate velocity and position over ``dt`` s (ending at run-clock ``t_end``): ramps in mode 3 and in
-        the quick stop, limits, brake; the end of a quick stop per 0x605A."""
+        """Integrate velocity and position over ``dt`` s, ending at run-clock ``t_end``.
+
+        Ramps in mode 3 and in the quick stop, limits, brake; the end of a quick stop per 0x605A."""
         if dt <= 0:
             return
         if self.state == c4.OPERATION_ENABLED:
@@ -453,8 +458,9 @@ class _Drive:
                 self.node.data_store.setdefault(index, {})[subindex] = chunk
 
     def on_sync(self, arrived: dict[int, bytes], overtaken: dict[int, bytes]) -> None:
-        """SYNC: actuate the synchronous RPDOs received before it (``arrived``; those it ``overtook`` act at
-        the next one), then sample and send the synchronous TPDOs."""
+        """SYNC: actuate the synchronous RPDOs received before it, then sample and send the synchronous TPDOs.
+
+        The RPDOs acted on are those that ``arrived`` before it; those it ``overtook`` act at the next one."""
         if self.node.nmt.state != "OPERATIONAL":
             return
         for k in sorted(self._carry.keys() | arrived.keys()):
@@ -469,8 +475,9 @@ class _Drive:
             self.node.network.send_message(cob, b"".join(self._encoded(i, s, var) for i, s, var in entries))
 
     def _tpdo_plan(self) -> list[tuple[int, int, int, list[tuple[int, int, odl.ODVariable]]]]:
-        """(PDO number, CAN id, transmission type, mapped objects) of each valid synchronous TPDO, cached until
-        an SDO write (the per-SYNC work then only samples and encodes)."""
+        """(PDO number, CAN id, transmission type, mapped objects) of each valid synchronous TPDO.
+
+        Cached until an SDO write: the per-SYNC work then only samples and encodes."""
         if self._tpdos is None:
             self._tpdos = []
             for k in range(len(self._sync_counts)):
@@ -523,8 +530,9 @@ class SimulatedCiA402Drives:
 
     # -- lifecycle -------------------------------------------------------------------------------------
     def start(self) -> None:
-        """Connect to the virtual channel, power the drives up (boot-up message, pre-operational) and start
-        their periodic work on the run's clock."""
+        """Connect to the virtual channel, power the drives up and start their periodic work.
+
+        Power-up sends the boot-up message (pre-operational); the periodic work runs on the run's clock."""
         inner = can.Bus(interface="virtual", channel=self.options.channel, receive_own_messages=False)
         self._bus = _DrivesBus(inner, self.bus_off)
         self._release_hold = self.clock.hold_while(self._bus.busy)
@@ -568,8 +576,9 @@ class SimulatedCiA402Drives:
 
     # -- the run's clock -------------------------------------------------------------------------------
     def _advance(self, t: float) -> None:
-        """Integrate every drive up to ``t``, stopping at each heartbeat consumer timeout to react exactly then;
-        the injected faults and the heartbeats due by then."""
+        """Integrate every drive up to ``t``; the injected faults and the heartbeats due by then.
+
+        Integration stops at each heartbeat consumer timeout, to react exactly then."""
         while True:
             deadlines = [dl for d in self.drives if (dl := d.consumer_deadline()) is not None and dl <= t]
             step_to = max(min(deadlines), self._t) if deadlines else t
@@ -615,8 +624,9 @@ class SimulatedCiA402Drives:
         return any(f.kind == "bus_error" and f.active(t_rel) for f in self.options.faults)
 
     def sync(self) -> None:
-        """Integrate the drives up to the clock's time and publish the true pose (``World.attach_robot``: the
-        world asks for it whenever it reads the pose)."""
+        """Integrate the drives up to the clock's time and publish the true pose.
+
+        ``World.attach_robot``: the world asks for it whenever it reads the pose."""
         with self._lock:
             self._advance(self.clock.now())
             self._publish()

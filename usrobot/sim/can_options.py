@@ -22,8 +22,10 @@ DEFAULT_EMCY_CODE = {"emcy": 0x4210, "emcy_warning": 0x4210, "drive_fault": 0x23
 
 
 class CanFaultSpec(BaseModel):
-    """One fault of the simulated CAN hardware: what, on which drive (None: every drive), from when (s of the
-    run's clock since the drives started), for how long (0 = forever), and the EMCY code where one applies.
+    """One fault of the simulated CAN hardware: what, on which drive, from when, for how long, its EMCY code.
+
+    The drive None is every drive; from when in s of the run's clock since the drives started; for how long 0 is
+    forever; the EMCY code where one applies.
 
     ``heartbeat_loss``: the drive stops its heartbeat; ``emcy``: an error EMCY (error register: generic +
     temperature) without a state change; ``emcy_warning``: a warning EMCY (register: temperature only);

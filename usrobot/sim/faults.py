@@ -1,8 +1,9 @@
-"""Fault injection: the simulated devices' own faults (``faults:`` of a sim driver, from YAML and tests), and
-``faulty``, a wrapper that injects faults into the calls of any robot driver (like pyserial's ``spy://``).
+"""Fault injection: the simulated devices' own faults, and ``faulty``, a wrapper of any robot driver.
 
-Faults of simulated CAN hardware are the simulated drives' (``sim.can_drives.faults``, ``can_options.py``).
-"""
+The simulated devices' faults are the ``faults:`` of a sim driver (from YAML and tests); ``faulty`` injects faults into
+the calls of any robot driver (like pyserial's ``spy://``).
+
+Faults of simulated CAN hardware are the simulated drives' (``sim.can_drives.faults``, ``can_options.py``)."""
 
 from __future__ import annotations
 

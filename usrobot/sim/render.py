@@ -120,8 +120,9 @@ def _bell(x: np.ndarray, power: float) -> np.ndarray:
 
 @lru_cache(maxsize=16)
 def _threshold_centroid_row(r_top: float, r_bottom: float, r_lateral: float, power: float) -> float:
-    """Row centroid of the untextured bmode section (no echo) above ``_PLACE_LEVEL``, peak at offset 0 (on a
-    0.02 px grid: 7 M samples at radius 5, hence computed once per shape)."""
+    """Row centroid above ``_PLACE_LEVEL`` of the untextured bmode section (no echo), peak at offset 0.
+
+    On a 0.02 px grid: 7 M samples at radius 5, hence computed once per shape."""
     step = 0.02
     dr = np.arange(-4.0 * r_top, 4.0 * r_bottom, step)[:, None]
     dc = np.arange(-4.0 * r_lateral, 4.0 * r_lateral, step)[None, :]
@@ -174,8 +175,9 @@ def _speckle_bank(
 def _texture_tiles(
     half: tuple[int, int, int], seed: int, bank_size: int, texture_cv: float, texture_grain_px: float, aspect: float
 ) -> np.ndarray:
-    """bmode: ``bank_size`` tiles of a log-normal multiplicative texture of mean 1 and spread ``texture_cv``, each
-    ``_TEXTURE_PAD_PX`` larger than a section's box; read-only."""
+    """bmode: ``bank_size`` read-only tiles of a log-normal multiplicative texture.
+
+    Mean 1 and spread ``texture_cv``; each tile ``_TEXTURE_PAD_PX`` larger than a section's box."""
     up, down, side = half
     rng = np.random.default_rng(seed + 0x5EC7)
     size = (bank_size, up + down + 2 + _TEXTURE_PAD_PX, 2 * side + 2 + _TEXTURE_PAD_PX)

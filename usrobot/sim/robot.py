@@ -73,8 +73,9 @@ def _mat_vec(a: list[float], x: list[float]) -> list[float]:
 
 
 def _limit(target: list[float], v: list[float], vmax: float, step: float) -> list[float]:
-    """One control period of a 3-vector: ``target`` clipped to norm ``vmax``, reached from ``v`` by at most
-    ``step`` (the acceleration limit times the period)."""
+    """One control period of a 3-vector: ``target`` clipped to norm ``vmax``, reached from ``v`` by at most ``step``.
+
+    ``step`` is the acceleration limit times the period."""
     n = math.sqrt(target[0] * target[0] + target[1] * target[1] + target[2] * target[2])
     if n > vmax:
         target = [t * (vmax / n) for t in target]
@@ -195,8 +196,10 @@ class SimRobot(Robot):
         self.world.set_true_pose(self._T)
 
     def _integrate(self, t_end: float) -> None:
-        """Step the arm at the control period up to ``t_end``: commanded twist (base frame), velocity and
-        acceleration limits, then the pose; in plain floats, written back to the arrays at the end."""
+        """Step the arm at the control period up to ``t_end``.
+
+        Commanded twist (base frame), velocity and acceleration limits, then the pose; in plain floats, written back to
+        the arrays at the end."""
         R = self._T[:3, :3].ravel().tolist()
         p = self._T[:3, 3].tolist()
         v = self._v_base.tolist()

@@ -103,9 +103,10 @@ class SyntheticImageSource(ImageSource):
         return Frame(image=image, timestamp_s=t + delay, index=self._index)
 
     def _catch_up(self) -> None:
-        """Index of the frame to serve: the next one, or the newest already captured when the caller fell behind
-        (like a grabber that keeps the newest frame: a frame is never served stamped in the past yet drawn at the
-        present pose); the frames passed over count as dropped."""
+        """Index of the frame to serve: the next one, or the newest already captured when the caller fell behind.
+
+        Like a grabber that keeps the newest frame: a frame is never served stamped in the past yet drawn at the present
+        pose. The frames passed over count as dropped."""
         newest = math.floor((self.clock.now() - self._t0) / self._period + 1e-9)
         if newest > self._index + 1:
             self._dropped += newest - self._index - 1
