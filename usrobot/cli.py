@@ -265,6 +265,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    _add_run_commands(sub)
+    _add_file_commands(sub)
+    _add_tool_commands(sub)
+    return p
+
+
+def _add_run_commands(sub: argparse._SubParsersAction) -> None:
+    """The subcommands that look at drivers and configs or run a task or a campaign."""
     s = sub.add_parser("drivers", help="list every registered driver with its description")
     s.set_defaults(func=_cmd_drivers)
     s = sub.add_parser("check", help="validate a config and say which drivers it would open")
@@ -290,6 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="re-solve the calibration offline from DIR/samples.jsonl")
     s.add_argument("dir")
     s.set_defaults(func=_cmd_solve)
+
+
+def _add_file_commands(sub: argparse._SubParsersAction) -> None:
+    """The subcommands that write PLUS and Slicer files (a sweep records one)."""
     s = sub.add_parser("export", help="write DIR's calibration for PLUS (device-set XML) and 3D Slicer (.h5, .tfm)")
     s.add_argument("dir", help="campaign folder holding calibration.json")
     s.add_argument("--format", default="all", choices=["plus", "slicer", "all"])
@@ -325,6 +337,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress line")
     add_monitor_arguments(s)
     s.set_defaults(func=_cmd_sweep)
+
+
+def _add_tool_commands(sub: argparse._SubParsersAction) -> None:
+    """The developer's and the lab's tools: the recording inspector and the benchmark."""
     s = sub.add_parser("inspect", help="play a recording through the feature extractor (overlays, diagnostics)")
     s.add_argument("path", help="folder of images, video file, recorded session or PLUS sequence (what the files "
                    "source reads)")
@@ -339,7 +355,6 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="performance benchmark from the checkout (benchmarks/bench.py; see usrobot bench "
                        "--help)", add_help=False)
     s.set_defaults(func=_cmd_bench, bench_args=[])
-    return p
 
 
 def _on_sigterm(signum: int, frame: object) -> None:

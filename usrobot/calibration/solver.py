@@ -212,22 +212,7 @@ def solve_point_phantom(
     notes: list[str] = []
 
     x0, R0 = _linear_start(Ri, ti, d, initial, notes)
-    args = (R0, Ri, ti, d)
-    fit = _fit(x0, args, np.tile(np.eye(3), (n, 1, 1)), loss, f_scale_m)
-    nfev = int(fit.nfev)
-    noisy = float(np.sqrt(np.mean(fit.fun**2))) > RESIDUAL_FLOOR_M  # else rounding noise: no covariance
-    aniso = noisy and (noise == "anisotropic" or (noise == "auto" and n >= MIN_SAMPLES_ANISOTROPIC))
-    W = np.tile(np.eye(3), (n, 1, 1))  # per-sample whitening (zero for a sample left out of the fit)
-    cov_res: np.ndarray | None = None
-    if aniso:
-        # from a robust refit: several outliers bend a least-squares fit until none stands out (with fewer
-        # samples than MIN_SAMPLES_ANISOTROPIC a robust refit fits a majority exactly: sound samples stand out)
-        x, screen = fit.x, None
-        if loss == "linear":
-            x, screen, k = _robust_refit(fit.x, args)
-            nfev += k
-        fit, W, cov_res, k = _fgls(x, args, loss, f_scale_m, screen)
-        nfev += k
+    fit, W, cov_res, aniso, nfev = _fit_noise_model(x0, (R0, Ri, ti, d), loss, f_scale_m, noise)
     model = "anisotropic" if aniso else "isotropic"
     if fit.status <= 0:
         notes.append(f"least squares stopped without converging: {fit.message}")
@@ -235,32 +220,11 @@ def solve_point_phantom(
     sx, sy, t, R, p = _canonical(fit.x, R0)
     if sx <= 0.0 or sy <= 0.0 or not np.all(np.isfinite(fit.x)):
         raise CalibrationError(f"solver reached an invalid point (Sx={sx:.3g}, Sy={sy:.3g} m/px)")
-    ee_T_probe = np.eye(4)
-    ee_T_probe[:3, :3] = R
-    ee_T_probe[:3, 3] = t
-    try:
-        calibration = SpatialCalibration.from_transform(ee_T_probe, sx, sy)
-    except ValidationError as exc:
-        raise CalibrationError(
-            f"solved scales Sx={sx:.4g}, Sy={sy:.4g} m/px are outside (0, 0.01): are the poses in metres "
-            f"(a tracker in mm must be converted)? ({exc.errors()[0]['msg']})"
-        ) from exc
-
-    # Statistics at the canonical solution, with the rotation increment re-centred there (delta = 0).
-    xs = np.concatenate([[sx, sy], t, np.zeros(3), p])
-    res = _fun(xs, R, Ri, ti, d).reshape(-1, 3)
-    J = _jac(xs, R, Ri, ti, d)
-    rw = np.einsum("nij,nj->ni", W, res)
-    Jw = _whiten_jac(J, W)
-    w = _loss_weights(rw.ravel(), loss, f_scale_m)
-    J_geometry = J * np.sqrt(_loss_weights(res.ravel(), loss, f_scale_m))[:, None]
-    cond, std, weak_msgs = _uncertainty(Jw, rw.ravel(), w, R, J_geometry)
-    notes.extend(weak_msgs)
-
+    ee_T_probe, calibration = _solved_calibration(sx, sy, t, R)
+    res, std, cond, cov_res = _statistics(np.concatenate([[sx, sy], t, np.zeros(3), p]), R, (Ri, ti, d), W,
+                                          cov_res, loss, f_scale_m, notes)  # fmt: skip
     dist = np.linalg.norm(res, axis=1)
     rms = float(np.sqrt(np.mean(dist**2)))
-    if cov_res is None:
-        cov_res = np.eye(3) * float(np.sum(w * rw.ravel() ** 2) / max(3 * n - len(xs), 1))
     outliers = _find_outliers(res, dist, cov_res if aniso else None, loss, f_scale_m, notes, left_out=aniso)
     for msg in notes:
         warnings.warn(msg, CalibrationWarning, stacklevel=2)
@@ -281,6 +245,69 @@ def solve_point_phantom(
         residual_covariance_m2=cov_res,
         outliers=outliers,
     )
+
+
+def _fit_noise_model(
+    x0: np.ndarray, args: tuple, loss: str, f_scale_m: float, noise: str
+) -> tuple[Any, np.ndarray, np.ndarray | None, bool, int]:
+    """The fit from the linear start ``x0``: isotropic, then the anisotropic rounds where ``noise`` asks for them.
+
+    Returns the fit, the per-sample whitening ``W`` (zero for a sample left out of the fit), the residual
+    covariance (None when isotropic), whether the noise model is anisotropic, and the function evaluations."""
+    n = len(args[1])
+    fit = _fit(x0, args, np.tile(np.eye(3), (n, 1, 1)), loss, f_scale_m)
+    nfev = int(fit.nfev)
+    noisy = float(np.sqrt(np.mean(fit.fun**2))) > RESIDUAL_FLOOR_M  # else rounding noise: no covariance
+    aniso = noisy and (noise == "anisotropic" or (noise == "auto" and n >= MIN_SAMPLES_ANISOTROPIC))
+    W = np.tile(np.eye(3), (n, 1, 1))
+    cov_res: np.ndarray | None = None
+    if aniso:
+        # from a robust refit: several outliers bend a least-squares fit until none stands out (with fewer
+        # samples than MIN_SAMPLES_ANISOTROPIC a robust refit fits a majority exactly: sound samples stand out)
+        x, screen = fit.x, None
+        if loss == "linear":
+            x, screen, k = _robust_refit(fit.x, args)
+            nfev += k
+        fit, W, cov_res, k = _fgls(x, args, loss, f_scale_m, screen)
+        nfev += k
+    return fit, W, cov_res, aniso, nfev
+
+
+def _solved_calibration(sx: float, sy: float, t: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, SpatialCalibration]:
+    """``ee_T_probe`` and the ``SpatialCalibration`` of a solution; ``CalibrationError`` for scales out of range."""
+    ee_T_probe = np.eye(4)
+    ee_T_probe[:3, :3] = R
+    ee_T_probe[:3, 3] = t
+    try:
+        calibration = SpatialCalibration.from_transform(ee_T_probe, sx, sy)
+    except ValidationError as exc:
+        raise CalibrationError(
+            f"solved scales Sx={sx:.4g}, Sy={sy:.4g} m/px are outside (0, 0.01): are the poses in metres "
+            f"(a tracker in mm must be converted)? ({exc.errors()[0]['msg']})"
+        ) from exc
+    return ee_T_probe, calibration
+
+
+def _statistics(
+    xs: np.ndarray, R: np.ndarray, data: tuple, W: np.ndarray, cov_res: np.ndarray | None, loss: str,
+    f_scale_m: float, notes: list[str],
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Residuals, standard deviations, condition number and residual covariance at the canonical solution ``xs``.
+
+    The rotation increment is re-centred there (delta = 0). Weak pose sets are added to ``notes``; without a
+    covariance (isotropic noise) it is the weighted residual variance times the identity."""
+    Ri, ti, d = data
+    res = _fun(xs, R, Ri, ti, d).reshape(-1, 3)
+    J = _jac(xs, R, Ri, ti, d)
+    rw = np.einsum("nij,nj->ni", W, res)
+    Jw = _whiten_jac(J, W)
+    w = _loss_weights(rw.ravel(), loss, f_scale_m)
+    J_geometry = J * np.sqrt(_loss_weights(res.ravel(), loss, f_scale_m))[:, None]
+    cond, std, weak_msgs = _uncertainty(Jw, rw.ravel(), w, R, J_geometry)
+    notes.extend(weak_msgs)
+    if cov_res is None:
+        cov_res = np.eye(3) * float(np.sum(w * rw.ravel() ** 2) / max(3 * len(res) - len(xs), 1))
+    return res, std, cond, cov_res
 
 
 def _fit(x0: np.ndarray, args: tuple, W: np.ndarray, loss: str, f_scale_m: float, tol: float = 1e-14):
