@@ -1,5 +1,7 @@
-"""``usrobot bench``: the performance figures of the project, measured side by side in one run (a developer tool:
-it lives in the checkout, not in the installed package; ``usrobot bench`` and ``python tools/bench.py`` run it).
+"""``usrobot bench``: the performance figures of the project, measured side by side in one run.
+
+A developer tool: it lives in the checkout, not in the installed package; ``usrobot bench`` (from a checkout),
+``python -m benchmarks.bench`` and ``python tools/bench.py`` run it.
 
 - latency of the whole servo iteration (extract + estimate + control law + command, ``ServoResult.compute_ms``)
   on 576x768 synthetic frames, against the bare OpenCV floor timed on the same frames in the same run;

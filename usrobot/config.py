@@ -23,8 +23,8 @@ if TYPE_CHECKING:
 
 MAX_CONFIG_BYTES = 1 << 20
 #: deepest nesting of YAML nodes in a config (the root mapping is 1, a value in a section 3; ours reach 5): deeper is
-#: refused as soon as the parser gets there. PyYAML's scanner costs time quadratic in the flow depth (0.6 s for a
-#: file nested 500 deep, where Python's recursion limit used to stop it, at a depth set by the caller's stack)
+#: refused as soon as the parser gets there: PyYAML's scanner costs time quadratic in the flow depth, and without a
+#: limit of its own Python's recursion limit stops it, at a depth set by the caller's stack
 MAX_YAML_DEPTH = 100
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
