@@ -41,7 +41,8 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script: the checkout, for benchmarks.bench
+if not __package__:  # run as a script (or loaded from its file): the checkout, for benchmarks.bench
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.bench import CONFIGS, instrumented, load, loadavg, machine, stats_ms
 from usrobot.campaign import plan_poses
