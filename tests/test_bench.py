@@ -151,3 +151,15 @@ def test_the_benchmarks_run_from_the_checkout(command: list[str]) -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("usage: usrobot bench")
+
+
+@pytest.mark.usefixtures("no_benchmarks_imported")
+def test_the_real_benchmarks_leave_sys_path_alone() -> None:
+    """The checkout's benchmark modules, imported as ``usrobot bench`` imports them, add nothing to ``sys.path``."""
+    import importlib
+
+    path_before = list(sys.path)
+    bench = cli.checkout_benchmarks(REPO)
+    for name in ("benchmarks.bench_monitor", "benchmarks.bench_reconstruct"):
+        importlib.import_module(name)
+    assert Path(bench.__file__) == REPO / "benchmarks" / "bench.py" and sys.path == path_before
