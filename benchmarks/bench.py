@@ -1,5 +1,7 @@
-"""``usrobot bench``: the performance figures of the project, measured side by side in one run (a developer tool:
-it lives in the checkout, not in the installed package; ``usrobot bench`` and ``python tools/bench.py`` run it).
+"""``usrobot bench``: the performance figures of the project, measured side by side in one run.
+
+A developer tool: it lives in the checkout, not in the installed package; ``usrobot bench`` (from a checkout),
+``python -m benchmarks.bench`` and ``python tools/bench.py`` run it.
 
 - latency of the whole servo iteration (extract + estimate + control law + command, ``ServoResult.compute_ms``)
   on 576x768 synthetic frames, against the bare OpenCV floor timed on the same frames in the same run;
@@ -45,9 +47,9 @@ from scipy.spatial.transform import Rotation
 from usrobot import geometry as geo
 from usrobot.calibration import solve_point_phantom
 from usrobot.campaign import plan_poses, run_campaign
-from usrobot.cli import EXIT_CODES
 from usrobot.config import RunConfig, load_config, parse_config, read_yaml
 from usrobot.interfaces import Frame, ImageSource, ImageSourceError, Robot, TwistFrame
+from usrobot.outcome import EXIT_CODES
 from usrobot.runtime import DriverWrap, open_devices
 from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask
@@ -63,7 +65,7 @@ CONFIGS = CHECKOUT / "configs"
 FLOOR_LEVEL = 60
 #: Frame periods the headroom is given for (s).
 PERIODS = {"25fps": 1 / 25, "60fps": 1 / 60}
-#: Targets of issue 7 (2-core machine).
+#: Performance targets (2-core machine).
 TARGET_P99_MS = 2.0
 TARGET_P99_RATIO = 1.5
 TARGET_CONVERGE_S = 5.0
@@ -796,3 +798,7 @@ def main(argv: list[str]) -> int:
     if w and (w["summary"]["tally"]["silently_wrong"] or w["summary"]["tally"]["crashed"]):
         return 1  # a lab ended wrong with exit 0, or crashed
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,25 +1,28 @@
-"""``usrobot`` command line: drivers, check, servo, run, resume, solve, export, convert, reconstruct, sweep,
-inspect, bench.
+"""The ``usrobot`` command line: one subcommand per job, each mapping how it ended to an exit code.
+
+Subcommands: drivers, check, servo, run, resume, solve, export, convert, reconstruct, sweep, inspect, bench.
 
 Exit codes: 0 success; 1 task or campaign not achieved; 2 usage or config error; 3 robot fault or enable
 switch released; 4 image source lost or features lost; 5 safety envelope; 6 journal (disk) error;
-7 unexpected internal error; 130 interrupted (SIGINT/SIGTERM).
-"""
+7 unexpected internal error; 130 interrupted (SIGINT/SIGTERM)."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import logging
 import signal
 import sys
 from pathlib import Path
+from types import ModuleType
 from typing import TYPE_CHECKING
 
 from usrobot import __version__, registry
 from usrobot.interfaces import ConfigError, Interrupted, UsrobotError
 from usrobot.monitor.cli import add_arguments as add_monitor_arguments
 from usrobot.monitor.cli import parse_address, run_monitored, seconds
-from usrobot.outcome import Outcome, reason_of
+from usrobot.outcome import EXIT_CODES, EXIT_USAGE, Outcome, reason_of
 
 if TYPE_CHECKING:
     from usrobot.campaign import CampaignOutcome
@@ -28,25 +31,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("usrobot")
 
-#: How a task or a campaign ended -> process exit code (the module doc, and README "Safety and faults").
-EXIT_CODES: dict[Outcome, int] = {
-    Outcome.CONVERGED: 0,
-    Outcome.COMPLETED: 0,
-    Outcome.NOT_CONVERGED: 1,
-    Outcome.TIMEOUT: 1,
-    Outcome.SAMPLE_REJECTED: 1,
-    Outcome.CAMPAIGN_FAILED: 1,
-    Outcome.FEATURES_LOST: 4,
-    Outcome.IMAGE_SOURCE: 4,
-    Outcome.ROBOT_FAULT: 3,
-    Outcome.SWITCH_RELEASED: 3,
-    Outcome.SAFETY: 5,
-    Outcome.JOURNAL: 6,
-    Outcome.EXCEPTION: 7,
-    Outcome.INTERRUPTED: 130,
-}
-#: usage or config error (nothing opened)
-EXIT_USAGE = 2
 
 
 def _cmd_drivers(args: argparse.Namespace) -> int:
@@ -73,7 +57,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
     print(f"{args.config}: OK")
     for spec in cfg.drivers.values():
         print(f"  would open {spec.key}: {spec.name} ({spec.cls.description})")
-    clock = f"simulated ({cfg.world.name} world)" if cfg.world is not None else "wall-clock"
+    world = f" ({cfg.world.name} world)" if cfg.world is not None else ""
+    clock = f"simulated{world}" if cfg.simulated else f"wall-clock{world}"
     print(f"  clock: {clock}; initial calibration: {cfg.probe.initial_calibration.model_dump()}")
     return 0
 
@@ -94,7 +79,7 @@ def _cmd_servo(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}/telemetry.csv, summary.json, fig4-6 PNGs")
         return EXIT_CODES[res.reason]
 
-    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.sim is not None,
+    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.simulated,
                          title=f"usrobot servo {args.config}")  # fmt: skip
 
 
@@ -111,8 +96,10 @@ def _inject(args: argparse.Namespace, monitor: Observer) -> dict:
 
 
 def _campaign_ended(outcome: CampaignOutcome) -> int:
-    """Print how a campaign ended (its result lines on stdout, if it got that far; the stop line on stderr when
-    it did not complete, or its calibration is not trusted); its exit code."""
+    """Print how a campaign ended and return its exit code.
+
+    Its result lines go to stdout (if it got that far); the stop line goes to stderr when it did not complete or its
+    calibration is not trusted."""
     if outcome.text:
         print(outcome.text)
     if not outcome.completed:
@@ -127,7 +114,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return run_monitored(
         args,
         lambda obs: _campaign_ended(run_campaign(cfg, Path(args.out), progress=not args.quiet, **_inject(args, obs))),
-        run_dir=Path(args.out), simulated=cfg.sim is not None, title=f"usrobot run {args.config}",
+        run_dir=Path(args.out), simulated=cfg.simulated, title=f"usrobot run {args.config}",
     )  # fmt: skip
 
 
@@ -140,7 +127,7 @@ def _cmd_resume(args: argparse.Namespace) -> int:
     return run_monitored(
         args,
         lambda obs: _campaign_ended(resume_campaign(resumption, progress=not args.quiet, **_inject(args, obs))),
-        run_dir=Path(args.dir), simulated=resumption.cfg.sim is not None, title=f"usrobot resume {args.dir}",
+        run_dir=Path(args.dir), simulated=resumption.cfg.simulated, title=f"usrobot resume {args.dir}",
     )  # fmt: skip
 
 
@@ -164,14 +151,6 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         print(f"calibration not trusted: {solved.untrusted}", file=sys.stderr)
         return EXIT_CODES[Outcome.CAMPAIGN_FAILED]
     return 0
-
-
-def checkout_benchmarks() -> Path | None:
-    """The checkout's ``benchmarks/`` (an editable install's, else the current folder's), or None."""
-    for root in (Path(__file__).resolve().parents[1], Path.cwd()):
-        if (root / "benchmarks" / "bench.py").is_file():
-            return root / "benchmarks"
-    return None
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -226,19 +205,52 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             print(res.stop_line(), file=sys.stderr)
         return EXIT_CODES[res.outcome]
 
-    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.sim is not None,
+    return run_monitored(args, body, run_dir=Path(args.out), simulated=cfg.simulated,
                          title=f"usrobot sweep {args.config}")  # fmt: skip
 
 
-def _cmd_bench(args: argparse.Namespace) -> int:
-    bench_dir = checkout_benchmarks()
-    if bench_dir is None:
-        print("usrobot bench: benchmarks/bench.py not found; run it from a checkout of usrobot", file=sys.stderr)
-        return EXIT_USAGE
-    sys.path.insert(0, str(bench_dir.parent))
-    from benchmarks.bench import main as bench_main
+#: what ``usrobot bench`` says outside a checkout (one line, exit 2)
+BENCH_ABSENT = (
+    "usrobot bench: the benchmarks are not part of the installed package; run `usrobot bench` (or "
+    "`python -m benchmarks.bench`) in a checkout of usrobot"
+)
 
-    return bench_main(args.bench_args)
+
+def checkout_root() -> Path | None:
+    """The checkout holding ``benchmarks/bench.py``: an editable install's, else the current folder; or None."""
+    for root in (Path(__file__).resolve().parents[1], Path.cwd()):
+        if (root / "benchmarks" / "bench.py").is_file():
+            return root
+    return None
+
+
+def checkout_benchmarks(root: Path) -> ModuleType:
+    """The checkout's ``benchmarks.bench`` module, imported from its folder.
+
+    The checkout is not put on ``sys.path``: there its ``usrobot/`` would shadow the installed package (which alone has
+    ``usrobot.drivers``). A ``benchmarks`` package already imported (the tests import it) is the one used."""
+    if "benchmarks" not in sys.modules:
+        folder = root / "benchmarks"
+        spec = importlib.util.spec_from_file_location(
+            "benchmarks", folder / "__init__.py", submodule_search_locations=[str(folder)]
+        )
+        assert spec is not None and spec.loader is not None
+        package = importlib.util.module_from_spec(spec)
+        sys.modules["benchmarks"] = package
+        try:
+            spec.loader.exec_module(package)
+        except BaseException:
+            del sys.modules["benchmarks"]
+            raise
+    return importlib.import_module("benchmarks.bench")
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    root = checkout_root()
+    if root is None:
+        print(BENCH_ABSENT, file=sys.stderr)
+        return EXIT_USAGE
+    return int(checkout_benchmarks(root).main(args.bench_args))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -246,13 +258,21 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="usrobot",
         description="Automatic spatial calibration of a robotized 3D ultrasound probe by visual servoing.",
-        epilog=__doc__.split("\n\n", 1)[1],
+        epilog=__doc__.rsplit("\n\n", 1)[1],  # the exit codes
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--version", action="version", version=f"usrobot {__version__}")
     p.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    _add_run_commands(sub)
+    _add_file_commands(sub)
+    _add_tool_commands(sub)
+    return p
+
+
+def _add_run_commands(sub: argparse._SubParsersAction) -> None:
+    """The subcommands that look at drivers and configs or run a task or a campaign."""
     s = sub.add_parser("drivers", help="list every registered driver with its description")
     s.set_defaults(func=_cmd_drivers)
     s = sub.add_parser("check", help="validate a config and say which drivers it would open")
@@ -278,6 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="re-solve the calibration offline from DIR/samples.jsonl")
     s.add_argument("dir")
     s.set_defaults(func=_cmd_solve)
+
+
+def _add_file_commands(sub: argparse._SubParsersAction) -> None:
+    """The subcommands that write PLUS and Slicer files (a sweep records one)."""
     s = sub.add_parser("export", help="write DIR's calibration for PLUS (device-set XML) and 3D Slicer (.h5, .tfm)")
     s.add_argument("dir", help="campaign folder holding calibration.json")
     s.add_argument("--format", default="all", choices=["plus", "slicer", "all"])
@@ -313,6 +337,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress line")
     add_monitor_arguments(s)
     s.set_defaults(func=_cmd_sweep)
+
+
+def _add_tool_commands(sub: argparse._SubParsersAction) -> None:
+    """The developer's and the lab's tools: the recording inspector and the benchmark."""
     s = sub.add_parser("inspect", help="play a recording through the feature extractor (overlays, diagnostics)")
     s.add_argument("path", help="folder of images, video file, recorded session or PLUS sequence (what the files "
                    "source reads)")
@@ -327,7 +355,6 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="performance benchmark from the checkout (benchmarks/bench.py; see usrobot bench "
                        "--help)", add_help=False)
     s.set_defaults(func=_cmd_bench, bench_args=[])
-    return p
 
 
 def _on_sigterm(signum: int, frame: object) -> None:
@@ -337,8 +364,10 @@ def _on_sigterm(signum: int, frame: object) -> None:
 def main(
     argv: list[str] | None = None, *, devices: DeviceFactory | None = None, observer: Observer | None = None
 ) -> int:
-    """Entry point of the ``usrobot`` console script; ``devices`` (how drivers are opened) and ``observer`` (who
-    watches the tasks) are for in-process callers: the fault matrix, a live view."""
+    """Entry point of the ``usrobot`` console script.
+
+    ``devices`` (how drivers are opened) and ``observer`` (who watches the tasks) are for in-process callers: the fault
+    matrix, a live view."""
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     args.inject = {k: v for k, v in (("devices", devices), ("observer", observer)) if v is not None}

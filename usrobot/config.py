@@ -6,8 +6,9 @@ Errors are ``ConfigError`` -> ``config error: FILE: key.path: reason`` (exit cod
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -17,10 +18,13 @@ from usrobot.interfaces import ConfigError, DriverOptions
 from usrobot.motion import StringMotion, SweepConfig
 from usrobot.spatial import PAPER_ROUGH, PixelRC, SpatialCalibration
 
+if TYPE_CHECKING:
+    from usrobot.vision.params import VisionParams
+
 MAX_CONFIG_BYTES = 1 << 20
 #: deepest nesting of YAML nodes in a config (the root mapping is 1, a value in a section 3; ours reach 5): deeper is
-#: refused as soon as the parser gets there. PyYAML's scanner costs time quadratic in the flow depth (0.6 s for a
-#: file nested 500 deep, where Python's recursion limit used to stop it, at a depth set by the caller's stack)
+#: refused as soon as the parser gets there: PyYAML's scanner costs time quadratic in the flow depth, and without a
+#: limit of its own Python's recursion limit stops it, at a depth set by the caller's stack
 MAX_YAML_DEPTH = 100
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
@@ -230,8 +234,10 @@ class VerificationConfig(BaseModel):
 
 
 class CrossingCheckConfig(BaseModel):
-    """Every converged pose verified before it is recorded: a step along the image normal either way must split
-    the blob into two sections that move apart as the estimated wires predict (``usrobot/campaign/crossing.py``)."""
+    """The ``campaign.crossing_check:`` block: how each converged pose is verified before it is recorded.
+
+    A step along the image normal either way must split the blob into two sections that move apart as the estimated
+    wires predict (``usrobot/campaign/crossing.py``)."""
 
     model_config = _STRICT
     enabled: bool = True
@@ -271,8 +277,10 @@ class ModelRefinementConfig(BaseModel):
 
 
 class VolumeStraightnessConfig(BaseModel):
-    """Straightness of the validation string also from a reconstructed volume (issue 16): each frame's window
-    around the string's section is pasted (PLUS's nearest-neighbour MEAN) and the string's centreline fitted."""
+    """The straightness of the validation string also measured in a reconstructed volume.
+
+    Each frame's window around the string's section is pasted (PLUS's nearest-neighbour MEAN) and the string's
+    centreline fitted."""
 
     model_config = _STRICT
     enabled: bool = True
@@ -281,8 +289,9 @@ class VolumeStraightnessConfig(BaseModel):
 
 
 class ValidationSweepConfig(StringMotion):
-    """Sweep over a straight string and measure its reconstructed straightness (sec. V.C); the motion's keys
-    are ``usrobot.motion.StringMotion``'s."""
+    """The validation sweep over a straight string, whose reconstructed straightness is measured (sec. V.C).
+
+    The motion's keys are ``usrobot.motion.StringMotion``'s."""
 
     enabled: bool = True
     start_offset_m: tuple[float, float, float] = Field(
@@ -382,8 +391,6 @@ class RawConfig(BaseModel):
     )
 
 
-_RAW_FIELDS = frozenset(RawConfig.model_fields)
-
 
 class DriverSpec:
     """A validated driver choice: class, options, and where it came from in the config."""
@@ -405,34 +412,61 @@ class WorldSpec:
         return f"{self.name}: ({self.cls.__module__}.{self.cls.__qualname__})"
 
 
+@dataclass(frozen=True, eq=False)
 class RunConfig:
-    """A fully validated run configuration; ``cfg.<world block>`` (e.g. ``cfg.sim``) is the world's options."""
+    """A fully validated run configuration: the sections as typed attributes, the drivers chosen, the world.
 
-    def __init__(
-        self,
-        raw: RawConfig,
-        data: dict[str, Any],
-        path: str,
-        drivers: dict[str, DriverSpec],
-        vision: Any,
-        world: WorldSpec | None = None,
-    ) -> None:
-        self.raw = raw
-        self.data = data
-        self.path = path
-        self.drivers = drivers
-        self.vision = vision
-        self.world = world
+    ``simulated`` says whether the run is on a simulated world's clock; it comes from the world plug-in
+    (``WorldPlugin.simulated``), whatever the name of its block.
+    """
 
-    def __getattr__(self, name: str) -> Any:
-        if name in _RAW_FIELDS:
-            return getattr(self.__dict__["raw"], name)
-        world = self.__dict__.get("world")
-        if world is not None and name == world.name:
-            return world.options
-        if name in registry.available("world"):
-            return None  # a world block the config does not have
-        raise AttributeError(name)
+    raw: RawConfig  #: the top-level sections, validated (driver blocks not yet by their drivers)
+    data: dict[str, Any]  #: the YAML mapping as read
+    path: str  #: the config file (relative paths in it are relative to its folder)
+    drivers: dict[str, DriverSpec]  #: ``robot``, ``image_source`` and, if configured, ``enable_switch``
+    vision: VisionParams  #: the ``vision:`` block, validated
+    world: WorldSpec | None = None  #: the world block (a ``usrobot.worlds`` plug-in), None on hardware
+
+    @property
+    def simulated(self) -> bool:
+        """Whether the run is in a simulated world (its own clock, faster than real time), e.g. for pacing."""
+        return self.world is not None and bool(self.world.cls.simulated)
+
+    @property
+    def robot(self) -> DriverBlock:
+        return self.raw.robot
+
+    @property
+    def image_source(self) -> DriverBlock:
+        return self.raw.image_source
+
+    @property
+    def enable_switch(self) -> DriverBlock | None:
+        return self.raw.enable_switch
+
+    @property
+    def probe(self) -> ProbeConfig:
+        return self.raw.probe
+
+    @property
+    def servo(self) -> ServoConfig:
+        return self.raw.servo
+
+    @property
+    def safety(self) -> SafetyConfig:
+        return self.raw.safety
+
+    @property
+    def campaign(self) -> CampaignConfig:
+        return self.raw.campaign
+
+    @property
+    def sweep(self) -> SweepConfig | None:
+        return self.raw.sweep
+
+    @property
+    def recording_dir(self) -> str | None:
+        return self.raw.recording_dir
 
 
 def _loc(err: dict[str, Any], prefix: str = "") -> str:
@@ -570,8 +604,9 @@ class _Strict:
 
 
 class _StrictLoader(_Strict, yaml.SafeLoader):
-    """The pure-Python SafeLoader with the strict rules, refusing nesting deeper than ``MAX_YAML_DEPTH`` while it
-    reads: its errors are the ones reported."""
+    """The pure-Python SafeLoader with the strict rules and a nesting limit checked while it reads.
+
+    Its errors are the ones reported."""
 
     _depth = 0
 
@@ -585,8 +620,10 @@ class _StrictLoader(_Strict, yaml.SafeLoader):
             self._depth -= 1
 
     def fetch_flow_collection_start(self, token_class):  # type: ignore[override]
-        """The scanner reads ahead of the composer through a line of ``[[[[`` (each could start a key), at a cost
-        per token growing with the depth: refused here already."""
+        """Refuse a flow collection nested deeper than ``MAX_YAML_DEPTH``.
+
+        The scanner reads ahead of the composer through a line of ``[[[[`` (each could start a key), at a cost per token
+        growing with the depth: refused here already."""
         if self.flow_level >= MAX_YAML_DEPTH:
             raise _NestedTooDeeply
         super().fetch_flow_collection_start(token_class)
@@ -596,10 +633,11 @@ _CSAFE_LOADER = getattr(yaml, "CSafeLoader", None)  # libyaml, bundled with the 
 
 
 def _load_strict(text: str) -> Any:
-    """The document of ``text`` as the strict loader builds it. libyaml parses it first (10x faster than the
-    pure-Python parser; the same constructor and resolver, hence the same data); a document libyaml refuses, or one
-    nested too deeply (checked on its event stream, before the recursive composer), goes through the
-    pure-Python loader, whose result or error is the one returned."""
+    """The document of ``text`` as the strict loader builds it.
+
+    libyaml parses it first (10x faster than the pure-Python parser; the same constructor and resolver, hence the same
+    data); a document libyaml refuses, or one nested too deeply (checked on its event stream, before the recursive
+    composer), goes through the pure-Python loader, whose result or error is the one returned."""
     if _CSAFE_LOADER is not None:
         try:
             if _max_depth(text) <= MAX_YAML_DEPTH:
@@ -610,8 +648,9 @@ def _load_strict(text: str) -> Any:
 
 
 def _max_depth(text: str) -> int:
-    """Depth of the deepest node as the pure-Python loader counts it (the root 1, a node inside ``k`` collections
-    ``k + 1``), from libyaml's event stream (no recursion)."""
+    """Depth of the deepest node of ``text``, counted as the pure-Python loader counts it.
+
+    The root is 1, a node inside ``k`` collections ``k + 1``; read from libyaml's event stream (no recursion)."""
     open_ = deepest = 0
     for event in yaml.parse(text, Loader=_CSAFE_LOADER):
         if isinstance(event, yaml.NodeEvent):
@@ -636,8 +675,10 @@ for _loader in _LOADERS:
 
 
 def _world_spec(data: dict[str, Any], file: str) -> tuple[dict[str, Any], WorldSpec | None]:
-    """The config without its world block (a top-level key naming a ``usrobot.worlds`` plug-in), and that
-    world validated by its own options model; two world blocks or a block that is not a mapping are errors."""
+    """Split the world block off a config mapping and validate it with its plug-in's options model.
+
+    The world block is a top-level key naming a ``usrobot.worlds`` plug-in; two world blocks, or one that is not a
+    mapping, are errors."""
     worlds = registry.available("world")
     keys = [k for k in data if k in worlds]
     if len(keys) > 1:

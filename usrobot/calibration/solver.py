@@ -212,22 +212,7 @@ def solve_point_phantom(
     notes: list[str] = []
 
     x0, R0 = _linear_start(Ri, ti, d, initial, notes)
-    args = (R0, Ri, ti, d)
-    fit = _fit(x0, args, np.tile(np.eye(3), (n, 1, 1)), loss, f_scale_m)
-    nfev = int(fit.nfev)
-    noisy = float(np.sqrt(np.mean(fit.fun**2))) > RESIDUAL_FLOOR_M  # else rounding noise: no covariance
-    aniso = noisy and (noise == "anisotropic" or (noise == "auto" and n >= MIN_SAMPLES_ANISOTROPIC))
-    W = np.tile(np.eye(3), (n, 1, 1))  # per-sample whitening (zero for a sample left out of the fit)
-    cov_res: np.ndarray | None = None
-    if aniso:
-        # from a robust refit: several outliers bend a least-squares fit until none stands out (with fewer
-        # samples than MIN_SAMPLES_ANISOTROPIC a robust refit fits a majority exactly: sound samples stand out)
-        x, screen = fit.x, None
-        if loss == "linear":
-            x, screen, k = _robust_refit(fit.x, args)
-            nfev += k
-        fit, W, cov_res, k = _fgls(x, args, loss, f_scale_m, screen)
-        nfev += k
+    fit, W, cov_res, aniso, nfev = _fit_noise_model(x0, (R0, Ri, ti, d), loss, f_scale_m, noise)
     model = "anisotropic" if aniso else "isotropic"
     if fit.status <= 0:
         notes.append(f"least squares stopped without converging: {fit.message}")
@@ -235,32 +220,11 @@ def solve_point_phantom(
     sx, sy, t, R, p = _canonical(fit.x, R0)
     if sx <= 0.0 or sy <= 0.0 or not np.all(np.isfinite(fit.x)):
         raise CalibrationError(f"solver reached an invalid point (Sx={sx:.3g}, Sy={sy:.3g} m/px)")
-    ee_T_probe = np.eye(4)
-    ee_T_probe[:3, :3] = R
-    ee_T_probe[:3, 3] = t
-    try:
-        calibration = SpatialCalibration.from_transform(ee_T_probe, sx, sy)
-    except ValidationError as exc:
-        raise CalibrationError(
-            f"solved scales Sx={sx:.4g}, Sy={sy:.4g} m/px are outside (0, 0.01): are the poses in metres "
-            f"(a tracker in mm must be converted)? ({exc.errors()[0]['msg']})"
-        ) from exc
-
-    # Statistics at the canonical solution, with the rotation increment re-centred there (delta = 0).
-    xs = np.concatenate([[sx, sy], t, np.zeros(3), p])
-    res = _fun(xs, R, Ri, ti, d).reshape(-1, 3)
-    J = _jac(xs, R, Ri, ti, d)
-    rw = np.einsum("nij,nj->ni", W, res)
-    Jw = _whiten_jac(J, W)
-    w = _loss_weights(rw.ravel(), loss, f_scale_m)
-    J_geometry = J * np.sqrt(_loss_weights(res.ravel(), loss, f_scale_m))[:, None]
-    cond, std, weak_msgs = _uncertainty(Jw, rw.ravel(), w, R, J_geometry)
-    notes.extend(weak_msgs)
-
+    ee_T_probe, calibration = _solved_calibration(sx, sy, t, R)
+    res, std, cond, cov_res = _statistics(np.concatenate([[sx, sy], t, np.zeros(3), p]), R, (Ri, ti, d), W,
+                                          cov_res, loss, f_scale_m, notes)  # fmt: skip
     dist = np.linalg.norm(res, axis=1)
     rms = float(np.sqrt(np.mean(dist**2)))
-    if cov_res is None:
-        cov_res = np.eye(3) * float(np.sum(w * rw.ravel() ** 2) / max(3 * n - len(xs), 1))
     outliers = _find_outliers(res, dist, cov_res if aniso else None, loss, f_scale_m, notes, left_out=aniso)
     for msg in notes:
         warnings.warn(msg, CalibrationWarning, stacklevel=2)
@@ -283,9 +247,73 @@ def solve_point_phantom(
     )
 
 
+def _fit_noise_model(
+    x0: np.ndarray, args: tuple, loss: str, f_scale_m: float, noise: str
+) -> tuple[Any, np.ndarray, np.ndarray | None, bool, int]:
+    """The fit from the linear start ``x0``: isotropic, then the anisotropic rounds where ``noise`` asks for them.
+
+    Returns the fit, the per-sample whitening ``W`` (zero for a sample left out of the fit), the residual
+    covariance (None when isotropic), whether the noise model is anisotropic, and the function evaluations."""
+    n = len(args[1])
+    fit = _fit(x0, args, np.tile(np.eye(3), (n, 1, 1)), loss, f_scale_m)
+    nfev = int(fit.nfev)
+    noisy = float(np.sqrt(np.mean(fit.fun**2))) > RESIDUAL_FLOOR_M  # else rounding noise: no covariance
+    aniso = noisy and (noise == "anisotropic" or (noise == "auto" and n >= MIN_SAMPLES_ANISOTROPIC))
+    W = np.tile(np.eye(3), (n, 1, 1))
+    cov_res: np.ndarray | None = None
+    if aniso:
+        # from a robust refit: several outliers bend a least-squares fit until none stands out (with fewer
+        # samples than MIN_SAMPLES_ANISOTROPIC a robust refit fits a majority exactly: sound samples stand out)
+        x, screen = fit.x, None
+        if loss == "linear":
+            x, screen, k = _robust_refit(fit.x, args)
+            nfev += k
+        fit, W, cov_res, k = _fgls(x, args, loss, f_scale_m, screen)
+        nfev += k
+    return fit, W, cov_res, aniso, nfev
+
+
+def _solved_calibration(sx: float, sy: float, t: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, SpatialCalibration]:
+    """``ee_T_probe`` and the ``SpatialCalibration`` of a solution; ``CalibrationError`` for scales out of range."""
+    ee_T_probe = np.eye(4)
+    ee_T_probe[:3, :3] = R
+    ee_T_probe[:3, 3] = t
+    try:
+        calibration = SpatialCalibration.from_transform(ee_T_probe, sx, sy)
+    except ValidationError as exc:
+        raise CalibrationError(
+            f"solved scales Sx={sx:.4g}, Sy={sy:.4g} m/px are outside (0, 0.01): are the poses in metres "
+            f"(a tracker in mm must be converted)? ({exc.errors()[0]['msg']})"
+        ) from exc
+    return ee_T_probe, calibration
+
+
+def _statistics(
+    xs: np.ndarray, R: np.ndarray, data: tuple, W: np.ndarray, cov_res: np.ndarray | None, loss: str,
+    f_scale_m: float, notes: list[str],
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Residuals, standard deviations, condition number and residual covariance at the canonical solution ``xs``.
+
+    The rotation increment is re-centred there (delta = 0). Weak pose sets are added to ``notes``; without a
+    covariance (isotropic noise) it is the weighted residual variance times the identity."""
+    Ri, ti, d = data
+    res = _fun(xs, R, Ri, ti, d).reshape(-1, 3)
+    J = _jac(xs, R, Ri, ti, d)
+    rw = np.einsum("nij,nj->ni", W, res)
+    Jw = _whiten_jac(J, W)
+    w = _loss_weights(rw.ravel(), loss, f_scale_m)
+    J_geometry = J * np.sqrt(_loss_weights(res.ravel(), loss, f_scale_m))[:, None]
+    cond, std, weak_msgs = _uncertainty(Jw, rw.ravel(), w, R, J_geometry)
+    notes.extend(weak_msgs)
+    if cov_res is None:
+        cov_res = np.eye(3) * float(np.sum(w * rw.ravel() ** 2) / max(3 * len(res) - len(xs), 1))
+    return res, std, cond, cov_res
+
+
 def _fit(x0: np.ndarray, args: tuple, W: np.ndarray, loss: str, f_scale_m: float, tol: float = 1e-14):
-    """``least_squares`` on the residuals whitened sample by sample with ``W`` (N, 3, 3): trust-region
-    reflective, or MINPACK's Levenberg-Marquardt (several times faster) for the anisotropic rounds' linear
+    """``least_squares`` on the residuals whitened sample by sample with ``W`` (N, 3, 3).
+
+    Trust-region reflective, or MINPACK's Levenberg-Marquardt (several times faster) for the anisotropic rounds' linear
     loss, which start next to the solution."""
     n = len(args[1])
 
@@ -303,10 +331,11 @@ def _fit(x0: np.ndarray, args: tuple, W: np.ndarray, loss: str, f_scale_m: float
 
 
 def _robust_refit(x0: np.ndarray, args: tuple) -> tuple[np.ndarray, np.ndarray, int]:
-    """A Cauchy-loss refit (isotropic) whose scale follows its own residuals: 2.385 robust sigma per component
-    (95 % efficiency on Gaussian data), three rounds. Returns the parameters, the residuals studentized by
-    their leverage (a sample the fit leans on has a small residual: divided by sqrt(1 - h)) and the function
-    evaluations."""
+    """A Cauchy-loss refit (isotropic) whose scale follows its own residuals, three rounds.
+
+    The scale is 2.385 robust sigma per component (95 % efficiency on Gaussian data). Returns the parameters, the
+    residuals studentized by their leverage (a sample the fit leans on has a small residual: divided by sqrt(1 - h)) and
+    the function evaluations."""
     n = len(args[1])
     W = np.tile(np.eye(3), (n, 1, 1))
     x, nfev, f_scale = x0, 0, 0.0
@@ -327,14 +356,15 @@ def _robust_refit(x0: np.ndarray, args: tuple) -> tuple[np.ndarray, np.ndarray, 
 
 
 def _fgls(x: np.ndarray, args: tuple, loss: str, f_scale_m: float, screen: np.ndarray | None = None):
-    """Anisotropic rounds from the isotropic solution ``x``: flag outliers, estimate the residual covariance
-    on the others, refit whitened with the outliers left out; until the covariance and the outlier set settle.
+    """Anisotropic rounds from the isotropic solution ``x``, until the covariance and the outlier set settle.
+
+    Each round flags outliers, estimates the residual covariance on the others and refits whitened with the outliers
+    left out.
 
     Returns the fit, the per-sample whitening (N, 3, 3), the covariance and the function evaluations. The
     first round screens with the isotropic rule on ``screen`` (the robust refit's studentized residuals, ``x``
     its parameters: a fit that outliers have bent is not trusted, a covariance estimated on it less so); the
-    later ones score under the covariance the fit was weighted with; with a robust loss nothing is left out.
-    """
+    later ones score under the covariance the fit was weighted with; with a robust loss nothing is left out."""
     n = len(args[1])
     cov: np.ndarray | None = None
     inliers: np.ndarray | None = None
@@ -371,8 +401,10 @@ def _whiten_jac(J: np.ndarray, W: np.ndarray) -> np.ndarray:
 
 
 def _whitener(cov: np.ndarray) -> np.ndarray:
-    """``W`` with ``W cov W^T = g^2 I``, g the geometric-mean standard deviation: whitened residuals stay in
-    metres (a robust loss's ``f_scale_m`` keeps its meaning) and every direction weighs by its own noise."""
+    """``W`` with ``W cov W^T = g^2 I``, g the geometric-mean standard deviation.
+
+    Whitened residuals stay in metres (a robust loss's ``f_scale_m`` keeps its meaning) and every direction weighs by
+    its own noise."""
     ev, V = np.linalg.eigh(cov)
     ev = np.maximum(ev, ev[-1] * COV_MIN_RATIO)
     g = float(np.exp(np.mean(np.log(ev)) / 2))
@@ -667,9 +699,11 @@ def _combination(v: np.ndarray) -> str:
 
 
 def _scores(res: np.ndarray, dist: np.ndarray, cov: np.ndarray | None) -> np.ndarray:
-    """Each sample's outlier score, a multiple of the RMS distance: without ``cov`` the distance over the
-    robust RMS distance (1.126 x the median, floored at 1 nm: below it the residuals are rounding noise), with
-    it the Mahalanobis distance under ``cov`` over sqrt(3) (the same for isotropic noise)."""
+    """Each sample's outlier score, a multiple of the RMS distance.
+
+    Without ``cov``: the distance over the robust RMS distance (1.126 x the median, floored at 1 nm: below it the
+    residuals are rounding noise); with it, the Mahalanobis distance under ``cov`` over sqrt(3) (the same for isotropic
+    noise)."""
     if cov is None:
         return dist / max(1.126 * float(np.median(dist)), 1e-9)
     ev, V = np.linalg.eigh(cov)
@@ -758,12 +792,12 @@ def drop_outliers(
     max_drop: int | None = None,
     **solve_kw: Any,
 ) -> OutlierSolve:
-    """Solve; while the solve flags outliers, drop the worst one and re-solve (one at a time: the worst can
-    hide others). Stops when none is flagged, after ``max_drop`` drops (default: a quarter of the samples) or
-    when another drop would leave fewer than ``MIN_SAMPLES``; ``OutlierSolve.clean`` then says whether the
-    final solve is free of outliers. Warnings of the intermediate solves are not re-emitted (they are in each
-    result); the final solve's are.
-    """
+    """Solve; while the solve flags outliers, drop the worst one and re-solve.
+
+    One at a time: the worst can hide others. Stops when none is flagged, after ``max_drop`` drops (default: a quarter
+    of the samples) or when another drop would leave fewer than ``MIN_SAMPLES``; ``OutlierSolve.clean`` then says
+    whether the final solve is free of outliers. Warnings of the intermediate solves are not re-emitted (they are in
+    each result); the final solve's are."""
     T = np.asarray(base_T_ee, dtype=float)
     px = np.asarray(pixels_px, dtype=float)
     limit = len(T) // 4 if max_drop is None else max_drop
