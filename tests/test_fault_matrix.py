@@ -219,6 +219,7 @@ def test_max_tilt_in_a_campaign_and_with_the_can_arm(baseline, tmp_path) -> None
     row = _run_edited(tmp_path, edit, "campaign")
     assert row.exit_code == 5, row.message
     assert re.search(rf"campaign stopped: safety: pose 0: safety envelope: tilt .* limit {limit:g} deg", row.message)
+    assert "the probe beyond safety.max_tilt_deg" in row.message  # the key the violation carries
     assert row.samples_kept == 0 and row.samples_intact
 
 

@@ -170,6 +170,30 @@ def test_a_transfer_is_checked_around_its_segment() -> None:
         env.check(_about_probe(A, -50.0))
 
 
+def test_each_violation_names_the_key_it_broke() -> None:
+    """A ``SafetyViolation`` carries the ``safety:`` key of its limit (the campaign's advice names it), whatever
+    its message says."""
+    A = geo.make_T(np.eye(3), [0.3, 0.0, 0.2])
+    p0 = (A @ PAPER_ROUGH.ee_T_probe())[:3, 3]
+    box = {"min_m": (p0 - 0.01).tolist(), "max_m": (p0 + 0.01).tolist()}
+    env = Envelope(SafetyConfig(workspace=box, max_workspace_radius_m=0.05, max_tilt_deg=30.0), PAPER_ROUGH)
+    env.set_reference(A)
+    cases = [
+        (geo.make_T(np.eye(3), [0.3, 0.0, 0.3]), "safety.workspace"),
+        (_about_probe(A, 40.0), "safety.max_tilt_deg"),
+    ]
+    for T, key in cases:
+        with pytest.raises(SafetyViolation) as info:
+            env.check(T)
+        assert info.value.config_key == key
+    env = Envelope(SafetyConfig(max_workspace_radius_m=0.05), PAPER_ROUGH)
+    env.set_reference(A)
+    with pytest.raises(SafetyViolation) as info:
+        env.check(geo.make_T(np.eye(3), [0.3, 0.0, 0.3]))
+    assert info.value.config_key == "safety.max_workspace_radius_m"
+    assert SafetyViolation("tilt 50 deg").config_key == "safety:"  # raised elsewhere: the block, not a key
+
+
 def test_envelope_stays_on_the_configured_calibration():
     """The guard checks the workspace on the envelope calibration's probe origin (the configured one, whatever
     calibration a task servos with), not on an estimate's."""

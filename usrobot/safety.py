@@ -54,10 +54,17 @@ POSE_MAX_AGE_PERIODS = 1.0
 
 
 class SafetyViolation(UsrobotError):
-    """The safety envelope (workspace box, sphere, tilt) was left."""
+    """The safety envelope (workspace box, sphere, tilt) was left.
+
+    ``config_key`` is the ``safety:`` key of the limit broken, for the messages that say which one to change.
+    """
 
     outcome = Outcome.SAFETY
     prefix = "safety envelope: "
+
+    def __init__(self, message: str, config_key: str = "safety:") -> None:
+        super().__init__(message)
+        self.config_key = config_key
 
 
 def limit_acceleration(cmd: np.ndarray, prev: np.ndarray, dt: float, lin_acc: float, ang_acc: float) -> np.ndarray:
@@ -119,19 +126,24 @@ class Envelope:
         if s.workspace is not None:
             lo, hi = s.workspace.min_m, s.workspace.max_m
             if not all(a <= x <= b for a, x, b in zip(lo, p.tolist(), hi, strict=True)):
-                raise SafetyViolation(f"probe origin {np.round(p, 4).tolist()} m left the workspace box")
+                raise SafetyViolation(
+                    f"probe origin {np.round(p, 4).tolist()} m left the workspace box", "safety.workspace"
+                )
         if self.reference is None or self._origins is None:
             return
         if s.max_workspace_radius_m is not None:
             r = _segment_distance(p, *self._origins)
             if r > s.max_workspace_radius_m:
                 raise SafetyViolation(
-                    f"probe origin {r * 1e3:.1f} mm from its start, limit {s.max_workspace_radius_m * 1e3:.1f} mm"
+                    f"probe origin {r * 1e3:.1f} mm from its start, limit {s.max_workspace_radius_m * 1e3:.1f} mm",
+                    "safety.max_workspace_radius_m",
                 )
         R = base_T_ee[:3, :3]
         tilt = min(_norm3(geo.theta_u_fast(T[:3, :3].T @ R)) for T in self.reference)
         if tilt > self.max_tilt_rad:
-            raise SafetyViolation(f"tilt {math.degrees(tilt):.1f} deg from the start, limit {s.max_tilt_deg:g} deg")
+            raise SafetyViolation(
+                f"tilt {math.degrees(tilt):.1f} deg from the start, limit {s.max_tilt_deg:g} deg", "safety.max_tilt_deg"
+            )
 
 
 class SafetyGuard:

@@ -59,12 +59,6 @@ START_FRAMES = 3
 #: the start is not servoed (the servo's path to it may overshoot the end; measured on the worlds benchmark: the
 #: poses that reached 72 mm of an 80 mm sphere got there, one predicted beyond it ended a campaign at exit 5).
 REACH_FRACTION = 0.95
-#: Which ``safety:`` key each envelope violation comes from (by its message).
-ENVELOPE_KEYS = (
-    ("from its start", "safety.max_workspace_radius_m"),
-    ("tilt", "safety.max_tilt_deg"),
-    ("workspace box", "safety.workspace"),
-)
 
 
 class Progress:
@@ -358,7 +352,9 @@ class CampaignRun:
             if outcome is Outcome.EXCEPTION:
                 log.debug("crossing check exception", exc_info=True)
             self.tracked = None
-            return replace(res, reason=outcome, message=f"crossing check: {msg}", converged=False), None
+            res = replace(res, reason=outcome, message=f"crossing check: {msg}", converged=False,
+                          config_key=getattr(exc, "config_key", None))  # fmt: skip
+            return res, None
         finally:
             self.check_time_s += dev.clock.now() - t0
         self.tracked = res.features  # the check ends where the task left the sections (or on the crossing)
@@ -495,7 +491,7 @@ class CampaignRun:
         msg = f"pose {pose.index}: {res.message}"
         if res.reason is not Outcome.SAFETY:
             return msg
-        key = next((k for text, k in ENVELOPE_KEYS if text in res.message), "safety:")
+        key = res.config_key or "safety:"
         tilt = float(np.linalg.norm(pose.theta_u_deg))
         msg += (
             f": bringing the crossing to the target (row {pose.target_px[0]:.0f}, col {pose.target_px[1]:.0f}) at "

@@ -43,6 +43,8 @@ class ServoResult:
     #: the extractor's history at the end, when two sections were tracked (a next task's ``features``; the robot
     #: is stopped, so its motion memory is cleared)
     features: PointsResult | None = None
+    #: the config key of the limit the stop cause broke, when it names one (``SafetyViolation.config_key``)
+    config_key: str | None = None
 
     def summary(self) -> dict:
         """The ``summary.json`` fields."""

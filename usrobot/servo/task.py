@@ -131,6 +131,7 @@ class LoopState:
     outcome: Outcome | None = None
     message: str = ""
     fault_seen: float | None = None
+    config_key: str | None = None  #: of the limit the stop cause broke (``ServoResult.config_key``)
 
 
 def make_estimators(cfg: ServoConfig) -> list[LineEstimator]:
@@ -234,6 +235,7 @@ class ServoTask:
         except (Exception, KeyboardInterrupt) as exc:
             st.fault_seen = self.clock.now()
             st.outcome, st.message = reason_of(exc)
+            st.config_key = getattr(exc, "config_key", None)
             if st.outcome is Outcome.EXCEPTION:
                 log.debug("servo loop exception", exc_info=True)
         finally:
@@ -477,6 +479,7 @@ class ServoTask:
             path_ratio=self.stats.path_ratio(),
             extras={"identity_swaps": self.identity.swaps - swaps0},
             features=None if st.history is None else st.history.at_rest(),
+            config_key=st.config_key,
         )
         self.hold.fill(result)
         return result

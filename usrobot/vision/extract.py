@@ -314,9 +314,9 @@ class PointExtractor:
         image = _check_image(image)
         prev = _unpack_previous(previous, self.params.identity_predict, *_check_prediction(prediction))
         roi = self._roi(image.shape, prev)
-        res = self._extract(image, roi, prev)
-        if roi is not None and (res.n_found < 2 or res.diagnostics.note.startswith("edge")):
-            res = self._extract(image, None, prev, retry=True)  # lost in the ROI: search the whole frame
+        res, cut_edge = self._extract(image, roi, prev)
+        if roi is not None and (res.n_found < 2 or cut_edge):
+            res, _ = self._extract(image, None, prev, retry=True)  # lost or cut in the ROI: the whole frame
         return res
 
     def _roi(self, shape: tuple[int, ...], prev: _Previous | None) -> tuple[int, int, int, int] | None:
@@ -368,7 +368,9 @@ class PointExtractor:
         roi: tuple[int, int, int, int] | None,
         prev: _Previous | None,
         retry: bool = False,
-    ) -> PointsResult:
+    ) -> tuple[PointsResult, bool]:
+        """The points found in ``roi`` (None: the whole frame), and whether a kept blob touches an edge of the
+        ROI that is not the image's (the blob may be cut: the caller searches the whole frame)."""
         p = self.params
         r0, r1, c0, c1 = roi if roi is not None else (0, image.shape[0], 0, image.shape[1])
         sub = image[r0:r1, c0:c1]
@@ -384,12 +386,13 @@ class PointExtractor:
         else:
             box, work = closed
             if cv2.countNonZero(work) > p.max_foreground_fraction * h * w:
-                return self._empty(prev, info, "rejected", "too many pixels above threshold (noise or saturation)")
+                why = "too many pixels above threshold (noise or saturation)"
+                return self._empty(prev, info, "rejected", why), False
             blobs, n_blobs, n_big = self._components(work, labels, box, (r0, c0))
         info["n_blobs"] = n_blobs
         if not blobs:
             note = f"{n_big} blob(s) above max_area_px" if n_big else "no blob of min_area_px"
-            return self._empty(prev, info, "none", note)
+            return self._empty(prev, info, "none", note), False
         region = _Region(sub, labels, (r0, c0), (image.shape[0], image.shape[1]), level, centre_level)
         return self._interpret(blobs, n_blobs, region, prev, info)
 
@@ -437,8 +440,9 @@ class PointExtractor:
 
     def _interpret(
         self, blobs: list[_Blob], n_blobs: int, region: _Region, prev: _Previous | None, info: dict
-    ) -> PointsResult:
-        """Decide between two separated sections, two fused ones and a single section."""
+    ) -> tuple[PointsResult, bool]:
+        """Decide between two separated sections, two fused ones and a single section; whether a kept blob
+        touches a cut edge of the ROI."""
         p = self.params
         largest = blobs[0]
         tracked = prev is not None and prev.both  # two sections seen and followed up to the last frame
@@ -465,7 +469,8 @@ class PointExtractor:
         dropped = n_blobs - len(kept)
         if dropped:
             note = f"kept {len(kept)} largest of {n_blobs} blobs" + (f"; {note}" if note else "")
-        if any(region.touches_cut_edge(b) for b in kept):
+        cut_edge = any(region.touches_cut_edge(b) for b in kept)
+        if cut_edge:
             note = "edge: a kept blob touches the ROI edge" + (f"; {note}" if note else "")
         diag = Diagnostics(**info, dropped=dropped, note=note)
         out, vel, swap = self._order(pts, n_found, prev, keep_order)
@@ -478,7 +483,7 @@ class PointExtractor:
             templates = self._learn(ordered, out, region, templates)
         if n_found == 2 and (method == "components" or float(np.hypot(*(out[1] - out[0]))) >= LEARN_SEP_PX):
             direction = update_direction(direction, out[1] - out[0])
-        return PointsResult(out, n_found, fused, method, diag, vel, learnt, templates, direction, track)
+        return PointsResult(out, n_found, fused, method, diag, vel, learnt, templates, direction, track), cut_edge
 
     def _fused(
         self, blob: _Blob, region: _Region, prev: _Previous, learnt: float, info: dict
