@@ -19,13 +19,14 @@ from hypothesis import strategies as st
 from usrobot import geometry as geo
 from usrobot.config import SafetyConfig, parse_config, read_yaml
 from usrobot.interfaces import DriverContext, DriverOptions, Robot, SimClock, SwitchReleased, WallClock, checked_twist
+from usrobot.motion import move_to
 from usrobot.runtime import open_devices
 from usrobot.safety import Envelope, SafetyGuard, SafetyViolation, limit_acceleration
 from usrobot.sim.robot import SimRobot, SimRobotOptions
 from usrobot.sim.switch import SimEnableSwitch, SimSwitchOptions
 from usrobot.sim.world import SimWorldOptions, World
 from usrobot.spatial import PAPER_ROUGH, PAPER_TRUE, PoseModel
-from usrobot.validation import move_to, run_validation_sweep
+from usrobot.validation import run_validation_sweep
 
 SAFETY = SafetyConfig(max_linear_m_s=0.02, max_angular_deg_s=10.0, max_linear_acc_m_s2=0.5,
                       max_angular_acc_deg_s2=200.0, max_workspace_radius_m=0.08, max_tilt_deg=45.0)  # fmt: skip

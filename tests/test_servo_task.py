@@ -161,7 +161,7 @@ def test_acquire_counts_lost_frames_stops_and_ends_after_too_many() -> None:
         st = LoopState(t_start=dev.clock.now())
         dev.robot.command(np.array([0.001, 0, 0, 0, 0, 0]), "ee")
         for k in range(1, cfg.servo.max_lost_frames + 1):
-            assert task.acquire(st) is None and st.lost == k
+            assert task.acquire(st) is None and task.frames.lost == k
             assert not dev.robot.moving and not np.any(dev.robot.driver.command_log[-1][1])
         with pytest.raises(ImageSourceError, match=r"image lost for 6 frames"):
             task.acquire(st)
@@ -188,14 +188,14 @@ def test_measure_finds_the_sections_and_counts_lost_ones() -> None:
         res = extract_points(frame.image, None, cfg.vision)
         m = task.measure(st, res, goal)
         truth = dev.context.truth.section_pixels()
-        assert m is not None and m.state == "separated" and st.lost == 0
+        assert m is not None and m.state == "separated" and task.frames.lost == 0
         assert np.max(np.linalg.norm(np.sort(m.pts_px, axis=0) - np.sort(truth, axis=0), axis=1)) < 1.0
         assert m.err_px == pytest.approx(np.max(np.linalg.norm(m.pts_px - task.target_px, axis=1)))
         assert m.rank == 4  # sections far apart
         blank = extract_points(np.zeros_like(frame.image), None, cfg.vision)
         dev.robot.command(np.array([0.001, 0, 0, 0, 0, 0]), "ee")
         for k in range(1, cfg.servo.max_lost_frames + 1):
-            assert task.measure(st, blank, goal) is None and st.lost == k and not dev.robot.moving
+            assert task.measure(st, blank, goal) is None and task.frames.lost == k and not dev.robot.moving
         with pytest.raises(FeaturesLost, match=r"wire sections lost for 6 frames \(found 0\)"):
             task.measure(st, blank, goal)
 

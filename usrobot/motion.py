@@ -15,14 +15,15 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from usrobot import geometry as geo
-from usrobot.interfaces import Frame
+from usrobot.frames import FrameReader
+from usrobot.interfaces import Frame, RobotFault
 from usrobot.spatial import PixelRC, SpatialCalibration
 
 if TYPE_CHECKING:
@@ -242,16 +243,17 @@ def run_motion(
     its duration; ``on_frame(frame, base_T_ee at the frame's capture time)`` for every frame captured since the
     start (a frame stamped more than one period before it, left in a source's queue, is dropped and counted).
     The arm is stopped on every way out; ``stats`` (given or new) is filled as the sweep goes."""
-    robot, clock, source = dev.robot, dev.clock, dev.source
+    robot, clock = dev.robot, dev.clock
     W = geo.twist_transform(ee_T_probe)
-    period = source.frame_period_s
+    frames = FrameReader(dev)
+    period = dev.source.frame_period_s
     poses = PoseHistory()
     st = stats if stats is not None else MotionStats()
     t0 = st.start_s = clock.now()
     try:
         while clock.now() - t0 < trajectory.duration_s:
             robot.check_enabled()
-            frame = source.grab(timeout_s=2.5 * period)
+            frame = frames.read()
             poses.add(clock.now(), robot.pose())
             if frame.timestamp_s < t0 - period:
                 st.stale_frames += 1
@@ -263,6 +265,77 @@ def run_motion(
         robot.stop()
         st.end_s = clock.now()
     return st
+
+
+# -- to a pose ---------------------------------------------------------------------------------------------
+#: ``move_to`` is there when the flange is this close to the target (m, deg)
+MOVE_TOLERANCE_M = 5e-5
+MOVE_TOLERANCE_DEG = 0.02
+#: ``move_to``'s proportional gain (1/s) on the position and orientation errors
+MOVE_GAIN_PER_S = 2.0
+
+
+@dataclass(frozen=True)
+class MoveLaw:
+    """How a guarded move goes: its proportional gain (1/s) on the position and orientation errors, when it is
+    there (``tolerance_rad`` None: the position alone counts) and how long it may take."""
+
+    gain_per_s: float
+    tolerance_m: float
+    tolerance_rad: float | None
+    timeout_s: float
+
+
+#: ``move_to``'s law: position and orientation, 30 s at most
+MOVE_TO = MoveLaw(MOVE_GAIN_PER_S, MOVE_TOLERANCE_M, math.radians(MOVE_TOLERANCE_DEG), 30.0)
+
+
+def guarded_move(
+    dev: Devices, target_base_T_ee: np.ndarray, law: MoveLaw, frames: FrameReader | None = None, transfer: bool = True
+) -> bool:
+    """Closed-loop Cartesian move of the flange to a pose through the safety guard (which ramps and saturates the
+    twists and checks the envelope), one command per frame period; False when not there within the law's timeout.
+
+    ``frames``: each step waits for a frame (a lost one skips the step; the reader stops the arm), else for the
+    clock. ``transfer``: the move is declared to the guard (the envelope around the segment from here to the
+    target, then the target as its reference); without it the envelope stays the one in force. The arm is
+    stopped on every way out.
+    """
+    robot, clock = dev.robot, dev.clock
+    period = dev.source.frame_period_s
+    t_end = clock.now() + law.timeout_s
+    declared = not transfer
+    try:
+        while True:
+            if frames is not None and frames.grab() is None:
+                continue
+            T = robot.pose()
+            if not declared:  # the transfer's envelope: around the segment from here to the target
+                robot.set_reference(target_base_T_ee, path_from=T)
+                declared = True
+            dp = target_base_T_ee[:3, 3] - T[:3, 3]
+            dw = geo.theta_u(target_base_T_ee[:3, :3] @ T[:3, :3].T)
+            if float(np.linalg.norm(dp)) < law.tolerance_m and (
+                law.tolerance_rad is None or float(np.linalg.norm(dw)) < law.tolerance_rad
+            ):
+                return True
+            if clock.now() > t_end:
+                return False
+            robot.command(np.concatenate([dp, dw]) * law.gain_per_s, "base")  # saturated, ramped by the guard
+            if frames is None:
+                clock.sleep(period)
+    finally:
+        robot.stop()
+        if transfer:
+            robot.set_reference(target_base_T_ee)
+
+
+def move_to(dev: Devices, target_base_T_ee: np.ndarray, timeout_s: float = MOVE_TO.timeout_s) -> None:
+    """``guarded_move`` of the flange to a pose as a declared transfer, at the clock's frame rate; ``RobotFault``
+    when not there within ``timeout_s``."""
+    law = MOVE_TO if timeout_s == MOVE_TO.timeout_s else replace(MOVE_TO, timeout_s=timeout_s)
+    if not guarded_move(dev, target_base_T_ee, law):
+        raise RobotFault(f"move to the start pose did not finish within {timeout_s:g} s")
 
 
 # -- before anything moves ---------------------------------------------------------------------------------

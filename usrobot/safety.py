@@ -2,7 +2,7 @@
 
 ``runtime.open_devices`` wraps the opened robot driver in a guard once; ``Devices.robot`` is that guard, and no
 other module calls a driver's ``send_velocity`` (``tests/test_safety.py`` reads the sources to check it). A
-motion path (the servo loop, ``validation.move_to``, the straightness sweep, any later sweep or search) measures
+motion path (the servo loop, ``motion.move_to``, the straightness sweep, any later sweep or search) measures
 the pose with ``guard.pose()`` and sends one twist per command period with ``guard.command(twist, frame)``. For
 each command the guard, in this order:
 

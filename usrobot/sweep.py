@@ -36,14 +36,13 @@ from usrobot.formats.export import load_calibration, plus_image_to_probe
 from usrobot.formats.sequence import SequenceWriter, copy_sequence, open_sequence
 from usrobot.interfaces import ConfigError, Frame
 from usrobot.journal import JournalError
-from usrobot.motion import MotionStats, PlannedPath, Trajectory, plan_path, run_motion
+from usrobot.motion import MotionStats, PlannedPath, Trajectory, move_to, plan_path, run_motion
 from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.outcome import Outcome, reason_of
 from usrobot.progress import ProgressLine
 from usrobot.runtime import DeviceFactory, Devices, open_devices
 from usrobot.servo.telemetry import COLUMNS, INDEX
 from usrobot.spatial import SpatialCalibration
-from usrobot.validation import move_to
 
 log = logging.getLogger(__name__)
 

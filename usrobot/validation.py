@@ -1,23 +1,21 @@
 """After a campaign: the verification run (sec. V.B second experiment) and the straightness sweep (sec. V.C).
 
-Both move the arm through the safety guard (``Devices.robot``): ``move_to`` declares each transfer to it
-(``set_reference`` with ``path_from``), the sweep is ``usrobot.motion.run_motion`` (the loop ``usrobot sweep``
-drives too) on the V.C motion.
+Both move the arm through the safety guard (``Devices.robot``): ``usrobot.motion.move_to`` declares each
+transfer to it (``set_reference`` with ``path_from``), the sweep is ``usrobot.motion.run_motion`` (the loop
+``usrobot sweep`` drives too) on the V.C motion.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from usrobot import geometry as geo
 from usrobot.config import RunConfig
 from usrobot.interfaces import Frame, RobotFault, UsrobotError
-from usrobot.motion import MotionStats, Trajectory, run_motion
+from usrobot.motion import MotionStats, Trajectory, move_to, run_motion
 from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.outcome import Outcome, reason_of
 from usrobot.runtime import Devices
@@ -26,11 +24,6 @@ from usrobot.servo.telemetry import COLUMNS, INDEX, Telemetry
 from usrobot.spatial import SpatialCalibration
 from usrobot.vision.extract import extract_points
 
-#: ``move_to`` is there when the flange is this close to the target (m, deg)
-MOVE_TOLERANCE_M = 5e-5
-MOVE_TOLERANCE_DEG = 0.02
-#: ``move_to``'s proportional gain (1/s) on the position and orientation errors
-MOVE_GAIN_PER_S = 2.0
 #: the sweep stops seeing the string before this many frames: no line to fit
 MIN_SWEEP_FRAMES = 10
 
@@ -41,31 +34,6 @@ class TaskAborted(UsrobotError):
     def __init__(self, outcome: Outcome, message: str) -> None:
         self.outcome = outcome
         super().__init__(message)
-
-
-def move_to(dev: Devices, target_base_T_ee: np.ndarray, timeout_s: float = 30.0) -> None:
-    """Closed-loop Cartesian move of the flange to a pose, at frame rate, through the safety guard (which ramps
-    and saturates the twists and checks the envelope around the segment from here to the target)."""
-    robot, clock = dev.robot, dev.clock
-    period = dev.source.frame_period_s
-    t_end = clock.now() + timeout_s
-    declared = False
-    try:
-        while clock.now() < t_end:
-            T = robot.pose()
-            if not declared:  # the transfer's envelope: around the segment from here to the target
-                robot.set_reference(target_base_T_ee, path_from=T)
-                declared = True
-            dp = target_base_T_ee[:3, 3] - T[:3, 3]
-            dw = geo.theta_u(target_base_T_ee[:3, :3] @ T[:3, :3].T)
-            if np.linalg.norm(dp) < MOVE_TOLERANCE_M and np.linalg.norm(dw) < math.radians(MOVE_TOLERANCE_DEG):
-                return
-            robot.command(np.concatenate([dp, dw]) * MOVE_GAIN_PER_S, "base")  # saturated, ramped by the guard
-            clock.sleep(period)
-        raise RobotFault(f"move to the start pose did not finish within {timeout_s:g} s")
-    finally:
-        robot.stop()
-        robot.set_reference(target_base_T_ee)
 
 
 def run_verification(

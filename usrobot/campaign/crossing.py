@@ -38,9 +38,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from usrobot import geometry as geo
 from usrobot.config import CrossingCheckConfig, ServoConfig
-from usrobot.interfaces import FrameTimeout, ImageSourceError
+from usrobot.frames import FrameReader
+from usrobot.motion import MoveLaw, guarded_move
 from usrobot.servo.estimator import LineEstimator, points_to_base
 from usrobot.servo.result import ServoResult, average_pose
 from usrobot.spatial import SpatialCalibration
@@ -112,26 +112,6 @@ class _End:
     single: bool = False  #: the problem is one blob
 
 
-class _Frames:
-    """Frames of the check, lost frames counted as in the servo task (the arm is stopped at each)."""
-
-    def __init__(self, dev: Devices, max_lost: int) -> None:
-        self.dev, self.max_lost, self.lost = dev, max_lost, 0
-        self.timeout = max(2.5 * dev.source.frame_period_s, 0.05)
-
-    def grab(self) -> np.ndarray | None:
-        try:
-            frame = self.dev.source.grab(timeout_s=self.timeout)
-        except FrameTimeout as exc:
-            self.lost += 1
-            self.dev.robot.stop()
-            if self.lost > self.max_lost:
-                raise ImageSourceError(f"image lost for {self.lost} frames: {exc}") from exc
-            return None
-        self.lost = 0
-        return frame.image
-
-
 def _rates(directions_base: np.ndarray, base_R_probe: np.ndarray, calibration: SpatialCalibration) -> np.ndarray | None:
     """(2, 2): each section's image motion (px, (row, col)) per metre of probe motion along its normal, for wires
     of these base-frame directions, through the calibration's scales; None when a wire lies in the plane."""
@@ -199,7 +179,7 @@ class CrossingChecker:
         rate = float(np.linalg.norm(rates[1] - rates[0]))
         h = float(np.clip(cfg.separation_px / max(rate, 1e-9), cfg.min_step_m, cfg.max_step_m))
         m0 = np.asarray(res.held_pixel_rc, dtype=float)
-        frames = _Frames(dev, servo.max_lost_frames)
+        frames = FrameReader(dev, servo.max_lost_frames)
         record: dict[str, Any] = {"prediction": "measured chords" if learned is not None else "wire estimates"}
         while True:
             ends, problem, single = self._ends(dev, frames, T0, R_probe[:, 2], m0, rates, h)
@@ -222,7 +202,7 @@ class CrossingChecker:
     def _ends(
         self,
         dev: Devices,
-        frames: _Frames,
+        frames: FrameReader,
         T0: np.ndarray,
         normal: np.ndarray,
         m0: np.ndarray,
@@ -254,27 +234,14 @@ class CrossingChecker:
 
 
 def _step(
-    dev: Devices, frames: _Frames, T0: np.ndarray, target: np.ndarray, tolerance_m: float = STEP_TOLERANCE_M
+    dev: Devices, frames: FrameReader, T0: np.ndarray, target: np.ndarray, tolerance_m: float = STEP_TOLERANCE_M
 ) -> bool:
-    """Translate the flange to ``target`` (base frame) with ``T0``'s orientation, one command per frame through
-    the guard; stopped on every way out. False when not there within ``STEP_TIMEOUT_S``."""
-    robot, clock = dev.robot, dev.clock
-    gain = STEP_GAIN_PER_PERIOD / dev.source.frame_period_s
-    t_end = clock.now() + STEP_TIMEOUT_S
-    try:
-        while True:
-            if frames.grab() is None:
-                continue
-            T = robot.pose()
-            err = target - T[:3, 3]
-            if float(np.linalg.norm(err)) < tolerance_m:
-                return True
-            if clock.now() > t_end:
-                return False
-            rot = geo.theta_u(T0[:3, :3] @ T[:3, :3].T)
-            robot.command(np.concatenate([err, rot]) * gain, "base")
-    finally:
-        robot.stop()
+    """Translate the flange to ``target`` (base frame) with ``T0``'s orientation (``guarded_move``, one command
+    per frame, within the campaign's envelope). False when not there within ``STEP_TIMEOUT_S``."""
+    law = MoveLaw(STEP_GAIN_PER_PERIOD / dev.source.frame_period_s, tolerance_m, None, STEP_TIMEOUT_S)
+    goal = T0.copy()
+    goal[:3, 3] = target
+    return guarded_move(dev, goal, law, frames, transfer=False)
 
 
 def _window(shape: tuple[int, ...], m0: np.ndarray, predicted: np.ndarray) -> tuple[int, int, int, int]:
@@ -287,16 +254,17 @@ def _window(shape: tuple[int, ...], m0: np.ndarray, predicted: np.ndarray) -> tu
     return r0, r1, c0, c1
 
 
-def _measure(dev: Devices, frames: _Frames, vision: VisionParams, m0: np.ndarray, predicted: np.ndarray) -> _End:
+def _measure(dev: Devices, frames: FrameReader, vision: VisionParams, m0: np.ndarray, predicted: np.ndarray) -> _End:
     """Still frames at one end: the two sections (no tracking history) near the held pixel, labelled by the
     nearer prediction."""
     for _ in range(SETTLE_FRAMES):
         frames.grab()
     pts, poses = [], []
     while len(poses) < MEASURE_FRAMES:
-        image = frames.grab()
-        if image is None:
+        frame = frames.grab()
+        if frame is None:
             continue
+        image = frame.image
         poses.append(dev.robot.pose())
         r0, r1, c0, c1 = _window(image.shape, m0, predicted)
         res = extract_points(np.ascontiguousarray(image[r0:r1, c0:c1]), None, vision)

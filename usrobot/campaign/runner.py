@@ -39,8 +39,10 @@ from usrobot.campaign.state import (
 )
 from usrobot.config import RunConfig, ServoConfig, parse_config, read_yaml
 from usrobot.formats.export import export_calibration, probe_record
+from usrobot.frames import FrameReader
 from usrobot.interfaces import ConfigError, Interrupted
 from usrobot.journal import Journal, JournalError
+from usrobot.motion import move_to
 from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.outcome import Outcome, reason_of
 from usrobot.runtime import DeviceFactory, Devices, open_devices
@@ -48,7 +50,6 @@ from usrobot.servo.estimator import LineEstimator
 from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask, make_estimators
 from usrobot.servo.telemetry import Telemetry
-from usrobot.validation import move_to
 from usrobot.vision.extract import PointsResult, extract_points
 
 log = logging.getLogger(__name__)
@@ -252,12 +253,9 @@ class CampaignRun:
 
     def _start_frames(self, dev: Devices, where: str) -> list[PointsResult] | None:
         """``START_FRAMES`` frames read without history; None (the campaign stopped) on a stop cause."""
+        frames = FrameReader(dev)
         try:
-            return [
-                extract_points(dev.source.grab(timeout_s=max(2.5 * dev.source.frame_period_s, 0.05)).image, None,
-                               self.cfg.vision)
-                for _ in range(START_FRAMES)
-            ]  # fmt: skip
+            return [extract_points(frames.read().image, None, self.cfg.vision) for _ in range(START_FRAMES)]
         except (Exception, KeyboardInterrupt) as exc:
             dev.robot.stop()
             self.outcome, self.message = reason_of(exc)

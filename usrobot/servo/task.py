@@ -19,7 +19,8 @@ import numpy as np
 
 from usrobot import geometry as geo
 from usrobot.config import SafetyConfig, ServoConfig
-from usrobot.interfaces import Frame, FrameTimeout, ImageSourceError, UsrobotError
+from usrobot.frames import FrameReader
+from usrobot.interfaces import Frame, UsrobotError
 from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.outcome import Outcome, reason_of
 from usrobot.servo.control import ServoOutput, make_schedule
@@ -42,10 +43,6 @@ log = logging.getLogger(__name__)
 #: The wire estimators learn only from frames whose sections are at least this far apart (px): closer, which
 #: section is which is uncertain.
 ESTIMATE_MIN_SEP_PX = 8.0
-#: A grab waits this many frame periods for its frame (at least ``MIN_GRAB_TIMEOUT_S``) before the frame counts
-#: as lost.
-GRAB_TIMEOUT_PERIODS = 2.5
-MIN_GRAB_TIMEOUT_S = 0.05
 #: One section found where the two were within this many rank-3 thresholds last frame: they joined (P1 = P2).
 JOINED_THRESHOLDS = 2.0
 
@@ -119,7 +116,6 @@ class LoopState:
     """What the task carries from frame to frame."""
 
     t_start: float
-    lost: int = 0  #: frames in a row without an image or without both sections
     #: the extractor's history: the last result that held both sections, in the task's labels (kept through
     #: lost and joined frames). Only with it is one blob two fused sections (the extractor decides that)
     history: PointsResult | None = None
@@ -161,6 +157,7 @@ class ServoTask:
         telemetry: Telemetry | None = None,
         observer: Observer = NULL_OBSERVER,
     ) -> None:
+        self.devices = devices
         self.robot, self.source = devices.robot, devices.source
         self.clock = devices.clock
         self.truth = devices.context.truth
@@ -188,6 +185,8 @@ class ServoTask:
     def _new_run_state(self) -> None:
         self.stats = IterationStats(self.period)
         self._dropped0 = self.source.dropped_frames  # the source counts over its life; a task reports its own
+        #: its ``lost``: frames in a row without an image or without both sections
+        self.frames = FrameReader(self.devices, self.cfg.max_lost_frames, reset_on_frame=False)
         c = self.cfg.convergence
         self.hold = ConvergenceHold(
             c.tolerance_px, c.theta_u_tolerance_deg, c.hold_frames, self.setup.hold_frames, c.frame_tolerance_px
@@ -290,14 +289,7 @@ class ServoTask:
             st.outcome, st.message = Outcome.TIMEOUT, f"not converged within {cfg.timeout_s:g} s"
             return None
         self.robot.check_enabled()
-        try:
-            return self.source.grab(timeout_s=max(GRAB_TIMEOUT_PERIODS * self.period, MIN_GRAB_TIMEOUT_S))
-        except FrameTimeout as exc:
-            st.lost += 1
-            self.robot.stop()
-            if st.lost > cfg.max_lost_frames:
-                raise ImageSourceError(f"image lost for {st.lost} frames: {exc}") from exc
-            return None
+        return self.frames.grab()
 
     def measure(self, st: LoopState, res: PointsResult, goal: Goal) -> Measurement | None:
         """Features and pose of a frame: section labels (identity), the wire estimators, the errors. None when
@@ -318,7 +310,7 @@ class ServoTask:
             pts_px, state = np.tile(np.nanmean(pts_px, axis=0), (2, 1)), "joined"
         elif res.n_found < 2:
             return self._lost(st, res)
-        st.lost = 0
+        self.frames.lost = 0
         base_T_ee = self.robot.pose()
         base_T_probe = base_T_ee @ self.ee_T_probe
         swaps = self.identity.swaps
@@ -367,17 +359,18 @@ class ServoTask:
         """A frame without both sections: the arm stopped, the frame counted; ``FeaturesLost`` after
         ``max_lost_frames`` of them in a row (``single``: one blob, the sections never seen apart)."""
         self.identity.reset()
-        st.lost += 1
+        self.frames.lost += 1
+        lost = self.frames.lost
         self.robot.stop()
-        if st.lost > self.cfg.max_lost_frames:
+        if lost > self.cfg.max_lost_frames:
             if single:
                 r, c = np.nanmean(np.asarray(res.points_px, dtype=float), axis=0).tolist()
                 raise FeaturesLost(
                     f"only one wire section is visible (row {r:.0f}, col {c:.0f}) and the two were never seen "
-                    f"apart in {st.lost} frames: not servoing on it; move the probe so that both wire sections "
+                    f"apart in {lost} frames: not servoing on it; move the probe so that both wire sections "
                     "are in the image"
                 )
-            raise FeaturesLost(f"wire sections lost for {st.lost} frames (found {res.n_found})")
+            raise FeaturesLost(f"wire sections lost for {lost} frames (found {res.n_found})")
         return None
 
     def command(self, m: Measurement, goal: Goal, row: np.ndarray) -> tuple[ServoOutput, np.ndarray]:
