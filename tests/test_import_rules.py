@@ -7,6 +7,11 @@
 The simulator is a plug-in like the drivers (entry points), so nothing needs these imports. Every form counts:
 ``import``, ``from ... import`` (relative ones resolved), and ``importlib.import_module`` / ``__import__`` of a
 literal name, at module level or inside a function.
+
+Size rules, so that the code stays readable piece by piece: no function of ``usrobot/`` over ``MAX_FUNCTION_LINES``
+lines, no class over ``MAX_CLASS_LINES`` (the device drivers, ``drivers/``, are not held to them); ruff's
+complexity (C901) and argument-count (PLR0913) limits stay on as configured. Every frame is grabbed through
+``usrobot.frames.FrameReader`` (one grab-timeout rule).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import sys
 from collections.abc import Iterator
 from functools import cache
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 from conftest import parsed_source
@@ -149,3 +155,84 @@ def test_a_file_with_a_forbidden_import_is_reported(tmp_path: Path, monkeypatch:
     monkeypatch.setattr(sys.modules[__name__], "REPO", fake_repo)
     found = violations([bad], SIM)
     assert found == ["usrobot/runtime.py:7: usrobot.sim.world", "usrobot/runtime.py:7: usrobot.sim.world.World"]
+
+
+# -- sizes -------------------------------------------------------------------------------------------------
+MAX_FUNCTION_LINES = 80
+MAX_CLASS_LINES = 400
+#: Functions over the limit in files that another branch of the same change splits (remove each when it is done:
+#: the test below fails once one is within the limit, so the list cannot go stale).
+LONG_FUNCTIONS_PENDING = {"usrobot/calibration/solver.py:solve_point_phantom", "usrobot/cli.py:build_parser"}
+
+
+class Sized(NamedTuple):
+    where: str  #: ``file:name``
+    lines: int
+
+
+def _walk(node: ast.AST, kinds: tuple[type, ...], prefix: str) -> Iterator[tuple[str, int]]:
+    """``(qualified name, lines)`` of the definitions of ``kinds`` under ``node``, decorators included."""
+    for child in ast.iter_child_nodes(node):
+        name = prefix
+        if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+            name = f"{prefix}{child.name}"
+            if isinstance(child, kinds):
+                first = min([child.lineno, *(d.lineno for d in child.decorator_list)])
+                yield name, (child.end_lineno or child.lineno) - first + 1
+            name += "."
+        yield from _walk(child, kinds, name)
+
+
+def sizes(files: list[Path], kinds: tuple[type, ...]) -> list[Sized]:
+    """Every function (or class) of ``files`` as ``file:qualified name`` with its length in lines (decorators
+    and docstring included)."""
+    out = []
+    for path in files:
+        rel = path.relative_to(REPO) if path.is_relative_to(REPO) else path
+        out.extend(Sized(f"{rel}:{name}", n) for name, n in _walk(parsed_source(path), kinds, ""))
+    return out
+
+
+def _product_files() -> list[Path]:
+    return sorted((REPO / "usrobot").rglob("*.py"))
+
+
+def test_no_function_is_longer_than_the_limit() -> None:
+    long = {s.where: s.lines for s in sizes(_product_files(), (ast.FunctionDef, ast.AsyncFunctionDef))
+            if s.lines > MAX_FUNCTION_LINES}  # fmt: skip
+    assert {k: v for k, v in long.items() if k not in LONG_FUNCTIONS_PENDING} == {}
+    assert sorted(LONG_FUNCTIONS_PENDING - set(long)) == [], "within the limit now: remove from LONG_FUNCTIONS_PENDING"
+
+
+def test_no_class_is_longer_than_the_limit() -> None:
+    assert [s for s in sizes(_product_files(), (ast.ClassDef,)) if s.lines > MAX_CLASS_LINES] == []
+
+
+def test_the_sizes_are_measured(tmp_path: Path) -> None:
+    """A function one line over the limit (methods and nested functions too) is seen, with its decorators."""
+    body = "".join(f"        x{k} = {k}\n" for k in range(MAX_FUNCTION_LINES - 2))
+    src = tmp_path / "m.py"
+    src.write_text(f"class C:\n    @staticmethod\n    def f():\n{body}\n\ndef g():\n    def h():\n{body}    return h\n")
+    found = {s.where.split(":")[1]: s.lines for s in sizes([src], (ast.FunctionDef,))}
+    assert found == {"C.f": MAX_FUNCTION_LINES, "g": MAX_FUNCTION_LINES + 1, "g.h": MAX_FUNCTION_LINES - 1}
+    assert [s.lines for s in sizes([src], (ast.ClassDef,))] == [MAX_FUNCTION_LINES + 1]
+
+
+def test_ruff_keeps_the_complexity_and_argument_limits() -> None:
+    tomllib = pytest.importorskip("tomllib")
+    lint = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["ruff"]["lint"]
+    assert {"C901", "PLR0913"} <= set(lint["select"]) and not {"C901", "PLR0913"} & set(lint.get("ignore", []))
+    assert lint["mccabe"]["max-complexity"] == 15 and lint["pylint"]["max-args"] == 8
+
+
+def test_frames_are_grabbed_through_the_frame_reader() -> None:
+    """No grab spells out its own timeout: the rule is ``usrobot.frames.grab_timeout_s``, read in one place."""
+    spelled = []
+    for path in _product_files():
+        if path == REPO / "usrobot" / "frames.py":
+            continue
+        for node in ast.walk(parsed_source(path)):
+            if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "grab"
+                    and any(k.arg == "timeout_s" for k in node.keywords)):  # fmt: skip
+                spelled.append(f"{path.relative_to(REPO)}:{node.lineno}")
+    assert spelled == []

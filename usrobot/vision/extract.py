@@ -250,6 +250,144 @@ def _unpack_previous(
     return _Previous(pts, predicted, vel, aspect, valid, both, templates, state, isinstance(previous, PointsResult))
 
 
+def _empty(prev: _Previous | None, info: dict, method: str, note: str) -> PointsResult:
+    diag = Diagnostics(**info, note=note)
+    if prev is None:
+        return PointsResult(_NAN2.copy(), 0, False, method, diag, _ZERO2.copy())
+    return PointsResult(
+        _NAN2.copy(), 0, False, method, diag, _ZERO2.copy(), prev.learnt_aspect, prev.templates,
+        prev.tracking.direction, prev.tracking.track,
+    )
+
+def _peak(blob: _Blob, region: _Region) -> float:
+    """Highest gray level on the blob's pixels."""
+    r0, r1, c0, c1 = blob.box
+    mask = (region.labels[r0:r1, c0:c1] == blob.label).view(np.uint8)
+    return float(cv2.minMaxLoc(region.image[r0:r1, c0:c1], mask)[1])
+
+def _without(region: _Region, box: tuple[int, int, int, int], other: _Blob) -> np.ndarray:
+    """The gray window ``box`` with the other section's pixels (and a ring of MARGIN_PX) blacked out."""
+    r0, r1, c0, c1 = box
+    gray = region.image[r0:r1, c0:c1]
+    o = other.box
+    if o[0] >= r1 + shape.MARGIN_PX or o[1] + shape.MARGIN_PX <= r0 or o[2] >= c1 + shape.MARGIN_PX or (
+        o[3] + shape.MARGIN_PX <= c0
+    ):
+        return gray  # the other section is not near this window
+    mask = (region.labels[r0:r1, c0:c1] == other.label).view(np.uint8)
+    k = 2 * shape.MARGIN_PX + 1
+    mask = cv2.dilate(mask, np.ones((k, k), np.uint8))
+    return np.where(mask > 0, np.uint8(0), gray)
+
+def _covers(blob: _Blob, region: _Region, pts: np.ndarray) -> bool:
+    """Both predicted points fall on this blob's pixels: the sections are (still) fused."""
+    h, w = region.labels.shape
+    for row, col in pts:
+        r, c = round(row) - region.origin[0], round(col) - region.origin[1]
+        if not (0 <= r < h and 0 <= c < w) or region.labels[r, c] != blob.label:
+            return False
+    return True
+
+def _both_at(mid: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Both points at ``mid`` (given in aspect-scaled coordinates)."""
+    return np.array([mid, mid]) / scale
+
+def _initial_labels(xy: np.ndarray, prev: _Previous | None, scale: np.ndarray) -> np.ndarray | None:
+    """Deterministic k-means seed: nearest predicted point, else the sign along the blob's major axis."""
+    if xy.shape[0] < 2:
+        return None
+    if prev is not None and prev.both:
+        s0, s1 = (prev.predicted * scale).astype(np.float32)
+        lab = ((xy - 0.5 * (s0 + s1)) @ (s1 - s0) > 0.0).astype(np.int32)  # nearer s1 than s0
+        if 0 < lab.sum() < lab.size:
+            return lab.reshape(-1, 1)
+    centered = xy - xy.mean(axis=0)
+    _, vecs = np.linalg.eigh(centered.T @ centered)
+    axis = vecs[:, -1] if (vecs[1, -1], vecs[0, -1]) > (0.0, 0.0) else -vecs[:, -1]  # toward +col, then +row
+    lab = (centered @ axis > 0).astype(np.int32)
+    if not 0 < lab.sum() < lab.size:
+        lab = (np.arange(lab.size) >= lab.size // 2).astype(np.int32)
+    return lab.reshape(-1, 1)
+
+def _order(
+    pts: np.ndarray, n_found: int, prev: _Previous | None, keep_order: bool
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Order the points so P1 stays wire 1 (nearest its predicted position); the new velocity; swapped?
+
+    For two points only the sign of (P2 - P1) . (predicted P2 - predicted P1) matters, so a constant
+    velocity (or the caller's) prediction carries the identity through a crossing where both coincide.
+    ``keep_order``: the points come labelled already (the template fit takes the side from the prediction).
+    """
+    vel = _ZERO2.copy()
+    if n_found == 1:
+        out = _NAN2.copy()
+        k = 0
+        if prev is not None:
+            d = np.hypot(*(prev.predicted - pts[0]).T)
+            k = int(np.nanargmin(d)) if np.isfinite(d).any() else 0
+        out[k] = pts[0]
+        if prev is not None and prev.valid[k]:
+            vel[k] = _VELOCITY_EMA * (out[k] - prev.points[k]) + (1 - _VELOCITY_EMA) * prev.velocity[k]
+        return out, vel, False
+    a, b = pts
+    if keep_order:
+        swap = False
+    elif prev is not None and prev.both:
+        swap = float(np.dot(b - a, prev.tracking.sep_predicted)) < 0.0
+    elif prev is not None:
+        k = int(np.flatnonzero(prev.valid)[0])
+        b_closer = np.hypot(*(b - prev.points[k])) < np.hypot(*(a - prev.points[k]))
+        swap = b_closer if k == 0 else not b_closer
+    else:
+        swap = (b[1], b[0]) < (a[1], a[0])  # no history: P1 is the left-most (then upper) section
+    out = np.array([b, a]) if swap else np.array([a, b])
+    if prev is not None and prev.both:
+        s_old = math.hypot(*(prev.points[1] - prev.points[0]).tolist())
+        s_new = math.hypot(*(out[1] - out[0]).tolist())
+        if s_old < _DEGENERATE_SEP_PX and s_new < _DEGENERATE_SEP_PX:
+            vel = prev.velocity.copy()  # both frames fully overlapped: keep the motion memory
+        else:
+            vel = _VELOCITY_EMA * (out - prev.points) + (1 - _VELOCITY_EMA) * prev.velocity
+    return out, vel, swap
+
+
+def _fit_templates(
+    blob: _Blob, region: _Region, prev: _Previous, info: dict, direction_sigma_px: float
+) -> np.ndarray | None:
+    """Fit the two learnt templates to the fused blob (``fused_direction_sigma_px``: the prior's spread of the
+    separation's direction); None when the fit does not hold."""
+    t1, t2 = prev.templates
+    assert t1 is not None and t2 is not None
+    pred_s = prev.tracking.sep_predicted
+    e, sigma = fit_direction(prev.tracking, direction_sigma_px)
+    along = float(e @ pred_s)
+    sign = 1.0 if along >= 0.0 else -1.0
+    h, w = region.labels.shape
+    o_r, o_c = region.origin
+    m = shape.MARGIN_PX
+    box = [blob.box[0] - m, blob.box[1] + m, blob.box[2] - m, blob.box[3] + m]
+    mid = prev.predicted.mean(axis=0)
+    for t, point in ((t1, mid - 0.5 * along * e), (t2, mid + 0.5 * along * e)):
+        # the templates where they are expected: their echoes and wings are in the window too
+        wr0, wr1, wc0, wc1 = shape.window(point, t.shape)
+        box = [min(box[0], wr0 - o_r), max(box[1], wr1 - o_r), min(box[2], wc0 - o_c), max(box[3], wc1 - o_c)]
+    r0, r1, c0, c1 = max(box[0], 0), min(box[1], h), max(box[2], 0), min(box[3], w)
+    obs = shape.soft_weights(region.image[r0:r1, c0:c1], 0.5 * (t1.level + t2.level), 0.5 * (t1.ramp + t2.ramp))
+    total = float(obs.sum())
+    if total <= 0.0:
+        return None
+    rows = float(obs.sum(axis=1) @ np.arange(r0, r1)) / total + o_r
+    cols = float(obs.sum(axis=0) @ np.arange(c0, c1)) / total + o_c
+    mid = np.array([rows, cols]) - 0.5 * (t1.mass_offset + t2.mass_offset)
+    # start |s| at least _RHO_START_PX: from ~0 the fit can stay on the kink of max(T1, T2) at s = 0
+    setup = FitSetup((t1, t2), mid, max(abs(along), _RHO_START_PX), sign, e, sigma, _RHO_PRIOR_SIGMA_PX, abs(along))
+    fit = shape.fit_pair(obs, (r0 + o_r, c0 + o_c), setup)
+    info.update(areas_px=(total,), solver="template", fit_rms=fit.rms, fit_iterations=fit.iterations)
+    if not np.isfinite(fit.points).all():
+        return None
+    return fit.points
+
+
 class PointExtractor:
     """Reusable extractor holding its work buffers, for the per-frame hot path of the servo loop."""
 
@@ -387,12 +525,12 @@ class PointExtractor:
             box, work = closed
             if cv2.countNonZero(work) > p.max_foreground_fraction * h * w:
                 why = "too many pixels above threshold (noise or saturation)"
-                return self._empty(prev, info, "rejected", why), False
+                return _empty(prev, info, "rejected", why), False
             blobs, n_blobs, n_big = self._components(work, labels, box, (r0, c0))
         info["n_blobs"] = n_blobs
         if not blobs:
             note = f"{n_big} blob(s) above max_area_px" if n_big else "no blob of min_area_px"
-            return self._empty(prev, info, "none", note), False
+            return _empty(prev, info, "none", note), False
         region = _Region(sub, labels, (r0, c0), (image.shape[0], image.shape[1]), level, centre_level)
         return self._interpret(blobs, n_blobs, region, prev, info)
 
@@ -428,16 +566,6 @@ class PointExtractor:
             blobs.append(_Blob(i, area, center, (y + b0, y + b0 + h, x + b2, x + b2 + w)))
         return blobs, n_blobs, n_big
 
-    @staticmethod
-    def _empty(prev: _Previous | None, info: dict, method: str, note: str) -> PointsResult:
-        diag = Diagnostics(**info, note=note)
-        if prev is None:
-            return PointsResult(_NAN2.copy(), 0, False, method, diag, _ZERO2.copy())
-        return PointsResult(
-            _NAN2.copy(), 0, False, method, diag, _ZERO2.copy(), prev.learnt_aspect, prev.templates,
-            prev.tracking.direction, prev.tracking.track,
-        )
-
     def _interpret(
         self, blobs: list[_Blob], n_blobs: int, region: _Region, prev: _Previous | None, info: dict
     ) -> tuple[PointsResult, bool]:
@@ -446,7 +574,7 @@ class PointExtractor:
         p = self.params
         largest = blobs[0]
         tracked = prev is not None and prev.both  # two sections seen and followed up to the last frame
-        fused_by_prev = tracked and self._covers(largest, region, prev.predicted)
+        fused_by_prev = tracked and _covers(largest, region, prev.predicted)
         learnt = prev.learnt_aspect if prev is not None else math.nan
         keep_order = False
         note = ""
@@ -473,7 +601,7 @@ class PointExtractor:
         if cut_edge:
             note = "edge: a kept blob touches the ROI edge" + (f"; {note}" if note else "")
         diag = Diagnostics(**info, dropped=dropped, note=note)
-        out, vel, swap = self._order(pts, n_found, prev, keep_order)
+        out, vel, swap = _order(pts, n_found, prev, keep_order)
         templates = prev.templates if prev is not None else (None, None)
         state = prev.tracking if prev is not None else None
         direction = state.direction if state is not None else None
@@ -491,26 +619,19 @@ class PointExtractor:
         """Points of two fused sections, the method used, and whether they are already labelled."""
         p = self.params
         if p.fused_model == "template" and prev.templates[0] is not None and prev.templates[1] is not None:
-            pts = self._fit_templates(blob, region, prev, info)
+            pts = _fit_templates(blob, region, prev, info, p.fused_direction_sigma_px)
             if pts is not None:
                 return pts, "template", True
         aspect = p.section_aspect if p.section_aspect != "auto" else (learnt if math.isfinite(learnt) else 1.0)
         method = p.fused_model if p.fused_model != "template" else "kmeans_dc"
         return self._split_fused(blob, region, prev, aspect, info, method), method, False
 
-    @staticmethod
-    def _peak(blob: _Blob, region: _Region) -> float:
-        """Highest gray level on the blob's pixels."""
-        r0, r1, c0, c1 = blob.box
-        mask = (region.labels[r0:r1, c0:c1] == blob.label).view(np.uint8)
-        return float(cv2.minMaxLoc(region.image[r0:r1, c0:c1], mask)[1])
-
     def _learn(self, ordered: list[_Blob], points: np.ndarray, region: _Region, old: _Templates) -> _Templates:
         """Update each wire's template from a separated frame (sections wholly in view, apart)."""
         out = list(old)
         h, w = region.labels.shape
         o_r, o_c = region.origin
-        peak = 0.5 * (self._peak(ordered[0], region) + self._peak(ordered[1], region))
+        peak = 0.5 * (_peak(ordered[0], region) + _peak(ordered[1], region))
         ramp = self.params.subpixel_edge * max(peak - region.level, 1.0)
         for i, blob in enumerate(ordered):
             r0, r1, c0, c1 = blob.box
@@ -527,68 +648,9 @@ class PointExtractor:
             inside = wr0 >= 0 and wc0 >= 0 and wr1 <= h and wc1 <= w
             if inside and _gap(blob.box, ordered[1 - i].box) > _LEARN_GAP_PX and not region.touches_cut_edge(blob):
                 ref = shape.reference(old[1 - i] if prior is None else prior, region.level, ramp)
-                gray = self._without(region, (wr0, wr1, wc0, wc1), ordered[1 - i])
+                gray = _without(region, (wr0, wr1, wc0, wc1), ordered[1 - i])
                 out[i] = shape.learn(prior, gray, (win[0], win[2]), points[i], ref)
         return out[0], out[1]
-
-    @staticmethod
-    def _without(region: _Region, box: tuple[int, int, int, int], other: _Blob) -> np.ndarray:
-        """The gray window ``box`` with the other section's pixels (and a ring of MARGIN_PX) blacked out."""
-        r0, r1, c0, c1 = box
-        gray = region.image[r0:r1, c0:c1]
-        o = other.box
-        if o[0] >= r1 + shape.MARGIN_PX or o[1] + shape.MARGIN_PX <= r0 or o[2] >= c1 + shape.MARGIN_PX or (
-            o[3] + shape.MARGIN_PX <= c0
-        ):
-            return gray  # the other section is not near this window
-        mask = (region.labels[r0:r1, c0:c1] == other.label).view(np.uint8)
-        k = 2 * shape.MARGIN_PX + 1
-        mask = cv2.dilate(mask, np.ones((k, k), np.uint8))
-        return np.where(mask > 0, np.uint8(0), gray)
-
-    def _fit_templates(self, blob: _Blob, region: _Region, prev: _Previous, info: dict) -> np.ndarray | None:
-        """Fit the two learnt templates to the fused blob; None when the fit does not hold."""
-        p = self.params
-        t1, t2 = prev.templates
-        assert t1 is not None and t2 is not None
-        pred_s = prev.tracking.sep_predicted
-        e, sigma = fit_direction(prev.tracking, p.fused_direction_sigma_px)
-        along = float(e @ pred_s)
-        sign = 1.0 if along >= 0.0 else -1.0
-        h, w = region.labels.shape
-        o_r, o_c = region.origin
-        m = shape.MARGIN_PX
-        box = [blob.box[0] - m, blob.box[1] + m, blob.box[2] - m, blob.box[3] + m]
-        mid = prev.predicted.mean(axis=0)
-        for t, point in ((t1, mid - 0.5 * along * e), (t2, mid + 0.5 * along * e)):
-            # the templates where they are expected: their echoes and wings are in the window too
-            wr0, wr1, wc0, wc1 = shape.window(point, t.shape)
-            box = [min(box[0], wr0 - o_r), max(box[1], wr1 - o_r), min(box[2], wc0 - o_c), max(box[3], wc1 - o_c)]
-        r0, r1, c0, c1 = max(box[0], 0), min(box[1], h), max(box[2], 0), min(box[3], w)
-        obs = shape.soft_weights(region.image[r0:r1, c0:c1], 0.5 * (t1.level + t2.level), 0.5 * (t1.ramp + t2.ramp))
-        total = float(obs.sum())
-        if total <= 0.0:
-            return None
-        rows = float(obs.sum(axis=1) @ np.arange(r0, r1)) / total + o_r
-        cols = float(obs.sum(axis=0) @ np.arange(c0, c1)) / total + o_c
-        mid = np.array([rows, cols]) - 0.5 * (t1.mass_offset + t2.mass_offset)
-        # start |s| at least _RHO_START_PX: from ~0 the fit can stay on the kink of max(T1, T2) at s = 0
-        setup = FitSetup((t1, t2), mid, max(abs(along), _RHO_START_PX), sign, e, sigma, _RHO_PRIOR_SIGMA_PX, abs(along))
-        fit = shape.fit_pair(obs, (r0 + o_r, c0 + o_c), setup)
-        info.update(areas_px=(total,), solver="template", fit_rms=fit.rms, fit_iterations=fit.iterations)
-        if not np.isfinite(fit.points).all():
-            return None
-        return fit.points
-
-    @staticmethod
-    def _covers(blob: _Blob, region: _Region, pts: np.ndarray) -> bool:
-        """Both predicted points fall on this blob's pixels: the sections are (still) fused."""
-        h, w = region.labels.shape
-        for row, col in pts:
-            r, c = round(row) - region.origin[0], round(col) - region.origin[1]
-            if not (0 <= r < h and 0 <= c < w) or region.labels[r, c] != blob.label:
-                return False
-        return True
 
     def _near_both(self, blob: _Blob, region: _Region, prev: _Previous) -> bool:
         """Both predicted points lie within ``max_jump_px`` of the blob's box (fusion, not a lost section)."""
@@ -694,10 +756,10 @@ class PointExtractor:
         mid = moment / total
         info["aspect"] = aspect
         samples = xy[on].astype(np.float32)
-        init = self._initial_labels(samples, prev, scale) if method != "centroid" else None
+        init = _initial_labels(samples, prev, scale) if method != "centroid" else None
         if init is None:
             info.update(areas_px=(total,), solver="centroid")
-            return self._both_at(mid, scale)
+            return _both_at(mid, scale)
         _, _, centers = cv2.kmeans(samples, 2, init, self._criteria, 1, cv2.KMEANS_USE_INITIAL_LABELS)
         sep = centers[1].astype(np.float64) - centers[0]
         norm = float(np.hypot(*sep))
@@ -707,7 +769,7 @@ class PointExtractor:
         halves = (total - pos, pos)
         if min(halves) == 0.0 or norm == 0.0:
             info.update(areas_px=halves, d_c_px=0.0, solver="degenerate")
-            return self._both_at(mid, scale)
+            return _both_at(mid, scale)
         moment_pos = w_pos @ xy
         m_neg = (moment - moment_pos) / halves[0]
         m_pos = moment_pos / halves[1]
@@ -720,71 +782,6 @@ class PointExtractor:
         pts = np.array([mid - d_c * u, mid + d_c * u]) / scale
         info.update(areas_px=halves, r_px=r, d_c_px=d_c, d_m_px=d_m, solver=solver)
         return pts
-
-    @staticmethod
-    def _both_at(mid: np.ndarray, scale: np.ndarray) -> np.ndarray:
-        """Both points at ``mid`` (given in aspect-scaled coordinates)."""
-        return np.array([mid, mid]) / scale
-
-    @staticmethod
-    def _initial_labels(xy: np.ndarray, prev: _Previous | None, scale: np.ndarray) -> np.ndarray | None:
-        """Deterministic k-means seed: nearest predicted point, else the sign along the blob's major axis."""
-        if xy.shape[0] < 2:
-            return None
-        if prev is not None and prev.both:
-            s0, s1 = (prev.predicted * scale).astype(np.float32)
-            lab = ((xy - 0.5 * (s0 + s1)) @ (s1 - s0) > 0.0).astype(np.int32)  # nearer s1 than s0
-            if 0 < lab.sum() < lab.size:
-                return lab.reshape(-1, 1)
-        centered = xy - xy.mean(axis=0)
-        _, vecs = np.linalg.eigh(centered.T @ centered)
-        axis = vecs[:, -1] if (vecs[1, -1], vecs[0, -1]) > (0.0, 0.0) else -vecs[:, -1]  # toward +col, then +row
-        lab = (centered @ axis > 0).astype(np.int32)
-        if not 0 < lab.sum() < lab.size:
-            lab = (np.arange(lab.size) >= lab.size // 2).astype(np.int32)
-        return lab.reshape(-1, 1)
-
-    @staticmethod
-    def _order(
-        pts: np.ndarray, n_found: int, prev: _Previous | None, keep_order: bool
-    ) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Order the points so P1 stays wire 1 (nearest its predicted position); the new velocity; swapped?
-
-        For two points only the sign of (P2 - P1) . (predicted P2 - predicted P1) matters, so a constant
-        velocity (or the caller's) prediction carries the identity through a crossing where both coincide.
-        ``keep_order``: the points come labelled already (the template fit takes the side from the prediction).
-        """
-        vel = _ZERO2.copy()
-        if n_found == 1:
-            out = _NAN2.copy()
-            k = 0
-            if prev is not None:
-                d = np.hypot(*(prev.predicted - pts[0]).T)
-                k = int(np.nanargmin(d)) if np.isfinite(d).any() else 0
-            out[k] = pts[0]
-            if prev is not None and prev.valid[k]:
-                vel[k] = _VELOCITY_EMA * (out[k] - prev.points[k]) + (1 - _VELOCITY_EMA) * prev.velocity[k]
-            return out, vel, False
-        a, b = pts
-        if keep_order:
-            swap = False
-        elif prev is not None and prev.both:
-            swap = float(np.dot(b - a, prev.tracking.sep_predicted)) < 0.0
-        elif prev is not None:
-            k = int(np.flatnonzero(prev.valid)[0])
-            b_closer = np.hypot(*(b - prev.points[k])) < np.hypot(*(a - prev.points[k]))
-            swap = b_closer if k == 0 else not b_closer
-        else:
-            swap = (b[1], b[0]) < (a[1], a[0])  # no history: P1 is the left-most (then upper) section
-        out = np.array([b, a]) if swap else np.array([a, b])
-        if prev is not None and prev.both:
-            s_old = math.hypot(*(prev.points[1] - prev.points[0]).tolist())
-            s_new = math.hypot(*(out[1] - out[0]).tolist())
-            if s_old < _DEGENERATE_SEP_PX and s_new < _DEGENERATE_SEP_PX:
-                vel = prev.velocity.copy()  # both frames fully overlapped: keep the motion memory
-            else:
-                vel = _VELOCITY_EMA * (out - prev.points) + (1 - _VELOCITY_EMA) * prev.velocity
-        return out, vel, swap
 
 
 _local = threading.local()
