@@ -29,7 +29,7 @@ from usrobot.servo.result import ConvergenceHold, IterationStats
 from usrobot.servo.task import FeaturesLost, LoopState, ServoTask
 from usrobot.servo.telemetry import COLUMNS, INDEX
 from usrobot.validation import TaskAborted
-from usrobot.vision.extract import extract_points
+from usrobot.vision.extract import SectionTracker, extract_points
 
 
 def _cfg(**edits: Any):
@@ -265,3 +265,16 @@ def test_observer_sees_every_iteration_after_its_command() -> None:
         assert features["u_probe"] is None
     ended = watcher.events[-1][1]
     assert ended["reason"] == res.reason == "timeout" and ended["iterations"] == res.iterations
+
+
+def test_the_task_leaves_its_tracker_at_rest_where_it_ends() -> None:
+    """A tracker given to a task (the campaign's, carried from pose to pose) is the one the task follows the
+    sections with; it ends with both sections known and no motion memory (the arm is stopped)."""
+    cfg = _cfg(**{"servo.timeout_s": 1.0})
+    tracker = SectionTracker(cfg.vision)
+    with open_devices(cfg) as dev:
+        task = ServoTask.from_config(cfg, dev, tracker=tracker)
+        assert task.tracker is tracker
+        res = task.run()
+    assert res.iterations > 0 and tracker.tracking
+    assert not np.any(tracker.state.velocity_px) and not np.any(tracker.state.track[1])

@@ -16,7 +16,14 @@ import pytest
 from conftest import REPO
 
 from usrobot.sim.render import Renderer, RenderParams
-from usrobot.vision import PointsResult, SectionPrediction, VisionParams, extract_points, separation_direction
+from usrobot.vision import (
+    SectionPrediction,
+    SectionTracker,
+    TrackState,
+    VisionParams,
+    extract_points,
+    separation_direction,
+)
 
 
 @pytest.fixture(scope="module")
@@ -179,7 +186,7 @@ def test_the_prediction_places_the_labels_and_never_replaces_the_history() -> No
     res = None
     for k, d in enumerate(np.arange(40.0, 3.0, -1.5)):  # seen apart, tracked into fusion
         res = extract_points(renderer.render(np.stack([mid - d / 2 * u, mid + d / 2 * u]), frame=k), res)
-    assert res.fused and all(t is not None for t in res.templates)
+    assert res.fused and all(t is not None for t in res.state.templates)
     truth = np.stack([mid - 1.5 * u, mid + 1.5 * u])
     img = renderer.render(truth, frame=99)
     # the caller predicts the sections crossed within this frame (P2 - P1 reversed): the labels follow it
@@ -191,16 +198,42 @@ def test_the_prediction_places_the_labels_and_never_replaces_the_history() -> No
     assert alone.n_found == 1 and not alone.fused  # no history: one section, whatever the caller predicts
 
 
-def test_swapped_result_exchanges_points_and_tracking_state() -> None:
+def test_swapped_state_exchanges_points_and_tracking_state() -> None:
     renderer = Renderer(params=RenderParams(style="bmode", seed=8))
     res = None
     for k, d in enumerate(np.arange(40.0, 30.0, -1.0)):
         res = extract_points(renderer.render(np.array([[300.0, 380.0 - d / 2], [300.0, 380.0 + d / 2]]), frame=k), res)
-    assert all(t is not None and t.frames >= 5 for t in res.templates)
-    s = res.swapped()
-    assert np.array_equal(s.points_px, res.points_px[::-1]) and np.array_equal(s.track, -res.track)
-    assert s.templates[0] is res.templates[1] and s.swapped().templates == res.templates
-    assert np.array_equal(s.swapped().points_px, res.points_px) and isinstance(s, PointsResult)
+    state = res.state
+    assert all(t is not None and t.frames >= 5 for t in state.templates)
+    s = state.swapped()
+    assert np.array_equal(s.points_px, res.points_px[::-1]) and np.array_equal(s.track, -state.track)
+    assert s.templates[0] is state.templates[1] and s.swapped().templates == state.templates
+    assert np.array_equal(s.swapped().points_px, res.points_px) and isinstance(s, TrackState)
+
+
+def test_a_tracker_follows_the_sections_as_chained_results_do() -> None:
+    """``SectionTracker``: what its owner keeps is what the next frame starts from (the same points as chaining
+    the results by hand); relabelled, at rest and reset on request."""
+    renderer = Renderer(params=RenderParams(style="bmode", seed=8))
+    tracker, chained = SectionTracker(), None
+    assert not tracker.tracking
+    for k, d in enumerate(np.arange(40.0, 20.0, -1.0)):
+        img = renderer.render(np.array([[300.0, 380.0 - d / 2], [300.0, 380.0 + d / 2]]), frame=k)
+        res = tracker.extract(img)
+        tracker.keep(res)
+        chained = extract_points(img, chained)
+        assert np.array_equal(res.points_px, chained.points_px)
+    assert tracker.tracking and all(t is not None for t in tracker.state.templates)
+    assert np.any(tracker.state.velocity_px)
+    tracker.at_rest()
+    assert not np.any(tracker.state.velocity_px) and not np.any(tracker.state.track[1])
+    tracker.keep(res, swapped=True)
+    assert np.array_equal(tracker.state.points_px, res.points_px[::-1])
+    tracker.reset()
+    assert res.fused and not tracker.tracking  # tracked into fusion; after the reset, no history again:
+    assert np.array_equal(tracker.extract(img).points_px, extract_points(img).points_px, equal_nan=True)
+    with pytest.raises(AssertionError):
+        tracker.keep(extract_points(np.zeros_like(img)))  # nothing found: nothing to follow
 
 
 # ---------------------------------------------------------------- no false crossing (issue 13)

@@ -22,7 +22,7 @@ from usrobot.runtime import Devices
 from usrobot.servo.task import ServoTask, make_estimators
 from usrobot.servo.telemetry import COLUMNS, INDEX, Telemetry
 from usrobot.spatial import SpatialCalibration
-from usrobot.vision.extract import extract_points
+from usrobot.vision.extract import PointExtractor
 
 #: the sweep stops seeing the string before this many frames: no line to fit
 MIN_SWEEP_FRAMES = 10
@@ -172,9 +172,10 @@ def run_validation_sweep(
     row = np.full(len(COLUMNS), np.nan)  # the observer's row, reused (observers copy what they keep)
     head = [INDEX[c] for c in ("t_s", "frame", "n_found", "fused")]
     stats = MotionStats()
+    extract = PointExtractor(cfg.vision)
 
     def on_frame(frame: Frame, T: np.ndarray) -> None:
-        res = extract_points(frame.image, None, cfg.vision)
+        res = extract(frame.image)
         if res.n_found >= 1:
             px = np.asarray(res.points_px, dtype=float)[0]
             pixels.append(px)

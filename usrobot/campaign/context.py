@@ -24,7 +24,7 @@ from usrobot.observer import Observer
 from usrobot.outcome import Outcome, reason_of
 from usrobot.servo.estimator import LineEstimator
 from usrobot.servo.task import make_estimators
-from usrobot.vision.extract import PointsResult
+from usrobot.vision.extract import SectionTracker
 
 if TYPE_CHECKING:
     from usrobot.runtime import Devices
@@ -94,13 +94,13 @@ class CampaignContext:
     estimators: list[LineEstimator]
     model: ServoModel
     checker: CrossingChecker
+    #: the two sections where the last task or check left them (the next task's start)
+    tracker: SectionTracker
     wall0: float = field(default_factory=time.monotonic)
     dev: Devices | None = None
     journals: dict[str, Journal] = field(default_factory=dict)
     #: the campaign's reference flange pose (``start.json``): orientations and the envelope are around it
     start: np.ndarray | None = None
-    #: the extractor's history where the last task or check left the two sections (the next task's start)
-    tracked: PointsResult | None = None
     #: the sections at the start (row, col), for the messages
     start_px: np.ndarray | None = None
     check_time_s: float = 0.0
@@ -128,6 +128,7 @@ class CampaignContext:
             estimators=make_estimators(servo),
             model=ServoModel(cfg.probe.initial_calibration),
             checker=CrossingChecker(cfg.campaign.crossing_check, cfg.vision, cfg.probe.center_rc()),
+            tracker=SectionTracker(cfg.vision),
         )
 
     @property

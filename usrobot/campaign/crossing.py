@@ -44,7 +44,7 @@ from usrobot.motion import MoveLaw, guarded_move
 from usrobot.servo.estimator import LineEstimator, points_to_base
 from usrobot.servo.result import ServoResult, average_pose
 from usrobot.spatial import SpatialCalibration
-from usrobot.vision.extract import extract_points
+from usrobot.vision.extract import PointExtractor
 from usrobot.vision.params import VisionParams
 
 if TYPE_CHECKING:
@@ -136,6 +136,7 @@ class CrossingChecker:
 
     def __init__(self, cfg: CrossingCheckConfig, vision: VisionParams, center_rc: tuple[float, float]) -> None:
         self.cfg, self.vision = cfg, vision
+        self.extract = PointExtractor(vision)
         self.center = np.asarray(center_rc, dtype=float)
         #: per passed check: its two ends' (mean pose, (2, 2) section pixels P1, P2)
         self.measured: list[tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]] = []
@@ -215,7 +216,7 @@ class CrossingChecker:
         ends: list[_End] = []
         for sign in (1.0, -1.0):
             reached = _step(dev, frames, T0, T0[:3, 3] + sign * h * normal)
-            end = _measure(dev, frames, self.vision, m0, m0 + sign * h * rates)
+            end = _measure(dev, frames, self.extract, m0, m0 + sign * h * rates)
             if not reached and not end.problem:
                 end.problem = f"the step did not reach {sign * h * 1e3:+.2f} mm within {STEP_TIMEOUT_S:g} s"
             if end.problem:
@@ -254,7 +255,9 @@ def _window(shape: tuple[int, ...], m0: np.ndarray, predicted: np.ndarray) -> tu
     return r0, r1, c0, c1
 
 
-def _measure(dev: Devices, frames: FrameReader, vision: VisionParams, m0: np.ndarray, predicted: np.ndarray) -> _End:
+def _measure(
+    dev: Devices, frames: FrameReader, extract: PointExtractor, m0: np.ndarray, predicted: np.ndarray
+) -> _End:
     """Still frames at one end: the two sections (no tracking history) near the held pixel, labelled by the
     nearer prediction."""
     for _ in range(SETTLE_FRAMES):
@@ -267,7 +270,7 @@ def _measure(dev: Devices, frames: FrameReader, vision: VisionParams, m0: np.nda
         image = frame.image
         poses.append(dev.robot.pose())
         r0, r1, c0, c1 = _window(image.shape, m0, predicted)
-        res = extract_points(np.ascontiguousarray(image[r0:r1, c0:c1]), None, vision)
+        res = extract(np.ascontiguousarray(image[r0:r1, c0:c1]))
         if res.n_found < 2 or res.fused:
             seen = "no section" if res.n_found == 0 else "one blob"
             return _End(average_pose(poses), None, f"{seen}, not two separate sections: the image plane is not "

@@ -59,8 +59,7 @@ class PoseStage:
         if far is not None:
             attempt.res = _not_servoed(far)
         else:
-            attempt.res = self.servo(pose)
-            self.ctx.tracked = attempt.res.features
+            attempt.res = self.servo(pose)  # the tracker left where the task ends
             self.check(attempt)
         self.record(attempt)
 
@@ -124,7 +123,7 @@ class PoseStage:
                 telemetry=tel,
                 hold_frames=ctx.cfg.campaign.hold_frames,
                 observer=ctx.observer,
-                features=ctx.tracked,
+                tracker=ctx.tracker,
                 info={
                     "kind": "pose",
                     "pose_index": pose.index,
@@ -151,13 +150,13 @@ class PoseStage:
             outcome, msg = reason_of(exc)
             if outcome is Outcome.EXCEPTION:
                 log.debug("crossing check exception", exc_info=True)
-            ctx.tracked = None
+            ctx.tracker.reset()
             attempt.res = replace(res, reason=outcome, message=f"crossing check: {msg}", converged=False,
                                   config_key=getattr(exc, "config_key", None))  # fmt: skip
             return
         finally:
             ctx.check_time_s += dev.clock.now() - t0
-        ctx.tracked = res.features  # the check ends where the task left the sections (or on the crossing)
+        # the check ends where the task left the sections (or on the crossing): the tracker is still right
         attempt.check = check
         if not check.ok:
             attempt.res = replace(res, reason=Outcome.SAMPLE_REJECTED, message=check.message, converged=False)

@@ -14,7 +14,7 @@ import numpy as np
 from usrobot.campaign.context import CampaignContext, CampaignFailed, CampaignStop
 from usrobot.frames import FrameReader
 from usrobot.motion import move_to
-from usrobot.vision.extract import PointsResult, extract_points
+from usrobot.vision.extract import PointExtractor, PointsResult
 
 log = logging.getLogger(__name__)
 
@@ -30,10 +30,11 @@ def separate(found: list[PointsResult]) -> list[PointsResult]:
 
 class StartStage:
     """Check (and search for) the two wire sections at the start; on success the context knows where they are
-    (``start_px``) and how they look (``tracked``), for the first pose."""
+    (``start_px``) and how they look (``tracker``), for the first pose."""
 
     def __init__(self, ctx: CampaignContext) -> None:
         self.ctx = ctx
+        self.extract = PointExtractor(ctx.cfg.vision)
         resumed = ctx.samples or ctx.failure_records
         self.where = "where the campaign resumes" if resumed else "at the start pose"
 
@@ -73,7 +74,7 @@ class StartStage:
         dev = self.ctx.devices
         frames = FrameReader(dev)
         try:
-            return [extract_points(frames.read().image, None, self.ctx.cfg.vision) for _ in range(START_FRAMES)]
+            return [self.extract(frames.read().image) for _ in range(START_FRAMES)]
         except (Exception, KeyboardInterrupt) as exc:
             dev.robot.stop()
             raise CampaignStop.caused_by(exc, self.where) from None
@@ -84,7 +85,7 @@ class StartStage:
         if not apart:
             return False
         self.ctx.start_px = np.mean([r.points_px for r in apart], axis=0)
-        self.ctx.tracked = apart[-1]  # learnt apart: the sections' look, their separation's direction
+        self.ctx.tracker.keep(apart[-1])  # learnt apart: the sections' look, their separation's direction
         return True
 
     def search(self, found: list[PointsResult]) -> list[PointsResult]:

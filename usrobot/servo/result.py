@@ -13,7 +13,6 @@ from scipy.spatial.transform import Rotation
 
 from usrobot import geometry as geo
 from usrobot.outcome import Outcome
-from usrobot.vision.extract import PointsResult
 
 #: A point moved less than this (px) from its first position has no straight-line distance to compare with.
 MIN_STRAIGHT_PX = 1e-6
@@ -40,9 +39,6 @@ class ServoResult:
     held_spread_px: float | None = None
     path_ratio: float | None = None
     extras: dict = field(default_factory=dict)
-    #: the extractor's history at the end, when two sections were tracked (a next task's ``features``; the robot
-    #: is stopped, so its motion memory is cleared)
-    features: PointsResult | None = None
     #: the config key of the limit the stop cause broke, when it names one (``SafetyViolation.config_key``)
     config_key: str | None = None
 

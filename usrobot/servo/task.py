@@ -30,7 +30,7 @@ from usrobot.servo.interaction import choose_rank, interaction_matrix
 from usrobot.servo.result import ConvergenceHold, IterationStats, ServoResult
 from usrobot.servo.telemetry import INDEX, Telemetry
 from usrobot.spatial import SpatialCalibration
-from usrobot.vision.extract import PointsResult, extract_points
+from usrobot.vision.extract import PointsResult, SectionTracker
 from usrobot.vision.params import VisionParams
 from usrobot.vision.tracking import SectionPrediction, separation_direction
 
@@ -66,10 +66,7 @@ class TaskSetup:
 
     ``reference_base_R_ee``: the flange orientation the desired rotation is relative to (default: the one at
     the start of the task); ``hold_frames``: frames held after convergence, averaged into the task's sample;
-    ``info``: what the observer is told the task is (``kind``, ``pose_index``, ``n_poses``, ``servo_model``);
-    ``features``: the extractor's history where a previous task (or the campaign's start check) left it, two
-    sections tracked, the arm not moved since (without it a single blob at the start is one section, not two
-    fused ones: no servo on it).
+    ``info``: what the observer is told the task is (``kind``, ``pose_index``, ``n_poses``, ``servo_model``).
     """
 
     servo: ServoConfig
@@ -82,7 +79,6 @@ class TaskSetup:
     reference_base_R_ee: np.ndarray | None = None
     hold_frames: int = 0
     info: Mapping[str, Any] = field(default_factory=dict)
-    features: PointsResult | None = None
 
 
 @dataclass
@@ -116,9 +112,6 @@ class LoopState:
     """What the task carries from frame to frame."""
 
     t_start: float
-    #: the extractor's history: the last result that held both sections, in the task's labels (kept through
-    #: lost and joined frames). Only with it is one blob two fused sections (the extractor decides that)
-    history: PointsResult | None = None
     last_pts: np.ndarray | None = None
     #: what the last command makes of the points in this frame (eq. (3)), for the extractor; None after a stop
     prediction: SectionPrediction | None = None
@@ -137,14 +130,17 @@ def make_estimators(cfg: ServoConfig) -> list[LineEstimator]:
 
 
 _SETUP_KEYS = {f.name for f in fields(TaskSetup)}
-_TASK_KEYS = {"estimators", "identity", "telemetry", "observer"}
+_TASK_KEYS = {"estimators", "tracker", "identity", "telemetry", "observer"}
 
 
 class ServoTask:
     """One visual-servo task: bring both wire sections onto ``target_px`` at orientation ``theta_u_deg``.
 
-    ``estimators`` may be carried over from a previous task (the wires do not move); ``observer`` sees every
-    iteration after its command is sent (``usrobot.observer``).
+    ``estimators`` may be carried over from a previous task (the wires do not move), and ``tracker`` (the
+    sections where a previous task or the campaign's start check left them, the arm not moved since: without
+    it a single blob at the start is one section, not two fused ones, and is not servoed on; the task leaves
+    it where it ends, at rest). ``observer`` sees every iteration after its command is sent
+    (``usrobot.observer``).
     """
 
     def __init__(
@@ -153,6 +149,7 @@ class ServoTask:
         setup: TaskSetup,
         *,
         estimators: list[LineEstimator] | None = None,
+        tracker: SectionTracker | None = None,
         identity: SectionIdentity | None = None,
         telemetry: Telemetry | None = None,
         observer: Observer = NULL_OBSERVER,
@@ -168,6 +165,9 @@ class ServoTask:
         self.target_px = np.asarray(setup.target_px, dtype=float)
         self.theta_u = np.deg2rad(np.asarray(setup.theta_u_deg))
         self.estimators = estimators if estimators is not None else make_estimators(self.cfg)
+        #: the sections' tracking state: the last frame that held both, in the task's labels (kept through lost
+        #: and joined frames). Only with it is one blob two fused sections (the extractor decides that)
+        self.tracker = tracker if tracker is not None else SectionTracker(setup.vision)
         self.identity = identity if identity is not None else SectionIdentity(
             min_dwell_frames=self.cfg.identity_dwell_frames
         )
@@ -196,7 +196,7 @@ class ServoTask:
     def from_config(cls, cfg: RunConfig, devices: Devices, **overrides: Any) -> ServoTask:
         """The config's task on opened devices; ``overrides``: any ``TaskSetup`` field (``servo``, ``target_px``,
         ``calibration``, ...; target and orientation default to those of the ``servo`` used) and the keyword
-        arguments of ``ServoTask`` (``estimators``, ``identity``, ``telemetry``, ``observer``)."""
+        arguments of ``ServoTask`` (``estimators``, ``tracker``, ``identity``, ``telemetry``, ``observer``)."""
         unknown = set(overrides) - _SETUP_KEYS - _TASK_KEYS
         if unknown:
             raise TypeError(f"ServoTask.from_config: unknown overrides {sorted(unknown)}")
@@ -218,9 +218,8 @@ class ServoTask:
     def run(self) -> ServoResult:
         """Run until converged (and held), or until a stop cause; the robot is stopped on every exit."""
         st = LoopState(t_start=self.clock.now())
-        if self.setup.features is not None and self.setup.features.n_found == 2:
-            st.history = self.setup.features
-            st.last_pts = np.asarray(st.history.points_px, dtype=float)
+        if self.tracker.state is not None:
+            st.last_pts = np.asarray(self.tracker.state.points_px, dtype=float)
         self._new_run_state()
         swaps0 = self.identity.swaps
         self.observer.task_started(self._info())
@@ -242,6 +241,7 @@ class ServoTask:
                 self.robot.stop()
             finally:
                 stop_time = self.clock.now()
+        self.tracker.at_rest()  # the arm is stopped: the next task starts with no motion memory
         result = self._result(st, stop_time, swaps0)
         self.observer.task_ended({**result.summary(), "stop_time_s": stop_time})
         return result
@@ -250,7 +250,7 @@ class ServoTask:
         """One frame: measure, command, statistics, telemetry, observer, convergence."""
         t0 = time.perf_counter()
         self.stats.frame_seen(frame.index)
-        res = extract_points(frame.image, st.history, self.setup.vision, st.prediction)
+        res = self.tracker.extract(frame.image, st.prediction)
         st.prediction = None  # a lost frame stops the arm: nothing moves until the next command
         row = self.telemetry.new_row()
         row[INDEX["t_s"]] = frame.timestamp_s - st.t_start
@@ -302,7 +302,7 @@ class ServoTask:
             # one section (the other out of the image or the plane) for all anyone knows: servoing on it makes a
             # false crossing. With one, and the two about to join: full overlap, P1 = P2 (the lone point is in
             # either row); else the other section was lost
-            if st.history is None:
+            if not self.tracker.tracking:
                 return self._lost(st, res, single=True)
             assert st.last_pts is not None
             if float(np.hypot(*(st.last_pts[0] - st.last_pts[1]))) > JOINED_THRESHOLDS * cfg.rank3_threshold_px:
@@ -321,8 +321,8 @@ class ServoTask:
         if swapped:
             pts_m = pts_m[::-1].copy()
         sep_px = float(np.hypot(*(pts_px[0] - pts_px[1])))
-        if state != "joined":  # a joined frame keeps the history of the two sections it joined
-            st.history = res.swapped() if swapped else res
+        if state != "joined":  # a joined frame keeps the state of the two sections it joined
+            self.tracker.keep(res, swapped)
         st.last_pts = pts_px  # nearest-previous matching (a bounce); crossings: the identity
         try:
             if sep_px >= ESTIMATE_MIN_SEP_PX:
@@ -471,7 +471,6 @@ class ServoTask:
             fault_seen_time_s=st.fault_seen,
             path_ratio=self.stats.path_ratio(),
             extras={"identity_swaps": self.identity.swaps - swaps0},
-            features=None if st.history is None else st.history.at_rest(),
             config_key=st.config_key,
         )
         self.hold.fill(result)

@@ -5,15 +5,15 @@ two fused sections only when two sections were seen apart and tracked into it (`
 without that history one blob is one section (``n_found`` 1). Fused sections are fitted with the templates
 of the two sections learnt while they were apart (``shape``), or, before any template is learnt, split by
 k-means and corrected with the truncated-disk model of the paper (``fusion``). Points are ``(row, col)``
-pixels, pixel centers on integer coordinates. Identity and the learnt shapes are kept across frames by
-chaining results: ``res = extract_points(img, previous=res)``; a servo adds what it predicts for the frame
-(``prediction``: eq. (3) motion of the points, direction of the separation from the wire estimates).
+pixels, pixel centers on integer coordinates. Identity and the learnt shapes are kept across frames in a
+``TrackState`` (a ``SectionTracker`` holds it; ``res = extract_points(img, previous=res)`` chains results); a
+servo adds what it predicts for the frame (``prediction``: eq. (3) motion of the points, direction of the
+separation from the wire estimates).
 """
 
 from __future__ import annotations
 
 import math
-import threading
 from dataclasses import dataclass, replace
 
 import cv2
@@ -72,38 +72,26 @@ class Diagnostics:
 
 
 @dataclass(frozen=True, slots=True)
-class PointsResult:
-    """Extracted P1, P2 (rows of ``points_px``, each ``(row, col)``; NaN when not found) and diagnostics.
-
-    ``velocity_px`` (per frame), ``learnt_aspect``, ``templates`` (the learnt look of wire 1 and wire 2),
-    ``direction`` (unit row, col direction of P2 - P1 seen while apart, sign free) and ``track`` (filtered
-    P2 - P1 and its per-frame drift, rows) are tracking state for the next call: pass the whole result as
-    ``previous`` (``swapped()`` if the caller relabels P1 and P2).
-    """
+class TrackState:
+    """What the extractor knows of the two sections before a frame: where they were (``points_px``, P1 and P2),
+    their velocity (px per frame), the learnt section aspect, the templates (the learnt look of wire 1 and wire
+    2), the direction of P2 - P1 seen while apart (unit (row, col), sign free) and the track (filtered P2 - P1
+    and its per-frame drift, rows)."""
 
     points_px: np.ndarray
-    n_found: int
-    fused: bool
-    method: str  # "components", "template" / "kmeans_dc" / "kmeans" / "centroid" (fused), "single", "none", ...
-    diagnostics: Diagnostics
     velocity_px: np.ndarray
     learnt_aspect: float = math.nan
     templates: _Templates = (None, None)
     direction: np.ndarray | None = None
     track: np.ndarray | None = None
 
-    @property
-    def distance_px(self) -> float:
-        """Distance between P1 and P2 in pixels (NaN unless both are found)."""
-        return float(np.hypot(*(self.points_px[1] - self.points_px[0]))) if self.n_found == 2 else math.nan
-
-    def at_rest(self) -> PointsResult:
-        """The same result with its motion memory cleared (the probe stopped, or moved away and back)."""
+    def at_rest(self) -> TrackState:
+        """The same state with its motion memory cleared (the probe stopped, or moved away and back)."""
         track = None if self.track is None else np.stack([self.track[0], np.zeros(2)])
         return replace(self, velocity_px=np.zeros((2, 2)), track=track)
 
-    def swapped(self) -> PointsResult:
-        """The same result with P1 and P2 (and their tracking state) exchanged."""
+    def swapped(self) -> TrackState:
+        """The same state with P1 and P2 (and what is known of each) exchanged."""
         return replace(
             self,
             points_px=self.points_px[::-1].copy(),
@@ -111,6 +99,24 @@ class PointsResult:
             templates=(self.templates[1], self.templates[0]),
             track=None if self.track is None else -self.track,
         )
+
+
+@dataclass(frozen=True, slots=True)
+class PointsResult:
+    """Extracted P1, P2 (rows of ``points_px``, each ``(row, col)``; NaN when not found) and diagnostics;
+    ``state``: what the next frame's extraction starts from, when it follows this one."""
+
+    points_px: np.ndarray
+    n_found: int
+    fused: bool
+    method: str  # "components", "template" / "kmeans_dc" / "kmeans" / "centroid" (fused), "single", "none", ...
+    diagnostics: Diagnostics
+    state: TrackState
+
+    @property
+    def distance_px(self) -> float:
+        """Distance between P1 and P2 in pixels (NaN unless both are found)."""
+        return float(np.hypot(*(self.points_px[1] - self.points_px[0]))) if self.n_found == 2 else math.nan
 
 
 @dataclass(slots=True)
@@ -211,7 +217,7 @@ def _check_prediction(prediction: SectionPrediction | None) -> tuple[np.ndarray 
 
 
 def _unpack_previous(
-    previous: PointsResult | np.ndarray | None,
+    previous: PointsResult | TrackState | np.ndarray | None,
     predict: bool,
     pred_points: np.ndarray | None,
     pred_direction: np.ndarray | None,
@@ -221,7 +227,10 @@ def _unpack_previous(
         return None
     templates: _Templates = (None, None)
     direction = track = None
+    chained = isinstance(previous, PointsResult | TrackState)
     if isinstance(previous, PointsResult):
+        previous = previous.state
+    if isinstance(previous, TrackState):
         pts, vel, aspect = previous.points_px, previous.velocity_px, previous.learnt_aspect
         templates, direction, track = previous.templates, previous.direction, previous.track
     else:
@@ -247,17 +256,17 @@ def _unpack_previous(
     state = Tracking(direction=direction, prior_direction=pred_direction)
     if both:
         state = start_tracking(state, track, pts[1] - pts[0], vel[1] - vel[0], control)
-    return _Previous(pts, predicted, vel, aspect, valid, both, templates, state, isinstance(previous, PointsResult))
+    return _Previous(pts, predicted, vel, aspect, valid, both, templates, state, chained)
 
 
 def _empty(prev: _Previous | None, info: dict, method: str, note: str) -> PointsResult:
     diag = Diagnostics(**info, note=note)
+    pts = _NAN2.copy()
     if prev is None:
-        return PointsResult(_NAN2.copy(), 0, False, method, diag, _ZERO2.copy())
-    return PointsResult(
-        _NAN2.copy(), 0, False, method, diag, _ZERO2.copy(), prev.learnt_aspect, prev.templates,
-        prev.tracking.direction, prev.tracking.track,
-    )
+        return PointsResult(pts, 0, False, method, diag, TrackState(pts, _ZERO2.copy()))
+    state = TrackState(pts, _ZERO2.copy(), prev.learnt_aspect, prev.templates, prev.tracking.direction,
+                       prev.tracking.track)  # fmt: skip
+    return PointsResult(pts, 0, False, method, diag, state)
 
 def _peak(blob: _Blob, region: _Region) -> float:
     """Highest gray level on the blob's pixels."""
@@ -444,7 +453,7 @@ class PointExtractor:
     def __call__(
         self,
         image: np.ndarray,
-        previous: PointsResult | np.ndarray | None = None,
+        previous: PointsResult | TrackState | np.ndarray | None = None,
         prediction: SectionPrediction | None = None,
     ) -> PointsResult:
         """Extract P1, P2 from ``image`` (2-D uint8); ``previous`` keeps identity and the learnt shapes and
@@ -611,7 +620,8 @@ class PointExtractor:
             templates = self._learn(ordered, out, region, templates)
         if n_found == 2 and (method == "components" or float(np.hypot(*(out[1] - out[0]))) >= LEARN_SEP_PX):
             direction = update_direction(direction, out[1] - out[0])
-        return PointsResult(out, n_found, fused, method, diag, vel, learnt, templates, direction, track), cut_edge
+        state = TrackState(out, vel, learnt, templates, direction, track)
+        return PointsResult(out, n_found, fused, method, diag, state), cut_edge
 
     def _fused(
         self, blob: _Blob, region: _Region, prev: _Previous, learnt: float, info: dict
@@ -784,29 +794,54 @@ class PointExtractor:
         return pts
 
 
-_local = threading.local()
+class SectionTracker:
+    """The two wire sections followed from frame to frame: what is known of them (``state``; None until a frame
+    with both was kept) and the extractor that reads each frame from it, with its work buffers.
+
+    The owner decides what is kept: ``keep`` a result with both sections (``swapped`` when it relabels them),
+    ``reset`` when they are lost for good, ``at_rest`` when the probe stopped. A tracker can be carried from one
+    task to the next (the sections where the last one left them).
+    """
+
+    def __init__(self, params: VisionParams | None = None) -> None:
+        self.extractor = PointExtractor(params)
+        self.state: TrackState | None = None
+
+    @property
+    def tracking(self) -> bool:
+        """Both sections are known (one blob is then two fused sections, not one)."""
+        return self.state is not None
+
+    def extract(self, image: np.ndarray, prediction: SectionPrediction | None = None) -> PointsResult:
+        """P1, P2 of ``image`` from what is known (the state is not changed: ``keep`` does that)."""
+        return self.extractor(image, self.state, prediction)
+
+    def keep(self, res: PointsResult, swapped: bool = False) -> None:
+        """Follow the sections from ``res`` on (both found; ``swapped``: the owner exchanged P1 and P2)."""
+        assert res.n_found == 2, "only a result with both sections is tracked"
+        self.state = res.state.swapped() if swapped else res.state
+
+    def reset(self) -> None:
+        self.state = None
+
+    def at_rest(self) -> None:
+        """The probe stopped: no motion is carried into the next frame."""
+        if self.state is not None:
+            self.state = self.state.at_rest()
 
 
 def extract_points(
     image: np.ndarray,
-    previous: PointsResult | np.ndarray | None = None,
+    previous: PointsResult | TrackState | np.ndarray | None = None,
     params: VisionParams | None = None,
     prediction: SectionPrediction | None = None,
 ) -> PointsResult:
     """Extract P1, P2 of the cross-wire phantom from one 2-D uint8 frame (paper section IV).
 
-    ``previous`` (the last result, or a (2, 2) array of (row, col) points) keeps P1/P2 identity, tells that
-    two sections were being tracked (without it one blob is one section), carries the learnt section
-    templates (a result only) and places the ROI. ``prediction`` is the servo's knowledge of this frame
-    (``SectionPrediction``). Work buffers are cached per thread and params.
+    ``previous`` (the last result or its ``state``, or a (2, 2) array of (row, col) points) keeps P1/P2
+    identity, tells that two sections were being tracked (without it one blob is one section), carries the
+    learnt section templates (a result or state only) and places the ROI. ``prediction`` is the servo's
+    knowledge of this frame (``SectionPrediction``). One call, one set of work buffers: a stream of frames is
+    read by a ``PointExtractor`` or a ``SectionTracker``, which keep theirs.
     """
-    params = params or VisionParams()
-    cache = getattr(_local, "extractors", None)
-    if cache is None:
-        cache = _local.extractors = {}
-    extractor = cache.get(params)
-    if extractor is None:
-        if len(cache) >= 8:
-            cache.clear()
-        extractor = cache[params] = PointExtractor(params)
-    return extractor(image, previous, prediction)
+    return PointExtractor(params)(image, previous, prediction)
