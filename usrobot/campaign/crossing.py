@@ -1,4 +1,4 @@
-"""The crossing check (issue 13 point 2): a converged pose is a sample only when it shows that the image plane
+"""The crossing check: a converged pose is a sample only when it shows that the image plane
 passes through the wires' crossing, not just that a blob sits on the target.
 
 At the crossing the two wire sections fuse into one blob, and one blob is also what a single section looks
@@ -23,11 +23,11 @@ The check (``check_crossing``), after the servo task has converged and held:
    and a pure translation, whatever the calibration: the plane then holds the crossing, as eq. (2) assumes);
    else the held pose and pixel.
 
-Every motion goes through the safety guard (``dev.robot.command`` per frame, ``stop`` on every way out); the
-envelope is the campaign's (no new reference is declared). The probe ends on the crossing (passed, corrected) or
-at the held pose: the sections fused as the servo task left them tracked, and the next pose's task starts from
-there with that history (starting from two separate sections made the next approach fuse them in fast motion,
-where the tracking lost one).
+Every motion goes through the safety guard (``usrobot.motion.guarded_move``: a command per frame, ``stop`` on
+every way out); the envelope is the campaign's (no new reference is declared). The probe ends on the crossing
+(passed, corrected) or at the held pose: the sections fused as the servo task's tracker left them, and the next
+pose's task starts from there with that tracker (started from two separate sections, the next approach would
+fuse them in fast motion, where the tracking can lose one).
 """
 
 from __future__ import annotations
@@ -65,8 +65,8 @@ STEP_TIMEOUT_S = 3.0
 STEP_GROWTH = 1.6
 #: Largest angle between the measured and the predicted change of separation, and largest ratio of their
 #: lengths (either way), when predicted from the wire estimates (until a check passed: the estimates and the
-#: rough calibration's scales are approximate; on the worlds benchmark's first poses the estimates were up to
-#: 71 deg off) and from the chords of the checks before (tighter: the same wires, measured).
+#: rough calibration's scales are approximate, the first poses' estimates far off) and from the chords of the
+#: checks before (tighter: the same wires, measured).
 MAX_ANGLE_DEG = {False: 90.0, True: 30.0}
 MAX_RATE_RATIO = {False: 5.0, True: 2.0}
 #: Each end's frames are searched around the held pixel, this many times the predicted displacement of the
@@ -166,7 +166,7 @@ class CrossingChecker:
         ``servo``'s tolerance) and judge. A single blob at either end makes the step grow (``STEP_GROWTH``, up to
         ``max_step_m``) and both ends be measured again before it counts as a failure. The probe then goes back:
         onto the crossing the check measured (passed) or to the held pose (failed), where the sections are one blob
-        again, as the servo task left them tracked (the next task starts from there). A passed check is kept (class
+        again, as the servo task's tracker left them (the next task starts from there). A passed check is kept (class
         docstring)."""
         cfg, clock = self.cfg, dev.clock
         t0 = clock.now()

@@ -24,8 +24,8 @@ from usrobot.servo.telemetry import Telemetry
 log = logging.getLogger(__name__)
 
 #: A pose whose servoed end would put the probe origin farther than this fraction of the envelope's sphere from
-#: the start is not servoed (the servo's path to it may overshoot the end: on the worlds benchmark the poses
-#: that reached 72 mm of an 80 mm sphere got there, one predicted beyond it ended a campaign at the envelope).
+#: the start is not servoed: the servo's path to it may overshoot the end, and the envelope would end the
+#: campaign there.
 REACH_FRACTION = 0.95
 
 

@@ -486,10 +486,8 @@ class PointExtractor:
         which separated sections' centres are measured.
 
         ``auto``: the centre level is the peak-fraction term alone. Where the speckle term raised the detection
-        level (speckle means above ~15), a centroid at that level moved with the speckle: the sections' echo
-        decays slower below the peak than above, so a higher cut lifts the centroid (-0.36 px in depth at speckle
-        30, -0.05 at 10), which the calibration took as a depth offset (worlds labs: translation error along the
-        rows growing with the lab's speckle)."""
+        level, a centroid at that level would move with the speckle: the sections' echo decays slower below the
+        peak than above, so a higher cut lifts the centroid, which the calibration takes as a depth offset."""
         p = self.params
         if p.threshold_mode == "otsu":
             level, _ = cv2.threshold(region, 0, 1, cv2.THRESH_BINARY | cv2.THRESH_OTSU, dst=bin_img)
