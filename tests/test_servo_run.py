@@ -119,10 +119,10 @@ def test_every_stop_cause_stops_the_robot(repo, edits, reason):
 
 def test_keyboard_interrupt_stops_the_robot(repo, monkeypatch):
     cfg = _cfg(repo)
-    import usrobot.servo.task as loop
+    from usrobot.vision.extract import SectionTracker
 
     calls = {"n": 0}
-    real = loop.extract_points
+    real = SectionTracker.extract
 
     def interrupting(*a, **k):
         calls["n"] += 1
@@ -130,7 +130,7 @@ def test_keyboard_interrupt_stops_the_robot(repo, monkeypatch):
             raise KeyboardInterrupt
         return real(*a, **k)
 
-    monkeypatch.setattr(loop, "extract_points", interrupting)
+    monkeypatch.setattr(SectionTracker, "extract", interrupting)
     res, robot = _run_task(cfg)
     assert res.reason == "interrupted"
     assert np.all(robot.command_log[-1][1] == 0)

@@ -122,12 +122,15 @@ class CampaignRun:
             StopOnInterrupt(dev) as interrupt,
         ):
             ctx.dev, ctx.journals = dev, {"samples": jr, "failures": jf, "holdout": jh}
+            stop: CampaignStop | None = None
             try:
                 self.stages()
-            except CampaignStop as stop:
-                self.outcome, self.message = stop.outcome, stop.message
-        if interrupt.by is not None:
-            self.outcome, self.message = Outcome.INTERRUPTED, f"interrupted by {interrupt.by}"
+            except CampaignStop as exc:
+                stop = exc
+        if interrupt.by is not None:  # a signal outside a servo task (one inside ends the task: a CampaignStop)
+            stop = CampaignStop(Outcome.INTERRUPTED, f"interrupted by {interrupt.by}")
+        if stop is not None:
+            self.outcome, self.message = stop.outcome, stop.message
         samples = ctx.out / SAMPLES
         result = CampaignOutcome(
             self.outcome, self.message, samples, records_on_disk(samples, len(ctx.samples)), self.text, self.summary
