@@ -114,6 +114,7 @@ class CampaignRun:
         ctx = self.ctx
         (ctx.out / "poses").mkdir(exist_ok=True)
         ctx.observer.campaign("started", {"n_poses": len(ctx.poses), "todo": len(ctx.todo)})
+        stop: CampaignStop | None = None
         with (
             devices(ctx.cfg) as dev,
             Journal(ctx.out / SAMPLES) as jr,
@@ -122,7 +123,6 @@ class CampaignRun:
             StopOnInterrupt(dev) as interrupt,
         ):
             ctx.dev, ctx.journals = dev, {"samples": jr, "failures": jf, "holdout": jh}
-            stop: CampaignStop | None = None
             try:
                 self.stages()
             except CampaignStop as exc:
