@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from usrobot import geometry as geo
 from usrobot.config import SafetyConfig, parse_config, read_yaml
 from usrobot.interfaces import DriverContext, DriverOptions, Robot, SwitchReleased, WallClock, checked_twist
+from usrobot.motion import move_to
 from usrobot.runtime import open_devices
 from usrobot.safety import Envelope, SafetyGuard, SafetyViolation, limit_acceleration
 from usrobot.sim.clock import SimClock
@@ -26,7 +27,7 @@ from usrobot.sim.robot import SimRobot, SimRobotOptions
 from usrobot.sim.switch import SimEnableSwitch, SimSwitchOptions
 from usrobot.sim.world import SimWorldOptions, World
 from usrobot.spatial import PAPER_ROUGH, PAPER_TRUE, PoseModel
-from usrobot.validation import move_to, run_validation_sweep
+from usrobot.validation import run_validation_sweep
 
 SAFETY = SafetyConfig(max_linear_m_s=0.02, max_angular_deg_s=10.0, max_linear_acc_m_s2=0.5,
                       max_angular_acc_deg_s2=200.0, max_workspace_radius_m=0.08, max_tilt_deg=45.0)  # fmt: skip
@@ -169,6 +170,30 @@ def test_a_transfer_is_checked_around_its_segment() -> None:
     env.check(_about_probe(A, 80.0))  # 40 deg from the far end
     with pytest.raises(SafetyViolation, match=r"tilt 50\.0 deg"):
         env.check(_about_probe(A, -50.0))
+
+
+def test_each_violation_names_the_key_it_broke() -> None:
+    """A ``SafetyViolation`` carries the ``safety:`` key of its limit (the campaign's advice names it), whatever
+    its message says."""
+    A = geo.make_T(np.eye(3), [0.3, 0.0, 0.2])
+    p0 = (A @ PAPER_ROUGH.ee_T_probe())[:3, 3]
+    box = {"min_m": (p0 - 0.01).tolist(), "max_m": (p0 + 0.01).tolist()}
+    env = Envelope(SafetyConfig(workspace=box, max_workspace_radius_m=0.05, max_tilt_deg=30.0), PAPER_ROUGH)
+    env.set_reference(A)
+    cases = [
+        (geo.make_T(np.eye(3), [0.3, 0.0, 0.3]), "safety.workspace"),
+        (_about_probe(A, 40.0), "safety.max_tilt_deg"),
+    ]
+    for T, key in cases:
+        with pytest.raises(SafetyViolation) as info:
+            env.check(T)
+        assert info.value.config_key == key
+    env = Envelope(SafetyConfig(max_workspace_radius_m=0.05), PAPER_ROUGH)
+    env.set_reference(A)
+    with pytest.raises(SafetyViolation) as info:
+        env.check(geo.make_T(np.eye(3), [0.3, 0.0, 0.3]))
+    assert info.value.config_key == "safety.max_workspace_radius_m"
+    assert SafetyViolation("tilt 50 deg").config_key == "safety:"  # raised elsewhere: the block, not a key
 
 
 def test_envelope_stays_on_the_configured_calibration():

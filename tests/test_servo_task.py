@@ -29,7 +29,7 @@ from usrobot.servo.result import ConvergenceHold, IterationStats
 from usrobot.servo.task import FeaturesLost, LoopState, ServoTask
 from usrobot.servo.telemetry import COLUMNS, INDEX
 from usrobot.validation import TaskAborted
-from usrobot.vision.extract import extract_points
+from usrobot.vision.extract import SectionTracker, extract_points
 
 
 def _cfg(**edits: Any):
@@ -161,7 +161,7 @@ def test_acquire_counts_lost_frames_stops_and_ends_after_too_many() -> None:
         st = LoopState(t_start=dev.clock.now())
         dev.robot.command(np.array([0.001, 0, 0, 0, 0, 0]), "ee")
         for k in range(1, cfg.servo.max_lost_frames + 1):
-            assert task.acquire(st) is None and st.lost == k
+            assert task.acquire(st) is None and task.frames.lost == k
             assert not dev.robot.moving and not np.any(dev.robot.driver.command_log[-1][1])
         with pytest.raises(ImageSourceError, match=r"image lost for 6 frames"):
             task.acquire(st)
@@ -188,14 +188,14 @@ def test_measure_finds_the_sections_and_counts_lost_ones() -> None:
         res = extract_points(frame.image, None, cfg.vision)
         m = task.measure(st, res, goal)
         truth = dev.context.truth.section_pixels()
-        assert m is not None and m.state == "separated" and st.lost == 0
+        assert m is not None and m.state == "separated" and task.frames.lost == 0
         assert np.max(np.linalg.norm(np.sort(m.pts_px, axis=0) - np.sort(truth, axis=0), axis=1)) < 1.0
         assert m.err_px == pytest.approx(np.max(np.linalg.norm(m.pts_px - task.target_px, axis=1)))
         assert m.rank == 4  # sections far apart
         blank = extract_points(np.zeros_like(frame.image), None, cfg.vision)
         dev.robot.command(np.array([0.001, 0, 0, 0, 0, 0]), "ee")
         for k in range(1, cfg.servo.max_lost_frames + 1):
-            assert task.measure(st, blank, goal) is None and st.lost == k and not dev.robot.moving
+            assert task.measure(st, blank, goal) is None and task.frames.lost == k and not dev.robot.moving
         with pytest.raises(FeaturesLost, match=r"wire sections lost for 6 frames \(found 0\)"):
             task.measure(st, blank, goal)
 
@@ -265,3 +265,16 @@ def test_observer_sees_every_iteration_after_its_command() -> None:
         assert features["u_probe"] is None
     ended = watcher.events[-1][1]
     assert ended["reason"] == res.reason == "timeout" and ended["iterations"] == res.iterations
+
+
+def test_the_task_leaves_its_tracker_at_rest_where_it_ends() -> None:
+    """A tracker given to a task (the campaign's, carried from pose to pose) is the one the task follows the
+    sections with; it ends with both sections known and no motion memory (the arm is stopped)."""
+    cfg = _cfg(**{"servo.timeout_s": 1.0})
+    tracker = SectionTracker(cfg.vision)
+    with open_devices(cfg) as dev:
+        task = ServoTask.from_config(cfg, dev, tracker=tracker)
+        assert task.tracker is tracker
+        res = task.run()
+    assert res.iterations > 0 and tracker.tracking
+    assert not np.any(tracker.state.velocity_px) and not np.any(tracker.state.track[1])

@@ -1,4 +1,4 @@
-"""The crossing check (issue 13 point 2): a converged pose is a sample only when it shows that the image plane
+"""The crossing check: a converged pose is a sample only when it shows that the image plane
 passes through the wires' crossing, not just that a blob sits on the target.
 
 At the crossing the two wire sections fuse into one blob, and one blob is also what a single section looks
@@ -23,11 +23,11 @@ The check (``check_crossing``), after the servo task has converged and held:
    and a pure translation, whatever the calibration: the plane then holds the crossing, as eq. (2) assumes);
    else the held pose and pixel.
 
-Every motion goes through the safety guard (``dev.robot.command`` per frame, ``stop`` on every way out); the
-envelope is the campaign's (no new reference is declared). The probe ends on the crossing (passed, corrected) or
-at the held pose: the sections fused as the servo task left them tracked, and the next pose's task starts from
-there with that history (starting from two separate sections made the next approach fuse them in fast motion,
-where the tracking lost one).
+Every motion goes through the safety guard (``usrobot.motion.guarded_move``: a command per frame, ``stop`` on
+every way out); the envelope is the campaign's (no new reference is declared). The probe ends on the crossing
+(passed, corrected) or at the held pose: the sections fused as the servo task's tracker left them, and the next
+pose's task starts from there with that tracker (started from two separate sections, the next approach would
+fuse them in fast motion, where the tracking can lose one).
 """
 
 from __future__ import annotations
@@ -38,13 +38,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from usrobot import geometry as geo
 from usrobot.config import CrossingCheckConfig, ServoConfig
-from usrobot.interfaces import FrameTimeout, ImageSourceError
+from usrobot.frames import FrameReader
+from usrobot.motion import MoveLaw, guarded_move
 from usrobot.servo.estimator import LineEstimator, points_to_base
 from usrobot.servo.result import ServoResult, average_pose
 from usrobot.spatial import SpatialCalibration
-from usrobot.vision.extract import extract_points
+from usrobot.vision.extract import PointExtractor
 from usrobot.vision.params import VisionParams
 
 if TYPE_CHECKING:
@@ -65,8 +65,8 @@ STEP_TIMEOUT_S = 3.0
 STEP_GROWTH = 1.6
 #: Largest angle between the measured and the predicted change of separation, and largest ratio of their
 #: lengths (either way), when predicted from the wire estimates (until a check passed: the estimates and the
-#: rough calibration's scales are approximate; on the worlds benchmark's first poses the estimates were up to
-#: 71 deg off) and from the chords of the checks before (tighter: the same wires, measured).
+#: rough calibration's scales are approximate, the first poses' estimates far off) and from the chords of the
+#: checks before (tighter: the same wires, measured).
 MAX_ANGLE_DEG = {False: 90.0, True: 30.0}
 MAX_RATE_RATIO = {False: 5.0, True: 2.0}
 #: Each end's frames are searched around the held pixel, this many times the predicted displacement of the
@@ -112,26 +112,6 @@ class _End:
     single: bool = False  #: the problem is one blob
 
 
-class _Frames:
-    """Frames of the check, lost frames counted as in the servo task (the arm is stopped at each)."""
-
-    def __init__(self, dev: Devices, max_lost: int) -> None:
-        self.dev, self.max_lost, self.lost = dev, max_lost, 0
-        self.timeout = max(2.5 * dev.source.frame_period_s, 0.05)
-
-    def grab(self) -> np.ndarray | None:
-        try:
-            frame = self.dev.source.grab(timeout_s=self.timeout)
-        except FrameTimeout as exc:
-            self.lost += 1
-            self.dev.robot.stop()
-            if self.lost > self.max_lost:
-                raise ImageSourceError(f"image lost for {self.lost} frames: {exc}") from exc
-            return None
-        self.lost = 0
-        return frame.image
-
-
 def _rates(directions_base: np.ndarray, base_R_probe: np.ndarray, calibration: SpatialCalibration) -> np.ndarray | None:
     """(2, 2): each section's image motion (px, (row, col)) per metre of probe motion along its normal, for wires
     of these base-frame directions, through the calibration's scales; None when a wire lies in the plane."""
@@ -156,6 +136,7 @@ class CrossingChecker:
 
     def __init__(self, cfg: CrossingCheckConfig, vision: VisionParams, center_rc: tuple[float, float]) -> None:
         self.cfg, self.vision = cfg, vision
+        self.extract = PointExtractor(vision)
         self.center = np.asarray(center_rc, dtype=float)
         #: per passed check: its two ends' (mean pose, (2, 2) section pixels P1, P2)
         self.measured: list[tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]] = []
@@ -185,7 +166,7 @@ class CrossingChecker:
         ``servo``'s tolerance) and judge. A single blob at either end makes the step grow (``STEP_GROWTH``, up to
         ``max_step_m``) and both ends be measured again before it counts as a failure. The probe then goes back:
         onto the crossing the check measured (passed) or to the held pose (failed), where the sections are one blob
-        again, as the servo task left them tracked (the next task starts from there). A passed check is kept (class
+        again, as the servo task's tracker left them (the next task starts from there). A passed check is kept (class
         docstring)."""
         cfg, clock = self.cfg, dev.clock
         t0 = clock.now()
@@ -199,7 +180,7 @@ class CrossingChecker:
         rate = float(np.linalg.norm(rates[1] - rates[0]))
         h = float(np.clip(cfg.separation_px / max(rate, 1e-9), cfg.min_step_m, cfg.max_step_m))
         m0 = np.asarray(res.held_pixel_rc, dtype=float)
-        frames = _Frames(dev, servo.max_lost_frames)
+        frames = FrameReader(dev, servo.max_lost_frames)
         record: dict[str, Any] = {"prediction": "measured chords" if learned is not None else "wire estimates"}
         while True:
             ends, problem, single = self._ends(dev, frames, T0, R_probe[:, 2], m0, rates, h)
@@ -222,7 +203,7 @@ class CrossingChecker:
     def _ends(
         self,
         dev: Devices,
-        frames: _Frames,
+        frames: FrameReader,
         T0: np.ndarray,
         normal: np.ndarray,
         m0: np.ndarray,
@@ -235,7 +216,7 @@ class CrossingChecker:
         ends: list[_End] = []
         for sign in (1.0, -1.0):
             reached = _step(dev, frames, T0, T0[:3, 3] + sign * h * normal)
-            end = _measure(dev, frames, self.vision, m0, m0 + sign * h * rates)
+            end = _measure(dev, frames, self.extract, m0, m0 + sign * h * rates)
             if not reached and not end.problem:
                 end.problem = f"the step did not reach {sign * h * 1e3:+.2f} mm within {STEP_TIMEOUT_S:g} s"
             if end.problem:
@@ -254,27 +235,14 @@ class CrossingChecker:
 
 
 def _step(
-    dev: Devices, frames: _Frames, T0: np.ndarray, target: np.ndarray, tolerance_m: float = STEP_TOLERANCE_M
+    dev: Devices, frames: FrameReader, T0: np.ndarray, target: np.ndarray, tolerance_m: float = STEP_TOLERANCE_M
 ) -> bool:
-    """Translate the flange to ``target`` (base frame) with ``T0``'s orientation, one command per frame through
-    the guard; stopped on every way out. False when not there within ``STEP_TIMEOUT_S``."""
-    robot, clock = dev.robot, dev.clock
-    gain = STEP_GAIN_PER_PERIOD / dev.source.frame_period_s
-    t_end = clock.now() + STEP_TIMEOUT_S
-    try:
-        while True:
-            if frames.grab() is None:
-                continue
-            T = robot.pose()
-            err = target - T[:3, 3]
-            if float(np.linalg.norm(err)) < tolerance_m:
-                return True
-            if clock.now() > t_end:
-                return False
-            rot = geo.theta_u(T0[:3, :3] @ T[:3, :3].T)
-            robot.command(np.concatenate([err, rot]) * gain, "base")
-    finally:
-        robot.stop()
+    """Translate the flange to ``target`` (base frame) with ``T0``'s orientation (``guarded_move``, one command
+    per frame, within the campaign's envelope). False when not there within ``STEP_TIMEOUT_S``."""
+    law = MoveLaw(STEP_GAIN_PER_PERIOD / dev.source.frame_period_s, tolerance_m, None, STEP_TIMEOUT_S)
+    goal = T0.copy()
+    goal[:3, 3] = target
+    return guarded_move(dev, goal, law, frames, transfer=False)
 
 
 def _window(shape: tuple[int, ...], m0: np.ndarray, predicted: np.ndarray) -> tuple[int, int, int, int]:
@@ -287,19 +255,22 @@ def _window(shape: tuple[int, ...], m0: np.ndarray, predicted: np.ndarray) -> tu
     return r0, r1, c0, c1
 
 
-def _measure(dev: Devices, frames: _Frames, vision: VisionParams, m0: np.ndarray, predicted: np.ndarray) -> _End:
+def _measure(
+    dev: Devices, frames: FrameReader, extract: PointExtractor, m0: np.ndarray, predicted: np.ndarray
+) -> _End:
     """Still frames at one end: the two sections (no tracking history) near the held pixel, labelled by the
     nearer prediction."""
     for _ in range(SETTLE_FRAMES):
         frames.grab()
     pts, poses = [], []
     while len(poses) < MEASURE_FRAMES:
-        image = frames.grab()
-        if image is None:
+        frame = frames.grab()
+        if frame is None:
             continue
+        image = frame.image
         poses.append(dev.robot.pose())
         r0, r1, c0, c1 = _window(image.shape, m0, predicted)
-        res = extract_points(np.ascontiguousarray(image[r0:r1, c0:c1]), None, vision)
+        res = extract(np.ascontiguousarray(image[r0:r1, c0:c1]))
         if res.n_found < 2 or res.fused:
             seen = "no section" if res.n_found == 0 else "one blob"
             return _End(average_pose(poses), None, f"{seen}, not two separate sections: the image plane is not "
