@@ -62,7 +62,8 @@ def test_fig3b_bmode_sweep_fused_within_one_pixel(fig3b, angle: float, speckle: 
     render = RenderParams(style="bmode", speckle_mean=speckle, gain=gain, seed=int(angle) + 1)
     s = fig3b.run_sweep(*fig3b.render_approach(render, angle, step_px=0.5), VisionParams())
     f = s.fused
-    assert f.sum() >= 20 and f[-1] and s.true_d[f].max() > 12.0  # a long fused regime, down to d = 0
+    # a long fused regime, down to d = 0 (at the hardest look the wider sections part sooner: 24 fused frames at 90 deg)
+    assert f.sum() >= (20 if speckle == HARDEST_LOOK[0] else 25) and f[-1] and s.true_d[f].max() > 12.0
     bound = FUSED_ERROR_PX[speckle]
     within("fused section error (px)", s.errors[f].max(), bound, s.summary())
     assert s.flipped.sum() == 0
