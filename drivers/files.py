@@ -4,7 +4,7 @@ PLUS sequence files are ``.igs.mha``, ``.igs.mhd``, ``.igs.nrrd``; every kind is
 
 Frames are served at their own pace (the session's or sequence's timestamps, or the folder's / video's frame
 rate) with ``realtime: true``, or as fast as they are asked for with ``realtime: false``; ``loop`` starts over
-at the end, else the end is an ``ImageSourceError("end of recording")``. A recorded session, and a sequence
+at the end, else the end is an ``EndOfRecording`` (an ``ImageSourceError``). A recorded session, and a sequence
 holding the probe pose (``pose_transform``, default ``ProbeToReference``: the flange in the robot base, mm),
 also give the pose recorded with each frame (``pose_at``, ``base_T_ee`` in m), for offline work. Sequence
 frames are read one at a time (:mod:`usrobot.formats.sequence`); frames whose ImageStatus is not OK are
@@ -28,6 +28,7 @@ from usrobot.interfaces import (
     DriverContext,
     DriverError,
     DriverOptions,
+    EndOfRecording,
     Frame,
     FrameTimeout,
     ImageSource,
@@ -265,7 +266,7 @@ class FilesImageSource(ImageSource):
         except DriverError as exc:
             self._reader.close()
             self._reader = None
-            if "end of recording" in str(exc):
+            if isinstance(exc, EndOfRecording):
                 raise DriverError(f"files: {self.path} holds no frame") from None
             raise
 
@@ -317,12 +318,12 @@ class FilesImageSource(ImageSource):
         item = self._reader.next()
         if item is None:
             if not self.options.loop:
-                raise ImageSourceError(f"files: end of recording {self.path}")
+                raise EndOfRecording(f"files: end of recording {self.path}")
             self._t_base += self._last_t_rel + self._reader.period_s
             self._reader.rewind()
             item = self._reader.next()
             if item is None:
-                raise ImageSourceError(f"files: end of recording {self.path} (empty on replay)")
+                raise EndOfRecording(f"files: end of recording {self.path} (empty on replay)")
         image = to_gray(item[0], None, self.options.crop)
         if self._shape is None:
             self._shape = image.shape

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from usrobot.drivers.files import FilesImageSource
 
-from usrobot.interfaces import DriverContext, DriverError, Frame, FrameTimeout, ImageSourceError
+from usrobot.interfaces import DriverContext, DriverError, EndOfRecording, Frame, FrameTimeout, ImageSourceError
 from usrobot.recording import Recorder
 from usrobot.sim.clock import SimClock
 
@@ -39,7 +39,7 @@ def test_folder_in_natural_order_at_its_rate(folder) -> None:
     with make(d.name, clock=clock, config_dir=d.parent, fps_hz=10.0) as src:
         assert src.kind == "folder" and src.frame_period_s == pytest.approx(0.1)
         got = [src.grab() for _ in range(3)]
-        with pytest.raises(ImageSourceError, match="end of recording"):
+        with pytest.raises(EndOfRecording, match="end of recording"):  # an ImageSourceError, told by its type
             src.grab()
     assert all(np.array_equal(f.image, img) for f, img in zip(got, imgs, strict=True))
     assert [f.index for f in got] == [0, 1, 2]

@@ -70,6 +70,10 @@ class FrameTimeout(ImageSourceError):
     """No frame arrived within the timeout."""
 
 
+class EndOfRecording(ImageSourceError):
+    """A replayed source (a recording, a folder, a video) has served its last frame and does not loop."""
+
+
 class SwitchReleased(DriverError):
     """The operator's enable (dead-man) switch is not held, or its line was lost."""
 

@@ -27,7 +27,7 @@ import pydantic
 
 from usrobot import registry
 from usrobot.config import read_yaml
-from usrobot.interfaces import ConfigError, DriverContext, DriverError, ImageSource, ImageSourceError, WallClock
+from usrobot.interfaces import ConfigError, DriverContext, DriverError, EndOfRecording, ImageSource, WallClock
 from usrobot.monitor.annotate import Overlay, draw, encode_jpeg
 from usrobot.monitor.hub import Hub
 from usrobot.vision.extract import PointsResult, extract_points
@@ -107,9 +107,7 @@ class Recording:
         while self._pos <= k:
             try:
                 frame = self._src.grab()
-            except ImageSourceError as exc:
-                if "end of recording" not in str(exc):
-                    raise
+            except EndOfRecording:
                 self.count = self._pos
                 return None
             self._cache[self._pos] = np.array(frame.image, copy=True)
