@@ -1,9 +1,8 @@
-"""The one frame reader of every motion: how long a grab waits, what a lost frame does, where a frame's time
-comes from.
+"""The one frame reader of every motion: how long a grab waits, and what a lost frame does.
 
 The servo task, the crossing check, the campaign's start check, the guarded moves and the sweeps all read
-their frames here, so that the grab-timeout rule and the lost-frame counting exist once, and so that a frame's
-time (``Frame.timestamp_s``, on the run's clock) is taken in one place.
+their frames here, so that the grab-timeout rule and the lost-frame counting exist once (and whatever a frame's
+time will need, in one place).
 """
 
 from __future__ import annotations

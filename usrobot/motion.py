@@ -277,8 +277,10 @@ MOVE_GAIN_PER_S = 2.0
 
 @dataclass(frozen=True)
 class MoveLaw:
-    """How a guarded move goes: its proportional gain (1/s) on the position and orientation errors, when it is
-    there (``tolerance_rad`` None: the position alone counts) and how long it may take."""
+    """How a guarded move goes.
+
+    Its proportional gain (1/s) on the position and orientation errors, when it is there (``tolerance_rad`` None:
+    the position alone counts) and how long it may take."""
 
     gain_per_s: float
     tolerance_m: float
@@ -293,12 +295,12 @@ MOVE_TO = MoveLaw(MOVE_GAIN_PER_S, MOVE_TOLERANCE_M, math.radians(MOVE_TOLERANCE
 def guarded_move(
     dev: Devices, target_base_T_ee: np.ndarray, law: MoveLaw, frames: FrameReader | None = None, transfer: bool = True
 ) -> bool:
-    """Closed-loop Cartesian move of the flange to a pose through the safety guard (which ramps and saturates the
-    twists and checks the envelope), one command per frame period; False when not there within the law's timeout.
+    """Closed-loop Cartesian move of the flange to a pose through the safety guard; False when not there in time.
 
-    ``frames``: each step waits for a frame (a lost one skips the step; the reader stops the arm), else for the
-    clock. ``transfer``: the move is declared to the guard (the envelope around the segment from here to the
-    target, then the target as its reference); without it the envelope stays the one in force. The arm is
+    One command per frame period, within the law's timeout; the guard ramps and saturates the twists and checks
+    the envelope. ``frames``: each step waits for a frame (a lost one skips the step; the reader stops the arm),
+    else for the clock. ``transfer``: the move is declared to the guard (the envelope around the segment from here
+    to the target, then the target as its reference); without it the envelope stays the one in force. The arm is
     stopped on every way out.
     """
     robot, clock = dev.robot, dev.clock
@@ -331,8 +333,9 @@ def guarded_move(
 
 
 def move_to(dev: Devices, target_base_T_ee: np.ndarray, timeout_s: float = MOVE_TO.timeout_s) -> None:
-    """``guarded_move`` of the flange to a pose as a declared transfer, at the clock's frame rate; ``RobotFault``
-    when not there within ``timeout_s``."""
+    """``guarded_move`` of the flange to a pose as a declared transfer, at the clock's frame rate.
+
+    Raises ``RobotFault`` when not there within ``timeout_s``."""
     law = MOVE_TO if timeout_s == MOVE_TO.timeout_s else replace(MOVE_TO, timeout_s=timeout_s)
     if not guarded_move(dev, target_base_T_ee, law):
         raise RobotFault(f"move to the start pose did not finish within {timeout_s:g} s")

@@ -64,8 +64,9 @@ class CampaignStop(Exception):
 
 
 class CampaignFailed(CampaignStop):
-    """The campaign cannot give a calibration it trusts (``campaign_failed``): the start refused, too many
-    poses failed, no or an untrusted calibration."""
+    """The campaign cannot give a calibration it trusts (``campaign_failed``).
+
+    The start refused, too many poses failed, no calibration or an untrusted one."""
 
     default: ClassVar[Outcome] = Outcome.CAMPAIGN_FAILED
 
@@ -75,9 +76,10 @@ class CampaignFailed(CampaignStop):
 
 @dataclass
 class CampaignContext:
-    """One run of a campaign folder as its stages see it: the config and folder, the poses and what the
-    journals hold, the devices and journals once open, the servo's model and wire estimators, the reference
-    pose, and where the last task left the two sections."""
+    """One run of a campaign folder as its stages see it.
+
+    The config and folder, the poses and what the journals hold, the devices and journals once open, the
+    servo's model and wire estimators, the reference pose, and where the last task left the two sections."""
 
     cfg: RunConfig
     out: Path

@@ -1,5 +1,7 @@
-"""The campaign's finish stage, once every pose is done: solve (outliers re-servoed once, then dropped), trust,
-verification run, straightness sweep, report, export, ``campaign_summary.json``."""
+"""The campaign's finish stage, once every pose is done.
+
+Solve (outliers re-servoed once, then dropped), trust, verification run, straightness sweep, report, export,
+``campaign_summary.json``."""
 
 from __future__ import annotations
 
@@ -29,8 +31,9 @@ log = logging.getLogger(__name__)
 
 
 class FinishStage:
-    """Solve, trust, report and export a campaign whose poses are all done; ``text`` and ``summary`` are what
-    the command line prints of it."""
+    """Solve, trust, report and export a campaign whose poses are all done.
+
+    ``text`` and ``summary`` are what the command line prints of it."""
 
     def __init__(self, ctx: CampaignContext, poses: PoseStage) -> None:
         self.ctx, self.poses = ctx, poses
@@ -38,9 +41,10 @@ class FinishStage:
         self.summary: dict[str, Any] = {}
 
     def run(self, timing: dict[str, Any]) -> None:
-        """Solve (outliers re-servoed once, then dropped), verify, validate, report, write
-        ``campaign_summary.json`` (``timing``: the poses' figures); raises ``CampaignStop`` on a stop cause, and
-        ``CampaignFailed`` for a calibration not trusted (after every file is written)."""
+        """Solve, verify, validate, report, write ``campaign_summary.json`` (``timing``: the poses' figures).
+
+        Raises ``CampaignStop`` on a stop cause, and ``CampaignFailed`` for a calibration not trusted (after every
+        file is written)."""
         ctx = self.ctx
         dev = ctx.devices
         try:
@@ -67,9 +71,11 @@ class FinishStage:
             )
 
     def solve(self) -> CampaignSolve:
-        """Solve; each sample the solve flags (``CampaignSolve.suspects``, at most a quarter of them) is re-servoed
-        once, its new sample replacing it; then solved again, the outliers still flagged dropped (``solve_campaign``).
-        A stop cause while re-servoing raises ``CampaignStop``."""
+        """Solve, with the outliers re-servoed once.
+
+        Each sample the solve flags (``CampaignSolve.suspects``, at most a quarter of them) is re-servoed once, its
+        new sample replacing it; then solved again, the outliers still flagged dropped (``solve_campaign``). A stop
+        cause while re-servoing raises ``CampaignStop``."""
         ctx = self.ctx
         cs = solve_campaign(ctx.samples, ctx.cfg)
         active = active_samples(ctx.samples)
@@ -86,8 +92,9 @@ class FinishStage:
         return solve_campaign(ctx.samples, ctx.cfg) if flagged else cs
 
     def write_results(self, cs: CampaignSolve, timing: dict[str, Any]) -> tuple[dict[str, Any], str, str | None]:
-        """``calibration.json`` (trusted or not, accuracy), verification, validation sweep, report: the summary
-        figures, the result lines, and why the calibration is not trusted (None: trusted)."""
+        """``calibration.json``, verification, validation sweep, report, export.
+
+        Returns the summary figures, the result lines, and why the calibration is not trusted (None: trusted)."""
         from usrobot.report import write_report
         from usrobot.validation import run_validation_sweep, run_verification, straightness_record
 

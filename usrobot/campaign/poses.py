@@ -1,5 +1,6 @@
-"""The campaign's per-pose stage: servo, crossing check, record; each sample journaled and fsync'ed as its pose
-ends, the servo model refined on the samples so far."""
+"""The campaign's per-pose stage: servo, crossing check, record.
+
+Each sample is journaled and fsync'ed as its pose ends, and the servo model refined on the samples so far."""
 
 from __future__ import annotations
 
@@ -31,8 +32,10 @@ REACH_FRACTION = 0.95
 
 @dataclass
 class PoseAttempt:
-    """One pose's way through the stage: the pose (``redo_of``: the pose it re-servoes), the servo task's result
-    (made a failure by a failed check) and its crossing check."""
+    """One pose's way through the stage.
+
+    The pose (``redo_of``: the pose it re-servoes), the servo task's result (made a failure by a failed check) and
+    its crossing check."""
 
     pose: PlannedPose
     redo_of: int | None = None
@@ -52,8 +55,9 @@ class PoseStage:
         self.ctx = ctx
 
     def run(self, pose: PlannedPose, redo_of: int | None = None) -> None:
-        """One pose: servoed (unless out of reach), checked, journaled; raises ``CampaignStop`` when the
-        campaign ends there."""
+        """One pose: servoed (unless out of reach), checked, journaled.
+
+        Raises ``CampaignStop`` when the campaign ends there."""
         attempt = PoseAttempt(pose, redo_of)
         far = self.out_of_reach(pose)
         if far is not None:
@@ -74,11 +78,12 @@ class PoseStage:
 
     # -- servo --------------------------------------------------------------------------------------------
     def out_of_reach(self, pose: PlannedPose) -> str | None:
-        """Why the pose is not to be servoed, or None: with the crossing where the last sample puts it (through
-        the servo's calibration, once it is a solved one), the pose's target pixel and orientation put the probe
-        origin the envelope checks farther than ``REACH_FRACTION`` of ``safety.max_workspace_radius_m`` from the
-        campaign's start. Servoing it would end the campaign at the envelope (exit 5); skipped, it is one failed
-        pose."""
+        """Why the pose is not to be servoed, or None.
+
+        With the crossing where the last sample puts it (through the servo's calibration, once it is a solved
+        one), the pose's target pixel and orientation put the probe origin the envelope checks farther than
+        ``REACH_FRACTION`` of ``safety.max_workspace_radius_m`` from the campaign's start. Servoing it would end
+        the campaign at the envelope (exit 5); skipped, it is one failed pose."""
         ctx, model, start = self.ctx, self.ctx.model, self.ctx.start_pose
         radius = ctx.cfg.safety.max_workspace_radius_m
         if radius is None or not ctx.samples or model.n_samples == 0:
@@ -136,8 +141,10 @@ class PoseStage:
             tel.close()
 
     def check(self, attempt: PoseAttempt) -> None:
-        """The converged pose's crossing check: a failed check makes the result a ``sample_rejected`` failure, a
-        stop cause during the check ends it with that cause."""
+        """The converged pose's crossing check.
+
+        A failed check makes the result a ``sample_rejected`` failure; a stop cause during the check ends it with
+        that cause."""
         ctx, res = self.ctx, attempt.result
         dev = ctx.devices
         if not (res.converged and res.held_pixel_rc is not None and ctx.cfg.campaign.crossing_check.enabled):
@@ -163,8 +170,9 @@ class PoseStage:
 
     # -- record -------------------------------------------------------------------------------------------
     def record(self, attempt: PoseAttempt) -> None:
-        """Journal a pose's sample (a validation pose's in ``holdout.jsonl``; a solve pose's refines the servo
-        model) or its failure; raises ``CampaignStop`` when the campaign ends."""
+        """Journal a pose's sample or its failure; raises ``CampaignStop`` when the campaign ends.
+
+        A validation pose's sample goes to ``holdout.jsonl``; a solve pose's refines the servo model."""
         ctx, pose, res = self.ctx, attempt.pose, attempt.result
         try:
             sample = self._journal(attempt)

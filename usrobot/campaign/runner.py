@@ -1,9 +1,10 @@
-"""Running a campaign, fresh or resumed, as stages sharing one ``CampaignContext``: start (both wire sections
-checked in view, searched for), per pose (servo, crossing check, record: ``PoseStage``), finish (solve with the
-outliers re-servoed, trust, verification, straightness sweep, report, export: ``FinishStage``). The robot is
-stopped on every way out; a stage ends the campaign by raising a ``CampaignStop``, which ``CampaignRun.execute``
-maps to the ``CampaignOutcome`` the command line prints: a calibration that is not trusted ends it with exit 1,
-files written."""
+"""Running a campaign, fresh or resumed, as stages sharing one ``CampaignContext``.
+
+The stages: start (both wire sections in view, searched for: ``StartStage``), per pose (servo, crossing check,
+record: ``PoseStage``), finish (solve with the outliers re-servoed, trust, verification, straightness sweep,
+report, export: ``FinishStage``). The robot is stopped on every way out; a stage ends the campaign by raising a
+``CampaignStop``, which ``CampaignRun.execute`` maps to the ``CampaignOutcome`` the command line prints: a
+calibration that is not trusted ends it with exit 1, files written."""
 
 from __future__ import annotations
 
@@ -31,8 +32,9 @@ __all__ = ["CampaignRun", "Progress", "Resumption", "prepare_resume", "resume_ca
 
 
 class StopOnInterrupt:
-    """SIGINT / SIGTERM outside a servo task (between poses, while journaling): stop the robot, end the run as
-    interrupted (the journals and drivers then close normally)."""
+    """SIGINT / SIGTERM outside a servo task: stop the robot, end the run as interrupted.
+
+    Between poses or while journaling; the journals and drivers then close normally."""
 
     def __init__(self, dev: Devices) -> None:
         self.dev = dev
@@ -109,8 +111,9 @@ class CampaignRun:
         self.summary: dict[str, Any] = {}
 
     def execute(self, devices: DeviceFactory) -> CampaignOutcome:
-        """Open the devices and journals, run the stages left, and say how it ended (a ``CampaignStop`` or an
-        interrupt, mapped here)."""
+        """Open the devices and journals, run the stages left, and say how it ended.
+
+        A ``CampaignStop`` or an interrupt becomes the run's outcome here, and nowhere else."""
         ctx = self.ctx
         (ctx.out / "poses").mkdir(exist_ok=True)
         ctx.observer.campaign("started", {"n_poses": len(ctx.poses), "todo": len(ctx.todo)})

@@ -29,8 +29,10 @@ def separate(found: list[PointsResult]) -> list[PointsResult]:
 
 
 class StartStage:
-    """Check (and search for) the two wire sections at the start; on success the context knows where they are
-    (``start_px``) and how they look (``tracker``), for the first pose."""
+    """Check (and search for) the two wire sections at the start.
+
+    On success the context knows where they are (``start_px``) and how they look (``tracker``), for the first
+    pose."""
 
     def __init__(self, ctx: CampaignContext) -> None:
         self.ctx = ctx
@@ -39,8 +41,9 @@ class StartStage:
         self.where = "where the campaign resumes" if resumed else "at the start pose"
 
     def run(self) -> None:
-        """Both sections apart in most of the start frames (after the search, when configured); raises
-        ``CampaignStop`` (``CampaignFailed`` when they are not in view)."""
+        """Both sections apart in most of the start frames (after the search, when configured), or a stop.
+
+        Raises ``CampaignStop`` (``CampaignFailed`` when they are not in view)."""
         cc = self.ctx.cfg.campaign
         found = self.frames()
         if self._apart(found):
@@ -89,9 +92,10 @@ class StartStage:
         return True
 
     def search(self, found: list[PointsResult]) -> list[PointsResult]:
-        """Step the probe along its normal (``+s, -s, +2s, -2s, ...`` up to ``start_search_m``, through the
-        guard) until the sections are apart; back to where it was when they never are. Returns the last frames
-        read."""
+        """Step the probe along its normal until the sections are apart; the last frames read.
+
+        Steps ``+s, -s, +2s, -2s, ...`` up to ``start_search_m``, through the guard; back to where it was when the
+        sections are never apart."""
         ctx, cc = self.ctx, self.ctx.cfg.campaign
         origin = ctx.devices.robot.pose()
         normal = origin[:3, :3] @ ctx.cfg.probe.initial_calibration.ee_T_probe()[:3, 2]

@@ -73,10 +73,11 @@ class Diagnostics:
 
 @dataclass(frozen=True, slots=True)
 class TrackState:
-    """What the extractor knows of the two sections before a frame: where they were (``points_px``, P1 and P2),
-    their velocity (px per frame), the learnt section aspect, the templates (the learnt look of wire 1 and wire
-    2), the direction of P2 - P1 seen while apart (unit (row, col), sign free) and the track (filtered P2 - P1
-    and its per-frame drift, rows)."""
+    """What the extractor knows of the two sections before a frame.
+
+    Where they were (``points_px``, P1 and P2), their velocity (px per frame), the learnt section aspect, the
+    templates (the learnt look of wire 1 and wire 2), the direction of P2 - P1 seen while apart (unit (row, col),
+    sign free) and the track (filtered P2 - P1 and its per-frame drift, rows)."""
 
     points_px: np.ndarray
     velocity_px: np.ndarray
@@ -103,8 +104,10 @@ class TrackState:
 
 @dataclass(frozen=True, slots=True)
 class PointsResult:
-    """Extracted P1, P2 (rows of ``points_px``, each ``(row, col)``; NaN when not found) and diagnostics;
-    ``state``: what the next frame's extraction starts from, when it follows this one."""
+    """Extracted P1, P2 and diagnostics, with the state the next frame's extraction would start from.
+
+    ``points_px``: P1 and P2 as rows, each ``(row, col)``, NaN when not found; ``state``: what the next frame's
+    extraction starts from, when it follows this one."""
 
     points_px: np.ndarray
     n_found: int
@@ -793,12 +796,12 @@ class PointExtractor:
 
 
 class SectionTracker:
-    """The two wire sections followed from frame to frame: what is known of them (``state``; None until a frame
-    with both was kept) and the extractor that reads each frame from it, with its work buffers.
+    """The two wire sections followed from frame to frame.
 
-    The owner decides what is kept: ``keep`` a result with both sections (``swapped`` when it relabels them),
-    ``reset`` when they are lost for good, ``at_rest`` when the probe stopped. A tracker can be carried from one
-    task to the next (the sections where the last one left them).
+    What is known of them (``state``; None until a frame with both was kept) and the extractor that reads each
+    frame from it, with its work buffers. The owner decides what is kept: ``keep`` a result with both sections
+    (``swapped`` when it relabels them), ``reset`` when they are lost for good, ``at_rest`` when the probe stopped.
+    A tracker can be carried from one task to the next (the sections where the last one left them).
     """
 
     def __init__(self, params: VisionParams | None = None) -> None:
