@@ -236,3 +236,42 @@ def test_frames_are_grabbed_through_the_frame_reader() -> None:
                     and any(k.arg == "timeout_s" for k in node.keywords)):  # fmt: skip
                 spelled.append(f"{path.relative_to(REPO)}:{node.lineno}")
     assert spelled == []
+
+
+# -- contracts and messages --------------------------------------------------------------------------------
+def _message_tests(tree: ast.AST) -> Iterator[int]:
+    """Lines that read an exception's text as data: ``"..." in str(exc)`` (or ``not in``)."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Compare) and any(isinstance(op, ast.In | ast.NotIn) for op in node.ops):
+            for side in node.comparators:
+                if (isinstance(side, ast.Call) and isinstance(side.func, ast.Name) and side.func.id == "str"
+                        and len(side.args) == 1 and isinstance(side.args[0], ast.Name)):  # fmt: skip
+                    yield node.lineno
+
+
+def test_no_exception_message_is_read_as_data() -> None:
+    """A stop cause is told by its type (or an attribute such as ``SafetyViolation.config_key``), never by its
+    text: rewording a message must not change what the program does."""
+    files = [*_product_files(), *sorted((REPO / "drivers").rglob("*.py"))]
+    found = [f"{p.relative_to(REPO)}:{n}" for p in files for n in _message_tests(parsed_source(p))]
+    assert found == []
+    assert list(_message_tests(ast.parse('if "end of recording" not in str(exc):\n    raise\n'))) == [1]
+
+
+def test_the_driver_contract_is_the_contract_alone() -> None:
+    """``usrobot/interfaces.py`` holds what a driver author reads; the simulator's clock is the simulator's."""
+    tree = parsed_source(REPO / "usrobot" / "interfaces.py")
+    classes = {n.name for n in tree.body if isinstance(n, ast.ClassDef)}
+    assert "SimClock" not in classes and {"Robot", "ImageSource", "EnableSwitch", "Clock", "WorldPlugin"} <= classes
+
+
+def test_no_hidden_per_thread_state_in_the_core() -> None:
+    """No ``threading.local`` in the core: state an extraction depends on is passed in (``TrackState``)."""
+    uses = [
+        f"{p.relative_to(REPO)}:{n.lineno}"
+        for p in _product_files()
+        for n in ast.walk(parsed_source(p))
+        if isinstance(n, ast.Attribute) and n.attr == "local"
+        and isinstance(n.value, ast.Name) and n.value.id == "threading"
+    ]
+    assert uses == []
