@@ -1,5 +1,6 @@
-"""One visual-servo task, one iteration per frame, in steps: acquire -> measure -> command -> statistics ->
-convergence / hold.
+"""One visual-servo task, one iteration per frame, in steps.
+
+The steps: acquire -> measure -> command -> statistics -> convergence / hold.
 
 Works with any ``ImageSource`` and the safety guard around any ``Robot`` (``Devices``). Every way out
 (convergence, timeout, lost features, robot fault, safety violation, exception, Ctrl-C) goes through
@@ -194,9 +195,11 @@ class ServoTask:
 
     @classmethod
     def from_config(cls, cfg: RunConfig, devices: Devices, **overrides: Any) -> ServoTask:
-        """The config's task on opened devices; ``overrides``: any ``TaskSetup`` field (``servo``, ``target_px``,
-        ``calibration``, ...; target and orientation default to those of the ``servo`` used) and the keyword
-        arguments of ``ServoTask`` (``estimators``, ``tracker``, ``identity``, ``telemetry``, ``observer``)."""
+        """The config's task on opened devices.
+
+        ``overrides``: any ``TaskSetup`` field (``servo``, ``target_px``, ``calibration``, ...; target and
+        orientation default to those of the ``servo`` used) and the keyword arguments of ``ServoTask``
+        (``estimators``, ``tracker``, ``identity``, ``telemetry``, ``observer``)."""
         unknown = set(overrides) - _SETUP_KEYS - _TASK_KEYS
         if unknown:
             raise TypeError(f"ServoTask.from_config: unknown overrides {sorted(unknown)}")
@@ -282,8 +285,10 @@ class ServoTask:
         return Goal(desired_R, desired_m)
 
     def acquire(self, st: LoopState) -> Frame | None:
-        """The next frame; None for a lost one (the robot is then stopped). Ends the task at its timeout; raises
-        ``SwitchReleased``, or ``ImageSourceError`` after more than ``max_lost_frames`` lost frames in a row."""
+        """The next frame; None for a lost one (the robot is then stopped).
+
+        Ends the task at its timeout; raises ``SwitchReleased``, or ``ImageSourceError`` after more than
+        ``max_lost_frames`` lost frames in a row."""
         cfg = self.cfg
         if self.clock.now() - st.t_start > cfg.timeout_s:
             st.outcome, st.message = Outcome.TIMEOUT, f"not converged within {cfg.timeout_s:g} s"
@@ -292,8 +297,10 @@ class ServoTask:
         return self.frames.grab()
 
     def measure(self, st: LoopState, res: PointsResult, goal: Goal) -> Measurement | None:
-        """Features and pose of a frame: section labels (identity), the wire estimators, the errors. None when
-        the sections are lost (the robot is then stopped); ``FeaturesLost`` after too many such frames."""
+        """Features and pose of a frame: section labels (identity), the wire estimators, the errors.
+
+        None when the sections are lost (the robot is then stopped); ``FeaturesLost`` after too many such
+        frames."""
         cfg = self.cfg
         pts_px = np.asarray(res.points_px, dtype=float)
         state = "fused" if res.fused else "separated"
@@ -348,16 +355,17 @@ class ServoTask:
         )
 
     def _lines_verdict(self, pts_m: np.ndarray, base_T_probe: np.ndarray) -> bool | None:
-        """What the estimated wire lines, once learnt, say of the labels (``wire_labels``): swap, keep, or
-        nothing."""
+        """What the estimated wire lines, once learnt, say of the labels (``wire_labels``): swap, keep, nothing."""
         if min(est.n_updates for est in self.estimators) < MIN_LINE_UPDATES:
             return None
         q1, q2 = (est.plane_point(base_T_probe) for est in self.estimators)
         return wire_labels(pts_m, (q1, q2))
 
     def _lost(self, st: LoopState, res: PointsResult, single: bool = False) -> None:
-        """A frame without both sections: the arm stopped, the frame counted; ``FeaturesLost`` after
-        ``max_lost_frames`` of them in a row (``single``: one blob, the sections never seen apart)."""
+        """A frame without both sections: the arm stopped, the frame counted.
+
+        ``FeaturesLost`` after ``max_lost_frames`` of them in a row (``single``: one blob, the sections never seen
+        apart)."""
         self.identity.reset()
         self.frames.lost += 1
         lost = self.frames.lost
@@ -374,8 +382,9 @@ class ServoTask:
         return None
 
     def command(self, m: Measurement, goal: Goal, row: np.ndarray) -> tuple[ServoOutput, np.ndarray]:
-        """The law of the frame (translation-only phase or not), its twist through the safety guard, and the
-        identity tracker told what was sent. Returns the law's output and the twist sent."""
+        """The frame's law, its twist through the safety guard; the law's output and the twist sent.
+
+        The law is the translation-only phase's or not; the identity tracker is told what was sent."""
         law = self.schedule.select(m.err_px)
         row[INDEX["translation_only"]] = float(self.schedule.translation_only)
         ctrl_m = m.pts_m
@@ -396,9 +405,10 @@ class ServoTask:
         return out, cmd
 
     def predict(self, m: Measurement, cmd: np.ndarray) -> SectionPrediction:
-        """What the extractor is told of the next frame: the points moved by the twist sent, through eq. (3)
-        (``L_s`` of this frame, one frame period), and the direction of P2 - P1 near the crossing from the wire
-        estimates (none while they lie in the image plane)."""
+        """What the extractor is told of the next frame.
+
+        The points moved by the twist sent, through eq. (3) (``L_s`` of this frame, one frame period), and the
+        direction of P2 - P1 near the crossing from the wire estimates (none while they lie in the image plane)."""
         assert m.L is not None
         motion_px = (m.L @ (self._W_inv @ cmd) * self.period).reshape(2, 2) / self.scales
         try:
@@ -430,8 +440,9 @@ class ServoTask:
     def _features(
         self, res: PointsResult, pts_px: np.ndarray, state: str, u_probe: np.ndarray | None
     ) -> dict[str, Any]:
-        """The observer's ``features`` of a frame: references to what the step computed anyway, no copies
-        (``u_probe`` and ``scales_m_per_px`` let a live view draw where each wire runs)."""
+        """The observer's ``features`` of a frame: references to what the step computed anyway, no copies.
+
+        ``u_probe`` and ``scales_m_per_px`` let a live view draw where each wire runs."""
         return {
             "points_px": pts_px,
             "n_found": res.n_found,
