@@ -1,5 +1,6 @@
-"""The crossing check: a converged pose is a sample only when it shows that the image plane
-passes through the wires' crossing, not just that a blob sits on the target.
+"""The crossing check: a converged pose is a sample only when its image plane holds the wires' crossing.
+
+Not just a blob on the target: the plane must pass through the crossing.
 
 At the crossing the two wire sections fuse into one blob, and one blob is also what a single section looks
 like when the other is out of the image: only a motion tells them apart. For a pure translation of the probe
@@ -7,7 +8,7 @@ by ``z`` along its image normal, each wire's section moves in the image by ``z (
 the wire's direction in the probe frame: eq. (3)'s ``a``, ``b``), so the sections' separation ``s = P2 - P1`` is
 affine in ``z`` and zero only where the plane holds the crossing.
 
-The check (``check_crossing``), after the servo task has converged and held:
+The check (``CrossingChecker.check``), after the servo task has converged and held:
 
 1. step the flange along the image normal (the servo calibration's) by ``+h``, stop, measure the two sections
    over a few still frames; then the same at ``-h``. The frames are read without tracking history, so a single
@@ -79,8 +80,10 @@ MIN_UZ = 1e-3
 
 @dataclass
 class CrossingCheck:
-    """What the check found: ``ok`` and why not (``message``), the sample to record (``base_T_ee``,
-    ``pixel_rc``) and the figures journaled with it (``record``)."""
+    """What the check found.
+
+    ``ok`` and why not (``message``), the sample to record (``base_T_ee``, ``pixel_rc``) and the figures journaled
+    with it (``record``)."""
 
     ok: bool
     message: str
@@ -91,8 +94,10 @@ class CrossingCheck:
 
 @dataclass(frozen=True)
 class _Step:
-    """The step's geometry: the held pose and pixel, the image normal (base frame), each section's predicted
-    image motion per metre along it (px), and the step length either way (m)."""
+    """The step's geometry.
+
+    The held pose and pixel, the image normal (base frame), each section's predicted image motion per metre along
+    it (px), and the step length either way (m)."""
 
     T0: np.ndarray
     m0: np.ndarray
@@ -113,8 +118,9 @@ class _End:
 
 
 def _rates(directions_base: np.ndarray, base_R_probe: np.ndarray, calibration: SpatialCalibration) -> np.ndarray | None:
-    """(2, 2): each section's image motion (px, (row, col)) per metre of probe motion along its normal, for wires
-    of these base-frame directions, through the calibration's scales; None when a wire lies in the plane."""
+    """Each section's image motion per metre of probe motion along its normal; None when a wire lies in the plane.
+
+    (2, 2), px as (row, col), for wires of these base-frame directions, through the calibration's scales."""
     rates = []
     for d in directions_base:
         u = base_R_probe.T @ d
@@ -162,12 +168,13 @@ class CrossingChecker:
         res: ServoResult,
         servo: ServoConfig,
     ) -> CrossingCheck:
-        """Step along the image normal either way from the pose ``res`` held (servoed with ``calibration`` and
-        ``servo``'s tolerance) and judge. A single blob at either end makes the step grow (``STEP_GROWTH``, up to
-        ``max_step_m``) and both ends be measured again before it counts as a failure. The probe then goes back:
-        onto the crossing the check measured (passed) or to the held pose (failed), where the sections are one blob
-        again, as the servo task's tracker left them (the next task starts from there). A passed check is kept (class
-        docstring)."""
+        """Step along the image normal either way from the pose ``res`` held, and judge.
+
+        ``res`` was servoed with ``calibration`` and ``servo``'s tolerance. A single blob at either end makes the
+        step grow (``STEP_GROWTH``, up to ``max_step_m``) and both ends be measured again before it counts as a
+        failure. The probe then goes back: onto the crossing the check measured (passed) or to the held pose
+        (failed), where the sections are one blob again, as the servo task's tracker left them (the next task
+        starts from there). A passed check is kept (class docstring)."""
         cfg, clock = self.cfg, dev.clock
         t0 = clock.now()
         T0 = np.asarray(res.held_base_T_ee, dtype=float)
@@ -210,9 +217,10 @@ class CrossingChecker:
         rates: np.ndarray,
         h: float,
     ) -> tuple[list[_End], str, bool]:
-        """Both ends of a step of ``h`` (+h first); at the first end with a problem: the ends so far, the problem,
-        and whether it was one blob (on either side: which side the sections part first depends on their shape,
-        the speckle and how far the held plane rests from the crossing)."""
+        """Both ends of a step of ``h`` (+h first); else the ends so far, the first problem, whether one blob.
+
+        One blob on either side counts: which side the sections part first depends on their shape, the speckle and
+        how far the held plane rests from the crossing."""
         ends: list[_End] = []
         for sign in (1.0, -1.0):
             reached = _step(dev, frames, T0, T0[:3, 3] + sign * h * normal)
@@ -237,8 +245,9 @@ class CrossingChecker:
 def _step(
     dev: Devices, frames: FrameReader, T0: np.ndarray, target: np.ndarray, tolerance_m: float = STEP_TOLERANCE_M
 ) -> bool:
-    """Translate the flange to ``target`` (base frame) with ``T0``'s orientation (``guarded_move``, one command
-    per frame, within the campaign's envelope). False when not there within ``STEP_TIMEOUT_S``."""
+    """Translate the flange to ``target`` (base frame) with ``T0``'s orientation; False when not there in time.
+
+    ``guarded_move``, one command per frame, within the campaign's envelope and ``STEP_TIMEOUT_S``."""
     law = MoveLaw(STEP_GAIN_PER_PERIOD / dev.source.frame_period_s, tolerance_m, None, STEP_TIMEOUT_S)
     goal = T0.copy()
     goal[:3, 3] = target
@@ -246,9 +255,10 @@ def _step(
 
 
 def _window(shape: tuple[int, ...], m0: np.ndarray, predicted: np.ndarray) -> tuple[int, int, int, int]:
-    """The part of the frame searched at one end: around the held pixel, ``WINDOW_FACTOR`` times the predicted
-    displacement plus ``WINDOW_MARGIN_PX`` (other bright things in the image, such as another string, are not
-    the sections)."""
+    """The part of the frame searched at one end: around the held pixel, not the whole frame.
+
+    ``WINDOW_FACTOR`` times the predicted displacement plus ``WINDOW_MARGIN_PX``: other bright things in the
+    image, such as another string, are not the sections."""
     half = WINDOW_FACTOR * float(np.max(np.linalg.norm(predicted - m0, axis=1))) + WINDOW_MARGIN_PX
     r0, c0 = (max(math.floor(m0[k] - half), 0) for k in range(2))
     r1, c1 = (min(math.ceil(m0[k] + half) + 1, shape[k]) for k in range(2))
@@ -258,8 +268,9 @@ def _window(shape: tuple[int, ...], m0: np.ndarray, predicted: np.ndarray) -> tu
 def _measure(
     dev: Devices, frames: FrameReader, extract: PointExtractor, m0: np.ndarray, predicted: np.ndarray
 ) -> _End:
-    """Still frames at one end: the two sections (no tracking history) near the held pixel, labelled by the
-    nearer prediction."""
+    """Still frames at one end: the two sections near the held pixel, labelled by the nearer prediction.
+
+    Read without tracking history."""
     for _ in range(SETTLE_FRAMES):
         frames.grab()
     pts, poses = [], []
