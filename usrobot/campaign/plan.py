@@ -1,5 +1,7 @@
-"""The campaign's poses: as listed in the config, or generated (deterministic from the seed, visited nearest-first);
-validation poses (held out of the solve) generated like the others and visited after them."""
+"""The campaign's poses: as listed in the config, or generated.
+
+Generated poses are deterministic from the seed and visited nearest-first; validation poses (held out of the
+solve) are generated like the others and visited after them."""
 
 from __future__ import annotations
 
@@ -41,9 +43,10 @@ class PlannedPose:
 
 
 def plan_poses(spec: GeneratedPoses | list[PoseTarget], holdout: int = 0) -> list[PlannedPose]:
-    """The campaign's poses: as listed (``holdout: true`` marks the validation poses), or generated
-    (deterministic from the seed, visited nearest-first) followed by ``holdout`` validation poses drawn the
-    same way from the generator's second stream and visited nearest-first after them.
+    """The campaign's poses: as listed (``holdout: true`` marks the validation poses), or generated.
+
+    Generated: deterministic from the seed, visited nearest-first, followed by ``holdout`` validation poses drawn
+    the same way from the generator's second stream and visited nearest-first after them.
 
     Generated orientations spread the tilt axis over a full turn (golden angle) with magnitudes from a
     fraction of ``max_tilt_deg`` up to it, plus a rotation about the beam axis, so rotations about at least
@@ -89,9 +92,10 @@ def _draw(spec: GeneratedPoses, n: int, rng: np.random.Generator) -> list[Planne
 def _short_tour(
     poses: list[PlannedPose], region: PixelRegion, start: tuple[np.ndarray, np.ndarray] | None = None
 ) -> list[PlannedPose]:
-    """Visit generated poses nearest-first (image distance over the region's size plus rotation over 15 deg),
-    starting from ``start`` (target pixel, theta-u), by default the unrotated pose at the region's middle: less
-    robot travel between poses."""
+    """Visit generated poses nearest-first: less robot travel between poses.
+
+    Nearest by image distance over the region's size plus rotation over 15 deg, starting from ``start`` (target
+    pixel, theta-u), by default the unrotated pose at the region's middle."""
     size = max(region.row_max - region.row_min, region.col_max - region.col_min)
 
     def cost(a_px: np.ndarray, a_tu: np.ndarray, b: PlannedPose) -> float:

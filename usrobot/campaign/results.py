@@ -13,8 +13,9 @@ from usrobot.outcome import Outcome
 
 @dataclass
 class CampaignOutcome:
-    """How a campaign ended: ``outcome``, its one-line ``message``, the samples on disk; when completed, the
-    result lines (``text``) and ``campaign_summary.json``'s figures (``summary``)."""
+    """How a campaign ended: ``outcome``, its one-line ``message``, the samples on disk.
+
+    When completed, also the result lines (``text``) and ``campaign_summary.json``'s figures (``summary``)."""
 
     outcome: Outcome
     message: str

@@ -1,6 +1,7 @@
-"""Solving the calibration from journal records: after the poses, offline (``usrobot solve``), and for the servo
-model the campaign refines from the samples so far; whether a campaign's calibration is trusted, and its
-accuracy from the validation poses (PRA) and re-solves (CR)."""
+"""Solving the calibration from journal records, whether it is trusted, and its accuracy.
+
+After the poses, offline (``usrobot solve``), and for the servo model the campaign refines from the samples so
+far; the accuracy from the validation poses (PRA) and re-solves (CR)."""
 
 from __future__ import annotations
 
@@ -82,10 +83,12 @@ LOO_MIN_RMS_M = 1e-5
 
 @dataclass
 class CampaignSolve:
-    """The campaign's calibration: solved on the active samples (a re-servoed pose's newest), the outliers the
-    solve still flagged dropped one at a time (``drop_outliers``), then a leave-one-out suspect (``LOO_FACTOR``);
-    ``used`` / ``dropped``: the journal records; ``suspects``: the records the first solve flagged (or the
-    leave-one-out suspect), which a live campaign re-servoes."""
+    """The campaign's calibration, with the samples it used and dropped and those it suspects.
+
+    Solved on the active samples (a re-servoed pose's newest), the outliers the solve still flagged dropped one at
+    a time (``drop_outliers``), then a leave-one-out suspect (``LOO_FACTOR``); ``used`` / ``dropped``: the journal
+    records; ``suspects``: the records the first solve flagged (or the leave-one-out suspect), which a live
+    campaign re-servoes."""
 
     solve: OutlierSolve
     used: list[dict[str, Any]]
@@ -105,8 +108,9 @@ class CampaignSolve:
 
 
 def solve_campaign(samples: list[dict[str, Any]], cfg: RunConfig, where: str = SAMPLES) -> CampaignSolve:
-    """The campaign's solve policy, the same live and offline: active samples, outliers dropped; the solver's
-    warnings are in ``result.warnings`` (not re-emitted)."""
+    """The campaign's solve policy, the same live and offline: active samples, outliers dropped.
+
+    The solver's warnings are in ``result.warnings`` (not re-emitted)."""
     active = active_samples(samples)
     if not active:
         raise ConfigError(where, "no samples recorded", where)
@@ -165,8 +169,10 @@ def _without(
 def accuracy(
     cs: CampaignSolve, holdout: list[dict[str, Any]], cfg: RunConfig
 ) -> tuple[dict[str, Any], PointReconstruction | None]:
-    """The ``calibration.json`` ``accuracy`` block: PRA of the validation poses (``holdout``) against the
-    solved point, CR of the solve (delete-d jackknife re-solves); each None (with a note) where not measurable."""
+    """The ``calibration.json`` ``accuracy`` block.
+
+    PRA of the validation poses (``holdout``) against the solved point, CR of the solve (delete-d jackknife
+    re-solves); each None (with a note) where not measurable."""
     r = cs.result
     center = np.asarray(cfg.probe.center_rc())
     notes = []
@@ -193,8 +199,10 @@ def accuracy(
 
 
 def trust(cs: CampaignSolve, pra: PointReconstruction | None, cfg: RunConfig) -> str | None:
-    """Why the campaign's calibration is not to be trusted (None: trusted): the final solve warns (weak pose
-    set, outliers left), its RMS residual or the validation poses' PRA RMS is over ``campaign.max_residual_rms_m``."""
+    """Why the campaign's calibration is not to be trusted (None: trusted).
+
+    The final solve warns (weak pose set, outliers left), or its RMS residual or the validation poses' PRA RMS is
+    over ``campaign.max_residual_rms_m``."""
     r, limit = cs.result, cfg.campaign.max_residual_rms_m
     why = [f"the solve warns: {w}" for w in r.warnings]
     if r.rms_residual_m > limit:
@@ -212,8 +220,10 @@ def trust(cs: CampaignSolve, pra: PointReconstruction | None, cfg: RunConfig) ->
 def calibration_json(
     cs: CampaignSolve, cfg: RunConfig, holdout: list[dict[str, Any]], actions: list[dict[str, Any]] | None = None
 ) -> tuple[dict[str, Any], str | None]:
-    """``calibration.json``: the solve, ``trusted`` (and ``trust_reason``), ``accuracy``, what was done with
-    outliers (``outlier_actions``: re-servoed poses, dropped samples); and the reason it is not trusted."""
+    """``calibration.json``, and the reason it is not trusted.
+
+    The solve, ``trusted`` (and ``trust_reason``), ``accuracy``, what was done with outliers (``outlier_actions``:
+    re-servoed poses, dropped samples)."""
     out = cs.result.to_json_dict()
     out["probe"] = probe_record(cfg.probe)  # image centre and imaging settings, for the exports
     block, pra = accuracy(cs, holdout, cfg)
@@ -252,8 +262,9 @@ class ServoModel:
     history: list[dict[str, Any]] = field(default_factory=list)
 
     def update(self, cfg: RunConfig, samples: list[dict[str, Any]]) -> dict[str, Any] | None:
-        """Re-solve on ``samples`` (from ``refine_model.after_samples`` on) and adopt the result if trusted;
-        returns the solve's entry of ``history``, None when no solve was due."""
+        """Re-solve on ``samples`` and adopt the result if trusted; the solve's entry of ``history``, or None.
+
+        From ``refine_model.after_samples`` on; None when no solve was due."""
         r = cfg.campaign.refine_model
         if not r.enabled or len(samples) < r.after_samples:
             return None

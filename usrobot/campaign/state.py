@@ -67,9 +67,10 @@ def sample_record(
     check: CrossingCheck | None = None,
     redo_of: int | None = None,
 ) -> dict[str, Any]:
-    """The ``samples.jsonl`` (or ``holdout.jsonl``) line of a converged, held pose: ``base_T_ee`` and ``pixel``
-    are what the solve uses (the crossing the check measured, when it corrected the sample; the held pose and
-    pixel are then under ``held``), ``crossing_check`` what the check measured."""
+    """The ``samples.jsonl`` (or ``holdout.jsonl``) line of a converged, held pose.
+
+    ``base_T_ee`` and ``pixel`` are what the solve uses (the crossing the check measured, when it corrected the
+    sample; the held pose and pixel are then under ``held``), ``crossing_check`` what the check measured."""
     T, px = res.held_base_T_ee, res.held_pixel_rc
     extra: dict[str, Any] = {}
     if check is not None:
@@ -126,8 +127,9 @@ def records_on_disk(path: Path, default: int) -> int:
 
 
 def start_pose(out: Path, measure: Any) -> np.ndarray:
-    """Reference flange pose of the campaign (orientations are relative to it): ``start.json`` if there (resume),
-    else ``measure()`` (the pose now), persisted."""
+    """Reference flange pose of the campaign (orientations are relative to it).
+
+    ``start.json`` if there (resume), else ``measure()`` (the pose now), persisted."""
     p = out / START
     if p.exists():
         return np.asarray(json.loads(p.read_text())["base_T_ee"], dtype=float)
