@@ -36,8 +36,10 @@ POSE_HISTORY = 32
 
 
 class StringMotion(BaseModel):
-    """The paper's sec. V.C motion: constant speed along the probe's z (the image normal), sinusoidal lateral
-    translations and rotations about all three axes (keys shared by ``campaign.validation`` and ``sweep:``)."""
+    """The paper's sec. V.C motion (keys shared by ``campaign.validation`` and ``sweep:``).
+
+    Constant speed along the probe's z (the image normal), sinusoidal lateral translations and rotations about all
+    three axes."""
 
     model_config = _STRICT
     duration_s: float = Field(default=16.0, gt=0, le=600)
@@ -65,7 +67,8 @@ class StringMotion(BaseModel):
 
 @dataclass(frozen=True)
 class Trajectory:
-    """What ``run_motion`` drives: a probe-frame twist (at the probe origin) over ``duration_s``;
+    """What ``run_motion`` drives: a probe-frame twist (at the probe origin) over ``duration_s``.
+
     ``lead_in``, if any, is driven first without recording (a tilt sweep tilting to its first angle)."""
 
     duration_s: float
@@ -75,8 +78,9 @@ class Trajectory:
 
 
 def trapezoid(t: float, duration_s: float, ramp_s: float) -> float:
-    """Speed profile in [0, 1]: up over ``ramp_s``, flat, down over the last ``ramp_s`` (1 throughout when
-    ``ramp_s`` is 0). Its integral over ``duration_s`` is ``duration_s - ramp_s``."""
+    """Speed profile in [0, 1]: up over ``ramp_s``, flat, down over the last ``ramp_s``.
+
+    1 throughout when ``ramp_s`` is 0. Its integral over ``duration_s`` is ``duration_s - ramp_s``."""
     if not 0.0 <= t <= duration_s:
         return 0.0
     if ramp_s <= 0.0:
@@ -93,8 +97,9 @@ class _SweepBase(BaseModel):
 
 
 class LinearSweep(_SweepBase):
-    """A straight scan of ``length_m`` at ``speed_m_s`` along ``direction_probe`` (probe frame; default z, the
-    image plane's normal: the elevation direction), ramped up and down over ``ramp_s``."""
+    """A straight scan of ``length_m`` at ``speed_m_s`` along ``direction_probe``, ramped over ``ramp_s``.
+
+    ``direction_probe`` is in the probe frame; default z, the image plane's normal (the elevation direction)."""
 
     kind: Literal["linear"]
     length_m: float = Field(gt=0, le=0.5)
@@ -122,10 +127,11 @@ class LinearSweep(_SweepBase):
 
 
 class TiltSweep(_SweepBase):
-    """A fan sweep: the probe rotates about its lateral axis (y, along the image columns) through the pivot
-    pixel (default: the first row of the centre column, where the transducer meets the skin), from
-    ``from_deg`` to ``to_deg`` (relative to where it starts; it tilts to ``from_deg`` first, unrecorded) at
-    ``speed_deg_s``, ramped over ``ramp_s``."""
+    """A fan sweep: the probe rotates about its lateral axis through a pivot pixel.
+
+    The axis is y (along the image columns), through the pivot pixel (default: the first row of the centre column,
+    where the transducer meets the skin), from ``from_deg`` to ``to_deg`` (relative to where it starts; it tilts to
+    ``from_deg`` first, unrecorded) at ``speed_deg_s``, ramped over ``ramp_s``."""
 
     kind: Literal["tilt"]
     from_deg: float = Field(default=-10.0, ge=-60, le=60)
@@ -195,9 +201,10 @@ def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
 
 
 class PoseHistory:
-    """The last poses read, with the clock time they were read at; ``at(t)`` interpolates between the two
-    readings around ``t`` (a frame is stamped when it was captured, which on a grabber is before ``grab``
-    returns and the pose after it is read). Outside the history: the nearest reading."""
+    """The last poses read, with the clock time they were read at.
+
+    ``at(t)`` interpolates between the two readings around ``t`` (a frame is stamped when it was captured, which on a
+    grabber is before ``grab`` returns and the pose after it is read). Outside the history: the nearest reading."""
 
     def __init__(self, keep: int = POSE_HISTORY) -> None:
         self._t: deque[float] = deque(maxlen=keep)
@@ -239,9 +246,10 @@ def run_motion(
     on_frame: Callable[[Frame, np.ndarray], None],
     stats: MotionStats | None = None,
 ) -> MotionStats:
-    """Drive ``trajectory`` (probe frame on ``ee_T_probe``) through the guard, one twist per frame, from now for
-    its duration; ``on_frame(frame, base_T_ee at the frame's capture time)`` for every frame captured since the
-    start (a frame stamped more than one period before it, left in a source's queue, is dropped and counted).
+    """Drive ``trajectory`` (probe frame on ``ee_T_probe``) through the guard, one twist per frame.
+
+    From now for its duration; ``on_frame(frame, base_T_ee at the frame's capture time)`` for every frame captured
+    since the start (a frame stamped more than one period before it, left in a source's queue, is dropped and counted).
     The arm is stopped on every way out; ``stats`` (given or new) is filled as the sweep goes."""
     robot, clock = dev.robot, dev.clock
     W = geo.twist_transform(ee_T_probe)
@@ -355,9 +363,10 @@ class PlannedPath:
 
 def plan_path(trajectory: Trajectory, ee_T_probe: np.ndarray, envelope_ee_T_probe: np.ndarray,
               steps: int = 400) -> PlannedPath:
-    """Integrate the trajectory's twist (lead-in first; flange frame; midpoint rule) from the identity: its
-    speeds, and how far the envelope's probe origin (``envelope_ee_T_probe``: ``probe.initial_calibration``)
-    and orientation go from the start."""
+    """Integrate the trajectory's twist from the identity: its speeds, and how far the probe goes.
+
+    Lead-in first; flange frame; midpoint rule. How far the envelope's probe origin (``envelope_ee_T_probe``:
+    ``probe.initial_calibration``) and orientation go from the start."""
     W = geo.twist_transform(ee_T_probe)
     origin0 = envelope_ee_T_probe[:3, 3]
     T = np.eye(4)

@@ -366,8 +366,9 @@ def _order(
 def _fit_templates(
     blob: _Blob, region: _Region, prev: _Previous, info: dict, direction_sigma_px: float
 ) -> np.ndarray | None:
-    """Fit the two learnt templates to the fused blob (``fused_direction_sigma_px``: the prior's spread of the
-    separation's direction); None when the fit does not hold."""
+    """Fit the two learnt templates to the fused blob; None when the fit does not hold.
+
+    ``fused_direction_sigma_px``: the prior's spread of the separation's direction."""
     t1, t2 = prev.templates
     assert t1 is not None and t2 is not None
     pred_s = prev.tracking.sep_predicted
@@ -432,8 +433,9 @@ class PointExtractor:
         return self._labels[: h * w].reshape(h, w)
 
     def _closed_box(self, bin_img: np.ndarray) -> tuple[tuple[int, int, int, int], np.ndarray] | None:
-        """The box (row0, row1, col0, col1) of the 0/1 mask ``bin_img`` that holds its closed foreground, and
-        the closed mask on it; None when nothing is on.
+        """The box of the 0/1 mask ``bin_img`` that holds its closed foreground, and the closed mask on it.
+
+        The box is (row0, row1, col0, col1); None when nothing is on.
 
         The closing and the labelling need only that box (a few percent of a frame): the foreground's box
         grown by what the closing can add (it dilates, then erodes) and started on even rows and columns, so
@@ -459,8 +461,10 @@ class PointExtractor:
         previous: PointsResult | TrackState | np.ndarray | None = None,
         prediction: SectionPrediction | None = None,
     ) -> PointsResult:
-        """Extract P1, P2 from ``image`` (2-D uint8); ``previous`` keeps identity and the learnt shapes and
-        places the ROI; ``prediction`` (optional) is what the servo expects of this frame."""
+        """Extract P1, P2 from ``image`` (2-D uint8).
+
+        ``previous`` keeps identity and the learnt shapes and places the ROI; ``prediction`` (optional) is what the
+        servo expects of this frame."""
         image = _check_image(image)
         prev = _unpack_previous(previous, self.params.identity_predict, *_check_prediction(prediction))
         roi = self._roi(image.shape, prev)
@@ -485,8 +489,10 @@ class PointExtractor:
         return r0, r1, c0, c1
 
     def _threshold(self, region: np.ndarray, bin_img: np.ndarray) -> tuple[float, float]:
-        """Binarize ``region`` into ``bin_img`` (0/1); the level used (pixels above it are on) and the level at
-        which separated sections' centres are measured.
+        """Binarize ``region`` into ``bin_img`` (0/1); the detection level and the centre level.
+
+        The detection level: pixels above it are on; the centre level: where separated sections' centres are
+        measured.
 
         ``auto``: the centre level is the peak-fraction term alone. Where the speckle term raised the detection
         level, a centroid at that level would move with the speckle: the sections' echo decays slower below the
@@ -517,8 +523,7 @@ class PointExtractor:
         prev: _Previous | None,
         retry: bool = False,
     ) -> tuple[PointsResult, bool]:
-        """The points found in ``roi`` (None: the whole frame), and whether a kept blob touches an edge of the
-        ROI that is not the image's (the blob may be cut: the caller searches the whole frame)."""
+        """The points found in ``roi`` (None: the whole frame), and whether a kept blob touches a cut ROI edge."""
         p = self.params
         r0, r1, c0, c1 = roi if roi is not None else (0, image.shape[0], 0, image.shape[1])
         sub = image[r0:r1, c0:c1]
@@ -547,9 +552,10 @@ class PointExtractor:
     def _components(
         self, work: np.ndarray, labels: np.ndarray, box: tuple[int, int, int, int], origin: tuple[int, int]
     ) -> tuple[list[_Blob], int, int]:
-        """Label ``work`` (the mask's ``box`` of the region, which holds all of its foreground) into ``labels``
-        (the region's) and return the two largest blobs within the area limits, their count, and the number
-        of too-large blobs: the labels and statistics of ``cv2.connectedComponentsWithStats`` on the whole
+        """The two largest blobs within the area limits, their count, and the number of too-large blobs.
+
+        ``work`` (the mask's ``box`` of the region, which holds all of its foreground) is labelled into
+        ``labels`` (the region's): the labels and statistics of ``cv2.connectedComponentsWithStats`` on the whole
         region, at the cost of the box."""
         p = self.params
         b0, b1, b2, b3 = box
@@ -579,8 +585,7 @@ class PointExtractor:
     def _interpret(
         self, blobs: list[_Blob], n_blobs: int, region: _Region, prev: _Previous | None, info: dict
     ) -> tuple[PointsResult, bool]:
-        """Decide between two separated sections, two fused ones and a single section; whether a kept blob
-        touches a cut edge of the ROI."""
+        """Two separated sections, two fused ones or a single one; whether a kept blob touches a cut ROI edge."""
         p = self.params
         largest = blobs[0]
         tracked = prev is not None and prev.both  # two sections seen and followed up to the last frame
@@ -693,8 +698,9 @@ class PointExtractor:
         return xy, wts[rows, cols].astype(np.float64), mask[rows, cols]
 
     def _ramp(self, vals: np.ndarray, mask: np.ndarray, level: float, peak: float) -> np.ndarray:
-        """Sub-pixel weights of ``mask`` grown by one pixel: ``0.5 + (vals - level) / ramp`` clipped to [0, 1],
-        the ramp ``subpixel_edge`` times the blob's height above the level."""
+        """Sub-pixel weights of ``mask`` grown by one pixel: ``0.5 + (vals - level) / ramp``, clipped to [0, 1].
+
+        The ramp is ``subpixel_edge`` times the blob's height above the level."""
         ramp = self.params.subpixel_edge * max(peak - level, 1.0)
         wts = vals.astype(np.float32)  # in place from here
         wts -= level
@@ -725,8 +731,9 @@ class PointExtractor:
     def _centre_at_peak_fraction(
         self, blob: _Blob, kept: list[_Blob], region: _Region, center: np.ndarray
     ) -> np.ndarray:
-        """The blob's centre of mass at ``region.centroid_level`` (ramp-weighted as in ``_pixels``): its part
-        above that level connected to it within ``_CENTROID_GROW_PX``; ``center`` (the detection level's) where
+        """The blob's centre of mass at ``region.centroid_level`` (ramp-weighted as in ``_pixels``).
+
+        Its part above that level connected to it within ``_CENTROID_GROW_PX``; ``center`` (the detection level's) where
         that part reaches another kept blob or moves the centre beyond ``_CENTROID_MAX_SHIFT_PX`` (it is then
         not this section alone)."""
         h, w = region.labels.shape
