@@ -68,8 +68,9 @@ class SafetyViolation(UsrobotError):
 
 
 def limit_acceleration(cmd: np.ndarray, prev: np.ndarray, dt: float, lin_acc: float, ang_acc: float) -> np.ndarray:
-    """``cmd`` with the change of each part (linear, angular) from ``prev`` bounded by ``acc * dt``, along the
-    requested change."""
+    """``cmd`` with the change of each part (linear, angular) from ``prev`` bounded by ``acc * dt``.
+
+    Along the requested change."""
     out = cmd.copy()
     for sl, amax in ((slice(0, 3), lin_acc), (slice(3, 6), ang_acc)):
         dv = cmd[sl] - prev[sl]
@@ -206,9 +207,10 @@ class SafetyGuard:
         return any(self._prev.tolist())
 
     def set_reference(self, base_T_ee: np.ndarray, path_from: np.ndarray | None = None) -> None:
-        """Centre the sphere and the tilt limit on ``base_T_ee`` (a campaign's start pose); with ``path_from``,
-        a transfer from there to ``base_T_ee``: the sphere becomes the capsule around the segment between the
-        two probe origins and the tilt is measured from the nearer of the two orientations."""
+        """Centre the sphere and the tilt limit on ``base_T_ee`` (a campaign's start pose).
+
+        With ``path_from``, a transfer from there to ``base_T_ee``: the sphere becomes the capsule around the segment
+        between the two probe origins and the tilt is measured from the nearer of the two orientations."""
         with self._lock:
             self.envelope.set_reference(base_T_ee, path_from)
 
@@ -274,8 +276,10 @@ class SafetyGuard:
 
     # -- internals -------------------------------------------------------------------------------------
     def _saturate(self, tw: np.ndarray) -> np.ndarray:
-        """Each part scaled down to its speed limit (in place), as ``servo.control.saturate``; a part over its
-        limit by no more than ``SATURATION_RTOL`` is rounding of a saturation upstream (the law's), kept as is."""
+        """Each part scaled down to its speed limit (in place), as ``servo.control.saturate``.
+
+        A part over its limit by no more than ``SATURATION_RTOL`` is rounding of a saturation upstream (the law's),
+        kept as is."""
         for sl, lim in ((slice(0, 3), self.max_linear_m_s), (slice(3, 6), self.max_angular_rad_s)):
             part = tw[sl]
             n = math.sqrt(float(part @ part))

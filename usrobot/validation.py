@@ -97,8 +97,9 @@ def reconstruct(
 
 
 def _window(image: np.ndarray, center_rc: np.ndarray, size: int) -> tuple[np.ndarray, tuple[int, int]]:
-    """The ``size`` x ``size`` square of ``image`` around a pixel (moved inside the image at its borders) and
-    the (row, col) of its first pixel."""
+    """The ``size`` x ``size`` square of ``image`` around a pixel, and the (row, col) of its first pixel.
+
+    Moved inside the image at its borders."""
     rows, cols = image.shape[:2]
     r0 = int(min(max(round(center_rc[0]) - size // 2, 0), max(rows - size, 0)))
     c0 = int(min(max(round(center_rc[1]) - size // 2, 0), max(cols - size, 0)))
@@ -157,12 +158,13 @@ def run_validation_sweep(
     calibrated: SpatialCalibration,
     observer: Observer = NULL_OBSERVER,
 ) -> dict[str, Any]:
-    """Sweep the probe over a straight string (constant z translation, sinusoidal lateral motions and
-    rotations, sec. V.C), reconstruct the string with the initial and the calibrated parameters and report
-    the RMS distance to a fitted 3-D line (straightness) for both: from the string's section in each frame
-    mapped through eq. (1), and (``volume.enabled``) from a volume reconstructed from the frames. ``observer``
-    sees the sweep as a task of kind "validation sweep": each frame with a telemetry row of time, frame and the
-    section found (handed over before its command: ``run_motion`` commands after ``on_frame``)."""
+    """Sweep the probe over a straight string and report its straightness, initial and calibrated.
+
+    The sweep: constant z translation, sinusoidal lateral motions and rotations (sec. V.C); the string is
+    reconstructed with both parameters, its straightness the RMS distance to a fitted 3-D line: from the string's
+    section in each frame mapped through eq. (1), and (``volume.enabled``) from a volume reconstructed from the
+    frames. ``observer`` sees the sweep as a task of kind "validation sweep": each frame with a telemetry row of
+    time, frame and the section found (handed over before its command: ``run_motion`` commands after ``on_frame``)."""
     v = cfg.campaign.validation
     sweep_start = start.copy()
     sweep_start[:3, 3] += np.asarray(v.start_offset_m)

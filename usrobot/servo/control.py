@@ -1,6 +1,7 @@
-"""Control laws of the adaptive ultrasound visual servo: redundancy task (eqs. (5)-(7)), velocity (eq. (8)),
-gains, saturation and the probe-to-end-effector twist (eq. (9)); the laws as strategies (paper, translation-only
-phase, decoupled), chosen once from the config.
+"""Control laws of the adaptive ultrasound visual servo, as strategies chosen once from the config.
+
+Redundancy task (eqs. (5)-(7)), velocity (eq. (8)), gains, saturation and the probe-to-end-effector twist (eq.
+(9)); the strategies: paper, translation-only phase, decoupled.
 
 Twists are ``(vx, vy, vz, wx, wy, wz)`` (m/s, rad/s). The probe twist is the probe's body twist (velocity of
 the probe frame w.r.t. the base, expressed in the probe frame, at its origin): the convention of eq. (3).
@@ -95,8 +96,9 @@ class AdaptiveGain:
 def saturate(
     twist: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float, keep_direction: bool = False
 ) -> np.ndarray:
-    """Copy of ``twist`` scaled down to linear norm <= ``max_linear_m_s`` and angular norm <=
-    ``max_angular_rad_s``: each part on its own (each keeps its direction), or with ``keep_direction`` one
+    """Copy of ``twist`` scaled down to linear norm <= ``max_linear_m_s``, angular norm <= ``max_angular_rad_s``.
+
+    Each part on its own (each keeps its direction), or with ``keep_direction`` one
     factor for all six components (as ViSP's ``vpRobot::saturateVelocities``), so the twist keeps its
     direction and a rotation slows down together with the translation that compensates its image motion.
     """
@@ -204,8 +206,9 @@ class ServoLaw:
     def _velocity(
         self, L: np.ndarray, e1: np.ndarray, thetau: np.ndarray, rank: int
     ) -> tuple[np.ndarray, float, float]:
-        """Eqs. (5)-(8): probe twist, ``||e||`` and lambda (with a secondary gain, the gain schedule sees the
-        visual part only)."""
+        """Eqs. (5)-(8): probe twist, ``||e||`` and lambda.
+
+        With a secondary gain, the gain schedule sees the visual part only."""
         if self.secondary_gain is None:
             e = task_function(pseudo_inverse(L, rank), L, e1, secondary_task_gradient(thetau))
             norm = math.sqrt(float(e @ e))
@@ -222,8 +225,9 @@ class ServoLaw:
 
 
 class TranslationLaw(ServoLaw):
-    """The visual task on the three translations alone (least squares of the 4x3 block of L), no rotation: far
-    from the target translations can join the sections on it (3 constraints), while rotating with an uncertain
+    """The visual task on the three translations alone (least squares of the 4x3 block of L), no rotation.
+
+    Far from the target translations can join the sections on it (3 constraints), while rotating with an uncertain
     L_s there only couples the tasks and tilts the probe."""
 
     def _velocity(
@@ -237,8 +241,10 @@ class TranslationLaw(ServoLaw):
 
 
 class DecoupledLaw(ServoLaw):
-    """Rotation from the secondary task alone; translations regulate e1 and cancel the image motion the
-    rotation is predicted to cause: ``v_t = -L_t+ (lambda e1 + L_w w)``, ``w = -lambda_s thetau``.
+    """Rotation from the secondary task alone; translations regulate e1 and cancel the rotation's image motion.
+
+    ``v_t = -L_t+ (lambda e1 + L_w w)``, ``w = -lambda_s thetau``: the image motion the rotation is predicted to
+    cause.
 
     The twist is saturated with one factor: scaled part by part, the translation that cancels the rotation's
     image motion would be cut while the rotation went on (the sections then drifted apart by up to 90 px in
@@ -287,8 +293,9 @@ class LawSchedule:
 
 
 class GatedSchedule(LawSchedule):
-    """The translation-only phase: ``TranslationLaw`` from ``FAR_GATES`` gates of visual error on, the full law
-    again once below one gate (hysteresis); it starts in the translation phase."""
+    """The translation-only phase, with hysteresis; it starts in the translation phase.
+
+    ``TranslationLaw`` from ``FAR_GATES`` gates of visual error on, the full law again once below one gate."""
 
     def __init__(self, law: ServoLaw, translation: TranslationLaw, gate_px: float) -> None:
         super().__init__(law)
@@ -315,8 +322,9 @@ def make_gain(cfg: ServoConfig) -> ConstantGain | AdaptiveGain:
 def make_schedule(
     cfg: ServoConfig, ee_T_probe: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float
 ) -> LawSchedule:
-    """The laws of ``servo:``: ``law`` (paper / decoupled), behind the translation-only phase when
-    ``secondary_task_gate_px`` > 0."""
+    """The laws of ``servo:``: ``law`` (paper / decoupled), behind the translation-only phase when gated.
+
+    Gated: ``secondary_task_gate_px`` > 0."""
     args = (make_gain(cfg), ee_T_probe, max_linear_m_s, max_angular_rad_s, cfg.gain.secondary)
     law = DecoupledLaw(*args) if cfg.law == "decoupled" else ServoLaw(*args)
     if cfg.secondary_task_gate_px > 0:
