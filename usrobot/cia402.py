@@ -20,9 +20,11 @@ from canopen import objectdictionary as odl
 
 
 class Frame(can.Message):
-    """A CAN frame whose deep copy copies its fields, not ``copy.deepcopy`` of its data: python-can's virtual bus
-    deep-copies every frame for every other bus on the channel, and the generic deep copy of the data bytearray
-    costs eight times the frame itself. The copy is the plain ``can.Message`` python-can's own would be."""
+    """A CAN frame whose deep copy copies its fields, not ``copy.deepcopy`` of its data.
+
+    python-can's virtual bus deep-copies every frame for every other bus on the channel, and the generic deep copy of
+    the data bytearray costs eight times the frame itself. The copy is the plain ``can.Message`` python-can's own
+    would be."""
 
     __slots__ = ()
 
@@ -45,8 +47,10 @@ class Frame(can.Message):
 
 
 class FrameNetwork(canopen.Network):
-    """canopen's network, sending ``Frame``s (canopen's ``send_message``, which its docs invite to override for
-    another backend, with the frame class changed: on any interface a ``Frame`` is just a ``can.Message``)."""
+    """canopen's network, sending ``Frame``s.
+
+    canopen's ``send_message``, which its docs invite to override for another backend, with the frame class
+    changed: on any interface a ``Frame`` is just a ``can.Message``."""
 
     def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
         if not self.bus:
@@ -253,9 +257,10 @@ _TRANSITIONS: dict[str, dict[str, str]] = {
 
 
 def drive_transition(state: str, cw: int, prev_cw: int, quick_stop_option: int, fault_present: bool) -> str:
-    """The drive's state after controlword ``cw`` (CiA 402 transitions 2-12, 15, 16; the previous controlword
-    ``prev_cw`` gives the fault-reset edge). Automatic transitions (0, 1, 13, 14, the end of a quick stop) are
-    the drive's own."""
+    """The drive's state after controlword ``cw`` (CiA 402 transitions 2-12, 15, 16).
+
+    The previous controlword ``prev_cw`` gives the fault-reset edge. Automatic transitions (0, 1, 13, 14, the end of
+    a quick stop) are the drive's own."""
     if state == FAULT:
         return SWITCH_ON_DISABLED if cw & FAULT_RESET and not prev_cw & FAULT_RESET and not fault_present else FAULT
     if cw & FAULT_RESET or state in (FAULT_REACTION_ACTIVE, NOT_READY):
@@ -308,8 +313,9 @@ def velocity_unit_name(code: int) -> str:
 
 
 def acceleration_unit_code(unit: str, exponent: int = 0) -> int | None:
-    """0x60AA that matches a velocity unit per second, where DR-303-2 has one (None for rpm: drives that use
-    rpm/s encode it each their own way)."""
+    """0x60AA that matches a velocity unit per second, where DR-303-2 has one.
+
+    None for rpm: drives that use rpm/s encode it each their own way."""
     num, den = VELOCITY_UNITS[unit]
     return si_unit_code(exponent, num, PER_SECOND_SQUARED) if den == PER_SECOND else None
 
@@ -364,10 +370,11 @@ def object_dictionary(
     si_units: tuple[int, int, int | None] | None = None,
     counts_per_rev: int | None = None,
 ) -> canopen.ObjectDictionary:
-    """Object dictionary of a CiA 402 velocity drive: the communication objects (0x1000-0x1A0x, ``pdos`` PDO
-    pairs) and the drive objects usrobot uses; with ``si_units`` = (0x60A8, 0x60A9, 0x60AA or None) the unit
-    objects, with ``counts_per_rev`` 0x608F. The driver takes the default one as the description of a
-    standard drive; a simulated drive builds its own."""
+    """Object dictionary of a CiA 402 velocity drive.
+
+    The communication objects (0x1000-0x1A0x, ``pdos`` PDO pairs) and the drive objects usrobot uses; with
+    ``si_units`` = (0x60A8, 0x60A9, 0x60AA or None) the unit objects, with ``counts_per_rev`` 0x608F. The driver
+    takes the default one as the description of a standard drive; a simulated drive builds its own."""
     od = canopen.ObjectDictionary()
     u8, u16, u32 = odl.UNSIGNED8, odl.UNSIGNED16, odl.UNSIGNED32
     i8, i16, i32 = odl.INTEGER8, odl.INTEGER16, odl.INTEGER32

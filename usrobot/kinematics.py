@@ -1,5 +1,7 @@
-"""Serial-arm kinematics from a standard DH table: forward kinematics, geometric Jacobian, and the
-damped-least-squares resolution of an end-effector twist into joint velocities with joint limits enforced.
+"""Serial-arm kinematics from a standard DH table.
+
+Forward kinematics, geometric Jacobian, and the damped-least-squares resolution of an end-effector twist into
+joint velocities with joint limits enforced.
 
 Hardware-free; used by joint-space robot drivers (``canopen402``) and their simulated drives.
 Standard (distal) DH: ``i-1_T_i = Rz(theta_i + offset_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``.
@@ -144,8 +146,10 @@ class JointLimits:
 
 @dataclass(frozen=True)
 class JointVelocityCommand:
-    """Joint velocities solving a twist, the uniform factor that kept them within speed limits (<= 1), and
-    the joints held at zero because they would have passed a position limit."""
+    """Joint velocities solving a twist, with how they were limited.
+
+    The uniform factor that kept them within speed limits (<= 1), and the joints held at zero because they would
+    have passed a position limit."""
 
     qd_rad_s: np.ndarray
     scale: float
@@ -189,8 +193,9 @@ def twist_to_joint_velocities(
 
 
 def check_arm(dh: Sequence[object], node_ids: Sequence[int]) -> None:
-    """An arm's description as the CANopen driver and the simulated drives take it: one DH row per joint,
-    distinct node ids (ValueError naming what is wrong, for the options' validators)."""
+    """An arm's description as the CANopen driver and the simulated drives take it, checked.
+
+    One DH row per joint, distinct node ids (ValueError naming what is wrong, for the options' validators)."""
     n = len(node_ids)
     if len(dh) != n:
         raise ValueError(f"dh has {len(dh)} rows but there are {n} joints")

@@ -60,8 +60,9 @@ class SectionTemplate:
 
 
 def soft_weights(gray: np.ndarray, level: float, ramp: float) -> np.ndarray:
-    """Sub-pixel weights of a gray window: ``clip(0.5 + (v - level) / ramp, 0, 1)`` on the pixels above
-    ``level`` and their 8 neighbours, 0 elsewhere (float32). ``ramp`` 0: binary."""
+    """Sub-pixel weights of a gray window (float32; ``ramp`` 0: binary).
+
+    ``clip(0.5 + (v - level) / ramp, 0, 1)`` on the pixels above ``level`` and their 8 neighbours, 0 elsewhere."""
     on = (gray > level).view(np.uint8)
     if ramp <= 0.0:
         return on.astype(np.float32)
@@ -92,8 +93,9 @@ def window(center_rc: np.ndarray, size: tuple[int, int]) -> tuple[int, int, int,
 
 
 def template_size(box_hw: tuple[int, int], center_in_box: np.ndarray) -> tuple[int, int]:
-    """Odd template size covering a blob box of ``box_hw`` around its centroid, plus the margin, and below
-    it three quarters of its height more: room for a reverberation echo, attached or not."""
+    """Odd template size covering a blob box of ``box_hw`` around its centroid, plus the margin.
+
+    Below it, three quarters of its height more: room for a reverberation echo, attached or not."""
     h, w = box_hw
     half_r = max(center_in_box[0], h - 1 - center_in_box[0] + _ECHO_ROOM * h) + MARGIN_PX
     half_c = max(center_in_box[1], w - 1 - center_in_box[1]) + MARGIN_PX
@@ -132,14 +134,16 @@ def learn(
 
 
 def fits_template(old: SectionTemplate | None, size: tuple[int, int]) -> bool:
-    """The current template's grid still holds a section that needs ``size`` (noise-grown boxes are not
-    a new section: 15 % and the margin of slack)."""
+    """The current template's grid still holds a section that needs ``size``.
+
+    Noise-grown boxes are not a new section: 15 % and the margin of slack."""
     return old is not None and all(o >= n - MARGIN_PX - 0.15 * n for o, n in zip(old.shape, size, strict=True))
 
 
 def misfit(old: SectionTemplate) -> SectionTemplate | None:
-    """A separated frame whose section does not fit ``old``: keep ``old`` (one odd frame, such as a box
-    grown by a touching echo, must not replace what many frames learnt), or drop it when that persists."""
+    """A separated frame whose section does not fit ``old``: keep ``old``, or drop it when that persists.
+
+    One odd frame, such as a box grown by a touching echo, must not replace what many frames learnt."""
     if old.frames < _MATURE_FRAMES or old.misfits + 1 >= _MATURE_FRAMES:
         return None
     return replace(old, misfits=old.misfits + 1)
@@ -254,8 +258,10 @@ def _normal_equations(
 def _model(
     theta: np.ndarray, setup: FitSetup, obs: np.ndarray, origin: tuple[int, int], planes: np.ndarray
 ) -> None:
-    """Fill ``planes`` with, per window pixel, the gradient ``q`` of the model ``max(T1, T2)``, ``h q``
-    (h = -1/2 where section 1 wins, +1/2 where section 2 does) and the residual ``obs - max``."""
+    """Fill ``planes`` with the model's gradient, its weighted gradient and the residual, per window pixel.
+
+    The gradient ``q`` of the model ``max(T1, T2)``, ``h q`` (h = -1/2 where section 1 wins, +1/2 where section 2
+    does) and the residual ``obs - max``."""
     er, ec = float(setup.direction[0]), float(setup.direction[1])
     m_r, m_c, rho, tau = theta.tolist()
     k = setup.sign * rho
