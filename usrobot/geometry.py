@@ -80,8 +80,9 @@ def matrix_to_euler_xyz(R: np.ndarray) -> np.ndarray:
 
 
 def twist_transform(a_T_b: np.ndarray) -> np.ndarray:
-    """6x6 matrix of eq. (9): maps a twist (v, w) expressed in frame b, at b's origin, to the same rigid
-    motion expressed in frame a at a's origin: ``[[R, [t]x R], [0, R]]``."""
+    """6x6 matrix of eq. (9), ``[[R, [t]x R], [0, R]]``: a twist in frame b to the same motion in frame a.
+
+    The twist (v, w) is expressed in frame b, at b's origin; the result in frame a at a's origin."""
     R = a_T_b[:3, :3]
     t = a_T_b[:3, 3]
     W = np.zeros((6, 6))

@@ -7,8 +7,9 @@ import time
 
 
 class ProgressLine:
-    """``reconstruct: 120/10000 frames 1.2 %, 85 frames/s`` on stderr, only when stderr is a terminal;
-    ``note`` (optional) is appended to the line."""
+    """A progress line such as ``reconstruct: 120/10000 frames 1.2 %, 85 frames/s`` on a terminal's stderr.
+
+    Only when stderr is a terminal; ``note`` (optional) is appended to the line."""
 
     def __init__(self, label: str, stream=None, min_interval_s: float = 0.2) -> None:
         self.stream = stream if stream is not None else sys.stderr

@@ -1,5 +1,7 @@
-"""Wrappers between a driver and its user, under the safety guard: the recording of frames
-(``recording.RecordingSource``), the benchmark's instrumentation, the fault matrix's call recorder.
+"""Wrappers between a driver and its user, under the safety guard.
+
+The recording of frames (``recording.RecordingSource``), the benchmark's instrumentation, the fault matrix's
+call recorder.
 
 One base: a wrapper forwards each interface call of the driver it wraps through ``call(name, method, ...)`` (the
 one hook a subclass overrides to time, log or record calls, or overrides a method for one call), and every other

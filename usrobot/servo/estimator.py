@@ -24,9 +24,10 @@ MIN_ELEVATION_DEG = 5.0
 
 
 def points_to_base(xy_probe_m: np.ndarray, base_T_probe: np.ndarray) -> np.ndarray:
-    """Probe-frame image points ``(x, y)`` (m), shape (N, 2) or (2,), to base-frame 3-D points (N, 3) or (3,)
-    (eq. (1) with ``z = 0``). ``base_T_probe = base_T_ee @ ee_T_probe`` from the measured pose and the current
-    spatial parameters."""
+    """Probe-frame image points ``(x, y)`` (m) to base-frame 3-D points (eq. (1) with ``z = 0``).
+
+    Shape (N, 2) or (2,) to (N, 3) or (3,). ``base_T_probe = base_T_ee @ ee_T_probe`` from the measured pose and the
+    current spatial parameters."""
     xy = np.asarray(xy_probe_m, dtype=float)
     return xy @ base_T_probe[:3, :2].T + base_T_probe[:3, 3]
 
@@ -125,8 +126,9 @@ class LineEstimator:
             self._reset_after(f"numerical failure at update {self.n_updates} (non-finite estimate)")
 
     def plane_point(self, base_T_probe: np.ndarray) -> np.ndarray | None:
-        """Where the estimated line cuts the image plane ``z = 0`` of ``base_T_probe``: probe-frame ``(x, y)``
-        (m); None for a line parallel to the plane."""
+        """Where the estimated line cuts the image plane ``z = 0`` of ``base_T_probe``, as probe-frame ``(x, y)``.
+
+        In m; None for a line parallel to the plane."""
         a, b, c, d = self._theta.tolist()
         u = np.array([a, b, 1.0])
         n, o = base_T_probe[:3, 2], base_T_probe[:3, 3]

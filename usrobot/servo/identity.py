@@ -121,9 +121,10 @@ LINE_GATE = 0.25
 
 
 def wire_labels(pts_m: np.ndarray, lines_m: tuple[np.ndarray | None, np.ndarray | None]) -> bool | None:
-    """Whether the labels of ``pts_m`` (2, 2 probe-frame x, y of P1, P2) should be swapped (True) or kept (False)
-    so that each point is the section of the wire whose estimated line (``LineEstimator.plane_point``, in the
-    same order) cuts the image plane next to it; None where the lines do not tell.
+    """Whether the labels of ``pts_m`` should be swapped (True) or kept (False); None where the lines do not tell.
+
+    ``pts_m``: (2, 2) probe-frame x, y of P1, P2. Swapped or kept so that each point is the section of the wire
+    whose estimated line (``LineEstimator.plane_point``, in the same order) cuts the image plane next to it.
 
     This is what keeps the wire estimators consistent: a label swapped through fusion and not undone would feed
     wire 2's points to wire 1's estimator. Only decisive frames count: the lines must place both sections within

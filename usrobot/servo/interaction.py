@@ -62,8 +62,10 @@ def pseudo_inverse(L: np.ndarray, rank: int, rcond: float = 1e-12) -> np.ndarray
 
 
 def choose_rank(points_px: np.ndarray, threshold_px: float = 5.0) -> int:
-    """Rank used for ``L+`` (paper sec. V.B): 3 when the two image points ``(2, 2)`` (pixels) are within
-    ``threshold_px`` of each other (distance <= threshold), else 4."""
+    """Rank used for ``L+`` (paper sec. V.B): 3 when the two image points are close, else 4.
+
+    Close: the two image points ``(2, 2)`` (pixels) within ``threshold_px`` of each other (distance <=
+    threshold)."""
     p = np.asarray(points_px, dtype=float)
     d = math.hypot(p[0, 0] - p[1, 0], p[0, 1] - p[1, 1])
     return 3 if d <= threshold_px else 4

@@ -106,8 +106,10 @@ class IterationStats:
 
 
 class ConvergenceHold:
-    """Convergence: ``hold_frames`` frames in tolerance in a row; then, with ``hold_samples``, that many more
-    frames whose mean pixel and pose are the task's sample (any frame out of tolerance starts over).
+    """Convergence: ``hold_frames`` frames in tolerance in a row, then the held frames of the sample.
+
+    With ``hold_samples``, that many more frames whose mean pixel and pose are the task's sample (any frame out of
+    tolerance starts over).
 
     With a ``frame_tolerance_px`` above ``tolerance_px``, a frame is in tolerance within the former, and the
     frames counted (the ``hold_frames``, then the held ones) must be within the latter on their mean error of
@@ -134,9 +136,10 @@ class ConvergenceHold:
         self, t_s: float, err_px: float, tu_deg: float, pts_px: np.ndarray, base_T_ee: np.ndarray,
         d_px: np.ndarray | None = None,
     ) -> str | None:  # fmt: skip
-        """Feed one frame (``err_px`` the larger section error, ``d_px`` the (2, 2) errors themselves: needed
-        for the mean test of a looser frame tolerance); the end message when the task is done (converged, and
-        held if asked), else None."""
+        """Feed one frame; the end message when the task is done (converged, and held if asked), else None.
+
+        ``err_px`` is the larger section error, ``d_px`` the (2, 2) errors themselves (needed for the mean test of
+        a looser frame tolerance)."""
         if not (err_px <= self.frame_tolerance_px and tu_deg <= self.tolerance_deg):
             self.in_tol = 0
             self.held_px.clear()

@@ -74,8 +74,10 @@ class Tracking:
 def start_tracking(
     state: Tracking, track: np.ndarray | None, sep: np.ndarray, sep_velocity: np.ndarray, control: np.ndarray | None
 ) -> Tracking:
-    """``state`` with this frame's prediction of P2 - P1, from the last ``track`` (or, first, from the last
-    points' separation ``sep`` and its velocity) and the caller's predicted change ``control``."""
+    """``state`` with this frame's prediction of P2 - P1.
+
+    From the last ``track`` (or, first, from the last points' separation ``sep`` and its velocity) and the
+    caller's predicted change ``control``."""
     if track is None:
         track = np.array([sep, sep_velocity if control is None else sep_velocity - control])
     predicted = track[0] + track[1] if control is None else track[0] + track[1] + control
