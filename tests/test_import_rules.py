@@ -275,3 +275,16 @@ def test_no_hidden_per_thread_state_in_the_core() -> None:
         and isinstance(n.value, ast.Name) and n.value.id == "threading"
     ]
     assert uses == []
+
+
+def test_every_docstring_starts_with_one_line_of_what() -> None:
+    """Docstrings of the core and the drivers start with one line of what; the rest (why) after a blank line."""
+    long_first = []
+    for path in [*_product_files(), *sorted((REPO / "drivers").rglob("*.py"))]:
+        tree = parsed_source(path)
+        for node in [tree, *ast.walk(tree)]:
+            if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef):
+                doc = ast.get_docstring(node)
+                if doc and len(doc.split("\n\n")[0].splitlines()) > 1:
+                    long_first.append(f"{path.relative_to(REPO)}:{getattr(node, 'name', '<module>')}")
+    assert long_first == []

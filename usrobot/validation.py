@@ -114,8 +114,9 @@ def volume_straightness(
     center_rc: tuple[float, float],
     voxel_size_m: float,
 ) -> dict[str, Any]:
-    """Reconstruct the string's neighbourhood (each frame's window around the string, pasted as PLUS does:
-    nearest neighbour, MEAN, no hole filling) on ``calib`` and fit its centreline (``string_straightness``).
+    """Reconstruct the string's neighbourhood on ``calib`` and fit its centreline (``string_straightness``).
+
+    Each frame's window around the string is pasted as PLUS does: nearest neighbour, MEAN, no hole filling.
 
     Returns ``rms_mm``, ``max_mm``, ``length_mm``, ``n_points``, ``dims`` and ``seconds``; ``error`` (and no
     figures) when no string is found in the volume."""
@@ -160,11 +161,10 @@ def run_validation_sweep(
 ) -> dict[str, Any]:
     """Sweep the probe over a straight string and report its straightness, initial and calibrated.
 
-    The sweep: constant z translation, sinusoidal lateral motions and rotations (sec. V.C); the string is
-    reconstructed with both parameters, its straightness the RMS distance to a fitted 3-D line: from the string's
-    section in each frame mapped through eq. (1), and (``volume.enabled``) from a volume reconstructed from the
-    frames. ``observer`` sees the sweep as a task of kind "validation sweep": each frame with a telemetry row of
-    time, frame and the section found (handed over before its command: ``run_motion`` commands after ``on_frame``)."""
+    Constant z translation, sinusoidal lateral motions and rotations (sec. V.C); straightness: the RMS distance to
+    a fitted 3-D line, from the string's section in each frame mapped through eq. (1), and (``volume.enabled``)
+    from a volume reconstructed from the frames. ``observer`` sees a task of kind "validation sweep": each frame
+    with a row of time, frame and section (before its command: ``run_motion`` commands after ``on_frame``)."""
     v = cfg.campaign.validation
     sweep_start = start.copy()
     sweep_start[:3, 3] += np.asarray(v.start_offset_m)
