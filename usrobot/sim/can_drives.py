@@ -672,7 +672,9 @@ class SimulatedCiA402Drives:
 
     def _publish(self) -> None:
         if self.world is not None:
-            self.world.set_true_pose(self.kin.forward(self.positions_counts() / self._cpr))
+            T = self.kin.forward(self.positions_counts() / self._cpr)
+            self.world.set_true_pose(T)
+            self.world.record_pose(self.clock.now(), T)
 
     # -- for tests -------------------------------------------------------------------------------------
     def positions_counts(self) -> np.ndarray:

@@ -121,6 +121,7 @@ class SimRobot(Robot):
         self._t = self.clock.now()
         self._t_open = self._t
         self.world.attach_robot(self._sync)
+        self.world.record_pose(self._t, self._T)
 
     def _close(self) -> None:
         self.stop()
@@ -195,6 +196,13 @@ class SimRobot(Robot):
             self._integrate(t_end)
         self.world.set_true_pose(self._T)
 
+    def _record(self, p: list[float], R: list[float]) -> None:
+        """The true pose at the current step into the world's kept trajectory (for a late scanner)."""
+        T = np.eye(4)
+        T[:3, :3] = np.reshape(R, (3, 3))
+        T[:3, 3] = p
+        self.world.record_pose(self._t, T)
+
     def _integrate(self, t_end: float) -> None:
         """Step the arm at the control period up to ``t_end``.
 
@@ -205,6 +213,7 @@ class SimRobot(Robot):
         v = self._v_base.tolist()
         (vmax_lin, vmax_ang), (amax_lin, amax_ang) = self._vmax.tolist(), self._amax.tolist()
         tw, in_ee = self._cmd[0].tolist(), self._cmd[1] == "ee"
+        record = self._record if self.world.keeps_trajectory else None
         while self._t < t_end - 1e-12:
             while self._queue and self._queue[0][0] <= self._t + 1e-12:
                 self._cmd = self._queue.pop(0)[1:]
@@ -221,6 +230,8 @@ class SimRobot(Robot):
                 p = [p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt]
                 R = _mat_mul(_rotation(v[3] * dt, v[4] * dt, v[5] * dt), R)
             self._t += dt
+            if record is not None:
+                record(p, R)
             # once the velocity has reached a constant command and nothing is queued, jump to the end
             # (np.allclose(v, target, atol=1e-15): |v - t| <= 1e-15 + 1e-5 |t|)
             if (
@@ -232,6 +243,8 @@ class SimRobot(Robot):
                 rest = t_end - self._t
                 p = [p[0] + v[0] * rest, p[1] + v[1] * rest, p[2] + v[2] * rest]
                 self._t = t_end
+                if record is not None:
+                    record(p, R)
         self._T[:3, :3] = np.reshape(R, (3, 3))
         self._T[:3, 3] = p
         self._v_base[:] = v

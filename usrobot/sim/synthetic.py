@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import NoReturn
 
 import numpy as np
@@ -18,6 +19,14 @@ class SyntheticOptions(DriverOptions):
     """Options of the synthetic source: frame rate, look of the image, injected faults."""
 
     fps_hz: float = Field(default=25.0, gt=0, le=1000)
+    scanner_latency_s: float = Field(
+        default=0.0, ge=0, le=1.0,
+        description="a frame stamped t shows the world as it was at t - latency (the scanner's processing delay)",
+    )
+    scanner_latency_jitter_s: float = Field(
+        default=0.0, ge=0, le=0.1,
+        description="the latency varies per frame, uniformly within +- this (seeded; frames stay in order)",
+    )
     render: RenderParams = Field(default_factory=RenderParams)
     faults: list[FaultSpec] = Field(default_factory=list)
 
@@ -47,6 +56,13 @@ class SyntheticImageSource(ImageSource):
         self._t0 = 0.0
         self._dropped = 0
         self._rng = np.random.default_rng(options.render.seed + 1)
+        self._late = options.scanner_latency_s > 0 or options.scanner_latency_jitter_s > 0
+        self._jitter_rng = np.random.default_rng([options.render.seed, 0x1A7E])
+        self._content_t = -math.inf  # content time of the last frame served (they increase strictly)
+        #: (frame stamp, content time) of the latest frames served, for tests and benchmarks
+        self.content_log: deque[tuple[float, float]] = deque(maxlen=4096)
+        if self._late:
+            world.keep_trajectory(options.scanner_latency_s + options.scanner_latency_jitter_s + 0.25)
 
     @property
     def frame_period_s(self) -> float:
@@ -92,7 +108,7 @@ class SyntheticImageSource(ImageSource):
         if "blank_frames" in faults:
             image = self._renderer.render(np.empty((0, 2)))
         else:
-            centers = self.world.line_pixels()
+            centers = self.world.line_pixels(self._content_pose(t + delay) if self._late else None)
             if "third_blob" in faults:
                 centers = np.vstack([centers, np.nanmean(centers[:2], axis=0) + np.array([40.0, 60.0])])
             image = self._renderer.render(centers)
@@ -101,6 +117,20 @@ class SyntheticImageSource(ImageSource):
             image = image.copy()
             image[mask] = 255
         return Frame(image=image, timestamp_s=t + delay, index=self._index)
+
+    def _content_pose(self, stamp_s: float) -> np.ndarray:
+        """True probe pose the frame stamped ``stamp_s`` shows: the world at ``stamp_s - L``, L drawn per frame.
+
+        L = latency + U(-jitter, +jitter), at least 0; the content time is kept strictly after the previous
+        frame's (a scanner sends its images in order)."""
+        o = self.options
+        lat = o.scanner_latency_s
+        if o.scanner_latency_jitter_s > 0:
+            lat += float(self._jitter_rng.uniform(-o.scanner_latency_jitter_s, o.scanner_latency_jitter_s))
+        content = max(stamp_s - max(lat, 0.0), self._content_t + 1e-6)
+        self._content_t = content
+        self.content_log.append((stamp_s, content))
+        return self.world.true_base_T_ee_at(content) @ self.world.ee_T_probe
 
     def _catch_up(self) -> None:
         """Index of the frame to serve: the next one, or the newest already captured when the caller fell behind.

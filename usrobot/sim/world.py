@@ -9,10 +9,13 @@ true pose, the ``synthetic`` source reads it, so the image follows the arm.
 
 from __future__ import annotations
 
+import bisect
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+from scipy.spatial.transform import Rotation, Slerp
 
 from usrobot import geometry as geo
 from usrobot.interfaces import DriverContext, DriverOptions, GroundTruth, WorldPlugin
@@ -115,6 +118,9 @@ class World:
         self.crossing_base_m = crossing
         self._base_T_ee = config.start_pose.matrix()
         self._sync: Callable[[], None] | None = None
+        self._history_s = 0.0  # how far back the true trajectory is kept (0: not kept)
+        self._hist_t: deque[float] = deque()
+        self._hist_T: deque[np.ndarray] = deque()
 
     def attach_robot(self, sync: Callable[[], None]) -> None:
         """Called by the simulated robot: ``sync()`` brings the true pose up to the clock's time."""
@@ -123,6 +129,52 @@ class World:
     def set_true_pose(self, base_T_ee: np.ndarray) -> None:
         """Set the true flange pose (written by the simulated robot)."""
         self._base_T_ee = base_T_ee
+
+    def keep_trajectory(self, seconds: float) -> None:
+        """Keep the true flange poses of the last ``seconds`` (at least 1 s), for a late scanner to render from.
+
+        Asked for by the synthetic source when it shows the past; the simulated robot then records every
+        control step (``record_pose``)."""
+        self._history_s = max(self._history_s, float(seconds), 1.0)
+
+    @property
+    def keeps_trajectory(self) -> bool:
+        return self._history_s > 0.0
+
+    def record_pose(self, t_s: float, base_T_ee: np.ndarray) -> None:
+        """Add the true flange pose at ``t_s`` to the kept trajectory (a no-op unless it is kept)."""
+        if not self._history_s:
+            return
+        if self._hist_t and t_s <= self._hist_t[-1]:
+            if t_s < self._hist_t[-1] - 1e-12:
+                return
+            self._hist_t.pop()
+            self._hist_T.pop()
+        self._hist_t.append(float(t_s))
+        self._hist_T.append(np.array(base_T_ee, dtype=float))
+        while len(self._hist_t) > 2 and self._hist_t[1] < t_s - self._history_s:
+            self._hist_t.popleft()
+            self._hist_T.popleft()
+
+    def true_base_T_ee_at(self, t_s: float) -> np.ndarray:
+        """True flange pose at the past time ``t_s``, interpolated in the kept trajectory.
+
+        Translation linear, rotation slerp between the two kept poses around ``t_s``; before the oldest kept pose
+        the oldest, after the newest the current pose."""
+        now = self.true_base_T_ee()
+        ts = self._hist_t
+        if not ts or t_s >= ts[-1]:
+            return now
+        if t_s <= ts[0]:
+            return self._hist_T[0]
+        i = bisect.bisect_right(ts, t_s)  # ts[i-1] <= t_s < ts[i]
+        t0, t1 = ts[i - 1], ts[i]
+        a, b = self._hist_T[i - 1], self._hist_T[i]
+        s = (t_s - t0) / (t1 - t0)
+        T = np.eye(4)
+        T[:3, 3] = (1.0 - s) * a[:3, 3] + s * b[:3, 3]
+        T[:3, :3] = Slerp([0.0, 1.0], Rotation.from_matrix([a[:3, :3], b[:3, :3]]))(s).as_matrix()
+        return T
 
     def true_base_T_ee(self) -> np.ndarray:
         """True flange pose now (after letting the robot integrate up to the current time)."""
