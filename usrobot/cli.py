@@ -1,6 +1,7 @@
 """The ``usrobot`` command line: one subcommand per job, each mapping how it ended to an exit code.
 
-Subcommands: drivers, check, servo, run, resume, solve, export, convert, reconstruct, sweep, inspect, bench.
+Subcommands: drivers, check, servo, run, resume, solve, latency, export, convert, reconstruct, sweep, inspect,
+bench.
 
 Exit codes: 0 success; 1 task or campaign not achieved; 2 usage or config error; 3 robot fault or enable
 switch released; 4 image source lost or features lost; 5 safety envelope; 6 journal (disk) error;
@@ -209,6 +210,20 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
                          title=f"usrobot sweep {args.config}")  # fmt: skip
 
 
+def _cmd_latency(args: argparse.Namespace) -> int:
+    from usrobot.latency import RESULT_FILE, run_latency
+
+    cfg = _load(args.config)
+    res = run_latency(cfg, Path(args.out), swing_px=args.swing_px, period_s=args.period_s, periods=args.periods,
+                      **{k: v for k, v in args.inject.items() if k == "devices"})
+    if res.completed:
+        print(res.text())
+        print(f"wrote {args.out}/{RESULT_FILE}, latency.png")
+    else:
+        print(f"latency refused: {res.outcome}: {res.message}; robot stopped", file=sys.stderr)
+    return EXIT_CODES[res.outcome]
+
+
 #: what ``usrobot bench`` says outside a checkout (one line, exit 2)
 BENCH_ABSENT = (
     "usrobot bench: the benchmarks are not part of the installed package; run `usrobot bench` (or "
@@ -295,9 +310,27 @@ def _add_run_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--quiet", action="store_true", help="no live progress line")
     add_monitor_arguments(s)
     s.set_defaults(func=_cmd_resume)
+    _add_latency_command(sub)
     s = sub.add_parser("solve", help="re-solve the calibration offline from DIR/samples.jsonl")
     s.add_argument("dir")
     s.set_defaults(func=_cmd_solve)
+
+
+def _add_latency_command(sub: argparse._SubParsersAction) -> None:
+    """``usrobot latency``: the scanner's time offset measured with the robot."""
+    from usrobot.latency import DEFAULT_PERIOD_S, DEFAULT_PERIODS, DEFAULT_SWING_PX
+
+    s = sub.add_parser("latency", help="measure the scanner's time offset with the robot (periodic motion over the "
+                       "phantom; DIR/latency.json, latency.png)")
+    s.add_argument("config")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--swing-px", type=float, default=DEFAULT_SWING_PX,
+                   help=f"peak-to-peak swing of the sections in probe.initial_calibration pixels "
+                   f"(default {DEFAULT_SWING_PX:g})")
+    s.add_argument("--period-s", type=float, default=DEFAULT_PERIOD_S,
+                   help=f"period of the motion (default {DEFAULT_PERIOD_S:g})")
+    s.add_argument("--periods", type=int, default=DEFAULT_PERIODS, help=f"periods (default {DEFAULT_PERIODS})")
+    s.set_defaults(func=_cmd_latency)
 
 
 def _add_file_commands(sub: argparse._SubParsersAction) -> None:
