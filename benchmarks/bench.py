@@ -16,6 +16,8 @@ A developer tool: it lives in the checkout, not in the installed package; ``usro
 
 - on request only (``--only worlds``): the worlds benchmark (``benchmarks/worlds.py``), the default campaign in
   ``--count`` simulated labs it has never seen, ``--jobs`` at a time; its JSON and markdown in ``--worlds-out``.
+  ``--only latency_cal``: ``usrobot latency`` against the world's scanner latency over L 0.03-0.4 s, jitter 0-10 ms
+  and two seeds (``benchmarks/bench_latency_cal.py``; ``--quick``: two cases).
 
     usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N] [--monitor-rounds N] [--only SECTION ...]
     usrobot bench --only worlds [--count N] [--jobs J] [--seed S] [--worlds-out DIR]
@@ -670,12 +672,17 @@ def report(res: dict[str, Any]) -> str:
         lines += ["", monitor_report(res["monitor"])]
     if res.get("worlds"):
         lines += _worlds_lines(res["worlds"])
+    if res.get("latency_cal"):
+        from benchmarks import bench_latency_cal
+
+        lines += ["", "temporal calibration (usrobot latency) against the world's scanner latency:",
+                  bench_latency_cal.report(res["latency_cal"])]
     return "\n".join(lines)
 
 
 SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "reconstruct", "monitor")
 #: sections run only when named in ``--only`` (minutes to tens of minutes)
-ON_REQUEST = ("worlds",)
+ON_REQUEST = ("worlds", "latency_cal")
 
 
 def bench_worlds(count: int, jobs: int, seed: int, out: Path) -> dict[str, Any]:
@@ -740,6 +747,10 @@ def run_sections(args: argparse.Namespace, frames: int, soak_frames: int, res: d
             res["monitor"] = bench_monitor(args.config, block, rounds, clients=clients)
         if "worlds" in args.only:
             res["worlds"] = bench_worlds(args.count, args.jobs, args.seed, args.worlds_out)
+        if "latency_cal" in args.only:
+            from benchmarks import bench_latency_cal
+
+            res["latency_cal"] = bench_latency_cal.run(quick=args.quick)
 
 
 def main(argv: list[str]) -> int:
@@ -764,7 +775,7 @@ def main(argv: list[str]) -> int:
         help="sim config, true parameters",
     )
     ap.add_argument("--only", nargs="+", choices=SECTIONS + ON_REQUEST, default=list(SECTIONS),
-                    help="run only these sections (worlds: only when named)")  # fmt: skip
+                    help="run only these sections (worlds, latency_cal: only when named)")  # fmt: skip
     ap.add_argument(
         "--monitor-rounds", type=int, metavar="N", help="rounds of the monitor section, one block of 400 frames per "
         "mode each (default 10; quick: 1 round of 100 frames, Python client only)",
