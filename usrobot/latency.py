@@ -276,8 +276,8 @@ class LatencyOutcome:
     def text(self) -> str:
         r = self.result
         return (f"latency: time_offset_s {r['time_offset_s']:+.4f} s (+-{r['std_s'] * 1e3:.2f} ms over "
-                f"{r['n_periods']} periods; correlation {r['correlation']:.4f}, sign {r['sign']:+d}, swing {r['video_swing_px']:.1f} px "
-                f"/ {r['robot_swing_m'] * 1e3:.2f} mm)")
+                f"{r['n_periods']} periods; correlation {r['correlation']:.4f}, sign {r['sign']:+d}, swing "
+                f"{r['video_swing_px']:.1f} px / {r['robot_swing_m'] * 1e3:.2f} mm)")
 
 
 def _swing(x: np.ndarray) -> float:
