@@ -324,7 +324,7 @@ def _plot(sig: Signals, result: dict[str, Any], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(9, 3.5))
     ax.plot(tr - t0, _normalised(r), label="robot: position on the motion axis (pose read time)")
     ax.plot(tv[ok] + result["time_offset_s"] - t0, result["sign"] * _normalised(v[ok]), ".", ms=3,
-            label=f"video: sections' mean column at frame stamp {result['time_offset_s']:+.4f} s")
+            label=f"video: sections' mean column x {result['sign']:+d} at stamp {result['time_offset_s']:+.4f} s")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("normalised")
     ax.set_title(f"temporal calibration: offset {result['time_offset_s'] * 1e3:+.1f} ms, "
