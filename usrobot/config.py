@@ -371,12 +371,31 @@ class DriverBlock(BaseModel):
     driver: str
 
 
+#: bound of ``image_source.time_offset_s`` (s): scanners measured by PLUS labs are within 0.3 s
+MAX_TIME_OFFSET_S = 2.0
+
+
+class ImageSourceBlock(DriverBlock):
+    """The ``image_source`` block: the driver and its options, plus the core's ``time_offset_s``.
+
+    Any driver's frames get the offset, so it is a key of the core, not a driver option."""
+
+    time_offset_s: float = Field(
+        default=0.0,
+        ge=-MAX_TIME_OFFSET_S,
+        le=MAX_TIME_OFFSET_S,
+        allow_inf_nan=False,
+        description="time of the image content = frame stamp + this (s; PLUS's LocalTimeOffsetSec of the video "
+        "device: negative for a late scanner)",
+    )
+
+
 class RawConfig(BaseModel):
     """Top level of a run config, before the driver options are validated by each driver."""
 
     model_config = _STRICT
     robot: DriverBlock
-    image_source: DriverBlock
+    image_source: ImageSourceBlock
     enable_switch: DriverBlock | None = None
     probe: ProbeConfig = Field(default_factory=ProbeConfig)
     vision: dict[str, Any] = Field(default_factory=dict)
@@ -437,7 +456,7 @@ class RunConfig:
         return self.raw.robot
 
     @property
-    def image_source(self) -> DriverBlock:
+    def image_source(self) -> ImageSourceBlock:
         return self.raw.image_source
 
     @property

@@ -1,15 +1,23 @@
 """The one frame reader of every motion: how long a grab waits, what a lost frame does, where a frame's time
-comes from.
+comes from, and the pose a frame is paired with.
 
 The servo task, the crossing check, the campaign's start check, the guarded moves and the sweeps all read
 their frames here, so that the grab-timeout rule and the lost-frame counting exist once, and so that a frame's
-time (``Frame.timestamp_s``, on the run's clock) is taken in one place.
+time (``Frame.timestamp_s``, on the run's clock) is taken in one place: the source's stamp plus the image
+source's ``time_offset_s`` (the time of the image content, PLUS's ``LocalTimeOffsetSec`` convention), added
+here and nowhere else.
 """
 
 from __future__ import annotations
 
+import math
+from collections import deque
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
+import numpy as np
+
+from usrobot import geometry as geo
 from usrobot.interfaces import Frame, FrameTimeout, ImageSourceError
 
 if TYPE_CHECKING:
@@ -19,6 +27,8 @@ if TYPE_CHECKING:
 #: as lost.
 GRAB_TIMEOUT_PERIODS = 2.5
 MIN_GRAB_TIMEOUT_S = 0.05
+#: Poses kept for the interpolation at a frame's time (a few frame periods are enough without a time offset).
+POSE_HISTORY = 32
 
 
 def grab_timeout_s(frame_period_s: float) -> float:
@@ -26,24 +36,90 @@ def grab_timeout_s(frame_period_s: float) -> float:
     return max(GRAB_TIMEOUT_PERIODS * frame_period_s, MIN_GRAB_TIMEOUT_S)
 
 
+# -- the pose at a frame's time ----------------------------------------------------------------------------
+def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    """The pose ``s`` of the way from ``a`` to ``b`` (linear in position, along the geodesic in rotation)."""
+    if s <= 0.0:
+        return a
+    if s >= 1.0:
+        return b
+    R = a[:3, :3] @ geo.rotation_from_theta_u(s * geo.theta_u_fast(a[:3, :3].T @ b[:3, :3]))
+    return geo.make_T(R, (1.0 - s) * a[:3, 3] + s * b[:3, 3])
+
+
+class PoseHistory:
+    """The last poses read, with the clock time they were read at; ``at(t)`` interpolates between the two
+    readings around ``t`` (a frame is stamped when it was captured, which on a grabber is before ``grab``
+    returns and the pose after it is read; a late scanner's content is older still). Outside the history: the
+    nearest reading."""
+
+    def __init__(self, keep: int = POSE_HISTORY) -> None:
+        self._t: deque[float] = deque(maxlen=keep)
+        self._T: deque[np.ndarray] = deque(maxlen=keep)
+
+    def add(self, t_s: float, base_T_ee: np.ndarray) -> None:
+        if self._t and t_s < self._t[-1]:
+            raise ValueError(f"pose readings must come in time order ({t_s} after {self._t[-1]})")
+        self._t.append(t_s)
+        self._T.append(base_T_ee)
+
+    def at(self, t_s: float) -> np.ndarray:
+        if not self._t:
+            raise ValueError("no pose read yet")
+        if t_s >= self._t[-1]:
+            return self._T[-1]
+        for i in range(len(self._t) - 2, -1, -1):
+            t0 = self._t[i]
+            if t_s >= t0:
+                t1 = self._t[i + 1]
+                return interpolate_pose(self._T[i], self._T[i + 1], (t_s - t0) / (t1 - t0) if t1 > t0 else 1.0)
+        return self._T[0]
+
+
+def history_length(time_offset_s: float, frame_period_s: float) -> int:
+    """Pose readings (one a frame) to keep so that a frame's content time, ``time_offset_s`` away, is inside."""
+    return max(POSE_HISTORY, math.ceil(abs(time_offset_s) / frame_period_s) + 4)
+
+
 class FrameReader:
-    """Frames of one task or motion from ``dev.source``, each grab bounded by ``grab_timeout_s``.
+    """Frames of one task or motion from ``dev.source``, each grab bounded by ``grab_timeout_s``, each frame's
+    time moved to its content time by ``dev.time_offset_s``, and the pose of each frame (``pose``).
 
     ``grab`` counts lost frames in a row (``lost``); at each the arm is stopped (nothing moves on a stale
     image), and more than ``max_lost`` of them raise ``ImageSourceError``. ``reset_on_frame``: a frame ends a
     run of lost ones; without it the owner decides (the servo task also counts frames without both sections,
-    and resets ``lost`` when they are found).
+    and resets ``lost`` when they are found). ``track_poses`` (always with a time offset): the pose is read
+    after every frame, so that ``pose`` interpolates the readings at the frame's content time.
     """
 
-    def __init__(self, dev: Devices, max_lost: int = 0, reset_on_frame: bool = True) -> None:
-        self.source, self.robot = dev.source, dev.robot
+    def __init__(self, dev: Devices, max_lost: int = 0, reset_on_frame: bool = True, track_poses: bool = False) -> None:
+        self.source, self.robot, self.clock = dev.source, dev.robot, dev.clock
         self.max_lost, self.reset_on_frame = max_lost, reset_on_frame
         self.timeout_s = grab_timeout_s(dev.source.frame_period_s)
         self.lost = 0
+        self.time_offset_s = float(getattr(dev, "time_offset_s", 0.0))
+        keep = history_length(self.time_offset_s, dev.source.frame_period_s)
+        self.poses = PoseHistory(keep) if track_poses or self.time_offset_s != 0.0 else None
+        self.last: Frame | None = None
 
     def read(self) -> Frame:
         """The next frame; a lost one raises ``FrameTimeout`` (a motion that cannot go on without it)."""
-        return self.source.grab(timeout_s=self.timeout_s)
+        frame = self.source.grab(timeout_s=self.timeout_s)
+        if self.time_offset_s != 0.0:
+            off = self.time_offset_s
+            frame = replace(frame, timestamp_s=frame.timestamp_s + off, time_offset_s=frame.time_offset_s + off)
+        if self.poses is not None:
+            self.poses.add(self.clock.now(), self.robot.pose())
+        self.last = frame
+        return frame
+
+    def pose(self, frame: Frame | None = None) -> np.ndarray:
+        """The flange pose when ``frame`` (default: the last one read) was imaged: interpolated at its content
+        time from the poses read with the frames; without pose tracking, the pose read now (no offset)."""
+        frame = frame if frame is not None else self.last
+        if self.poses is None or frame is None:
+            return self.robot.pose()
+        return self.poses.at(frame.timestamp_s)
 
     def grab(self) -> Frame | None:
         """The next frame, or None for a lost one (the arm stopped, the frame counted)."""

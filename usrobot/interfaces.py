@@ -144,11 +144,21 @@ class WallClock(Clock):
 
 @dataclass(frozen=True)
 class Frame:
-    """One grabbed image: 2-D uint8 array, capture time on the run's clock, running index."""
+    """One grabbed image: 2-D uint8 array, its time on the run's clock, running index.
+
+    A driver gives the capture stamp (``time_offset_s`` 0). The core's frame reader adds the image source's
+    ``time_offset_s`` once, so that ``timestamp_s`` is the time of the image content (PLUS's convention: stamp +
+    offset, negative for a late scanner), the time a frame is paired with a pose at."""
 
     image: np.ndarray
     timestamp_s: float
     index: int
+    time_offset_s: float = 0.0  #: the offset already in ``timestamp_s`` (s)
+
+    @property
+    def stamp_s(self) -> float:
+        """The source's own stamp (``timestamp_s`` without the offset): what says how fresh a frame is."""
+        return self.timestamp_s - self.time_offset_s
 
 
 class DriverOptions(BaseModel):

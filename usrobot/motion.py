@@ -4,8 +4,9 @@ Two users: ``usrobot sweep`` (the ``sweep:`` block: a linear scan, a tilt (fan) 
 motion) and the campaign's validation sweep (``campaign.validation``: the V.C motion over the string). A
 trajectory is a twist of the probe (image-plane) frame as a function of the time since the sweep started;
 ``run_motion`` sends it through the safety guard once per frame, reads the pose after each grab and hands
-each frame over with the flange pose at the frame's capture time (interpolated between the pose readings
-around it, see ``PoseHistory``), and stops the arm on every way out.
+each frame over with the flange pose at the frame's content time (its stamp plus the image source's
+``time_offset_s``, interpolated between the pose readings around it, see ``usrobot.frames.PoseHistory``), and
+stops the arm on every way out.
 
 This module reads no config file and opens no device: ``usrobot.config`` imports its models.
 """
@@ -13,7 +14,6 @@ This module reads no config file and opens no device: ``usrobot.config`` imports
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Annotated, Literal
@@ -22,7 +22,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from usrobot import geometry as geo
+from usrobot.frames import POSE_HISTORY as POSE_HISTORY  # re-exported: where the pose interpolation was
 from usrobot.frames import FrameReader
+from usrobot.frames import PoseHistory as PoseHistory
+from usrobot.frames import interpolate_pose as interpolate_pose
 from usrobot.interfaces import Frame, RobotFault
 from usrobot.spatial import PixelRC, SpatialCalibration
 
@@ -31,8 +34,6 @@ if TYPE_CHECKING:
 
 _STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 Vec3 = tuple[float, float, float]
-#: Poses kept for the interpolation at a frame's capture time (a few frame periods are enough).
-POSE_HISTORY = 32
 
 
 class StringMotion(BaseModel):
@@ -183,45 +184,6 @@ class StringSweep(_SweepBase, StringMotion):
 SweepConfig = Annotated[LinearSweep | TiltSweep | StringSweep, Field(discriminator="kind")]
 
 
-# -- the pose at a frame's capture time --------------------------------------------------------------------
-def interpolate_pose(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
-    """The pose ``s`` of the way from ``a`` to ``b`` (linear in position, along the geodesic in rotation)."""
-    if s <= 0.0:
-        return a
-    if s >= 1.0:
-        return b
-    R = a[:3, :3] @ geo.rotation_from_theta_u(s * geo.theta_u_fast(a[:3, :3].T @ b[:3, :3]))
-    return geo.make_T(R, (1.0 - s) * a[:3, 3] + s * b[:3, 3])
-
-
-class PoseHistory:
-    """The last poses read, with the clock time they were read at; ``at(t)`` interpolates between the two
-    readings around ``t`` (a frame is stamped when it was captured, which on a grabber is before ``grab``
-    returns and the pose after it is read). Outside the history: the nearest reading."""
-
-    def __init__(self, keep: int = POSE_HISTORY) -> None:
-        self._t: deque[float] = deque(maxlen=keep)
-        self._T: deque[np.ndarray] = deque(maxlen=keep)
-
-    def add(self, t_s: float, base_T_ee: np.ndarray) -> None:
-        if self._t and t_s < self._t[-1]:
-            raise ValueError(f"pose readings must come in time order ({t_s} after {self._t[-1]})")
-        self._t.append(t_s)
-        self._T.append(base_T_ee)
-
-    def at(self, t_s: float) -> np.ndarray:
-        if not self._t:
-            raise ValueError("no pose read yet")
-        if t_s >= self._t[-1]:
-            return self._T[-1]
-        for i in range(len(self._t) - 2, -1, -1):
-            t0 = self._t[i]
-            if t_s >= t0:
-                t1 = self._t[i + 1]
-                return interpolate_pose(self._T[i], self._T[i + 1], (t_s - t0) / (t1 - t0) if t1 > t0 else 1.0)
-        return self._T[0]
-
-
 @dataclass
 class MotionStats:
     """What ``run_motion`` did: frames handed over, frames dropped as stale, when it started and ended."""
@@ -240,25 +202,23 @@ def run_motion(
     stats: MotionStats | None = None,
 ) -> MotionStats:
     """Drive ``trajectory`` (probe frame on ``ee_T_probe``) through the guard, one twist per frame, from now for
-    its duration; ``on_frame(frame, base_T_ee at the frame's capture time)`` for every frame captured since the
+    its duration; ``on_frame(frame, base_T_ee at the frame's content time)`` for every frame captured since the
     start (a frame stamped more than one period before it, left in a source's queue, is dropped and counted).
     The arm is stopped on every way out; ``stats`` (given or new) is filled as the sweep goes."""
     robot, clock = dev.robot, dev.clock
     W = geo.twist_transform(ee_T_probe)
-    frames = FrameReader(dev)
+    frames = FrameReader(dev, track_poses=True)
     period = dev.source.frame_period_s
-    poses = PoseHistory()
     st = stats if stats is not None else MotionStats()
     t0 = st.start_s = clock.now()
     try:
         while clock.now() - t0 < trajectory.duration_s:
             robot.check_enabled()
             frame = frames.read()
-            poses.add(clock.now(), robot.pose())
-            if frame.timestamp_s < t0 - period:
+            if frame.stamp_s < t0 - period:
                 st.stale_frames += 1
                 continue
-            on_frame(frame, poses.at(frame.timestamp_s))
+            on_frame(frame, frames.pose(frame))
             st.frames += 1
             robot.command(W @ trajectory.twist_probe(clock.now() - t0), "ee")  # saturated and ramped by the guard
     finally:

@@ -51,6 +51,8 @@ class Devices:
     source: ImageSource
     switch: EnableSwitch | None
     context: DriverContext
+    #: ``image_source.time_offset_s``: what the frame reader adds to every frame's stamp (``usrobot.frames``)
+    time_offset_s: float = 0.0
 
     @property
     def clock(self) -> Clock:
@@ -171,4 +173,4 @@ def open_devices(
             robot, cfg.safety, cfg.probe.initial_calibration, ctx.clock, source.frame_period_s, switch
         )
         stack.callback(guard.close)
-        yield Devices(guard, source, switch, ctx)
+        yield Devices(guard, source, switch, ctx, cfg.image_source.time_offset_s)

@@ -259,16 +259,18 @@ def _measure(
     dev: Devices, frames: FrameReader, extract: PointExtractor, m0: np.ndarray, predicted: np.ndarray
 ) -> _End:
     """Still frames at one end: the two sections (no tracking history) near the held pixel, labelled by the
-    nearer prediction."""
+    nearer prediction. A frame whose content was imaged before the step ended (a late scanner's, by the image
+    source's ``time_offset_s``) is not still: skipped."""
+    at_rest_s = dev.clock.now()
     for _ in range(SETTLE_FRAMES):
         frames.grab()
     pts, poses = [], []
     while len(poses) < MEASURE_FRAMES:
         frame = frames.grab()
-        if frame is None:
+        if frame is None or frame.timestamp_s < at_rest_s:
             continue
         image = frame.image
-        poses.append(dev.robot.pose())
+        poses.append(frames.pose(frame))
         r0, r1, c0, c1 = _window(image.shape, m0, predicted)
         res = extract(np.ascontiguousarray(image[r0:r1, c0:c1]))
         if res.n_found < 2 or res.fused:

@@ -311,7 +311,7 @@ class ServoTask:
         elif res.n_found < 2:
             return self._lost(st, res)
         self.frames.lost = 0
-        base_T_ee = self.robot.pose()
+        base_T_ee = self.frames.pose()  # when the frame was imaged
         base_T_probe = base_T_ee @ self.ee_T_probe
         swaps = self.identity.swaps
         pts_m = self.calibration.pixels_to_probe(pts_px, self.center)

@@ -1,0 +1,148 @@
+"""The image source's time offset (``image_source.time_offset_s``): added once, by the frame reader, to every
+frame's stamp; every pairing of an image with a pose uses the resulting content time (the servo loop, the
+crossing check, sweeps, ``usrobot convert``); recorded with the session, written to calibration.json and to the
+PLUS device set as the video device's ``LocalTimeOffsetSec``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+from conftest import REPO, apply_edits
+
+from usrobot import geometry as geo
+from usrobot.config import load_config, read_yaml
+from usrobot.formats.sequence import open_sequence
+from usrobot.frames import FrameReader
+from usrobot.interfaces import ConfigError, Frame
+from usrobot.runtime import open_devices
+from usrobot.wrappers import SourceWrapper
+
+PERIOD = 0.04
+SPEED = np.array([0.01, 0.0, 0.0])  # m/s along x
+
+
+def _cfg(tmp_path: Path, **edits: Any) -> Path:
+    data = apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), edits)
+    path = tmp_path / "cfg.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def _pose(t: float) -> np.ndarray:
+    """A flange moving at ``SPEED`` and turning 0.1 rad/s about z: the pose at time ``t``."""
+    return geo.make_T(geo.rotation_from_theta_u([0.0, 0.0, 0.1 * t]), SPEED * t)
+
+
+# -- the config key ------------------------------------------------------------------------------------------------
+def test_the_offset_is_a_core_key_of_the_image_source_block(tmp_path: Path) -> None:
+    cfg = load_config(_cfg(tmp_path, **{"image_source.time_offset_s": -0.15}))
+    assert cfg.image_source.time_offset_s == -0.15
+    assert "time_offset_s" not in cfg.drivers["image_source"].options.model_dump()  # not the driver's option
+    assert load_config(REPO / "configs" / "sim.yaml").image_source.time_offset_s == 0.0
+    for bad in (2.5, -3.0, "soon"):
+        with pytest.raises(ConfigError) as info:
+            load_config(_cfg(tmp_path, **{"image_source.time_offset_s": bad}))
+        assert info.value.key_path == "image_source.time_offset_s"
+
+
+# -- the frame reader: the one place ---------------------------------------------------------------------------------
+class _Source:
+    frame_period_s = PERIOD
+
+    def __init__(self, clock: SimpleNamespace) -> None:
+        self.clock, self.k = clock, 0
+
+    def grab(self, timeout_s: float = 1.0) -> Frame:
+        self.clock.t = self.k * PERIOD  # the frame is captured, then handed over
+        frame = Frame(np.zeros((4, 4), np.uint8), self.k * PERIOD, self.k)
+        self.k += 1
+        return frame
+
+
+def _fake_devices(offset: float) -> SimpleNamespace:
+    clock = SimpleNamespace(t=0.0)
+    clock.now = lambda: clock.t
+    robot = SimpleNamespace(pose=lambda: _pose(clock.t), stop=lambda: None)
+    return SimpleNamespace(source=_Source(clock), robot=robot, clock=clock, time_offset_s=offset)
+
+
+def test_the_frame_reader_adds_the_offset_once_and_pairs_the_pose_at_the_content_time() -> None:
+    reader = FrameReader(_fake_devices(-0.1))
+    frames = [reader.read() for _ in range(12)]
+    last = frames[-1]
+    assert last.timestamp_s == pytest.approx(11 * PERIOD - 0.1) and last.time_offset_s == -0.1
+    assert last.stamp_s == pytest.approx(11 * PERIOD)
+    T = reader.pose()  # the pose when the last frame's content was imaged, 0.1 s before its stamp
+    assert np.allclose(T, _pose(11 * PERIOD - 0.1), atol=1e-12)
+    assert not np.allclose(T, _pose(11 * PERIOD), atol=1e-4)
+    plain = FrameReader(_fake_devices(0.0))
+    f0 = [plain.read() for _ in range(3)][-1]
+    assert f0.timestamp_s == 2 * PERIOD and f0.time_offset_s == 0.0 and plain.poses is None  # untouched
+    assert np.array_equal(plain.pose(), _pose(2 * PERIOD))  # no offset: the pose read now
+
+
+# -- usrobot sweep ---------------------------------------------------------------------------------------------------
+class _Truth(SourceWrapper):
+    """The image source, noting each frame's stamp and the world's true flange pose then."""
+
+    def __init__(self, inner: Any, world: Any) -> None:
+        super().__init__(inner)
+        self.world, self.stamps, self.poses = world, [], []
+
+    def grab(self, timeout_s: float = 1.0) -> Frame:
+        frame = self.inner.grab(timeout_s)
+        self.stamps.append(frame.timestamp_s)
+        self.poses.append(self.world.true_base_T_ee().copy())
+        return frame
+
+
+@pytest.mark.slow  # a 2.5 s sweep on the simulated world
+def test_a_sweep_frame_gets_the_pose_at_its_content_time(tmp_path: Path) -> None:
+    """With ``time_offset_s`` -0.12 s each frame of the sweep is stamped 0.12 s earlier and carries the flange pose of
+    then (0.6 mm back at 5 mm/s), not the pose at its stamp."""
+    import contextlib
+
+    from usrobot.sim.world import World
+    from usrobot.sweep import run_sweep
+
+    off = -0.12
+    small = {"probe.image_size_px": {"rows": 240, "cols": 320}, "probe.image_center_px": {"row": 120, "col": 160},
+             "servo.target_px": {"row": 60, "col": 160},
+             "campaign.generate.region_px": {"row_min": 30, "row_max": 200, "col_min": 40, "col_max": 280}}
+    sweep = {"kind": "linear", "length_m": 0.01, "speed_m_s": 0.005}
+    cfg = load_config(_cfg(tmp_path, sweep=sweep, **small, **{"image_source.time_offset_s": off}))
+    seen: dict[str, _Truth] = {}
+
+    @contextlib.contextmanager
+    def devices(c):
+        def wrap(robot, source, switch):
+            seen["src"] = _Truth(source, source.context.service(World))
+            return robot, seen["src"], switch
+
+        with open_devices(c, wrap=wrap) as dev:
+            yield dev
+
+    res = run_sweep(cfg, tmp_path / "sweep", progress=False, devices=devices)
+    assert res.completed, res.message
+    src, seq = seen["src"], open_sequence(res.path)
+    stamps, xs = np.array(src.stamps), np.array([T[:3, 3] for T in src.poses])
+    worst_content, worst_stamp = 0.0, 0.0
+    for k in range(len(seq)):
+        t = seq.timestamp(k)
+        n = int(seq.frame_fields[k]["FrameNumber"])
+        i = n  # the source numbers its frames from 0, one per grab
+        assert t == pytest.approx(stamps[i] + off, abs=1e-6)  # the content time
+        if t < stamps[0]:
+            continue
+        at_content = np.array([np.interp(t, stamps, xs[:, j]) for j in range(3)]) * 1e3
+        T, ok = seq.transform(k, "ProbeToReference")
+        assert ok
+        worst_content = max(worst_content, float(np.linalg.norm(T[:3, 3] - at_content)))
+        worst_stamp = max(worst_stamp, float(np.linalg.norm(T[:3, 3] - xs[i] * 1e3)))
+    assert worst_content < 0.005, worst_content
+    assert worst_stamp > 0.4, worst_stamp  # the pose at the stamp would be 0.6 mm off at full speed
