@@ -5,6 +5,7 @@ PLUS device set as the video device's ``LocalTimeOffsetSec``."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -16,9 +17,11 @@ from conftest import REPO, apply_edits
 
 from usrobot import geometry as geo
 from usrobot.config import load_config, read_yaml
+from usrobot.formats.convert import convert_session
 from usrobot.formats.sequence import open_sequence
 from usrobot.frames import FrameReader
 from usrobot.interfaces import ConfigError, Frame
+from usrobot.recording import Recorder, read_session
 from usrobot.runtime import open_devices
 from usrobot.wrappers import SourceWrapper
 
@@ -84,6 +87,51 @@ def test_the_frame_reader_adds_the_offset_once_and_pairs_the_pose_at_the_content
     f0 = [plain.read() for _ in range(3)][-1]
     assert f0.timestamp_s == 2 * PERIOD and f0.time_offset_s == 0.0 and plain.poses is None  # untouched
     assert np.array_equal(plain.pose(), _pose(2 * PERIOD))  # no offset: the pose read now
+
+
+# -- recordings and usrobot convert ----------------------------------------------------------------------------------
+def _session(tmp_path: Path, offset: float, n: int = 10) -> Path:
+    d = tmp_path / f"rec{offset}"
+    with Recorder(d, frame_period_s=PERIOD, background=False, time_offset_s=offset) as rec:
+        for k in range(n):
+            rec.write(Frame(np.full((8, 8), k, np.uint8), 5.0 + PERIOD * k, k), _pose(5.0 + PERIOD * k))
+    return d
+
+
+def test_a_session_records_the_stamps_and_the_offset(tmp_path: Path) -> None:
+    d = _session(tmp_path, -0.08)
+    assert json.loads((d / "session.json").read_text())["time_offset_s"] == -0.08
+    s = read_session(d)
+    assert s.time_offset_s == -0.08 and s.frames[3].timestamp_s == pytest.approx(5.0 + 3 * PERIOD)  # the stamp
+    meta = json.loads((d / "session.json").read_text())
+    (d / "session.json").write_text(json.dumps({**meta, "time_offset_s": "late"}))
+    from usrobot.interfaces import DriverError
+
+    with pytest.raises(DriverError, match="time_offset_s"):
+        read_session(d)
+
+
+def test_convert_pairs_each_frame_with_the_pose_at_its_content_time(tmp_path: Path) -> None:
+    off = -0.08  # two frame periods
+    out = tmp_path / "late.igs.mha"
+    convert_session(_session(tmp_path, off), out)
+    seq = open_sequence(out)
+    assert seq.header.get("UsrobotTimeOffsetSec") == "-0.08"
+    for k in range(2, len(seq)):  # the first two frames' content precedes the first recorded pose
+        t = 5.0 + PERIOD * k + off
+        assert seq.timestamp(k) == pytest.approx(t, abs=1e-6)
+        T, ok = seq.transform(k, "ProbeToReference")
+        expect = _pose(t)
+        expect[:3, 3] *= 1000
+        assert ok and np.allclose(T, expect, atol=1e-6), k
+    out0 = tmp_path / "zero.igs.mha"
+    convert_session(_session(tmp_path, 0.0), out0)
+    seq0 = open_sequence(out0)
+    assert "UsrobotTimeOffsetSec" not in seq0.header
+    T, _ = seq0.transform(4, "ProbeToReference")
+    expect = _pose(5.0 + 4 * PERIOD)
+    expect[:3, 3] *= 1000
+    assert np.allclose(T, expect, atol=1e-6) and seq0.timestamp(4) == pytest.approx(5.0 + 4 * PERIOD, abs=1e-6)
 
 
 # -- usrobot sweep ---------------------------------------------------------------------------------------------------

@@ -1,10 +1,13 @@
 """Recording of image streams (with the robot pose of each frame) to disk, for replay and offline work.
 
-A session folder holds ``session.json`` (format, version, nominal frame period), one lossless PNG per frame
-and the append-only ``frames.jsonl``: one line per frame, ``{"index", "timestamp_s", "file", "base_T_ee"}``
-(4x4 nested list or null), written after its PNG and flushed, so a crash loses at most the frames still
-queued for the writer thread (none with ``background=False``), never a line's integrity beyond a torn last
-line. ``read_session`` reads it back (the ``files`` image source replays it).
+A session folder holds ``session.json`` (format, version, nominal frame period, ``time_offset_s``: the image
+source's offset of the run, 0 when none), one lossless PNG per frame and the append-only ``frames.jsonl``: one
+line per frame, ``{"index", "timestamp_s", "file", "base_T_ee"}`` (the source's own stamp, without the offset;
+the robot pose read when the frame was delivered, a 4x4 nested list or null), written after its PNG and
+flushed, so a crash loses at most the frames still queued for the writer thread (none with
+``background=False``), never a line's integrity beyond a torn last line. ``read_session`` reads it back (the
+``files`` image source replays it). The time of a frame's content is its stamp + ``time_offset_s``
+(``usrobot convert`` pairs it with the recorded poses there).
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ class Recorder:
         png_compression: int = 1,
         background: bool = True,
         queue_frames: int = 64,
+        time_offset_s: float = 0.0,
     ) -> None:
         self.directory = Path(directory)
         if (self.directory / FRAMES_FILE).exists():
@@ -62,10 +66,13 @@ class Recorder:
             raise ValueError("png_compression must be 0..9")
         if frame_period_s is not None and not 0 < frame_period_s < math.inf:
             raise ValueError("frame_period_s must be positive and finite")
+        if not math.isfinite(time_offset_s):
+            raise ValueError("time_offset_s must be finite")
         self._params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            meta = {"format": FORMAT, "version": VERSION, "frame_period_s": frame_period_s}
+            meta = {"format": FORMAT, "version": VERSION, "frame_period_s": frame_period_s,
+                    "time_offset_s": float(time_offset_s)}
             (self.directory / META_FILE).write_text(json.dumps(meta) + "\n", encoding="utf-8")
             self._journal = (self.directory / FRAMES_FILE).open("a", encoding="utf-8")
         except OSError as exc:
@@ -216,6 +223,7 @@ class Session:
     frames: list[RecordedFrame]
     frame_period_s: float | None
     torn_tail: bool
+    time_offset_s: float = 0.0  #: the run's image-source offset: content time = stamp + this (0 in older sessions)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -265,7 +273,7 @@ def read_session(directory: str | Path) -> Session:
         text = journal.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise DriverError(f"recording: cannot read {journal}: {exc}") from exc
-    period = None
+    period, offset = None, 0.0
     meta_path = directory / META_FILE
     if meta_path.is_file():
         try:
@@ -275,6 +283,9 @@ def read_session(directory: str | Path) -> Session:
             period = meta.get("frame_period_s")
             if period is not None and not (isinstance(period, (int, float)) and 0 < period < math.inf):
                 raise ValueError(f"frame_period_s {period!r}")
+            offset = meta.get("time_offset_s", 0.0)
+            if isinstance(offset, bool) or not (isinstance(offset, (int, float)) and math.isfinite(offset)):
+                raise ValueError(f"time_offset_s {offset!r}")
         except (OSError, ValueError, AttributeError) as exc:
             raise DriverError(f"recording: {meta_path}: not a usrobot recording header ({exc})") from None
     lines = text.split("\n")
@@ -284,4 +295,5 @@ def read_session(directory: str | Path) -> Session:
     for a, b in itertools.pairwise(frames):
         if b.timestamp_s < a.timestamp_s:
             raise DriverError(f"recording: {journal}: timestamps go backwards at frame index {b.index}")
-    return Session(directory=directory, frames=frames, frame_period_s=period, torn_tail=torn)
+    return Session(directory=directory, frames=frames, frame_period_s=period, torn_tail=torn,
+                   time_offset_s=float(offset))

@@ -3,7 +3,8 @@
 The robot is opened behind the safety guard.
 
 With ``recording_dir`` set, the image source is wrapped in a ``RecordingSource``: every grabbed frame is
-stored with the robot pose at grab time (``usrobot.recording``), for replay by the ``files`` source."""
+stored with its own stamp and the robot pose at grab time, the session with the image source's
+``time_offset_s`` (``usrobot.recording``), for replay by the ``files`` source and ``usrobot convert``."""
 
 from __future__ import annotations
 
@@ -155,7 +156,8 @@ def open_devices(
         source = specs["image_source"].cls(specs["image_source"].options, ctx)
         session = recording_path(cfg, ctx)
         if session is not None:  # before anything is opened: an existing recording is refused here
-            recorder = Recorder(session, frame_period_s=source.frame_period_s)
+            recorder = Recorder(session, frame_period_s=source.frame_period_s,
+                                time_offset_s=cfg.image_source.time_offset_s)
             # closed with its source; here too when the source never opened
             stack.callback(_logged(f"closing the recording {recorder.directory}", recorder.close))
             source = RecordingSource(source, recorder, lambda r=robot: _pose_or_none(r))
