@@ -194,3 +194,39 @@ def test_a_sweep_frame_gets_the_pose_at_its_content_time(tmp_path: Path) -> None
         worst_stamp = max(worst_stamp, float(np.linalg.norm(T[:3, 3] - xs[i] * 1e3)))
     assert worst_content < 0.005, worst_content
     assert worst_stamp > 0.4, worst_stamp  # the pose at the stamp would be 0.6 mm off at full speed
+
+
+# -- calibration.json and the PLUS device set ------------------------------------------------------------------------
+def _solved_campaign(tmp_path: Path, offset: float) -> Path:
+    """A campaign folder (``configs/sim.yaml`` with ``offset``, exact samples) solved by ``usrobot solve``."""
+    from test_solve_bad_data import _samples
+
+    from usrobot.cli import main
+
+    d = tmp_path / f"campaign{offset}"
+    d.mkdir()
+    data = apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), {"image_source.time_offset_s": offset})
+    (d / "campaign.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    (d / "samples.jsonl").write_text("".join(json.dumps(s) + "\n" for s in _samples(REPO)))
+    assert main(["solve", str(d)]) in (0, 1)
+    return d
+
+
+def test_calibration_json_and_the_plus_device_set_carry_the_offset(tmp_path: Path) -> None:
+    import xml.etree.ElementTree as ET
+
+    from usrobot.formats.export import PLUS_FILE, SLICER_FILES, export_calibration
+    from usrobot.formats.plus_xml import read_plus_config
+
+    late, zero = _solved_campaign(tmp_path, -0.153), _solved_campaign(tmp_path, 0.0)
+    assert json.loads((late / "calibration.json").read_text())["time_offset_s"] == -0.153
+    assert json.loads((zero / "calibration.json").read_text())["time_offset_s"] == 0.0
+    export_calibration(late)
+    export_calibration(zero)
+    root = ET.parse(late / "export" / PLUS_FILE).getroot()
+    devices = root.findall("DataCollection/Device")
+    assert [(d.get("Id"), float(d.get("LocalTimeOffsetSec"))) for d in devices] == [("VideoDevice", -0.153)]
+    assert read_plus_config(late / "export" / PLUS_FILE).transform("Image", "Probe") is not None
+    assert ET.parse(zero / "export" / PLUS_FILE).getroot().findall("DataCollection/Device") == []  # 0: unwritten
+    for name in SLICER_FILES:  # Slicer's transforms carry no time: unaffected
+        assert (late / "export" / name).read_bytes() == (zero / "export" / name).read_bytes()

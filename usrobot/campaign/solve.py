@@ -213,9 +213,11 @@ def calibration_json(
     cs: CampaignSolve, cfg: RunConfig, holdout: list[dict[str, Any]], actions: list[dict[str, Any]] | None = None
 ) -> tuple[dict[str, Any], str | None]:
     """``calibration.json``: the solve, ``trusted`` (and ``trust_reason``), ``accuracy``, what was done with
-    outliers (``outlier_actions``: re-servoed poses, dropped samples); and the reason it is not trusted."""
+    outliers (``outlier_actions``: re-servoed poses, dropped samples), the image source's ``time_offset_s``; and
+    the reason it is not trusted."""
     out = cs.result.to_json_dict()
     out["probe"] = probe_record(cfg.probe)  # image centre and imaging settings, for the exports
+    out["time_offset_s"] = cfg.image_source.time_offset_s  # the offset the samples were taken with: PLUS's too
     block, pra = accuracy(cs, holdout, cfg)
     reason = trust(cs, pra, cfg)
     out["trusted"] = reason is None

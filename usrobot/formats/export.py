@@ -123,9 +123,13 @@ def load_calibration(directory: str | Path) -> dict[str, Any]:
     pra = (data.get("accuracy") or {}).get("pra_mean_mm") if isinstance(data.get("accuracy"), dict) else None
     if pra is not None and not (isinstance(pra, (int, float)) and math.isfinite(pra) and pra >= 0):
         raise ConfigError("accuracy.pra_mean_mm", "must be a non-negative number", str(path))
+    offset = data.get("time_offset_s", 0.0)  # older campaigns: none recorded, no offset
+    if isinstance(offset, bool) or not (isinstance(offset, (int, float)) and math.isfinite(offset)):
+        raise ConfigError("time_offset_s", "must be a finite number of seconds", str(path))
     date = dt.datetime.fromtimestamp(path.stat().st_mtime).strftime(FCAL_DATE)
     return {"calibration": calib, "center_rc": center, "probe": probe, "pra_mean_mm": pra, "date": date,
-            "path": path, "rms_residual_mm": data.get("rms_residual_mm"), "n_samples": data.get("n_samples")}
+            "path": path, "rms_residual_mm": data.get("rms_residual_mm"), "n_samples": data.get("n_samples"),
+            "time_offset_s": float(offset)}
 
 
 def _imaging_text(probe: dict[str, Any]) -> str:
@@ -168,11 +172,19 @@ def export_calibration(directory: str | Path, fmt: str = "all", out_dir: str | P
             f"Valid for: {imaging}. A calibration is specific to the imaging depth.",
             "Error: mean point reconstruction accuracy of the campaign (mm), when it was measured.",
         ]
+        offset = info["time_offset_s"]
+        if offset != 0.0:  # as PLUS writes a device's offset: only when it is not 0
+            comments += [
+                f"VideoDevice: LocalTimeOffsetSec {offset:.6g} s, the ultrasound image source's time offset the",
+                "campaign ran with (time of the image content = frame timestamp + offset). Copy the attribute",
+                "onto the <Device> of your ultrasound video source; the element here carries no Type.",
+            ]
         xml = device_set_xml(
             [CoordinateTransform("Image", "Probe", M, info["pra_mean_mm"], info["date"])],
             name="usrobot calibration: ImageToProbe",
             description=f"Robot flange to ultrasound image calibration ({imaging})",
             comments=comments,
+            video_time_offset_s=offset,
         )
         path = out / PLUS_FILE
         try:

@@ -20,6 +20,8 @@ from usrobot.interfaces import ConfigError
 from usrobot.reconstruction.options import ReconstructionOptions
 
 MAX_XML_BYTES = 4 << 20
+#: the Id PLUS's shipped device sets and fCal give the ultrasound video device
+VIDEO_DEVICE_ID = "VideoDevice"
 #: PLUS attributes usrobot reads but does not implement: allowed only with the value that changes nothing.
 _NEUTRAL = {
     "EnableFanAnglesAutoDetect": ("FALSE", "OFF", "0"),
@@ -196,15 +198,21 @@ def device_set_xml(
     name: str,
     description: str,
     comments: list[str],
+    video_time_offset_s: float = 0.0,
 ) -> str:
-    """A PLUS device set with no devices: name and description, ``<CoordinateDefinitions>``."""
+    """A PLUS device set: name and description, ``<CoordinateDefinitions>``; with a video time offset, the
+    video device's ``LocalTimeOffsetSec`` (as PLUS writes it: on ``<Device Id="VideoDevice">``, only when not 0).
+
+    The device element holds the offset alone, for a lab to copy onto its own video device."""
     esc = _escape
     out = ['<?xml version="1.0" encoding="UTF-8"?>', "<!--"]
     out += [f"  {esc(c, comment=True)}" for c in comments]
     out += ["-->", '<PlusConfiguration version="2.1">',
             '  <DataCollection StartupDelaySec="1.0">',
-            f'    <DeviceSet Name="{esc(name)}" Description="{esc(description)}"/>',
-            "  </DataCollection>",
+            f'    <DeviceSet Name="{esc(name)}" Description="{esc(description)}"/>']
+    if video_time_offset_s != 0.0:
+        out.append(f'    <Device Id="{VIDEO_DEVICE_ID}" LocalTimeOffsetSec="{video_time_offset_s:.6g}"/>')
+    out += ["  </DataCollection>",
             "  <CoordinateDefinitions>"]
     for t in transforms:
         attrs = f'From="{esc(t.from_frame)}" To="{esc(t.to_frame)}"'
