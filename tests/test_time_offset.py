@@ -253,3 +253,45 @@ def test_the_crossing_check_counts_no_frame_imaged_before_the_step_ended() -> No
     assert end.problem == "" and len(seen) == MEASURE_FRAMES
     first_still = 25 + 3  # stamped 1.12 s: content 1.02 s, the first after 1.0 s
     assert SETTLE_FRAMES < 3 and seen == list(range(first_still, first_still + MEASURE_FRAMES))
+
+
+# -- the servo loop --------------------------------------------------------------------------------------------------
+@pytest.mark.slow  # 3 s of servoing on the simulated world
+def test_the_servo_loop_pairs_each_frame_with_the_pose_at_its_content_time(tmp_path: Path) -> None:
+    """The features of a frame are put in the base frame with the flange pose when the frame was imaged (its
+    stamp + the offset), not the pose when it is processed."""
+    from usrobot.servo.task import ServoTask
+    from usrobot.sim.world import World
+
+    off = -0.1
+    cfg = load_config(_cfg(tmp_path, **{"image_source.time_offset_s": off, "servo.timeout_s": 3.0}))
+    seen: dict[str, _Truth] = {}
+
+    def wrap(robot, source, switch):
+        seen["src"] = _Truth(source, source.context.service(World))
+        return robot, seen["src"], switch
+
+    pairs: list[tuple[float, np.ndarray]] = []
+    with open_devices(cfg, wrap=wrap) as dev:
+        task = ServoTask.from_config(cfg, dev)
+        measure = task.measure
+
+        def spy(st: Any, res: Any, goal: Any) -> Any:
+            m = measure(st, res, goal)
+            if m is not None:
+                pairs.append((task.frames.last.timestamp_s, m.base_T_ee[:3, 3].copy()))
+            return m
+
+        task.measure = spy
+        task.run()
+    src = seen["src"]
+    stamps, xs = np.array(src.stamps), np.array([T[:3, 3] for T in src.poses])
+    late = [(t, x) for t, x in pairs if t > stamps[0] + 0.2]
+    assert len(late) > 30
+
+    def truth(t: float) -> np.ndarray:
+        return np.array([np.interp(t, stamps, xs[:, j]) for j in range(3)])
+
+    at_content = max(float(np.linalg.norm(x - truth(t))) for t, x in late)
+    at_stamp = max(float(np.linalg.norm(x - truth(t - off))) for t, x in late)
+    assert at_content < 0.1 * at_stamp and at_stamp > 5e-4, (at_content, at_stamp)  # 1 mm apart here
