@@ -178,6 +178,7 @@ def test_a_sweep_frame_gets_the_pose_at_its_content_time(tmp_path: Path) -> None
     res = run_sweep(cfg, tmp_path / "sweep", progress=False, devices=devices)
     assert res.completed, res.message
     src, seq = seen["src"], open_sequence(res.path)
+    assert seq.header.get("UsrobotTimeOffsetSec") == "-0.12" and res.summary["time_offset_s"] == off
     stamps, xs = np.array(src.stamps), np.array([T[:3, 3] for T in src.poses])
     worst_content, worst_stamp = 0.0, 0.0
     for k in range(len(seq)):

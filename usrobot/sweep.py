@@ -2,9 +2,10 @@
 
 The robot moves the probe along the config's ``sweep:`` trajectory (``usrobot.motion``: a linear scan, a tilt
 (fan) sweep about the probe's lateral axis, the paper's sec. V.C motion) through the safety guard, and every
-frame is recorded with the flange pose at its capture time: ``ProbeToReferenceTransform`` (Probe = the flange,
-Reference = the robot base, mm) and ``ImageToReferenceTransform`` (= ProbeToReference @ ImageToProbe, from the
-sweep's calibration: ``--calibration calibration.json``, default ``probe.initial_calibration``).
+frame is recorded at its content time (capture stamp + ``image_source.time_offset_s``) with the flange pose
+then: ``ProbeToReferenceTransform`` (Probe = the flange, Reference = the robot base, mm) and
+``ImageToReferenceTransform`` (= ProbeToReference @ ImageToProbe, from the sweep's calibration: ``--calibration
+calibration.json``, default ``probe.initial_calibration``).
 
 Crash safety: the frames go to ``DIR/sweep.igs.mhd`` + ``DIR/sweep.igs.raw`` as they come (raw pixels, a
 durable ``SequenceWriter``: the header is rewritten in place every second after the pixels it lists are on
@@ -234,6 +235,9 @@ def run_sweep(
     outcome, message = Outcome.COMPLETED, ""
     fields = {"UsrobotSweep": trajectory.description, "UsrobotImageToProbeFrom": cal.source,
               "UsrobotProbeFrame": "Probe = the robot flange, Reference = the robot base"}
+    offset = cfg.image_source.time_offset_s
+    if offset:  # the timestamps are content times: say by how much they were moved
+        fields["UsrobotTimeOffsetSec"] = f"{offset:.9g}"
     with devices(cfg) as dev:
         writer = SequenceWriter(out / JOURNAL_FILE, compress=False, durable=True, fields=fields)
         expected = round(trajectory.duration_s / dev.source.frame_period_s)
@@ -262,7 +266,7 @@ def run_sweep(
     summary = {
         "outcome": str(outcome), "message": message, "trajectory": trajectory.description,
         "kind": cfg.sweep.kind, "calibration": cal.source, "file": str(path) if path else None,
-        "frames": writer.frames_on_disk, "stale_frames_dropped": stats.stale_frames,
+        "frames": writer.frames_on_disk, "stale_frames_dropped": stats.stale_frames, "time_offset_s": offset,
         "duration_s": (stats.end_s - stats.start_s) if math.isfinite(stats.start_s) else 0.0,
         "clock": "simulated" if simulated else "wall",
         "planned": {"peak_linear_m_s": plan.peak_linear_m_s,

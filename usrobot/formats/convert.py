@@ -13,12 +13,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from usrobot.formats.sequence import SequenceWriter
 from usrobot.interfaces import ConfigError, DriverError
+
+if TYPE_CHECKING:
+    from usrobot.recording import Session
 
 
 def flange_pose_mm(base_T_ee: np.ndarray) -> np.ndarray:
@@ -28,7 +31,7 @@ def flange_pose_mm(base_T_ee: np.ndarray) -> np.ndarray:
     return T
 
 
-def content_poses(session: Any) -> list[tuple[float, np.ndarray | None]]:
+def content_poses(session: Session) -> list[tuple[float, np.ndarray | None]]:
     """Each recorded frame's content time and the flange pose then (None where a pose around it is missing).
 
     The recorded poses were read as the frames were delivered: each stands at its frame's stamp. With no offset
