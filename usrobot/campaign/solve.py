@@ -223,9 +223,10 @@ def calibration_json(
     """``calibration.json``, and the reason it is not trusted.
 
     The solve, ``trusted`` (and ``trust_reason``), ``accuracy``, what was done with outliers (``outlier_actions``:
-    re-servoed poses, dropped samples)."""
+    re-servoed poses, dropped samples), the image source's ``time_offset_s``."""
     out = cs.result.to_json_dict()
     out["probe"] = probe_record(cfg.probe)  # image centre and imaging settings, for the exports
+    out["time_offset_s"] = cfg.image_source.time_offset_s  # the offset the samples were taken with: PLUS's too
     block, pra = accuracy(cs, holdout, cfg)
     reason = trust(cs, pra, cfg)
     out["trusted"] = reason is None
