@@ -6,7 +6,7 @@ Errors are ``ConfigError`` -> ``config error: FILE: key.path: reason`` (exit cod
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -300,6 +300,27 @@ class ValidationSweepConfig(StringMotion):
     volume: VolumeStraightnessConfig = Field(default_factory=VolumeStraightnessConfig)
 
 
+class TemporalCalibrationConfig(BaseModel):
+    """The ``campaign.temporal_calibration:`` block: the scanner's time offset measured as the campaign's first phase.
+
+    Only when ``image_source.time_offset_s`` is not set; the motion is ``usrobot latency``'s (its flags, same
+    defaults and bounds: ``usrobot/latency.py``)."""
+
+    model_config = _STRICT
+    enabled: bool = False
+    swing_px: float = Field(default=60.0, ge=30.0, le=1000.0, description="peak-to-peak swing of the sections (px of "
+                            "probe.initial_calibration), as --swing-px")
+    period_s: float = Field(default=2.4, ge=1.0, le=15.0, description="period of the motion (s), as --period-s")
+    periods: int = Field(default=6, ge=5, le=15, description="periods of the motion, as --periods")
+
+    @model_validator(mode="after")
+    def _within(self) -> TemporalCalibrationConfig:
+        if self.period_s * self.periods > 15.0 + 1e-9:
+            raise ValueError(f"temporal_calibration: {self.periods} periods of {self.period_s:g} s are over 15 s of "
+                             "motion")
+        return self
+
+
 class CampaignConfig(BaseModel):
     """The ``campaign:`` block: the poses and what to do with each."""
 
@@ -319,6 +340,7 @@ class CampaignConfig(BaseModel):
     )
     refine_model: ModelRefinementConfig = Field(default_factory=ModelRefinementConfig)
     crossing_check: CrossingCheckConfig = Field(default_factory=CrossingCheckConfig)
+    temporal_calibration: TemporalCalibrationConfig = Field(default_factory=TemporalCalibrationConfig)
     start_search_m: float = Field(
         default=0.0, ge=0.0, le=0.02,
         description="one blob at the start (two sections touching, or one): step the probe along its normal up to "
@@ -386,8 +408,14 @@ class ImageSourceBlock(DriverBlock):
         le=MAX_TIME_OFFSET_S,
         allow_inf_nan=False,
         description="time of the image content = frame stamp + this (s; PLUS's LocalTimeOffsetSec of the video "
-        "device: negative for a late scanner)",
+        "device: negative for a late scanner); absent = not set (used as 0, and measured by "
+        "campaign.temporal_calibration when enabled)",
     )
+
+    @property
+    def time_offset_set(self) -> bool:
+        """Whether ``time_offset_s`` was given (or measured): absent, it is 0 and a campaign may measure it."""
+        return "time_offset_s" in self.model_fields_set
 
 
 class RawConfig(BaseModel):
@@ -766,6 +794,12 @@ def parse_config(data: dict[str, Any], file: str = "<config>") -> RunConfig:
                 file,
             )
     return RunConfig(raw, data, file, drivers, vision, world)
+
+
+def with_time_offset(cfg: RunConfig, offset_s: float) -> RunConfig:
+    """``cfg`` with ``image_source.time_offset_s`` set to ``offset_s`` (a measured offset; ``data`` as read)."""
+    source = cfg.raw.image_source.model_copy(update={"time_offset_s": float(offset_s)})
+    return replace(cfg, raw=cfg.raw.model_copy(update={"image_source": source}))
 
 
 def load_config(path: str | Path) -> RunConfig:

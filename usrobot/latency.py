@@ -300,10 +300,10 @@ def summarise(sig: Signals, motion: LatencyMotion, frame_period_s: float) -> dic
     }
 
 
-def _refusal(result: dict[str, Any]) -> str | None:
+def _refusal(result: dict[str, Any], swing_key: str = "--swing-px") -> str | None:
     """Why the estimate is not to be used (one line saying what to change), or None."""
     if result["video_swing_px"] < MIN_SWING_PX:
-        return (f"the sections swung {result['video_swing_px']:.1f} px, under {MIN_SWING_PX:g} px: raise --swing-px "
+        return (f"the sections swung {result['video_swing_px']:.1f} px, under {MIN_SWING_PX:g} px: raise {swing_key} "
                 f"(or check probe.initial_calibration's scale)")
     if result["correlation"] < MIN_CORRELATION:
         return (f"the signals correlate {result['correlation']:.3f} at best, under {MIN_CORRELATION:g}: the sections "
@@ -335,16 +335,32 @@ def _plot(sig: Signals, result: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def measure_latency(dev: Devices, cfg: RunConfig, motion: LatencyMotion, out: Path,
+                    swing_key: str = "--swing-px") -> LatencyOutcome:
+    """Move and record on open devices, estimate, write ``out/latency.json`` and the plot; refused or not.
+
+    ``swing_key`` names the setting a too-small swing asks to raise (the flag, or the campaign's key). A stop
+    cause (the guard, a fault, a signal) and a ``ConfigError`` of the start frame are raised, the arm stopped."""
+    sig = record_motion(dev, cfg, motion, PointExtractor(cfg.vision))
+    result = summarise(sig, motion, dev.source.frame_period_s)
+    why = _refusal(result, swing_key)
+    result["refused"] = why
+    out.mkdir(parents=True, exist_ok=True)
+    (out / RESULT_FILE).write_text(json.dumps(result, indent=2) + "\n")
+    _plot(sig, result, out / PLOT_FILE)
+    if why is not None:
+        return LatencyOutcome(Outcome.NOT_CONVERGED, why, result)
+    return LatencyOutcome(Outcome.COMPLETED, "", result)
+
+
 def run_latency(cfg: RunConfig, out: Path, *, swing_px: float = DEFAULT_SWING_PX, period_s: float = DEFAULT_PERIOD_S,
                 periods: int = DEFAULT_PERIODS, devices: DeviceFactory = open_devices) -> LatencyOutcome:
     """Plan (refused up front when it cannot do), move and record, estimate, write: see the module docstring."""
     motion = plan_motion(cfg, swing_px, period_s, periods)
     out.mkdir(parents=True, exist_ok=True)
-    sig = Signals()
     with devices(cfg) as dev:
-        frame_period = dev.source.frame_period_s
         try:
-            sig = record_motion(dev, cfg, motion, PointExtractor(cfg.vision))
+            return measure_latency(dev, cfg, motion, out)
         except ConfigError:
             raise
         except (Exception, KeyboardInterrupt) as exc:
@@ -353,11 +369,3 @@ def run_latency(cfg: RunConfig, out: Path, *, swing_px: float = DEFAULT_SWING_PX
             if outcome is Outcome.EXCEPTION:
                 log.debug("latency exception", exc_info=True)
             return LatencyOutcome(outcome, message)
-    result = summarise(sig, motion, frame_period)
-    why = _refusal(result)
-    result["refused"] = why
-    (out / RESULT_FILE).write_text(json.dumps(result, indent=2) + "\n")
-    _plot(sig, result, out / PLOT_FILE)
-    if why is not None:
-        return LatencyOutcome(Outcome.NOT_CONVERGED, why, result)
-    return LatencyOutcome(Outcome.COMPLETED, "", result)

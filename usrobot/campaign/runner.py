@@ -1,6 +1,7 @@
 """Running a campaign, fresh or resumed, as stages sharing one ``CampaignContext``.
 
-The stages: start (both wire sections in view, searched for: ``StartStage``), per pose (servo, crossing check,
+The stages: start (both wire sections in view, searched for: ``StartStage``), the temporal calibration when
+enabled and no offset is set (``TemporalStage``), per pose (servo, crossing check,
 record: ``PoseStage``), finish (solve with the outliers re-servoed, trust, verification, straightness sweep,
 report, export: ``FinishStage``). The robot is stopped on every way out; a stage ends the campaign by raising a
 ``CampaignStop``, which ``CampaignRun.execute`` maps to the ``CampaignOutcome`` the command line prints: a
@@ -21,6 +22,7 @@ from usrobot.campaign.poses import PoseStage
 from usrobot.campaign.results import CampaignOutcome
 from usrobot.campaign.start import StartStage
 from usrobot.campaign.state import FAILURES, HOLDOUT, SAMPLES, CampaignState, load_state, records_on_disk, start_pose
+from usrobot.campaign.temporal import TemporalStage, planned_motion, resumed_config, wanted
 from usrobot.config import RunConfig, parse_config, read_yaml
 from usrobot.interfaces import ConfigError, Interrupted
 from usrobot.journal import Journal
@@ -87,6 +89,9 @@ def prepare_resume(out: Path) -> Resumption:
     except ValueError as exc:
         raise ConfigError(SAMPLES, str(exc), str(out)) from None
     notes = [*state.torn, f"{len(state.samples)} samples and {len(state.failures)} failed poses already recorded"]
+    if wanted(cfg) and state.temporal is not None:
+        notes.append(f"time_offset_s {float(state.temporal['time_offset_s']):+.4f} s from the campaign's temporal "
+                     "calibration (temporal.jsonl), not measured again")
     return Resumption(out, cfg, state, notes)
 
 
@@ -105,6 +110,9 @@ class CampaignRun:
     """One run of a campaign folder: the stages on its context, and how the run ended."""
 
     def __init__(self, cfg: RunConfig, out: Path, state: CampaignState, progress: bool, observer: Observer) -> None:
+        cfg = resumed_config(cfg, state)  # a journaled offset: every frame at it, nothing measured again
+        if wanted(cfg):
+            planned_motion(cfg)  # a motion the guard would cut: a config error before anything opens
         self.ctx = CampaignContext.new(cfg, out, state, progress, observer)
         self.outcome, self.message = Outcome.COMPLETED, ""
         self.text = ""
@@ -156,6 +164,8 @@ class CampaignRun:
                 StartStage(ctx).run()
             ctx.start = start_pose(ctx.out, dev.robot.pose)
             dev.robot.set_reference(ctx.start)  # the safety envelope's sphere and tilt: around the campaign's start
+            if ctx.todo:
+                TemporalStage(ctx).run()  # when no offset is set: measured before the first pose, journaled
             for pose in ctx.todo:
                 poses.run(pose)
         finally:

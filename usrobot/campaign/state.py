@@ -19,6 +19,8 @@ FAILURES = "failures.jsonl"
 #: the validation poses' samples (held out of the solve: PRA)
 HOLDOUT = "holdout.jsonl"
 START = "start.json"
+#: the temporal calibration's journal: the offset measured as the campaign's first phase (``campaign.temporal``)
+TEMPORAL = "temporal.jsonl"
 #: decimals of the recorded poses (1e-12 m, 1e-12 of a rotation matrix: far below any arm's repeatability)
 POSE_DECIMALS = 12
 
@@ -31,6 +33,8 @@ class CampaignState:
     failures: list[dict[str, Any]] = field(default_factory=list)
     holdout: list[dict[str, Any]] = field(default_factory=list)
     torn: list[str] = field(default_factory=list)
+    #: the offset the campaign measured (the journal's last record), None when it measured none
+    temporal: dict[str, Any] | None = None
 
     def done(self) -> set[int]:
         return {int(r["pose_index"]) for r in (*self.samples, *self.failures, *self.holdout)}
@@ -52,6 +56,12 @@ def load_state(out: Path) -> CampaignState:
                 raise ValueError(f"{p}: pose {k} recorded twice")
             seen.add(k)
             target.append(r)
+    p = out / TEMPORAL
+    torn = cut_torn_tail(p) if p.exists() else None
+    if torn is not None:
+        st.torn.append(f"{TEMPORAL}: torn last line ({len(torn)} bytes) from an interrupted write, not used")
+    recs = read_journal(p)[0]
+    st.temporal = recs[-1] if recs else None
     return st
 
 
