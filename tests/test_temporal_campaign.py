@@ -185,3 +185,22 @@ def test_a_refused_measurement_stops_the_campaign_before_any_pose(
     assert not (out / TEMPORAL).exists() or not (out / TEMPORAL).read_text()
     assert (out / "samples.jsonl").read_text() == "" and (out / "failures.jsonl").read_text() == ""
     assert not list((out / "poses").glob("*"))
+
+
+def test_a_recording_is_told_the_measured_offset(tmp_path: Path) -> None:
+    """One offset holds for a whole session: measured mid-run, ``session.json`` says it (the stamps unchanged)."""
+    import numpy as np
+
+    from usrobot.interfaces import Frame
+    from usrobot.recording import Recorder, read_session
+    from usrobot.runtime import Devices
+
+    d = tmp_path / "session"
+    with Recorder(d, frame_period_s=0.04, background=False) as rec:
+        rec.write(Frame(np.zeros((8, 8), np.uint8), 5.0, 0), np.eye(4))
+        dev = Devices(None, None, None, None, offset_listeners=[rec.set_time_offset])  # type: ignore[arg-type]
+        dev.set_time_offset(-0.2)
+        rec.write(Frame(np.zeros((8, 8), np.uint8), 5.04, 1), np.eye(4))
+    s = read_session(d)
+    assert dev.time_offset_s == -0.2 and s.time_offset_s == -0.2
+    assert [f.timestamp_s for f in s.frames] == [5.0, 5.04]

@@ -15,6 +15,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import os
 import queue
 import threading
 from collections.abc import Callable
@@ -71,9 +72,9 @@ class Recorder:
         self._params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
-            meta = {"format": FORMAT, "version": VERSION, "frame_period_s": frame_period_s,
-                    "time_offset_s": float(time_offset_s)}
-            (self.directory / META_FILE).write_text(json.dumps(meta) + "\n", encoding="utf-8")
+            self._meta = {"format": FORMAT, "version": VERSION, "frame_period_s": frame_period_s,
+                          "time_offset_s": float(time_offset_s)}
+            (self.directory / META_FILE).write_text(json.dumps(self._meta) + "\n", encoding="utf-8")
             self._journal = (self.directory / FRAMES_FILE).open("a", encoding="utf-8")
         except OSError as exc:
             raise DriverError(f"recording: cannot create {self.directory}: {exc}") from exc
@@ -87,6 +88,21 @@ class Recorder:
             self._queue = queue.Queue(maxsize=max(1, queue_frames))
             self._thread = threading.Thread(target=self._run, name="usrobot-recorder", daemon=True)
             self._thread.start()
+
+    def set_time_offset(self, time_offset_s: float) -> None:
+        """The session's offset measured during the run (a campaign's temporal calibration): ``session.json`` rewritten.
+
+        One offset holds for every frame of a session (the scanner's latency), those recorded before it was known
+        too: the frames keep their own stamps."""
+        if not math.isfinite(time_offset_s):
+            raise ValueError("time_offset_s must be finite")
+        self._meta = {**self._meta, "time_offset_s": float(time_offset_s)}
+        tmp = self.directory / (META_FILE + ".tmp")
+        try:
+            tmp.write_text(json.dumps(self._meta) + "\n", encoding="utf-8")
+            os.replace(tmp, self.directory / META_FILE)
+        except OSError as exc:
+            raise DriverError(f"recording: cannot rewrite {self.directory / META_FILE}: {exc}") from exc
 
     def write(self, frame: Frame, base_T_ee: np.ndarray | None = None) -> Path:
         """Record one frame (2-D uint8) and the pose it was grabbed at; returns the path its PNG gets."""

@@ -15,7 +15,7 @@ import os
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +54,14 @@ class Devices:
     context: DriverContext
     #: ``image_source.time_offset_s``: what the frame reader adds to every frame's stamp (``usrobot.frames``)
     time_offset_s: float = 0.0
+    #: told an offset measured while the devices are open (the recording's session), by ``set_time_offset``
+    offset_listeners: list[Callable[[float], None]] = field(default_factory=list)
+
+    def set_time_offset(self, offset_s: float) -> None:
+        """An offset measured now: every frame read from here on at it (the frame reader's); the recording told."""
+        self.time_offset_s = float(offset_s)
+        for tell in self.offset_listeners:
+            tell(self.time_offset_s)
 
     @property
     def clock(self) -> Clock:
@@ -155,12 +163,14 @@ def open_devices(
         robot = specs["robot"].cls(specs["robot"].options, ctx)
         source = specs["image_source"].cls(specs["image_source"].options, ctx)
         session = recording_path(cfg, ctx)
+        listeners: list[Callable[[float], None]] = []
         if session is not None:  # before anything is opened: an existing recording is refused here
             recorder = Recorder(session, frame_period_s=source.frame_period_s,
                                 time_offset_s=cfg.image_source.time_offset_s)
             # closed with its source; here too when the source never opened
             stack.callback(_logged(f"closing the recording {recorder.directory}", recorder.close))
             source = RecordingSource(source, recorder, lambda r=robot: _pose_or_none(r))
+            listeners.append(recorder.set_time_offset)
         switch = None
         if "enable_switch" in specs:
             switch = specs["enable_switch"].cls(specs["enable_switch"].options, ctx)
@@ -175,4 +185,4 @@ def open_devices(
             robot, cfg.safety, cfg.probe.initial_calibration, ctx.clock, source.frame_period_s, switch
         )
         stack.callback(guard.close)
-        yield Devices(guard, source, switch, ctx, cfg.image_source.time_offset_s)
+        yield Devices(guard, source, switch, ctx, cfg.image_source.time_offset_s, listeners)

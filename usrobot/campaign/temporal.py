@@ -91,7 +91,10 @@ class TemporalStage:
         self._journal(res.result)
         offset = float(res.result["time_offset_s"])
         ctx.cfg = with_time_offset(ctx.cfg, offset)
-        dev.time_offset_s = offset  # the frame reader's offset: every frame read from now on
+        try:
+            dev.set_time_offset(offset)  # the frame reader's offset, every frame from now on; a recording's session
+        except Exception as exc:
+            raise CampaignStop.caused_by(exc, "recording the measured time offset") from None
         log.info("temporal calibration: time_offset_s %+.4f s (%s)", offset, RESULT_FILE)
 
     def _back(self, origin: np.ndarray) -> None:
