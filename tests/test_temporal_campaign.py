@@ -204,3 +204,38 @@ def test_a_recording_is_told_the_measured_offset(tmp_path: Path) -> None:
     s = read_session(d)
     assert dev.time_offset_s == -0.2 and s.time_offset_s == -0.2
     assert [f.timestamp_s for f in s.frames] == [5.0, 5.04]
+
+
+@pytest.mark.slow
+def test_interrupted_during_the_motion_resume_measures_again(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A signal 2 s into the motion: the arm stopped, nothing journaled, no pose; ``resume`` measures and goes on."""
+    calls: list[float] = []
+    real = temporal.measure_latency
+
+    def interrupted(dev: Any, *args: Any, **kwargs: Any) -> Any:
+        calls.append(dev.clock.now())
+        if len(calls) > 1:
+            return real(dev, *args, **kwargs)
+        command, sent = dev.robot.command, []
+
+        def command_then_signal(*a: Any, **k: Any) -> Any:
+            sent.append(1)
+            if len(sent) == 50:  # 2 s of 25 Hz frames
+                raise Interrupted("SIGTERM")
+            return command(*a, **k)
+
+        dev.robot.command = command_then_signal
+        try:
+            return real(dev, *args, **kwargs)
+        finally:
+            del dev.robot.command
+
+    monkeypatch.setattr(temporal, "measure_latency", interrupted)
+    out = tmp_path / "out"
+    assert main(["run", str(_write(tmp_path, LATE)), "--out", str(out), "--quiet"]) == 130
+    assert len(calls) == 1 and not (out / "latency.json").exists()
+    assert not (out / TEMPORAL).exists() and (out / "samples.jsonl").read_text() == ""
+    assert main(["resume", str(out), "--quiet"]) == 0
+    assert len(calls) == 2 and len((out / TEMPORAL).read_text().splitlines()) == 1
+    offset = json.loads((out / "calibration.json").read_text())["time_offset_s"]
+    within("resumed campaign's offset error (s)", abs(offset + LATENCY_S), TARGET_S, "PLUS's temporal calibration")
