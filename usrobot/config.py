@@ -141,6 +141,21 @@ class ServoConfig(BaseModel):
         description="tell the extractor where the twist sent moves the sections (eq. (3)) and the wires' separation "
         "direction; off for a replay, where the stand-in arm's motion does not move the recorded frames",
     )
+    max_delay_s: float = Field(
+        default=0.3, ge=0, le=5,
+        description="with no image_source.time_offset_s set: the image delay the gains are kept stable for "
+        "(lambda * (this + one frame period) <= 0.5, servo/delay.py); 0 declares the images on time",
+    )
+    compensate_delay: bool = Field(
+        default=True,
+        description="with a time offset set: predict the features at the command's instant from the late frame "
+        "and the twists sent since (eq. (3), a Smith predictor); off: the gains are bounded by the offset instead",
+    )
+    delay_uncertainty_s: float = Field(
+        default=0.01, ge=0, le=1,
+        description="with the predictor: the delay it cannot know (scanner jitter, the offset's error), which "
+        "bounds the gains with one frame period",
+    )
     convergence: ConvergenceConfig = Field(default_factory=ConvergenceConfig)
     timeout_s: float = Field(default=60.0, gt=0, le=3600)
     max_lost_frames: int = Field(default=5, ge=0, le=1000)

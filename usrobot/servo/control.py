@@ -311,21 +311,45 @@ class GatedSchedule(LawSchedule):
         return self.translation if self.translation_only else self.law
 
 
-def make_gain(cfg: ServoConfig) -> ConstantGain | AdaptiveGain:
-    """Constant lambda or adaptive gain from the config."""
+class BoundedGain:
+    """A gain schedule capped at ``cap``: ``min(gain(norm), cap)`` (the delay's stability bound, servo/delay.py)."""
+
+    def __init__(self, gain: Gain, cap: float) -> None:
+        if not cap > 0:
+            raise ValueError(f"gain cap must be > 0, got {cap!r}")
+        self.gain = gain
+        self.cap = float(cap)
+
+    def __call__(self, norm: float) -> float:
+        return min(float(self.gain(norm)), self.cap)
+
+    def __repr__(self) -> str:
+        return f"BoundedGain({self.gain!r}, {self.cap:g})"
+
+
+def peak_gain(gain: ConstantGain | AdaptiveGain) -> float:
+    """The largest lambda a gain schedule gives (at zero error for the adaptive one)."""
+    return gain.gain_at_zero if isinstance(gain, AdaptiveGain) else gain.value
+
+
+def make_gain(cfg: ServoConfig, cap: float = math.inf) -> Gain:
+    """Constant lambda or adaptive gain from the config, capped at ``cap`` where it would exceed it."""
     g = cfg.gain
-    if g.kind == "adaptive":
-        return AdaptiveGain(g.gain_at_zero, g.gain_at_infinity, g.slope_at_zero)
-    return ConstantGain(g.lambda_)
+    gain = AdaptiveGain(g.gain_at_zero, g.gain_at_infinity, g.slope_at_zero) if g.kind == "adaptive" else (
+        ConstantGain(g.lambda_)
+    )
+    return BoundedGain(gain, cap) if peak_gain(gain) > cap else gain
 
 
 def make_schedule(
-    cfg: ServoConfig, ee_T_probe: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float
-) -> LawSchedule:
+    cfg: ServoConfig, ee_T_probe: np.ndarray, max_linear_m_s: float, max_angular_rad_s: float,
+    max_gain: float = math.inf,
+) -> LawSchedule:  # fmt: skip
     """The laws of ``servo:``: ``law`` (paper / decoupled), behind the translation-only phase when gated.
 
-    Gated: ``secondary_task_gate_px`` > 0."""
-    args = (make_gain(cfg), ee_T_probe, max_linear_m_s, max_angular_rad_s, cfg.gain.secondary)
+    Gated: ``secondary_task_gate_px`` > 0. ``max_gain``: the visual task's lambda is capped there (the delay's
+    stability bound); the orientation task's gain, fed by the pose the robot reads now, is not."""
+    args = (make_gain(cfg, max_gain), ee_T_probe, max_linear_m_s, max_angular_rad_s, cfg.gain.secondary)
     law = DecoupledLaw(*args) if cfg.law == "decoupled" else ServoLaw(*args)
     if cfg.secondary_task_gate_px > 0:
         return GatedSchedule(law, TranslationLaw(*args), cfg.secondary_task_gate_px)

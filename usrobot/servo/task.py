@@ -13,7 +13,7 @@ import logging
 import math
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -25,6 +25,7 @@ from usrobot.interfaces import Frame, UsrobotError
 from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.outcome import Outcome, reason_of
 from usrobot.servo.control import ServoOutput, make_schedule
+from usrobot.servo.delay import loop_delay_s, max_gain, twist_history
 from usrobot.servo.estimator import LineEstimator, points_to_base
 from usrobot.servo.identity import MIN_LINE_UPDATES, SectionIdentity, wire_labels
 from usrobot.servo.interaction import choose_rank, interaction_matrix
@@ -122,6 +123,7 @@ class LoopState:
     message: str = ""
     fault_seen: float | None = None
     config_key: str | None = None  #: of the limit the stop cause broke (``ServoResult.config_key``)
+    content_s: float = 0.0  #: the content time of the frame being served (``Frame.timestamp_s``)
 
 
 def make_estimators(cfg: ServoConfig) -> list[LineEstimator]:
@@ -178,8 +180,15 @@ class ServoTask:
         self.ee_T_probe = self.calibration.ee_T_probe()
         self.scales = self.calibration.scales  #: (Sx, Sy) m/px, once: the identity tracker and the observer use it
         self._W_inv = np.linalg.inv(geo.twist_transform(self.ee_T_probe))
+        offset = float(getattr(devices, "time_offset_s", 0.0))
+        #: the twists sent, for the Smith predictor (servo/delay.py); None: the images are taken as on time
+        self.sent = twist_history(offset, self.period, self.cfg)
+        #: the delay the gains are kept stable for, and the visual gain's cap it gives
+        self.delay_s = loop_delay_s(offset, self.period, self.cfg, compensated=self.sent is not None)
+        self.max_gain = max_gain(self.delay_s)
         self.schedule = make_schedule(
-            self.cfg, self.ee_T_probe, setup.safety.max_linear_m_s, math.radians(setup.safety.max_angular_deg_s)
+            self.cfg, self.ee_T_probe, setup.safety.max_linear_m_s, math.radians(setup.safety.max_angular_deg_s),
+            self.max_gain,
         )
         self._new_run_state()
 
@@ -233,6 +242,8 @@ class ServoTask:
                 frame = self.acquire(st)
                 if frame is not None:
                     self.iterate(st, goal, frame)
+                elif self.sent is not None:
+                    self.sent.sent(self.clock.now(), np.zeros(6))  # a lost frame stopped the arm
         except (Exception, KeyboardInterrupt) as exc:
             st.fault_seen = self.clock.now()
             st.outcome, st.message = reason_of(exc)
@@ -259,12 +270,15 @@ class ServoTask:
         row[INDEX["t_s"]] = frame.timestamp_s - st.t_start
         row[INDEX["frame"]] = frame.index
         row[INDEX["n_found"]] = res.n_found
+        st.content_s = frame.timestamp_s
         m = self.measure(st, res, goal)
         if m is None:
             self.observer.frame(frame.image, row, self._features(res, res.points_px, "lost", None))
             return
-        out, cmd = self.command(m, goal, row)
-        st.prediction = self.predict(m, cmd) if self.cfg.predict_features else None
+        # the law acts on the features now (a late frame: predicted), convergence and records on the measured ones
+        mc = self.at_command_time(m, goal, frame.timestamp_s) if self.sent is not None else m
+        out, cmd = self.command(mc, goal, row, st.content_s)
+        st.prediction = self.predict(mc, cmd, m.pts_px) if self.cfg.predict_features else None
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.iteration(ms)
         st.tu_deg = math.degrees(float(np.linalg.norm(m.tu)))
@@ -370,6 +384,8 @@ class ServoTask:
         self.frames.lost += 1
         lost = self.frames.lost
         self.robot.stop()
+        if self.sent is not None:
+            self.sent.sent(self.clock.now(), np.zeros(6))
         if lost > self.cfg.max_lost_frames:
             if single:
                 r, c = np.nanmean(np.asarray(res.points_px, dtype=float), axis=0).tolist()
@@ -381,10 +397,36 @@ class ServoTask:
             raise FeaturesLost(f"wire sections lost for {lost} frames (found {res.n_found})")
         return None
 
-    def command(self, m: Measurement, goal: Goal, row: np.ndarray) -> tuple[ServoOutput, np.ndarray]:
+    def at_command_time(self, m: Measurement, goal: Goal, content_s: float) -> Measurement:
+        """A late frame's features when the command acts (now): a Smith predictor.
+
+        The measured points moved by eq. (3) (``L_s`` of the frame) for the twists sent since its content time
+        (after the guard: what the arm did, saturated or stopped); the orientation and the wire directions at
+        the pose read now."""
+        assert self.sent is not None
+        try:
+            L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise NumericalFailure(f"interaction matrix: {exc}") from exc
+        dm = (L @ (self._W_inv @ self.sent.motion(content_s, self.clock.now()))).reshape(2, 2)
+        pts_px = m.pts_px + dm / self.scales
+        base_T_ee = self.robot.pose()
+        R = base_T_ee[:3, :3] @ self.ee_T_probe[:3, :3]
+        u_probe = np.stack([est.direction_probe(R) for est in self.estimators])
+        d = pts_px - self.target_px
+        return replace(
+            m, pts_px=pts_px, pts_m=m.pts_m + dm, base_T_ee=base_T_ee, u_probe=u_probe,
+            tu=geo.theta_u_fast(goal.desired_R.T @ R), rank=choose_rank(pts_px, self.cfg.rank3_threshold_px),
+            d=d, err_px=float(np.max(np.hypot(d[:, 0], d[:, 1]))),
+        )  # fmt: skip
+
+    def command(
+        self, m: Measurement, goal: Goal, row: np.ndarray, content_s: float = 0.0
+    ) -> tuple[ServoOutput, np.ndarray]:
         """The frame's law, its twist through the safety guard; the law's output and the twist sent.
 
-        The law is the translation-only phase's or not; the identity tracker is told what was sent."""
+        The law is the translation-only phase's or not; the identity tracker is told what the next frame will
+        show of the twists sent (a late one: those from ``content_s`` on, the frame's content time)."""
         law = self.schedule.select(m.err_px)
         row[INDEX["translation_only"]] = float(self.schedule.translation_only)
         ctrl_m = m.pts_m
@@ -401,21 +443,28 @@ class ServoTask:
             m.L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise NumericalFailure(f"interaction matrix: {exc}") from exc
-        self.identity.predict(m.L, self._W_inv @ cmd, self.period, self.scales)
+        self._shown = cmd  # the mean ee twist between this frame's content and the next one's
+        if self.sent is not None:
+            self.sent.sent(self.clock.now(), cmd)
+            self._shown = self.sent.motion(content_s, content_s + self.period) / self.period
+        self.identity.predict(m.L, self._W_inv @ self._shown, self.period, self.scales)
         return out, cmd
 
-    def predict(self, m: Measurement, cmd: np.ndarray) -> SectionPrediction:
+    def predict(self, m: Measurement, cmd: np.ndarray, pts_px: np.ndarray | None = None) -> SectionPrediction:
         """What the extractor is told of the next frame.
 
-        The points moved by the twist sent, through eq. (3) (``L_s`` of this frame, one frame period), and the
-        direction of P2 - P1 near the crossing from the wire estimates (none while they lie in the image plane)."""
+        The points (``pts_px``, default ``m``'s) moved by the twist the next frame shows, through eq. (3) (``L_s``
+        of ``m``, one frame period), and the direction of P2 - P1 near the crossing from the wire estimates (none
+        while they lie in the image plane)."""
         assert m.L is not None
-        motion_px = (m.L @ (self._W_inv @ cmd) * self.period).reshape(2, 2) / self.scales
+        pts_px = m.pts_px if pts_px is None else pts_px
+        shown = cmd if self.sent is None else self._shown
+        motion_px = (m.L @ (self._W_inv @ shown) * self.period).reshape(2, 2) / self.scales
         try:
             direction = separation_direction(m.u_probe[0], m.u_probe[1], self.scales)
         except ValueError:
             direction = None
-        return SectionPrediction(m.pts_px + motion_px, direction)
+        return SectionPrediction(pts_px + motion_px, direction)
 
     # -- records ----------------------------------------------------------------------------------------
     def _fill_row(
