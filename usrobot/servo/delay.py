@@ -30,6 +30,9 @@ if TYPE_CHECKING:
 
 #: ``lambda * D`` a gain is kept under (see the module docstring for why 0.5).
 STABILITY_MARGIN = 0.5
+#: The fraction of the image motion over the offset the predictor may get wrong: eq. (3) through the rough guess's
+#: pixel scale (2.0e-4 m/px for 1.22e-4 true: the motion is off by up to 64 %); that part of the delay stays.
+PREDICTION_ERROR = 0.64
 
 
 def max_gain(delay_s: float, margin: float = STABILITY_MARGIN) -> float:
@@ -46,7 +49,7 @@ def loop_delay_s(time_offset_s: float, frame_period_s: float, cfg: ServoConfig, 
     if time_offset_s == 0.0:
         return cfg.max_delay_s + frame_period_s
     if compensated:
-        return cfg.delay_uncertainty_s + frame_period_s
+        return cfg.delay_uncertainty_s + frame_period_s + PREDICTION_ERROR * abs(time_offset_s)
     return abs(time_offset_s) + frame_period_s
 
 
