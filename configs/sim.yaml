@@ -46,6 +46,7 @@ vision: {}                    # extractor parameters (defaults suit synthetic an
 servo:                        # the paper's first experiment (sec. V.B)
   target_px: {row: 144, col: 384}
   theta_u_deg: [0, 5, 15]
+  max_delay_s: 0                # frames on time here (scanner_latency_s 0): no delay to bound; a real lab keeps 0.3 s
   gain: {kind: adaptive, lambda: 0.2, gain_at_zero: 0.8, gain_at_infinity: 0.3, slope_at_zero: 20}
   rank3_threshold_px: 5
   secondary_task_gate_px: 10     # translations only from 30 px of visual error until back under 10 px

@@ -71,7 +71,10 @@ FAST = {  # the campaign poses' law and fast gains (configs/sim.yaml campaign.se
     "servo.convergence": {"tolerance_px": 1.0, "theta_u_tolerance_deg": 0.5, "hold_frames": 5,
                           "frame_tolerance_px": 1.5},
 }
-LATE = {"image_source.scanner_latency_s": 0.2, "image_source.scanner_latency_jitter_s": 0.005}
+#: a late world; the shipped sim configs declare their on-time frames (servo.max_delay_s 0): here the default a lab
+#: keeps, 0.3 s
+LATE = {"image_source.scanner_latency_s": 0.2, "image_source.scanner_latency_jitter_s": 0.005,
+        "servo.max_delay_s": 0.3}
 #: a bang-bang limit cycle flips the saturated twist's sign every half period (issue 27: vz at the 0.02 m/s limit
 #: for 60 s); a stable approach saturates while far and may overshoot once
 MAX_SATURATED_FLIPS = 2
