@@ -75,9 +75,11 @@ FAST = {  # the campaign poses' law and fast gains (configs/sim.yaml campaign.se
 #: keeps, 0.3 s
 LATE = {"image_source.scanner_latency_s": 0.2, "image_source.scanner_latency_jitter_s": 0.005,
         "servo.max_delay_s": 0.3}
-#: a bang-bang limit cycle flips the saturated twist's sign every half period (issue 27: vz at the 0.02 m/s limit
-#: for 60 s); a stable approach saturates while far and may overshoot once
-MAX_SATURATED_FLIPS = 2
+#: a bang-bang limit cycle flips the saturated twist's sign every half period: behind D = 0.2 s a relay loop cycles
+#: with a period of about 4 D, so 10 flips in the 4-5 s these tasks take (the unbounded loop: vz at the 0.02 m/s
+#: limit for 60 s); a stable approach saturates while far and may overshoot once each way: 2 flips, measured under
+#: every BLAS kernel and OpenCV path. The bound sits between: twice the stable count, under half a cycle's
+MAX_SATURATED_FLIPS = 4
 #: the error's envelope (max per 1 s window) may rise by the fused fits' jitter (about 1 px per frame) only
 ENVELOPE_SLACK_PX = 1.5
 
