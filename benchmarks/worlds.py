@@ -54,6 +54,7 @@ import numpy as np
 import yaml
 
 from usrobot import geometry as geo
+from usrobot.campaign.solve import calibration_error
 from usrobot.sim.world import SimWorldOptions, World
 from usrobot.spatial import SpatialCalibration
 
@@ -292,13 +293,7 @@ def _journal(path: Path) -> list[dict[str, Any]]:
 def compare(calib: dict[str, Any], truth: SpatialCalibration) -> dict[str, Any]:
     """Errors of a ``calibration.json`` against the truth: the issue's norms, signed errors, error / sigma."""
     est = SpatialCalibration(**{k: calib[k] for k in ("sx_m_per_px", "sy_m_per_px", "translation_m", "euler_xyz_deg")})
-    Te, Tt = est.ee_T_probe(), truth.ee_T_probe()
-    norms = {
-        "translation_mm": float(np.linalg.norm(Te[:3, 3] - Tt[:3, 3]) * 1e3),
-        "rotation_deg": float(np.degrees(np.linalg.norm(geo.theta_u(Tt[:3, :3].T @ Te[:3, :3])))),
-        "sx_percent": float(abs(est.sx_m_per_px / truth.sx_m_per_px - 1) * 100),
-        "sy_percent": float(abs(est.sy_m_per_px / truth.sy_m_per_px - 1) * 100),
-    }
+    norms = calibration_error(est, truth)  # the campaign's own error_vs_truth
     signed = dict(
         zip(
             PARAMS,

@@ -14,13 +14,9 @@ import math
 import os
 from typing import Any
 
-import numpy as np
-
-from usrobot import geometry as geo
+from benchmarks.worlds import compare
 from usrobot.spatial import SpatialCalibration
 
-#: Calibration parameters with a stated 1-sigma in ``calibration.json`` ``std``.
-PARAMS = ("sx_m_per_px", "sy_m_per_px", "tx_m", "ty_m", "tz_m", "euler_a_deg", "euler_b_deg", "euler_c_deg")
 #: Error / sigma allowed per parameter. The worlds benchmark measures error / sigma RMS <= 1.4 per parameter over
 #: its labs (docs/benchmarks.md); |z| > 5 is then a 3.6-sigma event of that spread (p ~ 3e-4 per parameter, ~2e-3
 #: for the 8 of one campaign): a test failing it shows a stated uncertainty that is not honest, not a kernel's rounding.
@@ -53,27 +49,9 @@ def at_least(name: str, value: float, bound: float, why: str = "") -> None:
 
 
 def calibration_z(calib: dict[str, Any], truth: SpatialCalibration) -> dict[str, float]:
-    """Signed error / stated 1-sigma of every parameter of a ``calibration.json`` against the truth."""
-    est = SpatialCalibration(**{k: calib[k] for k in ("sx_m_per_px", "sy_m_per_px", "translation_m", "euler_xyz_deg")})
-    signed = [
-        est.sx_m_per_px - truth.sx_m_per_px,
-        est.sy_m_per_px - truth.sy_m_per_px,
-        *(np.asarray(est.translation_m) - np.asarray(truth.translation_m)),
-        *(np.asarray(est.euler_xyz_deg) - np.asarray(truth.euler_xyz_deg)),
-    ]
-    return {k: float(e / calib["std"][k]) for k, e in zip(PARAMS, signed, strict=True)}
-
-
-def error_norms(calib: dict[str, Any], truth: SpatialCalibration) -> dict[str, float]:
-    """The norms of ``calibration.json`` ``error_vs_truth``, recomputed from the truth given."""
-    est = SpatialCalibration(**{k: calib[k] for k in ("sx_m_per_px", "sy_m_per_px", "translation_m", "euler_xyz_deg")})
-    Te, Tt = est.ee_T_probe(), truth.ee_T_probe()
-    return {
-        "translation_mm": float(np.linalg.norm(Te[:3, 3] - Tt[:3, 3]) * 1e3),
-        "rotation_deg": float(np.degrees(np.linalg.norm(geo.theta_u(Tt[:3, :3].T @ Te[:3, :3])))),
-        "sx_percent": float(abs(est.sx_m_per_px / truth.sx_m_per_px - 1) * 100),
-        "sy_percent": float(abs(est.sy_m_per_px / truth.sy_m_per_px - 1) * 100),
-    }
+    """Signed error / stated 1-sigma of every parameter of a ``calibration.json`` against the truth (the worlds
+    benchmark's own comparison)."""
+    return compare(calib, truth)["z"]
 
 
 def stated_sigma(calib: dict[str, Any]) -> dict[str, float]:
@@ -95,9 +73,10 @@ def assert_calibration_honest(
     sigmas of the truth, every error norm under the wrong line, and each stated sigma of the norms under
     ``sigma_max`` (default half the wrong line: a 2-sigma error is not wrong; a test of a campaign that must reach
     a target passes its own, with the reason)."""
-    for k, z in calibration_z(calib, truth).items():
+    compared = compare(calib, truth)
+    for k, z in compared["z"].items():
         within(f"|error| / sigma {k}", abs(z), Z_MAX, "the stated uncertainty is honest")
-    for k, e in error_norms(calib, truth).items():
+    for k, e in compared["error"].items():
         within(f"error {k}", e, WRONG[k], "never wrong")
     limits = {k: v / 2 for k, v in WRONG.items()} | (sigma_max or {})
     for k, s in stated_sigma(calib).items():

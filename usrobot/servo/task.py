@@ -404,11 +404,7 @@ class ServoTask:
         (after the guard: what the arm did, saturated or stopped); the orientation and the wire directions at
         the pose read now."""
         assert self.sent is not None
-        try:
-            L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            raise NumericalFailure(f"interaction matrix: {exc}") from exc
-        dm = (L @ (self._W_inv @ self.sent.motion(content_s, self.clock.now()))).reshape(2, 2)
+        dm = (self._interaction(m) @ (self._W_inv @ self.sent.motion(content_s, self.clock.now()))).reshape(2, 2)
         pts_px = m.pts_px + dm / self.scales
         base_T_ee = self.robot.pose()
         R = base_T_ee[:3, :3] @ self.ee_T_probe[:3, :3]
@@ -439,16 +435,21 @@ class ServoTask:
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise NumericalFailure(f"control law: {exc}") from exc
         cmd = self.robot.command(out.twist_ee, "ee")
-        try:
-            m.L = interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            raise NumericalFailure(f"interaction matrix: {exc}") from exc
+        m.L = self._interaction(m)
         self._shown = cmd  # the mean ee twist between this frame's content and the next one's
         if self.sent is not None:
             self.sent.sent(self.clock.now(), cmd)
             self._shown = self.sent.motion(content_s, content_s + self.period) / self.period
         self.identity.predict(m.L, self._W_inv @ self._shown, self.period, self.scales)
         return out, cmd
+
+    @staticmethod
+    def _interaction(m: Measurement) -> np.ndarray:
+        """Eq. (3)'s interaction matrix at ``m``'s points and wire directions."""
+        try:
+            return interaction_matrix(m.pts_m[0], m.pts_m[1], m.u_probe[0], m.u_probe[1])
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise NumericalFailure(f"interaction matrix: {exc}") from exc
 
     def predict(self, m: Measurement, cmd: np.ndarray, pts_px: np.ndarray | None = None) -> SectionPrediction:
         """What the extractor is told of the next frame.
