@@ -98,5 +98,8 @@ campaign:
     convergence: {tolerance_px: 1.0, theta_u_tolerance_deg: 0.5, hold_frames: 5, frame_tolerance_px: 1.5}
   refine_model: {enabled: true, after_samples: 6, max_residual_rms_m: 0.001}
   verification: {enabled: true}
+  # first phase: the scanner's time offset measured with the robot (usrobot latency's motion, about 15 s),
+  # unless image_source.time_offset_s is set (then it is used as measured before)
+  temporal_calibration: {enabled: true}
   validation: {enabled: true, duration_s: 16, start_offset_m: [0.0, 0.12, 0.0]}   # SET: your straight string
 # recording_dir: ../recordings/can_arm_session1   # record every frame with its pose (configs/replay.yaml)

@@ -36,7 +36,7 @@ vision: {}                    # the block to tune on the recorded frames
 servo:
   target_px: {row: 144, col: 384}
   theta_u_deg: [0, 5, 15]
-  max_delay_s: 0                # frames on time here (scanner_latency_s 0): no delay to bound; a real lab keeps 0.3 s
+  max_delay_s: 0                # the recorded frames do not react to the stand-in arm: no loop delay to bound
   convergence: {tolerance_px: 1.0, theta_u_tolerance_deg: 0.5, hold_frames: 5}
   predict_features: false     # the stand-in arm does not move the recorded frames: the extractor on the images alone
   timeout_s: 60

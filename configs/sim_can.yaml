@@ -47,6 +47,8 @@ robot:
 
 image_source:
   driver: synthetic           # B-mode-like frames of the simulated phantom
+  scanner_latency_s: 0.15     # each frame shows the world 0.15 s before its stamp, like a real scanner (not told
+  scanner_latency_jitter_s: 0.005   # to the campaign: campaign.temporal_calibration measures it)
   fps_hz: 25                  # the paper's frame grabber
   render:
     style: bmode              # sections as the real B-mode crops (laterally elongated, an echo below); disk: round
@@ -98,7 +100,6 @@ vision: {}                    # extractor parameters (defaults suit synthetic an
 servo:                        # the paper's first experiment (sec. V.B)
   target_px: {row: 144, col: 384}
   theta_u_deg: [0, 5, 15]
-  max_delay_s: 0                # frames on time here (scanner_latency_s 0): no delay to bound; a real lab keeps 0.3 s
   gain: {kind: adaptive, lambda: 0.2, gain_at_zero: 0.8, gain_at_infinity: 0.3, slope_at_zero: 20}
   rank3_threshold_px: 5
   secondary_task_gate_px: 10     # translations only from 30 px of visual error until back under 10 px
@@ -138,6 +139,9 @@ campaign:
   on_failure: continue
   max_failures: 5
   verification: {enabled: true}
+  # first phase: the scanner's time offset measured with the robot (usrobot latency's motion), unless
+  # image_source.time_offset_s is set
+  temporal_calibration: {enabled: true}
   validation: {enabled: true, duration_s: 16, start_offset_m: [0.0, 0.12, 0.0]}   # sweep over the string
 
 sweep:                        # usrobot sweep: a linear scan over the validation string, recorded as a PLUS sequence

@@ -78,6 +78,9 @@ campaign:
   on_failure: continue
   max_failures: 5
   verification: {enabled: true}
+  # first phase: the scanner's time offset measured with the robot (usrobot latency's motion, about 15 s),
+  # unless image_source.time_offset_s is set (then it is used as measured before)
+  temporal_calibration: {enabled: true}
   validation: {enabled: true, duration_s: 16, start_offset_m: [0.0, 0.12, 0.0]}   # SET: where your straight
                                                                                      # string is from the start
 # recording_dir: ../recordings/ur5e_session1   # record every frame with its pose, for configs/replay.yaml

@@ -102,6 +102,20 @@ SHORT_MONITOR_CAMPAIGN = {
 }  # fmt: skip
 
 
+def _shipped_latency_s() -> float:
+    import yaml
+
+    return float(yaml.safe_load((REPO / "configs" / "sim.yaml").read_text())["image_source"]["scanner_latency_s"])
+
+
+#: The shipped sim configs' scanner latency (their world's, not told to the campaign: its temporal calibration
+#: measures it), and the edit that gives a run that offset as a lab's measurement would (``usrobot latency``):
+#: for the tests whose subject is not the latency and that open the devices without the campaign's temporal phase
+#: (a servo task, a crossing check, a sweep), or whose timeline must not hold it (the fault matrix).
+SHIPPED_LATENCY_S = _shipped_latency_s()
+OFFSET_KNOWN = {"image_source.time_offset_s": -SHIPPED_LATENCY_S}
+
+
 def apply_edits(data: dict, edits: dict) -> dict:
     """Set dotted keys (``"servo.timeout_s": 1.0``) in a loaded config mapping, creating sections; returns it."""
     for dotted, value in edits.items():

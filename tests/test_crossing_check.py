@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from conftest import REPO, apply_edits
+from conftest import OFFSET_KNOWN, REPO, apply_edits
 from margins import ACCURATE, assert_calibration_honest, at_least, campaign_truth, within
 
 from usrobot import geometry as geo
@@ -104,8 +104,9 @@ def test_a_campaign_with_no_section_in_view_says_so(tmp_path, capsys) -> None:
 # -- point 2: the crossing check ---------------------------------------------------------------------------
 def _check(data: dict, held_px: np.ndarray | None = None):
     """Run the check at the sim's start pose (held there, on ``held_px``; default the sections' true midpoint)
-    with the true calibration and the config's wire priors; returns the check, the world and the poses."""
-    cfg = _cfg(data)
+    with the true calibration and the config's wire priors; returns the check, the world and the poses. The
+    world's scanner latency is known (``OFFSET_KNOWN``), as the campaign's temporal calibration leaves it."""
+    cfg = _cfg(apply_edits(data, dict(OFFSET_KNOWN)))
     truth = cfg.world.options.truth
     servo = cfg.campaign.servo_for_poses(cfg.servo)
     with open_devices(cfg) as dev:

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import apply_edits
+from conftest import OFFSET_KNOWN, apply_edits
 from margins import at_least, within
 
 from usrobot.config import parse_config, read_yaml
@@ -28,7 +28,9 @@ def _vb_runs(tmp_path_factory, style: str | None) -> dict:
     out = {}
     for name in ("sim.yaml", "sim_true.yaml"):
         d = tmp_path_factory.mktemp(name.replace(".", "_"))
-        edits = {} if style is None else {"image_source.render.style": style}
+        # the paper's experiment in the late world, its latency measured (as usrobot latency would): the wire
+        # estimates pair each frame with the pose it was imaged at
+        edits = dict(OFFSET_KNOWN) if style is None else {"image_source.render.style": style, **OFFSET_KNOWN}
         cfg = _cfg(REPO, name, **edits)
         res = run_servo_command(cfg, d, plots=style is None)
         header = (d / "telemetry.csv").read_text().splitlines()[0].split(",")

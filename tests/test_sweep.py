@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from conftest import REPO, apply_edits
+from conftest import OFFSET_KNOWN, REPO, apply_edits
 
 from usrobot import geometry as geo
 from usrobot.cli import main
@@ -48,10 +48,14 @@ SMALL = {"probe.image_size_px": {"rows": 240, "cols": 320}, "probe.image_center_
 #: the B-mode sections of configs/sim.yaml's default look the string's single-section centroid carries the
 #: section's speckle and echo (the issue-18 report: to be re-measured there).
 DISK = {"image_source.render.style": "disk"}
+#: A scanner on time (the shipped world's is late: ``_config`` gives its offset as measured): for the tests of a
+#: grabber's own stamps and lag, which compare each frame with the world at its capture time
+ON_TIME = {"image_source.scanner_latency_s": 0.0, "image_source.scanner_latency_jitter_s": 0.0,
+           "image_source.time_offset_s": 0.0}
 
 
 def _config(tmp_path: Path, sweep: dict[str, Any], name: str = "sweep.yaml", **edits: Any) -> Path:
-    data = apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), {"sweep": sweep, **DISK, **edits})
+    data = apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), {"sweep": sweep, **DISK, **OFFSET_KNOWN, **edits})
     path = tmp_path / name
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
@@ -170,7 +174,7 @@ def test_recorded_pose_is_the_pose_at_capture_even_when_frames_arrive_late(tmp_p
     for lag in (0.0, 0.025):
         out = tmp_path / f"lag{lag}"
         devices, seen = _watching(lag_s=lag)
-        cfg = load_config(_config(tmp_path, SHORT, **SMALL))
+        cfg = load_config(_config(tmp_path, SHORT, **SMALL, **ON_TIME))
         from usrobot.sweep import run_sweep
 
         res = run_sweep(cfg, out, progress=False, devices=devices)
@@ -227,7 +231,7 @@ def test_linear_sweep_of_the_validation_string(tmp_path: Path, capsys: pytest.Ca
     """configs/sim.yaml's own sweep: frames, poses and timestamps consistent with the world; the string,
     mapped through the file, on a straight line where the world puts it (true calibration); far from it
     with the rough one (on disk frames: on the default B-mode ones, measured rms 0.037 mm, max 0.144 mm)."""
-    cfg_path = _config(tmp_path, read_yaml(REPO / "configs" / "sim.yaml")["sweep"])
+    cfg_path = _config(tmp_path, read_yaml(REPO / "configs" / "sim.yaml")["sweep"], **ON_TIME)
     cal = _calibration_dir(tmp_path, load_config(cfg_path).world.options.truth)
     devices, seen = _watching()
     out = tmp_path / "true"
@@ -556,7 +560,7 @@ def test_validation_sweep_measures_the_straightness_in_a_volume_too(tmp_path: Pa
     edits = {"campaign.validation": {"duration_s": 6, "start_offset_m": [0.0, 0.12, 0.0]}}
     # seed 0: configs/sim.yaml's world; else another truth and the string elsewhere under the sweep
     base = _varied_world(tmp_path, SHORT, seed)[0] if seed else REPO / "configs" / "sim.yaml"
-    data = apply_edits(read_yaml(base), {**DISK, **edits})
+    data = apply_edits(read_yaml(base), {**DISK, **OFFSET_KNOWN, **edits})
     cfg_path = tmp_path / "v.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
     cfg = load_config(cfg_path)

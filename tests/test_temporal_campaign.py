@@ -73,7 +73,9 @@ class _Count:
 def test_absent_offset_is_not_set_and_a_written_zero_is(tmp_path: Path) -> None:
     cfg = load_config(REPO / "configs" / "sim.yaml")
     assert not cfg.image_source.time_offset_set and cfg.image_source.time_offset_s == 0.0
-    assert not cfg.campaign.temporal_calibration.enabled  # off by default, and in the shipped config
+    assert cfg.campaign.temporal_calibration.enabled  # the shipped config measures its world's latency
+    bare = load_config(_write(tmp_path, {"campaign.temporal_calibration": {}}))
+    assert not bare.campaign.temporal_calibration.enabled  # off by default
     zero = load_config(_write(tmp_path, {"image_source.time_offset_s": 0.0}))
     assert zero.image_source.time_offset_set and zero.image_source.time_offset_s == 0.0
     measured = with_time_offset(cfg, -0.2)

@@ -296,3 +296,26 @@ def test_the_servo_loop_pairs_each_frame_with_the_pose_at_its_content_time(tmp_p
     at_content = max(float(np.linalg.norm(x - truth(t))) for t, x in late)
     at_stamp = max(float(np.linalg.norm(x - truth(t - off))) for t, x in late)
     assert at_content < 0.1 * at_stamp and at_stamp > 5e-4, (at_content, at_stamp)  # 1 mm apart here
+
+
+def test_a_sweep_takes_the_campaigns_offset_unless_the_config_sets_one(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A campaign that measured its scanner's offset wrote it to calibration.json: a sweep with that calibration
+    and no offset in its config pairs its frames at it; an offset the config sets wins, a disagreement warned."""
+    from usrobot.sweep import SweepCalibration, sweep_time_offset
+
+    unset = load_config(_cfg(tmp_path))
+    cal = SweepCalibration(unset.probe.initial_calibration, unset.probe.center_rc(), "c/calibration.json", -0.2)
+    used = sweep_time_offset(unset, cal)
+    assert used.image_source.time_offset_set and used.image_source.time_offset_s == -0.2
+    assert "using the calibration's -0.2000 s" in caplog.text
+    caplog.clear()
+    given = load_config(_cfg(tmp_path, **{"image_source.time_offset_s": -0.1}))
+    assert sweep_time_offset(given, cal).image_source.time_offset_s == -0.1
+    assert "differs from the calibration's -0.2000 s" in caplog.text
+    caplog.clear()
+    near = SweepCalibration(cal.calibration, cal.center_rc, cal.source, -0.101)
+    assert sweep_time_offset(given, near) is given and not caplog.text  # within OFFSET_DISAGREEMENT_S
+    no_file = SweepCalibration(cal.calibration, cal.center_rc, "probe.initial_calibration")
+    assert sweep_time_offset(unset, no_file) is unset and not unset.image_source.time_offset_set

@@ -30,6 +30,10 @@ MIN_GRAB_TIMEOUT_S = 0.05
 POSE_HISTORY = 32
 
 
+#: Frames ``FrameReader.read_still`` skips at most beyond the assumed delay's before it gives up.
+MAX_STILL_SKIP = 50
+
+
 def grab_timeout_s(frame_period_s: float) -> float:
     """How long a grab waits for a frame of a source of this period before the frame is lost."""
     return max(GRAB_TIMEOUT_PERIODS * frame_period_s, MIN_GRAB_TIMEOUT_S)
@@ -124,6 +128,21 @@ class FrameReader:
         if self.poses is None or frame is None:
             return self.robot.pose()
         return self.poses.at(frame.timestamp_s)
+
+    def read_still(self, since_s: float, unknown_delay_s: float = 0.0) -> Frame:
+        """The first frame imaged after ``since_s`` (the clock time the arm came to rest), the later ones skipped.
+
+        A frame's content time says when it was imaged (its stamp + the offset); with no offset set, the image
+        delay the owner assumes (``unknown_delay_s``: ``servo.max_delay_s``) is waited on top, since a late
+        scanner's frames would otherwise show the arm before it stopped. Each read is bounded by the grab timeout,
+        the skipping by that delay's frames + ``MAX_STILL_SKIP``."""
+        limit = math.ceil(unknown_delay_s / self.source.frame_period_s) + MAX_STILL_SKIP
+        for _ in range(limit):
+            frame = self.read()
+            if frame.timestamp_s >= since_s + unknown_delay_s:
+                return frame
+        raise FrameTimeout(f"no frame imaged after the arm stopped within {limit} frames (the source's time "
+                           f"offset {self.time_offset_s:+.3f} s, {unknown_delay_s:g} s more assumed)")
 
     def grab(self) -> Frame | None:
         """The next frame, or None for a lost one (the arm stopped, the frame counted)."""

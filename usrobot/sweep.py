@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from usrobot import geometry as geo
-from usrobot.config import RunConfig
+from usrobot.config import RunConfig, with_time_offset
 from usrobot.formats import FormatError
 from usrobot.formats.convert import flange_pose_mm
 from usrobot.formats.export import load_calibration, plus_image_to_probe
@@ -61,6 +61,8 @@ class SweepCalibration:
     calibration: SpatialCalibration
     center_rc: tuple[float, float]
     source: str
+    #: the campaign's time offset (its calibration.json ``time_offset_s``); None: no calibration file
+    time_offset_s: float | None = None
 
 
 @dataclass
@@ -99,7 +101,30 @@ def sweep_calibration(cfg: RunConfig, calibration: str | None) -> SweepCalibrati
     if size and (size.get("rows"), size.get("cols")) != (want.rows, want.cols):
         raise ConfigError("probe.image_size_px", f"the calibration is for {size.get('rows')}x{size.get('cols')} px "
                           f"images, the config's probe has {want.rows}x{want.cols}", str(info["path"]))
-    return SweepCalibration(info["calibration"], info["center_rc"], str(info["path"]))
+    return SweepCalibration(info["calibration"], info["center_rc"], str(info["path"]), info["time_offset_s"])
+
+
+#: A config's offset and its calibration's further apart than this (s) are warned about.
+OFFSET_DISAGREEMENT_S = 0.002
+
+
+def sweep_time_offset(cfg: RunConfig, cal: SweepCalibration) -> RunConfig:
+    """The config with the offset the sweep pairs frames at: the config's when set, else the calibration's.
+
+    A campaign that measured the scanner's offset (``campaign.temporal_calibration``) wrote it to its
+    calibration.json with the calibration; a sweep recorded with that calibration on the same scanner uses it
+    unless the config states its own (then a disagreement over ``OFFSET_DISAGREEMENT_S`` is warned about)."""
+    if cal.time_offset_s is None:
+        return cfg
+    if not cfg.image_source.time_offset_set:
+        if cal.time_offset_s != 0.0:
+            log.warning("sweep: image_source.time_offset_s not set in %s: using the calibration's %+.4f s (%s)",
+                        cfg.path, cal.time_offset_s, cal.source)
+        return with_time_offset(cfg, cal.time_offset_s)
+    if abs(cfg.image_source.time_offset_s - cal.time_offset_s) > OFFSET_DISAGREEMENT_S:
+        log.warning("sweep: image_source.time_offset_s %+.4f s of %s differs from the calibration's %+.4f s (%s): "
+                    "using the config's", cfg.image_source.time_offset_s, cfg.path, cal.time_offset_s, cal.source)
+    return cfg
 
 
 def preflight(cfg: RunConfig, trajectory: Trajectory, calib: SpatialCalibration) -> PlannedPath:
@@ -225,6 +250,7 @@ def run_sweep(
             "sweep", "the config has no sweep: block (the trajectory: docs/configuration.md, usrobot sweep)", cfg.path
         )
     cal = sweep_calibration(cfg, calibration)
+    cfg = sweep_time_offset(cfg, cal)
     trajectory = cfg.sweep.trajectory(cal.calibration, cal.center_rc)
     plan = preflight(cfg, trajectory, cal.calibration)
     for name in (SEQUENCE_FILE, JOURNAL_FILE):

@@ -202,11 +202,14 @@ BY_NAME = {f.name: f for f in FAULTS}
 
 # -- configs ---------------------------------------------------------------------------------------------
 def base_config() -> dict[str, Any]:
-    """``configs/sim.yaml`` with a livelier gain and 1.5 px / 1 deg tolerance (poses of a few simulated s), the
-    short campaign, and as ``servo:`` task its first pose."""
+    """``configs/sim.yaml`` with its scanner's offset known, a livelier gain and 1.5 px / 1 deg tolerance (poses
+    of a few simulated s), the short campaign, and as ``servo:`` task its first pose."""
     from usrobot.config import read_yaml
 
     d = read_yaml(REPO / "configs" / "sim.yaml")
+    # the world's scanner latency known (as measured by usrobot latency): no temporal phase before the poses,
+    # whose timeline the faults' onsets are set on
+    d["image_source"]["time_offset_s"] = -d["image_source"]["scanner_latency_s"]
     d["servo"]["gain"] = {
         "kind": "adaptive",
         "lambda": 0.5,

@@ -72,12 +72,17 @@ class StartStage:
             "apart"
         )
 
-    def frames(self) -> list[PointsResult]:
-        """``START_FRAMES`` frames read without history; a stop cause stops the arm and the campaign."""
-        dev = self.ctx.devices
+    def frames(self, rest_since_s: float | None = None) -> list[PointsResult]:
+        """``START_FRAMES`` frames read without history; a stop cause stops the arm and the campaign.
+
+        ``rest_since_s``: the arm came to rest then (after a search step): the frames are imaged after it
+        (``FrameReader.read_still``: with no offset set yet, ``servo.max_delay_s`` waited for a late scanner)."""
+        dev, cfg = self.ctx.devices, self.ctx.cfg
         frames = FrameReader(dev)
+        delay = 0.0 if cfg.image_source.time_offset_set else cfg.servo.max_delay_s
         try:
-            return [self.extract(frames.read().image) for _ in range(START_FRAMES)]
+            first = [] if rest_since_s is None else [frames.read_still(rest_since_s, delay)]
+            return [self.extract(f.image) for f in first + [frames.read() for _ in range(START_FRAMES - len(first))]]
         except (Exception, KeyboardInterrupt) as exc:
             dev.robot.stop()
             raise CampaignStop.caused_by(exc, self.where) from None
@@ -105,7 +110,7 @@ class StartStage:
                 target = origin.copy()
                 target[:3, 3] += sign * k * cc.start_search_step_m * normal
                 self._move(target, f"searching for both wire sections {self.where}")
-                found = self.frames()
+                found = self.frames(ctx.devices.clock.now())
                 if separate(found):
                     log.info("both wire sections apart %+.1f mm along the probe's normal from the start pose",
                              sign * k * cc.start_search_step_m * 1e3)  # fmt: skip

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,8 @@ from usrobot.runtime import DeviceFactory, open_devices
 from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask
 from usrobot.servo.telemetry import Telemetry
+
+log = logging.getLogger(__name__)
 
 
 def wire_direction_errors_deg(estimated: np.ndarray, true: np.ndarray) -> list[float]:
@@ -30,6 +33,10 @@ def run_servo_command(
     observer: Observer = NULL_OBSERVER,
 ) -> ServoResult:
     """Open the drivers, run the ``servo:`` task, write telemetry.csv, summary.json and the Fig. 4-6 plots."""
+    if not cfg.image_source.time_offset_set and cfg.servo.max_delay_s > 0:
+        log.warning("image_source.time_offset_s not set in %s: each frame is paired with the pose at its stamp, the "
+                    "gains kept stable for servo.max_delay_s %g s of delay; a late scanner's frames bias the wire "
+                    "estimates: measure the offset with 'usrobot latency' and set it", cfg.path, cfg.servo.max_delay_s)
     out_dir.mkdir(parents=True, exist_ok=True)
     tel = Telemetry(out_dir / "telemetry.csv")
     try:
