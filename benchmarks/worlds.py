@@ -33,7 +33,14 @@ Distribution (``draw_lab``; one ``numpy`` generator seeded by ``--seed`` draws e
 About a quarter of these labs have one wire section outside the image at the start pose (the truth moves the
 image plane away from where the rough guess expects it): ``start_view`` says which.
 
+Late labs (issue 27, ``--latency-max-s LMAX``): each drawn lab's scanner shows its frames ``L ~ U(0, LMAX)`` s
+late (``scanner_latency_s``, jitter ``LATE_JITTER_S``), and the campaign measures the offset itself as its first
+phase (``late_config``: the late world recipe). L comes from a generator of its own, seeded by the lab's three
+seeds (``draw_latency``), so the labs' other draws are the same with and without the option; the named labs stay
+on time. Each lab's record has ``latency_s`` and ``time_offset_s`` (the offset the campaign measured; -L is right).
+
     python benchmarks/worlds.py [--count 50] [--seed 1] [--jobs 2] [--out out/worlds] [--timeout 900]
+                                [--latency-max-s 0.35]
 """
 
 from __future__ import annotations
@@ -48,7 +55,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import yaml
@@ -82,6 +89,10 @@ STRING_DIRECTION_PROBE = np.array([0.1977, -0.0577, 0.9950])
 #: The labs' image look: mean speckle level and gain of the synthetic frames (``render``), uniform in these.
 SPECKLE_MEAN = (10.0, 30.0)
 GAIN = (0.8, 1.2)
+#: The late world (issue 27): the scanner latency's jitter (each frame's latency uniform in L +- this).
+LATE_JITTER_S = 0.005
+#: Stream of the late labs' latency generator, beside the lab's seeds (``draw_latency``).
+LATENCY_STREAM = 27
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -145,13 +156,49 @@ def draw_lab(rng: np.random.Generator, base: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def draw_latency(lab: dict[str, Any], latency_max_s: float) -> float:
+    """A late lab's scanner latency L ~ U(0, ``latency_max_s``) s, from a generator of its own.
+
+    Seeded by the lab's sim, render and generate seeds and ``LATENCY_STREAM``: ``draw_lab``'s generator draws
+    nothing more, so every other parameter of every lab is what it is without late labs."""
+    rng = np.random.default_rng([lab["sim"]["seed"], lab["render_seed"], lab["generate_seed"], LATENCY_STREAM])
+    return round(float(rng.uniform(0.0, latency_max_s)), 4)
+
+
+def late_config(
+    cfg: dict[str, Any], latency_s: float, jitter_s: float = LATE_JITTER_S, offset_known: bool = False
+) -> dict[str, Any]:
+    """The late world recipe (issue 27): a copy of ``cfg`` whose synthetic scanner shows each frame L s late.
+
+    ``image_source.scanner_latency_s`` L and ``scanner_latency_jitter_s``; ``max_delay_s`` dropped from the servo
+    blocks (the shipped sim configs declare their frames on time with 0; a late lab keeps the default 0.3 s);
+    the campaign measures the offset itself (``campaign.temporal_calibration: {enabled: true}``), or, with
+    ``offset_known``, it is given: ``image_source.time_offset_s: -L`` (PLUS's sign: content = stamp + offset)."""
+    out = copy.deepcopy(cfg)
+    src = out["image_source"]
+    src["scanner_latency_s"], src["scanner_latency_jitter_s"] = float(latency_s), float(jitter_s)
+    for block in (out.get("servo"), (out.get("campaign") or {}).get("servo")):
+        if isinstance(block, dict):
+            block.pop("max_delay_s", None)
+    if offset_known:
+        src["time_offset_s"] = -float(latency_s)
+    else:
+        camp = out.setdefault("campaign", {})
+        camp["temporal_calibration"] = {**(camp.get("temporal_calibration") or {}), "enabled": True}
+    return out
+
+
 def lab_config(base: dict[str, Any], lab: dict[str, Any]) -> dict[str, Any]:
-    """The campaign config of a lab: the base config with the lab's world and seeds; nothing else changed."""
+    """The campaign config of a lab: the base config with the lab's world and seeds; nothing else changed.
+
+    A late lab (``latency_s`` in ``lab``, from ``draw_latency``) is then made late by ``late_config``."""
     cfg = copy.deepcopy(base)
     cfg["sim"] = lab["sim"]
     render = cfg["image_source"].setdefault("render", {})
     render.update(lab["render"], seed=lab["render_seed"])
     cfg["campaign"]["generate"]["seed"] = lab["generate_seed"]
+    if lab.get("latency_s") is not None:
+        cfg = late_config(cfg, lab["latency_s"])
     return cfg
 
 
@@ -244,8 +291,19 @@ def run_lab(index: int | str, cfg: dict[str, Any], lab_dir: Path, timeout_s: flo
         rec["poses_robot_s"] = summ.get("campaign_simulated_time_s")
         rec["crossing_check"] = summ.get("crossing_check")
     rec["held_solve"] = held_solve(cfg, samples)
+    rec["latency_s"] = cfg["image_source"].get("scanner_latency_s")
+    rec["time_offset_s"] = measured_offset(out)
     rec["outcome"] = classify(rec)
     return rec
+
+
+def measured_offset(out: Path) -> float | None:
+    """The time offset a campaign measured as its first phase (``temporal.jsonl``; ``calibration.json`` has it too).
+
+    None when it measured none (no temporal calibration, or one refused)."""
+    recs = _journal(out / "temporal.jsonl")
+    value = recs[-1].get("time_offset_s") if recs else None
+    return None if value is None else float(value)
 
 
 def held_solve(cfg: dict[str, Any], samples: list[dict[str, Any]]) -> dict[str, Any] | None:
@@ -401,6 +459,23 @@ def summarize(labs: list[dict[str, Any]]) -> dict[str, Any]:
             and all(abs(s["mean"]) <= Z_MEAN_MAX and s["rms"] <= Z_RMS_MAX for s in z_stats(ok).values())
             and all(worst[k] <= WORST_TARGET[k] for k in WORST_TARGET)
         ),
+        "latency": latency_stats(labs),
+    }
+
+
+def latency_stats(labs: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The late labs' offsets: how many measured one, the worst |offset + L| (PLUS's sign: -L is right).
+
+    None when no lab was late (``latency_s`` unset)."""
+    late = [r for r in labs if r.get("latency_s") is not None]
+    if not late:
+        return None
+    errs = [abs(r["time_offset_s"] + r["latency_s"]) for r in late if r.get("time_offset_s") is not None]
+    return {
+        "labs": len(late),
+        "latency_s_range": [min(r["latency_s"] for r in late), max(r["latency_s"] for r in late)],
+        "offset_measured": len(errs),
+        "worst_offset_error_ms": max(errs) * 1e3 if errs else math.nan,
     }
 
 
@@ -413,7 +488,8 @@ def markdown(result: dict[str, Any]) -> str:
     s = result["summary"]
     lines = [
         f"# Worlds benchmark: {s['labs']} labs (seed {result['seed']}, {result.get('style', 'disk')} frames, "
-        f"{result['jobs']} processes, {result['wall_s']:.0f} s wall)",
+        + (f"scanner latency U(0, {result['latency_max_s']:g}) s, " if result.get("latency_max_s") else "")
+        + f"{result['jobs']} processes, {result['wall_s']:.0f} s wall)",
         "",
         "| outcome | labs | both sections in view | one hidden | none in view |",
         "|---|---|---|---|---|",
@@ -464,40 +540,78 @@ def markdown(result: dict[str, Any]) -> str:
         e = r.get("error") or {}
         lines += ["", f"named lab {name}: {r['outcome']}, exit {r['exit_code']}, translation "
                   f"{_fmt(e.get('translation_mm'))} mm, rotation {_fmt(e.get('rotation_deg'))} deg; {r['message']}"]
+    lat = s.get("latency")
+    if lat:
+        lines += ["", f"late labs (L ~ U(0, {result['latency_max_s']:g}) s, jitter {LATE_JITTER_S * 1e3:g} ms, "
+                  f"the offset measured by each campaign): {lat['labs']}, L {lat['latency_s_range'][0]:.3f}-"
+                  f"{lat['latency_s_range'][1]:.3f} s; offset measured in {lat['offset_measured']}, worst "
+                  f"|offset + L| {_fmt(lat['worst_offset_error_ms'], '.2f')} ms"]
     lines += [
         "",
         f"worst error of the accurate labs: translation {_fmt(w['translation_mm'])} mm, rotation "
         f"{_fmt(w['rotation_deg'])} deg, Sx {_fmt(w['sx_percent'])} %, Sy {_fmt(w['sy_percent'])} %",
         "",
-        "| lab | view | outcome | exit | t mm | R deg | Sx % | Sy % | samples | failed | max plane dist mm | message |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    return "\n".join(lines + _lab_table(result)) + "\n"
+
+
+def _lab_table(result: dict[str, Any]) -> list[str]:
+    """The per-lab rows of ``markdown``; with late labs, each lab's L and the offset its campaign measured."""
+    late = result.get("latency_max_s") is not None
+    head = "| lab | view | outcome | exit | t mm | R deg | Sx % | Sy % | samples | failed | max plane dist mm |"
+    head += " L s | offset s |" if late else ""
+    lines = [f"{head} message |", "|---" * (head.count("|")) + "|"]
     for r in result["labs"]:
         e = r.get("error") or {}
         a = r.get("sample_audit") or {}
         msg = (r["message"] or "").replace("|", "/")
         if r.get("solver_warnings"):
             msg = f"{msg} [solver: {'; '.join(w[:60] for w in r['solver_warnings'])}]".strip()
+        offset = f" {_fmt(r.get('latency_s'), '.4f')} | {_fmt(r.get('time_offset_s'), '+.4f')} |" if late else ""
         lines.append(
             f"| {r['lab']} | {r['start']['sections_in_view']} | {r['outcome']} | {r['exit_code']} | "
             f"{_fmt(e.get('translation_mm'))} | {_fmt(e.get('rotation_deg'))} | {_fmt(e.get('sx_percent'))} | "
             f"{_fmt(e.get('sy_percent'))} | {r['n_samples']} | {r['n_failed_poses']} | "
-            f"{_fmt(a.get('max_plane_distance_mm'), '.2f')} | {msg[:160]} |"
+            f"{_fmt(a.get('max_plane_distance_mm'), '.2f')} |{offset} {msg[:160]} |"
         )
-    return "\n".join(lines) + "\n"
+    return lines
+
+
+def draw_labs(
+    base: dict[str, Any], count: int, seed: int, latency_max_s: float | None = None
+) -> list[dict[str, Any]]:
+    """The campaign configs of ``count`` labs drawn from ``seed``; late ones with ``latency_max_s`` (docstring)."""
+    rng = np.random.default_rng(seed)
+    labs = []
+    for _ in range(count):
+        lab = draw_lab(rng, base)
+        if latency_max_s is not None:
+            lab["latency_s"] = draw_latency(lab, latency_max_s)
+        labs.append(lab_config(base, lab))
+    return labs
+
+
+class LabVariant(NamedTuple):
+    """What every lab of a run has besides its draw: the render style, late scanners."""
+
+    style: str | None = None  #: render style of every lab (default: the base config's)
+    latency_max_s: float | None = None  #: late labs, L ~ U(0, latency_max_s) each (module docstring)
+
+
+#: the base config's style, frames on time
+DEFAULT_VARIANT = LabVariant()
 
 
 def run_worlds(
     count: int, seed: int, jobs: int, out: Path, timeout_s: float = 900.0, only: list[int] | None = None,
-    named: bool = True, style: str | None = None,
+    named: bool = True, variant: LabVariant = DEFAULT_VARIANT,
 ) -> dict[str, Any]:
-    """Draw ``count`` labs from ``seed``, run them ``jobs`` at a time, write ``worlds.json`` and ``worlds.md``;
-    ``style``: the render style of every lab (default: the base config's)."""
+    """Draw ``count`` labs from ``seed``, run them ``jobs`` at a time, write ``worlds.json`` and ``worlds.md``."""
     base = yaml.safe_load(BASE_CONFIG.read_text())
-    if style is not None:
-        base["image_source"].setdefault("render", {})["style"] = style
-    rng = np.random.default_rng(seed)
-    labs = [lab_config(base, draw_lab(rng, base)) for _ in range(count)]
+    if variant.style is not None:
+        base["image_source"].setdefault("render", {})["style"] = variant.style
+    latency_max_s = variant.latency_max_s
+    labs = draw_labs(base, count, seed, latency_max_s)
     jobs_list: list[tuple[int | str, dict[str, Any]]] = [
         (i, labs[i]) for i in range(count) if only is None or i in only
     ]
@@ -515,7 +629,9 @@ def run_worlds(
             e = r.get("error") or {}
             print(
                 f"lab {r['lab']!s:>7} view {r['start']['sections_in_view']} {r['outcome']:<14} exit {r['exit_code']} "
-                f"t {_fmt(e.get('translation_mm'))} mm R {_fmt(e.get('rotation_deg'))} deg  {r['message'][:100]}",
+                f"t {_fmt(e.get('translation_mm'))} mm R {_fmt(e.get('rotation_deg'))} deg"
+                + (f" L {r['latency_s']:.3f} s offset {_fmt(r['time_offset_s'], '+.4f')} s" if r["latency_s"] else "")
+                + f"  {r['message'][:100]}",
                 flush=True,
             )
     results.sort(key=lambda r: (isinstance(r["lab"], str), str(r["lab"]).zfill(6)))
@@ -525,6 +641,7 @@ def run_worlds(
         "count": count,
         "jobs": jobs,
         "style": base["image_source"].get("render", {}).get("style", "disk"),
+        "latency_max_s": latency_max_s,
         "tolerance": TOLERANCE,
         "wall_s": time.perf_counter() - t0,
         "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
@@ -563,6 +680,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-named", action="store_true", help="skip the named labs (NAMED_LABS)")
     ap.add_argument("--rescore", action="store_true", help="recompute the figures of --out's labs without running")
     ap.add_argument("--style", choices=("bmode", "disk"), help="render style of the labs (default: configs/sim.yaml's)")
+    ap.add_argument("--latency-max-s", type=float, metavar="S", help="late labs: scanner latency L ~ U(0, S) s each, "
+                    "the offset measured by the campaign (default: frames on time)")
     args = ap.parse_args(argv)
     if args.rescore:
         result = rescore(args.out)
@@ -570,9 +689,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.count < 1 or args.jobs < 1:
         ap.error("--count and --jobs must be >= 1")
+    if args.latency_max_s is not None and not 0.0 < args.latency_max_s <= 1.0:
+        ap.error("--latency-max-s must be in (0, 1] s (the synthetic scanner's limit)")
     result = run_worlds(
         args.count, args.seed, args.jobs, args.out, args.timeout, only=args.only, named=not args.no_named,
-        style=args.style,
+        variant=LabVariant(style=args.style, latency_max_s=args.latency_max_s),
     )
     print(markdown(result))
     print(f"wrote {args.out / 'worlds.json'} and {args.out / 'worlds.md'}")

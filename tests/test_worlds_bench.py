@@ -80,3 +80,74 @@ def test_a_drawn_lab_with_a_hidden_section_is_refused_with_what_to_do(base, tmp_
     assert rec["outcome"] == "refused" and rec["exit_code"] == 1 and rec["n_samples"] == 0
     assert "only one wire section is visible at the start pose" in rec["message"]
     assert "move the probe so that both wire sections are in the image" in rec["message"]
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    """``{"a.b": value}`` of a nested mapping (the leaves)."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _changed(a: dict, b: dict) -> set[str]:
+    """The leaf keys whose values differ between two nested mappings (present in one only included)."""
+    fa, fb = _flat(a), _flat(b)
+    return {k for k in fa.keys() | fb.keys() if fa.get(k, "absent") != fb.get(k, "absent")}
+
+
+#: what the late world recipe changes (issue 27): the scanner's latency, the servo's declared delay, the phase
+LATE_KEYS = {"image_source.scanner_latency_s", "image_source.scanner_latency_jitter_s", "servo.max_delay_s",
+             "campaign.temporal_calibration.enabled"}
+
+
+def test_the_late_world_recipe(base) -> None:
+    """L late, jitter 5 ms, no declared on-time frames, the offset measured by the campaign, or given as -L."""
+    late = worlds.late_config(base, 0.3)
+    src = late["image_source"]
+    assert src["scanner_latency_s"] == 0.3 and src["scanner_latency_jitter_s"] == 0.005
+    assert "max_delay_s" in base["servo"] and "max_delay_s" not in late["servo"]
+    assert late["campaign"]["temporal_calibration"] == {"enabled": True} and "time_offset_s" not in src
+    assert _changed(base, late) == LATE_KEYS
+    known = worlds.late_config(base, 0.15, offset_known=True)
+    assert known["image_source"]["time_offset_s"] == -0.15 and "temporal_calibration" not in known["campaign"]
+    cfg = parse_config(late, "late.yaml")  # a valid campaign config that measures its offset
+    assert cfg.campaign.temporal_calibration.enabled and not cfg.image_source.time_offset_set
+    assert parse_config(known, "known.yaml").image_source.time_offset_s == -0.15
+    assert base == yaml.safe_load((ROOT / "configs" / "sim.yaml").read_text())  # the base is not changed
+
+
+def test_late_labs_leave_every_other_draw_as_it_was(base) -> None:
+    """``--latency-max-s``: L ~ U(0, max) per lab from a generator of its own; every other key of every lab, the
+    world, the look and the seeds, is what the same seed draws without late labs (and what it drew before)."""
+    plain = worlds.draw_labs(base, 12, 1)
+    rng = np.random.default_rng(1)
+    assert plain == [worlds.lab_config(base, worlds.draw_lab(rng, base)) for _ in range(12)]
+    late = worlds.draw_labs(base, 12, 1, latency_max_s=0.35)
+    assert late == worlds.draw_labs(base, 12, 1, latency_max_s=0.35)  # deterministic
+    Ls = [cfg["image_source"]["scanner_latency_s"] for cfg in late]
+    assert all(0.0 <= L <= 0.35 for L in Ls) and len(set(Ls)) == len(Ls)
+    for p, q, L in zip(plain, late, Ls, strict=True):
+        assert q == worlds.late_config(p, L)
+        assert _changed(p, q) == LATE_KEYS
+    parse_config(late[0], "lab.yaml")
+    # more labs: the first ones keep their latency (it comes from each lab's own seeds, not from the count)
+    assert [c["image_source"]["scanner_latency_s"] for c in worlds.draw_labs(base, 14, 1, 0.35)[:12]] == Ls
+
+
+def test_the_late_labs_figures(tmp_path) -> None:
+    """Each lab's measured offset is read from its temporal journal; the summary says how far the worst is."""
+    out = tmp_path / "run"
+    out.mkdir()
+    assert worlds.measured_offset(out) is None
+    (out / "temporal.jsonl").write_text('{"time_offset_s": -0.2101, "t_s": 15.8}\n')
+    assert worlds.measured_offset(out) == -0.2101
+    labs = [{"latency_s": 0.21, "time_offset_s": -0.2101}, {"latency_s": 0.05, "time_offset_s": None},
+            {"latency_s": 0.3, "time_offset_s": -0.3004}]
+    stats = worlds.latency_stats(labs)
+    assert stats["labs"] == 3 and stats["offset_measured"] == 2 and stats["latency_s_range"] == [0.05, 0.3]
+    assert stats["worst_offset_error_ms"] == pytest.approx(0.4)
+    assert worlds.latency_stats([{"latency_s": None}]) is None
