@@ -18,9 +18,16 @@ A developer tool: it lives in the checkout, not in the installed package; ``usro
   ``--count`` simulated labs it has never seen, ``--jobs`` at a time; its JSON and markdown in ``--worlds-out``.
   ``--only latency_cal``: ``usrobot latency`` against the world's scanner latency over L 0.03-0.4 s, jitter 0-10 ms
   and two seeds (``benchmarks/bench_latency_cal.py``; ``--quick``: two cases).
+  ``--only latency_campaign``: the default campaign at scanner latency ``--latencies`` (0, 0.15, 0.30 s), the offset
+  measured by the campaign (``--offset-known``: given), one ``usrobot run`` process each
+  (``benchmarks/bench_latency_campaign.py``; runs in ``--latency-out``/campaign).
+  ``--only latency_sweep``: ``usrobot sweep`` at 10 mm/s on a world 0.2 s late, the string's straightness with the
+  offset ``usrobot latency`` measured, without it, and on time (``benchmarks/bench_latency_sweep.py``).
+  ``--only worlds --latency-max-s S``: late labs, scanner latency U(0, S) s each, the offset measured by each.
 
     usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N] [--monitor-rounds N] [--only SECTION ...]
-    usrobot bench --only worlds [--count N] [--jobs J] [--seed S] [--worlds-out DIR]
+    usrobot bench --only worlds [--count N] [--jobs J] [--seed S] [--worlds-out DIR] [--latency-max-s S]
+    usrobot bench --only latency_campaign [--latencies L ...] [--offset-known] [--latency-out DIR]
 """
 
 from __future__ import annotations
@@ -670,6 +677,13 @@ def report(res: dict[str, Any]) -> str:
         from benchmarks.bench_monitor import report as monitor_report
 
         lines += ["", monitor_report(res["monitor"])]
+    lines += _on_request_lines(res)
+    return "\n".join(lines)
+
+
+def _on_request_lines(res: dict[str, Any]) -> list[str]:
+    """The report's lines of the sections run only when named (``ON_REQUEST``)."""
+    lines: list[str] = []
     if res.get("worlds"):
         lines += _worlds_lines(res["worlds"])
     if res.get("latency_cal"):
@@ -677,20 +691,30 @@ def report(res: dict[str, Any]) -> str:
 
         lines += ["", "temporal calibration (usrobot latency) against the world's scanner latency:",
                   bench_latency_cal.report(res["latency_cal"])]
-    return "\n".join(lines)
+    if res.get("latency_campaign"):
+        from benchmarks import bench_latency_campaign
+
+        lines += ["", "default campaign through a late scanner (issue 27 a):",
+                  bench_latency_campaign.report(res["latency_campaign"])]
+    if res.get("latency_sweep"):
+        from benchmarks import bench_latency_sweep
+
+        lines += ["", "usrobot sweep through a late scanner (issue 27 b):",
+                  bench_latency_sweep.report(res["latency_sweep"])]
+    return lines
 
 
 SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "reconstruct", "monitor")
 #: sections run only when named in ``--only`` (minutes to tens of minutes)
-ON_REQUEST = ("worlds", "latency_cal")
+ON_REQUEST = ("worlds", "latency_cal", "latency_campaign", "latency_sweep")
 
 
-def bench_worlds(count: int, jobs: int, seed: int, out: Path) -> dict[str, Any]:
+def bench_worlds(count: int, jobs: int, seed: int, out: Path, latency_max_s: float | None = None) -> dict[str, Any]:
     """The worlds benchmark (``benchmarks/worlds.py``): its summary, the named labs, where its files are."""
-    from benchmarks.worlds import run_worlds
+    from benchmarks.worlds import LabVariant, run_worlds
 
-    result = run_worlds(count, seed, jobs, out)
-    keys = ("seed", "count", "jobs", "style", "wall_s", "load_average", "summary", "named")
+    result = run_worlds(count, seed, jobs, out, variant=LabVariant(latency_max_s=latency_max_s))
+    keys = ("seed", "count", "jobs", "style", "latency_max_s", "wall_s", "load_average", "summary", "named")
     return {k: result[k] for k in keys} | {
         "out": str(out)
     }
@@ -714,6 +738,10 @@ def _worlds_lines(w: dict[str, Any]) -> list[str]:
         f"{_f(max(abs(v['mean']) for v in z.values()), '.2f')}, RMS max {_f(max(v['rms'] for v in z.values()), '.2f')}"
         f" (point 6: {_verdict(s['point6_met'])})",
     ]
+    lat = s.get("latency")
+    if lat:
+        lines.append(f"  late labs (scanner latency U(0, {w['latency_max_s']:g}) s): {lat['labs']}, offset measured "
+                     f"in {lat['offset_measured']}, worst |offset + L| {_f(lat['worst_offset_error_ms'], '.2f')} ms")
     lines += [f"  named lab {k}: {r['outcome']}, exit {r['exit_code']}: {r['message'] or 'ok'}"
               for k, r in w["named"].items()]  # fmt: skip
     return [*lines, f"  per-lab table: {w['out']}/worlds.md"]
@@ -746,11 +774,21 @@ def run_sections(args: argparse.Namespace, frames: int, soak_frames: int, res: d
             clients = ClientOptions(browser=False) if args.quick else ClientOptions(burn=0.35)  # burn: the control
             res["monitor"] = bench_monitor(args.config, block, rounds, clients=clients)
         if "worlds" in args.only:
-            res["worlds"] = bench_worlds(args.count, args.jobs, args.seed, args.worlds_out)
+            res["worlds"] = bench_worlds(args.count, args.jobs, args.seed, args.worlds_out, args.latency_max_s)
         if "latency_cal" in args.only:
             from benchmarks import bench_latency_cal
 
             res["latency_cal"] = bench_latency_cal.run(quick=args.quick)
+        if "latency_campaign" in args.only:
+            from benchmarks import bench_latency_campaign
+
+            res["latency_campaign"] = bench_latency_campaign.run(
+                tuple(args.latencies), args.offset_known, args.latency_out / "campaign"
+            )
+        if "latency_sweep" in args.only:
+            from benchmarks import bench_latency_sweep
+
+            res["latency_sweep"] = bench_latency_sweep.run(args.latency_out / "sweep")
 
 
 def main(argv: list[str]) -> int:
@@ -775,7 +813,7 @@ def main(argv: list[str]) -> int:
         help="sim config, true parameters",
     )
     ap.add_argument("--only", nargs="+", choices=SECTIONS + ON_REQUEST, default=list(SECTIONS),
-                    help="run only these sections (worlds, latency_cal: only when named)")  # fmt: skip
+                    help="run only these sections (worlds, latency_*: only when named)")  # fmt: skip
     ap.add_argument(
         "--monitor-rounds", type=int, metavar="N", help="rounds of the monitor section, one block of 400 frames per "
         "mode each (default 10; quick: 1 round of 100 frames, Python client only)",
@@ -784,6 +822,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="worlds: labs run at a time (default 2)")
     ap.add_argument("--seed", type=int, default=1, help="worlds: seed of the lab distribution (default 1)")
     ap.add_argument("--worlds-out", type=Path, default=Path("out/worlds"), help="worlds: output folder")
+    ap.add_argument("--latency-max-s", type=float, metavar="S",
+                    help="worlds: late labs, scanner latency U(0, S) s each, the offset measured by the campaign")
+    ap.add_argument("--latencies", type=float, nargs="+", default=[0.0, 0.15, 0.30], metavar="L",
+                    help="latency_campaign: scanner latencies (s; default 0 0.15 0.3)")
+    ap.add_argument("--offset-known", action="store_true",
+                    help="latency_campaign: give the offset (-L) instead of the campaign measuring it")
+    ap.add_argument("--latency-out", type=Path, default=Path("out/latency"),
+                    help="latency_campaign, latency_sweep: runs' folder (campaign/, sweep/ in it)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.count < 1 or args.jobs < 1:
         ap.error("--count and --jobs must be >= 1")
@@ -793,6 +839,10 @@ def main(argv: list[str]) -> int:
         ap.error("--frames and --soak-frames must be >= 10")
     if args.monitor_rounds is not None and args.monitor_rounds < 1:
         ap.error("--monitor-rounds must be >= 1")
+    if args.latency_max_s is not None and not 0.0 < args.latency_max_s <= 1.0:
+        ap.error("--latency-max-s must be in (0, 1] s")
+    if any(not 0.0 <= L <= 1.0 for L in args.latencies):
+        ap.error("--latencies must be in [0, 1] s")
     for p in (args.config, args.true_config):
         if not p.is_file():
             ap.error(f"config not found: {p} (pass --config / --true-config)")

@@ -163,3 +163,98 @@ def test_the_real_benchmarks_leave_sys_path_alone() -> None:
     for name in ("benchmarks.bench_monitor", "benchmarks.bench_reconstruct"):
         importlib.import_module(name)
     assert Path(bench.__file__) == REPO / "benchmarks" / "bench.py" and sys.path == path_before
+
+
+# -- issue 27's late-scanner benchmarks: their pure parts (no campaign, no sweep run here) -----------------------
+def _jsonl(path: Path, records: list[dict]) -> None:
+    path.write_text("".join(json.dumps(r) + "\n" for r in records))
+
+
+def test_robot_time_of_the_poses_and_checks(tmp_path: Path) -> None:
+    """From the campaign folder's files: the clock after the last pose, plus the final solve's re-servos, minus the
+    temporal calibration before the first pose (0 without one); a stopped campaign's last record stands in."""
+    from benchmarks.bench_latency_campaign import robot_time
+
+    _jsonl(tmp_path / "samples.jsonl", [{"pose_index": 0, "t_s": 20.7}, {"pose_index": 1, "t_s": 26.3}])
+    _jsonl(tmp_path / "failures.jsonl", [{"pose_index": 2, "t_s": 90.0}])
+    _jsonl(tmp_path / "holdout.jsonl", [{"pose_index": 3, "t_s": 96.5, "holdout": True}])
+    _jsonl(tmp_path / "temporal.jsonl", [{"time_offset_s": -0.3, "t_s": 15.84}])
+    partial = robot_time(tmp_path)  # no summary yet: the campaign stopped before its finish
+    assert partial["partial"] and partial["poses_and_checks_s"] == pytest.approx(96.5 - 15.84)
+    summary = {"campaign_simulated_time_s": 96.5, "outlier_reservo_time_s": 7.25, "crossing_check_time_s": 9.0}
+    (tmp_path / "campaign_summary.json").write_text(json.dumps(summary))
+    rt = robot_time(tmp_path)
+    assert not rt["partial"] and rt["before_first_pose_s"] == 15.84
+    assert rt["poses_and_checks_s"] == pytest.approx(96.5 + 7.25 - 15.84)
+    (tmp_path / "temporal.jsonl").unlink()  # the offset given: nothing before the first pose
+    assert robot_time(tmp_path)["poses_and_checks_s"] == pytest.approx(96.5 + 7.25)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert robot_time(empty)["poses_and_checks_s"] is None
+
+
+def test_latency_campaign_configs_and_verdicts() -> None:
+    """The default campaign made late by the worlds' recipe, its planned poses, the ratio to L = 0, the targets."""
+    from benchmarks import bench_latency_campaign as blc
+    from benchmarks.worlds import late_config
+    from usrobot.config import read_yaml
+
+    base = read_yaml(REPO / "configs" / "sim.yaml")
+    assert blc.campaign_config(0.15) == late_config(base, 0.15)
+    assert blc.campaign_config(0.3, offset_known=True)["image_source"]["time_offset_s"] == -0.3
+    assert blc.planned(blc.campaign_config(0.0)) == {"solve": 20, "validation": 5}
+
+    def row(latency_s: float, seconds: float, mm: float = 0.03, samples: int = 20) -> dict:
+        return {"latency_s": latency_s, "robot": {"poses_and_checks_s": seconds, "partial": False,
+                                                  "before_first_pose_s": 15.8},
+                "error": {"translation_mm": mm, "rotation_deg": 0.02}, "planned": {"solve": 20, "validation": 5},
+                "samples": samples, "validation": 5, "trusted": True, "exit_code": 0}
+
+    rows = [row(0.0, 110.0), row(0.15, 140.0), row(0.3, 150.0, mm=0.06), row(0.35, 120.0, samples=19)]
+    blc.verdicts(rows)
+    assert [r["time_ratio"] for r in rows] == pytest.approx([1.0, 140 / 110, 150 / 110, 120 / 110])
+    assert [r["pass"] for r in rows] == [True, True, False, False]
+    assert not rows[2]["targets"]["error"] and not rows[2]["targets"]["robot_time"]
+    assert not rows[3]["targets"]["all_poses"] and rows[3]["targets"]["robot_time"]
+    no_zero = [row(0.15, 140.0)]
+    blc.verdicts(no_zero)  # no L = 0 row: no ratio, the time target not met
+    assert no_zero[0]["time_ratio"] is None and not no_zero[0]["pass"]
+    for r in rows:
+        r.update(time_offset_s=-r["latency_s"], offset_error_ms=0.0, failed_poses=0, converge_median_s=2.5,
+                 converge_max_s=4.0, wall_s=30.0, message="")
+    text = blc.report({"rows": rows, "offset_known": False, "jitter_s": 0.005, "out": "x", "all_pass": False})
+    assert text.count("\n| ") == 4 and "FAIL: error, robot_time" in text and "1.27x" in text  # a line per row
+    assert "mean latency 1.25 ms" in text  # L = 0 < jitter: the latency clipped at 0
+    assert blc.mean_latency_s(0.0, 0.005) == pytest.approx(0.00125) and blc.mean_latency_s(0.2, 0.005) == 0.2
+
+
+def test_latency_sweep_configs_and_verdict(tmp_path: Path) -> None:
+    """10 mm/s sweeps of the default world, on time or late (the recipe), the offset set when given; the truth as
+    a calibration.json the sweep reads; within 10 % of the on-time straightness or not."""
+    from benchmarks import bench_latency_sweep as bls
+    from usrobot.config import parse_config
+    from usrobot.spatial import SpatialCalibration
+    from usrobot.sweep import sweep_calibration
+
+    on_time = bls.sweep_config()
+    assert on_time["sweep"]["speed_m_s"] == 0.01 and "scanner_latency_s" not in on_time["image_source"]
+    late = bls.sweep_config(0.2, -0.2003)
+    src = late["image_source"]
+    assert src["scanner_latency_s"] == 0.2 and src["scanner_latency_jitter_s"] == 0.005
+    assert src["time_offset_s"] == -0.2003 and "time_offset_s" not in bls.sweep_config(0.2)["image_source"]
+    cfg = parse_config(late, "late.yaml")
+    cal = sweep_calibration(cfg, str(bls.truth_calibration(late, tmp_path / "truth")))
+    assert cal.calibration == SpatialCalibration(**late["sim"]["truth"]) and cal.center_rc == cfg.probe.center_rc()
+
+    runs = {"on_time": {"points_rms_mm": 0.020, "volume_rms_mm": 0.040},
+            "late_offset": {"points_rms_mm": 0.021, "volume_rms_mm": 0.045}}
+    v = bls.verdict(runs)
+    assert v["points_relative"] == pytest.approx(0.05) and v["points_ok"]
+    assert v["volume_relative"] == pytest.approx(0.125) and not v["volume_ok"] and not v["pass"]
+    assert not bls.verdict({"on_time": runs["on_time"], "late_offset": {}})["pass"]  # a sweep that did not run
+    assert v["no_jitter_points_relative"] is None  # that run not there
+    assert on_time["image_source"]["render"]["style"] == "disk" and bls.sweep_config(style="bmode") != on_time
+    assert bls.sweep_config(0.2, -0.2, jitter_s=0.0)["image_source"]["scanner_latency_jitter_s"] == 0.0
+    # the jitter across the string: v J / sqrt(3) of uniform jitter, none when the sweep runs along the string
+    assert bls.jitter_rms_mm(0.01, 0.005, 90.0) == pytest.approx(0.05 / 3**0.5)
+    assert bls.jitter_rms_mm(0.01, 0.005, 0.0) == 0.0
