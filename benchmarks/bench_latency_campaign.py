@@ -14,10 +14,11 @@ Robot time of the poses and checks (simulated s, ``robot_time``): ``campaign_sum
 solve and validation, its servo, hold and check, and the failed ones) plus ``outlier_reservo_time_s`` (poses the
 final solve had re-servoed), minus the time before the first pose: the clock at the end of the temporal
 calibration's motion (``temporal.jsonl`` ``t_s``; it follows the start check and any start search), 0 without a
-temporal calibration (the default world's start check does not move). The return to the start after the
-motion (which ends where it began: ~0 s) is counted in the poses. Not in it: the solve, the verification run and
-the validation sweep after the poses. A campaign that stopped early has no summary: its last journaled record's
-``t_s`` stands in (marked partial).
+temporal calibration (the default world's start check does not move; its few frames, 0.08 s, are then counted
+in). The return to the start after the motion (which ends where it began: ~0 s) is counted in the poses: the
+first pose's servo starts at 15.84 s in the runs at 0.15 and 0.30 s, from its telemetry, as ``temporal.jsonl``
+says. Not in it: the solve, the verification run and the validation sweep after the poses. A campaign that
+stopped early has no summary: its last journaled record's ``t_s`` stands in (marked partial).
 
 Targets (issue 27, one run each, not timed tests): every planned pose a sample (20/20 + the validation poses),
 trusted, error <= 0.05 mm / 0.05 deg, robot time <= 1.3x the L = 0 run's. ``--offset-known`` gives the offset

@@ -53,7 +53,7 @@ from usrobot.vision.extract import extract_points
 SPEED_M_S = 0.01
 LATENCY_S = 0.2
 #: voxel of the volume: at 10 mm/s the frames are 0.4 mm apart, and under that (the validation's 0.25 mm) the
-#: string is a row of dots whose slab centroids zigzag (0.30 mm RMS on time, whatever the timing)
+#: string is a row of dots whose slab centroids zigzag (0.18 mm RMS on time, whatever the timing)
 VOXEL_M = 0.0005
 #: frames with round sections: on the B-mode look one frame in ~90 puts the string's centroid ~10 px deeper, at
 #: its echo (1.2 mm: docs/benchmarks.md), and that one frame, not the timing, sets the points' RMS

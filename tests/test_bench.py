@@ -160,7 +160,8 @@ def test_the_real_benchmarks_leave_sys_path_alone() -> None:
 
     path_before = list(sys.path)
     bench = cli.checkout_benchmarks(REPO)
-    for name in ("benchmarks.bench_monitor", "benchmarks.bench_reconstruct"):
+    for name in ("benchmarks.bench_monitor", "benchmarks.bench_reconstruct", "benchmarks.bench_latency_campaign",
+                 "benchmarks.bench_latency_sweep"):
         importlib.import_module(name)
     assert Path(bench.__file__) == REPO / "benchmarks" / "bench.py" and sys.path == path_before
 
