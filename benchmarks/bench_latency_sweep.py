@@ -71,12 +71,15 @@ def sweep_config(
     latency_s: float | None = None, time_offset_s: float | None = None, style: str = STYLE,
     jitter_s: float = LATE_JITTER_S,
 ) -> dict[str, Any]:
-    """``configs/sim.yaml`` at 10 mm/s, ``style`` frames; L late (``late_config``) and the offset when given."""
+    """``configs/sim.yaml`` at 10 mm/s, ``style`` frames; L late (``late_config``, else on time) and the offset when
+    given."""
     cfg = yaml.safe_load(BASE_CONFIG.read_text())
     cfg["sweep"]["speed_m_s"] = SPEED_M_S
     cfg["image_source"]["render"]["style"] = style
     if latency_s is not None:
         cfg = late_config(cfg, latency_s, jitter_s)  # its temporal_calibration: a campaign's, not used here
+    else:  # on time (the shipped world is late)
+        cfg["image_source"]["scanner_latency_s"] = cfg["image_source"]["scanner_latency_jitter_s"] = 0.0
     if time_offset_s is not None:
         cfg["image_source"]["time_offset_s"] = float(time_offset_s)
     return cfg

@@ -238,7 +238,8 @@ def test_latency_sweep_configs_and_verdict(tmp_path: Path) -> None:
     from usrobot.sweep import sweep_calibration
 
     on_time = bls.sweep_config()
-    assert on_time["sweep"]["speed_m_s"] == 0.01 and "scanner_latency_s" not in on_time["image_source"]
+    assert on_time["sweep"]["speed_m_s"] == 0.01 and on_time["image_source"]["scanner_latency_s"] == 0.0
+    assert on_time["image_source"]["scanner_latency_jitter_s"] == 0.0 and "time_offset_s" not in on_time["image_source"]
     late = bls.sweep_config(0.2, -0.2003)
     src = late["image_source"]
     assert src["scanner_latency_s"] == 0.2 and src["scanner_latency_jitter_s"] == 0.005

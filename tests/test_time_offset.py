@@ -229,8 +229,12 @@ def test_calibration_json_and_the_plus_device_set_carry_the_offset(tmp_path: Pat
     assert [(d.get("Id"), float(d.get("LocalTimeOffsetSec"))) for d in devices] == [("VideoDevice", -0.153)]
     assert read_plus_config(late / "export" / PLUS_FILE).transform("Image", "Probe") is not None
     assert ET.parse(zero / "export" / PLUS_FILE).getroot().findall("DataCollection/Device") == []  # 0: unwritten
-    for name in SLICER_FILES:  # Slicer's transforms carry no time: unaffected
-        assert (late / "export" / name).read_bytes() == (zero / "export" / name).read_bytes()
+    import SimpleITK as sitk
+
+    for name in SLICER_FILES:  # Slicer's transforms carry no time: unaffected (ITK's HDF5 files stamp their
+        a, b = (str(d / "export" / name) for d in (late, zero))  # writing time: compared as transforms)
+        assert sitk.ReadTransform(a).GetParameters() == sitk.ReadTransform(b).GetParameters()
+        assert sitk.ReadTransform(a).GetFixedParameters() == sitk.ReadTransform(b).GetFixedParameters()
 
 
 # -- the crossing check ------------------------------------------------------------------------------------------------

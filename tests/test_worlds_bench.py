@@ -3,6 +3,7 @@ error / sigma bookkeeping and the classification."""
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 import math
 from pathlib import Path
@@ -99,20 +100,32 @@ def _changed(a: dict, b: dict) -> set[str]:
     return {k for k in fa.keys() | fb.keys() if fa.get(k, "absent") != fb.get(k, "absent")}
 
 
-#: what the late world recipe changes (issue 27): the scanner's latency, the servo's declared delay, the phase
+#: what the late world recipe may change (issue 27): the scanner's latency, the servo's declared delay, the phase
+#: (the shipped sim configs are late already: on them only the latency and jitter differ)
 LATE_KEYS = {"image_source.scanner_latency_s", "image_source.scanner_latency_jitter_s", "servo.max_delay_s",
              "campaign.temporal_calibration.enabled"}
 
 
+def _on_time(cfg: dict) -> dict:
+    """A config's world on time, its frames declared so (what the recipe undoes)."""
+    out = copy.deepcopy(cfg)
+    out["image_source"].update(scanner_latency_s=0.0, scanner_latency_jitter_s=0.0)
+    out["servo"]["max_delay_s"] = 0.0
+    out["campaign"].pop("temporal_calibration", None)
+    return out
+
+
 def test_the_late_world_recipe(base) -> None:
     """L late, jitter 5 ms, no declared on-time frames, the offset measured by the campaign, or given as -L."""
-    late = worlds.late_config(base, 0.3)
+    late = worlds.late_config(_on_time(base), 0.3)
     src = late["image_source"]
     assert src["scanner_latency_s"] == 0.3 and src["scanner_latency_jitter_s"] == 0.005
-    assert "max_delay_s" in base["servo"] and "max_delay_s" not in late["servo"]
+    assert "max_delay_s" not in late["servo"]
     assert late["campaign"]["temporal_calibration"] == {"enabled": True} and "time_offset_s" not in src
-    assert _changed(base, late) == LATE_KEYS
-    known = worlds.late_config(base, 0.15, offset_known=True)
+    assert _changed(_on_time(base), late) == LATE_KEYS
+    shipped = worlds.late_config(base, 0.3)  # the shipped world is late already: only its latency changes
+    assert _changed(base, shipped) == {"image_source.scanner_latency_s"} and shipped["campaign"] == late["campaign"]
+    known = worlds.late_config(_on_time(base), 0.15, offset_known=True)
     assert known["image_source"]["time_offset_s"] == -0.15 and "temporal_calibration" not in known["campaign"]
     cfg = parse_config(late, "late.yaml")  # a valid campaign config that measures its offset
     assert cfg.campaign.temporal_calibration.enabled and not cfg.image_source.time_offset_set
@@ -132,7 +145,7 @@ def test_late_labs_leave_every_other_draw_as_it_was(base) -> None:
     assert all(0.0 <= L <= 0.35 for L in Ls) and len(set(Ls)) == len(Ls)
     for p, q, L in zip(plain, late, Ls, strict=True):
         assert q == worlds.late_config(p, L)
-        assert _changed(p, q) == LATE_KEYS
+        assert _changed(p, q) <= LATE_KEYS and q["image_source"]["scanner_latency_s"] == L
     parse_config(late[0], "lab.yaml")
     # more labs: the first ones keep their latency (it comes from each lab's own seeds, not from the count)
     assert [c["image_source"]["scanner_latency_s"] for c in worlds.draw_labs(base, 14, 1, 0.35)[:12]] == Ls

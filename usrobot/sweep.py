@@ -117,9 +117,10 @@ def sweep_time_offset(cfg: RunConfig, cal: SweepCalibration) -> RunConfig:
     if cal.time_offset_s is None:
         return cfg
     if not cfg.image_source.time_offset_set:
-        if cal.time_offset_s != 0.0:
-            log.warning("sweep: image_source.time_offset_s not set in %s: using the calibration's %+.4f s (%s)",
-                        cfg.path, cal.time_offset_s, cal.source)
+        if cal.time_offset_s == 0.0:  # none measured (or an older campaign's file): nothing to add
+            return cfg
+        log.warning("sweep: image_source.time_offset_s not set in %s: using the calibration's %+.4f s (%s)",
+                    cfg.path, cal.time_offset_s, cal.source)
         return with_time_offset(cfg, cal.time_offset_s)
     if abs(cfg.image_source.time_offset_s - cal.time_offset_s) > OFFSET_DISAGREEMENT_S:
         log.warning("sweep: image_source.time_offset_s %+.4f s of %s differs from the calibration's %+.4f s (%s): "
