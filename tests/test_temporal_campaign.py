@@ -241,3 +241,22 @@ def test_interrupted_during_the_motion_resume_measures_again(tmp_path: Path, mon
     assert len(calls) == 2 and len((out / TEMPORAL).read_text().splitlines()) == 1
     offset = json.loads((out / "calibration.json").read_text())["time_offset_s"]
     within("resumed campaign's offset error (s)", abs(offset + LATENCY_S), TARGET_S, "PLUS's temporal calibration")
+
+
+def test_the_result_says_which_offset_paired_the_frames_and_where_it_came_from(tmp_path: Path) -> None:
+    """Measured (this campaign's journal, its spread and correlation), the config's, or none set."""
+    from usrobot.campaign.results import _offset_line
+    from usrobot.campaign.temporal import offset_record
+
+    unset = load_config(REPO / "configs" / "sim.yaml")
+    assert offset_record(unset, tmp_path) == {"time_offset_s": 0.0, "source": "not set"}
+    assert "not set" in _offset_line(offset_record(unset, tmp_path))
+    (tmp_path / TEMPORAL).write_text(json.dumps({"time_offset_s": -0.1499, "std_s": 0.0006, "n_periods": 6,
+                                                 "correlation": 0.99996}) + "\n")  # fmt: skip
+    measured = offset_record(with_time_offset(unset, -0.1499), tmp_path)
+    assert measured["source"] == "measured" and measured["std_s"] == 0.0006
+    assert _offset_line(measured) == ("scanner time offset: -0.1499 s, measured by the campaign's temporal "
+                                      "calibration (6 periods, std 0.6 ms, correlation 1.0000)")
+    given = offset_record(with_time_offset(unset, -0.2), tmp_path)  # not the journal's: the config's own
+    assert given == {"time_offset_s": -0.2, "source": "config"}
+    assert _offset_line(given) == "scanner time offset: -0.2000 s (image_source.time_offset_s)"

@@ -21,6 +21,7 @@ from usrobot.campaign.poses import PoseStage
 from usrobot.campaign.results import result_text
 from usrobot.campaign.solve import CampaignSolve, calibration_error, calibration_json, solve_campaign
 from usrobot.campaign.state import active_samples, reservo_actions
+from usrobot.campaign.temporal import offset_record
 from usrobot.config import RunConfig
 from usrobot.formats.export import export_calibration, probe_record
 from usrobot.interfaces import ConfigError
@@ -104,7 +105,7 @@ class FinishStage:
         calib_json, untrusted = calibration_json(cs, cfg, ctx.holdout, actions)
         calib_json["probe"] = probe_record(cfg.probe)  # image centre and imaging settings, for the exports
         truth = dev.context.truth
-        extras: dict[str, Any] = {"n_samples": result.n_samples, **timing}
+        extras: dict[str, Any] = {"n_samples": result.n_samples, **timing, "time_offset": offset_record(cfg, out)}
         if truth is not None:
             extras["truth"] = truth.calibration.model_dump()
             extras["error_vs_truth"] = calibration_error(result.calibration, truth.calibration)

@@ -61,8 +61,22 @@ def result_text(result: Any, extras: dict[str, Any]) -> str:
         if vi is not None and vc is not None:
             lines.append(f"straightness RMS from the volume ({v['volume_voxel_mm']:g} mm voxels): initial "
                          f"{_fit_mm(vi)}, calibrated {_fit_mm(vc)}")
+    if extras.get("time_offset"):
+        lines.append(_offset_line(extras["time_offset"]))
     lines += _trust_lines(extras.get("calibration"), extras.get("crossing_check"))
     return "\n".join(lines)
+
+
+def _offset_line(rec: dict[str, Any]) -> str:
+    """The scanner's time offset the frames were paired with poses at, and where it came from."""
+    if rec["source"] == "measured":
+        std = rec.get("std_s")
+        spread = f", std {std * 1e3:.1f} ms" if isinstance(std, (int, float)) else ""
+        return (f"scanner time offset: {rec['time_offset_s']:+.4f} s, measured by the campaign's temporal calibration "
+                f"({rec.get('n_periods')} periods{spread}, correlation {rec.get('correlation', float('nan')):.4f})")
+    if rec["source"] == "config":
+        return f"scanner time offset: {rec['time_offset_s']:+.4f} s (image_source.time_offset_s)"
+    return "scanner time offset: not set (each frame paired with the pose at its stamp)"
 
 
 def _fit_mm(fit: dict[str, Any]) -> str:

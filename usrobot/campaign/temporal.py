@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,7 +26,7 @@ from usrobot.campaign.context import CampaignContext, CampaignFailed, CampaignSt
 from usrobot.campaign.state import TEMPORAL, CampaignState
 from usrobot.config import RunConfig, with_time_offset
 from usrobot.interfaces import ConfigError
-from usrobot.journal import Journal
+from usrobot.journal import Journal, read_journal
 from usrobot.latency import RESULT_FILE, LatencyMotion, measure_latency, plan_motion
 from usrobot.motion import move_to
 
@@ -56,6 +57,21 @@ def resumed_config(cfg: RunConfig, state: CampaignState) -> RunConfig:
     if not wanted(cfg) or state.temporal is None:
         return cfg
     return with_time_offset(cfg, float(state.temporal["time_offset_s"]))
+
+
+def offset_record(cfg: RunConfig, out: Path) -> dict[str, Any]:
+    """The offset the run paired its frames at and where it came from: for the result line and the summary.
+
+    ``source``: ``measured`` (this campaign's temporal calibration, ``temporal.jsonl``, with its spread and
+    correlation), ``config`` (``image_source.time_offset_s``) or ``not set`` (frames taken as imaged at their
+    stamps)."""
+    offset = cfg.image_source.time_offset_s
+    recs = read_journal(out / TEMPORAL)[0] if (out / TEMPORAL).exists() else []
+    if recs and float(recs[-1]["time_offset_s"]) == offset:
+        r = recs[-1]
+        return {"time_offset_s": offset, "source": "measured", "std_s": r.get("std_s"),
+                "n_periods": r.get("n_periods"), "correlation": r.get("correlation")}  # fmt: skip
+    return {"time_offset_s": offset, "source": "config" if cfg.image_source.time_offset_set else "not set"}
 
 
 def _finite(x: Any) -> Any:
