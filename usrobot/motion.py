@@ -260,7 +260,12 @@ MOVE_TO = MoveLaw(MOVE_GAIN_PER_S, MOVE_TOLERANCE_M, math.radians(MOVE_TOLERANCE
 
 
 def guarded_move(
-    dev: Devices, target_base_T_ee: np.ndarray, law: MoveLaw, frames: FrameReader | None = None, transfer: bool = True
+    dev: Devices,
+    target_base_T_ee: np.ndarray | Callable[[], np.ndarray],
+    law: MoveLaw,
+    frames: FrameReader | None = None,
+    transfer: bool = True,
+    on_frame: Callable[[Frame], bool] | None = None,
 ) -> bool:
     """Closed-loop Cartesian move of the flange to a pose through the safety guard; False when not there in time.
 
@@ -269,21 +274,33 @@ def guarded_move(
     else for the clock. ``transfer``: the move is declared to the guard (the envelope around the segment from here
     to the target, then the target as its reference); without it the envelope stays the one in force. The arm is
     stopped on every way out.
+
+    For a move that goes on while what its frames show comes in: ``on_frame`` gets every frame read, before the step
+    that uses it, and ends the move there when it returns True (False returned); the target may be a function,
+    asked at every step (a goal refined on the way; a transfer declares the last one).
     """
     robot, clock = dev.robot, dev.clock
     period = dev.source.frame_period_s
     t_end = clock.now() + law.timeout_s
     declared = not transfer
+    goal = target_base_T_ee if callable(target_base_T_ee) else None
+    target = goal() if goal is not None else target_base_T_ee
     try:
         while True:
-            if frames is not None and frames.grab() is None:
-                continue
+            if frames is not None:
+                frame = frames.grab()
+                if frame is None:
+                    continue
+                if on_frame is not None and on_frame(frame):
+                    return False
             T = robot.pose()
+            if goal is not None:
+                target = goal()
             if not declared:  # the transfer's envelope: around the segment from here to the target
-                robot.set_reference(target_base_T_ee, path_from=T)
+                robot.set_reference(target, path_from=T)
                 declared = True
-            dp = target_base_T_ee[:3, 3] - T[:3, 3]
-            dw = geo.theta_u(target_base_T_ee[:3, :3] @ T[:3, :3].T)
+            dp = target[:3, 3] - T[:3, 3]
+            dw = geo.theta_u(target[:3, :3] @ T[:3, :3].T)
             if float(np.linalg.norm(dp)) < law.tolerance_m and (
                 law.tolerance_rad is None or float(np.linalg.norm(dw)) < law.tolerance_rad
             ):
@@ -296,7 +313,7 @@ def guarded_move(
     finally:
         robot.stop()
         if transfer:
-            robot.set_reference(target_base_T_ee)
+            robot.set_reference(target)
 
 
 def move_to(dev: Devices, target_base_T_ee: np.ndarray, timeout_s: float = MOVE_TO.timeout_s) -> None:
