@@ -24,6 +24,13 @@ The check (``CrossingChecker.check``), after the servo task has converged and he
    and a pure translation, whatever the calibration: the plane then holds the crossing, as eq. (2) assumes);
    else the held pose and pixel.
 
+A late scanner (the image source's ``time_offset_s``) delivers an end's still frames a latency after they were
+imaged: the arm rests at each end only while the frames that end needs are being imaged, then goes on, and the end
+is measured from them as they come in during the next motion (``_PendingEnd``, ``_Ends``): by their content time,
+each with the flange pose at it. The way back heads for the held pose until the last end is in and judged, then for
+the verdict's pose (``_Verdict``), and waits at the end only for frames still missing. With frames on time every end
+is measured while the arm rests there: the same motions as without the latency.
+
 Every motion goes through the safety guard (``usrobot.motion.guarded_move``: a command per frame, ``stop`` on
 every way out); the envelope is the campaign's (no new reference is declared). The probe ends on the crossing
 (passed, corrected) or at the held pose: the sections fused as the servo task's tracker left them, and the next
@@ -34,13 +41,15 @@ fuse them in fast motion, where the tracking can lose one).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from usrobot.config import CrossingCheckConfig, ServoConfig
 from usrobot.frames import FrameReader
+from usrobot.interfaces import Frame
 from usrobot.motion import MoveLaw, guarded_move
 from usrobot.servo.estimator import LineEstimator, points_to_base
 from usrobot.servo.result import ServoResult, average_pose
@@ -54,6 +63,9 @@ if TYPE_CHECKING:
 #: Frames grabbed after the stop before measuring (the arm settles), and frames averaged per end.
 SETTLE_FRAMES = 1
 MEASURE_FRAMES = 2
+#: With late frames the arm rests at an end until the frames it still needs, and this many frame periods more, have
+#: been imaged (their content times are known to the scanner's latency jitter, a few ms), not until they arrive.
+REST_MARGIN_PERIODS = 0.5
 #: The step's proportional law: this fraction of the remaining offset per frame period (saturated and ramped
 #: by the guard), until within ``STEP_TOLERANCE_M`` (the measured pose is what counts, not reaching the target)
 #: or ``STEP_TIMEOUT_S``.
@@ -111,10 +123,11 @@ class _Step:
 class _End:
     """One end of the step: the mean pose and the mean section pixels (ordered as predicted)."""
 
-    base_T_ee: np.ndarray
+    base_T_ee: np.ndarray | None  #: None when its frames were lost
     points_px: np.ndarray | None
     problem: str = ""
     single: bool = False  #: the problem is one blob
+    lost: bool = False  #: the problem is frames lost among those imaged at rest there
 
 
 def _rates(directions_base: np.ndarray, base_R_probe: np.ndarray, calibration: SpatialCalibration) -> np.ndarray | None:
@@ -186,52 +199,68 @@ class CrossingChecker:
             return CrossingCheck(False, "crossing check: a wire estimate lies in the image plane: nothing to predict")
         rate = float(np.linalg.norm(rates[1] - rates[0]))
         h = float(np.clip(cfg.separation_px / max(rate, 1e-9), cfg.min_step_m, cfg.max_step_m))
-        m0 = np.asarray(res.held_pixel_rc, dtype=float)
+        step = _Step(T0, np.asarray(res.held_pixel_rc, dtype=float), R_probe[:, 2], rates, h, learned is not None)
         frames = FrameReader(dev, servo.max_lost_frames)
         record: dict[str, Any] = {"prediction": "measured chords" if learned is not None else "wire estimates"}
-        while True:
-            ends, problem, single = self._ends(dev, frames, T0, R_probe[:, 2], m0, rates, h)
-            if not (single and h < cfg.max_step_m):
-                break
-            h = min(h * STEP_GROWTH, cfg.max_step_m)  # still one blob at an end: the sections may not be apart yet
-        record["step_mm"] = h * 1e3
-        if not problem:
-            step = _Step(T0, m0, R_probe[:, 2], rates, h, learned is not None)
-            check = _judge(ends[0], ends[1], step, servo.convergence.tolerance_px, cfg.correct, record)
-        else:
-            check = CrossingCheck(False, problem, record)
+        ends, verdict = self._measure_ends(dev, frames, step, servo.convergence.tolerance_px, record)
+        bad = ends.failed
+        check = verdict.judge() if verdict is not None and bad is None else None
+        if check is None:
+            check = CrossingCheck(False, bad.message if bad is not None else "crossing check: unmeasured", record)
         if check.ok:
-            self._learn(ends, calibration, estimators)
+            self._learn([e.result for e in ends.ends if e.result is not None], calibration, estimators)
         back = check.base_T_ee if check.ok and cfg.correct else T0
-        _step(dev, frames, T0, back[:3, 3], RETURN_TOLERANCE_M)
+        if verdict is None or not verdict.went_back(back):
+            _step(dev, frames, T0, back[:3, 3], RETURN_TOLERANCE_M)
         record["time_s"] = clock.now() - t0
         return check
 
-    def _ends(
-        self,
-        dev: Devices,
-        frames: FrameReader,
-        T0: np.ndarray,
-        normal: np.ndarray,
-        m0: np.ndarray,
-        rates: np.ndarray,
-        h: float,
-    ) -> tuple[list[_End], str, bool]:
-        """Both ends of a step of ``h`` (+h first); else the ends so far, the first problem, whether one blob.
+    def _measure_ends(
+        self, dev: Devices, frames: FrameReader, step: _Step, tolerance_px: float, record: dict[str, Any]
+    ) -> tuple[_Ends, _Verdict | None]:
+        """Both ends measured, the step grown while one shows one blob; the last ends and their verdict (if any).
 
-        One blob on either side counts: which side the sections part first depends on their shape, the speckle and
-        how far the held plane rests from the crossing."""
-        ends: list[_End] = []
+        With both ends' frames in at rest (frames on time) the way back then goes where the verdict sends the probe.
+        A late scanner's last frames arrive on the way back: it heads for the held pose until they are in and judged
+        (then for the verdict's pose), and waits at the end only for what is still missing; an end that shows a
+        problem meanwhile stops it there. An end that lost its still frames is measured again, once."""
+        retried = False
+        while True:
+            record["step_mm"] = step.h * 1e3
+            ends = self._ends(dev, frames, step)
+            verdict = None
+            if ends.failed is None:
+                verdict = _Verdict(ends, step, tolerance_px, self.cfg.correct, record)
+                verdict.reached = _step(dev, frames, step.T0, verdict.target, RETURN_TOLERANCE_M, ends.feed)
+                ends.wait()
+            bad = ends.failed.result if ends.failed is not None else None
+            if bad is not None and bad.single and step.h < self.cfg.max_step_m:
+                step = replace(step, h=min(step.h * STEP_GROWTH, self.cfg.max_step_m))  # the sections not apart yet?
+            elif bad is not None and bad.lost and not retried:
+                retried = True
+            else:
+                return ends, verdict
+
+    def _ends(self, dev: Devices, frames: FrameReader, step: _Step) -> _Ends:
+        """Both ends of the step (+h first), each measured from the still frames imaged there; up to a problem.
+
+        At each end the arm rests only while that end needs it (``_PendingEnd.resting``), then goes on: a late
+        scanner's frames of an end are measured during the next motion, which stops as soon as one shows a problem.
+        On return the last end's frames may still be coming in (``_Ends.failed``: the first problem). One blob on
+        either side counts: which side the sections part first depends on their shape, the speckle and how far the
+        held plane rests from the crossing."""
+        ends = _Ends(dev, frames)
         for sign in (1.0, -1.0):
-            reached = _step(dev, frames, T0, T0[:3, 3] + sign * h * normal)
-            end = _measure(dev, frames, self.extract, m0, m0 + sign * h * rates)
-            if not reached and not end.problem:
-                end.problem = f"the step did not reach {sign * h * 1e3:+.2f} mm within {STEP_TIMEOUT_S:g} s"
-            if end.problem:
-                where = f"crossing check at {sign * h * 1e3:+.2f} mm along the image normal"
-                return ends, f"{where}: {end.problem}", end.single
-            ends.append(end)
-        return ends, "", False
+            along = sign * step.h
+            reached = _step(dev, frames, step.T0, step.T0[:3, 3] + along * step.normal, on_frame=ends.feed)
+            if ends.failed is not None:
+                break
+            end = _PendingEnd(self.extract, step.m0, step.m0 + along * step.rates, dev.clock.now(), along, reached)
+            ends.ends.append(end)
+            ends.rest(end)
+            if ends.failed is not None:
+                break
+        return ends
 
     def _learn(self, ends: list[_End], calibration: SpatialCalibration, estimators: list[LineEstimator]) -> None:
         """Keep the passed check's ends; feed their sections to the wire estimators (eqs. 13-14)."""
@@ -243,15 +272,25 @@ class CrossingChecker:
 
 
 def _step(
-    dev: Devices, frames: FrameReader, T0: np.ndarray, target: np.ndarray, tolerance_m: float = STEP_TOLERANCE_M
+    dev: Devices,
+    frames: FrameReader,
+    T0: np.ndarray,
+    target: np.ndarray | Callable[[], np.ndarray],
+    tolerance_m: float = STEP_TOLERANCE_M,
+    on_frame: Callable[[Frame], bool] | None = None,
 ) -> bool:
     """Translate the flange to ``target`` (base frame) with ``T0``'s orientation; False when not there in time.
 
-    ``guarded_move``, one command per frame, within the campaign's envelope and ``STEP_TIMEOUT_S``."""
+    ``guarded_move``, one command per frame, within the campaign's envelope and ``STEP_TIMEOUT_S``; ``target`` may be
+    a function (asked at every step), ``on_frame`` sees every frame read and may stop the step (``guarded_move``)."""
     law = MoveLaw(STEP_GAIN_PER_PERIOD / dev.source.frame_period_s, tolerance_m, None, STEP_TIMEOUT_S)
-    goal = T0.copy()
-    goal[:3, 3] = target
-    return guarded_move(dev, goal, law, frames, transfer=False)
+
+    def goal() -> np.ndarray:
+        T = T0.copy()
+        T[:3, 3] = target() if callable(target) else target
+        return T
+
+    return guarded_move(dev, goal if callable(target) else goal(), law, frames, transfer=False, on_frame=on_frame)
 
 
 def _window(shape: tuple[int, ...], m0: np.ndarray, predicted: np.ndarray) -> tuple[int, int, int, int]:
@@ -265,35 +304,176 @@ def _window(shape: tuple[int, ...], m0: np.ndarray, predicted: np.ndarray) -> tu
     return r0, r1, c0, c1
 
 
+class _PendingEnd:
+    """One end of the step, measured from the still frames imaged while the arm rested there, whenever they arrive.
+
+    Fed every frame read from the stop on (``feed``; None: a lost one). The first ``SETTLE_FRAMES`` reads are passed
+    over (the arm settles); then the first ``MEASURE_FRAMES`` frames whose content time lies in the rest window,
+    from the stop (``at_rest_s``) to the start of the next motion (``rest_end_s``, open until then), are measured:
+    the two sections near the held pixel, read without tracking history and labelled by the nearer prediction, each
+    frame with the flange pose at its content time. A frame imaged before the stop (a late scanner's, by the image
+    source's ``time_offset_s``) is not still: skipped; one imaged after the window while frames are still missing
+    means they were lost. ``result``: the end or its problem, once known.
+    """
+
+    def __init__(
+        self,
+        extract: PointExtractor,
+        m0: np.ndarray,
+        predicted: np.ndarray,
+        at_rest_s: float,
+        along_m: float = 0.0,
+        reached: bool = True,
+    ) -> None:
+        self.extract, self.m0, self.predicted = extract, m0, predicted
+        self.at_rest_s, self.rest_end_s = at_rest_s, math.inf
+        self.along_m, self.reached = along_m, reached  #: where the end is along the normal, whether the step got there
+        self.skip = SETTLE_FRAMES
+        self.newest_s = -math.inf  #: the latest content time read
+        self.pts: list[np.ndarray] = []
+        self.poses: list[np.ndarray] = []
+        self.times: list[float] = []  #: content times of the frames measured
+        self.result: _End | None = None
+
+    @property
+    def message(self) -> str:
+        """The end's problem, saying where the end is."""
+        problem = self.result.problem if self.result is not None else "not measured"
+        return f"crossing check at {self.along_m * 1e3:+.2f} mm along the image normal: {problem}"
+
+    def resting(self, now_s: float, time_offset_s: float, period_s: float) -> bool:
+        """Whether the arm must stay still here: the end is not measured, and its frames may not all be imaged yet.
+
+        Frames imaged but not read yet (a late scanner's, in flight) have content times from that of a frame read
+        now, ``now_s + time_offset_s``, to now. Once the rest has room among them for the frames still needed and
+        ``REST_MARGIN_PERIODS`` more, the next motion may start: they arrive during it. With frames on time none
+        is in flight: the arm rests until the end is measured."""
+        if self.result is not None:
+            return False
+        if self.skip:
+            return True
+        imaged_from = max(self.at_rest_s, self.newest_s, now_s + time_offset_s)
+        return now_s - imaged_from < (MEASURE_FRAMES - len(self.pts) + REST_MARGIN_PERIODS) * period_s
+
+    def feed(self, frames: FrameReader, frame: Frame | None) -> None:
+        """Take one frame read by ``frames`` (None: lost): passed over, measured, or the sign that frames were lost."""
+        if self.result is not None:
+            return
+        if frame is not None:
+            self.newest_s = max(self.newest_s, frame.timestamp_s)
+        if self.skip:
+            self.skip -= 1
+            return
+        if frame is None or frame.timestamp_s < self.at_rest_s:
+            return
+        if frame.timestamp_s > self.rest_end_s:
+            self.result = _End(None, None, f"{MEASURE_FRAMES - len(self.pts)} of the {MEASURE_FRAMES} still frames "
+                               "imaged at rest there were lost", lost=True)  # fmt: skip
+            return
+        self.poses.append(frames.pose(frame))
+        self.times.append(frame.timestamp_s)
+        image = frame.image
+        r0, r1, c0, c1 = _window(image.shape, self.m0, self.predicted)
+        res = self.extract(np.ascontiguousarray(image[r0:r1, c0:c1]))
+        if res.n_found < 2 or res.fused:
+            seen = "no section" if res.n_found == 0 else "one blob"
+            self.result = _End(average_pose(self.poses), None, f"{seen}, not two separate sections: the image plane "
+                               "is not at the wires' crossing (one section only, the other out of the image or the "
+                               "plane?)", single=res.n_found > 0)  # fmt: skip
+            return
+        p = np.asarray(res.points_px, dtype=float) + np.array([r0, c0], dtype=float)
+        straight = np.linalg.norm(p - self.predicted, axis=1).sum()
+        swapped = np.linalg.norm(p[::-1] - self.predicted, axis=1).sum()
+        self.pts.append(p if straight <= swapped else p[::-1])
+        if len(self.pts) == MEASURE_FRAMES:
+            self.result = _End(average_pose(self.poses), np.mean(self.pts, axis=0))
+            if not self.reached:
+                self.result.problem = f"the step did not reach {self.along_m * 1e3:+.2f} mm within {STEP_TIMEOUT_S:g} s"
+
+
 def _measure(
     dev: Devices, frames: FrameReader, extract: PointExtractor, m0: np.ndarray, predicted: np.ndarray
 ) -> _End:
-    """Still frames at one end: the two sections near the held pixel, labelled by the nearer prediction.
+    """Still frames at one end, waited for at rest: a ``_PendingEnd`` from now, fed frames until it is measured.
 
-    Read without tracking history. A frame whose content was imaged before the step ended (a late scanner's, by
-    the image source's ``time_offset_s``) is not still: skipped."""
-    at_rest_s = dev.clock.now()
-    for _ in range(SETTLE_FRAMES):
-        frames.grab()
-    pts, poses = [], []
-    while len(poses) < MEASURE_FRAMES:
-        frame = frames.grab()
-        if frame is None or frame.timestamp_s < at_rest_s:
-            continue
-        image = frame.image
-        poses.append(frames.pose(frame))
-        r0, r1, c0, c1 = _window(image.shape, m0, predicted)
-        res = extract(np.ascontiguousarray(image[r0:r1, c0:c1]))
-        if res.n_found < 2 or res.fused:
-            seen = "no section" if res.n_found == 0 else "one blob"
-            return _End(average_pose(poses), None, f"{seen}, not two separate sections: the image plane is not "
-                        "at the wires' crossing (one section only, the other out of the image or the plane?)",
-                        single=res.n_found > 0)  # fmt: skip
-        p = np.asarray(res.points_px, dtype=float) + np.array([r0, c0], dtype=float)
-        straight = np.linalg.norm(p - predicted, axis=1).sum()
-        swapped = np.linalg.norm(p[::-1] - predicted, axis=1).sum()
-        pts.append(p if straight <= swapped else p[::-1])
-    return _End(average_pose(poses), np.mean(pts, axis=0))
+    The check itself goes on while a late scanner's frames come in (``_Ends``); this is the plain wait."""
+    end = _PendingEnd(extract, m0, predicted, dev.clock.now())
+    while end.result is None:
+        end.feed(frames, frames.grab())
+    return end.result
+
+
+class _Ends:
+    """The ends of one step size, each measured from its frames as they come in, the arm at rest or moving on.
+
+    Every frame read from the first stop on is fed to every end (``feed``, also the motions' ``on_frame``): each
+    keeps the ones imaged while it rested, which a late scanner delivers after the arm has left it."""
+
+    def __init__(self, dev: Devices, frames: FrameReader) -> None:
+        self.clock, self.frames, self.period_s = dev.clock, frames, dev.source.frame_period_s
+        self.ends: list[_PendingEnd] = []
+
+    @property
+    def failed(self) -> _PendingEnd | None:
+        """The first end that showed a problem (None: none so far)."""
+        return next((e for e in self.ends if e.result is not None and e.result.problem), None)
+
+    @property
+    def complete(self) -> bool:
+        """Whether every end has its result."""
+        return all(e.result is not None for e in self.ends)
+
+    def feed(self, frame: Frame | None) -> bool:
+        """Hand a frame read to every end; True once one showed a problem (what the motion is for is void)."""
+        for end in self.ends:
+            end.feed(self.frames, frame)
+        return self.failed is not None
+
+    def rest(self, end: _PendingEnd) -> None:
+        """At rest at ``end``: read frames while it needs the arm still, then close its rest window."""
+        while self.failed is None and end.resting(self.clock.now(), self.frames.time_offset_s, self.period_s):
+            self.feed(self.frames.grab())
+        end.rest_end_s = self.clock.now()
+
+    def wait(self) -> None:
+        """At rest: read frames until every end has its result or one showed a problem (what a late scanner owes)."""
+        while self.failed is None and not self.complete:
+            self.feed(self.frames.grab())
+
+
+class _Verdict:
+    """The check's verdict on its two ends, judged as soon as both are measured, and the way back it decides.
+
+    Until both ends are in (a late scanner's last frames), the way back heads for the held pose."""
+
+    def __init__(self, ends: _Ends, step: _Step, tolerance_px: float, correct: bool, record: dict[str, Any]) -> None:
+        self.ends, self.step, self.tolerance_px, self.correct, self.record = ends, step, tolerance_px, correct, record
+        self.check: CrossingCheck | None = None
+        self.aimed: np.ndarray | None = None  #: the last position the way back was sent to
+        self.final = False  #: and it was the verdict's
+        self.reached = False  #: the way back got there
+
+    def judge(self) -> CrossingCheck | None:
+        """The tests and the sample (``_judge``) once both ends are measured without a problem; None before."""
+        if self.check is None and self.ends.complete and self.ends.failed is None:
+            plus, minus = (e.result for e in self.ends.ends)
+            assert plus is not None and minus is not None
+            self.check = _judge(plus, minus, self.step, self.tolerance_px, self.correct, self.record)
+        return self.check
+
+    def target(self) -> np.ndarray:
+        """Where the flange goes back to (base frame): the verdict's pose, the held pose until it is known."""
+        check = self.judge()
+        self.final = check is not None
+        T = check.base_T_ee if check is not None and check.ok and self.correct else self.step.T0
+        assert T is not None
+        self.aimed = T[:3, 3]
+        return self.aimed
+
+    def went_back(self, back: np.ndarray) -> bool:
+        """Whether the way back ended going to ``back`` (the verdict known by then, or got there anyway)."""
+        aimed = self.aimed
+        return aimed is not None and np.array_equal(aimed, back[:3, 3]) and (self.final or self.reached)
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
