@@ -1,11 +1,15 @@
 """Issue 13 points 1 and 2 on fixed simulated labs: no servo and no campaign on a single blob without history
 (with today's extractor, which calls it two fused sections, and with one that calls it one section), and the
 crossing check: a true crossing passes and its sample is moved onto the crossing, a plane off the crossing and a
-single section (the issue's false-crossing lab) fail, the probe goes back where it was."""
+single section (the issue's false-crossing lab) fail, the probe goes back where it was. Issue 27: with a late
+scanner the check measures each end from its still frames as they arrive during the next motion, about as fast as
+on time; an end whose still frames were lost is measured again; a fault meanwhile stops the arm."""
 
 from __future__ import annotations
 
+import copy
 import json
+import math
 from typing import Any
 
 import numpy as np
@@ -15,7 +19,7 @@ from conftest import REPO, apply_edits
 from margins import ACCURATE, assert_calibration_honest, at_least, campaign_truth, within
 
 from usrobot import geometry as geo
-from usrobot.campaign.crossing import CrossingChecker
+from usrobot.campaign.crossing import MEASURE_FRAMES, CrossingChecker
 from usrobot.cli import main
 from usrobot.config import parse_config, read_yaml
 from usrobot.outcome import Outcome
@@ -102,9 +106,10 @@ def test_a_campaign_with_no_section_in_view_says_so(tmp_path, capsys) -> None:
 
 
 # -- point 2: the crossing check ---------------------------------------------------------------------------
-def _check(data: dict, held_px: np.ndarray | None = None):
+def _check(data: dict, held_px: np.ndarray | None = None, hook=None):
     """Run the check at the sim's start pose (held there, on ``held_px``; default the sections' true midpoint)
-    with the true calibration and the config's wire priors; returns the check, the world and the poses."""
+    with the true calibration and the config's wire priors; returns the check, the world and the poses.
+    ``hook(dev)``, if given, is called before the check; what it returns, if not None, after it."""
     cfg = _cfg(data)
     truth = cfg.world.options.truth
     servo = cfg.campaign.servo_for_poses(cfg.servo)
@@ -113,7 +118,10 @@ def _check(data: dict, held_px: np.ndarray | None = None):
         T0 = dev.robot.pose()
         px = world.line_pixels()[:2].mean(axis=0) if held_px is None else held_px
         checker = CrossingChecker(cfg.campaign.crossing_check, cfg.vision, cfg.probe.center_rc())
+        after = hook(dev) if hook is not None else None
         check = checker.check(dev, truth, make_estimators(servo), _held(T0, px), servo)
+        if after is not None:
+            after()
         T_end = dev.robot.pose()
     return check, world, T0, T_end
 
@@ -178,6 +186,159 @@ def test_the_issue_false_crossing_fails_the_check() -> None:
     assert "one blob, not two separate sections" in check.message and f"{max_step_mm:.2f} mm" in check.message
     assert check.record["step_mm"] == pytest.approx(max_step_mm)
     assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-5
+
+
+# -- a late scanner (issue 27): the check does not wait at its ends -------------------------------------------
+#: the scanner's latency jitter of issue 27's late worlds (the offset known: what the temporal calibration finds)
+JITTER_S = 0.005
+
+
+def _late(data: dict, latency_s: float) -> dict:
+    """``data`` with its frames ``latency_s`` late (jitter ``JITTER_S``) and that offset declared."""
+    data["image_source"].update(scanner_latency_s=latency_s, scanner_latency_jitter_s=JITTER_S,
+                                time_offset_s=-latency_s)  # fmt: skip
+    return data
+
+
+def _spied_check(data: dict, hook=None):
+    """``_check`` keeping every end the check measures, the source's (stamp, true content time) pairs and the
+    arm's commands (``hook`` as ``_check``'s, before the check)."""
+    from usrobot.campaign import crossing
+
+    ends: list[crossing._PendingEnd] = []
+    init = crossing._PendingEnd.__init__
+
+    def spy(self, *args: Any, **kwargs: Any) -> None:
+        init(self, *args, **kwargs)
+        ends.append(self)
+
+    logs: dict[str, list] = {}
+
+    def keep(dev) -> Any:
+        if hook is not None:
+            hook(dev)
+
+        def done() -> None:
+            logs["content"] = list(dev.source.content_log)
+            logs["commands"] = list(dev.robot.driver.command_log)
+
+        return done
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(crossing._PendingEnd, "__init__", spy)
+        check, *_ = _check(data, hook=keep)
+    return check, ends, logs
+
+
+@pytest.mark.parametrize("latency_s", [0.15, 0.30])
+def test_a_late_scanner_costs_the_check_no_wait_at_its_ends(latency_s) -> None:
+    """Frames ``latency_s`` late: each end's still frames arrive during the next motion and are measured then; the
+    check passes, its frames were imaged while the arm rested at the end, and it takes about the time of a check on
+    frames on time, not the ``2 L`` more of a check that waits at each end for its still frames.
+
+    The bound, from the mechanism: each rest lasts at most one period longer (until the frames still needed, and
+    half a period more, are imaged, against three frames read on time); the way back starts when the last rest
+    ends and takes at least what the step law allows (full speed down to ``v / k`` from the target, then the
+    approach by 0.8 per period to the return tolerance); the last end's frames arrive ``L`` (+ jitter, + a period
+    of reading) after the rest, so the arm waits at most what they still owe then, and then steps onto the crossing
+    (a few periods). A check that waits pays at each end ``L`` less the at most two periods its rest took on time."""
+    from usrobot.campaign.crossing import RETURN_TOLERANCE_M, STEP_GAIN_PER_PERIOD
+
+    data = _at_crossing(_data(**{"image_source.render.style": "disk"}), 40e-6)  # disks: the same frames pass
+    on_time, *_ = _check(copy.deepcopy(data))
+    check, ends, logs = _spied_check(_late(data, latency_s))
+    assert on_time.ok and check.ok, (on_time.message, check.message)
+    assert check.record["step_mm"] == on_time.record["step_mm"]  # the same step: the times compare
+    cfg = _cfg(data)
+    P, v = 1.0 / data["image_source"]["fps_hz"], cfg.safety.max_linear_m_s
+    k, h = STEP_GAIN_PER_PERIOD / P, check.record["step_mm"] * 1e-3
+    way_back = max(h - v / k, 0.0) / v + math.log(v / k / RETURN_TOLERANCE_M) / k
+    owed = latency_s + JITTER_S + P - way_back
+    extra = 2 * P + (owed + 3 * P if owed > 0 else 0.0)
+    waits = 2 * (latency_s - 2 * P)
+    assert extra < waits  # the bound tells the pipelined check from one that waits
+    within("late check time (s)", check.record["time_s"], on_time.record["time_s"] + extra)
+    # each measured frame: its content time in its end's rest window, and the arm commanded still when it was imaged
+    content = dict(logs["content"])
+    measured = [e for e in ends if e.times]
+    assert len(measured) == 2 and all(len(e.times) == MEASURE_FRAMES for e in measured)
+    for end in measured:
+        for t in end.times:
+            assert end.at_rest_s <= t <= end.rest_end_s
+            true_t = content[next(s for s in content if abs(s - (t + latency_s)) < 1e-9)]  # by its stamp
+            last = [tw for when, tw, _ in logs["commands"] if when <= true_t][-1]
+            moved = [when for when, tw, _ in logs["commands"] if end.at_rest_s <= when <= true_t and np.any(tw)]
+            assert not np.any(last) and not moved, (t, true_t)
+        assert end.rest_end_s < end.times[-1] + latency_s  # it was measured after the arm had left the end
+
+
+def test_a_late_end_whose_still_frames_are_lost_is_measured_again() -> None:
+    """Frames 0.3 s late, and every frame imaged while the arm rested at the first end lost on the way (the source
+    times out on them while the arm goes to the other end): that end cannot be measured any more once a frame imaged
+    after its rest arrives; both ends are measured again, at the same step, and the check passes."""
+    from usrobot.interfaces import FrameTimeout
+
+    latency_s = 0.3
+    data = _late(_at_crossing(_data(**{"image_source.render.style": "disk"}), 40e-6), latency_s)
+    period = 1.0 / data["image_source"]["fps_hz"]
+    lost: list[float] = []
+
+    def drop_first_rest(dev) -> None:
+        robot, grab = dev.robot.driver, dev.source.grab
+        stops = len(robot.stop_times)
+
+        def dropping(timeout_s: float = 1.0):
+            frame = grab(timeout_s=timeout_s)
+            content = frame.timestamp_s - latency_s
+            if len(robot.stop_times) > stops and 0 <= content - robot.stop_times[stops] <= 3 * period:
+                lost.append(content)
+                raise FrameTimeout("lost on the way (test)")
+            return frame
+
+        dev.source.grab = dropping
+
+    check, ends, _ = _spied_check(data, hook=drop_first_rest)
+    assert len(lost) >= MEASURE_FRAMES + 1  # the whole rest window: no still frame of the first end arrived
+    assert check.ok, check.message
+    first, *later = [e for e in ends if e.along_m > 0]
+    assert first.result is not None and first.result.lost and not first.times
+    assert [len(e.times) for e in later] == [MEASURE_FRAMES]  # measured again, once
+    assert check.record["step_mm"] == pytest.approx(first.along_m * 1e3)  # at the same step
+
+
+def test_a_fault_while_a_late_end_is_measured_stops_the_arm() -> None:
+    """Frames 0.3 s late and the arm faulting while the first end's frames are measured during the motion to the
+    other end: the check stops with the fault and the arm is commanded to stop at it."""
+    data = _late(_at_crossing(_data(**{"image_source.render.style": "disk"}), 40e-6), 0.3)
+    fault_s = 0.54  # the first end rests from 0.20 s to 0.32 s; its frames arrive from 0.52 s, the arm moving on
+    data["robot"] = {"driver": "faulty", "wraps": data["robot"], "faults": [{"kind": "exception", "at_s": fault_s}]}
+    stops: list[float] = []
+    measured: list[int] = []
+
+    def count(dev) -> None:
+        stop = dev.robot.stop
+
+        def counted() -> None:
+            stops.append(dev.clock.now())
+            stop()
+
+        dev.robot.stop = counted
+
+    from usrobot.campaign import crossing
+
+    feed = crossing._PendingEnd.feed
+
+    def spy(self, frames, frame) -> None:
+        feed(self, frames, frame)
+        measured.append(len(self.times))
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(crossing._PendingEnd, "feed", spy)
+        with pytest.raises(RuntimeError, match="injected exception"):
+            _check(data, hook=count)
+    assert max(measured) >= 1  # the first end was being measured when the fault hit
+    period = 1.0 / data["image_source"]["fps_hz"]
+    assert any(fault_s <= t <= fault_s + period for t in stops)  # at the next frame's step, where the call raised
 
 
 # -- the start search: touching sections parted by a motion along the probe's normal -------------------------
