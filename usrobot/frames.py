@@ -34,6 +34,14 @@ POSE_HISTORY = 32
 MAX_STILL_SKIP = 50
 
 
+def unknown_delay_s(time_offset_set: bool, max_delay_s: float) -> float:
+    """How long after the arm stopped its still frames may still show it moving, on top of their content times.
+
+    None with an offset set (each frame's content time says when it was imaged); else the image delay the servo
+    is kept stable for (``servo.max_delay_s``): a late scanner's frames would otherwise be taken for still ones."""
+    return 0.0 if time_offset_set else float(max_delay_s)
+
+
 def grab_timeout_s(frame_period_s: float) -> float:
     """How long a grab waits for a frame of a source of this period before the frame is lost."""
     return max(GRAB_TIMEOUT_PERIODS * frame_period_s, MIN_GRAB_TIMEOUT_S)

@@ -117,6 +117,8 @@ class _Step:
     rates: np.ndarray
     h: float
     learned: bool  #: the prediction comes from measured chords (else from the wire estimates)
+    #: frames imaged up to this long after a stop may show the arm moving (``frames.unknown_delay_s``)
+    unknown_delay_s: float = 0.0
 
 
 @dataclass
@@ -180,8 +182,12 @@ class CrossingChecker:
         estimators: list[LineEstimator],
         res: ServoResult,
         servo: ServoConfig,
+        unknown_delay_s: float = 0.0,
     ) -> CrossingCheck:
         """Step along the image normal either way from the pose ``res`` held, and judge.
+
+        ``unknown_delay_s``: with no time offset set, how long after each stop frames may still show the arm moving
+        (``frames.unknown_delay_s``): an end's still frames are imaged after it.
 
         ``res`` was servoed with ``calibration`` and ``servo``'s tolerance. A single blob at either end makes the
         step grow (``STEP_GROWTH``, up to ``max_step_m``) and both ends be measured again before it counts as a
@@ -199,7 +205,8 @@ class CrossingChecker:
             return CrossingCheck(False, "crossing check: a wire estimate lies in the image plane: nothing to predict")
         rate = float(np.linalg.norm(rates[1] - rates[0]))
         h = float(np.clip(cfg.separation_px / max(rate, 1e-9), cfg.min_step_m, cfg.max_step_m))
-        step = _Step(T0, np.asarray(res.held_pixel_rc, dtype=float), R_probe[:, 2], rates, h, learned is not None)
+        step = _Step(T0, np.asarray(res.held_pixel_rc, dtype=float), R_probe[:, 2], rates, h, learned is not None,
+                     unknown_delay_s)
         frames = FrameReader(dev, servo.max_lost_frames)
         record: dict[str, Any] = {"prediction": "measured chords" if learned is not None else "wire estimates"}
         ends, verdict = self._measure_ends(dev, frames, step, servo.convergence.tolerance_px, record)
@@ -255,7 +262,8 @@ class CrossingChecker:
             reached = _step(dev, frames, step.T0, step.T0[:3, 3] + along * step.normal, on_frame=ends.feed)
             if ends.failed is not None:
                 break
-            end = _PendingEnd(self.extract, step.m0, step.m0 + along * step.rates, dev.clock.now(), along, reached)
+            at_rest = dev.clock.now() + step.unknown_delay_s
+            end = _PendingEnd(self.extract, step.m0, step.m0 + along * step.rates, at_rest, along, reached)
             ends.ends.append(end)
             ends.rest(end)
             if ends.failed is not None:

@@ -12,7 +12,7 @@ import logging
 import numpy as np
 
 from usrobot.campaign.context import CampaignContext, CampaignFailed, CampaignStop
-from usrobot.frames import FrameReader
+from usrobot.frames import FrameReader, unknown_delay_s
 from usrobot.motion import move_to
 from usrobot.vision.extract import PointExtractor, PointsResult
 
@@ -79,7 +79,7 @@ class StartStage:
         (``FrameReader.read_still``: with no offset set yet, ``servo.max_delay_s`` waited for a late scanner)."""
         dev, cfg = self.ctx.devices, self.ctx.cfg
         frames = FrameReader(dev)
-        delay = 0.0 if cfg.image_source.time_offset_set else cfg.servo.max_delay_s
+        delay = unknown_delay_s(cfg.image_source.time_offset_set, cfg.servo.max_delay_s)
         try:
             first = [] if rest_since_s is None else [frames.read_still(rest_since_s, delay)]
             return [self.extract(f.image) for f in first + [frames.read() for _ in range(START_FRAMES - len(first))]]
