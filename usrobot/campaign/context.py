@@ -22,6 +22,7 @@ from usrobot.config import RunConfig, ServoConfig
 from usrobot.journal import Journal
 from usrobot.observer import Observer
 from usrobot.outcome import Outcome, reason_of
+from usrobot.servo.delay import PredictionMismatch
 from usrobot.servo.estimator import LineEstimator
 from usrobot.servo.task import make_estimators
 from usrobot.vision.extract import SectionTracker
@@ -98,6 +99,8 @@ class CampaignContext:
     checker: CrossingChecker
     #: the two sections where the last task or check left them (the next task's start)
     tracker: SectionTracker
+    #: a late image's predictor mismatch as the poses measured it (servo/delay.py), carried from pose to pose
+    mismatch: PredictionMismatch = field(default_factory=PredictionMismatch)
     wall0: float = field(default_factory=time.monotonic)
     dev: Devices | None = None
     journals: dict[str, Journal] = field(default_factory=dict)

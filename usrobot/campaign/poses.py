@@ -129,6 +129,7 @@ class PoseStage:
                 hold_frames=ctx.cfg.campaign.hold_frames,
                 observer=ctx.observer,
                 tracker=ctx.tracker,
+                mismatch=ctx.mismatch,
                 info={
                     "kind": "pose",
                     "pose_index": pose.index,

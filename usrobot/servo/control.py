@@ -291,6 +291,18 @@ class LawSchedule:
         """The law for a frame with visual error ``err_px`` (max over P1, P2)."""
         return self.law
 
+    def laws(self) -> list[ServoLaw]:
+        """Every law the schedule may select."""
+        return [self.law]
+
+    def cap_gain(self, cap: float) -> float:
+        """Cap the visual gain of every law at ``cap`` from now on (the delay's bound as it is measured); ``cap``."""
+        for law in self.laws():
+            gain = law.gain.gain if isinstance(law.gain, BoundedGain) else law.gain
+            if not isinstance(law.gain, BoundedGain) or law.gain.cap != cap:
+                law.gain = BoundedGain(gain, cap) if peak_gain(gain) > cap else gain
+        return cap
+
 
 class GatedSchedule(LawSchedule):
     """The translation-only phase, with hysteresis; it starts in the translation phase.
@@ -302,6 +314,9 @@ class GatedSchedule(LawSchedule):
         self.translation = translation
         self.gate_px = gate_px
         self.translation_only = True
+
+    def laws(self) -> list[ServoLaw]:
+        return [self.law, self.translation]
 
     def select(self, err_px: float) -> ServoLaw:
         if err_px > FAR_GATES * self.gate_px:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -33,6 +34,24 @@ STABILITY_MARGIN = 0.5
 #: The fraction of the image motion over the offset the predictor may get wrong: eq. (3) through the rough guess's
 #: pixel scale (2.0e-4 m/px for 1.22e-4 true: the motion is off by up to 64 %); that part of the delay stays.
 PREDICTION_ERROR = 0.64
+#: The measured fraction is never taken below this: what a window of motion does not show (another part of the
+#: workspace, the fused fits' noise averaged out) is allowed for.
+ERROR_FLOOR = 0.15
+#: A pair of frames counts toward the mismatch with at least this much predicted motion (px, over both points):
+#: the fused fits' jitter (about 1 px) is then a small part of it.
+MIN_MOTION_PX = 3.0
+#: The mismatch is measured once the pairs' predicted motion (decayed sum of squares, px^2) reaches this: about
+#: 10 pairs of 5 px.
+MIN_EVIDENCE_PX2 = 250.0
+#: Per pair: the weight of the older ones (about 20 pairs of memory, a pose's approach).
+MISMATCH_DECAY = 0.95
+#: The correction stays within [1 / MAX_RATIO, MAX_RATIO] (a ratio beyond is no scale error but a broken model).
+MAX_RATIO = 4.0
+#: The model changed (the mismatch restarts) with a pixel scale changed by more than this fraction or the
+#: probe origin moved by more than this (m): the rough guess replaced by a solved calibration; a solve refined by
+#: one more sample is not a new model.
+MODEL_CHANGE = 0.05
+MODEL_MOVE_M = 0.005
 
 
 def max_gain(delay_s: float, margin: float = STABILITY_MARGIN) -> float:
@@ -44,20 +63,85 @@ def max_gain(delay_s: float, margin: float = STABILITY_MARGIN) -> float:
     return math.inf if delay_s == 0 else margin / delay_s
 
 
-def loop_delay_s(time_offset_s: float, frame_period_s: float, cfg: ServoConfig, compensated: bool) -> float:
-    """The delay ``D`` the gains must be stable for (module docstring): what the loop cannot compensate."""
+def loop_delay_s(
+    time_offset_s: float, frame_period_s: float, cfg: ServoConfig, compensated: bool,
+    prediction_error: float = PREDICTION_ERROR,
+) -> float:  # fmt: skip
+    """The delay ``D`` the gains must be stable for (module docstring): what the loop cannot compensate.
+
+    ``prediction_error``: with the predictor, the fraction of the motion over the offset it gets wrong (the
+    assumption, or ``PredictionMismatch.error`` once measured)."""
     if time_offset_s == 0.0:
         return cfg.max_delay_s + frame_period_s
     if compensated:
-        return cfg.delay_uncertainty_s + frame_period_s + PREDICTION_ERROR * abs(time_offset_s)
+        return cfg.delay_uncertainty_s + frame_period_s + prediction_error * abs(time_offset_s)
     return abs(time_offset_s) + frame_period_s
 
 
 def twist_history(time_offset_s: float, frame_period_s: float, cfg: ServoConfig) -> TwistHistory | None:
-    """The sent twists' history a task with this offset keeps for its predictor; None: no offset or no predictor."""
+    """The sent twists' history a task with this offset keeps for its predictor; None: no offset or no predictor.
+
+    Twice the offset: the mismatch is measured over the offset between two late frames (``PredictionMismatch``)."""
     if time_offset_s == 0.0 or not cfg.compensate_delay:
         return None
-    return TwistHistory(abs(time_offset_s) + 4 * frame_period_s + cfg.delay_uncertainty_s)
+    return TwistHistory(2 * abs(time_offset_s) + 4 * frame_period_s + cfg.delay_uncertainty_s)
+
+
+def late_image(
+    time_offset_s: float, frame_period_s: float, cfg: ServoConfig, mismatch: PredictionMismatch | None,
+    model: tuple[np.ndarray, np.ndarray],
+) -> LateImage | None:  # fmt: skip
+    """What a task with this offset keeps for its predictor; None: no offset or no predictor (on-time images).
+
+    ``mismatch``: the one measured by the previous tasks (a new one if None), bound to the task's ``model``
+    (its pixel scales and ee_T_probe: ``PredictionMismatch.bind``)."""
+    history = twist_history(time_offset_s, frame_period_s, cfg)
+    if history is None:
+        return None
+    mismatch = mismatch if mismatch is not None else PredictionMismatch()
+    mismatch.bind(*model)
+    return LateImage(time_offset_s, frame_period_s, cfg, history, mismatch)
+
+
+class LateImage:
+    """A task's predictor of a late image: the twists sent, the predictor's measured mismatch, the delay it leaves.
+
+    ``shift_px`` is the predictor (eq. (3) for the twists sent since a frame's content time, corrected by the
+    measured ratio), ``observe`` feeds the mismatch with each measured frame, ``delay_s`` is the ``D`` the gains
+    are bounded for with the mismatch as measured so far."""
+
+    def __init__(
+        self, time_offset_s: float, frame_period_s: float, cfg: ServoConfig, history: TwistHistory,
+        mismatch: PredictionMismatch,
+    ) -> None:  # fmt: skip
+        self.offset_s = float(time_offset_s)
+        self.period_s = float(frame_period_s)
+        self.cfg = cfg
+        self.history = history
+        self.mismatch = mismatch
+        #: the frames compared are the offset apart (what the predictor spans), at least one period
+        self.horizon_s = max(abs(self.offset_s), self.period_s)
+
+    def sent(self, t_s: float, twist_ee: np.ndarray) -> None:
+        """Record the twist sent at ``t_s`` (``TwistHistory.sent``)."""
+        self.history.sent(t_s, twist_ee)
+
+    def motion(self, t0_s: float, t1_s: float) -> np.ndarray:
+        """The sent twist's integral over ``[t0_s, t1_s]`` (``TwistHistory.motion``)."""
+        return self.history.motion(t0_s, t1_s)
+
+    @property
+    def delay_s(self) -> float:
+        """The delay the gains are bounded for: ``loop_delay_s`` with the mismatch's ``error``."""
+        return loop_delay_s(self.offset_s, self.period_s, self.cfg, True, self.mismatch.error)
+
+    def observe(self, t_s: float, pts_px: np.ndarray, J_px: np.ndarray) -> None:
+        """A measured frame for the mismatch (``PredictionMismatch.observe`` over the offset)."""
+        self.mismatch.observe(t_s, pts_px, J_px, self.history, self.horizon_s)
+
+    def shift_px(self, J_px: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
+        """The points' motion (2, 2) px from ``t0_s`` to ``t1_s``: eq. (3) ``J_px`` times the measured ratio."""
+        return self.mismatch.ratio * (J_px @ self.history.motion(t0_s, t1_s)).reshape(2, 2)
 
 
 class TwistHistory:
@@ -89,3 +173,92 @@ class TwistHistory:
             if b > a:
                 out += self._v[i] * (b - a)
         return out
+
+
+@dataclass
+class _Seen:
+    """A measured frame kept for the mismatch: its content time, points (px) and pixel motion per ee motion."""
+
+    t_s: float
+    pts_px: np.ndarray  #: (2, 2) P1, P2
+    J_px: np.ndarray  #: (4, 6) eq. (3) at the frame, in px per (m, rad) of ee motion
+
+
+class PredictionMismatch:
+    """The predictor's mismatch measured online: the image motion the frames show against eq. (3)'s prediction.
+
+    Each measured frame is compared with the one ``horizon_s`` (the offset) before it: the points moved by eq. (3)
+    of that frame for the twists sent in between (what the predictor does over the offset) against the points
+    measured now. Over pairs with at least ``MIN_MOTION_PX`` of predicted motion, exponentially forgotten, the
+    least-squares ratio ``ratio`` (measured / predicted motion) corrects the predictor, and ``error`` is the
+    relative residual of the corrected prediction (module docstring): ``PREDICTION_ERROR`` until
+    ``MIN_EVIDENCE_PX2`` of motion was seen, never below ``ERROR_FLOOR``. Each pair takes the labelling of its two
+    points that fits better: a label swap between the frames is the identity's business, not a model error.
+
+    Carried from task to task (the model does not change with the pose); ``bind`` restarts it when the model
+    (the calibration servoed with) changes.
+    """
+
+    def __init__(self) -> None:
+        self._model: tuple[np.ndarray, np.ndarray] | None = None
+        self._sums = np.zeros(3)  #: decayed sum of m.p, p.p, m.m over the pairs (px^2)
+        self.pairs = 0
+        self._seen: deque[_Seen] = deque()
+
+    def bind(self, scales: np.ndarray, ee_T_probe: np.ndarray) -> None:
+        """Servo with this model from now on: a new task (no frame kept); restarted if the model changed."""
+        self._seen.clear()
+        key = (np.asarray(scales, dtype=float).copy(), np.asarray(ee_T_probe, dtype=float).copy())
+        if self._model is not None and _same_model(self._model, key):
+            return
+        self._model = key
+        self._sums[:] = 0.0
+        self.pairs = 0
+
+    @property
+    def measured(self) -> bool:
+        """Enough predicted motion was seen for ``ratio`` and ``error`` to be measured ones."""
+        return bool(self._sums[1] >= MIN_EVIDENCE_PX2)
+
+    @property
+    def ratio(self) -> float:
+        """Measured over predicted image motion (least squares), within ``MAX_RATIO``; 1 until measured."""
+        if not self.measured:
+            return 1.0
+        return min(max(float(self._sums[0] / self._sums[1]), 1.0 / MAX_RATIO), MAX_RATIO)
+
+    @property
+    def error(self) -> float:
+        """The fraction of the motion the corrected predictor gets wrong (``prediction_error`` of ``loop_delay_s``)."""
+        if not self.measured:
+            return PREDICTION_ERROR
+        k = self.ratio
+        mp, pp, mm = self._sums.tolist()
+        residual = max(mm - 2.0 * k * mp + k * k * pp, 0.0)
+        return max(math.sqrt(residual / (k * k * pp)), ERROR_FLOOR)
+
+    def observe(
+        self, t_s: float, pts_px: np.ndarray, J_px: np.ndarray, history: TwistHistory, horizon_s: float
+    ) -> None:
+        """A measured frame (content time ``t_s``): pair it with the kept frame ``horizon_s`` before, keep it."""
+        while len(self._seen) > 1 and t_s - self._seen[1].t_s >= horizon_s:
+            self._seen.popleft()
+        old = self._seen[0] if self._seen else None
+        self._seen.append(_Seen(float(t_s), np.asarray(pts_px, dtype=float).copy(), np.asarray(J_px, dtype=float)))
+        if old is None or t_s - old.t_s < horizon_s:
+            return
+        p = (old.J_px @ history.motion(old.t_s, t_s)).reshape(2, 2)
+        pp = float(np.sum(p * p))
+        if pp < MIN_MOTION_PX**2:
+            return
+        m = min((pts_px - old.pts_px, pts_px[::-1] - old.pts_px), key=lambda d: float(np.sum((d - p) ** 2)))
+        self._sums *= MISMATCH_DECAY
+        self._sums += (float(np.sum(m * p)), pp, float(np.sum(m * m)))
+        self.pairs += 1
+
+
+def _same_model(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> bool:
+    """Whether two (scales, ee_T_probe) models are the same for the mismatch (``MODEL_CHANGE``, ``MODEL_MOVE_M``)."""
+    scales = float(np.max(np.abs(b[0] / a[0] - 1.0)))
+    lever = float(np.linalg.norm(b[1][:3, 3] - a[1][:3, 3]))
+    return scales <= MODEL_CHANGE and lever <= MODEL_MOVE_M

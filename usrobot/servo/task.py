@@ -25,7 +25,7 @@ from usrobot.interfaces import Frame, UsrobotError
 from usrobot.observer import NULL_OBSERVER, Observer
 from usrobot.outcome import Outcome, reason_of
 from usrobot.servo.control import ServoOutput, make_schedule
-from usrobot.servo.delay import loop_delay_s, max_gain, twist_history
+from usrobot.servo.delay import PredictionMismatch, late_image, loop_delay_s, max_gain
 from usrobot.servo.estimator import LineEstimator, points_to_base
 from usrobot.servo.identity import MIN_LINE_UPDATES, SectionIdentity, wire_labels
 from usrobot.servo.interaction import choose_rank, interaction_matrix
@@ -132,8 +132,21 @@ def make_estimators(cfg: ServoConfig) -> list[LineEstimator]:
     return [LineEstimator(np.array(t), e.f0, e.forgetting) for t in (e.theta0_wire1, e.theta0_wire2)]
 
 
+def task_info(setup: TaskSetup) -> dict[str, Any]:
+    """What the observer is told a task is when it starts (``TaskSetup.info`` over the defaults, the goal)."""
+    return {
+        "kind": "servo",
+        "pose_index": None,
+        "n_poses": None,
+        "servo_model": None,
+        **setup.info,
+        "target_px": np.asarray(setup.target_px, dtype=float).tolist(),
+        "theta_u_deg": np.asarray(setup.theta_u_deg, dtype=float).tolist(),
+    }
+
+
 _SETUP_KEYS = {f.name for f in fields(TaskSetup)}
-_TASK_KEYS = {"estimators", "tracker", "identity", "telemetry", "observer"}
+_TASK_KEYS = {"estimators", "tracker", "identity", "telemetry", "observer", "mismatch"}
 
 
 class ServoTask:
@@ -156,6 +169,7 @@ class ServoTask:
         identity: SectionIdentity | None = None,
         telemetry: Telemetry | None = None,
         observer: Observer = NULL_OBSERVER,
+        mismatch: PredictionMismatch | None = None,
     ) -> None:
         self.devices = devices
         self.robot, self.source = devices.robot, devices.source
@@ -181,10 +195,11 @@ class ServoTask:
         self.scales = self.calibration.scales  #: (Sx, Sy) m/px, once: the identity tracker and the observer use it
         self._W_inv = np.linalg.inv(geo.twist_transform(self.ee_T_probe))
         offset = float(getattr(devices, "time_offset_s", 0.0))
-        #: the twists sent, for the Smith predictor (servo/delay.py); None: the images are taken as on time
-        self.sent = twist_history(offset, self.period, self.cfg)
-        #: the delay the gains are kept stable for, and the visual gain's cap it gives
-        self.delay_s = loop_delay_s(offset, self.period, self.cfg, compensated=self.sent is not None)
+        #: the Smith predictor of a late image (servo/delay.py); None: the images are taken as on time
+        self.late = late_image(offset, self.period, self.cfg, mismatch, (self.scales, self.ee_T_probe))
+        #: the delay the gains are kept stable for (a late image's: as its mismatch is measured), the cap it gives
+        late = self.late
+        self.delay_s = late.delay_s if late is not None else loop_delay_s(offset, self.period, self.cfg, False)
         self.max_gain = max_gain(self.delay_s)
         self.schedule = make_schedule(
             self.cfg, self.ee_T_probe, setup.safety.max_linear_m_s, math.radians(setup.safety.max_angular_deg_s),
@@ -234,7 +249,7 @@ class ServoTask:
             st.last_pts = np.asarray(self.tracker.state.points_px, dtype=float)
         self._new_run_state()
         swaps0 = self.identity.swaps
-        self.observer.task_started(self._info())
+        self.observer.task_started(task_info(self.setup))
         stop_time: float | None = None
         try:
             goal = self.goal(self.robot.pose())
@@ -242,8 +257,8 @@ class ServoTask:
                 frame = self.acquire(st)
                 if frame is not None:
                     self.iterate(st, goal, frame)
-                elif self.sent is not None:
-                    self.sent.sent(self.clock.now(), np.zeros(6))  # a lost frame stopped the arm
+                elif self.late is not None:
+                    self.late.sent(self.clock.now(), np.zeros(6))  # a lost frame stopped the arm
         except (Exception, KeyboardInterrupt) as exc:
             st.fault_seen = self.clock.now()
             st.outcome, st.message = reason_of(exc)
@@ -276,7 +291,7 @@ class ServoTask:
             self.observer.frame(frame.image, row, self._features(res, res.points_px, "lost", None))
             return
         # the law acts on the features now (a late frame: predicted), convergence and records on the measured ones
-        mc = self.at_command_time(m, goal, frame.timestamp_s) if self.sent is not None else m
+        mc = self.at_command_time(m, goal, frame.timestamp_s) if self.late is not None else m
         out, cmd = self.command(mc, goal, row, st.content_s)
         st.prediction = self.predict(mc, cmd, m.pts_px) if self.cfg.predict_features else None
         ms = (time.perf_counter() - t0) * 1e3
@@ -384,8 +399,8 @@ class ServoTask:
         self.frames.lost += 1
         lost = self.frames.lost
         self.robot.stop()
-        if self.sent is not None:
-            self.sent.sent(self.clock.now(), np.zeros(6))
+        if self.late is not None:
+            self.late.sent(self.clock.now(), np.zeros(6))
         if lost > self.cfg.max_lost_frames:
             if single:
                 r, c = np.nanmean(np.asarray(res.points_px, dtype=float), axis=0).tolist()
@@ -401,11 +416,18 @@ class ServoTask:
         """A late frame's features when the command acts (now): a Smith predictor.
 
         The measured points moved by eq. (3) (``L_s`` of the frame) for the twists sent since its content time
-        (after the guard: what the arm did, saturated or stopped); the orientation and the wire directions at
-        the pose read now."""
-        assert self.sent is not None
-        dm = (self._interaction(m) @ (self._W_inv @ self.sent.motion(content_s, self.clock.now()))).reshape(2, 2)
-        pts_px = m.pts_px + dm / self.scales
+        (after the guard: what the arm did, saturated or stopped), times the predictor's measured mismatch ratio;
+        the orientation and the wire directions at the pose read now. The frame first feeds that mismatch, and
+        the visual gain is bounded for the delay it leaves (servo/delay.py)."""
+        assert self.late is not None
+        J_px = (self._interaction(m) @ self._W_inv) / np.tile(self.scales, 2)[:, None]
+        if m.state != "joined":
+            self.late.observe(content_s, m.pts_px, J_px)
+        self.delay_s = self.late.delay_s
+        self.max_gain = self.schedule.cap_gain(max_gain(self.delay_s))
+        dm_px = self.late.shift_px(J_px, content_s, self.clock.now())
+        pts_px = m.pts_px + dm_px
+        dm = dm_px * self.scales
         base_T_ee = self.robot.pose()
         R = base_T_ee[:3, :3] @ self.ee_T_probe[:3, :3]
         u_probe = np.stack([est.direction_probe(R) for est in self.estimators])
@@ -437,9 +459,9 @@ class ServoTask:
         cmd = self.robot.command(out.twist_ee, "ee")
         m.L = self._interaction(m)
         self._shown = cmd  # the mean ee twist between this frame's content and the next one's
-        if self.sent is not None:
-            self.sent.sent(self.clock.now(), cmd)
-            self._shown = self.sent.motion(content_s, content_s + self.period) / self.period
+        if self.late is not None:
+            self.late.sent(self.clock.now(), cmd)
+            self._shown = self.late.motion(content_s, content_s + self.period) / self.period
         self.identity.predict(m.L, self._W_inv @ self._shown, self.period, self.scales)
         return out, cmd
 
@@ -459,7 +481,7 @@ class ServoTask:
         while they lie in the image plane)."""
         assert m.L is not None
         pts_px = m.pts_px if pts_px is None else pts_px
-        shown = cmd if self.sent is None else self._shown
+        shown = cmd if self.late is None else self._shown
         motion_px = (m.L @ (self._W_inv @ shown) * self.period).reshape(2, 2) / self.scales
         try:
             direction = separation_direction(m.u_probe[0], m.u_probe[1], self.scales)
@@ -502,17 +524,6 @@ class ServoTask:
             "state": state,
             "u_probe": u_probe,
             "scales_m_per_px": self.scales,
-        }
-
-    def _info(self) -> dict[str, Any]:
-        return {
-            "kind": "servo",
-            "pose_index": None,
-            "n_poses": None,
-            "servo_model": None,
-            **self.setup.info,
-            "target_px": self.target_px.tolist(),
-            "theta_u_deg": np.asarray(self.setup.theta_u_deg, dtype=float).tolist(),
         }
 
     def _result(self, st: LoopState, stop_time: float | None, swaps0: int) -> ServoResult:
