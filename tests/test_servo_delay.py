@@ -11,7 +11,15 @@ from margins import within
 
 from usrobot.config import ServoConfig
 from usrobot.servo.control import AdaptiveGain, BoundedGain, make_gain, make_schedule
-from usrobot.servo.delay import PREDICTION_ERROR, STABILITY_MARGIN, TwistHistory, loop_delay_s, max_gain
+from usrobot.servo.delay import (
+    ERROR_FLOOR,
+    PREDICTION_ERROR,
+    STABILITY_MARGIN,
+    PredictionMismatch,
+    TwistHistory,
+    loop_delay_s,
+    max_gain,
+)
 
 PERIOD = 0.04
 
@@ -59,6 +67,103 @@ def test_the_twist_history_integrates_what_was_sent() -> None:
     for t in np.arange(2.1, 5.0, 0.1):
         h.sent(float(t), v)
     assert len(h._t) <= 12  # only keep_s of it is kept
+
+
+# -- the predictor's mismatch ------------------------------------------------------------------------------
+#: eq. (3) in px per unit ee motion of a constructed frame: the points move along x and z, the sections part along z
+J_PX = np.zeros((4, 6))
+J_PX[0, 0], J_PX[1, 1], J_PX[2, 0], J_PX[3, 1] = 8e3, 6e3, 8e3, 6e3  # the common motion (px/m)
+J_PX[0, 2], J_PX[2, 2] = 3e3, -3e3  # the separation along the normal (px/m)
+TWIST = np.array([0.002, -0.001, 0.001, 0.0, 0.0, 0.0])  # m/s, held: about 5 px per pair of frames 0.16 s apart
+
+
+def _fed(mismatch, k: float, eps: float, n: int = 60, swaps=(), J_px=J_PX):
+    """``mismatch`` fed ``n`` frames (0.15 s offset) whose points move ``k`` times eq. (3) plus a residual ``eps``
+    of that, across; the frames ``swaps`` with P1 and P2 exchanged."""
+    h = TwistHistory(1.0)
+    h.sent(0.0, TWIST)
+    p = (J_px @ TWIST).reshape(2, 2)  # px/s predicted
+    across = np.array([[p[0, 1], -p[0, 0]], [p[1, 1], -p[1, 0]]])  # orthogonal to p, point by point, as long
+    for i in range(n):
+        t = i * PERIOD
+        pts = np.array([[300.0, 400.0], [310.0, 390.0]]) + t * k * (p + eps * across)
+        mismatch.observe(t, pts[::-1] if i in swaps else pts, J_px, h, 0.15)
+    return mismatch
+
+
+def test_the_mismatch_is_the_assumption_until_measured_then_the_measured_ratio_and_residual() -> None:
+    m = PredictionMismatch()
+    m.bind(np.array([2e-4, 2e-4]), np.eye(4))
+    assert (m.ratio, m.error) == (1.0, PREDICTION_ERROR)  # nothing measured: no correction, the assumption
+    _fed(m, 1.6, 0.4, n=6)
+    assert not m.measured and m.error == PREDICTION_ERROR  # a few pairs are not a window of motion
+    _fed(m, 1.6, 0.4)
+    assert m.measured
+    assert m.ratio == pytest.approx(1.6, rel=1e-6) and m.error == pytest.approx(0.4, rel=1e-6)
+
+
+def test_the_measured_error_has_a_floor_and_may_rise_above_the_assumption() -> None:
+    exact = _fed(PredictionMismatch(), 1.0, 0.0)
+    assert exact.ratio == pytest.approx(1.0) and exact.error == ERROR_FLOOR
+    worse = _fed(PredictionMismatch(), 2.5, 1.2)  # a lab's guess worse than the sim's
+    assert worse.error == pytest.approx(1.2, rel=1e-6) and worse.error > PREDICTION_ERROR
+    cfg = ServoConfig()
+    assumed = max_gain(loop_delay_s(-0.3, PERIOD, cfg, True))
+    measured = max_gain(loop_delay_s(-0.3, PERIOD, cfg, True, worse.error), loop_gain=worse.loop_gain)
+    assert measured < assumed  # the cap follows what was measured, down too
+    assert max_gain(loop_delay_s(-0.3, PERIOD, cfg, True, exact.error), loop_gain=exact.loop_gain) > 2 * assumed
+
+
+def test_a_label_swap_between_two_frames_is_not_a_model_error() -> None:
+    """Frames with the labels exchanged (a fused fit's coin toss): each pair takes the labelling that fits. (Here the
+    sections move alike: a frame's eq. (3) then does not depend on which section is which either.)"""
+    common = J_PX.copy()
+    common[:, 2] = 0.0
+    clean = _fed(PredictionMismatch(), 1.6, 0.3, J_px=common)
+    m = _fed(PredictionMismatch(), 1.6, 0.3, swaps={20, 21, 30, 41, 42, 43}, J_px=common)
+    assert m.ratio == pytest.approx(clean.ratio, rel=1e-9) and m.error == pytest.approx(clean.error, rel=1e-9)
+
+
+def test_the_mismatch_restarts_with_another_model_only() -> None:
+    rough, T = np.array([2e-4, 2e-4]), np.eye(4)
+    m = PredictionMismatch()
+    m.bind(rough, T)
+    _fed(m, 1.6, 0.4)
+    m.bind(rough * 1.001, T)  # the solve refined by one sample: the same model
+    assert m.measured and m.ratio == pytest.approx(1.6)
+    m.bind(np.array([1.22e-4, 1.27e-4]), T)  # the rough guess replaced by a solved calibration
+    assert not m.measured and (m.ratio, m.error) == (1.0, PREDICTION_ERROR)
+
+
+def _critical_gain(k_hat: float, k: float, L: float, d_u: float) -> float:
+    """The smallest lambda > 0 at which ``s + lambda (k^ (1 - e^-sL) + k e^-s(L + D_u)) = 0`` (the module
+    docstring's loop) has a root on the imaginary axis: where ``lambda = -jw / F(jw)`` is real and positive."""
+    w = np.geomspace(1e-2, 2e3, 40_001)
+    s = 1j * w
+    lam = -s / (k_hat * (1 - np.exp(-s * L)) + k * np.exp(-s * (L + d_u)))
+    im = lam.imag
+    best = math.inf
+    for i in np.nonzero(np.sign(im[1:]) != np.sign(im[:-1]))[0]:
+        x = im[i] / (im[i] - im[i + 1])
+        lr = lam[i].real + x * (lam[i + 1].real - lam[i].real)
+        if lr > 0 and abs(lam[i].imag) < 0.1 * abs(lam[i]):  # a crossing, not a pole of lambda(w)
+            best = min(best, lr)
+    return best
+
+
+def test_the_predictors_bound_keeps_a_gain_margin_of_two_on_the_delayed_loop() -> None:
+    """The cap ``loop_delay_s`` / ``max_gain`` give for a measured ratio and error, against the exact loop."""
+    worst = math.inf
+    # (frame period, servo.delay_uncertainty_s): D_u 0.02, 0.05 (the default at 25 fps) and 0.1 s
+    for k_hat, eps, L, (period, unknown) in itertools.product(
+        (1.0, 1.6, 2.5), (-0.5, 0.0, 0.15, 0.5, 1.0, 2.0, 4.0), (0.05, 0.15, 0.3, 0.6),
+        ((0.02, 0.0), (PERIOD, 0.01), (PERIOD, 0.06)),
+    ):  # fmt: skip
+        error = max(abs(eps), ERROR_FLOOR)  # what PredictionMismatch.error measures of eps
+        delay = loop_delay_s(-L, period, ServoConfig(delay_uncertainty_s=unknown), True, error)
+        cap = max_gain(delay, loop_gain=k_hat * (1.0 + error))
+        worst = min(worst, _critical_gain(k_hat, k_hat * (1.0 + eps), L, period + unknown) / cap)
+    assert worst >= 2.0, worst  # 2.15: k^ 2.5, eps 0.15, L 0.05 s, D_u 0.02 s
 
 
 # -- end to end -----------------------------------------------------------------------------------------
@@ -120,6 +225,22 @@ def test_a_delayed_task_with_the_known_offset_converges_without_a_limit_cycle(tm
     within("saturated vz sign flips", _saturated_flips(tel), MAX_SATURATED_FLIPS, "no bang-bang limit cycle")
     within("error envelope rise (px)", max(_envelope_rises(tel), default=0.0), ENVELOPE_SLACK_PX,
            "the error's envelope decreases, up to the fused fits' jitter")
+
+
+@pytest.mark.slow
+@pytest.mark.closed_loop
+@pytest.mark.parametrize("latency_s", [0.15, 0.3])
+def test_a_delayed_task_measures_its_mismatch_and_converges_without_a_limit_cycle(tmp_path, latency_s) -> None:
+    """Issue 27's latencies with the campaign's fast gains: the mismatch measured on the rough guess (its scales
+    alone are 2.0e-4 / 1.22e-4 = 1.64x off), the loop stable on the bound it gives."""
+    res, tel = _run(tmp_path, **{"image_source.scanner_latency_s": latency_s, "image_source.time_offset_s": -latency_s})
+    assert res.converged, res.message
+    within("saturated vz sign flips", _saturated_flips(tel), MAX_SATURATED_FLIPS, "no bang-bang limit cycle")
+    within("error envelope rise (px)", max(_envelope_rises(tel), default=0.0), ENVELOPE_SLACK_PX,
+           "the error's envelope decreases, up to the fused fits' jitter")
+    m = res.extras["prediction_mismatch"]
+    print(f"{latency_s} s: converged in {res.time_to_converge_s} s, mismatch {m}")
+    assert m["measured"] and m["pairs"] > 20  # the task measured its predictor over its approach
 
 
 @pytest.mark.slow

@@ -13,8 +13,35 @@ function of a saturation, at most 1, a limit cycle needs ``k lambda D >= pi/2``)
 
 ``D`` is, without the predictor (``servo.compensate_delay`` false, or no offset measured), the offset's magnitude
 or ``servo.max_delay_s`` when none is set, plus one frame period (the sampling: a frame's command acts until the
-next); with the predictor, what it cannot know: ``servo.delay_uncertainty_s`` (the scanner's jitter, the
-offset's error) plus one frame period.
+next); with the predictor, what it cannot know: ``D_u`` = ``servo.delay_uncertainty_s`` (the scanner's jitter, the
+offset's error) plus one frame period, and the part of the motion over the offset ``L`` it predicts wrong.
+
+The predictor and its mismatch. The law commands the image rate ``u = -lambda s^`` as eq. (3) through its model
+predicts it; the image moves at ``k u``, ``D_u`` after; the frame shows ``s(t - L)``, and the predictor adds the
+motion eq. (3) gives for the twists sent since, corrected by the measured ratio ``k^``:
+``s^(t) = s(t - L) + k^ int_{t-L}^{t} u``. The loop's characteristic equation is::
+
+    s + lambda k^ (1 - exp(-s L)) + lambda k exp(-s (L + D_u)) = 0.
+
+With ``D_u = 0`` it is ``s + a + a eps exp(-s L) = 0``, ``a = lambda k^``, ``eps = k / k^ - 1`` (the fraction of
+the motion the corrected predictor gets wrong): for ``|eps| < 1`` stable whatever ``L`` (the delayed term is
+smaller than the direct decay), for ``|eps| > 1`` while ``a |eps| L < r acos(-1/r) / sqrt(r^2 - 1)``, ``r = |eps|``,
+a bound of at least pi/2 for every ``r``. The mismatch thus acts at worst like a pure delay ``|eps| L``, and the
+predictor's ``D = D_u + |eps| |offset|`` with ``lambda D <= 0.5`` bounds both parts as one delay. The loop gain
+``k = k^ (1 + eps)`` the margin leaves room for is ``LOOP_GAIN_ROOM`` (2); beyond, the bound is lowered in
+proportion (the critical gain of a delayed loop falls like ``1 / k``). On the full equation the bound keeps a gain
+margin of at least 2 (tests/test_servo_delay.py: ``k^`` 1-2.5, ``eps`` -0.5..4, ``L`` 0.05-0.6 s, ``D_u``
+0.02-0.1 s).
+
+``eps`` is not assumed but measured (``PredictionMismatch``): every frame against the one the offset before it,
+the points moved by eq. (3) for the twists sent between; the least-squares ratio of the measured to the predicted
+motion is ``k^``, the relative residual of ``k^`` times the prediction ``eps``. Until ``MIN_EVIDENCE_PX2`` of
+predicted motion was seen the predictor is not corrected and ``eps`` is ``PREDICTION_ERROR`` (0.64, the rough
+guess's scale error, the earlier assumption); never below ``ERROR_FLOOR`` (what one window of motion does not
+show); above 0.64 when so measured (a worse guess lowers the cap). In the sim worlds the rough guess measures
+``k^`` 1.1-1.9 and ``eps`` 0.2-0.8 from pose to pose (0.64 was of that order, not a bound: 1.05 in one pose), the
+calibration the campaign solves from 6 samples on ``k^`` 1.00 and ``eps`` 0.04-0.09 (the floor: cap 6.9/s at
+0.15 s, 5.3/s at 0.3 s, against 3.4/s and 2.1/s assumed).
 """
 
 from __future__ import annotations
@@ -26,6 +53,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from usrobot.geometry import twist_transform
+from usrobot.servo.interaction import interaction_matrix
+
 if TYPE_CHECKING:
     from usrobot.config import ServoConfig
 
@@ -34,6 +64,9 @@ STABILITY_MARGIN = 0.5
 #: The fraction of the image motion over the offset the predictor may get wrong: eq. (3) through the rough guess's
 #: pixel scale (2.0e-4 m/px for 1.22e-4 true: the motion is off by up to 64 %); that part of the delay stays.
 PREDICTION_ERROR = 0.64
+#: The loop gain (the image motion over what the law commands: the measured ratio times 1 + the error) the margin
+#: leaves room for; beyond, the cap is lowered in proportion (module docstring)
+LOOP_GAIN_ROOM = 2.0
 #: The measured fraction is never taken below this: what a window of motion does not show (another part of the
 #: workspace, the fused fits' noise averaged out) is allowed for.
 ERROR_FLOOR = 0.15
@@ -54,13 +87,16 @@ MODEL_CHANGE = 0.05
 MODEL_MOVE_M = 0.005
 
 
-def max_gain(delay_s: float, margin: float = STABILITY_MARGIN) -> float:
-    """The largest gain lambda (1/s) with ``lambda * delay_s <= margin``; infinite for no delay."""
+def max_gain(delay_s: float, margin: float = STABILITY_MARGIN, loop_gain: float = 1.0) -> float:
+    """The largest gain lambda (1/s) with ``lambda * delay_s <= margin``; infinite for no delay.
+
+    ``loop_gain``: the image motion over the one the law commands (``PredictionMismatch.loop_gain``); beyond
+    ``LOOP_GAIN_ROOM`` the bound is lowered in proportion (module docstring)."""
     if not (math.isfinite(delay_s) and delay_s >= 0):
         raise ValueError(f"delay must be a finite number >= 0, got {delay_s!r}")
     if not margin > 0:
         raise ValueError(f"margin must be > 0, got {margin!r}")
-    return math.inf if delay_s == 0 else margin / delay_s
+    return math.inf if delay_s == 0 else margin / delay_s / max(1.0, loop_gain / LOOP_GAIN_ROOM)
 
 
 def loop_delay_s(
@@ -100,7 +136,7 @@ def late_image(
         return None
     mismatch = mismatch if mismatch is not None else PredictionMismatch()
     mismatch.bind(*model)
-    return LateImage(time_offset_s, frame_period_s, cfg, history, mismatch)
+    return LateImage(time_offset_s, frame_period_s, cfg, history, mismatch, model)
 
 
 class LateImage:
@@ -108,17 +144,19 @@ class LateImage:
 
     ``shift_px`` is the predictor (eq. (3) for the twists sent since a frame's content time, corrected by the
     measured ratio), ``observe`` feeds the mismatch with each measured frame, ``delay_s`` is the ``D`` the gains
-    are bounded for with the mismatch as measured so far."""
+    are bounded for with the mismatch as measured so far. ``model``: the task's pixel scales and ee_T_probe."""
 
     def __init__(
         self, time_offset_s: float, frame_period_s: float, cfg: ServoConfig, history: TwistHistory,
-        mismatch: PredictionMismatch,
+        mismatch: PredictionMismatch, model: tuple[np.ndarray, np.ndarray],
     ) -> None:  # fmt: skip
         self.offset_s = float(time_offset_s)
         self.period_s = float(frame_period_s)
         self.cfg = cfg
         self.history = history
         self.mismatch = mismatch
+        #: eq. (3)'s (m, probe twist) to px per ee motion: the rows over the pixel scales, the twist from the ee's
+        self._to_px = np.linalg.inv(twist_transform(model[1])), 1.0 / np.tile(np.asarray(model[0], float), 2)[:, None]
         #: the frames compared are the offset apart (what the predictor spans), at least one period
         self.horizon_s = max(abs(self.offset_s), self.period_s)
 
@@ -135,13 +173,32 @@ class LateImage:
         """The delay the gains are bounded for: ``loop_delay_s`` with the mismatch's ``error``."""
         return loop_delay_s(self.offset_s, self.period_s, self.cfg, True, self.mismatch.error)
 
-    def observe(self, t_s: float, pts_px: np.ndarray, J_px: np.ndarray) -> None:
-        """A measured frame for the mismatch (``PredictionMismatch.observe`` over the offset)."""
-        self.mismatch.observe(t_s, pts_px, J_px, self.history, self.horizon_s)
+    @property
+    def max_gain(self) -> float:
+        """The visual gain's cap: ``max_gain`` of ``delay_s`` and the mismatch's ``loop_gain``."""
+        return max_gain(self.delay_s, loop_gain=self.mismatch.loop_gain)
 
-    def shift_px(self, J_px: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
-        """The points' motion (2, 2) px from ``t0_s`` to ``t1_s``: eq. (3) ``J_px`` times the measured ratio."""
-        return self.mismatch.ratio * (J_px @ self.history.motion(t0_s, t1_s)).reshape(2, 2)
+    def observe(self, t_s: float, pts_px: np.ndarray, pts_m: np.ndarray, u_probe: np.ndarray) -> None:
+        """A measured frame for the mismatch (``PredictionMismatch.observe`` over the offset): its points and eq.
+        (3) at them, as labelled and with the wires exchanged (a wrong label is no model error)."""
+        p1, p2 = pts_m
+        J = [self._px(interaction_matrix(p1, p2, u_probe[i], u_probe[1 - i])) for i in (0, 1)]
+        self.mismatch.observe(t_s, pts_px, np.stack(J), self.history, self.horizon_s)
+
+    def _px(self, L: np.ndarray) -> np.ndarray:
+        """Eq. (3) ``L`` (m per probe twist) as px per ee motion."""
+        W_inv, per_px = self._to_px
+        return (L @ W_inv) * per_px
+
+    def summary(self) -> dict[str, float | int | bool]:
+        """The mismatch as measured so far and the bound it gives (a task's record)."""
+        m = self.mismatch
+        return {"measured": m.measured, "pairs": m.pairs, "ratio": m.ratio, "error": m.error,
+                "delay_s": self.delay_s, "max_gain": self.max_gain}  # fmt: skip
+
+    def shift_px(self, L: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
+        """The points' motion (2, 2) px from ``t0_s`` to ``t1_s``: eq. (3) ``L`` times the measured ratio."""
+        return self.mismatch.ratio * (self._px(L) @ self.history.motion(t0_s, t1_s)).reshape(2, 2)
 
 
 class TwistHistory:
@@ -181,7 +238,7 @@ class _Seen:
 
     t_s: float
     pts_px: np.ndarray  #: (2, 2) P1, P2
-    J_px: np.ndarray  #: (4, 6) eq. (3) at the frame, in px per (m, rad) of ee motion
+    J_px: np.ndarray  #: (n, 4, 6) eq. (3) at the frame, in px per (m, rad) of ee motion, under n wire assignments
 
 
 class PredictionMismatch:
@@ -237,6 +294,11 @@ class PredictionMismatch:
         residual = max(mm - 2.0 * k * mp + k * k * pp, 0.0)
         return max(math.sqrt(residual / (k * k * pp)), ERROR_FLOOR)
 
+    @property
+    def loop_gain(self) -> float:
+        """The image motion over the one the law commands, as far as measured: ``ratio * (1 + error)``."""
+        return self.ratio * (1.0 + self.error)
+
     def observe(
         self, t_s: float, pts_px: np.ndarray, J_px: np.ndarray, history: TwistHistory, horizon_s: float
     ) -> None:
@@ -244,14 +306,19 @@ class PredictionMismatch:
         while len(self._seen) > 1 and t_s - self._seen[1].t_s >= horizon_s:
             self._seen.popleft()
         old = self._seen[0] if self._seen else None
-        self._seen.append(_Seen(float(t_s), np.asarray(pts_px, dtype=float).copy(), np.asarray(J_px, dtype=float)))
+        J = np.asarray(J_px, dtype=float)
+        self._seen.append(_Seen(float(t_s), np.asarray(pts_px, dtype=float).copy(), J[None] if J.ndim == 2 else J))
         if old is None or t_s - old.t_s < horizon_s:
             return
-        p = (old.J_px @ history.motion(old.t_s, t_s)).reshape(2, 2)
+        # the pair's labelling (either frame's may be swapped) that fits the corrected prediction best
+        predicted = [(Ji @ history.motion(old.t_s, t_s)).reshape(2, 2) for Ji in old.J_px]
+        measured = (pts_px - old.pts_px, pts_px[::-1] - old.pts_px)
+        k = self.ratio
+        pairs = [(pi, d) for pi in predicted for d in measured]
+        p, m = min(pairs, key=lambda pm: float(np.sum((pm[1] - k * pm[0]) ** 2)))
         pp = float(np.sum(p * p))
         if pp < MIN_MOTION_PX**2:
             return
-        m = min((pts_px - old.pts_px, pts_px[::-1] - old.pts_px), key=lambda d: float(np.sum((d - p) ** 2)))
         self._sums *= MISMATCH_DECAY
         self._sums += (float(np.sum(m * p)), pp, float(np.sum(m * m)))
         self.pairs += 1

@@ -43,6 +43,8 @@ def run_servo_command(
             if true_u is not None:
                 result.extras["wire_direction_error_deg"] = wire_direction_errors_deg(np.array(est), true_u)
             result.extras["simulated_time_s"] = dev.clock.now() if dev.clock.simulated else None
+            if task.late is not None:  # the predictor's mismatch as the task measured it (servo/delay.py)
+                result.extras["prediction_mismatch"] = task.late.summary()
     finally:
         tel.close()
     (out_dir / "summary.json").write_text(json.dumps(result.summary(), indent=2) + "\n")

@@ -200,7 +200,7 @@ class ServoTask:
         #: the delay the gains are kept stable for (a late image's: as its mismatch is measured), the cap it gives
         late = self.late
         self.delay_s = late.delay_s if late is not None else loop_delay_s(offset, self.period, self.cfg, False)
-        self.max_gain = max_gain(self.delay_s)
+        self.max_gain = late.max_gain if late is not None else max_gain(self.delay_s)
         self.schedule = make_schedule(
             self.cfg, self.ee_T_probe, setup.safety.max_linear_m_s, math.radians(setup.safety.max_angular_deg_s),
             self.max_gain,
@@ -420,12 +420,12 @@ class ServoTask:
         the orientation and the wire directions at the pose read now. The frame first feeds that mismatch, and
         the visual gain is bounded for the delay it leaves (servo/delay.py)."""
         assert self.late is not None
-        J_px = (self._interaction(m) @ self._W_inv) / np.tile(self.scales, 2)[:, None]
+        L = self._interaction(m)
         if m.state != "joined":
-            self.late.observe(content_s, m.pts_px, J_px)
+            self.late.observe(content_s, m.pts_px, m.pts_m, m.u_probe)
         self.delay_s = self.late.delay_s
-        self.max_gain = self.schedule.cap_gain(max_gain(self.delay_s))
-        dm_px = self.late.shift_px(J_px, content_s, self.clock.now())
+        self.max_gain = self.schedule.cap_gain(self.late.max_gain)
+        dm_px = self.late.shift_px(L, content_s, self.clock.now())
         pts_px = m.pts_px + dm_px
         dm = dm_px * self.scales
         base_T_ee = self.robot.pose()
@@ -461,7 +461,8 @@ class ServoTask:
         self._shown = cmd  # the mean ee twist between this frame's content and the next one's
         if self.late is not None:
             self.late.sent(self.clock.now(), cmd)
-            self._shown = self.late.motion(content_s, content_s + self.period) / self.period
+            # times the measured mismatch: what eq. (3) of it is short of in the image (servo/delay.py)
+            self._shown = self.late.mismatch.ratio * self.late.motion(content_s, content_s + self.period) / self.period
         self.identity.predict(m.L, self._W_inv @ self._shown, self.period, self.scales)
         return out, cmd
 
