@@ -17,6 +17,7 @@ from usrobot.servo.delay import (
     STABILITY_MARGIN,
     PredictionMismatch,
     TwistHistory,
+    late_image,
     loop_delay_s,
     max_gain,
 )
@@ -122,6 +123,24 @@ def test_a_label_swap_between_two_frames_is_not_a_model_error() -> None:
     clean = _fed(PredictionMismatch(), 1.6, 0.3, J_px=common)
     m = _fed(PredictionMismatch(), 1.6, 0.3, swaps={20, 21, 30, 41, 42, 43}, J_px=common)
     assert m.ratio == pytest.approx(clean.ratio, rel=1e-9) and m.error == pytest.approx(clean.error, rel=1e-9)
+
+
+def test_frames_imaged_before_the_tasks_first_twist_are_not_compared() -> None:
+    """The first frames of a late task show how the arm moved before it (the last motion's end), which the task's
+    twist history does not hold: they would count that motion as a model error."""
+    late = late_image(-0.15, PERIOD, ServoConfig(), None, (np.array([2e-4, 2e-4]), np.eye(4)))
+    pts_m, u = np.array([[0.01, 0.02], [0.012, 0.019]]), np.array([[0.3, 0.1, 0.95], [-0.3, -0.2, 0.93]])
+    for i in range(10):  # the arm moved before the task: the frames' points move, the history is empty
+        late.observe(i * PERIOD, np.array([[300.0, 400.0], [310.0, 390.0]]) + 5.0 * i, pts_m, u)
+    assert late.mismatch.pairs == 0
+    late.sent(0.5, TWIST)
+    for i in range(10):
+        late.observe(0.5 + i * PERIOD, np.array([[300.0, 400.0], [310.0, 390.0]]), pts_m, u)
+    assert late.mismatch.pairs == 0  # at rest, no predicted motion: nothing to compare either
+    late.sent(0.9, 20 * TWIST)
+    for i in range(10):
+        late.observe(0.9 + i * PERIOD, np.array([[300.0, 400.0], [310.0, 390.0]]), pts_m, u)
+    assert late.mismatch.pairs > 0
 
 
 def test_the_mismatch_restarts_with_another_model_only() -> None:

@@ -180,7 +180,10 @@ class LateImage:
 
     def observe(self, t_s: float, pts_px: np.ndarray, pts_m: np.ndarray, u_probe: np.ndarray) -> None:
         """A measured frame for the mismatch (``PredictionMismatch.observe`` over the offset): its points and eq.
-        (3) at them, as labelled and with the wires exchanged (a wrong label is no model error)."""
+        (3) at them, as labelled and with the wires exchanged (a wrong label is no model error). Not one imaged
+        before the task's first twist: how the arm moved then (the previous motion's end) is not in the history."""
+        if not t_s >= self.history.first_s:
+            return
         p1, p2 = pts_m
         J = [self._px(interaction_matrix(p1, p2, u_probe[i], u_probe[1 - i])) for i in (0, 1)]
         self.mismatch.observe(t_s, pts_px, np.stack(J), self.history, self.horizon_s)
@@ -211,9 +214,11 @@ class TwistHistory:
         self.keep_s = float(keep_s)
         self._t: deque[float] = deque()
         self._v: deque[np.ndarray] = deque()
+        self.first_s = math.inf  #: when the first twist was sent
 
     def sent(self, t_s: float, twist_ee: np.ndarray) -> None:
         """Record the twist sent at ``t_s`` (a stop is a zero twist)."""
+        self.first_s = min(self.first_s, float(t_s))
         self._t.append(float(t_s))
         self._v.append(np.asarray(twist_ee, dtype=float))
         while len(self._t) > 1 and self._t[1] < t_s - self.keep_s:
