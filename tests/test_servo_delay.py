@@ -154,6 +154,17 @@ def test_the_mismatch_restarts_with_another_model_only() -> None:
     assert not m.measured and (m.ratio, m.error) == (1.0, PREDICTION_ERROR)
 
 
+def test_fused_sections_keep_a_wrong_labels_growth_within_two_before_it_can_be_seen() -> None:
+    """With the sections one blob the cap is also ln 2 / (|offset| + D_u), whatever the mismatch measured."""
+    cfg = ServoConfig()
+    late = late_image(-0.3, PERIOD, cfg, None, (np.array([2e-4, 2e-4]), np.eye(4)))
+    late.mismatch._sums[:] = (1.0e3, 1.0e3, 1.0e3)  # measured: an exact predictor (the floor)
+    assert late.max_gain_for(fused=False) == late.max_gain > 5.0
+    fused = late.max_gain_for(fused=True)
+    assert fused == pytest.approx(math.log(2.0) / (0.3 + cfg.delay_uncertainty_s + PERIOD))
+    assert math.exp(fused * (0.3 + cfg.delay_uncertainty_s + PERIOD)) == pytest.approx(2.0)
+
+
 def _critical_gain(k_hat: float, k: float, L: float, d_u: float) -> float:
     """The smallest lambda > 0 at which ``s + lambda (k^ (1 - e^-sL) + k e^-s(L + D_u)) = 0`` (the module
     docstring's loop) has a root on the imaginary axis: where ``lambda = -jw / F(jw)`` is real and positive."""

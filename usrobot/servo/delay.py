@@ -41,7 +41,20 @@ guess's scale error, the earlier assumption); never below ``ERROR_FLOOR`` (what 
 show); above 0.64 when so measured (a worse guess lowers the cap). In the sim worlds the rough guess measures
 ``k^`` 1.1-1.9 and ``eps`` 0.2-0.8 from pose to pose (0.64 was of that order, not a bound: 1.05 in one pose), the
 calibration the campaign solves from 6 samples on ``k^`` 1.00 and ``eps`` 0.04-0.09 (the floor: cap 6.9/s at
-0.15 s, 5.3/s at 0.3 s, against 3.4/s and 2.1/s assumed).
+0.15 s, 5.3/s at 0.3 s, against 3.4/s and 2.1/s assumed). A pair is only a model error: it takes the labelling
+of its two frames' sections and the assignment of the wires that fit best (a wrong label is the identity
+tracker's business), and no frame imaged before the task's first twist is used (the previous motion's end, in
+the first late frames of a task, is not in the task's twist history).
+
+Fused sections. Near the crossing the two sections are one blob and which is which is the extractor's guess (its
+separation tracker coasts there). A wrong guess flips the sign of the separation's loop: the plane is driven
+away from the crossing, the error growing like ``exp(lambda t)``, and no frame can show it before those imaged
+after it arrive, ``|offset| + D_u`` later. With the sections fused the cap is therefore also
+``lambda (|offset| + D_u) <= ln(LABEL_GROWTH)``: a wrong label grows at most 2x before it can be seen (at zero
+latency the campaign's gain 5 lets it grow 1.2x in a frame period); 3.5/s at 0.15 s, 2.0/s at 0.3 s. Measured:
+without it the campaign's gain 5 acted on fused sections at 0.3 s once the solved model's mismatch had lifted
+the cap, and coin-toss labels ran away for 1-2 s in several poses of each world (world C 1.76x the zero-latency
+robot time, 1.41x with it).
 """
 
 from __future__ import annotations
@@ -67,6 +80,9 @@ PREDICTION_ERROR = 0.64
 #: The loop gain (the image motion over what the law commands: the measured ratio times 1 + the error) the margin
 #: leaves room for; beyond, the cap is lowered in proportion (module docstring)
 LOOP_GAIN_ROOM = 2.0
+#: With the sections fused, a wrong label may grow by at most this factor before the frames can show it
+#: (module docstring)
+LABEL_GROWTH = 2.0
 #: The measured fraction is never taken below this: what a window of motion does not show (another part of the
 #: workspace, the fused fits' noise averaged out) is allowed for.
 ERROR_FLOOR = 0.15
@@ -178,6 +194,14 @@ class LateImage:
         """The visual gain's cap: ``max_gain`` of ``delay_s`` and the mismatch's ``loop_gain``."""
         return max_gain(self.delay_s, loop_gain=self.mismatch.loop_gain)
 
+    def max_gain_for(self, fused: bool) -> float:
+        """The cap for a frame; ``fused`` (the sections one blob, which is which the extractor's guess): also
+        ``lambda (|offset| + D_u) <= ln(LABEL_GROWTH)`` (module docstring)."""
+        cap = self.max_gain
+        if fused:
+            cap = min(cap, math.log(LABEL_GROWTH) / (abs(self.offset_s) + self.cfg.delay_uncertainty_s + self.period_s))
+        return cap
+
     def observe(self, t_s: float, pts_px: np.ndarray, pts_m: np.ndarray, u_probe: np.ndarray) -> None:
         """A measured frame for the mismatch (``PredictionMismatch.observe`` over the offset): its points and eq.
         (3) at them, as labelled and with the wires exchanged (a wrong label is no model error). Not one imaged
@@ -255,7 +279,8 @@ class PredictionMismatch:
     least-squares ratio ``ratio`` (measured / predicted motion) corrects the predictor, and ``error`` is the
     relative residual of the corrected prediction (module docstring): ``PREDICTION_ERROR`` until
     ``MIN_EVIDENCE_PX2`` of motion was seen, never below ``ERROR_FLOOR``. Each pair takes the labelling of its two
-    points that fits better: a label swap between the frames is the identity's business, not a model error.
+    frames' points and the wire assignment (``J_px`` may hold one per assignment) that fit best: a label swap is
+    the identity's business, not a model error.
 
     Carried from task to task (the model does not change with the pose); ``bind`` restarts it when the model
     (the calibration servoed with) changes.

@@ -424,7 +424,7 @@ class ServoTask:
         if m.state != "joined":
             self.late.observe(content_s, m.pts_px, m.pts_m, m.u_probe)
         self.delay_s = self.late.delay_s
-        self.max_gain = self.schedule.cap_gain(self.late.max_gain)
+        self.max_gain = self.schedule.cap_gain(self.late.max_gain_for(fused=m.state != "separated"))
         dm_px = self.late.shift_px(L, content_s, self.clock.now())
         pts_px = m.pts_px + dm_px
         dm = dm_px * self.scales
