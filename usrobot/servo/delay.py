@@ -195,7 +195,9 @@ class LateImage:
         return max_gain(self.delay_s, loop_gain=self.mismatch.loop_gain)
 
     def max_gain_for(self, fused: bool) -> float:
-        """The cap for a frame; ``fused`` (the sections one blob, which is which the extractor's guess): also
+        """The visual gain's cap for a frame, lower with its sections fused (a wrong label's growth bounded).
+
+        ``fused`` (the sections one blob, which is which the extractor's guess): also
         ``lambda (|offset| + D_u) <= ln(LABEL_GROWTH)`` (module docstring)."""
         cap = self.max_gain
         if fused:
@@ -203,9 +205,11 @@ class LateImage:
         return cap
 
     def observe(self, t_s: float, pts_px: np.ndarray, pts_m: np.ndarray, u_probe: np.ndarray) -> None:
-        """A measured frame for the mismatch (``PredictionMismatch.observe`` over the offset): its points and eq.
-        (3) at them, as labelled and with the wires exchanged (a wrong label is no model error). Not one imaged
-        before the task's first twist: how the arm moved then (the previous motion's end) is not in the history."""
+        """A measured frame for the mismatch, so that the predictor's error is measured over the offset.
+
+        Its points and eq. (3) at them, as labelled and with the wires exchanged (a wrong label is no model error;
+        ``PredictionMismatch.observe``). Not one imaged before the task's first twist: how the arm moved then (the
+        previous motion's end) is not in the history."""
         if not t_s >= self.history.first_s:
             return
         p1, p2 = pts_m
