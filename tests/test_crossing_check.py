@@ -246,10 +246,13 @@ def test_a_late_scanner_costs_the_check_no_wait_at_its_ends(latency_s) -> None:
     frames on time, not the ``2 L`` more of a check that waits at each end for its still frames.
 
     The bound, from the mechanism: each rest lasts at most one period longer (until the frames still needed, and
-    half a period more, are imaged, against three frames read on time); the way back starts when the last rest
+    half a period more, are imaged, against three frames read on time), and one more, +- the jitter, for the settle
+    in content time (``crossing.settle_s``: the still frames start at the next frame imaged half a period after the
+    stop); the way back starts when the last rest
     ends and takes at least what the step law allows (full speed down to ``v / k`` from the target, then the
     approach by 0.8 per period to the return tolerance); the last end's frames arrive ``L`` (+ jitter, + a period
-    of reading) after the rest, so the arm waits at most what they still owe then, and then steps onto the crossing
+    of reading, + a period of settling) after the rest, so the arm waits at most what they still owe then, and then
+    steps onto the crossing
     (a few periods). A check that waits pays at each end ``L`` less the at most two periods its rest took on time."""
     from usrobot.campaign.crossing import RETURN_TOLERANCE_M, STEP_GAIN_PER_PERIOD
 
@@ -262,9 +265,11 @@ def test_a_late_scanner_costs_the_check_no_wait_at_its_ends(latency_s) -> None:
     P, v = 1.0 / data["image_source"]["fps_hz"], cfg.safety.max_linear_m_s
     k, h = STEP_GAIN_PER_PERIOD / P, check.record["step_mm"] * 1e-3
     way_back = max(h - v / k, 0.0) / v + math.log(v / k / RETURN_TOLERANCE_M) / k
-    owed = latency_s + JITTER_S + P - way_back
-    extra = 2 * P + (owed + 3 * P if owed > 0 else 0.0)
-    waits = 2 * (latency_s - 2 * P)
+    owed = latency_s + JITTER_S + P + P - way_back  # + P: the settle (the first still frame is the first imaged
+    # half a period after the stop, one period after it on the frame grid)
+    settle = 2 * (P + JITTER_S)  # at each end, in content time: its still frames one period later, +- the jitter
+    extra = 2 * P + settle + (owed + 3 * P if owed > 0 else 0.0)
+    waits = 2 * (latency_s - 2 * P) + settle  # a check that waits for still frames settles as well
     assert extra < waits  # the bound tells the pipelined check from one that waits
     within("late check time (s)", check.record["time_s"], on_time.record["time_s"] + extra)
     # each measured frame: its content time in its end's rest window, and the arm commanded still when it was imaged

@@ -66,6 +66,16 @@ MEASURE_FRAMES = 2
 #: With late frames the arm rests at an end until the frames it still needs, and this many frame periods more, have
 #: been imaged (their content times are known to the scanner's latency jitter, a few ms), not until they arrive.
 REST_MARGIN_PERIODS = 0.5
+
+
+def settle_s(frame_period_s: float) -> float:
+    """How long after a stop a frame must be imaged to count as still: ``SETTLE_FRAMES`` periods less half a one.
+
+    In content time, so that a late scanner's frames of the settling arm are passed over as on time; on time the
+    first frame imaged after it is the one after the settle reads (the same frames either way)."""
+    return (SETTLE_FRAMES - 0.5) * frame_period_s
+
+
 #: The step's proportional law: this fraction of the remaining offset per frame period (saturated and ramped
 #: by the guard), until within ``STEP_TOLERANCE_M`` (the measured pose is what counts, not reaching the target)
 #: or ``STEP_TIMEOUT_S``.
@@ -263,7 +273,8 @@ class CrossingChecker:
             if ends.failed is not None:
                 break
             at_rest = dev.clock.now() + step.unknown_delay_s
-            end = _PendingEnd(self.extract, step.m0, step.m0 + along * step.rates, at_rest, along, reached)
+            settle = settle_s(dev.source.frame_period_s)
+            end = _PendingEnd(self.extract, step.m0, step.m0 + along * step.rates, at_rest, along, reached, settle)
             ends.ends.append(end)
             ends.rest(end)
             if ends.failed is not None:
@@ -317,10 +328,12 @@ class _PendingEnd:
 
     Fed every frame read from the stop on (``feed``; None: a lost one). The first ``SETTLE_FRAMES`` reads are passed
     over (the arm settles); then the first ``MEASURE_FRAMES`` frames whose content time lies in the rest window,
-    from the stop (``at_rest_s``) to the start of the next motion (``rest_end_s``, open until then), are measured:
-    the two sections near the held pixel, read without tracking history and labelled by the nearer prediction, each
-    frame with the flange pose at its content time. A frame imaged before the stop (a late scanner's, by the image
-    source's ``time_offset_s``) is not still: skipped; one imaged after the window while frames are still missing
+    from ``settle_s`` after the stop (``at_rest_s``) to the start of the next motion (``rest_end_s``, open until
+    then), are measured: the two sections near the held pixel, read without tracking history and labelled by the
+    nearer prediction, each frame with the flange pose at its content time. A frame imaged before the arm settled
+    (a late scanner's, by the image source's ``time_offset_s``: the settle read alone would not pass over it) is
+    not still: skipped (on time the settle read passes over the frame imaged within ``settle_s`` of the stop, and
+    the next is imaged later: the same frames either way); one imaged after the window while frames are still missing
     means they were lost. ``result``: the end or its problem, once known.
     """
 
@@ -332,9 +345,11 @@ class _PendingEnd:
         at_rest_s: float,
         along_m: float = 0.0,
         reached: bool = True,
+        settle_s: float = 0.0,
     ) -> None:
         self.extract, self.m0, self.predicted = extract, m0, predicted
         self.at_rest_s, self.rest_end_s = at_rest_s, math.inf
+        self.settle_s = settle_s  #: a still frame is imaged this long after the stop at least (the arm settles)
         self.along_m, self.reached = along_m, reached  #: where the end is along the normal, whether the step got there
         self.skip = SETTLE_FRAMES
         self.newest_s = -math.inf  #: the latest content time read
@@ -360,7 +375,7 @@ class _PendingEnd:
             return False
         if self.skip:
             return True
-        imaged_from = max(self.at_rest_s, self.newest_s, now_s + time_offset_s)
+        imaged_from = max(self.at_rest_s + self.settle_s, self.newest_s, now_s + time_offset_s)
         return now_s - imaged_from < (MEASURE_FRAMES - len(self.pts) + REST_MARGIN_PERIODS) * period_s
 
     def feed(self, frames: FrameReader, frame: Frame | None) -> None:
@@ -372,7 +387,7 @@ class _PendingEnd:
         if self.skip:
             self.skip -= 1
             return
-        if frame is None or frame.timestamp_s < self.at_rest_s:
+        if frame is None or frame.timestamp_s < self.at_rest_s + self.settle_s:
             return
         if frame.timestamp_s > self.rest_end_s:
             self.result = _End(None, None, f"{MEASURE_FRAMES - len(self.pts)} of the {MEASURE_FRAMES} still frames "
@@ -405,7 +420,7 @@ def _measure(
     """Still frames at one end, waited for at rest: a ``_PendingEnd`` from now, fed frames until it is measured.
 
     The check itself goes on while a late scanner's frames come in (``_Ends``); this is the plain wait."""
-    end = _PendingEnd(extract, m0, predicted, dev.clock.now())
+    end = _PendingEnd(extract, m0, predicted, dev.clock.now(), settle_s=settle_s(dev.source.frame_period_s))
     while end.result is None:
         end.feed(frames, frames.grab())
     return end.result
