@@ -225,3 +225,28 @@ def test_a_fault_mid_motion_stops_the_arm(tmp_path: Path, capsys: pytest.Capture
     err = capsys.readouterr().err.strip()
     assert rc == 3 and "robot stopped" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o" / "latency.json").exists()
+
+
+def test_a_swing_that_would_leave_the_image_is_lowered_for_the_campaign_or_refused() -> None:
+    """Sections near the image's side (columns 607-696 of 768, a worlds-benchmark lab's start): the command refuses
+    a 60 px swing in one line; the campaign's phase lowers it to the largest that stays in view (52 px, the
+    amplitude in proportion) while that is still ``MIN_SWING_PX``, and refuses below."""
+    from types import SimpleNamespace
+
+    from usrobot.latency import EDGE_MARGIN_PX, _check_view
+
+    cfg = load_config(REPO / "configs" / "sim.yaml")
+    motion = plan_motion(cfg, 60.0, 2.4, 6)
+    near_side = SimpleNamespace(points_px=np.array([[300.0, 607.0], [310.0, 696.0]]))
+    with pytest.raises(ConfigError, match="a swing of 60 px would take the sections"):
+        _check_view(cfg, near_side, motion)
+    fitted = _check_view(cfg, near_side, motion, fit=True)
+    room = 768 - EDGE_MARGIN_PX - 696
+    assert fitted.swing_px == room == 52 and fitted.amplitude_m == pytest.approx(motion.amplitude_m * room / 60)
+    assert fitted.period_s == motion.period_s and fitted.periods == motion.periods
+    centred = SimpleNamespace(points_px=np.array([[300.0, 350.0], [310.0, 420.0]]))
+    assert _check_view(cfg, centred, motion, fit=True) is motion  # room enough: unchanged
+    at_edge = SimpleNamespace(points_px=np.array([[300.0, 650.0], [310.0, 730.0]]))  # 18 px of room
+    assert 768 - EDGE_MARGIN_PX - 730 < MIN_SWING_PX
+    with pytest.raises(ConfigError, match="out of the image"):
+        _check_view(cfg, at_edge, motion, fit=True)

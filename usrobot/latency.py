@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -130,6 +130,7 @@ class Signals:
     t_robot: list[float] = field(default_factory=list)
     robot_m: list[float] = field(default_factory=list)
     frames: int = 0
+    motion: LatencyMotion | None = None  #: the motion driven (its swing lowered to fit the image, if allowed)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         return (np.asarray(self.t_video), np.asarray(self.video_px), np.asarray(self.t_robot),
@@ -142,35 +143,48 @@ def _mean_col(res: PointsResult) -> float:
     return float(np.mean(pts[:, 1])) if np.all(np.isfinite(pts)) else math.nan
 
 
-def _check_view(cfg: RunConfig, res: PointsResult, motion: LatencyMotion) -> None:
-    """``ConfigError`` before moving when the sections are not both in view or the swing would leave the image."""
+def _check_view(cfg: RunConfig, res: PointsResult, motion: LatencyMotion, fit: bool = False) -> LatencyMotion:
+    """The motion to drive, or a ``ConfigError`` before moving (sections not both in view, a swing leaving the image).
+
+    ``fit`` (the campaign's phase): a swing that would leave the image is lowered to the largest that stays in it,
+    if that is still ``MIN_SWING_PX`` (the sections near a side of the image, where the campaign's poses servo them
+    away from anyway)."""
     if not math.isfinite(_mean_col(res)):
         raise ConfigError("probe", "the wire sections are not both in view at the start: move the probe over the "
                           "phantom's crossing wires first", cfg.path)
     cols = res.points_px[:, 1]
     half = motion.swing_px  # half the swing, doubled: the true scale may be finer than the initial guess
     width = cfg.probe.image_size_px.cols
-    if cols.min() - half < EDGE_MARGIN_PX or cols.max() + half > width - EDGE_MARGIN_PX:
-        raise ConfigError("--swing-px", f"a swing of {motion.swing_px:g} px would take the sections (columns "
-                          f"{cols.min():.0f}-{cols.max():.0f}) out of the image: lower the swing or centre them",
-                          cfg.path)
+    room = min(cols.min() - EDGE_MARGIN_PX, width - EDGE_MARGIN_PX - cols.max())
+    if room >= half:
+        return motion
+    if fit and room >= MIN_SWING_PX:
+        log.info("temporal calibration: swing lowered from %g to %.0f px: the sections (columns %.0f-%.0f) stay in "
+                 "the image", motion.swing_px, room, cols.min(), cols.max())
+        return replace(motion, amplitude_m=motion.amplitude_m * room / motion.swing_px, swing_px=float(room))
+    raise ConfigError("--swing-px", f"a swing of {motion.swing_px:g} px would take the sections (columns "
+                      f"{cols.min():.0f}-{cols.max():.0f}) out of the image: lower the swing or centre them",
+                      cfg.path)
 
 
-def record_motion(dev: Devices, cfg: RunConfig, motion: LatencyMotion, extract: PointExtractor) -> Signals:
+def record_motion(
+    dev: Devices, cfg: RunConfig, motion: LatencyMotion, extract: PointExtractor, fit: bool = False
+) -> Signals:
     """Check the start frame, then drive the motion through the guard, one twist per frame; the signals.
 
-    The motion axis is the probe's y axis at the start (base frame); each pose reading is projected on it."""
+    The motion axis is the probe's y axis at the start (base frame); each pose reading is projected on it. ``fit``:
+    a swing that would leave the image is lowered (``_check_view``)."""
     robot, clock = dev.robot, dev.clock
     frames = FrameReader(dev)
     ee_T_probe = cfg.probe.initial_calibration.ee_T_probe()
     W = geo.twist_transform(ee_T_probe)
     res = extract(frames.read().image)
-    _check_view(cfg, res, motion)
+    motion = _check_view(cfg, res, motion, fit)
     start = robot.pose().copy()
     robot.set_reference(start)
     base_T_probe0 = start @ ee_T_probe
     axis, origin = base_T_probe0[:3, 1].copy(), base_T_probe0[:3, 3].copy()
-    sig = Signals()
+    sig = Signals(motion=motion)
     t0 = clock.now()
     try:
         while clock.now() - t0 < motion.duration_s:
@@ -336,13 +350,14 @@ def _plot(sig: Signals, result: dict[str, Any], path: Path) -> None:
 
 
 def measure_latency(dev: Devices, cfg: RunConfig, motion: LatencyMotion, out: Path,
-                    swing_key: str = "--swing-px") -> LatencyOutcome:
+                    swing_key: str = "--swing-px", fit_swing: bool = False) -> LatencyOutcome:
     """Move and record on open devices, estimate, write ``out/latency.json`` and the plot; refused or not.
 
-    ``swing_key`` names the setting a too-small swing asks to raise (the flag, or the campaign's key). A stop
-    cause (the guard, a fault, a signal) and a ``ConfigError`` of the start frame are raised, the arm stopped."""
-    sig = record_motion(dev, cfg, motion, PointExtractor(cfg.vision))
-    result = summarise(sig, motion, dev.source.frame_period_s)
+    ``swing_key`` names the setting a too-small swing asks to raise (the flag, or the campaign's key); ``fit_swing``
+    lowers a swing that would leave the image (the campaign's phase). A stop cause (the guard, a fault, a signal)
+    and a ``ConfigError`` of the start frame are raised, the arm stopped."""
+    sig = record_motion(dev, cfg, motion, PointExtractor(cfg.vision), fit_swing)
+    result = summarise(sig, sig.motion or motion, dev.source.frame_period_s)
     why = _refusal(result, swing_key)
     result["refused"] = why
     out.mkdir(parents=True, exist_ok=True)

@@ -94,7 +94,7 @@ class TemporalStage:
         ctx.bar.show(f"temporal calibration: {motion.trajectory().description}")
         origin = dev.robot.pose().copy()
         try:
-            res = measure_latency(dev, ctx.cfg, motion, ctx.out, swing_key=f"{KEY}.swing_px")
+            res = measure_latency(dev, ctx.cfg, motion, ctx.out, swing_key=f"{KEY}.swing_px", fit_swing=True)
         except ConfigError as exc:  # the start frame: sections not both in view, or the swing leaving the image
             dev.robot.stop()
             raise CampaignFailed(f"temporal calibration refused: {exc.reason}{INSTEAD}") from None
