@@ -287,3 +287,29 @@ def test_with_no_offset_max_delay_keeps_it_stable_only_slower(tmp_path) -> None:
     assert float(np.max(tel["gain"])) <= STABILITY_MARGIN / (0.3 + PERIOD) + 1e-6  # telemetry: 9 digits
     print(f"converged in {known.time_to_converge_s} s with the offset, {unknown.time_to_converge_s} s without")
     assert unknown.time_to_converge_s >= known.time_to_converge_s
+
+
+def test_an_offset_known_to_be_zero_is_on_time_and_an_unknown_one_is_assumed_late(tmp_path) -> None:
+    """``image_source.time_offset_s: 0`` written (measured or decided) is on time: no ``servo.max_delay_s`` cap;
+    absent, the delay is unknown and assumed; measured while the devices are open, it is known from then on."""
+    from conftest import REPO, apply_edits
+
+    from usrobot.config import parse_config, read_yaml
+    from usrobot.runtime import open_devices
+    from usrobot.servo.delay import loop_delay_s
+
+    base = read_yaml(REPO / "configs" / "sim.yaml")
+    cfg = parse_config(base, "sim.yaml")
+    P = 0.04
+    assert loop_delay_s(0.0, P, cfg.servo, False, known=True) == P
+    assert loop_delay_s(0.0, P, cfg.servo, False, known=False) == cfg.servo.max_delay_s + P
+    assert loop_delay_s(0.0, P, cfg.servo, False) == cfg.servo.max_delay_s + P  # default: zero is not known
+    assert loop_delay_s(-0.15, P, cfg.servo, False) == 0.15 + P
+    with open_devices(cfg) as dev:
+        assert not dev.time_offset_known
+        dev.set_time_offset(-0.0011)
+        assert dev.time_offset_known
+    zero = parse_config(apply_edits(read_yaml(REPO / "configs" / "sim.yaml"), {"image_source.time_offset_s": 0.0}),
+                        "zero.yaml")  # fmt: skip
+    with open_devices(zero) as dev:
+        assert dev.time_offset_known and dev.time_offset_s == 0.0

@@ -56,10 +56,14 @@ class Devices:
     time_offset_s: float = 0.0
     #: told an offset measured while the devices are open (the recording's session), by ``set_time_offset``
     offset_listeners: list[Callable[[float], None]] = field(default_factory=list)
+    #: whether the offset is known (set in the config, even 0, or measured): else the servo assumes
+    #: ``servo.max_delay_s`` of delay
+    time_offset_known: bool = False
 
     def set_time_offset(self, offset_s: float) -> None:
         """An offset measured now: every frame read from here on at it (the frame reader's); the recording told."""
         self.time_offset_s = float(offset_s)
+        self.time_offset_known = True
         for tell in self.offset_listeners:
             tell(self.time_offset_s)
 
@@ -185,4 +189,5 @@ def open_devices(
             robot, cfg.safety, cfg.probe.initial_calibration, ctx.clock, source.frame_period_s, switch
         )
         stack.callback(guard.close)
-        yield Devices(guard, source, switch, ctx, cfg.image_source.time_offset_s, listeners)
+        yield Devices(guard, source, switch, ctx, cfg.image_source.time_offset_s, listeners,
+                      cfg.image_source.time_offset_set)

@@ -117,13 +117,14 @@ def max_gain(delay_s: float, margin: float = STABILITY_MARGIN, loop_gain: float 
 
 def loop_delay_s(
     time_offset_s: float, frame_period_s: float, cfg: ServoConfig, compensated: bool,
-    prediction_error: float = PREDICTION_ERROR,
+    prediction_error: float = PREDICTION_ERROR, known: bool | None = None,
 ) -> float:  # fmt: skip
     """The delay ``D`` the gains must be stable for (module docstring): what the loop cannot compensate.
 
     ``prediction_error``: with the predictor, the fraction of the motion over the offset it gets wrong (the
-    assumption, or ``PredictionMismatch.error`` once measured)."""
-    if time_offset_s == 0.0:
+    assumption, or ``PredictionMismatch.error`` once measured). ``known``: whether the offset was set or measured
+    (default: a nonzero one is); unknown, ``servo.max_delay_s`` is assumed (an offset known to be 0: on time)."""
+    if not (time_offset_s != 0.0 if known is None else known):
         return cfg.max_delay_s + frame_period_s
     if compensated:
         return cfg.delay_uncertainty_s + frame_period_s + prediction_error * abs(time_offset_s)

@@ -199,7 +199,8 @@ class ServoTask:
         self.late = late_image(offset, self.period, self.cfg, mismatch, (self.scales, self.ee_T_probe))
         #: the delay the gains are kept stable for (a late image's: as its mismatch is measured), the cap it gives
         late = self.late
-        self.delay_s = late.delay_s if late is not None else loop_delay_s(offset, self.period, self.cfg, False)
+        self.delay_s = late.delay_s if late is not None else loop_delay_s(
+            offset, self.period, self.cfg, False, known=getattr(devices, "time_offset_known", offset != 0.0))
         self.max_gain = late.max_gain if late is not None else max_gain(self.delay_s)
         self.schedule = make_schedule(
             self.cfg, self.ee_T_probe, setup.safety.max_linear_m_s, math.radians(setup.safety.max_angular_deg_s),
