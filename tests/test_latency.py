@@ -230,7 +230,8 @@ def test_a_fault_mid_motion_stops_the_arm(tmp_path: Path, capsys: pytest.Capture
 def test_a_swing_that_would_leave_the_image_is_lowered_for_the_campaign_or_refused() -> None:
     """Sections near the image's side (columns 607-696 of 768, a worlds-benchmark lab's start): the command refuses
     a 60 px swing in one line; the campaign's phase lowers it to the largest that stays in view (52 px, the
-    amplitude in proportion) while that is still ``MIN_SWING_PX``, and refuses below."""
+    amplitude in proportion) while that is still ``MIN_SWING_PX``; closer to the side, it swings to the far side
+    only; with no room either way it refuses."""
     from types import SimpleNamespace
 
     from usrobot.latency import EDGE_MARGIN_PX, _check_view
@@ -248,5 +249,18 @@ def test_a_swing_that_would_leave_the_image_is_lowered_for_the_campaign_or_refus
     assert _check_view(cfg, centred, motion, fit=True) is motion  # room enough: unchanged
     at_edge = SimpleNamespace(points_px=np.array([[300.0, 650.0], [310.0, 730.0]]))  # 18 px of room
     assert 768 - EDGE_MARGIN_PX - 730 < MIN_SWING_PX
+    one_sided = _check_view(cfg, at_edge, motion, fit=True)  # the whole swing toward the far side instead
+    assert one_sided.side == 1.0 and one_sided.swing_px == 60 and one_sided.amplitude_m == motion.amplitude_m
+    w = 2 * math.pi / motion.period_s
+    ts = np.linspace(0.0, motion.duration_s, 2001)
+    y = np.cumsum([one_sided.twist_probe(t)[1] for t in ts]) * (ts[1] - ts[0])  # the probe's y: 0 .. 2A, never < 0
+    assert y.min() > -1e-6 and y.max() == pytest.approx(2 * motion.amplitude_m, rel=2e-3)
+    assert one_sided.twist_probe(0.25 / w)[1] > 0  # +y: the sections to lower columns, away from the right side
+    assert "0 to +" in one_sided.trajectory().description
+    left_edge = SimpleNamespace(points_px=np.array([[300.0, 40.0], [310.0, 120.0]]))
+    assert _check_view(cfg, left_edge, motion, fit=True).side == -1.0
+    spanning = SimpleNamespace(points_px=np.array([[300.0, 25.0], [310.0, 745.0]]))  # no room either way
     with pytest.raises(ConfigError, match="out of the image"):
-        _check_view(cfg, at_edge, motion, fit=True)
+        _check_view(cfg, spanning, motion, fit=True)
+    with pytest.raises(ConfigError, match="out of the image"):
+        _check_view(cfg, at_edge, motion)  # the command itself refuses: its --swing-px is what was asked

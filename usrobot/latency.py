@@ -65,26 +65,32 @@ EDGE_MARGIN_PX = 20.0
 
 @dataclass(frozen=True)
 class LatencyMotion:
-    """The periodic motion: ``amplitude_m`` along the probe's y axis, ``periods`` sinusoids of ``period_s``."""
+    """The periodic motion: ``amplitude_m`` along the probe's y axis, ``periods`` sinusoids of ``period_s``.
+
+    ``side`` 0: about the start, ``A sin(w t)``; +-1: to one side of it only, ``side A (1 - cos(w t))`` (the same
+    peak-to-peak swing, for sections near a side of the image: ``_check_view``)."""
 
     amplitude_m: float
     period_s: float
     periods: int
     swing_px: float  #: the requested peak-to-peak swing, in ``probe.initial_calibration`` pixels
+    side: float = 0.0
 
     @property
     def duration_s(self) -> float:
         return self.period_s * self.periods
 
     def twist_probe(self, t: float) -> np.ndarray:
-        """Probe-frame twist at ``t`` s: position ``A sin(w t)`` along y."""
+        """Probe-frame twist at ``t`` s: position ``A sin(w t)`` along y (one-sided: ``side A (1 - cos(w t))``)."""
         w = 2 * math.pi / self.period_s
-        v = self.amplitude_m * w * math.cos(w * t) if 0.0 <= t <= self.duration_s else 0.0
+        rate = self.side * math.sin(w * t) if self.side else math.cos(w * t)
+        v = self.amplitude_m * w * rate if 0.0 <= t <= self.duration_s else 0.0
         return np.array([0.0, v, 0.0, 0.0, 0.0, 0.0])
 
     def trajectory(self) -> Trajectory:
-        text = (f"+-{self.amplitude_m * 1e3:.2f} mm along the probe's y axis, {self.periods} periods of "
-                f"{self.period_s:g} s")
+        swing = (f"+-{self.amplitude_m * 1e3:.2f} mm" if not self.side else
+                 f"0 to {self.side * 2 * self.amplitude_m * 1e3:+.2f} mm")  # fmt: skip
+        text = f"{swing} along the probe's y axis, {self.periods} periods of {self.period_s:g} s"
         return Trajectory(self.duration_s, self.twist_probe, text)
 
 
@@ -148,7 +154,8 @@ def _check_view(cfg: RunConfig, res: PointsResult, motion: LatencyMotion, fit: b
 
     ``fit`` (the campaign's phase): a swing that would leave the image is lowered to the largest that stays in it,
     if that is still ``MIN_SWING_PX`` (the sections near a side of the image, where the campaign's poses servo them
-    away from anyway)."""
+    away from anyway); else the swing goes to the image's far side only (``LatencyMotion.side``: the probe along
+    +y moves the sections to lower columns through the initial calibration), lowered to fit there if need be."""
     if not math.isfinite(_mean_col(res)):
         raise ConfigError("probe", "the wire sections are not both in view at the start: move the probe over the "
                           "phantom's crossing wires first", cfg.path)
@@ -158,10 +165,15 @@ def _check_view(cfg: RunConfig, res: PointsResult, motion: LatencyMotion, fit: b
     room = min(cols.min() - EDGE_MARGIN_PX, width - EDGE_MARGIN_PX - cols.max())
     if room >= half:
         return motion
-    if fit and room >= MIN_SWING_PX:
-        log.info("temporal calibration: swing lowered from %g to %.0f px: the sections (columns %.0f-%.0f) stay in "
-                 "the image", motion.swing_px, room, cols.min(), cols.max())
-        return replace(motion, amplitude_m=motion.amplitude_m * room / motion.swing_px, swing_px=float(room))
+    left, right = cols.min() - EDGE_MARGIN_PX, width - EDGE_MARGIN_PX - cols.max()
+    far = max(left, right) / 2  # one-sided: the whole swing (doubled) toward the far side
+    swing = room if room >= MIN_SWING_PX else min(far, motion.swing_px)
+    if fit and swing >= MIN_SWING_PX:
+        side = 0.0 if room >= MIN_SWING_PX else (1.0 if right < left else -1.0)
+        log.info("temporal calibration: swing %s %.0f px (asked %g): the sections (columns %.0f-%.0f) stay in the "
+                 "image", "to one side," if side else "lowered to", swing, motion.swing_px, cols.min(), cols.max())
+        return replace(motion, amplitude_m=motion.amplitude_m * swing / motion.swing_px, swing_px=float(swing),
+                       side=side)  # fmt: skip
     raise ConfigError("--swing-px", f"a swing of {motion.swing_px:g} px would take the sections (columns "
                       f"{cols.min():.0f}-{cols.max():.0f}) out of the image: lower the swing or centre them",
                       cfg.path)
