@@ -61,6 +61,8 @@ DEFAULT_PERIOD_S = 2.4
 DEFAULT_PERIODS = 6
 #: The swing must keep both sections this far (px) inside the image.
 EDGE_MARGIN_PX = 20.0
+#: Frames read at the start, before moving, for one that shows both sections (else refused).
+START_TRIES = 5
 
 
 @dataclass(frozen=True)
@@ -191,6 +193,10 @@ def record_motion(
     ee_T_probe = cfg.probe.initial_calibration.ee_T_probe()
     W = geo.twist_transform(ee_T_probe)
     res = extract(frames.read().image)
+    for _ in range(START_TRIES - 1):  # one frame may miss a section (speckle, fused): the next ones may not
+        if math.isfinite(_mean_col(res)):
+            break
+        res = extract(frames.read().image)
     motion = _check_view(cfg, res, motion, fit)
     start = robot.pose().copy()
     robot.set_reference(start)
