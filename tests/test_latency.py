@@ -264,3 +264,21 @@ def test_a_swing_that_would_leave_the_image_is_lowered_for_the_campaign_or_refus
         _check_view(cfg, spanning, motion, fit=True)
     with pytest.raises(ConfigError, match="out of the image"):
         _check_view(cfg, at_edge, motion)  # the command itself refuses: its --swing-px is what was asked
+
+
+@pytest.mark.slow  # 14.4 s of motion on the simulated world
+def test_a_start_frame_without_both_sections_is_not_yet_a_refusal(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """The first frames blank (0.1 s: 2-3 frames): the motion starts from the next one that shows both sections
+    (``START_TRIES``) and measures; blank for longer than that, it is refused before anything moves."""
+    from usrobot.latency import START_TRIES
+
+    short = _config(tmp_path, **{"image_source.faults": [{"kind": "blank_frames", "at_s": 0.0, "duration_s": 0.1}]})
+    assert main(["latency", str(short), "--out", str(tmp_path / "short")]) == 0
+    assert json.loads((tmp_path / "short" / "latency.json").read_text())["refused"] is None
+    capsys.readouterr()
+    long = _config(tmp_path, **{"image_source.faults": [
+        {"kind": "blank_frames", "at_s": 0.0, "duration_s": (START_TRIES + 2) * 0.04}]})
+    rc = main(["latency", str(long), "--out", str(tmp_path / "long")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "not both in view at the start" in err and len(err.splitlines()) == 1
