@@ -106,13 +106,13 @@ def test_a_campaign_with_no_section_in_view_says_so(tmp_path, capsys) -> None:
 
 
 # -- point 2: the crossing check ---------------------------------------------------------------------------
-def _check(data: dict, held_px: np.ndarray | None = None, hook=None, unknown_delay_s: float | None = None):
+def _check(data: dict, held_px: np.ndarray | None = None, hook=None, offset_unset: bool = False):
     """Run the check at the sim's start pose (held there, on ``held_px``; default the sections' true midpoint)
     with the true calibration and the config's wire priors; returns the check, the world and the poses. A world
     whose offset ``data`` does not set has the shipped scanner latency, known (``OFFSET_KNOWN``), as the campaign's
     temporal calibration leaves it. ``hook(dev)``, if given, is called before the check; what it returns, if not
-    None, after it. ``unknown_delay_s`` (the check's): ``data`` as it is, its offset unset."""
-    known = "time_offset_s" in data["image_source"] or unknown_delay_s is not None
+    None, after it. ``offset_unset``: ``data`` as it is, its offset not set."""
+    known = "time_offset_s" in data["image_source"] or offset_unset
     cfg = _cfg(data if known else apply_edits(data, dict(OFFSET_KNOWN)))
     truth = cfg.world.options.truth
     servo = cfg.campaign.servo_for_poses(cfg.servo)
@@ -122,7 +122,7 @@ def _check(data: dict, held_px: np.ndarray | None = None, hook=None, unknown_del
         px = world.line_pixels()[:2].mean(axis=0) if held_px is None else held_px
         checker = CrossingChecker(cfg.campaign.crossing_check, cfg.vision, cfg.probe.center_rc())
         after = hook(dev) if hook is not None else None
-        check = checker.check(dev, truth, make_estimators(servo), _held(T0, px), servo, unknown_delay_s or 0.0)
+        check = checker.check(dev, truth, make_estimators(servo), _held(T0, px), servo)
         if after is not None:
             after()
         T_end = dev.robot.pose()
@@ -209,7 +209,7 @@ def _on_time(data: dict) -> dict:
     return data
 
 
-def _spied_check(data: dict, hook=None, unknown_delay_s: float | None = None):
+def _spied_check(data: dict, hook=None, offset_unset: bool = False):
     """``_check`` keeping every end the check measures, the source's (stamp, true content time) pairs and the
     arm's commands (``hook`` as ``_check``'s, before the check)."""
     from usrobot.campaign import crossing
@@ -235,7 +235,7 @@ def _spied_check(data: dict, hook=None, unknown_delay_s: float | None = None):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(crossing._PendingEnd, "__init__", spy)
-        check, *_ = _check(data, hook=keep, unknown_delay_s=unknown_delay_s)
+        check, *_ = _check(data, hook=keep, offset_unset=offset_unset)
     return check, ends, logs
 
 
@@ -481,7 +481,7 @@ def test_with_no_offset_set_the_check_takes_still_frames_max_delay_after_each_st
     data = _at_crossing(_data(**{"image_source.render.style": "disk"}), 40e-6)
     delay = unknown_delay_s(False, _cfg(data).servo.max_delay_s)
     assert delay == 0.3 and unknown_delay_s(True, 0.3) == 0.0
-    check, ends, logs = _spied_check(data, unknown_delay_s=delay)
+    check, ends, logs = _spied_check(data, offset_unset=True)  # the check derives that delay from the devices
     assert check.ok, check.message
     within("plane offset error (um)", abs(check.record["plane_offset_mm"] * 1e3 - 40.0),
            OFFSET_RMS_BOUND * CHECK_NOISE["disk"][0])

@@ -241,7 +241,7 @@ def test_calibration_json_and_the_plus_device_set_carry_the_offset(tmp_path: Pat
 def test_the_crossing_check_counts_no_frame_imaged_before_the_step_ended() -> None:
     """With the scanner 0.1 s late (offset -0.1) the frames stamped in the first 0.1 s after the step show the
     probe still moving: skipped; the first still frame is the one whose content time is after the step ended."""
-    from usrobot.campaign.crossing import MEASURE_FRAMES, SETTLE_FRAMES, _measure
+    from usrobot.campaign.crossing import MEASURE_FRAMES, SETTLE_FRAMES, _PendingEnd, settle_s
 
     dev = _fake_devices(-0.1)
     dev.clock.t = 1.0  # the step ended here; the next frame is stamped now
@@ -254,7 +254,11 @@ def test_the_crossing_check_counts_no_frame_imaged_before_the_step_ended() -> No
         return SimpleNamespace(n_found=2, fused=False, points_px=[[10.0, 10.0], [20.0, 30.0]])
 
     m0 = np.array([15.0, 20.0])
-    end = _measure(dev, reader, extract, m0, np.array([[10.0, 10.0], [20.0, 30.0]]))
+    pending = _PendingEnd(extract, m0, np.array([[10.0, 10.0], [20.0, 30.0]]), dev.clock.now(),
+                          settle_s=settle_s(dev.source.frame_period_s))  # one end, as the check makes it
+    while pending.result is None:  # fed every frame read, as the check feeds its ends (here at rest)
+        pending.feed(reader, reader.grab())
+    end = pending.result
     assert end.problem == "" and len(seen) == MEASURE_FRAMES
     first_still = 25 + 3  # stamped 1.12 s: content 1.02 s, the first after 1.0 s
     assert SETTLE_FRAMES < 3 and seen == list(range(first_still, first_still + MEASURE_FRAMES))

@@ -164,10 +164,10 @@ def _check_view(cfg: RunConfig, res: PointsResult, motion: LatencyMotion, fit: b
     cols = res.points_px[:, 1]
     half = motion.swing_px  # half the swing, doubled: the true scale may be finer than the initial guess
     width = cfg.probe.image_size_px.cols
-    room = min(cols.min() - EDGE_MARGIN_PX, width - EDGE_MARGIN_PX - cols.max())
+    left, right = cols.min() - EDGE_MARGIN_PX, width - EDGE_MARGIN_PX - cols.max()
+    room = min(left, right)
     if room >= half:
         return motion
-    left, right = cols.min() - EDGE_MARGIN_PX, width - EDGE_MARGIN_PX - cols.max()
     far = max(left, right) / 2  # one-sided: the whole swing (doubled) toward the far side
     swing = room if room >= MIN_SWING_PX else min(far, motion.swing_px)
     if fit and swing >= MIN_SWING_PX:

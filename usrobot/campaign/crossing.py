@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from usrobot.config import CrossingCheckConfig, ServoConfig
-from usrobot.frames import FrameReader
+from usrobot.frames import FrameReader, unknown_delay_s
 from usrobot.interfaces import Frame
 from usrobot.motion import MoveLaw, guarded_move
 from usrobot.servo.estimator import LineEstimator, points_to_base
@@ -192,12 +192,11 @@ class CrossingChecker:
         estimators: list[LineEstimator],
         res: ServoResult,
         servo: ServoConfig,
-        unknown_delay_s: float = 0.0,
     ) -> CrossingCheck:
         """Step along the image normal either way from the pose ``res`` held, and judge.
 
-        ``unknown_delay_s``: with no time offset set, how long after each stop frames may still show the arm moving
-        (``frames.unknown_delay_s``): an end's still frames are imaged after it.
+        With no time offset known to the devices, frames imaged up to ``servo.max_delay_s`` after each stop may still
+        show the arm moving (``frames.unknown_delay_s``): an end's still frames are imaged after that.
 
         ``res`` was servoed with ``calibration`` and ``servo``'s tolerance. A single blob at either end makes the
         step grow (``STEP_GROWTH``, up to ``max_step_m``) and both ends be measured again before it counts as a
@@ -216,7 +215,7 @@ class CrossingChecker:
         rate = float(np.linalg.norm(rates[1] - rates[0]))
         h = float(np.clip(cfg.separation_px / max(rate, 1e-9), cfg.min_step_m, cfg.max_step_m))
         step = _Step(T0, np.asarray(res.held_pixel_rc, dtype=float), R_probe[:, 2], rates, h, learned is not None,
-                     unknown_delay_s)
+                     unknown_delay_s(dev.time_offset_known, servo.max_delay_s))
         frames = FrameReader(dev, servo.max_lost_frames)
         record: dict[str, Any] = {"prediction": "measured chords" if learned is not None else "wire estimates"}
         ends, verdict = self._measure_ends(dev, frames, step, servo.convergence.tolerance_px, record)
@@ -412,18 +411,6 @@ class _PendingEnd:
             self.result = _End(average_pose(self.poses), np.mean(self.pts, axis=0))
             if not self.reached:
                 self.result.problem = f"the step did not reach {self.along_m * 1e3:+.2f} mm within {STEP_TIMEOUT_S:g} s"
-
-
-def _measure(
-    dev: Devices, frames: FrameReader, extract: PointExtractor, m0: np.ndarray, predicted: np.ndarray
-) -> _End:
-    """Still frames at one end, waited for at rest: a ``_PendingEnd`` from now, fed frames until it is measured.
-
-    The check itself goes on while a late scanner's frames come in (``_Ends``); this is the plain wait."""
-    end = _PendingEnd(extract, m0, predicted, dev.clock.now(), settle_s=settle_s(dev.source.frame_period_s))
-    while end.result is None:
-        end.feed(frames, frames.grab())
-    return end.result
 
 
 class _Ends:

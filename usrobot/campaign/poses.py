@@ -16,7 +16,6 @@ from usrobot.campaign.context import CampaignContext, CampaignFailed, CampaignSt
 from usrobot.campaign.crossing import CrossingCheck
 from usrobot.campaign.plan import PlannedPose
 from usrobot.campaign.state import FAILURES, failure_record, sample_record
-from usrobot.frames import unknown_delay_s
 from usrobot.journal import JournalError
 from usrobot.outcome import Outcome, reason_of
 from usrobot.servo.result import ServoResult
@@ -153,8 +152,7 @@ class PoseStage:
             return
         t0 = dev.clock.now()
         try:
-            delay = unknown_delay_s(ctx.cfg.image_source.time_offset_set, ctx.servo.max_delay_s)
-            check = ctx.checker.check(dev, ctx.model.calibration, ctx.estimators, res, ctx.servo, delay)
+            check = ctx.checker.check(dev, ctx.model.calibration, ctx.estimators, res, ctx.servo)
         except (Exception, KeyboardInterrupt) as exc:
             dev.robot.stop()
             outcome, msg = reason_of(exc)

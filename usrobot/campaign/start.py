@@ -79,7 +79,7 @@ class StartStage:
         (``FrameReader.read_still``: with no offset set yet, ``servo.max_delay_s`` waited for a late scanner)."""
         dev, cfg = self.ctx.devices, self.ctx.cfg
         frames = FrameReader(dev)
-        delay = unknown_delay_s(cfg.image_source.time_offset_set, cfg.servo.max_delay_s)
+        delay = unknown_delay_s(dev.time_offset_known, cfg.servo.max_delay_s)
         try:
             first = [] if rest_since_s is None else [frames.read_still(rest_since_s, delay)]
             return [self.extract(f.image) for f in first + [frames.read() for _ in range(START_FRAMES - len(first))]]
