@@ -34,7 +34,6 @@ import argparse
 import json
 import math
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -43,7 +42,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from benchmarks.worlds import BASE_CONFIG, LATE_JITTER_S, late_config
+from benchmarks.worlds import BASE_CONFIG, LATE_JITTER_S, late_config, run_cli
 from usrobot.config import parse_config
 from usrobot.formats.sequence import open_sequence
 from usrobot.spatial import SpatialCalibration
@@ -97,15 +96,11 @@ def truth_calibration(cfg: dict[str, Any], folder: Path) -> Path:
 
 def usrobot(args: list[str], timeout_s: float = TIMEOUT_S) -> dict[str, Any]:
     """``usrobot ARGS`` in a subprocess (``python -m usrobot.cli``): exit code, the last stderr line, wall time."""
-    t0 = time.perf_counter()
-    try:
-        proc = subprocess.run([sys.executable, "-m", "usrobot.cli", *args], capture_output=True, text=True,
-                              timeout=timeout_s, check=False)  # fmt: skip
-    except subprocess.TimeoutExpired:
+    code, stderr, wall = run_cli(args, timeout_s)
+    if code is None:
         return {"exit_code": None, "message": f"killed: no exit within {timeout_s:g} s", "wall_s": timeout_s}
-    err = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    return {"exit_code": proc.returncode, "message": err[-1] if (err and proc.returncode) else "",
-            "wall_s": time.perf_counter() - t0}  # fmt: skip
+    err = [ln for ln in stderr.splitlines() if ln.strip()]
+    return {"exit_code": code, "message": err[-1] if (err and code) else "", "wall_s": wall}
 
 
 def string_figures(seq_path: Path, cfg: dict[str, Any]) -> dict[str, Any]:

@@ -247,22 +247,28 @@ def named_lab_config(base: dict[str, Any], name: str) -> dict[str, Any]:
 # one lab
 
 
+def run_cli(args: list[str], timeout_s: float) -> tuple[int | None, str, float]:
+    """``usrobot ARGS`` in a subprocess (``python -m usrobot.cli``): exit code (None: killed after ``timeout_s``),
+    stderr, wall time."""
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run([sys.executable, "-m", "usrobot.cli", *args], capture_output=True, text=True,
+                              timeout=timeout_s, check=False)  # fmt: skip
+        code: int | None = proc.returncode
+        stderr = proc.stderr
+    except subprocess.TimeoutExpired as exc:
+        code, stderr = None, (exc.stderr or b"").decode(errors="replace") if isinstance(exc.stderr, bytes) else ""
+    return code, stderr or "", time.perf_counter() - t0
+
+
 def run_lab(index: int | str, cfg: dict[str, Any], lab_dir: Path, timeout_s: float) -> dict[str, Any]:
     """Run ``usrobot run`` on one lab in a subprocess and classify the outcome."""
     lab_dir.mkdir(parents=True, exist_ok=True)
     cfg_path = lab_dir / "lab.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg, sort_keys=False))
     out = lab_dir / "run"
-    cmd = [sys.executable, "-m", "usrobot.cli", "run", str(cfg_path), "--out", str(out), "--quiet"]
-    t0 = time.perf_counter()
-    try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
-        code: int | None = proc.returncode
-        stderr = proc.stderr
-    except subprocess.TimeoutExpired as exc:
-        code, stderr = None, (exc.stderr or b"").decode(errors="replace") if isinstance(exc.stderr, bytes) else ""
-    wall = time.perf_counter() - t0
-    (lab_dir / "stderr.txt").write_text(stderr or "")
+    code, stderr, wall = run_cli(["run", str(cfg_path), "--out", str(out), "--quiet"], timeout_s)
+    (lab_dir / "stderr.txt").write_text(stderr)
     rec: dict[str, Any] = {
         "lab": index,
         "truth": cfg["sim"]["truth"],
