@@ -280,6 +280,25 @@ class CrossingChecker:
                 break
         return ends
 
+    def relearn(self, estimators: list[LineEstimator], calibration: SpatialCalibration) -> int:
+        """The wire estimators learnt again from the kept chords alone, seen through ``calibration``; how many.
+
+        A wire estimate is a line through base-frame points that a calibration made of pixels: learnt through the
+        rough guess (pixel scales off by up to 2x, the lever by centimetres) its points lie centimetres off the
+        wires, and the line it fits points tens of degrees away from them. Once the servo's model is replaced by
+        a solved one the estimators go back to their prior and take the passed checks' chords again (each a
+        millimetre-scale stretch of each wire on either side of the crossing, through the new model); the servo
+        adds its own points from there. Nothing kept: the estimators as they were."""
+        if not self.measured:
+            return 0
+        for est in estimators:
+            est.reset()
+        for plus, minus in self.measured:
+            for T, px in (plus, minus):
+                for est, p in zip(estimators, self._points(T, px, calibration), strict=True):
+                    est.update(p)
+        return len(self.measured)
+
     def _learn(self, ends: list[_End], calibration: SpatialCalibration, estimators: list[LineEstimator]) -> None:
         """Keep the passed check's ends; feed their sections to the wire estimators (eqs. 13-14)."""
         plus, minus = ends

@@ -18,9 +18,11 @@ from usrobot.campaign.plan import PlannedPose
 from usrobot.campaign.state import FAILURES, failure_record, sample_record
 from usrobot.journal import JournalError
 from usrobot.outcome import Outcome, reason_of
+from usrobot.servo.delay import same_model
 from usrobot.servo.result import ServoResult
 from usrobot.servo.task import ServoTask
 from usrobot.servo.telemetry import Telemetry
+from usrobot.spatial import SpatialCalibration
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +72,11 @@ class PoseStage:
     def refine(self) -> None:
         """The servo model solved again on the samples so far (when due), the observer told."""
         ctx, model = self.ctx, self.ctx.model
+        before = model.calibration
         entry = model.update(ctx.cfg, ctx.samples)
+        if entry is not None and not same_model(_servo_model(before), _servo_model(model.calibration)):
+            n = ctx.checker.relearn(ctx.estimators, model.calibration)
+            log.info("servo model replaced: the wire estimates learnt again from %d checks' chords", n)
         if entry is not None:
             rms = entry.get("rms_residual_mm") if entry["used"] else None
             ctx.observer.campaign("model", {"n_samples": model.n_samples, "rms_residual_mm": rms, "solve": entry,
@@ -249,3 +255,8 @@ def _not_servoed(message: str) -> ServoResult:
     """The result of a pose skipped before any motion."""
     return ServoResult(Outcome.NOT_CONVERGED, message, False, None, math.inf, math.inf, 0, 0, 0, np.zeros(0),
                        None, None)  # fmt: skip
+
+
+def _servo_model(calibration: SpatialCalibration) -> tuple[np.ndarray, np.ndarray]:
+    """A calibration as the servo uses it: pixel scales and ee_T_probe (``same_model``)."""
+    return np.asarray(calibration.scales, dtype=float), calibration.ee_T_probe()

@@ -301,7 +301,7 @@ class PredictionMismatch:
         """Servo with this model from now on: a new task (no frame kept); restarted if the model changed."""
         self._seen.clear()
         key = (np.asarray(scales, dtype=float).copy(), np.asarray(ee_T_probe, dtype=float).copy())
-        if self._model is not None and _same_model(self._model, key):
+        if self._model is not None and same_model(self._model, key):
             return
         self._model = key
         self._sums[:] = 0.0
@@ -359,8 +359,9 @@ class PredictionMismatch:
         self.pairs += 1
 
 
-def _same_model(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> bool:
-    """Whether two (scales, ee_T_probe) models are the same for the mismatch (``MODEL_CHANGE``, ``MODEL_MOVE_M``)."""
+def same_model(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> bool:
+    """Whether two servo models (scales, ee_T_probe) differ by no more than a refinement (``MODEL_CHANGE``,
+    ``MODEL_MOVE_M``): what was learnt through one (the mismatch, the wire estimates) holds for the other."""
     scales = float(np.max(np.abs(b[0] / a[0] - 1.0)))
     lever = float(np.linalg.norm(b[1][:3, 3] - a[1][:3, 3]))
     return scales <= MODEL_CHANGE and lever <= MODEL_MOVE_M
