@@ -196,6 +196,44 @@ def test_the_predictors_bound_keeps_a_gain_margin_of_two_on_the_delayed_loop() -
     assert worst >= 2.0, worst  # 2.15: k^ 2.5, eps 0.15, L 0.05 s, D_u 0.02 s
 
 
+def _measured(late, k_hat: float, error: float):
+    """``late`` with its mismatch measured at ratio ``k_hat`` and relative residual ``error`` (the sums of m.p, p.p,
+    m.m that give them)."""
+    pp = 1.0e3
+    late.mismatch._sums[:] = (k_hat * pp, pp, k_hat**2 * pp * (1.0 + error**2))
+    assert late.mismatch.ratio == pytest.approx(k_hat) and late.mismatch.error == pytest.approx(error)
+    return late
+
+
+def test_a_prediction_worse_than_none_is_dropped_and_the_late_loop_keeps_its_margin() -> None:
+    """Measured beyond 1 the predictor's error leaves more delay than none (``D_u + eps L`` over ``L + D_u``): the
+    prediction is dropped (no shift), the cap is the late loop's, which keeps the gain margin a delayed loop at
+    ``LOOP_GAIN_ROOM`` has (pi/2) against ``s + lambda k exp(-s (L + D_u)) = 0``; the cap never falls below it
+    whatever the measured error (the issue's lab: error 20, cap 0.07/s with the prediction, no motion left to
+    measure it again)."""
+    worst_late = math.inf
+    for k_hat, eps, L, (period, unknown) in itertools.product(
+        (1.0, 1.6, 2.5), (0.5, 0.95, 1.05, 2.0, 4.0, 20.0), (0.05, 0.15, 0.3, 0.6),
+        ((0.02, 0.0), (PERIOD, 0.01), (PERIOD, 0.06)),
+    ):  # fmt: skip
+        cfg = ServoConfig(delay_uncertainty_s=unknown)
+        late = _measured(late_image(-L, period, cfg, None, (np.array([2e-4, 2e-4]), np.eye(4))), k_hat, eps)
+        late_cap = max_gain(L + unknown + period, loop_gain=late.mismatch.loop_gain)
+        predicted = max_gain(loop_delay_s(-L, period, cfg, True, eps), loop_gain=late.mismatch.loop_gain)
+        assert late.max_gain == pytest.approx(max(late_cap, predicted))
+        assert late.predicting == (eps <= 1.0)
+        if late.predicting:
+            continue
+        L_px = np.ones((4, 6))
+        assert not np.any(late.shift_px(L_px, 0.0, 1.0))  # no prediction applied
+        k = k_hat * (1.0 + eps)  # the largest motion the measured ratio and residual allow
+        worst_late = min(worst_late, math.pi / (2.0 * k * (L + period + unknown)) / late.max_gain)
+    assert worst_late >= math.pi / 2 * (1 - 1e-9), worst_late  # pi/2 where k is LOOP_GAIN_ROOM or beyond
+    # the issue's lab (0.1376 s, the mismatch at error 20 and its ratio at the 1/4 clamp): a cap the motion shows
+    late = _measured(late_image(-0.1376, PERIOD, ServoConfig(), None, (np.array([2e-4, 2e-4]), np.eye(4))), 0.25, 20)
+    assert not late.predicting and late.max_gain > 0.9
+
+
 # -- end to end -----------------------------------------------------------------------------------------
 FAST = {  # the campaign poses' law and fast gains (configs/sim.yaml campaign.servo), the ones a delay breaks
     "servo.law": "decoupled",

@@ -33,6 +33,15 @@ proportion (the critical gain of a delayed loop falls like ``1 / k``). On the fu
 margin of at least 2 (tests/test_servo_delay.py: ``k^`` 1-2.5, ``eps`` -0.5..4, ``L`` 0.05-0.6 s, ``D_u``
 0.02-0.1 s).
 
+The prediction is dropped while it leaves more delay than none, ``D_u + |eps| |offset|`` over ``D_u + |offset|``:
+``eps`` measured beyond 1, the predictor getting more of the motion wrong than it predicts. The loop then servos on
+the late frames as they are, its gain bounded for that delay (the loop ``s + lambda k exp(-s (|offset| + D_u)) = 0``:
+a gain margin of pi/2 up to ``LOOP_GAIN_ROOM``, as the uncompensated loop's), and the mismatch goes on being
+measured, so that the prediction comes back once eq. (3) predicts the motion again. Measured: where a pose's model
+was badly wrong (wire estimates 85 deg off, the sections moving ten times the predicted amount) ``eps`` reached 20
+and the predictor's cap 0.07/s; the motion it allowed was too small to count as evidence (``MIN_MOTION_PX``), so the
+mismatch stayed there and every later pose timed out (4 of 24 late worlds).
+
 ``eps`` is not assumed but measured (``PredictionMismatch``): every frame against the one the offset before it,
 the points moved by eq. (3) for the twists sent between; the least-squares ratio of the measured to the predicted
 motion is ``k^``, the relative residual of ``k^`` times the prediction ``eps``. Until ``MIN_EVIDENCE_PX2`` of
@@ -186,9 +195,21 @@ class LateImage:
         return self.history.motion(t0_s, t1_s)
 
     @property
+    def predicting(self) -> bool:
+        """Whether the prediction leaves less delay than none (module docstring): ``shift_px`` is applied."""
+        return self._predicted_delay_s() <= self._late_delay_s()
+
+    @property
     def delay_s(self) -> float:
-        """The delay the gains are bounded for: ``loop_delay_s`` with the mismatch's ``error``."""
-        return loop_delay_s(self.offset_s, self.period_s, self.cfg, True, self.mismatch.error)
+        """The delay the gains are bounded for: ``loop_delay_s`` with the mismatch's ``error``, or without the
+        prediction where it leaves less (``predicting``)."""
+        return min(self._predicted_delay_s(), self._late_delay_s())
+
+    def _predicted_delay_s(self) -> float:
+        return loop_delay_s(self.offset_s, self.period_s, self.cfg, True, self.mismatch.error, known=True)
+
+    def _late_delay_s(self) -> float:
+        return abs(self.offset_s) + self.cfg.delay_uncertainty_s + self.period_s
 
     @property
     def max_gain(self) -> float:
@@ -226,10 +247,13 @@ class LateImage:
         """The mismatch as measured so far and the bound it gives (a task's record)."""
         m = self.mismatch
         return {"measured": m.measured, "pairs": m.pairs, "ratio": m.ratio, "error": m.error,
-                "delay_s": self.delay_s, "max_gain": self.max_gain}  # fmt: skip
+                "predicting": self.predicting, "delay_s": self.delay_s, "max_gain": self.max_gain}  # fmt: skip
 
     def shift_px(self, L: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
-        """The points' motion (2, 2) px from ``t0_s`` to ``t1_s``: eq. (3) ``L`` times the measured ratio."""
+        """The points' motion (2, 2) px from ``t0_s`` to ``t1_s``: eq. (3) ``L`` times the measured ratio; none while
+        the prediction is dropped (``predicting``)."""
+        if not self.predicting:
+            return np.zeros((2, 2))
         return self.mismatch.ratio * (self._px(L) @ self.history.motion(t0_s, t1_s)).reshape(2, 2)
 
 
