@@ -63,7 +63,10 @@ after it arrive, ``|offset| + D_u`` later. With the sections fused the cap is th
 latency the campaign's gain 5 lets it grow 1.2x in a frame period); 3.5/s at 0.15 s, 2.0/s at 0.3 s. Measured:
 without it the campaign's gain 5 acted on fused sections at 0.3 s once the solved model's mismatch had lifted
 the cap, and coin-toss labels ran away for 1-2 s in several poses of each world (world C 1.76x the zero-latency
-robot time, 1.41x with it).
+robot time, 1.41x with it). A wrong label flips the separation ``(P1 - P2) / 2`` only: the midpoint is the same
+whichever section is which, and so is its loop. The bound is therefore the separation's alone
+(``separation_max_gain``): the task scales the separation of the error it gives the law by that bound over the
+visual gain's cap (``ServoTask.command``), and the midpoint keeps the predictor's cap.
 """
 
 from __future__ import annotations
@@ -201,8 +204,10 @@ class LateImage:
 
     @property
     def delay_s(self) -> float:
-        """The delay the gains are bounded for: ``loop_delay_s`` with the mismatch's ``error``, or without the
-        prediction where it leaves less (``predicting``)."""
+        """The delay the gains are bounded for, with the prediction or without it where that leaves less.
+
+        ``loop_delay_s`` with the mismatch's ``error``; without the prediction (``predicting`` false): the offset,
+        ``D_u`` and a period."""
         return min(self._predicted_delay_s(), self._late_delay_s())
 
     def _predicted_delay_s(self) -> float:
@@ -216,11 +221,11 @@ class LateImage:
         """The visual gain's cap: ``max_gain`` of ``delay_s`` and the mismatch's ``loop_gain``."""
         return max_gain(self.delay_s, loop_gain=self.mismatch.loop_gain)
 
-    def max_gain_for(self, fused: bool) -> float:
-        """The visual gain's cap for a frame, lower with its sections fused (a wrong label's growth bounded).
+    def separation_max_gain(self, fused: bool) -> float:
+        """The cap of the separation's gain for a frame, lower with its sections fused (a wrong label's growth).
 
         ``fused`` (the sections one blob, which is which the extractor's guess): also
-        ``lambda (|offset| + D_u) <= ln(LABEL_GROWTH)`` (module docstring)."""
+        ``lambda (|offset| + D_u) <= ln(LABEL_GROWTH)`` (module docstring); else ``max_gain``."""
         cap = self.max_gain
         if fused:
             cap = min(cap, math.log(LABEL_GROWTH) / (abs(self.offset_s) + self.cfg.delay_uncertainty_s + self.period_s))
@@ -250,8 +255,9 @@ class LateImage:
                 "predicting": self.predicting, "delay_s": self.delay_s, "max_gain": self.max_gain}  # fmt: skip
 
     def shift_px(self, L: np.ndarray, t0_s: float, t1_s: float) -> np.ndarray:
-        """The points' motion (2, 2) px from ``t0_s`` to ``t1_s``: eq. (3) ``L`` times the measured ratio; none while
-        the prediction is dropped (``predicting``)."""
+        """The points' motion (2, 2) px from ``t0_s`` to ``t1_s``: eq. (3) ``L`` times the measured ratio.
+
+        None (zeros) while the prediction is dropped (``predicting``)."""
         if not self.predicting:
             return np.zeros((2, 2))
         return self.mismatch.ratio * (self._px(L) @ self.history.motion(t0_s, t1_s)).reshape(2, 2)
@@ -384,8 +390,10 @@ class PredictionMismatch:
 
 
 def same_model(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> bool:
-    """Whether two servo models (scales, ee_T_probe) differ by no more than a refinement (``MODEL_CHANGE``,
-    ``MODEL_MOVE_M``): what was learnt through one (the mismatch, the wire estimates) holds for the other."""
+    """Whether two servo models (scales, ee_T_probe) differ by no more than a refinement.
+
+    Within ``MODEL_CHANGE`` and ``MODEL_MOVE_M``, what was learnt through one (the mismatch, the wire estimates) holds
+    for the other."""
     scales = float(np.max(np.abs(b[0] / a[0] - 1.0)))
     lever = float(np.linalg.norm(b[1][:3, 3] - a[1][:3, 3]))
     return scales <= MODEL_CHANGE and lever <= MODEL_MOVE_M
