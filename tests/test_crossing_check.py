@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -176,6 +177,42 @@ def test_a_plane_off_the_crossing_fails_and_the_probe_goes_back() -> None:
     assert np.linalg.norm(T_end[:3, 3] - T0[:3, 3]) < 3e-5
 
 
+@pytest.mark.parametrize("late", [False, True])
+def test_a_verdict_spoilt_by_a_transient_is_measured_again_and_passes(late) -> None:
+    """A bright artefact beside the sections (a bubble, a reverberation) taken for one of them in the first
+    measurement's frames: its verdict goes against the ends, the check measures once more once it is gone and
+    passes on the second measurement; the first verdict is kept in the record. (The artefact is the extractor's
+    answer moved for those frames: where the synthetic third blob lands in the check's window depends on the pose.)"""
+    data = _at_crossing(_data(), 0.0)
+    if not late:
+        data = apply_edits(data, {"image_source.scanner_latency_s": 0.0, "image_source.scanner_latency_jitter_s": 0.0,
+                                  "image_source.time_offset_s": 0.0})  # fmt: skip
+    cfg = _cfg(data if "time_offset_s" in data["image_source"] else apply_edits(data, dict(OFFSET_KNOWN)))
+    servo = cfg.campaign.servo_for_poses(cfg.servo)
+    with open_devices(cfg) as dev:
+        world = dev.context.service(World)
+        checker = CrossingChecker(cfg.campaign.crossing_check, cfg.vision, cfg.probe.center_rc())
+        extract, spoilt = checker.extract, [0]
+
+        def artefact(image):
+            res = extract(image)
+            if spoilt[0] < 2 * MEASURE_FRAMES and res.n_found == 2 and not res.fused:  # the first measurement's
+                spoilt[0] += 1
+                pts = res.points_px.copy()
+                pts[1] += (30.0, 40.0)
+                return replace(res, points_px=pts)
+            return res
+
+        checker.extract = artefact
+        T0 = dev.robot.pose()
+        held = _held(T0, world.line_pixels()[:2].mean(axis=0))
+        check = checker.check(dev, world.truth, make_estimators(servo), held, servo)
+    assert spoilt[0] == 2 * MEASURE_FRAMES
+    assert check.ok, check.message
+    assert check.record["failed_first"].startswith("crossing check: ")
+    within("plane offset error (um)", abs(check.record["plane_offset_mm"] * 1e3), OFFSET_RMS_BOUND * 21.0)
+
+
 def test_the_issue_false_crossing_fails_the_check() -> None:
     """Issue 13's pose 0: one section in view, the plane 8 mm from the crossing, the servo 'converged' on it
     (as it did before point 1): the step either way never splits the blob."""
@@ -237,6 +274,25 @@ def _spied_check(data: dict, hook=None, offset_unset: bool = False):
         mp.setattr(crossing._PendingEnd, "__init__", spy)
         check, *_ = _check(data, hook=keep, offset_unset=offset_unset)
     return check, ends, logs
+
+
+@pytest.mark.parametrize("latency_s", [0.0, 0.15])
+@pytest.mark.parametrize("at_s", [0.1, 0.5])
+def test_sections_gone_for_a_moment_stop_the_check_at_once_and_it_measures_again(latency_s, at_s) -> None:
+    """Frames without any section for 0.1 s (blank frames) during the check's motion or rest: features lost. The
+    arm is commanded to stop with the first such frame read (as the servo stops on lost features), waits for the
+    sections to come back, measures both ends again and passes."""
+    data = _at_crossing(_data(), 20e-6)
+    data["image_source"]["faults"] = [{"kind": "blank_frames", "at_s": at_s, "duration_s": 0.1}]
+    opened: list[float] = []
+    check, _, logs = _spied_check(_late(data, latency_s) if latency_s else _on_time(data),
+                                  hook=lambda dev: opened.append(dev.source._t0))  # fmt: skip
+    assert check.ok, check.message
+    period = 1.0 / data["image_source"]["fps_hz"]
+    first_blank = opened[0] + math.ceil(at_s / period - 1e-9) * period  # the first blank frame's stamp: read then
+    moving = [(t, v) for t, v, *_ in logs["commands"] if first_blank <= t < first_blank + period]
+    assert moving and not np.any(moving[0][1]), moving[:2]  # the first command after it: stop
+    within("plane offset error (um)", abs(check.record["plane_offset_mm"] * 1e3 - 20.0), OFFSET_RMS_BOUND * 21.0)
 
 
 @pytest.mark.parametrize("latency_s", [0.15, 0.30])

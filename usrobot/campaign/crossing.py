@@ -60,6 +60,13 @@ from usrobot.vision.params import VisionParams
 if TYPE_CHECKING:
     from usrobot.runtime import Devices
 
+#: A check whose verdict goes against both ends measured in full is measured once more from the held pose before
+#: the sample is refused: a transient (a bubble or reverberation near the sections, a third bright blob) must not
+#: cost the pose. A plane truly off the crossing fails the second measurement as well.
+VERDICT_RETRIES = 1
+#: A frame without any section near the held pixel: the features are lost (not evidence against the crossing: a
+#: step of millimetres does not take both sections away); the arm stops and the ends are measured again, once.
+NO_SECTION = "no wire section in view (features lost): stopped"
 #: Frames grabbed after the stop before measuring (the arm settles), and frames averaged per end.
 SETTLE_FRAMES = 1
 MEASURE_FRAMES = 2
@@ -200,9 +207,10 @@ class CrossingChecker:
 
         ``res`` was servoed with ``calibration`` and ``servo``'s tolerance. A single blob at either end makes the
         step grow (``STEP_GROWTH``, up to ``max_step_m``) and both ends be measured again before it counts as a
-        failure. The probe then goes back: onto the crossing the check measured (passed) or to the held pose
-        (failed), where the sections are one blob again, as the servo task's tracker left them (the next task
-        starts from there). A passed check is kept (class docstring)."""
+        failure; a verdict against both ends measured in full has them measured once more (``VERDICT_RETRIES``). The
+        probe then goes back: onto the crossing the check measured (passed) or to the held pose (failed), where the
+        sections are one blob again, as the servo task's tracker left them (the next task starts from there). A
+        passed check is kept (class docstring)."""
         cfg, clock = self.cfg, dev.clock
         t0 = clock.now()
         T0 = np.asarray(res.held_base_T_ee, dtype=float)
@@ -218,11 +226,18 @@ class CrossingChecker:
                      unknown_delay_s(dev.time_offset_known, servo.max_delay_s))
         frames = FrameReader(dev, servo.max_lost_frames)
         record: dict[str, Any] = {"prediction": "measured chords" if learned is not None else "wire estimates"}
-        ends, verdict = self._measure_ends(dev, frames, step, servo.convergence.tolerance_px, record)
-        bad = ends.failed
-        check = verdict.judge() if verdict is not None and bad is None else None
-        if check is None:
-            check = CrossingCheck(False, bad.message if bad is not None else "crossing check: unmeasured", record)
+        for attempt in range(1 + VERDICT_RETRIES):
+            ends, verdict = self._measure_ends(dev, frames, step, servo.convergence.tolerance_px, record)
+            bad = ends.failed
+            check = verdict.judge() if verdict is not None and bad is None else None
+            if check is None:
+                check = CrossingCheck(False, bad.message if bad is not None else "crossing check: unmeasured", record)
+            if check.ok or verdict is None or bad is not None or attempt == VERDICT_RETRIES:
+                break
+            # both ends measured in full, the verdict against them: measured once more from the held pose
+            record["failed_first"] = check.message
+            if not verdict.went_back(T0):
+                _step(dev, frames, T0, T0[:3, 3], RETURN_TOLERANCE_M)
         if check.ok:
             self._learn([e.result for e in ends.ends if e.result is not None], calibration, estimators)
         back = check.base_T_ee if check.ok and cfg.correct else T0
@@ -252,8 +267,8 @@ class CrossingChecker:
             bad = ends.failed.result if ends.failed is not None else None
             if bad is not None and bad.single and step.h < self.cfg.max_step_m:
                 step = replace(step, h=min(step.h * STEP_GROWTH, self.cfg.max_step_m))  # the sections not apart yet?
-            elif bad is not None and bad.lost and not retried:
-                retried = True
+            elif bad is not None and bad.lost and not retried and (bad.problem != NO_SECTION or ends.back(frames)):
+                retried = True  # lost still frames, or the sections gone for a moment and back
             else:
                 return ends, verdict
 
@@ -265,7 +280,7 @@ class CrossingChecker:
         On return the last end's frames may still be coming in (``_Ends.failed``: the first problem). One blob on
         either side counts: which side the sections part first depends on their shape, the speckle and how far the
         held plane rests from the crossing."""
-        ends = _Ends(dev, frames)
+        ends = _Ends(dev, frames, _Watch(self.extract, step.m0, step.m0 + step.h * step.rates))
         for sign in (1.0, -1.0):
             along = sign * step.h
             reached = _step(dev, frames, step.T0, step.T0[:3, 3] + along * step.normal, on_frame=ends.feed)
@@ -416,11 +431,13 @@ class _PendingEnd:
         image = frame.image
         r0, r1, c0, c1 = _window(image.shape, self.m0, self.predicted)
         res = self.extract(np.ascontiguousarray(image[r0:r1, c0:c1]))
+        if res.n_found == 0:
+            self.result = _End(None, None, NO_SECTION, lost=True)
+            return
         if res.n_found < 2 or res.fused:
-            seen = "no section" if res.n_found == 0 else "one blob"
-            self.result = _End(average_pose(self.poses), None, f"{seen}, not two separate sections: the image plane "
-                               "is not at the wires' crossing (one section only, the other out of the image or the "
-                               "plane?)", single=res.n_found > 0)  # fmt: skip
+            self.result = _End(average_pose(self.poses), None, "one blob, not two separate sections: the image "
+                               "plane is not at the wires' crossing (one section only, the other out of the image or "
+                               "the plane?)", single=True)  # fmt: skip
             return
         p = np.asarray(res.points_px, dtype=float) + np.array([r0, c0], dtype=float)
         straight = np.linalg.norm(p - self.predicted, axis=1).sum()
@@ -432,19 +449,60 @@ class _PendingEnd:
                 self.result.problem = f"the step did not reach {self.along_m * 1e3:+.2f} mm within {STEP_TIMEOUT_S:g} s"
 
 
+class _Watch:
+    """Every frame read during a check, looked at around the held pixel (the ends' window).
+
+    No section there at all is lost features (``NO_SECTION``): the motion stops, and the ends are measured again
+    once the sections are back."""
+
+    along_m = 0.0
+
+    def __init__(self, extract: PointExtractor, m0: np.ndarray, predicted: np.ndarray) -> None:
+        self.extract, self.m0, self.predicted = extract, m0, predicted
+        self.result: _End | None = None
+
+    @property
+    def message(self) -> str:
+        """The problem, as a check's message."""
+        return f"crossing check: {NO_SECTION}"
+
+    def sees_nothing(self, image: np.ndarray) -> bool:
+        """Whether ``image`` shows no section at all in the window."""
+        r0, r1, c0, c1 = _window(image.shape, self.m0, self.predicted)
+        return self.extract(np.ascontiguousarray(image[r0:r1, c0:c1])).n_found == 0
+
+    def feed(self, frame: Frame | None) -> None:
+        """Look at a frame read (None: lost, the reader's business)."""
+        if frame is not None and self.result is None and self.sees_nothing(frame.image):
+            self.result = _End(None, None, NO_SECTION, lost=True)
+
+    def back(self, frames: FrameReader) -> bool:
+        """At rest: read frames until one shows a section again, at most ``frames.max_lost``; whether one did."""
+        for _ in range(frames.max_lost):
+            frame = frames.grab()
+            if frame is not None and not self.sees_nothing(frame.image):
+                return True
+        return False
+
+
 class _Ends:
     """The ends of one step size, each measured from its frames as they come in, the arm at rest or moving on.
 
     Every frame read from the first stop on is fed to every end (``feed``, also the motions' ``on_frame``): each
     keeps the ones imaged while it rested, which a late scanner delivers after the arm has left it."""
 
-    def __init__(self, dev: Devices, frames: FrameReader) -> None:
+    def __init__(self, dev: Devices, frames: FrameReader, watch: _Watch) -> None:
         self.clock, self.frames, self.period_s = dev.clock, frames, dev.source.frame_period_s
         self.ends: list[_PendingEnd] = []
+        #: every frame read is looked at around the held pixel (the +h end's window): none of the sections there is
+        #: lost features, whichever end the frame belongs to (the motion stops; the ends are measured again)
+        self.watch = watch
 
     @property
-    def failed(self) -> _PendingEnd | None:
-        """The first end that showed a problem (None: none so far)."""
+    def failed(self) -> _PendingEnd | _Watch | None:
+        """The first end that showed a problem, or the watch (None: none so far)."""
+        if self.watch.result is not None:
+            return self.watch
         return next((e for e in self.ends if e.result is not None and e.result.problem), None)
 
     @property
@@ -456,6 +514,7 @@ class _Ends:
         """Hand a frame read to every end; True once one showed a problem (what the motion is for is void)."""
         for end in self.ends:
             end.feed(self.frames, frame)
+        self.watch.feed(frame)
         return self.failed is not None
 
     def rest(self, end: _PendingEnd) -> None:
@@ -463,6 +522,10 @@ class _Ends:
         while self.failed is None and end.resting(self.clock.now(), self.frames.time_offset_s, self.period_s):
             self.feed(self.frames.grab())
         end.rest_end_s = self.clock.now()
+
+    def back(self, frames: FrameReader) -> bool:
+        """The arm stopped for lost features: whether the sections are back within ``frames.max_lost`` frames."""
+        return self.watch.back(frames)
 
     def wait(self) -> None:
         """At rest: read frames until every end has its result or one showed a problem (what a late scanner owes)."""
