@@ -438,12 +438,19 @@ def _start_check_only(data: dict) -> dict:
     return data
 
 
+#: The start-search campaigns' generated poses: the search is the subject; 12 poses (of the default 20) state the
+#: calibration to within ``ACCURATE`` (stated 0.054-0.062 mm, 0.044-0.061 deg here: 0.62 of the bound at most) in
+#: half the time
+SEARCH_CAMPAIGN_POSES = 12
+
+
 def test_touching_sections_at_the_start_are_parted_by_a_search_along_the_normal(tmp_path, capsys) -> None:
     """The plane 1 mm from the crossing: the two B-mode sections touch (one blob; nothing tells it from one
     section). Without a search the campaign stops at once; with one it steps the probe along its normal, finds the
     sections apart and runs from there: accurate, trusted, its start one step or more from where it was."""
     data = _at_crossing(_data(), 0.001)
     data["campaign"].update(verification={"enabled": False}, validation={"enabled": False}, start_search_m=0.0)
+    data["campaign"]["generate"]["count"] = SEARCH_CAMPAIGN_POSES
     path = tmp_path / "lab.yaml"
     path.write_text(yaml.safe_dump(data))
     assert main(["run", str(path), "--out", str(tmp_path / "off"), "--quiet"]) == 1
@@ -485,7 +492,7 @@ def test_the_start_search_brings_issue13s_hidden_section_into_view(tmp_path) -> 
     """Issue 13's lab (a section below the image at the start) with the default config's search: the second
     section comes into view along the probe's normal and the campaign runs from there, accurate and trusted (before
     the search: refused at the start; before issue 13: exit 0 and 3.7 mm off)."""
-    data = _data(**{"sim.truth": ISSUE13_TRUTH})
+    data = _data(**{"sim.truth": ISSUE13_TRUTH, "campaign.generate.count": SEARCH_CAMPAIGN_POSES})
     data["campaign"].update(verification={"enabled": False}, validation={"enabled": False})
     assert data["campaign"]["start_search_m"] > 0.0
     path = tmp_path / "lab.yaml"
