@@ -159,8 +159,8 @@ def test_fused_sections_keep_a_wrong_labels_growth_within_two_before_it_can_be_s
     cfg = ServoConfig()
     late = late_image(-0.3, PERIOD, cfg, None, (np.array([2e-4, 2e-4]), np.eye(4)))
     late.mismatch._sums[:] = (1.0e3, 1.0e3, 1.0e3)  # measured: an exact predictor (the floor)
-    assert late.separation_max_gain(fused=False) == late.max_gain > 5.0
-    fused = late.separation_max_gain(fused=True)
+    assert late.max_gain_for(fused=False) == late.max_gain > 5.0
+    fused = late.max_gain_for(fused=True)
     assert fused == pytest.approx(math.log(2.0) / (0.3 + cfg.delay_uncertainty_s + PERIOD))
     assert math.exp(fused * (0.3 + cfg.delay_uncertainty_s + PERIOD)) == pytest.approx(2.0)
 

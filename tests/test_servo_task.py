@@ -3,7 +3,6 @@ schedule, the stop reasons (one ``reason_of``) and the observer hooks."""
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -177,36 +176,6 @@ def test_acquire_ends_the_task_at_its_timeout() -> None:
             task.acquire(st)
         assert st.outcome is Outcome.TIMEOUT and st.message == "not converged within 0.1 s"
         assert dev.clock.now() > 0.1
-
-
-def test_a_late_frames_fused_sections_keep_the_midpoints_gain_and_bound_the_separations() -> None:
-    """A wrong label flips the separation only: on a late frame with its sections fused the law gets the midpoint
-    whole and the separation scaled by the label bound over the visual gain's cap (servo/delay.py); a separated
-    frame is given as measured."""
-    cfg = _cfg(**{"image_source.scanner_latency_s": 0.3, "image_source.time_offset_s": -0.3})
-    with open_devices(cfg) as dev:
-        task = ServoTask.from_config(cfg, dev)
-        assert task.late is not None
-        task.late.mismatch._sums[:] = (1.0e3, 1.0e3, 1.0e3)  # measured: an exact predictor (the error's floor)
-        st = LoopState(t_start=dev.clock.now())
-        goal = task.goal(dev.robot.pose())
-        frame = task.acquire(st)
-        m = task.measure(st, extract_points(frame.image, None, cfg.vision), goal)
-        assert m is not None and m.state == "separated"
-        mid = m.pts_m.mean(axis=0)
-        fused = replace(m, state="fused", pts_m=mid + 0.02 * (m.pts_m - mid), sep_px=0.02 * m.sep_px)
-        seen: list[np.ndarray] = []
-        for law in task.schedule.laws():
-            step = law.step
-            law.step = lambda pts, *a, _step=step: (seen.append(np.array(pts)), _step(pts, *a))[1]
-        for meas, fused_frame in ((m, False), (fused, True)):
-            mc = task.at_command_time(meas, goal, frame.timestamp_s)
-            task.command(mc, goal, task.telemetry.new_row(), frame.timestamp_s)
-            weight = task.late.separation_max_gain(fused_frame) / task.max_gain
-            assert (weight < 0.5) == fused_frame  # 0.3 s late: the label bound 1.98/s, the predictor's cap 5.3/s
-            ctrl, mid_c = seen[-1], mc.pts_m.mean(axis=0)
-            np.testing.assert_allclose(ctrl.mean(axis=0), mid_c, atol=1e-12)
-            np.testing.assert_allclose(ctrl - ctrl.mean(axis=0), min(weight, 1.0) * (mc.pts_m - mid_c), atol=1e-12)
 
 
 def test_measure_finds_the_sections_and_counts_lost_ones() -> None:

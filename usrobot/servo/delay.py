@@ -63,10 +63,11 @@ after it arrive, ``|offset| + D_u`` later. With the sections fused the cap is th
 latency the campaign's gain 5 lets it grow 1.2x in a frame period); 3.5/s at 0.15 s, 2.0/s at 0.3 s. Measured:
 without it the campaign's gain 5 acted on fused sections at 0.3 s once the solved model's mismatch had lifted
 the cap, and coin-toss labels ran away for 1-2 s in several poses of each world (world C 1.76x the zero-latency
-robot time, 1.41x with it). A wrong label flips the separation ``(P1 - P2) / 2`` only: the midpoint is the same
-whichever section is which, and so is its loop. The bound is therefore the separation's alone
-(``separation_max_gain``): the task scales the separation of the error it gives the law by that bound over the
-visual gain's cap (``ServoTask.command``), and the midpoint keeps the predictor's cap.
+robot time, 1.41x with it). A wrong label flips the separation ``(P1 - P2) / 2`` only, not the midpoint; bounding
+the separation's gain alone (the midpoint's at the predictor's cap) was tried: the default world at 0.3 s converged
+in 70.7 s of robot time instead of 87.0 (67.6 on time), but in one late world a pose approached 320 px with the
+sections fused and ended with their separation cycling +-10 px, the labels wrong in half the frames, for its 60 s
+(it converges with the whole gain bounded): not kept.
 """
 
 from __future__ import annotations
@@ -221,11 +222,11 @@ class LateImage:
         """The visual gain's cap: ``max_gain`` of ``delay_s`` and the mismatch's ``loop_gain``."""
         return max_gain(self.delay_s, loop_gain=self.mismatch.loop_gain)
 
-    def separation_max_gain(self, fused: bool) -> float:
-        """The cap of the separation's gain for a frame, lower with its sections fused (a wrong label's growth).
+    def max_gain_for(self, fused: bool) -> float:
+        """The visual gain's cap for a frame, lower with its sections fused (a wrong label's growth bounded).
 
         ``fused`` (the sections one blob, which is which the extractor's guess): also
-        ``lambda (|offset| + D_u) <= ln(LABEL_GROWTH)`` (module docstring); else ``max_gain``."""
+        ``lambda (|offset| + D_u) <= ln(LABEL_GROWTH)`` (module docstring)."""
         cap = self.max_gain
         if fused:
             cap = min(cap, math.log(LABEL_GROWTH) / (abs(self.offset_s) + self.cfg.delay_uncertainty_s + self.period_s))

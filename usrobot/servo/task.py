@@ -126,21 +126,6 @@ class LoopState:
     content_s: float = 0.0  #: the content time of the frame being served (``Frame.timestamp_s``)
 
 
-def control_points(m: Measurement, deadband_px: float, separation_weight: float) -> np.ndarray:
-    """The points (2, 2) m the law steers: the measured ones, their separation scaled down where a label is a guess.
-
-    Within ``deadband_px`` which section is which is a coin toss and the depth is within tolerance: the midpoint
-    only, so that a wrong label cannot drive the plane off the crossing. A late frame's fused sections: the
-    separation times ``separation_weight`` (its gain within a wrong label's bound), the midpoint (the same whichever
-    section is which) whole, at the visual gain (servo/delay.py)."""
-    mid = m.pts_m.mean(axis=0)
-    if m.sep_px < deadband_px:
-        return np.tile(mid, (2, 1))
-    if separation_weight < 1.0:
-        return mid + separation_weight * (m.pts_m - mid)
-    return m.pts_m
-
-
 def make_estimators(cfg: ServoConfig) -> list[LineEstimator]:
     """The two wire estimators with the config's initial values (sec. III-C)."""
     e = cfg.estimator
@@ -217,8 +202,6 @@ class ServoTask:
         self.delay_s = late.delay_s if late is not None else loop_delay_s(
             offset, self.period, self.cfg, False, known=getattr(devices, "time_offset_known", offset != 0.0))
         self.max_gain = late.max_gain if late is not None else max_gain(self.delay_s)
-        #: the separation's share of the visual gain for the frame being served (a late frame's fused sections)
-        self._separation_weight = 1.0
         self.schedule = make_schedule(
             self.cfg, self.ee_T_probe, setup.safety.max_linear_m_s, math.radians(setup.safety.max_angular_deg_s),
             self.max_gain,
@@ -442,8 +425,7 @@ class ServoTask:
         if m.state != "joined":
             self.late.observe(content_s, m.pts_px, m.pts_m, m.u_probe)
         self.delay_s = self.late.delay_s
-        self.max_gain = self.schedule.cap_gain(self.late.max_gain)
-        self._separation_weight = min(1.0, self.late.separation_max_gain(m.state != "separated") / self.max_gain)
+        self.max_gain = self.schedule.cap_gain(self.late.max_gain_for(fused=m.state != "separated"))
         dm_px = self.late.shift_px(L, content_s, self.clock.now())
         pts_px = m.pts_px + dm_px
         dm = dm_px * self.scales
@@ -466,7 +448,11 @@ class ServoTask:
         show of the twists sent (a late one: those from ``content_s`` on, the frame's content time)."""
         law = self.schedule.select(m.err_px)
         row[INDEX["translation_only"]] = float(self.schedule.translation_only)
-        ctrl_m = control_points(m, self.cfg.fusion_deadband_px, self._separation_weight)
+        ctrl_m = m.pts_m
+        if m.sep_px < self.cfg.fusion_deadband_px:
+            # sections this close: which is which is a coin toss and the depth is within tolerance; steer their
+            # midpoint only, so a wrong label cannot drive the plane off the crossing
+            ctrl_m = np.tile(m.pts_m.mean(axis=0), (2, 1))
         try:
             out = law.step(ctrl_m, goal.desired_m, m.u_probe, m.tu, m.rank)
         except (ValueError, np.linalg.LinAlgError) as exc:
