@@ -740,8 +740,10 @@ def _worlds_lines(w: dict[str, Any]) -> list[str]:
     ]
     lat = s.get("latency")
     if lat:
-        lines.append(f"  late labs (scanner latency U(0, {w['latency_max_s']:g}) s): {lat['labs']}, offset measured "
-                     f"in {lat['offset_measured']}, worst |offset + L| {_f(lat['worst_offset_error_ms'], '.2f')} ms")
+        from benchmarks.worlds import latency_source
+
+        lines.append(f"  late labs ({latency_source(w)}): {lat['labs']}, offset measured in {lat['offset_measured']}, "
+                     f"worst |offset + L| {_f(lat['worst_offset_error_ms'], '.2f')} ms")
     lines += [f"  named lab {k}: {r['outcome']}, exit {r['exit_code']}: {r['message'] or 'ok'}"
               for k, r in w["named"].items()]  # fmt: skip
     return [*lines, f"  per-lab table: {w['out']}/worlds.md"]

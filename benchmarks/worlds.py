@@ -469,6 +469,13 @@ def summarize(labs: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def latency_source(result: dict[str, Any]) -> str:
+    """Where a run's labs got their scanner latency: drawn (``--latency-max-s``) or the base config's own."""
+    if result.get("latency_max_s") is not None:
+        return f"L ~ U(0, {result['latency_max_s']:g}) s, jitter {LATE_JITTER_S * 1e3:g} ms"
+    return "L and its jitter the base config's"
+
+
 def latency_stats(labs: list[dict[str, Any]]) -> dict[str, Any] | None:
     """The late labs' offsets: how many measured one, the worst |offset + L| (PLUS's sign: -L is right).
 
@@ -548,8 +555,8 @@ def markdown(result: dict[str, Any]) -> str:
                   f"{_fmt(e.get('translation_mm'))} mm, rotation {_fmt(e.get('rotation_deg'))} deg; {r['message']}"]
     lat = s.get("latency")
     if lat:
-        lines += ["", f"late labs (L ~ U(0, {result['latency_max_s']:g}) s, jitter {LATE_JITTER_S * 1e3:g} ms, "
-                  f"the offset measured by each campaign): {lat['labs']}, L {lat['latency_s_range'][0]:.3f}-"
+        lines += ["", f"late labs ({latency_source(result)}, the offset measured by each campaign): "
+                  f"{lat['labs']}, L {lat['latency_s_range'][0]:.3f}-"
                   f"{lat['latency_s_range'][1]:.3f} s; offset measured in {lat['offset_measured']}, worst "
                   f"|offset + L| {_fmt(lat['worst_offset_error_ms'], '.2f')} ms"]
     lines += [
@@ -563,7 +570,7 @@ def markdown(result: dict[str, Any]) -> str:
 
 def _lab_table(result: dict[str, Any]) -> list[str]:
     """The per-lab rows of ``markdown``; with late labs, each lab's L and the offset its campaign measured."""
-    late = result.get("latency_max_s") is not None
+    late = any(r.get("latency_s") for r in result["labs"])
     head = "| lab | view | outcome | exit | t mm | R deg | Sx % | Sy % | samples | failed | max plane dist mm |"
     head += " L s | offset s |" if late else ""
     lines = [f"{head} message |", "|---" * (head.count("|")) + "|"]

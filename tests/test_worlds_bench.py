@@ -164,3 +164,6 @@ def test_the_late_labs_figures(tmp_path) -> None:
     assert stats["labs"] == 3 and stats["offset_measured"] == 2 and stats["latency_s_range"] == [0.05, 0.3]
     assert stats["worst_offset_error_ms"] == pytest.approx(0.4)
     assert worlds.latency_stats([{"latency_s": None}]) is None
+    # the shipped late config's labs (no --latency-max-s): said so, and each lab's L and offset in the table
+    assert worlds.latency_source({"latency_max_s": None}) == "L and its jitter the base config's"
+    assert worlds.latency_source({"latency_max_s": 0.35}) == "L ~ U(0, 0.35) s, jitter 5 ms"
