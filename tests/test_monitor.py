@@ -496,8 +496,12 @@ def test_the_page_state_gives_the_stop_reason_of_real_servo_tasks(tmp_path: Path
                 res = ServoTask.from_config(cfg, dev, observer=Tee(mon, WallClockPacer(10.0))).run()
             assert res.reason == reason
             def ended(reason: str = reason) -> dict | None:
+                # the result is published at once, the rows as the child reads them from the ring: a loaded
+                # machine showed the result with the row of a frame before the lost ones; wait for both
                 s = json.loads(get(mon.url + "state.json")[2])
-                return s if s["task"].get("result", {}).get("reason") == reason else None
+                if s["task"].get("result", {}).get("reason") != reason:
+                    return None
+                return s if reason != "features_lost" or (s.get("row") or {}).get("n_found") == 0 else None
 
             st = _wait_for(ended)
             assert st["task"]["result"]["message"] == res.message
