@@ -344,13 +344,16 @@ def test_bmode_servo_task_ends_with_the_plane_on_the_crossing() -> None:
 @pytest.mark.slow  # an 8-pose campaign (and its crossing checks) in a lab of the worlds benchmark
 def test_short_bmode_campaign_in_an_unseen_lab_is_accurate_and_trusted(tmp_path) -> None:
     """Lab 3 of the worlds benchmark's draw (seed 1: another truth, phantom placement, wire directions, start
-    pose, speckle and gain), 8 poses and 1 validation pose on B-mode frames: exit 0, trusted, as accurate as it says.
+    pose, speckle and gain), 10 poses and 1 validation pose on B-mode frames: exit 0, trusted, as accurate as it says.
 
     A short campaign is not the 20-pose one: here its error is 0.09-0.15 mm over the BLAS kernels and OpenCV paths
     (the worlds' 0.1 mm is a full campaign's figure), so the test asks what the margins module asks of every
-    campaign: within 5 stated sigmas, under the wrong line, a stated sigma under half of it. 8 poses, not 6: with 6
-    the isotropic model's 4 degrees of freedom leave the stated sigma itself uncertain by a factor 8 (chi2_4 at
-    0.5-99.5 %; it was 0.07-0.37 mm over the kernels); with 8 (10 dof) 0.47-1.5x, 0.14 mm at most measured."""
+    campaign: within 5 stated sigmas, under the wrong line, a stated sigma under half of it. 10 poses, not 6 or 8:
+    with 6 the isotropic model's 4 degrees of freedom leave the stated sigma itself uncertain by a factor 8 (chi2_4
+    at 0.5-99.5 %; it was 0.07-0.37 mm over the kernels); with 8, 0.085-0.14 mm measured until the wire estimates
+    were learnt again at the first solve (issue 27), then 0.28 mm on OpenCV's unoptimised path (samples within
+    0.3 px of the optimised run's, stated ty 0.225 against 0.093 mm: the solve's per-axis noise from 8 samples);
+    with 10, 0.10 mm at most over four settings (default, unoptimised OpenCV, Prescott, Sandybridge)."""
     import yaml
 
     from usrobot.cli import main
@@ -361,7 +364,7 @@ def test_short_bmode_campaign_in_an_unseen_lab_is_accurate_and_trusted(tmp_path)
     labs = [worlds.lab_config(base, worlds.draw_lab(rng, base)) for _ in range(4)]
     cfg = labs[3]
     assert cfg["image_source"]["render"]["style"] == "bmode" and worlds.start_view(cfg)["sections_in_view"] == 2
-    cfg["campaign"]["generate"]["count"] = 8
+    cfg["campaign"]["generate"]["count"] = 10
     cfg["campaign"].update(holdout_poses=1, hold_frames=5, verification={"enabled": False},
                            validation={"enabled": False})  # fmt: skip
     path = tmp_path / "lab.yaml"
@@ -369,7 +372,7 @@ def test_short_bmode_campaign_in_an_unseen_lab_is_accurate_and_trusted(tmp_path)
     out = tmp_path / "out"
     assert main(["run", str(path), "--out", str(out), "--quiet"]) == 0
     calib = json.loads((out / "calibration.json").read_text())
-    assert calib["trusted"] and calib["n_samples"] == 8
+    assert calib["trusted"] and calib["n_samples"] == 10
     assert_calibration_honest(calib, SpatialCalibration(**cfg["sim"]["truth"]))
     # PRA: the validation pose's distance from the solved point, its own noise (the samples' residual RMS, inflated
     # by sqrt(3n / dof) for a pose the solve did not fit) and the calibration's error there; 4x that: a 3-D distance
