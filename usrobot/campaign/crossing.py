@@ -54,7 +54,7 @@ from usrobot.motion import MoveLaw, guarded_move
 from usrobot.servo.estimator import LineEstimator, points_to_base
 from usrobot.servo.result import ServoResult, average_pose
 from usrobot.spatial import SpatialCalibration
-from usrobot.vision.extract import PointExtractor
+from usrobot.vision.extract import PointExtractor, PointsResult
 from usrobot.vision.params import VisionParams
 
 if TYPE_CHECKING:
@@ -267,7 +267,8 @@ class CrossingChecker:
             bad = ends.failed.result if ends.failed is not None else None
             if bad is not None and bad.single and step.h < self.cfg.max_step_m:
                 step = replace(step, h=min(step.h * STEP_GROWTH, self.cfg.max_step_m))  # the sections not apart yet?
-            elif bad is not None and bad.lost and not retried and (bad.problem != NO_SECTION or ends.back(frames)):
+            elif (bad is not None and bad.lost and not retried
+                  and (bad.problem != NO_SECTION or ends.watch.back(frames))):  # fmt: skip
                 retried = True  # lost still frames, or the sections gone for a moment and back
             else:
                 return ends, verdict
@@ -308,10 +309,9 @@ class CrossingChecker:
             return 0
         for est in estimators:
             est.reset()
-        for plus, minus in self.measured:
-            for T, px in (plus, minus):
-                for est, p in zip(estimators, self._points(T, px, calibration), strict=True):
-                    est.update(p)
+        for ends in self.measured:
+            for T, px in ends:
+                self._feed(estimators, T, px, calibration)
         return len(self.measured)
 
     def _learn(self, ends: list[_End], calibration: SpatialCalibration, estimators: list[LineEstimator]) -> None:
@@ -319,8 +319,14 @@ class CrossingChecker:
         plus, minus = ends
         self.measured.append(((plus.base_T_ee, plus.points_px), (minus.base_T_ee, minus.points_px)))
         for end in ends:
-            for est, p in zip(estimators, self._points(end.base_T_ee, end.points_px, calibration), strict=True):
-                est.update(p)
+            self._feed(estimators, end.base_T_ee, end.points_px, calibration)
+
+    def _feed(
+        self, estimators: list[LineEstimator], T: np.ndarray, px: np.ndarray, calibration: SpatialCalibration
+    ) -> None:
+        """One end's two sections (flange pose ``T``, pixels ``px``) to the wire estimators, through ``calibration``."""
+        for est, p in zip(estimators, self._points(T, px, calibration), strict=True):
+            est.update(p)
 
 
 def _step(
@@ -354,6 +360,14 @@ def _window(shape: tuple[int, ...], m0: np.ndarray, predicted: np.ndarray) -> tu
     r0, c0 = (max(math.floor(m0[k] - half), 0) for k in range(2))
     r1, c1 = (min(math.ceil(m0[k] + half) + 1, shape[k]) for k in range(2))
     return r0, r1, c0, c1
+
+
+def _extract_near(
+    extract: PointExtractor, image: np.ndarray, m0: np.ndarray, predicted: np.ndarray
+) -> tuple[PointsResult, np.ndarray]:
+    """The extractor's answer in the check's window of ``image`` (``_window``) and the window's origin (row, col)."""
+    r0, r1, c0, c1 = _window(image.shape, m0, predicted)
+    return extract(np.ascontiguousarray(image[r0:r1, c0:c1])), np.array([r0, c0], dtype=float)
 
 
 class _PendingEnd:
@@ -428,9 +442,7 @@ class _PendingEnd:
             return
         self.poses.append(frames.pose(frame))
         self.times.append(frame.timestamp_s)
-        image = frame.image
-        r0, r1, c0, c1 = _window(image.shape, self.m0, self.predicted)
-        res = self.extract(np.ascontiguousarray(image[r0:r1, c0:c1]))
+        res, origin = _extract_near(self.extract, frame.image, self.m0, self.predicted)
         if res.n_found == 0:
             self.result = _End(None, None, NO_SECTION, lost=True)
             return
@@ -439,7 +451,7 @@ class _PendingEnd:
                                "plane is not at the wires' crossing (one section only, the other out of the image or "
                                "the plane?)", single=True)  # fmt: skip
             return
-        p = np.asarray(res.points_px, dtype=float) + np.array([r0, c0], dtype=float)
+        p = np.asarray(res.points_px, dtype=float) + origin
         straight = np.linalg.norm(p - self.predicted, axis=1).sum()
         swapped = np.linalg.norm(p[::-1] - self.predicted, axis=1).sum()
         self.pts.append(p if straight <= swapped else p[::-1])
@@ -468,8 +480,7 @@ class _Watch:
 
     def sees_nothing(self, image: np.ndarray) -> bool:
         """Whether ``image`` shows no section at all in the window."""
-        r0, r1, c0, c1 = _window(image.shape, self.m0, self.predicted)
-        return self.extract(np.ascontiguousarray(image[r0:r1, c0:c1])).n_found == 0
+        return _extract_near(self.extract, image, self.m0, self.predicted)[0].n_found == 0
 
     def feed(self, frame: Frame | None) -> None:
         """Look at a frame read (None: lost, the reader's business)."""
@@ -522,10 +533,6 @@ class _Ends:
         while self.failed is None and end.resting(self.clock.now(), self.frames.time_offset_s, self.period_s):
             self.feed(self.frames.grab())
         end.rest_end_s = self.clock.now()
-
-    def back(self, frames: FrameReader) -> bool:
-        """The arm stopped for lost features: whether the sections are back within ``frames.max_lost`` frames."""
-        return self.watch.back(frames)
 
     def wait(self) -> None:
         """At rest: read frames until every end has its result or one showed a problem (what a late scanner owes)."""
