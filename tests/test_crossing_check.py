@@ -210,7 +210,8 @@ def test_a_verdict_spoilt_by_a_transient_is_measured_again_and_passes(late) -> N
     assert spoilt[0] == 2 * MEASURE_FRAMES
     assert check.ok, check.message
     assert check.record["failed_first"].startswith("crossing check: ")
-    within("plane offset error (um)", abs(check.record["plane_offset_mm"] * 1e3), OFFSET_RMS_BOUND * 21.0)
+    bound_um = OFFSET_RMS_BOUND * CHECK_NOISE["bmode"][0]
+    within("plane offset error (um)", abs(check.record["plane_offset_mm"] * 1e3), bound_um)
 
 
 def test_the_issue_false_crossing_fails_the_check() -> None:
@@ -292,7 +293,8 @@ def test_sections_gone_for_a_moment_stop_the_check_at_once_and_it_measures_again
     first_blank = opened[0] + math.ceil(at_s / period - 1e-9) * period  # the first blank frame's stamp: read then
     moving = [(t, v) for t, v, *_ in logs["commands"] if first_blank <= t < first_blank + period]
     assert moving and not np.any(moving[0][1]), moving[:2]  # the first command after it: stop
-    within("plane offset error (um)", abs(check.record["plane_offset_mm"] * 1e3 - 20.0), OFFSET_RMS_BOUND * 21.0)
+    bound_um = OFFSET_RMS_BOUND * CHECK_NOISE["bmode"][0]
+    within("plane offset error (um)", abs(check.record["plane_offset_mm"] * 1e3 - 20.0), bound_um)
 
 
 @pytest.mark.parametrize("latency_s", [0.15, 0.30])
