@@ -247,6 +247,14 @@ def _on_time(data: dict) -> dict:
     return data
 
 
+def _content_of(content: dict[float, float], stamp_s: float) -> float:
+    """The true content time of the frame a run stamped ``stamp_s`` (the source's ``content_log``, by its own
+    stamp: the core's stamp filter moves a stamp by a few ms, frames are a period apart)."""
+    near = min(content, key=lambda s: abs(s - stamp_s))
+    assert abs(near - stamp_s) < 0.01, (stamp_s, near)
+    return content[near]
+
+
 def _spied_check(data: dict, hook=None, offset_unset: bool = False):
     """``_check`` keeping every end the check measures, the source's (stamp, true content time) pairs and the
     arm's commands (``hook`` as ``_check``'s, before the check)."""
@@ -277,24 +285,32 @@ def _spied_check(data: dict, hook=None, offset_unset: bool = False):
     return check, ends, logs
 
 
+#: The plane offset's error (um RMS) of a check on disk frames whose sections vanish for 0.1 s at 0.1 or 0.5 s, on
+#: time and 0.15 s late: 6.9 over 8 render seeds each (mean +3.8, 15.4 at most; uninterrupted: CHECK_NOISE's 4). On
+#: the B-mode look the speckle's 21 um (25-36 um RMS over 12 seeds late and interrupted, 82 at most) would hide what
+#: the interruption does to the measurement, which is what these tests are about.
+INTERRUPTED_NOISE_UM = 6.9
+
+
 @pytest.mark.parametrize("latency_s", [0.0, 0.15])
 @pytest.mark.parametrize("at_s", [0.1, 0.5])
 def test_sections_gone_for_a_moment_stop_the_check_at_once_and_it_measures_again(latency_s, at_s) -> None:
     """Frames without any section for 0.1 s (blank frames) during the check's motion or rest: features lost. The
     arm is commanded to stop with the first such frame read (as the servo stops on lost features), waits for the
-    sections to come back, measures both ends again and passes."""
-    data = _at_crossing(_data(), 20e-6)
+    sections to come back, measures both ends again and passes, as precisely as an interrupted check on disks does."""
+    data = _at_crossing(_data(**{"image_source.render.style": "disk"}), 20e-6)
     data["image_source"]["faults"] = [{"kind": "blank_frames", "at_s": at_s, "duration_s": 0.1}]
     opened: list[float] = []
     check, _, logs = _spied_check(_late(data, latency_s) if latency_s else _on_time(data),
                                   hook=lambda dev: opened.append(dev.source._t0))  # fmt: skip
     assert check.ok, check.message
     period = 1.0 / data["image_source"]["fps_hz"]
-    first_blank = opened[0] + math.ceil(at_s / period - 1e-9) * period  # the first blank frame's stamp: read then
-    moving = [(t, v) for t, v, *_ in logs["commands"] if first_blank <= t < first_blank + period]
+    first_blank = opened[0] + math.ceil(at_s / period - 1e-9) * period  # its tick: it arrives (is read) within
+    jitter = data["image_source"]["scanner_latency_jitter_s"]  # the jitter of it
+    moving = [(t, v) for t, v, *_ in logs["commands"] if first_blank - jitter <= t < first_blank + period]
     assert moving and not np.any(moving[0][1]), moving[:2]  # the first command after it: stop
-    bound_um = OFFSET_RMS_BOUND * CHECK_NOISE["bmode"][0]
-    within("plane offset error (um)", abs(check.record["plane_offset_mm"] * 1e3 - 20.0), bound_um)
+    within("plane offset error (um)", abs(check.record["plane_offset_mm"] * 1e3 - 20.0),
+           OFFSET_RMS_BOUND * INTERRUPTED_NOISE_UM)
 
 
 @pytest.mark.parametrize("latency_s", [0.15, 0.30])
@@ -337,7 +353,7 @@ def test_a_late_scanner_costs_the_check_no_wait_at_its_ends(latency_s) -> None:
     for end in measured:
         for t in end.times:
             assert end.at_rest_s <= t <= end.rest_end_s
-            true_t = content[next(s for s in content if abs(s - (t + latency_s)) < 1e-9)]  # by its stamp
+            true_t = _content_of(content, t + latency_s)
             last = [tw for when, tw, _ in logs["commands"] if when <= true_t][-1]
             moved = [when for when, tw, _ in logs["commands"] if end.at_rest_s <= when <= true_t and np.any(tw)]
             assert not np.any(last) and not moved, (t, true_t)
@@ -352,7 +368,6 @@ def test_a_late_end_whose_still_frames_are_lost_is_measured_again() -> None:
 
     latency_s = 0.3
     data = _late(_at_crossing(_data(**{"image_source.render.style": "disk"}), 40e-6), latency_s)
-    period = 1.0 / data["image_source"]["fps_hz"]
     lost: list[float] = []
 
     def drop_first_rest(dev) -> None:
@@ -362,9 +377,12 @@ def test_a_late_end_whose_still_frames_are_lost_is_measured_again() -> None:
         def dropping(timeout_s: float = 1.0):
             frame = grab(timeout_s=timeout_s)
             content = frame.timestamp_s - latency_s
-            if len(robot.stop_times) > stops and 0 <= content - robot.stop_times[stops] <= 3 * period:
-                lost.append(content)
-                raise FrameTimeout("lost on the way (test)")
+            if len(robot.stop_times) > stops:  # imaged from the first stop until the arm moved again
+                stop = robot.stop_times[stops]
+                moves = [t for t, tw, _ in robot.command_log if t > stop and np.any(tw)]
+                if stop <= content <= (moves[0] if moves else math.inf):
+                    lost.append(content)
+                    raise FrameTimeout("lost on the way (test)")
             return frame
 
         dev.source.grab = dropping
@@ -381,8 +399,22 @@ def test_a_late_end_whose_still_frames_are_lost_is_measured_again() -> None:
 def test_a_fault_while_a_late_end_is_measured_stops_the_arm() -> None:
     """Frames 0.3 s late and the arm faulting while the first end's frames are measured during the motion to the
     other end: the check stops with the fault and the arm is commanded to stop at it."""
+    from usrobot.campaign import crossing
+
     data = _late(_at_crossing(_data(**{"image_source.render.style": "disk"}), 40e-6), 0.3)
-    fault_s = 0.54  # the first end rests from 0.20 s to 0.32 s; its frames arrive from 0.52 s, the arm moving on
+    feed = crossing._PendingEnd.feed
+    first_measured: list[float] = []  # when, in a run without the fault, the first end's first frame was measured
+
+    def first(self, frames, frame) -> None:
+        feed(self, frames, frame)
+        if self.times and not first_measured:
+            first_measured.append(frames.clock.now())
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(crossing._PendingEnd, "feed", first)
+        assert _check(copy.deepcopy(data))[0].ok
+    period = 1.0 / data["image_source"]["fps_hz"]
+    fault_s = first_measured[0] + period / 2  # the first end (its rest about 0.20-0.32 s) measured, the arm moving on
     data["robot"] = {"driver": "faulty", "wraps": data["robot"], "faults": [{"kind": "exception", "at_s": fault_s}]}
     stops: list[float] = []
     measured: list[int] = []
@@ -396,10 +428,6 @@ def test_a_fault_while_a_late_end_is_measured_stops_the_arm() -> None:
 
         dev.robot.stop = counted
 
-    from usrobot.campaign import crossing
-
-    feed = crossing._PendingEnd.feed
-
     def spy(self, frames, frame) -> None:
         feed(self, frames, frame)
         measured.append(len(self.times))
@@ -409,7 +437,6 @@ def test_a_fault_while_a_late_end_is_measured_stops_the_arm() -> None:
         with pytest.raises(RuntimeError, match="injected exception"):
             _check(data, hook=count)
     assert max(measured) >= 1  # the first end was being measured when the fault hit
-    period = 1.0 / data["image_source"]["fps_hz"]
     assert any(fault_s <= t <= fault_s + period for t in stops)  # at the next frame's step, where the call raised
 
 
@@ -553,4 +580,4 @@ def test_with_no_offset_set_the_check_takes_still_frames_max_delay_after_each_st
     imaged = dict(logs["content"])  # stamp -> the time the frame's content was imaged
     for end in ends:
         assert end.times and all(t >= end.at_rest_s for t in end.times)  # stamps a delay after the stop
-        assert all(imaged[t] >= end.at_rest_s - delay for t in end.times)  # imaged after the stop itself
+        assert all(_content_of(imaged, t) >= end.at_rest_s - delay for t in end.times)  # imaged after the stop

@@ -83,7 +83,8 @@ def test_the_interpolated_true_pose_between_steps() -> None:
 
 
 def test_jittered_frames_stay_in_order_and_are_reproducible() -> None:
-    """Jitter larger than half a frame period: content times still increase strictly; the same seed, the same draws."""
+    """Jitter larger than half a frame period: the content on the scanner's regular clock, the stamps (arrivals)
+    jittered but in order and never before the content; the same seed, the same draws."""
     logs = []
     for _ in range(2):
         _ctx, robot, src, _world = _devices(0.05, 0.03)
@@ -92,7 +93,8 @@ def test_jittered_frames_stay_in_order_and_are_reproducible() -> None:
                 src.grab()
         logs.append(np.array(src.content_log))
     stamps, content = logs[0][:, 0], logs[0][:, 1]
-    assert np.all(np.diff(content) > 0)
+    np.testing.assert_allclose(np.diff(content), PERIOD, atol=1e-9)
+    assert np.all(np.diff(stamps) > 0)
     lat = stamps - content
     assert lat.min() >= 0.0 and lat.max() <= 0.08 + 1e-9 and lat.std() > 0.005
     np.testing.assert_array_equal(logs[0], logs[1])

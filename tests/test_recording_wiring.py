@@ -14,6 +14,7 @@ from usrobot.config import load_config, parse_config
 from usrobot.interfaces import DriverError, Frame, ImageSourceError
 from usrobot.recording import read_session
 from usrobot.runtime import open_devices
+from usrobot.stamps import filter_stamps
 from usrobot.servo.run import run_servo_command
 from usrobot.sim.synthetic import SyntheticImageSource
 from usrobot.sim.world import World
@@ -78,16 +79,20 @@ def test_replay_serves_the_recorded_frames_identically(recorded: dict[str, Any])
     data["image_source"]["path"] = str(recorded["folder"] / "session")
     cfg = parse_config(data, str(REPLAY_YAML))
     grabbed = recorded["grabbed"]
+    session = read_session(recorded["folder"] / "session")
+    assert session.stamp_filter_frames == cfg.image_source.stamp_filter_frames == 50
+    raw = np.array([frame.timestamp_s for frame, _ in grabbed])
+    run = filter_stamps(raw, 0.04, session.stamp_filter_frames)  # the stamps the recorded run used
     with open_devices(cfg) as dev:
         assert dev.source.kind == "session"
         t0 = None
         for k, (frame, true_T) in enumerate(grabbed):
             replayed = dev.source.grab(timeout_s=1.0)
             assert replayed.index == k and np.array_equal(replayed.image, frame.image)
-            t0 = replayed.timestamp_s if t0 is None else t0
-            # realtime: at the recorded pace on the run's clock
-            assert replayed.timestamp_s - t0 == pytest.approx(frame.timestamp_s - grabbed[0][0].timestamp_s)
-            assert dev.clock.now() == pytest.approx(replayed.timestamp_s)
+            t0 = replayed.timestamp_s - run[0] if t0 is None else t0
+            # realtime: at the recorded pace on the run's clock, filtered as the recorded run was
+            assert replayed.timestamp_s - t0 == pytest.approx(run[k], abs=1e-9)
+            assert dev.clock.now() == pytest.approx(raw[k] + t0, abs=1e-9)
             np.testing.assert_allclose(dev.source.pose_at(replayed.index), true_T, atol=1e-12)
         with pytest.raises(ImageSourceError, match="end of recording"):
             dev.source.grab(timeout_s=1.0)

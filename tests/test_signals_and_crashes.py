@@ -177,7 +177,8 @@ def test_full_disk_stops_the_robot_and_says_so(tmp_path, monkeypatch, partial) -
     log = list(robot.command_log)
     t_fail = max(t for t, tw, _ in log if np.any(tw))
     t_end = min(t for t, _, _ in log if t > t_fail)
-    assert t_end - t_fail <= 0.04 + 1e-9  # the crossing check's last twist, then its zero one a frame later
+    jitter = fm.base_config()["image_source"]["scanner_latency_jitter_s"]  # a frame's arrival: its tick +- this
+    assert t_end - t_fail <= 0.04 + 2 * jitter + 1e-9  # the crossing check's last twist, its zero one a frame later
     assert all(0 <= t - t_end <= robot.control_period_s for t in robot.stop_times[-2:])
     # the first sample is there, whole; the failed one left nothing behind (half a line is cut off again)
     assert row.samples_kept == 1 and row.samples_intact

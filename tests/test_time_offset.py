@@ -136,15 +136,16 @@ def test_convert_pairs_each_frame_with_the_pose_at_its_content_time(tmp_path: Pa
 
 # -- usrobot sweep ---------------------------------------------------------------------------------------------------
 class _Truth(SourceWrapper):
-    """The image source, noting each frame's stamp and the world's true flange pose then."""
+    """The image source, noting each frame's stamp, and the world's true flange pose when it was delivered."""
 
     def __init__(self, inner: Any, world: Any) -> None:
         super().__init__(inner)
-        self.world, self.stamps, self.poses = world, [], []
+        self.world, self.stamps, self.poses, self.delivered = world, [], [], []
 
     def grab(self, timeout_s: float = 1.0) -> Frame:
         frame = self.inner.grab(timeout_s)
         self.stamps.append(frame.timestamp_s)
+        self.delivered.append(self.inner.context.clock.now())
         self.poses.append(self.world.true_base_T_ee().copy())
         return frame
 
@@ -188,7 +189,7 @@ def test_a_sweep_frame_gets_the_pose_at_its_content_time(tmp_path: Path) -> None
         assert t == pytest.approx(stamps[i] + off, abs=1e-6)  # the content time
         if t < stamps[0]:
             continue
-        at_content = np.array([np.interp(t, stamps, xs[:, j]) for j in range(3)]) * 1e3
+        at_content = np.array([np.interp(t, src.delivered, xs[:, j]) for j in range(3)]) * 1e3
         T, ok = seq.transform(k, "ProbeToReference")
         assert ok
         worst_content = max(worst_content, float(np.linalg.norm(T[:3, 3] - at_content)))

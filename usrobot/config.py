@@ -17,6 +17,7 @@ from usrobot import registry
 from usrobot.interfaces import ConfigError, DriverOptions
 from usrobot.motion import StringMotion, SweepConfig
 from usrobot.spatial import PAPER_ROUGH, PixelRC, SpatialCalibration
+from usrobot.stamps import MIN_FIT_FRAMES
 
 if TYPE_CHECKING:
     from usrobot.vision.params import VisionParams
@@ -426,6 +427,21 @@ class ImageSourceBlock(DriverBlock):
         "device: negative for a late scanner); absent = not set (used as 0, and measured by "
         "campaign.temporal_calibration when enabled)",
     )
+
+    stamp_filter_frames: int = Field(
+        default=50,
+        ge=0,
+        le=1000,
+        description="frames each frame's stamp is fitted over on the source's frame clock (PLUS's "
+        "AveragedItemsForFiltering: the grabber's arrival jitter taken out); 0 = the driver's stamps as they are",
+    )
+
+    @field_validator("stamp_filter_frames")
+    @classmethod
+    def _filter_frames(cls, v: int) -> int:
+        if 0 < v < MIN_FIT_FRAMES:
+            raise ValueError(f"0 (off) or at least {MIN_FIT_FRAMES} frames, not {v}")
+        return v
 
     @property
     def time_offset_set(self) -> bool:

@@ -1,13 +1,14 @@
 """Recording of image streams (with the robot pose of each frame) to disk, for replay and offline work.
 
 A session folder holds ``session.json`` (format, version, nominal frame period, ``time_offset_s``: the image
-source's offset of the run, 0 when none), one lossless PNG per frame and the append-only ``frames.jsonl``: one
-line per frame, ``{"index", "timestamp_s", "file", "base_T_ee"}`` (the source's own stamp, without the offset;
-the robot pose read when the frame was delivered, a 4x4 nested list or null), written after its PNG and
-flushed, so a crash loses at most the frames still queued for the writer thread (none with
-``background=False``), never a line's integrity beyond a torn last line. ``read_session`` reads it back (the
-``files`` image source replays it). The time of a frame's content is its stamp + ``time_offset_s``
-(``usrobot convert`` pairs it with the recorded poses there).
+source's offset of the run, 0 when none; ``stamp_filter_frames``: the run's stamp filter, ``usrobot.stamps``),
+one lossless PNG per frame and the append-only ``frames.jsonl``: one line per frame, ``{"index", "timestamp_s",
+"file", "base_T_ee"}`` (the source's own stamp, without the offset and the filter; the robot pose read when the
+frame was delivered, a 4x4 nested list or null), written after its PNG and flushed, so a crash loses at most the
+frames still queued for the writer thread (none with ``background=False``), never a line's integrity beyond a
+torn last line. ``read_session`` reads it back (the ``files`` image source replays it). The time of a frame's
+content is its stamp, filtered as the run filtered it, + ``time_offset_s`` (``usrobot convert`` pairs it with the
+recorded poses there).
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ class Recorder:
         background: bool = True,
         queue_frames: int = 64,
         time_offset_s: float = 0.0,
+        stamp_filter_frames: int = 0,
     ) -> None:
         self.directory = Path(directory)
         if (self.directory / FRAMES_FILE).exists():
@@ -73,7 +75,7 @@ class Recorder:
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
             self._meta = {"format": FORMAT, "version": VERSION, "frame_period_s": frame_period_s,
-                          "time_offset_s": float(time_offset_s)}
+                          "time_offset_s": float(time_offset_s), "stamp_filter_frames": int(stamp_filter_frames)}
             (self.directory / META_FILE).write_text(json.dumps(self._meta) + "\n", encoding="utf-8")
             self._journal = (self.directory / FRAMES_FILE).open("a", encoding="utf-8")
         except OSError as exc:
@@ -240,6 +242,9 @@ class Session:
     frame_period_s: float | None
     torn_tail: bool
     time_offset_s: float = 0.0  #: the run's image-source offset: content time = stamp + this (0 in older sessions)
+    #: the run's ``image_source.stamp_filter_frames`` (0 in older sessions): the stamps the run used are the
+    #: recorded ones filtered so (``usrobot.stamps.filter_stamps``)
+    stamp_filter_frames: int = 0
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -289,7 +294,7 @@ def read_session(directory: str | Path) -> Session:
         text = journal.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise DriverError(f"recording: cannot read {journal}: {exc}") from exc
-    period, offset = None, 0.0
+    period, offset, filter_frames = None, 0.0, 0
     meta_path = directory / META_FILE
     if meta_path.is_file():
         try:
@@ -302,6 +307,11 @@ def read_session(directory: str | Path) -> Session:
             offset = meta.get("time_offset_s", 0.0)
             if isinstance(offset, bool) or not (isinstance(offset, (int, float)) and math.isfinite(offset)):
                 raise ValueError(f"time_offset_s {offset!r}")
+            filter_frames = meta.get("stamp_filter_frames", 0)
+            if isinstance(filter_frames, bool) or not isinstance(filter_frames, int) or filter_frames < 0:
+                raise ValueError(f"stamp_filter_frames {filter_frames!r}")
+            if filter_frames and period is None:
+                raise ValueError("stamp_filter_frames without frame_period_s")
         except (OSError, ValueError, AttributeError) as exc:
             raise DriverError(f"recording: {meta_path}: not a usrobot recording header ({exc})") from None
     lines = text.split("\n")
@@ -312,4 +322,4 @@ def read_session(directory: str | Path) -> Session:
         if b.timestamp_s < a.timestamp_s:
             raise DriverError(f"recording: {journal}: timestamps go backwards at frame index {b.index}")
     return Session(directory=directory, frames=frames, frame_period_s=period, torn_tail=torn,
-                   time_offset_s=float(offset))
+                   time_offset_s=float(offset), stamp_filter_frames=filter_frames)

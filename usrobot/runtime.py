@@ -1,10 +1,12 @@
 """Building a run from a validated config: its context (clock, world), its drivers, opened safely.
 
-The robot is opened behind the safety guard.
+The robot is opened behind the safety guard; the image source's stamps are filtered on its frame clock
+(``usrobot.stamps``, ``image_source.stamp_filter_frames``).
 
 With ``recording_dir`` set, the image source is wrapped in a ``RecordingSource``: every grabbed frame is
-stored with its own stamp and the robot pose at grab time, the session with the image source's
-``time_offset_s`` (``usrobot.recording``), for replay by the ``files`` source and ``usrobot convert``."""
+stored with its own stamp (the driver's, before the stamp filter) and the robot pose at grab time, the session with
+the image source's ``time_offset_s`` and ``stamp_filter_frames`` (``usrobot.recording``), for replay by the
+``files`` source (filtered again as the run was) and ``usrobot convert``."""
 
 from __future__ import annotations
 
@@ -33,6 +35,7 @@ from usrobot.interfaces import (
 )
 from usrobot.recording import Recorder, RecordingSource
 from usrobot.safety import SafetyGuard
+from usrobot.stamps import StampFilter
 
 log = logging.getLogger(__name__)
 
@@ -168,13 +171,16 @@ def open_devices(
         source = specs["image_source"].cls(specs["image_source"].options, ctx)
         session = recording_path(cfg, ctx)
         listeners: list[Callable[[float], None]] = []
+        filter_frames = cfg.image_source.stamp_filter_frames
         if session is not None:  # before anything is opened: an existing recording is refused here
             recorder = Recorder(session, frame_period_s=source.frame_period_s,
-                                time_offset_s=cfg.image_source.time_offset_s)
+                                time_offset_s=cfg.image_source.time_offset_s, stamp_filter_frames=filter_frames)
             # closed with its source; here too when the source never opened
             stack.callback(_logged(f"closing the recording {recorder.directory}", recorder.close))
             source = RecordingSource(source, recorder, lambda r=robot: _pose_or_none(r))
             listeners.append(recorder.set_time_offset)
+        if filter_frames:  # after the recording: it keeps the driver's stamps, a replay is filtered as the run was
+            source = StampFilter(source, filter_frames)
         switch = None
         if "enable_switch" in specs:
             switch = specs["enable_switch"].cls(specs["enable_switch"].options, ctx)

@@ -1,7 +1,7 @@
 """Convert a recorded session (``session.json``, ``frames.jsonl``, PNGs) to a PLUS sequence file.
 
-Each frame keeps its source frame number; its timestamp is the time of its content (the recorded stamp + the
-session's ``time_offset_s``, PLUS's convention) and the flange pose at that time becomes
+Each frame keeps its source frame number; its timestamp is the time of its content (the recorded stamp, filtered
+as the run did, + the session's ``time_offset_s``, PLUS's convention) and the flange pose at that time becomes
 ``ProbeToReferenceTransform`` (Probe = the flange, Reference = the robot base, mm): the pose recorded with the
 frame when the offset is 0, else the recorded poses (each at its frame's stamp) interpolated at the content time;
 INVALID where the session has no pose there. With a calibration, ``ImageToReferenceTransform``
@@ -34,17 +34,20 @@ def flange_pose_mm(base_T_ee: np.ndarray) -> np.ndarray:
 def content_poses(session: Session) -> list[tuple[float, np.ndarray | None]]:
     """Each recorded frame's content time and the flange pose then (None where a pose around it is missing).
 
-    The recorded poses were read as the frames were delivered: each stands at its frame's stamp. With no offset
-    a frame keeps its own pose, bit for bit."""
+    The content time is the stamp as the run's filter gave it (``usrobot.stamps.filter_stamps``) + the offset.
+    The recorded poses were read as the frames were delivered: each stands at its frame's own stamp. A frame whose
+    content time is its stamp (no offset, no filtering) keeps its own pose, bit for bit."""
     from usrobot.frames import interpolate_pose
+    from usrobot.stamps import filter_stamps
 
     off = session.time_offset_s
     stamps = np.array([rec.timestamp_s for rec in session.frames], dtype=float)
+    content = filter_stamps(stamps, session.frame_period_s or 0.0, session.stamp_filter_frames) + off
     out: list[tuple[float, np.ndarray | None]] = []
-    for rec in session.frames:
-        t = rec.timestamp_s + off
-        if off == 0.0:
-            out.append((rec.timestamp_s, rec.base_T_ee))
+    for rec, t in zip(session.frames, content, strict=True):
+        t = float(t)
+        if t == rec.timestamp_s:
+            out.append((t, rec.base_T_ee))
             continue
         k = int(np.searchsorted(stamps, t, side="right"))  # stamps[k-1] <= t < stamps[k]
         if k == 0 or k == len(stamps):

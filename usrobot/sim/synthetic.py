@@ -25,7 +25,8 @@ class SyntheticOptions(DriverOptions):
     )
     scanner_latency_jitter_s: float = Field(
         default=0.0, ge=0, le=0.1,
-        description="the latency varies per frame, uniformly within +- this (seeded; frames stay in order)",
+        description="each frame arrives (and is stamped) within +- this of its regular time, the scanner imaging "
+        "on its own regular clock (seeded; never before it was imaged; frames stay in order)",
     )
     render: RenderParams = Field(default_factory=RenderParams)
     faults: list[FaultSpec] = Field(default_factory=list)
@@ -58,11 +59,12 @@ class SyntheticImageSource(ImageSource):
         self._rng = np.random.default_rng(options.render.seed + 1)
         self._late = options.scanner_latency_s > 0 or options.scanner_latency_jitter_s > 0
         self._jitter_rng = np.random.default_rng([options.render.seed, 0x1A7E])
-        self._content_t = -math.inf  # content time of the last frame served (they increase strictly)
+        self._stamp_t = -math.inf  # stamp of the last frame served (they increase strictly)
         #: (frame stamp, content time) of the latest frames served, for tests and benchmarks
         self.content_log: deque[tuple[float, float]] = deque(maxlen=4096)
         if self._late:
-            world.keep_trajectory(options.scanner_latency_s + options.scanner_latency_jitter_s + 0.25)
+            held = max((f.magnitude or 0.0 for f in options.faults if f.kind == "late_frames"), default=0.0)
+            world.keep_trajectory(options.scanner_latency_s + options.scanner_latency_jitter_s + held + 0.25)
 
     @property
     def frame_period_s(self) -> float:
@@ -98,17 +100,18 @@ class SyntheticImageSource(ImageSource):
             self._index += 1
             t = self._t0 + self._index * self._period
             faults = active_faults(self.options.faults, t - self._t0)
-        delay = 0.0
+        delay = self._arrival_s(t)
         for f in self.options.faults:
             if f.kind == "late_frames" and f.active(t - self._t0):
-                delay = f.magnitude or 2 * self._period
+                delay += f.magnitude or 2 * self._period
         if t + delay > deadline:
-            self._timeout(deadline, timeout_s, "late frame" if delay else "no frame")
+            self._timeout(deadline, timeout_s, "late frame" if delay > 0 else "no frame")
         self.clock.sleep_until(max(self.clock.now(), t + delay))
+        self._stamp_t = t + delay
         if "blank_frames" in faults:
             image = self._renderer.render(np.empty((0, 2)))
         else:
-            centers = self.world.line_pixels(self._content_pose(t + delay) if self._late else None)
+            centers = self.world.line_pixels(self._content_pose(t, t + delay) if self._late else None)
             if "third_blob" in faults:
                 centers = np.vstack([centers, np.nanmean(centers[:2], axis=0) + np.array([40.0, 60.0])])
             image = self._renderer.render(centers)
@@ -118,17 +121,23 @@ class SyntheticImageSource(ImageSource):
             image[mask] = 255
         return Frame(image=image, timestamp_s=t + delay, index=self._index)
 
-    def _content_pose(self, stamp_s: float) -> np.ndarray:
-        """True probe pose the frame stamped ``stamp_s`` shows: the world at ``stamp_s - L``, L drawn per frame.
+    def _arrival_s(self, tick_s: float) -> float:
+        """When the frame of the scanner's tick ``tick_s`` reaches the grabber, after ``tick_s``: its jitter.
 
-        L = latency + U(-jitter, +jitter), at least 0; the content time is kept strictly after the previous
-        frame's (a scanner sends its images in order)."""
+        U(-jitter, +jitter), never before the frame was imaged (``tick_s - latency``) and after the previous
+        frame's stamp (a scanner sends its images in order)."""
         o = self.options
-        lat = o.scanner_latency_s
-        if o.scanner_latency_jitter_s > 0:
-            lat += float(self._jitter_rng.uniform(-o.scanner_latency_jitter_s, o.scanner_latency_jitter_s))
-        content = max(stamp_s - max(lat, 0.0), self._content_t + 1e-6)
-        self._content_t = content
+        if o.scanner_latency_jitter_s == 0:
+            return 0.0
+        j = float(self._jitter_rng.uniform(-o.scanner_latency_jitter_s, o.scanner_latency_jitter_s))
+        return max(tick_s + max(j, -o.scanner_latency_s), self._stamp_t + 1e-6) - tick_s
+
+    def _content_pose(self, tick_s: float, stamp_s: float) -> np.ndarray:
+        """True probe pose the frame of tick ``tick_s``, stamped ``stamp_s``, shows: the world at ``tick_s - L``.
+
+        The scanner images on its own regular clock, ``latency_s`` before the ticks; the arrival and any hold-up
+        (a late frame) move the stamp only."""
+        content = tick_s - self.options.scanner_latency_s
         self.content_log.append((stamp_s, content))
         return self.world.true_base_T_ee_at(content) @ self.world.ee_T_probe
 
