@@ -8,8 +8,8 @@ timing can bend the string), in four runs, each ``usrobot`` command in a subproc
 - late, with the measured offset: the world 0.2 s late (the late world recipe, ``benchmarks.worlds.late_config``:
   jitter 5 ms), ``usrobot latency`` run on it first, its ``latency.json`` ``time_offset_s`` set as
   ``image_source.time_offset_s``;
-- late without jitter, the same offset: what is left once the offset is right (the jitter is per frame: no
-  offset takes it out);
+- late without jitter, the same offset: what is left once the offset is right (the arrival jitter is per frame:
+  the core's stamp filter takes most of it out, no offset the rest);
 - late, without an offset: the world 0.2 s late, no ``time_offset_s``: every frame paired with the pose 0.2 s
   after what it shows.
 
@@ -46,6 +46,7 @@ from benchmarks.worlds import BASE_CONFIG, LATE_JITTER_S, late_config, run_cli
 from usrobot.config import parse_config
 from usrobot.formats.sequence import open_sequence
 from usrobot.spatial import SpatialCalibration
+from usrobot.stamps import residual_sd_factor
 from usrobot.validation import _window, fit_line, volume_straightness
 from usrobot.vision.extract import extract_points
 
@@ -203,12 +204,14 @@ def verdict(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def jitter_rms_mm(speed_m_s: float, jitter_s: float, sweep_to_string_deg: float) -> float:
-    """How far (RMS, mm) the jitter alone moves the string's points across the string.
+def jitter_rms_mm(speed_m_s: float, jitter_s: float, sweep_to_string_deg: float, filter_frames: int) -> float:
+    """How far (RMS, mm) the arrival jitter left by the stamp filter moves the string's points across the string.
 
-    Each frame's plane is moved v U(-J, J) along the sweep, RMS v J / sqrt(3); the part across the string is that
-    times the sine of the sweep's angle to the string (along the string nothing bends)."""
-    return speed_m_s * 1e3 * jitter_s / math.sqrt(3.0) * math.sin(math.radians(sweep_to_string_deg))
+    Each frame arrives U(-J, J) off its tick, RMS J / sqrt(3); the filter leaves ``residual_sd_factor`` of it, and
+    the frame's plane is moved v times that along the sweep; the part across the string is that times the sine of
+    the sweep's angle to the string (along the string nothing bends)."""
+    left = jitter_s / math.sqrt(3.0) * residual_sd_factor(filter_frames)
+    return speed_m_s * 1e3 * left * math.sin(math.radians(sweep_to_string_deg))
 
 
 def run(out: Path = DEFAULT_OUT, style: str = STYLE) -> dict[str, Any]:
@@ -274,9 +277,12 @@ def report(res: dict[str, Any]) -> str:
     ]
     zero = res["runs"]["on_time"]
     if zero.get("sweep_to_string_deg") is not None and zero.get("points_rms_mm") is not None:
-        j = jitter_rms_mm(res["speed_m_s"], res["jitter_s"], zero["sweep_to_string_deg"])
+        base = parse_config(yaml.safe_load(BASE_CONFIG.read_text()), str(BASE_CONFIG))
+        frames = base.image_source.stamp_filter_frames
+        j = jitter_rms_mm(res["speed_m_s"], res["jitter_s"], zero["sweep_to_string_deg"], frames)
         lines.append(
-            f"the jitter alone (per frame, no offset can take it out): v J / sqrt(3) x sin "
+            f"the arrival jitter the stamp filter leaves ({frames} frames: {residual_sd_factor(frames):.2f} of it): "
+            f"v J / sqrt(3) x {residual_sd_factor(frames):.2f} x sin "
             f"{zero['sweep_to_string_deg']:.1f} deg (sweep to string) = {j:.4f} mm RMS across the string, on time "
             f"{zero['points_rms_mm']:.4f} mm with it in quadrature: {math.hypot(zero['points_rms_mm'], j):.4f} mm; "
             f"late without jitter, the same offset: points {_pct(v['no_jitter_points_relative'])}, volume "

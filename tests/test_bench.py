@@ -258,5 +258,6 @@ def test_latency_sweep_configs_and_verdict(tmp_path: Path) -> None:
     assert on_time["image_source"]["render"]["style"] == "disk" and bls.sweep_config(style="bmode") != on_time
     assert bls.sweep_config(0.2, -0.2, jitter_s=0.0)["image_source"]["scanner_latency_jitter_s"] == 0.0
     # the jitter across the string: v J / sqrt(3) of uniform jitter, none when the sweep runs along the string
-    assert bls.jitter_rms_mm(0.01, 0.005, 90.0) == pytest.approx(0.05 / 3**0.5)
-    assert bls.jitter_rms_mm(0.01, 0.005, 0.0) == 0.0
+    assert bls.jitter_rms_mm(0.01, 0.005, 90.0, 0) == pytest.approx(0.05 / 3**0.5)  # no filter: all of it
+    assert bls.jitter_rms_mm(0.01, 0.005, 90.0, 50) == pytest.approx(0.05 / 3**0.5 * 0.2787, rel=1e-3)
+    assert bls.jitter_rms_mm(0.01, 0.005, 0.0, 50) == 0.0

@@ -14,10 +14,10 @@ from usrobot.config import load_config, parse_config
 from usrobot.interfaces import DriverError, Frame, ImageSourceError
 from usrobot.recording import read_session
 from usrobot.runtime import open_devices
-from usrobot.stamps import filter_stamps
 from usrobot.servo.run import run_servo_command
 from usrobot.sim.synthetic import SyntheticImageSource
 from usrobot.sim.world import World
+from usrobot.stamps import filter_stamps
 
 pytestmark = pytest.mark.slow  # end to end: left out of the quick loop (pytest -m 'not slow')
 

@@ -12,7 +12,7 @@ from usrobot.cli import main
 from usrobot.config import load_config, read_yaml
 from usrobot.interfaces import ConfigError, Frame
 from usrobot.runtime import open_devices
-from usrobot.stamps import MIN_FIT_FRAMES, StampFilter
+from usrobot.stamps import MIN_FIT_FRAMES, StampFilter, residual_sd_factor
 
 PERIOD = 0.04
 JITTER = 0.005
@@ -42,11 +42,6 @@ def _filtered(stamps: np.ndarray, frames: int = 50) -> tuple[np.ndarray, StampFi
     return np.array([f.grab().timestamp_s for _ in stamps]), f
 
 
-def _end_of_window_factor(n: int) -> float:
-    """sd of a least-squares line read at its newest point, in units of the stamps' sd (n points, unit steps)."""
-    return math.sqrt(1.0 / n + ((n - 1) / 2) ** 2 / (n * (n * n - 1) / 12))
-
-
 @pytest.mark.parametrize("frames", [20, 50])
 def test_jittered_stamps_come_back_to_the_frame_clock(frames: int) -> None:
     """U(-5, 5) ms arrival jitter on a 25 Hz clock: the filtered stamps' error is the line's at its newest point,
@@ -55,7 +50,7 @@ def test_jittered_stamps_come_back_to_the_frame_clock(frames: int) -> None:
     ticks = 12.3 + PERIOD * np.arange(3000)
     out, f = _filtered(ticks + rng.uniform(-JITTER, JITTER, ticks.size), frames)
     err = (out - ticks)[frames:]
-    expected = JITTER / math.sqrt(3) * _end_of_window_factor(frames)
+    expected = JITTER / math.sqrt(3) * residual_sd_factor(frames)
     assert abs(err.mean()) < 0.2 * expected
     assert 0.85 * expected < err.std() < 1.15 * expected
     # three tail draws in a row on one side can restart a 20-frame fit (7 in 60000 frames over 20 seeds; none at 50)
@@ -138,7 +133,7 @@ def test_the_late_world_frames_get_their_content_time() -> None:
             stamp, content = src.content_log[-1]
             raw.append(stamp - 0.15 - content)
             filtered.append(frame.timestamp_s - 0.15 - content)
-    expected = JITTER / math.sqrt(3) * _end_of_window_factor(50)
+    expected = JITTER / math.sqrt(3) * residual_sd_factor(50)
     raw_err, err = np.array(raw[50:]), np.array(filtered[50:])
     assert raw_err.std() > 0.9 * JITTER / math.sqrt(3)
     assert np.sqrt(np.mean(err ** 2)) < 1.2 * expected

@@ -20,6 +20,7 @@ A move of the clock by less than those sds is not told from jitter: the fit take
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import replace
@@ -143,6 +144,15 @@ class StampFilter(SourceWrapper):
     def grab(self, timeout_s: float = 1.0) -> Frame:
         frame = super().grab(timeout_s)
         return replace(frame, timestamp_s=self.line.filter(frame.timestamp_s))
+
+
+def residual_sd_factor(frames: int) -> float:
+    """The sd of a filtered stamp about the frame clock, in units of the arrival jitter's sd.
+
+    That of a least-squares line over ``frames`` unit steps read at its newest point: sqrt(1/n + 3 (n-1) /
+    (n (n+1))); 0.43 at 20 frames, 0.28 at 50; 1 without the filter (0)."""
+    n = frames
+    return 1.0 if not n else math.sqrt(1.0 / n + ((n - 1) / 2) ** 2 / (n * (n * n - 1) / 12))
 
 
 def filter_stamps(stamps: Sequence[float], period_s: float, frames: int) -> np.ndarray:
