@@ -292,6 +292,19 @@ class FilesImageSource(ImageSource):
         return self._dropped
 
     @property
+    def stamp_filter_frames(self) -> int | None:
+        """The stamp filter's window for what is replayed (``ImageSource.stamp_filter_frames``).
+
+        A session's stamps are its driver's: filtered with its run's window; a sequence's were filtered by the run
+        that wrote it (usrobot or PLUS), and ``realtime: false`` stamps are the clock's at each grab: neither is
+        filtered again; a folder's or a video's follow the config."""
+        if not self.options.realtime or self._kind_name == "sequence":
+            return 0
+        if isinstance(self._reader, _Recorded):
+            return self._reader.session.stamp_filter_frames
+        return None
+
+    @property
     def session(self) -> Session:
         """The recorded session being replayed (for offline work); ``DriverError`` for other kinds."""
         if not isinstance(self._reader, _Recorded):

@@ -251,7 +251,7 @@ def _content_of(content: dict[float, float], stamp_s: float) -> float:
     """The true content time of the frame a run stamped ``stamp_s`` (the source's ``content_log``, by its own
     stamp: the core's stamp filter moves a stamp by a few ms, frames are a period apart)."""
     near = min(content, key=lambda s: abs(s - stamp_s))
-    assert abs(near - stamp_s) < 0.01, (stamp_s, near)
+    assert abs(near - stamp_s) < np.diff(sorted(content)).min() / 2, (stamp_s, near)  # not the neighbour's
     return content[near]
 
 
@@ -290,6 +290,10 @@ def _spied_check(data: dict, hook=None, offset_unset: bool = False):
 #: the B-mode look the speckle's 21 um (25-36 um RMS over 12 seeds late and interrupted, 82 at most) would hide what
 #: the interruption does to the measurement, which is what these tests are about.
 INTERRUPTED_NOISE_UM = 6.9
+#: The same on the B-mode look (the default world's): 28.0 um RMS over 36 draws (12 render seeds x 0 / 0.15 /
+#: 0.30 s late, the sections gone at 0.1 s; mean +5.1, 82 at most: the default seed 0.15 s late), against 21 for an
+#: uninterrupted check (CHECK_NOISE): the speckle decides, the interruption adds little.
+INTERRUPTED_BMODE_NOISE_UM = 28.0
 
 
 @pytest.mark.parametrize("latency_s", [0.0, 0.15])
@@ -311,6 +315,17 @@ def test_sections_gone_for_a_moment_stop_the_check_at_once_and_it_measures_again
     assert moving and not np.any(moving[0][1]), moving[:2]  # the first command after it: stop
     within("plane offset error (um)", abs(check.record["plane_offset_mm"] * 1e3 - 20.0),
            OFFSET_RMS_BOUND * INTERRUPTED_NOISE_UM)
+
+
+def test_on_the_default_look_a_late_check_whose_sections_vanish_measures_again() -> None:
+    """The default world's B-mode frames, 0.15 s late, the sections gone for 0.1 s at 0.1 s: stopped, measured
+    again, passed, as precisely as an interrupted check on B-mode frames is."""
+    data = _at_crossing(_data(), 20e-6)
+    data["image_source"]["faults"] = [{"kind": "blank_frames", "at_s": 0.1, "duration_s": 0.1}]
+    check, *_ = _spied_check(_late(data, 0.15))
+    assert check.ok, check.message
+    within("plane offset error, B-mode (um)", abs(check.record["plane_offset_mm"] * 1e3 - 20.0),
+           OFFSET_RMS_BOUND * INTERRUPTED_BMODE_NOISE_UM)
 
 
 @pytest.mark.parametrize("latency_s", [0.15, 0.30])

@@ -82,7 +82,7 @@ def test_replay_serves_the_recorded_frames_identically(recorded: dict[str, Any])
     session = read_session(recorded["folder"] / "session")
     assert session.stamp_filter_frames == cfg.image_source.stamp_filter_frames == 50
     raw = np.array([frame.timestamp_s for frame, _ in grabbed])
-    run = filter_stamps(raw, 0.04, session.stamp_filter_frames)  # the stamps the recorded run used
+    run = filter_stamps(raw, session.frame_period_s, session.stamp_filter_frames)  # the stamps the run used
     with open_devices(cfg) as dev:
         assert dev.source.kind == "session"
         t0 = None

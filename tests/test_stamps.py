@@ -23,6 +23,7 @@ class _Stamped:
 
     frame_period_s = PERIOD
     dropped_frames = 0
+    stamp_filter_frames = None  # the config's window, as a driver's own stamps
     is_open = True
 
     def __init__(self, stamps: np.ndarray) -> None:
@@ -39,13 +40,16 @@ class _Stamped:
 
 def _filtered(stamps: np.ndarray, frames: int = 50) -> tuple[np.ndarray, StampFilter]:
     f = StampFilter(_Stamped(stamps), frames)  # type: ignore[arg-type]
+    f.open()
     return np.array([f.grab().timestamp_s for _ in stamps]), f
 
 
 @pytest.mark.parametrize("frames", [20, 50])
 def test_jittered_stamps_come_back_to_the_frame_clock(frames: int) -> None:
     """U(-5, 5) ms arrival jitter on a 25 Hz clock: the filtered stamps' error is the line's at its newest point,
-    sqrt(1/n + 3 (n-1) / (n (n+1))) of the jitter's sd (0.43 at 20, 0.28 at 50), within 15 % over 3000 frames."""
+    sqrt(1/n + 3 (n-1) / (n (n+1))) of the jitter's sd (0.43 at 20, 0.28 at 50), within 15 % over 3000 frames
+    (0.93-1.05 of it over six seeds at 50, 0.99-1.10 at 20; the errors of neighbouring frames share most of their
+    window, so 3000 frames hold some 60 independent draws of it)."""
     rng = np.random.default_rng(7)
     ticks = 12.3 + PERIOD * np.arange(3000)
     out, f = _filtered(ticks + rng.uniform(-JITTER, JITTER, ticks.size), frames)
@@ -95,6 +99,24 @@ def test_a_frame_held_up_on_its_way_keeps_its_stamp_out_of_the_fit() -> None:
     assert np.abs(out[keep] - clean[keep]).max() < 0.1 * JITTER  # one stamp fewer in the fit, no more
 
 
+def test_a_held_frame_and_the_one_bunched_behind_it_keep_the_fit_and_the_order() -> None:
+    """Every 200 frames one arrives 35 ms late and the next 2 ms after it (the grabber's queue releasing both; the
+    sim's ``late_frames`` fault): the second is too soon after the first to be the next frame on the clock. Neither
+    restarts the fit, the stamps stay in order, and the frames between are as without the hold-ups."""
+    rng = np.random.default_rng(12)
+    ticks = PERIOD * np.arange(2000)
+    raw = ticks + rng.uniform(-JITTER, JITTER, ticks.size)
+    for k in range(100, 2000, 200):
+        raw[k] = ticks[k] + 0.035
+        raw[k + 1] = raw[k] + 0.002
+    out, f = _filtered(raw)
+    assert f.restarts == 0 and np.all(np.diff(out) > 0)
+    held = np.zeros(ticks.size, bool)
+    for k in range(100, 2000, 200):
+        held[k:k + 2] = True
+    assert np.abs(out - ticks)[50:][~held[50:]].max() < 0.6 * JITTER
+
+
 def test_regular_stamps_pass_bit_for_bit() -> None:
     """A clock without jitter: the driver's stamps, every bit (an on-time world's runs are unchanged by the filter)."""
     ticks = 3.0 + np.arange(500) * PERIOD
@@ -103,15 +125,16 @@ def test_regular_stamps_pass_bit_for_bit() -> None:
 
 
 def test_the_config_key(tmp_path) -> None:
-    """``image_source.stamp_filter_frames``: 50 by default, 0 leaves the driver's stamps; 1-4 refused by key."""
+    """``image_source.stamp_filter_frames``: 50 by default, the window in use; 0 leaves the driver's stamps; 1-4
+    refused by key."""
     data = read_yaml(REPO / "configs" / "sim.yaml")
     assert load_config(REPO / "configs" / "sim.yaml").image_source.stamp_filter_frames == 50
-    for n, wrapped in ((0, False), (20, True)):
+    for n in (0, 20):
         data["image_source"]["stamp_filter_frames"] = n
         p = tmp_path / f"f{n}.yaml"
         p.write_text(__import__("yaml").safe_dump(data))
         with open_devices(load_config(p)) as dev:
-            assert isinstance(dev.source, StampFilter) == wrapped
+            assert dev.source.window == n
     data["image_source"]["stamp_filter_frames"] = 3
     bad = tmp_path / "bad.yaml"
     bad.write_text(__import__("yaml").safe_dump(data))
@@ -166,3 +189,29 @@ def test_convert_gives_a_recorded_frame_the_stamp_the_run_used(tmp_path) -> None
         T, ok = seq.transform(k, "ProbeToReference")
         assert ok and T[0, 3] == pytest.approx(v * run[k] * 1e3, abs=1e-6)  # mm
     assert np.std(run[50:] - off - ticks[50:]) < 0.5 * np.std(raw - ticks)  # the run's stamps, nearer the clock
+
+
+def test_a_replay_is_filtered_as_its_run_was_and_written_stamps_not_again(tmp_path) -> None:
+    """The ``files`` source tells the filter what its stamps are: a session's, its run's window (20 here, whatever
+    the replay config's); a PLUS sequence's, already filtered (0); ``realtime: false``, the clock's (0)."""
+    import yaml
+
+    from usrobot.formats.convert import convert_session
+    from usrobot.recording import Recorder
+
+    rng = np.random.default_rng(13)
+    d = tmp_path / "rec"
+    with Recorder(d, frame_period_s=PERIOD, background=False, stamp_filter_frames=20) as rec:
+        for k in range(40):
+            rec.write(Frame(rng.integers(0, 255, (24, 32), dtype=np.uint8), 1.0 + PERIOD * k, k), np.eye(4))
+    convert_session(d, tmp_path / "rec.igs.mha", compress=False)
+    data = yaml.safe_load((REPO / "configs" / "replay.yaml").read_text())
+    data["probe"].update(image_size_px={"rows": 24, "cols": 32}, image_center_px={"row": 12, "col": 16})
+    data["servo"]["target_px"] = {"row": 6, "col": 16}
+    for path, realtime, window in ((d, True, 20), (d, False, 0), (tmp_path / "rec.igs.mha", True, 0)):
+        data["image_source"].update(path=str(path), kind="auto", realtime=realtime)
+        p = tmp_path / "replay.yaml"
+        p.write_text(yaml.safe_dump(data))
+        with open_devices(load_config(p)) as dev:
+            dev.source.grab()
+            assert dev.source.window == window, (path, realtime)

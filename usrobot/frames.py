@@ -102,8 +102,9 @@ class FrameReader:
     ``grab`` counts lost frames in a row (``lost``); at each the arm is stopped (nothing moves on a stale
     image), and more than ``max_lost`` of them raise ``ImageSourceError``. ``reset_on_frame``: a frame ends a
     run of lost ones; without it the owner decides (the servo task also counts frames without both sections,
-    and resets ``lost`` when they are found). ``track_poses`` (always with a time offset): the pose is read
-    after every frame, so that ``pose`` interpolates the readings at the frame's content time.
+    and resets ``lost`` when they are found). ``track_poses`` (always with a time offset or filtered stamps,
+    ``usrobot.stamps``): the pose is read after every frame, so that ``pose`` interpolates the readings at the
+    frame's content time.
     """
 
     def __init__(self, dev: Devices, max_lost: int = 0, reset_on_frame: bool = True, track_poses: bool = False) -> None:
@@ -113,7 +114,9 @@ class FrameReader:
         self.lost = 0
         self.time_offset_s = float(getattr(dev, "time_offset_s", 0.0))
         keep = history_length(self.time_offset_s, dev.source.frame_period_s)
-        self.poses = PoseHistory(keep) if track_poses or self.time_offset_s != 0.0 else None
+        # a frame's time is not its delivery's with an offset or filtered stamps: the pose then is interpolated
+        filtered = getattr(dev.source, "window", 0) > 0
+        self.poses = PoseHistory(keep) if track_poses or filtered or self.time_offset_s != 0.0 else None
         self.last: Frame | None = None
 
     def read(self) -> Frame:

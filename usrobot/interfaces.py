@@ -150,7 +150,8 @@ class WallClock(Clock):
 class Frame:
     """One grabbed image: 2-D uint8 array, its time on the run's clock, running index.
 
-    A driver gives the capture stamp (``time_offset_s`` 0). The core's frame reader adds the image source's
+    A driver gives the capture stamp (``time_offset_s`` 0), which the core filters on the source's frame clock
+    (``usrobot.stamps``). The core's frame reader adds the image source's
     ``time_offset_s`` once, so that ``timestamp_s`` is the time of the image content (PLUS's convention: stamp +
     offset, negative for a late scanner), the time a frame is paired with a pose at."""
 
@@ -161,7 +162,9 @@ class Frame:
 
     @property
     def stamp_s(self) -> float:
-        """The source's own stamp (``timestamp_s`` without the offset): what says how fresh a frame is."""
+        """The frame's stamp without the offset: what says how fresh a frame is.
+
+        The driver's, filtered on the frame clock by the core (``usrobot.stamps``)."""
         return self.timestamp_s - self.time_offset_s
 
 
@@ -282,6 +285,14 @@ class ImageSource(Driver):
     def dropped_frames(self) -> int:
         """Frames the source knows it skipped (index gaps, driver drops)."""
         return 0
+
+    @property
+    def stamp_filter_frames(self) -> int | None:
+        """How the core's stamp filter (``usrobot.stamps``) treats this source's stamps once open.
+
+        None: with the config's window; 0: not at all (stamps not on a frame clock, or filtered already); N: with
+        this window (a recording's own)."""
+        return None
 
 
 TwistFrame = Literal["ee", "base"]

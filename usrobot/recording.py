@@ -22,11 +22,13 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
 from usrobot.interfaces import DriverError, Frame, ImageSource
+from usrobot.stamps import MIN_FIT_FRAMES
 from usrobot.wrappers import SourceWrapper
 
 FRAMES_FILE = "frames.jsonl"
@@ -98,7 +100,18 @@ class Recorder:
         too: the frames keep their own stamps."""
         if not math.isfinite(time_offset_s):
             raise ValueError("time_offset_s must be finite")
-        self._meta = {**self._meta, "time_offset_s": float(time_offset_s)}
+        self._rewrite(time_offset_s=float(time_offset_s))
+
+    def set_frame_period(self, frame_period_s: float) -> None:
+        """The source's frame period once open, in ``session.json`` (a grabber learns its device's rate then).
+
+        So that a replay and ``usrobot convert`` count the recorded stamps on the period the run did."""
+        if not 0 < frame_period_s < math.inf:
+            raise ValueError("frame_period_s must be positive and finite")
+        self._rewrite(frame_period_s=float(frame_period_s))
+
+    def _rewrite(self, **keys: Any) -> None:
+        self._meta = {**self._meta, **keys}
         tmp = self.directory / (META_FILE + ".tmp")
         try:
             tmp.write_text(json.dumps(self._meta) + "\n", encoding="utf-8")
@@ -209,6 +222,10 @@ class RecordingSource(SourceWrapper):
         self.recorder = recorder
         self.pose_fn = pose_fn
 
+    def open(self) -> None:
+        super().open()
+        self.recorder.set_frame_period(self.inner.frame_period_s)
+
     def close(self) -> None:
         try:
             self.inner.close()
@@ -308,8 +325,9 @@ def read_session(directory: str | Path) -> Session:
             if isinstance(offset, bool) or not (isinstance(offset, (int, float)) and math.isfinite(offset)):
                 raise ValueError(f"time_offset_s {offset!r}")
             filter_frames = meta.get("stamp_filter_frames", 0)
-            if isinstance(filter_frames, bool) or not isinstance(filter_frames, int) or filter_frames < 0:
-                raise ValueError(f"stamp_filter_frames {filter_frames!r}")
+            if isinstance(filter_frames, bool) or not isinstance(filter_frames, int) or not (
+                    filter_frames == 0 or filter_frames >= MIN_FIT_FRAMES):
+                raise ValueError(f"stamp_filter_frames {filter_frames!r} (0 or at least {MIN_FIT_FRAMES})")
             if filter_frames and period is None:
                 raise ValueError("stamp_filter_frames without frame_period_s")
         except (OSError, ValueError, AttributeError) as exc:

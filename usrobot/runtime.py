@@ -179,8 +179,8 @@ def open_devices(
             stack.callback(_logged(f"closing the recording {recorder.directory}", recorder.close))
             source = RecordingSource(source, recorder, lambda r=robot: _pose_or_none(r))
             listeners.append(recorder.set_time_offset)
-        if filter_frames:  # after the recording: it keeps the driver's stamps, a replay is filtered as the run was
-            source = StampFilter(source, filter_frames)
+        # after the recording: it keeps the driver's stamps, and a replay is filtered as the run was
+        source = StampFilter(source, filter_frames)
         switch = None
         if "enable_switch" in specs:
             switch = specs["enable_switch"].cls(specs["enable_switch"].options, ctx)

@@ -11,12 +11,14 @@ driver's own ``Frame.index`` counts), and wraps every image source in ``usrobot.
 (``image_source.stamp_filter_frames``; 0 leaves the stamps as the driver gives them).
 
 A stamp the line does not explain (further from it than ``OUTLIER_SIGMAS`` sds of a new stamp about the fit, at least
-``OUTLIER_FLOOR_S``) keeps its own and is left out of the fit, as PLUS rejects a filtered stamp too far from its
-own: a frame held up on its way. ``OUTLIER_RUN`` of them in a row on one side mean the clock moved under the fit (a
-reopened grabber, a stalled source): the fit starts again from them, as it does at a stamp not a period after the
-last one; the first ``MIN_FIT_FRAMES`` of every fit keep their own stamps. A frame's stamp is thus its own or
-within a few sds of it: in order whenever the driver's stamps are a jitter apart.
-A move of the clock by less than those sds is not told from jitter: the fit takes it in over its window."""
+``OUTLIER_FLOOR_S``, or less than half a fitted period after the last) keeps its own and is left out of the fit, as
+PLUS rejects a filtered stamp too far from its own: a frame held up on its way, or the one bunched behind it.
+``OUTLIER_RUN`` of them in a row on one side mean the clock moved under the fit (a reopened grabber, a stalled
+source): the fit starts again from them; the first ``MIN_FIT_FRAMES`` of every fit keep their own stamps (a stamp
+too soon after the last before there is a fit starts one). The count uses the fitted period once there is a fit (a
+source's nominal period may be off). A stamp given is never before the previous one (``MIN_STEP_S`` after it at
+least): frames stay in order. A move of the clock by less than the fit's band is not told from jitter: the fit takes
+it in over its window."""
 
 from __future__ import annotations
 
@@ -45,6 +47,8 @@ OUTLIER_MIN_FRAMES = 10
 OUTLIER_RUN = 3
 #: A stamp this close to the line is kept as it is (a regular clock's stamps stay bit for bit the driver's).
 NEGLIGIBLE_S = 1e-9
+#: A stamp not after the previous one given is moved to this much after it (frames stay in order).
+MIN_STEP_S = 1e-6
 
 
 class StampLine:
@@ -56,46 +60,48 @@ class StampLine:
     def __init__(self, period_s: float, frames: int = DEFAULT_FILTER_FRAMES) -> None:
         if frames < MIN_FIT_FRAMES:
             raise ValueError(f"a stamp filter needs at least {MIN_FIT_FRAMES} frames, not {frames}")
-        self.period_s = period_s
+        self.period_s, self.frames = period_s, frames
         self._count: deque[float] = deque(maxlen=frames)
         self._stamp: deque[float] = deque(maxlen=frames)
-        #: (count, stamp, above the line) of the stamps off the line in a row
-        self._pending: list[tuple[float, float, bool]] = []
+        self._pending: list[tuple[float, bool]] = []  #: (stamp, above the line) of the stamps off it in a row
+        self._slope: float | None = None  #: the fitted period, once there is a fit
+        self._last_out = -math.inf
         self.restarts = 0  #: fits started again after a stamp off the clock (not counting the first)
-
-    def reset(self) -> None:
-        """Forget the fit (a source opened again)."""
-        self._restart()
-        self.restarts = 0
 
     def filter(self, raw_s: float) -> float:
         """The stamp of the frame stamped ``raw_s`` (the driver's), read off the fitted line."""
         if not self._stamp:
-            return self._start([(0.0, raw_s)])
-        period = self.period_s
-        n = round((raw_s - self._stamp[-1]) / period)
-        if n < 1:
+            return self._emit(self._start([raw_s]))
+        step = self._slope or self.period_s
+        n = round((raw_s - self._stamp[-1]) / step)
+        if n < 1 and len(self._count) < MIN_FIT_FRAMES:  # no fit to judge it by: a new clock
             self.restarts += 1
-            return self._start([(0.0, raw_s)])
-        count = self._count[-1] + n
+            return self._emit(self._start([raw_s]))
+        count = self._count[-1] + max(n, 1)  # too soon after the last: the next frame, off the line
         if len(self._count) < MIN_FIT_FRAMES:
             self._accept(count, raw_s)
-            return raw_s
+            return self._emit(raw_s)
         line, sd = self._fit(count)
         r = raw_s - line
         if len(self._count) >= OUTLIER_MIN_FRAMES and abs(r) > max(OUTLIER_SIGMAS * sd, OUTLIER_FLOOR_S):
-            if self._pending and self._pending[-1][2] != (r > 0):
+            if self._pending and self._pending[-1][1] != (r > 0):
                 self._pending.clear()
-            self._pending.append((count, raw_s, r > 0))
+            self._pending.append((raw_s, r > 0))
             if len(self._pending) < OUTLIER_RUN:
-                return raw_s
+                return self._emit(raw_s)
             self.restarts += 1
-            t0 = self._pending[0][1]
-            return self._start([(float(round((t - t0) / period)), t) for _c, t, _side in self._pending])
+            return self._emit(self._start([t for t, _side in self._pending]))
         self._pending.clear()
         self._accept(count, raw_s)
         line = self._fit(count)[0]  # with this frame in, as PLUS fits
-        return raw_s if abs(raw_s - line) < NEGLIGIBLE_S else line
+        return self._emit(raw_s if abs(raw_s - line) < NEGLIGIBLE_S else line)
+
+    def _emit(self, t_s: float) -> float:
+        """``t_s``, or just after the last stamp given if it is not later (frames stay in order)."""
+        if t_s <= self._last_out:
+            t_s = self._last_out + MIN_STEP_S
+        self._last_out = t_s
+        return t_s
 
     def _fit(self, count: float) -> tuple[float, float]:
         """The fitted line's stamp at ``count`` and the sd of a new stamp about it (the residuals' and the line's)."""
@@ -104,6 +110,7 @@ class StampLine:
         cm, sm = c.mean(), s.mean()
         sxx = float(((c - cm) ** 2).sum())
         slope = float(((c - cm) * (s - sm)).sum() / sxx)
+        self._slope = slope if slope > 0 else None
         res = s - (sm + slope * (c - cm))
         sd = float(np.sqrt((res ** 2).sum() / max(len(c) - 2, 1)))
         return float(sm + slope * (count - cm)), sd * float(np.sqrt(1.0 + 1.0 / len(c) + (count - cm) ** 2 / sxx))
@@ -112,37 +119,49 @@ class StampLine:
         self._count.append(count)
         self._stamp.append(raw_s)
 
-    def _start(self, frames: list[tuple[float, float]]) -> float:
-        """A new fit from ``frames`` (count, stamp); the stamp of the newest, its own."""
-        self._restart()
-        for c, t in frames:
-            self._accept(c, t)
-        return frames[-1][1]
-
-    def _restart(self) -> None:
+    def _start(self, stamps: list[float]) -> float:
+        """A new fit from ``stamps`` (counted on the nominal period from the first); the newest, its own."""
         self._count.clear()
         self._stamp.clear()
         self._pending.clear()
+        self._slope = None
+        for t in stamps:
+            self._accept(float(round((t - stamps[0]) / self.period_s)), t)
+        return stamps[-1]
 
 
 class StampFilter(SourceWrapper):
-    """``inner``'s frames with their stamps on the line fitted over the last ``frames`` (stamp vs frame count)."""
+    """``inner``'s frames with their stamps on the line fitted over the last ``frames`` (stamp vs frame count).
+
+    ``frames`` is the config's window; a source that says otherwise once open (``ImageSource.stamp_filter_frames``:
+    a recorded session's own window, or 0 for stamps filtered already) is filtered as it says; 0 passes the
+    stamps through."""
 
     def __init__(self, inner: ImageSource, frames: int = DEFAULT_FILTER_FRAMES) -> None:
         super().__init__(inner)
         self.frames = frames
-        self.line = StampLine(inner.frame_period_s, frames)
+        self.line: StampLine | None = None
+
+    @property
+    def window(self) -> int:
+        """The window in use (0: the stamps as the driver gives them)."""
+        return 0 if self.line is None else self.line.frames
 
     @property
     def restarts(self) -> int:
-        return self.line.restarts
+        return 0 if self.line is None else self.line.restarts
 
     def open(self) -> None:
         super().open()
-        self.line = StampLine(self.inner.frame_period_s, self.frames)  # the period a driver knows once open
+        said = self.inner.stamp_filter_frames
+        frames = self.frames if said is None else said
+        # the period a driver knows once open
+        self.line = StampLine(self.inner.frame_period_s, frames) if frames else None
 
     def grab(self, timeout_s: float = 1.0) -> Frame:
         frame = super().grab(timeout_s)
+        if self.line is None:
+            return frame
         return replace(frame, timestamp_s=self.line.filter(frame.timestamp_s))
 
 

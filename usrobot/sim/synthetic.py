@@ -63,7 +63,8 @@ class SyntheticImageSource(ImageSource):
         #: (frame stamp, content time) of the latest frames served, for tests and benchmarks
         self.content_log: deque[tuple[float, float]] = deque(maxlen=4096)
         if self._late:
-            held = max((f.magnitude or 0.0 for f in options.faults if f.kind == "late_frames"), default=0.0)
+            held = max((f.magnitude or 2 * self._period for f in options.faults if f.kind == "late_frames"),
+                       default=0.0)
             world.keep_trajectory(options.scanner_latency_s + options.scanner_latency_jitter_s + held + 0.25)
 
     @property
@@ -104,14 +105,15 @@ class SyntheticImageSource(ImageSource):
         for f in self.options.faults:
             if f.kind == "late_frames" and f.active(t - self._t0):
                 delay += f.magnitude or 2 * self._period
-        if t + delay > deadline:
+        stamp = max(t + delay, self._stamp_t + 1e-6)  # in order, behind a held frame too
+        if stamp > deadline:
             self._timeout(deadline, timeout_s, "late frame" if delay > 0 else "no frame")
-        self.clock.sleep_until(max(self.clock.now(), t + delay))
-        self._stamp_t = t + delay
+        self.clock.sleep_until(max(self.clock.now(), stamp))
+        self._stamp_t = stamp
         if "blank_frames" in faults:
             image = self._renderer.render(np.empty((0, 2)))
         else:
-            centers = self.world.line_pixels(self._content_pose(t, t + delay) if self._late else None)
+            centers = self.world.line_pixels(self._content_pose(t, stamp) if self._late else None)
             if "third_blob" in faults:
                 centers = np.vstack([centers, np.nanmean(centers[:2], axis=0) + np.array([40.0, 60.0])])
             image = self._renderer.render(centers)
@@ -119,18 +121,18 @@ class SyntheticImageSource(ImageSource):
             mask = self._rng.random(image.shape) < 0.02
             image = image.copy()
             image[mask] = 255
-        return Frame(image=image, timestamp_s=t + delay, index=self._index)
+        return Frame(image=image, timestamp_s=stamp, index=self._index)
 
     def _arrival_s(self, tick_s: float) -> float:
         """When the frame of the scanner's tick ``tick_s`` reaches the grabber, after ``tick_s``: its jitter.
 
-        U(-jitter, +jitter), never before the frame was imaged (``tick_s - latency``) and after the previous
-        frame's stamp (a scanner sends its images in order)."""
+        U(-jitter, +jitter), never before the frame was imaged (``tick_s - latency``); ``grab`` keeps the stamps in
+        order (a scanner sends its images in order)."""
         o = self.options
         if o.scanner_latency_jitter_s == 0:
             return 0.0
         j = float(self._jitter_rng.uniform(-o.scanner_latency_jitter_s, o.scanner_latency_jitter_s))
-        return max(tick_s + max(j, -o.scanner_latency_s), self._stamp_t + 1e-6) - tick_s
+        return max(j, -o.scanner_latency_s)
 
     def _content_pose(self, tick_s: float, stamp_s: float) -> np.ndarray:
         """True probe pose the frame of tick ``tick_s``, stamped ``stamp_s``, shows: the world at ``tick_s - L``.
