@@ -199,6 +199,8 @@ class DriverContext:
     clock: Clock
     config_dir: str = "."
     truth: GroundTruth | None = None
+    #: ``probe.image_size_px`` (rows, cols): the frames a source must give (None: not checked)
+    image_size_rc: tuple[int, int] | None = None
     services: list[Any] = field(default_factory=list)
     _closers: list[Callable[[], None]] = field(default_factory=list, repr=False)
 

@@ -89,10 +89,13 @@ def make_context(cfg: RunConfig) -> DriverContext:
     A world (``usrobot.worlds`` plug-in) builds its clock, services and truth, and starts its simulated hardware.
     ``close()`` the context after the drivers."""
     config_dir = str(Path(cfg.path).resolve().parent)
-    if cfg.world is None:
-        return DriverContext(clock=WallClock(), config_dir=config_dir)
     size = cfg.probe.image_size_px
-    return cfg.world.cls(cfg.world.options).context(config_dir, (size.rows, size.cols), cfg.probe.center_rc())
+    if cfg.world is None:
+        ctx = DriverContext(clock=WallClock(), config_dir=config_dir)
+    else:
+        ctx = cfg.world.cls(cfg.world.options).context(config_dir, (size.rows, size.cols), cfg.probe.center_rc())
+    ctx.image_size_rc = (size.rows, size.cols)
+    return ctx
 
 
 def recording_path(cfg: RunConfig, context: DriverContext) -> Path | None:
