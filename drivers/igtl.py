@@ -13,7 +13,11 @@ framing (the link is closed and opened again); a CRC mismatch or an IMAGE this s
 sub-volume, pixels missing) is skipped with a log line; a silence longer than ``timeout_s`` (no keep-alive either) or
 a server that stops mid-message closes the link; reconnecting is tried every ``reconnect_interval_s`` up to
 ``max_reconnects`` times in a row, then the source is lost (``ImageSourceError``). A frame whose size (after
-``crop``) is not ``probe.image_size_px`` is refused in one line.
+``crop``) is not ``probe.image_size_px`` is refused in one line. A reconnect takes ``timeout_s`` +
+``reconnect_interval_s`` at least, longer than the core waits for frames while the arm moves (``max_lost_frames``):
+mid-run it stops the motion (the arm stopped, the pose failed or the run ended, as any lost image); it lets a run
+open on a server that starts late or restarts between runs. A link that keeps sending but never a usable image is
+never lost here: the core's lost-frame count ends that motion.
 """
 
 from __future__ import annotations
@@ -45,6 +49,10 @@ log = logging.getLogger(__name__)
 DEFAULT_PORT = 18944
 #: weight of a new frame interval in the measured frame period
 PERIOD_SMOOTHING = 0.1
+#: weight of a new reading of the host's UTC clock against the run's clock (they drift by NTP's slewing only)
+OFFSET_SMOOTHING = 0.05
+#: frames read at open without ``fps_hz``: their stamps give the frame period before the first grab
+FIRST_FRAMES = 3
 
 
 class IgtlOptions(DriverOptions):
@@ -95,6 +103,8 @@ def _recv_exact(sock: socket.socket, n: int, stop: threading.Event) -> bytes:
         except OSError as exc:
             raise _LinkLost(str(exc)) from None
         if k == 0:
+            if stop.is_set():
+                raise _LinkLost("closed")
             raise _LinkLost("the server closed the connection" + (" mid-message" if got else ""))
         got += k
     return bytes(buf)
@@ -110,16 +120,20 @@ class IgtlImageSource(ImageSource):
         super().__init__(options, context)
         self.options: IgtlOptions = options
         self._period = 1.0 / (options.fps_hz or 25.0)
+        self._period_measured = False
+        self._utc_minus_run: float | None = None  #: the host's UTC clock minus the run's clock, smoothed
         self._cond = threading.Condition()
         self._latest: _Received | None = None
         self._served = -1
         self._fatal: str | None = None
         self._problem = ""  #: the last thing that went wrong (said when no frame comes)
+        self._seen: dict[str, int] = {}  #: messages read, by "TYPE device" (said when no frame comes)
+        self._skips: dict[str, int] = {}  #: skipped messages by reason (each logged at its 1st, 10th, 100th, ...)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._sock: socket.socket | None = None
         self.skipped = 0  #: messages read and passed over (other devices and types, bad CRCs, unusable images)
-        self.reconnects = 0  #: links opened again after one was lost
+        self.reconnects = 0  #: attempts to connect again after a link was lost or refused
 
     @property
     def where(self) -> str:
@@ -127,21 +141,29 @@ class IgtlImageSource(ImageSource):
         return f"{self.options.host}:{self.options.port}"
 
     def _open(self) -> None:
-        self._stop.clear()
+        self._stop = threading.Event()  # the thread of an earlier open keeps its own (set) event
         self._fatal, self._latest, self._served = None, None, -1
-        self._thread = threading.Thread(target=self._receive, name="igtl receiver", daemon=True)
+        self._seen, self._skips, self._problem = {}, {}, ""
+        self._thread = threading.Thread(target=self._receive, args=(self._stop,), name="igtl receiver", daemon=True)
         self._thread.start()
-        wait = self.options.timeout_s * (self.options.max_reconnects + 1) + self.options.reconnect_interval_s
+        o = self.options
+        wait = (o.timeout_s + o.reconnect_interval_s) * (o.max_reconnects + 1) + o.timeout_s
+        # the first frame proves the link; with no fps_hz the first FIRST_FRAMES measure the period (the grab
+        # timeout of the core's frame reader is set from it)
+        need = 1 if o.fps_hz else FIRST_FRAMES
         with self._cond:
-            self._cond.wait_for(lambda: self._latest is not None or self._fatal is not None, timeout=wait)
+            self._cond.wait_for(lambda: (self._latest is not None and self._latest.seq >= need - 1)
+                                or self._fatal is not None, timeout=wait)
             first, fatal = self._latest, self._fatal
-        if first is None:
+        problem = self._problem
+        if first is None or fatal is not None:
             self._end()
             if fatal is not None:
                 raise DriverError(fatal)
-            raise DriverError(f"igtl: no {self.options.device_name!r} image from {self.where} within {wait:g} s: "
-                              f"{self._problem or 'nothing received'}")
-        self._served = first.seq  # the first frame proves the link; it is not served (stale)
+            seen = ", ".join(f"{n} {k}" for k, n in sorted(self._seen.items())) or "no message"
+            raise DriverError(f"igtl: no {o.device_name!r} image from {self.where} within {wait:g} s "
+                              f"({problem or 'nothing usable'}; read: {seen})")
+        self._served = first.seq  # not served: stale
 
     def _close(self) -> None:
         self._end()
@@ -156,6 +178,9 @@ class IgtlImageSource(ImageSource):
                 pass
         if self._thread is not None:
             self._thread.join(timeout=self.options.timeout_s + 1.0)
+            if self._thread.is_alive():  # stuck in the OS (a name lookup): it ends on its own, its event set
+                log.warning("igtl: %s: the receiver thread did not end within %g s", self.where,
+                            self.options.timeout_s + 1.0)
             self._thread = None
 
     @property
@@ -163,9 +188,9 @@ class IgtlImageSource(ImageSource):
         return self._period
 
     # -- the receiver thread -------------------------------------------------------------------------------
-    def _receive(self) -> None:
+    def _receive(self, stop: threading.Event) -> None:
         failures, seq, last_t = 0, 0, None
-        while not self._stop.is_set():
+        while not stop.is_set():
             try:
                 sock = socket.create_connection((self.options.host, self.options.port), timeout=self.options.timeout_s)
             except OSError as exc:
@@ -175,12 +200,15 @@ class IgtlImageSource(ImageSource):
                 sock.settimeout(self.options.timeout_s)
                 try:
                     while True:
-                        got = self._message(sock)
+                        got = self._message(sock, stop)
                         if got is None:
                             continue
                         image, t_s = got
-                        if last_t is not None and t_s > last_t:
-                            self._period += PERIOD_SMOOTHING * (min(t_s - last_t, 1.0) - self._period)
+                        if last_t is not None and t_s > last_t and not self.options.fps_hz:
+                            step = min(t_s - last_t, 1.0)
+                            first = not self._period_measured
+                            self._period = step if first else self._period + PERIOD_SMOOTHING * (step - self._period)
+                            self._period_measured = True
                         last_t = t_s
                         with self._cond:
                             self._latest = _Received(image, t_s, seq)
@@ -195,7 +223,7 @@ class IgtlImageSource(ImageSource):
                 finally:
                     sock.close()
                     self._sock = None
-            if self._stop.is_set():
+            if stop.is_set():
                 return
             failures += 1
             if failures > self.options.max_reconnects:
@@ -204,7 +232,7 @@ class IgtlImageSource(ImageSource):
             log.warning("igtl: %s: %s; connecting again in %g s", self.where, self._problem,
                         self.options.reconnect_interval_s)
             self.reconnects += 1
-            if self._stop.wait(self.options.reconnect_interval_s):
+            if stop.wait(self.options.reconnect_interval_s):
                 return
 
     def _lose(self, why: str) -> None:
@@ -212,9 +240,8 @@ class IgtlImageSource(ImageSource):
             self._fatal = f"igtl: {self.where}: {why}"
             self._cond.notify_all()
 
-    def _message(self, sock: socket.socket) -> tuple[np.ndarray, float] | None:
+    def _message(self, sock: socket.socket, stop: threading.Event) -> tuple[np.ndarray, float] | None:
         """Read one message: the picture and run-clock time of a usable IMAGE of the device, else None."""
-        stop = self._stop
         try:
             head = igtl.unpack_header(_recv_exact(sock, igtl.HEADER_SIZE, stop))
         except igtl.IgtlError as exc:
@@ -223,7 +250,9 @@ class IgtlImageSource(ImageSource):
             raise _LinkLost(f"a {head.type} body of {head.body_size} bytes (over max_image_bytes "
                             f"{self.options.max_image_bytes}): a corrupted header")
         body = _recv_exact(sock, head.body_size, stop)
-        arrived_s = self.context.clock.now()
+        arrived_s = self._map_utc()
+        key = f"{head.type} {head.device_name or '-'}"
+        self._seen[key] = self._seen.get(key, 0) + 1
         if head.type != "IMAGE" or head.device_name != self.options.device_name:
             self.skipped += 1
             return None
@@ -240,16 +269,30 @@ class IgtlImageSource(ImageSource):
             raise _Refused(f"{head.device_name} frames are {gray.shape[0]}x{gray.shape[1]} px"
                            f"{' after the crop' if self.options.crop else ''}, probe.image_size_px is "
                            f"{want[0]}x{want[1]}: set image_source.crop or probe.image_size_px")
-        if head.timestamp_s > 0:
-            t_s = head.timestamp_s - (time.time() - self.context.clock.now())
+        if head.timestamp_s > 0 and self._utc_minus_run is not None:
+            t_s = head.timestamp_s - self._utc_minus_run
         else:
             t_s = arrived_s
         return np.ascontiguousarray(gray), t_s
 
+    def _map_utc(self) -> float:
+        """The run's clock now, and the UTC-minus-run offset updated from it (UTC read on both sides of it)."""
+        before = time.time()
+        now = self.context.clock.now()
+        offset = (before + time.time()) / 2.0 - now
+        if self._utc_minus_run is None:
+            self._utc_minus_run = offset
+        else:
+            self._utc_minus_run += OFFSET_SMOOTHING * (offset - self._utc_minus_run)
+        return now
+
     def _skip(self, why: str) -> None:
+        """A message passed over for ``why``: counted, said when no frame comes, logged at its 1st, 10th, 100th."""
         self.skipped += 1
         self._problem = why
-        log.warning("igtl: %s: %s", self.where, why)
+        n = self._skips[why] = self._skips.get(why, 0) + 1
+        if n in (1, 10) or n % 100 == 0:
+            log.warning("igtl: %s: %s (%d times)", self.where, why, n)
         return None
 
     def _cropped(self, gray: np.ndarray) -> np.ndarray:

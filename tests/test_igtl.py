@@ -39,9 +39,10 @@ class Sender:
     the image's bytes, once."""
 
     def __init__(self, version: int = 1, latency_s: float = 0.0, comps: int = 1,
-                 make: Callable[[int, bytes], bytes] | None = None, hang_up_at: int | None = None) -> None:
+                 make: Callable[[int, bytes], bytes] | None = None, hang_up_at: int | None = None,
+                 period_s: float = PERIOD, images: bool = True) -> None:
         self.version, self.latency_s, self.comps, self.make = version, latency_s, comps, make
-        self.hang_up_at = hang_up_at
+        self.hang_up_at, self.period_s, self.images = hang_up_at, period_s, images
         self.srv = socket.create_server(("127.0.0.1", 0))
         self.port = self.srv.getsockname()[1]
         self.stop = threading.Event()
@@ -70,17 +71,20 @@ class Sender:
                     if time.time() >= next_status:
                         conn.sendall(igtl.pack_message("STATUS", "", igtl.pack_status(), time.time(), self.version))
                         next_status += 0.25
+                    if not self.images:  # keep-alives only
+                        time.sleep(self.period_s)
+                        continue
                     good, stamp = self.image(k)
                     msg = good if self.make is None else self.make(k, good)
+                    if msg == good:  # noted before it can be read
+                        self.sent.append((k, stamp))
                     conn.sendall(msg)
                     if k == self.hang_up_at:
                         k += 1
                         break
-                    if msg == good:
-                        self.sent.append((k, stamp))
                     conn.sendall(self.image(k, "Other_Device")[0])
                     k += 1
-                    time.sleep(PERIOD)
+                    time.sleep(self.period_s)
             except OSError:
                 pass
             finally:
@@ -142,6 +146,33 @@ def test_an_image_message_packs_and_unpacks(version: int, comps: int) -> None:
     np.testing.assert_allclose(img.matrix, M, atol=1e-6)
 
 
+def test_a_version_2_image_as_the_cpp_library_packs_it() -> None:
+    """Bytes laid out by hand from the specification (not by this codec): header v2, extended header (12 bytes,
+    counted in the body), the image header, the pixels, then the metadata header (count 1, one 8-byte entry) and
+    its key and value at the end of the body."""
+    import struct
+
+    pixels = _picture(3)
+    spacing, centre = (0.1, 0.2, 1.0), (5.0, 6.0, 7.0)
+    image_header = struct.pack(">HBBBB3H12f3H3H", 1, 1, 3, 2, 1, COLS, ROWS, 1,
+                               spacing[0], 0, 0, 0, spacing[1], 0, 0, 0, spacing[2], *centre,
+                               0, 0, 0, COLS, ROWS, 1)
+    key, value = b"Key", b"Value"
+    meta_header = struct.pack(">HHHI", 1, len(key), 3, len(value))  # count; key size, encoding (US-ASCII), size
+    ext = struct.pack(">HHII", 12, len(meta_header), len(key) + len(value), 42)
+    body = ext + image_header + pixels.tobytes() + meta_header + key + value
+    stamp = (1_700_000_000 << 32) | (1 << 31)  # .5 s
+    msg = struct.pack(">H12s20sQQQ", 2, b"IMAGE", b"Image_Reference", stamp, len(body), igtl.crc64(body)) + body
+    head = igtl.unpack_header(msg)
+    assert head.timestamp_s == 1_700_000_000.5 and head.body_size == len(body)
+    img = igtl.unpack_image(igtl.content_of(head, msg[igtl.HEADER_SIZE:]))
+    np.testing.assert_array_equal(img.pixels, pixels)
+    assert np.allclose(np.diag(img.matrix)[:3], spacing) and np.allclose(img.matrix[:3, 3], centre)
+    ours = igtl.pack_message("IMAGE", "Image_Reference", igtl.pack_image(pixels), 1.0, 2)
+    ext_ours = struct.unpack_from(">HHII", ours, igtl.HEADER_SIZE)
+    assert ext_ours[:3] == (12, 2, 0) and ours.endswith(b"\0\0")  # a metadata header of 0 entries, as C++ writes
+
+
 def test_images_the_source_cannot_show_are_refused_by_the_codec() -> None:
     good = igtl.pack_image(_picture(0))
     head = bytearray(good[:igtl.IMAGE_HEADER_SIZE])
@@ -167,14 +198,15 @@ def test_frames_from_a_plus_like_server_at_their_message_time(sender_factory, ve
         now = src.context.clock.now()
     assert all(f.image.shape == (ROWS, COLS) and f.image.dtype == np.uint8 for f in frames)
     assert all(b.timestamp_s > a.timestamp_s for a, b in itertools.pairwise(frames))
-    age = now - frames[-1].timestamp_s
-    assert 0.1 <= age < 0.1 + 3 * PERIOD, age
+    age = now - frames[-1].timestamp_s  # the latency, up to a period since it was sent, and the scheduling
+    assert 0.1 <= age < 0.1 + PERIOD + 0.1, age
     assert src.skipped >= 10  # the other device's images and the keep-alives
     # each frame is a sent image, at that image's own stamp: UTC mapped to the run's (monotonic) clock
-    utc_minus_run = time.time() - src.context.clock.now()
+    before = time.time()
+    utc_minus_run = (before + time.time()) / 2 - src.context.clock.now()
     for f in frames:
         stamps = [t for k, t in s.sent if k % 70 == _column(f.image)]
-        assert min(abs(t - utc_minus_run - f.timestamp_s) for t in stamps) < 0.002
+        assert min(abs(t - utc_minus_run - f.timestamp_s) for t in stamps) < 0.005
 
 
 def test_rgb_frames_are_converted_once_to_grey(sender_factory) -> None:
@@ -187,10 +219,11 @@ def test_rgb_frames_are_converted_once_to_grey(sender_factory) -> None:
 def test_a_slow_reader_gets_the_newest_frame_not_a_queue(sender_factory) -> None:
     s = sender_factory()
     with _source(s.port) as src:
-        src.grab(timeout_s=1.0)
+        a = src.grab(timeout_s=1.0)
         time.sleep(0.4)  # ten frames sent meanwhile
-        f = src.grab(timeout_s=1.0)
-        assert src.context.clock.now() - f.timestamp_s < 2 * PERIOD
+        b = src.grab(timeout_s=1.0)
+        c = src.grab(timeout_s=1.0)
+    assert b.index - a.index >= 5 and c.index == b.index + 1  # the newest, then the next: no queue
 
 
 def test_a_frame_size_not_the_probe_s_is_refused_in_one_line(sender_factory) -> None:
@@ -244,9 +277,9 @@ def test_a_bad_message_in_step_is_skipped(sender_factory, case: str, caplog) -> 
     }[case]
     s = sender_factory(make=_corrupt_at(5, how))
     with _source(s.port) as src:
-        for _ in range(12):
-            src.grab(timeout_s=1.0)
+        served = [_column(src.grab(timeout_s=1.0).image) for _ in range(12)]
         assert src.reconnects == 0 and s.clients == 1
+    assert 5 not in served and {4, 6} <= set(served)  # image 5 (the spoilt one) never served, its neighbours were
     if case != "unknown_type":
         assert any("skipped" in r.getMessage() for r in caplog.records)
 
@@ -268,7 +301,7 @@ def test_a_server_gone_times_out_each_grab_then_loses_the_source(sender_factory)
         src.grab(timeout_s=1.0)
         s.close()
         t0 = time.monotonic()
-        with pytest.raises((FrameTimeout, ImageSourceError)):
+        with pytest.raises(ImageSourceError):  # a FrameTimeout first (a subclass), or the source lost
             while True:
                 src.grab(timeout_s=0.3)
         lost_after = time.monotonic() - t0
@@ -292,3 +325,33 @@ def test_no_server_at_open_is_a_one_line_error_in_bounded_time() -> None:
         src.open()
     assert time.monotonic() - t0 < 3.0
     assert "\n" not in str(err.value) and f"127.0.0.1:{port}" in str(err.value) and "connect" in str(err.value)
+
+
+def test_a_crop_is_applied_and_one_outside_the_frames_refused(sender_factory) -> None:
+    s = sender_factory()
+    ctx = DriverContext(clock=WallClock(), image_size_rc=(20, 40))
+    with IgtlImageSource(IgtlOptions(port=s.port, crop={"row": 15, "col": 0, "rows": 20, "cols": 40}), ctx) as src:
+        crops = [src.grab(timeout_s=1.0).image for _ in range(12)]
+    assert all(c.shape == (20, 40) and (c[:5] == 10).all() and (c[15:] == 10).all() for c in crops)
+    assert any((c[5:15] == 200).any() for c in crops)  # the square (frame rows 20-30) at crop rows 5-15
+    bad = IgtlImageSource(IgtlOptions(port=s.port, crop={"row": 50, "col": 0, "rows": 20, "cols": 40}), ctx)
+    with pytest.raises(DriverError, match=r"outside the 60x80 px frames: fix image_source\.crop"):
+        bad.open()
+
+
+def test_a_server_that_sends_only_keep_alives_is_named_at_open(sender_factory) -> None:
+    """No image comes: the open fails in bounded time saying what was read (the keep-alives), not 'closed'."""
+    s = sender_factory(images=False)
+    src = _source(s.port, max_reconnects=0)
+    with pytest.raises(DriverError) as err:
+        src.open()
+    msg = str(err.value)
+    assert "\n" not in msg and "STATUS -" in msg and "closed" not in msg, msg
+
+
+def test_the_frame_period_is_measured_before_the_first_grab(sender_factory) -> None:
+    """A 10 Hz server and no fps_hz: the period the core's frame reader sets its grab timeout from is 0.1 s at
+    open (the first frames' stamps), not the 25 Hz default."""
+    s = sender_factory(period_s=0.1)
+    with _source(s.port) as src:
+        assert src.frame_period_s == pytest.approx(0.1, abs=0.02)

@@ -23,6 +23,7 @@ import numpy as np
 HEADER = struct.Struct(">H12s20sQQQ")
 HEADER_SIZE = HEADER.size  # 58
 EXT_HEADER = struct.Struct(">HHII")
+META_COUNT = struct.Struct(">H")  #: the metadata header's first field: its number of entries (8 bytes each)
 IMAGE_HEADER = struct.Struct(">HBBBB3H12f3H3H")
 IMAGE_HEADER_SIZE = IMAGE_HEADER.size  # 72
 STATUS_HEADER = struct.Struct(">Hq20s")
@@ -82,9 +83,9 @@ def unpack_header(raw: bytes) -> Header:
 
 def pack_message(mtype: str, device_name: str, content: bytes, timestamp_s: float = 0.0, version: int = 1,
                  message_id: int = 0) -> bytes:
-    """A whole message: header + body (a version-2 body with an extended header and no metadata)."""
-    if version == 2:
-        content = EXT_HEADER.pack(EXT_HEADER.size, 0, 0, message_id) + content
+    """A whole message: header + body (a version-2 body as the C++ library packs one without metadata)."""
+    if version == 2:  # extended header, content, a metadata header of no entries (its count), no metadata
+        content = EXT_HEADER.pack(EXT_HEADER.size, META_COUNT.size, 0, message_id) + content + META_COUNT.pack(0)
     seconds = int(timestamp_s)
     stamp = (seconds << 32) | min(round((timestamp_s - seconds) * 2**32), 0xFFFFFFFF)
     head = HEADER.pack(version, mtype.encode("ascii"), device_name.encode("ascii"), stamp, len(content),
