@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from pydantic import Field
-from usrobot.drivers.v4l2 import Crop
+from usrobot.drivers.v4l2 import Crop, to_gray
 
 from usrobot.formats import igtl
 from usrobot.interfaces import (
@@ -263,7 +263,10 @@ class IgtlImageSource(ImageSource):
         except igtl.IgtlError as exc:
             return self._skip(f"{head.device_name}: {exc}; skipped")
         gray = img.pixels if img.pixels.ndim == 2 else cv2.cvtColor(img.pixels, cv2.COLOR_RGB2GRAY)
-        gray = self._cropped(gray)
+        try:  # the v4l2 driver's crop (a 2-D picture passes through as it is)
+            gray = to_gray(gray, None, self.options.crop)
+        except ImageSourceError as exc:
+            raise _Refused(f"{exc}: fix image_source.crop") from None
         want = self.context.image_size_rc
         if want is not None and gray.shape != tuple(want):
             raise _Refused(f"{head.device_name} frames are {gray.shape[0]}x{gray.shape[1]} px"
@@ -273,7 +276,7 @@ class IgtlImageSource(ImageSource):
             t_s = head.timestamp_s - self._utc_minus_run
         else:
             t_s = arrived_s
-        return np.ascontiguousarray(gray), t_s
+        return gray, t_s
 
     def _map_utc(self) -> float:
         """The run's clock now, and the UTC-minus-run offset updated from it (UTC read on both sides of it)."""
@@ -294,16 +297,6 @@ class IgtlImageSource(ImageSource):
         if n in (1, 10) or n % 100 == 0:
             log.warning("igtl: %s: %s (%d times)", self.where, why, n)
         return None
-
-    def _cropped(self, gray: np.ndarray) -> np.ndarray:
-        c = self.options.crop
-        if c is None:
-            return gray
-        h, w = gray.shape
-        if c.row + c.rows > h or c.col + c.cols > w:
-            raise _Refused(f"crop rows {c.row}..{c.row + c.rows}, cols {c.col}..{c.col + c.cols} is outside the "
-                           f"{h}x{w} px frames: fix image_source.crop")
-        return gray[c.row:c.row + c.rows, c.col:c.col + c.cols]
 
     # -- the interface ---------------------------------------------------------------------------------------
     def grab(self, timeout_s: float = 1.0) -> Frame:

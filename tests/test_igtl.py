@@ -335,7 +335,7 @@ def test_a_crop_is_applied_and_one_outside_the_frames_refused(sender_factory) ->
     assert all(c.shape == (20, 40) and (c[:5] == 10).all() and (c[15:] == 10).all() for c in crops)
     assert any((c[5:15] == 200).any() for c in crops)  # the square (frame rows 20-30) at crop rows 5-15
     bad = IgtlImageSource(IgtlOptions(port=s.port, crop={"row": 50, "col": 0, "rows": 20, "cols": 40}), ctx)
-    with pytest.raises(DriverError, match=r"outside the 60x80 px frames: fix image_source\.crop"):
+    with pytest.raises(DriverError, match=r"does not fit in the 60x80 grabbed image: fix image_source\.crop"):
         bad.open()
 
 

@@ -16,7 +16,8 @@ from usrobot.interfaces import Driver, DriverContext, Robot, WallClock
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((REPO / "configs").glob("*.yaml"))
 #: configs naming real hardware: validated here, never opened
-HARDWARE = {"ur5e_v4l2.yaml": ("ur_rtde", "v4l2", "serial"), "can_arm_v4l2.yaml": ("canopen402", "v4l2", None)}
+HARDWARE = {"ur5e_v4l2.yaml": ("ur_rtde", "v4l2", "serial"), "can_arm_v4l2.yaml": ("canopen402", "v4l2", None),
+            "ur5e_igtl.yaml": ("ur_rtde", "igtl", "serial")}
 
 
 def test_the_shipped_configs_are_there() -> None:
