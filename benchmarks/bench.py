@@ -24,6 +24,8 @@ A developer tool: it lives in the checkout, not in the installed package; ``usro
   ``--only latency_sweep``: ``usrobot sweep`` at 10 mm/s on a world 0.2 s late, the string's straightness with the
   offset ``usrobot latency`` measured, without it, and on time (``benchmarks/bench_latency_sweep.py``).
   ``--only worlds --latency-max-s S``: late labs, scanner latency U(0, S) s each, the offset measured by each.
+  ``--only igtl``: the ``igtl`` source's CPU per 820x616 frame at 25 Hz from a sender process over loopback
+  (``benchmarks/bench_igtl.py``; 10 s, ``--quick`` 2 s).
 
     usrobot bench [--quick] [--json PATH] [--frames N] [--soak-frames N] [--monitor-rounds N] [--only SECTION ...]
     usrobot bench --only worlds [--count N] [--jobs J] [--seed S] [--worlds-out DIR] [--latency-max-s S]
@@ -701,12 +703,16 @@ def _on_request_lines(res: dict[str, Any]) -> list[str]:
 
         lines += ["", "usrobot sweep through a late scanner (issue 27 b):",
                   bench_latency_sweep.report(res["latency_sweep"])]
+    if res.get("igtl"):
+        from benchmarks import bench_igtl
+
+        lines += ["", "OpenIGTLink in (issue 31):", bench_igtl.report(res["igtl"])]
     return lines
 
 
 SECTIONS = ("latency", "convergence", "campaign", "solver", "soak", "reconstruct", "monitor")
 #: sections run only when named in ``--only`` (minutes to tens of minutes)
-ON_REQUEST = ("worlds", "latency_cal", "latency_campaign", "latency_sweep")
+ON_REQUEST = ("worlds", "latency_cal", "latency_campaign", "latency_sweep", "igtl")
 
 
 def bench_worlds(count: int, jobs: int, seed: int, out: Path, latency_max_s: float | None = None) -> dict[str, Any]:
@@ -791,6 +797,10 @@ def run_sections(args: argparse.Namespace, frames: int, soak_frames: int, res: d
             from benchmarks import bench_latency_sweep
 
             res["latency_sweep"] = bench_latency_sweep.run(args.latency_out / "sweep")
+        if "igtl" in args.only:
+            from benchmarks import bench_igtl
+
+            res["igtl"] = bench_igtl.run(2.0 if args.quick else 10.0)
 
 
 def main(argv: list[str]) -> int:

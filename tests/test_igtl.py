@@ -355,3 +355,16 @@ def test_the_frame_period_is_measured_before_the_first_grab(sender_factory) -> N
     s = sender_factory(period_s=0.1)
     with _source(s.port) as src:
         assert src.frame_period_s == pytest.approx(0.1, abs=0.02)
+
+
+def test_the_benchmark_counts_what_a_sender_process_sent() -> None:
+    """``benchmarks.bench_igtl`` (a sender in its own process, the source here): every frame but those in flight at
+    the end received, a CPU figure per frame, the report saying whether the 2 ms target holds."""
+    from benchmarks import bench_igtl
+
+    res = bench_igtl.run(seconds=1.5, size_rc=(ROWS, COLS))
+    assert res["frames_sent"] is not None and res["frames_sent"] - 3 <= res["frames_received"] <= res["frames_sent"]
+    assert res["frames_received"] >= 30 and 0 < res["cpu_ms_per_frame"] < 1000
+    assert 0 < res["crc_ms"] and 0 < res["decode_ms"]
+    text = bench_igtl.report(res)
+    assert f"{COLS}x{ROWS} grey" in text and ("PASS" in text) == res["pass"]

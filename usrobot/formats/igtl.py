@@ -8,9 +8,11 @@ with an extended header (``ext_header_size, metadata_header_size, metadata_size,
 metadata. An IMAGE body is a 72-byte image header (size, scalar type, the 3x4 matrix of the axes scaled by the
 spacing and of the centre's position, mm) and the pixels, i fastest.
 
-Why not pyigtl: its CRC runs in pure Python unless crcmod's C extension is built, it packs a 2-D array with the wrong
-axes unless shaped (1, H, W); the codec is small, and the CRC here is crcmod's C extension (``crcmod-plus``), 1.7 ms
-for an 820x616 image. The functions raise ``IgtlError`` for a message they cannot take.
+Why not pyigtl: its CRC runs in pure Python unless crcmod's C extension is built (and crcmod's C extension, a
+byte-table loop, takes 1.6-2.6 ms for an 820x616 image here: over the issue's whole 2 ms budget), it packs a 2-D
+array with the wrong axes unless shaped (1, H, W); the codec is small, and the CRC here is anycrc's (slice-by-16,
+0.05 ms for the same image, the check value verified). The functions raise ``IgtlError`` for a message they cannot
+take.
 """
 
 from __future__ import annotations
@@ -37,12 +39,6 @@ class IgtlError(ValueError):
     """A message that breaks the specification (or this reader's bounds)."""
 
 
-def _crc_function():
-    import crcmod
-
-    return crcmod.mkCrcFun(0x142F0E1EBA9EA3693, initCrc=0, rev=False, xorOut=0)
-
-
 _CRC = None
 
 
@@ -50,8 +46,10 @@ def crc64(data: bytes | memoryview) -> int:
     """CRC-64/ECMA-182 of ``data``, as OpenIGTLink computes it (``igtl_util.c``)."""
     global _CRC
     if _CRC is None:
-        _CRC = _crc_function()
-    return int(_CRC(bytes(data)))
+        import anycrc
+
+        _CRC = anycrc.Model("CRC64-ECMA-182")
+    return int(_CRC.calc(bytes(data)))
 
 
 @dataclass(frozen=True)
