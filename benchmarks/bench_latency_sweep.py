@@ -230,7 +230,9 @@ def run(out: Path = DEFAULT_OUT, style: str = STYLE) -> dict[str, Any]:
         for name in ("late_offset", "late_offset_no_jitter"):
             runs[name] = {"name": name, "exit_code": None, "message": "usrobot latency measured no offset"}
     runs["late_no_offset"] = sweep_run("late_no_offset", sweep_config(LATENCY_S, style=style), out)
+    window = parse_config(sweep_config(LATENCY_S, style=style)).image_source.stamp_filter_frames
     res = {"speed_m_s": SPEED_M_S, "latency_s": LATENCY_S, "jitter_s": LATE_JITTER_S, "style": style,
+           "stamp_filter_frames": window,
            "voxel_mm": VOXEL_M * 1e3, "latency": latency, "runs": runs, "verdict": verdict(runs), "out": str(out),
            "wall_s": time.perf_counter() - t0}  # fmt: skip
     (out / "latency_sweep.json").write_text(json.dumps(res, indent=2, default=float) + "\n")
@@ -277,8 +279,7 @@ def report(res: dict[str, Any]) -> str:
     ]
     zero = res["runs"]["on_time"]
     if zero.get("sweep_to_string_deg") is not None and zero.get("points_rms_mm") is not None:
-        base = parse_config(yaml.safe_load(BASE_CONFIG.read_text()), str(BASE_CONFIG))
-        frames = base.image_source.stamp_filter_frames
+        frames = res["stamp_filter_frames"]
         j = jitter_rms_mm(res["speed_m_s"], res["jitter_s"], zero["sweep_to_string_deg"], frames)
         lines.append(
             f"the arrival jitter the stamp filter leaves ({frames} frames: {residual_sd_factor(frames):.2f} of it): "

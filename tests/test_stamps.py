@@ -215,3 +215,33 @@ def test_a_replay_is_filtered_as_its_run_was_and_written_stamps_not_again(tmp_pa
         with open_devices(load_config(p)) as dev:
             dev.source.grab()
             assert dev.source.window == window, (path, realtime)
+
+
+def test_recording_a_replay_keeps_the_window_its_stamps_were_filtered_with(tmp_path) -> None:
+    """A session recorded with a 20-frame window, replayed (config window 50) and recorded again: the new session
+    says 20, the window the replay's stamps were filtered with, and the source's period once open."""
+    import json
+
+    import yaml
+
+    from usrobot.recording import Recorder, read_session
+
+    d = tmp_path / "rec"
+    rng = np.random.default_rng(14)
+    with Recorder(d, frame_period_s=PERIOD, background=False, stamp_filter_frames=20) as rec:
+        for k in range(30):
+            rec.write(Frame(rng.integers(0, 255, (24, 32), dtype=np.uint8), 1.0 + PERIOD * k, k), np.eye(4))
+    data = yaml.safe_load((REPO / "configs" / "replay.yaml").read_text())
+    data["probe"].update(image_size_px={"rows": 24, "cols": 32}, image_center_px={"row": 12, "col": 16})
+    data["servo"]["target_px"] = {"row": 6, "col": 16}
+    data["image_source"].update(path=str(d), kind="session")
+    data["recording_dir"] = str(tmp_path / "again")
+    p = tmp_path / "replay.yaml"
+    p.write_text(yaml.safe_dump(data))
+    with open_devices(load_config(p)) as dev:
+        assert dev.source.window == 20
+        for _ in range(5):
+            dev.source.grab()
+    meta = json.loads((tmp_path / "again" / "session.json").read_text())
+    assert meta["stamp_filter_frames"] == 20 and meta["frame_period_s"] == pytest.approx(PERIOD)
+    assert read_session(tmp_path / "again").stamp_filter_frames == 20

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from usrobot.interfaces import DriverError, Frame, ImageSource
-from usrobot.stamps import MIN_FIT_FRAMES
+from usrobot.stamps import MIN_FIT_FRAMES, window_for
 from usrobot.wrappers import SourceWrapper
 
 FRAMES_FILE = "frames.jsonl"
@@ -102,13 +102,17 @@ class Recorder:
             raise ValueError("time_offset_s must be finite")
         self._rewrite(time_offset_s=float(time_offset_s))
 
-    def set_frame_period(self, frame_period_s: float) -> None:
-        """The source's frame period once open, in ``session.json`` (a grabber learns its device's rate then).
+    def opened(self, source: ImageSource) -> None:
+        """The opened source's frame period and stamp filter window, in ``session.json``.
 
-        So that a replay and ``usrobot convert`` count the recorded stamps on the period the run did."""
-        if not 0 < frame_period_s < math.inf:
+        A grabber learns its device's rate once open, and a replayed session says its own window
+        (``usrobot.stamps.window_for``): a replay and ``usrobot convert`` then filter the recorded stamps as the
+        run did."""
+        period = source.frame_period_s
+        if not 0 < period < math.inf:
             raise ValueError("frame_period_s must be positive and finite")
-        self._rewrite(frame_period_s=float(frame_period_s))
+        self._rewrite(frame_period_s=float(period),
+                      stamp_filter_frames=window_for(source, self._meta["stamp_filter_frames"]))
 
     def _rewrite(self, **keys: Any) -> None:
         self._meta = {**self._meta, **keys}
@@ -224,7 +228,7 @@ class RecordingSource(SourceWrapper):
 
     def open(self) -> None:
         super().open()
-        self.recorder.set_frame_period(self.inner.frame_period_s)
+        self.recorder.opened(self.inner)
 
     def close(self) -> None:
         try:

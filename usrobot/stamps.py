@@ -72,15 +72,14 @@ class StampLine:
         """The stamp of the frame stamped ``raw_s`` (the driver's), read off the fitted line."""
         if not self._stamp:
             return self._emit(self._start([raw_s]))
-        step = self._slope or self.period_s
-        n = round((raw_s - self._stamp[-1]) / step)
-        if n < 1 and len(self._count) < MIN_FIT_FRAMES:  # no fit to judge it by: a new clock
-            self.restarts += 1
-            return self._emit(self._start([raw_s]))
-        count = self._count[-1] + max(n, 1)  # too soon after the last: the next frame, off the line
+        n = round((raw_s - self._stamp[-1]) / (self._slope or self.period_s))
         if len(self._count) < MIN_FIT_FRAMES:
-            self._accept(count, raw_s)
+            if n < 1:  # too soon after the last, and no fit to judge it by: a new clock
+                self.restarts += 1
+                return self._emit(self._start([raw_s]))
+            self._accept(self._count[-1] + n, raw_s)
             return self._emit(raw_s)
+        count = self._count[-1] + max(n, 1)  # too soon after the last: the next frame, off the line
         line, sd = self._fit(count)
         r = raw_s - line
         if len(self._count) >= OUTLIER_MIN_FRAMES and abs(r) > max(OUTLIER_SIGMAS * sd, OUTLIER_FLOOR_S):
@@ -153,8 +152,7 @@ class StampFilter(SourceWrapper):
 
     def open(self) -> None:
         super().open()
-        said = self.inner.stamp_filter_frames
-        frames = self.frames if said is None else said
+        frames = window_for(self.inner, self.frames)
         # the period a driver knows once open
         self.line = StampLine(self.inner.frame_period_s, frames) if frames else None
 
@@ -163,6 +161,15 @@ class StampFilter(SourceWrapper):
         if self.line is None:
             return frame
         return replace(frame, timestamp_s=self.line.filter(frame.timestamp_s))
+
+
+def window_for(source: ImageSource, configured: int) -> int:
+    """The stamp filter's window for the opened ``source``: what it says, else ``configured``.
+
+    What it says: ``ImageSource.stamp_filter_frames`` (a replayed session's own window, 0 for stamps filtered
+    already)."""
+    said = source.stamp_filter_frames
+    return configured if said is None else said
 
 
 def residual_sd_factor(frames: int) -> float:

@@ -63,8 +63,7 @@ class SyntheticImageSource(ImageSource):
         #: (frame stamp, content time) of the latest frames served, for tests and benchmarks
         self.content_log: deque[tuple[float, float]] = deque(maxlen=4096)
         if self._late:
-            held = max((f.magnitude or 2 * self._period for f in options.faults if f.kind == "late_frames"),
-                       default=0.0)
+            held = max((self._hold_s(f) for f in options.faults if f.kind == "late_frames"), default=0.0)
             world.keep_trajectory(options.scanner_latency_s + options.scanner_latency_jitter_s + held + 0.25)
 
     @property
@@ -104,7 +103,7 @@ class SyntheticImageSource(ImageSource):
         delay = self._arrival_s(t)
         for f in self.options.faults:
             if f.kind == "late_frames" and f.active(t - self._t0):
-                delay += f.magnitude or 2 * self._period
+                delay += self._hold_s(f)
         stamp = max(t + delay, self._stamp_t + 1e-6)  # in order, behind a held frame too
         if stamp > deadline:
             self._timeout(deadline, timeout_s, "late frame" if delay > 0 else "no frame")
@@ -122,6 +121,10 @@ class SyntheticImageSource(ImageSource):
             image = image.copy()
             image[mask] = 255
         return Frame(image=image, timestamp_s=stamp, index=self._index)
+
+    def _hold_s(self, fault: FaultSpec) -> float:
+        """How long a ``late_frames`` fault holds a frame up (its magnitude, by default two periods)."""
+        return fault.magnitude or 2 * self._period
 
     def _arrival_s(self, tick_s: float) -> float:
         """When the frame of the scanner's tick ``tick_s`` reaches the grabber, after ``tick_s``: its jitter.
